@@ -1,0 +1,101 @@
+//! Topic names and their payload types, declared once. The manifest is checked against
+//! [`all`]: one payload type and size per topic.
+
+use crate::types::*;
+use crate::{Message, RosType};
+use core::marker::PhantomData;
+
+/// A topic: its name, typed by its payload.
+#[derive(Debug)]
+pub struct Topic<T: Message> {
+    pub name: &'static str,
+    _payload: PhantomData<T>,
+}
+
+impl<T: Message> Clone for Topic<T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T: Message> Copy for Topic<T> {}
+
+impl<T: Message> Topic<T> {
+    pub const fn new(name: &'static str) -> Self {
+        Self { name, _payload: PhantomData }
+    }
+    pub fn info(&self) -> TopicInfo {
+        TopicInfo {
+            name: self.name,
+            type_name: T::SHORT_NAME,
+            size_bytes: core::mem::size_of::<T>(),
+        }
+    }
+}
+
+/// What the manifest check and the tools need to know of a topic without its type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TopicInfo {
+    pub name: &'static str,
+    pub type_name: &'static str,
+    pub size_bytes: usize,
+}
+
+/// Calls `$m!(CONST, Type)` once per topic, so code generic over every topic (the recorder,
+/// the manifest check) cannot forget one.
+#[macro_export]
+macro_rules! for_each_topic {
+    ($m:ident) => {
+        $m!(SIM_CLOCK, SimClock);
+        $m!(HW_FT, HwFt);
+        $m!(HW_MOCAP, HwMocap);
+        $m!(HW_IMU, HwImu);
+        $m!(HW_ACTUATORS, HwActuators);
+        $m!(SENSORS_FT, SensorsFt);
+        $m!(SENSORS_MOCAP, SensorsMocap);
+        $m!(SENSORS_IMU, SensorsImu);
+        $m!(ARM_JOINT_STATE, ArmJointState);
+        $m!(ARM_COMMAND, ArmCommand);
+        $m!(REFERENCE_SETPOINT, ReferenceSetpoint);
+        $m!(ESTIMATE_STATE, EstimateState);
+        $m!(CONTROL_WRENCH, ControlWrench);
+        $m!(ACTUATORS_COMMAND, ActuatorsCommand);
+        $m!(SYSTEM_MODE, SystemMode);
+        $m!(SYSTEM_HEALTH, SystemHealth);
+        $m!(SIM_TRUTH, SimTruth);
+    };
+}
+
+pub const SIM_CLOCK: Topic<SimClock> = Topic::new("sim/clock");
+pub const HW_FT: Topic<HwFt> = Topic::new("hw/ft");
+pub const HW_MOCAP: Topic<HwMocap> = Topic::new("hw/mocap");
+pub const HW_IMU: Topic<HwImu> = Topic::new("hw/imu");
+pub const HW_ACTUATORS: Topic<HwActuators> = Topic::new("hw/actuators");
+pub const SENSORS_FT: Topic<SensorsFt> = Topic::new("sensors/ft");
+pub const SENSORS_MOCAP: Topic<SensorsMocap> = Topic::new("sensors/mocap");
+pub const SENSORS_IMU: Topic<SensorsImu> = Topic::new("sensors/imu");
+pub const ARM_JOINT_STATE: Topic<ArmJointState> = Topic::new("arm/joint_state");
+pub const ARM_COMMAND: Topic<ArmCommand> = Topic::new("arm/command");
+pub const REFERENCE_SETPOINT: Topic<ReferenceSetpoint> = Topic::new("reference/setpoint");
+pub const ESTIMATE_STATE: Topic<EstimateState> = Topic::new("estimate/state");
+pub const CONTROL_WRENCH: Topic<ControlWrench> = Topic::new("control/wrench");
+pub const ACTUATORS_COMMAND: Topic<ActuatorsCommand> = Topic::new("actuators/command");
+pub const SYSTEM_MODE: Topic<SystemMode> = Topic::new("system/mode");
+pub const SYSTEM_HEALTH: Topic<SystemHealth> = Topic::new("system/health");
+pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth");
+
+/// Every topic, in declaration order.
+pub fn all() -> Vec<TopicInfo> {
+    let mut v = Vec::new();
+    macro_rules! push {
+        ($c:ident, $t:ty) => {
+            v.push($c.info());
+        };
+    }
+    for_each_topic!(push);
+    v
+}
+
+/// Looks a topic up by name.
+pub fn find(name: &str) -> Option<TopicInfo> {
+    all().into_iter().find(|t| t.name == name)
+}

@@ -1,0 +1,424 @@
+//! The message types, one per topic (see [`crate::topics`]), and their range checks.
+
+use crate::{check_range, check_unit_quat, impl_message, ros_struct, Invalid, Message, RangeCheck};
+// The ZeroCopySend derive names the trait unqualified: it must be in scope here.
+use crate::ZeroCopySend;
+
+/// Largest |position| component accepted anywhere (m): far beyond any flight arena, small
+/// enough to catch a uninitialised or corrupted value.
+pub const MAX_POSITION_M: f64 = 1.0e4;
+/// Largest |velocity| component accepted (m/s).
+pub const MAX_VELOCITY_MPS: f64 = 100.0;
+/// Largest |body rate| component accepted (rad/s): beyond any gyro's range.
+pub const MAX_RATE_RADPS: f64 = 50.0;
+/// Largest |acceleration| component accepted (m/s²): beyond a ±16 g accelerometer.
+pub const MAX_ACCEL_MPS2: f64 = 200.0;
+/// Largest |force| component accepted on any force field (N).
+pub const MAX_FORCE_N: f64 = 2000.0;
+/// Largest |torque| component accepted on any torque field (N m).
+pub const MAX_TORQUE_NM: f64 = 200.0;
+/// Largest rotor speed a command may carry (rad/s); the vehicle's own limit is lower and lives
+/// in its parameters.
+pub const MAX_ROTOR_SPEED_RADPS: f64 = 3000.0;
+/// Largest |tilt angle| a command may carry (rad).
+pub const MAX_TILT_RAD: f64 = 2.0 * core::f64::consts::PI;
+/// Number of rotors on the vehicle.
+pub const N_ROTORS: usize = 12;
+/// Number of tilt units on the vehicle.
+pub const N_TILTS: usize = 6;
+/// Size of the estimate's covariance diagonal (the EKF's error-state dimension).
+pub const N_COV: usize = 21;
+/// Services a `system/health` message can describe.
+pub const MAX_SERVICES: usize = 16;
+
+ros_struct! {
+    /// The common header of every message.
+    pub struct Header {
+        /// Per-publisher sequence number, +1 per message: gaps mean loss.
+        pub seq: u64,
+        /// Time of the quantity the message carries (ns, the stack's clock).
+        pub stamp_ns: u64,
+        /// Monotonic time at which the oldest raw sample behind this message was received by
+        /// its driver (ns); end-to-end latency is `publish_ns - origin_ns` of the last hop.
+        pub origin_ns: u64,
+        /// Monotonic wall clock when published (ns), for per-hop latency.
+        pub publish_ns: u64,
+    }
+}
+impl RangeCheck for Header {}
+
+ros_struct! {
+    /// `sim/clock`: lockstep tick k (the plant publishes it with every sample due by tick k).
+    pub struct SimClock {
+        pub header: Header,
+        pub tick: u64,
+        pub dt_ns: u64,
+    }
+}
+impl RangeCheck for SimClock {}
+
+ros_struct! {
+    /// `hw/ft`: the raw force-torque frame as the sensor sends it, in the sensor frame S.
+    pub struct HwFt {
+        pub header: Header,
+        pub force_s_n: [f64; 3],
+        pub torque_s_nm: [f64; 3],
+        /// Sensor status word; 0 is healthy.
+        pub status: u32,
+        /// Non-zero when any channel saturated.
+        pub saturated: u8,
+    }
+}
+impl RangeCheck for HwFt {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.force_s_n, -MAX_FORCE_N, MAX_FORCE_N, "force_s_n")?;
+        check_range(&self.torque_s_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_s_nm")
+    }
+}
+
+ros_struct! {
+    /// `hw/mocap`: one rigid-body frame from the motion-capture system (marker frame M).
+    pub struct HwMocap {
+        pub header: Header,
+        pub frame_number: u64,
+        pub position_w_m: [f64; 3],
+        pub q_wm: [f64; 4],
+        /// 1 when the body was tracked in this frame.
+        pub tracked: u8,
+    }
+}
+impl RangeCheck for HwMocap {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
+        check_unit_quat(&self.q_wm, "q_wm")
+    }
+}
+
+ros_struct! {
+    /// `hw/imu`: gyro and accelerometer in the IMU frame I.
+    pub struct HwImu {
+        pub header: Header,
+        pub gyro_i_radps: [f64; 3],
+        pub accel_i_mps2: [f64; 3],
+    }
+}
+impl RangeCheck for HwImu {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.gyro_i_radps, -MAX_RATE_RADPS, MAX_RATE_RADPS, "gyro_i_radps")?;
+        check_range(&self.accel_i_mps2, -MAX_ACCEL_MPS2, MAX_ACCEL_MPS2, "accel_i_mps2")
+    }
+}
+
+ros_struct! {
+    /// `hw/actuators`: what the flight controller receives: rotor speeds and tilt angles.
+    pub struct HwActuators {
+        pub header: Header,
+        pub rotor_speed_radps: [f64; N_ROTORS],
+        pub tilt_rad: [f64; N_TILTS],
+        /// 1 when armed; 0 commands the flight controller's failsafe.
+        pub armed: u8,
+    }
+}
+impl RangeCheck for HwActuators {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.rotor_speed_radps, 0.0, MAX_ROTOR_SPEED_RADPS, "rotor_speed_radps")?;
+        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")
+    }
+}
+
+ros_struct! {
+    /// `sensors/ft`: the FT wrench in the body frame, raw (bias and arm gravity not removed:
+    /// the estimator compensates them).
+    pub struct SensorsFt {
+        pub header: Header,
+        pub force_b_n: [f64; 3],
+        pub torque_b_nm: [f64; 3],
+        pub saturated: u8,
+    }
+}
+impl RangeCheck for SensorsFt {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.force_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_b_n")?;
+        check_range(&self.torque_b_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_b_nm")
+    }
+}
+
+ros_struct! {
+    /// `sensors/mocap`: body pose, and velocity by differentiation.
+    pub struct SensorsMocap {
+        pub header: Header,
+        pub position_w_m: [f64; 3],
+        pub q_wb: [f64; 4],
+        pub velocity_w_mps: [f64; 3],
+    }
+}
+impl RangeCheck for SensorsMocap {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
+        check_unit_quat(&self.q_wb, "q_wb")?;
+        check_range(&self.velocity_w_mps, -MAX_VELOCITY_MPS, MAX_VELOCITY_MPS, "velocity_w_mps")
+    }
+}
+
+ros_struct! {
+    /// `sensors/imu`: body rate and specific force in the body frame.
+    pub struct SensorsImu {
+        pub header: Header,
+        pub omega_b_radps: [f64; 3],
+        pub accel_b_mps2: [f64; 3],
+    }
+}
+impl RangeCheck for SensorsImu {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.omega_b_radps, -MAX_RATE_RADPS, MAX_RATE_RADPS, "omega_b_radps")?;
+        check_range(&self.accel_b_mps2, -MAX_ACCEL_MPS2, MAX_ACCEL_MPS2, "accel_b_mps2")
+    }
+}
+
+ros_struct! {
+    /// `arm/joint_state`: measured arm joints and the end-effector they put the tool tip at.
+    pub struct ArmJointState {
+        pub header: Header,
+        pub joint_rad: [f64; 3],
+        pub joint_rate_radps: [f64; 3],
+        /// Tool tip in the body frame.
+        pub tip_b_m: [f64; 3],
+    }
+}
+impl RangeCheck for ArmJointState {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.joint_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "joint_rad")?;
+        check_range(&self.tip_b_m, -2.0, 2.0, "tip_b_m")
+    }
+}
+
+ros_struct! {
+    /// `arm/command`: end-effector (tool tip) target in the body frame.
+    pub struct ArmCommand {
+        pub header: Header,
+        pub tip_target_b_m: [f64; 3],
+    }
+}
+impl RangeCheck for ArmCommand {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.tip_target_b_m, -2.0, 2.0, "tip_target_b_m")
+    }
+}
+
+ros_struct! {
+    /// `reference/setpoint`: one sample of the task trajectory.
+    pub struct ReferenceSetpoint {
+        pub header: Header,
+        pub position_w_m: [f64; 3],
+        pub q_wb: [f64; 4],
+        pub velocity_w_mps: [f64; 3],
+        /// Angular velocity of the reference frame, in the reference frame.
+        pub omega_r_radps: [f64; 3],
+        pub accel_w_mps2: [f64; 3],
+        /// Workpiece pose T_WP: origin and orientation (its z axis is the outward normal).
+        pub workpiece_position_w_m: [f64; 3],
+        pub workpiece_q_wp: [f64; 4],
+        /// Force the tool should exert on the surface, in the workpiece frame.
+        pub force_ref_p_n: [f64; 3],
+        /// Arm end-effector target in the body frame.
+        pub tip_target_b_m: [f64; 3],
+        /// Task phase (see `Phase` in the control crate).
+        pub phase: u8,
+    }
+}
+impl RangeCheck for ReferenceSetpoint {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
+        check_unit_quat(&self.q_wb, "q_wb")?;
+        check_unit_quat(&self.workpiece_q_wp, "workpiece_q_wp")?;
+        check_range(&self.velocity_w_mps, -MAX_VELOCITY_MPS, MAX_VELOCITY_MPS, "velocity_w_mps")?;
+        check_range(&self.force_ref_p_n, -MAX_FORCE_N, MAX_FORCE_N, "force_ref_p_n")
+    }
+}
+
+ros_struct! {
+    /// `estimate/state`: the EKF's state and the momentum observer's estimate beside it.
+    pub struct EstimateState {
+        pub header: Header,
+        pub position_w_m: [f64; 3],
+        pub q_wb: [f64; 4],
+        pub velocity_w_mps: [f64; 3],
+        pub omega_b_radps: [f64; 3],
+        /// Interaction force on the vehicle at the tool tip, body frame.
+        pub force_i_b_n: [f64; 3],
+        /// Disturbance force, world frame.
+        pub force_d_w_n: [f64; 3],
+        /// Disturbance torque, body frame.
+        pub torque_d_b_nm: [f64; 3],
+        /// Diagonal of the error-state covariance.
+        pub cov_diag: [f64; N_COV],
+        /// Momentum observer: external force (world) and torque (body), FT wrench removed.
+        pub momentum_force_w_n: [f64; 3],
+        pub momentum_torque_b_nm: [f64; 3],
+        /// Measurements rejected so far (non-finite, out of range, or gated).
+        pub rejected: u32,
+    }
+}
+impl RangeCheck for EstimateState {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_unit_quat(&self.q_wb, "q_wb")?;
+        check_range(&self.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
+        check_range(&self.force_i_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_i_b_n")?;
+        check_range(&self.force_d_w_n, -MAX_FORCE_N, MAX_FORCE_N, "force_d_w_n")?;
+        check_range(&self.cov_diag, 0.0, f64::MAX, "cov_diag")
+    }
+}
+
+ros_struct! {
+    /// `control/wrench`: the hybrid controller's output and its parts, body frame.
+    pub struct ControlWrench {
+        pub header: Header,
+        /// w_act: what the allocation should produce (eq. 29/37).
+        pub force_b_n: [f64; 3],
+        pub torque_b_nm: [f64; 3],
+        /// w_M, the motion controller's part.
+        pub motion_force_b_n: [f64; 3],
+        pub motion_torque_b_nm: [f64; 3],
+        /// w_F, the force controller's part.
+        pub force_ctrl_force_b_n: [f64; 3],
+        pub force_ctrl_torque_b_nm: [f64; 3],
+        /// Interaction axis ζ: 0 = x_B, 1 = y_B, 2 = z_B, 255 = none.
+        pub zeta_axis: u8,
+        pub sigma_p: u8,
+        pub sigma_r: u8,
+        /// The adapted force reference (eq. 36), body frame.
+        pub force_ref_b_n: [f64; 3],
+        pub phase: u8,
+    }
+}
+impl RangeCheck for ControlWrench {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.force_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_b_n")?;
+        check_range(&self.torque_b_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_b_nm")
+    }
+}
+
+ros_struct! {
+    /// `actuators/command`: the allocation's output and the wrench it achieves.
+    pub struct ActuatorsCommand {
+        pub header: Header,
+        pub rotor_speed_radps: [f64; N_ROTORS],
+        pub tilt_rad: [f64; N_TILTS],
+        /// The wrench these commands produce at steady state (after saturation), body frame.
+        pub achieved_force_b_n: [f64; 3],
+        pub achieved_torque_b_nm: [f64; 3],
+        /// Bit i set: arm i saturated.
+        pub saturated_mask: u32,
+    }
+}
+impl RangeCheck for ActuatorsCommand {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_range(&self.rotor_speed_radps, 0.0, MAX_ROTOR_SPEED_RADPS, "rotor_speed_radps")?;
+        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")
+    }
+}
+
+ros_struct! {
+    /// `system/mode`: NOMINAL (0), DEGRADED (1), FAILSAFE (2), with a reason code.
+    pub struct SystemMode {
+        pub header: Header,
+        pub mode: u8,
+        pub reason: u32,
+    }
+}
+impl RangeCheck for SystemMode {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        if self.mode > 2 {
+            return Err(Invalid::OutOfRange("mode"));
+        }
+        Ok(())
+    }
+}
+
+ros_struct! {
+    /// `system/health`: per service, state, restarts, last seen and deadline misses.
+    pub struct SystemHealth {
+        pub header: Header,
+        pub n_services: u32,
+        pub state: [u8; MAX_SERVICES],
+        pub restarts: [u32; MAX_SERVICES],
+        pub last_seen_ns: [u64; MAX_SERVICES],
+        pub deadline_misses: [u32; MAX_SERVICES],
+    }
+}
+impl RangeCheck for SystemHealth {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        if self.n_services as usize > MAX_SERVICES {
+            return Err(Invalid::OutOfRange("n_services"));
+        }
+        Ok(())
+    }
+}
+
+ros_struct! {
+    /// `sim/truth`: the plant's true state and every wrench it applied, by source. For
+    /// evaluation and logs only: no flight service reads it.
+    pub struct SimTruth {
+        pub header: Header,
+        pub position_w_m: [f64; 3],
+        pub q_wb: [f64; 4],
+        pub velocity_w_mps: [f64; 3],
+        pub omega_b_radps: [f64; 3],
+        pub accel_w_mps2: [f64; 3],
+        /// Whole-vehicle COG in the body frame (moves with the arm).
+        pub cog_b_m: [f64; 3],
+        /// Tool tip, world frame.
+        pub tip_w_m: [f64; 3],
+        /// Actuation: the rotors' wrench about the body origin, body frame (the virtual
+        /// disturbance of eq. 76, when active, is inside it).
+        pub actuation_force_b_n: [f64; 3],
+        pub actuation_torque_b_nm: [f64; 3],
+        /// Contact at the tool tip: the force on the vehicle (f_i), body frame.
+        pub contact_force_b_n: [f64; 3],
+        /// Disturbance: wind and the virtual disturbance (as the force it adds), world force
+        /// and body torque about the COG.
+        pub disturbance_force_w_n: [f64; 3],
+        pub disturbance_torque_b_nm: [f64; 3],
+        /// The virtual disturbance part alone (world).
+        pub virtual_force_w_n: [f64; 3],
+        /// Gravity on the whole vehicle, world frame.
+        pub gravity_force_w_n: [f64; 3],
+        /// Contact force from the legs on the ground, world frame.
+        pub ground_force_w_n: [f64; 3],
+        /// 1 while the tool touches a workpiece.
+        pub in_contact: u8,
+        /// Index of the touched workpiece (0 = the ground, 255 = none).
+        pub contact_surface: u8,
+        pub penetration_m: f64,
+        /// Collision events so far (a non-tool part entering any surface).
+        pub collisions: u32,
+    }
+}
+impl RangeCheck for SimTruth {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        check_unit_quat(&self.q_wb, "q_wb")
+    }
+}
+
+impl_message!(
+    SimClock,
+    HwFt,
+    HwMocap,
+    HwImu,
+    HwActuators,
+    SensorsFt,
+    SensorsMocap,
+    SensorsImu,
+    ArmJointState,
+    ArmCommand,
+    ReferenceSetpoint,
+    EstimateState,
+    ControlWrench,
+    ActuatorsCommand,
+    SystemMode,
+    SystemHealth,
+    SimTruth,
+);
+
+/// Identity quaternion, w first.
+pub const Q_IDENTITY: [f64; 4] = [1.0, 0.0, 0.0, 0.0];
