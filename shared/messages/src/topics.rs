@@ -2,7 +2,7 @@
 //! [`all`]: one payload type and size per topic.
 
 use crate::types::*;
-use crate::{Message, RosType};
+use crate::Message;
 use core::marker::PhantomData;
 
 /// A topic: its name, typed by its payload.

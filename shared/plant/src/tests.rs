@@ -1,0 +1,205 @@
+//! The dynamics against closed forms, and contact and collisions in the plant.
+
+use super::*;
+use crate::params::GustSpec;
+use omav_models::math::{quat_from_wxyz, v3};
+
+fn cfg() -> PlantConfig {
+    PlantConfig {
+        vehicle: VehicleParams::default(),
+        arm: ArmParams::default_stick(),
+        sensors: SensorParams::default(),
+        plant: PlantParams::default(),
+        workpieces: vec![],
+        wind: WindParams::default(),
+        initial_position_w_m: [0.0, 0.0, 100.0],
+        initial_yaw_rad: 0.0,
+        seed: 1,
+        mismatch: false,
+    }
+}
+
+fn run(p: &mut Plant, seconds: f64) {
+    let n = (seconds / p.dt_s()).round() as u64;
+    for _ in 0..n {
+        p.advance();
+    }
+}
+
+#[test]
+fn free_fall_is_exact() {
+    let mut p = Plant::new(&cfg()).unwrap();
+    let (p0, _) = p.cog_state();
+    run(&mut p, 2.0);
+    let (p1, v1) = p.cog_state();
+    let t = 2.0;
+    assert!((p1.z - (p0.z - 0.5 * 9.81 * t * t)).abs() < 1e-9, "{}", p1.z);
+    assert!((v1.z + 9.81 * t).abs() < 1e-9);
+    assert!((p1.x - p0.x).abs() < 1e-12 && (p1.y - p0.y).abs() < 1e-12);
+}
+
+#[test]
+fn constant_torque_about_a_principal_axis() {
+    let mut c = cfg();
+    c.wind.mean_torque_b_nm = [0.0, 0.0, 0.05];
+    let mut p = Plant::new(&c).unwrap();
+    let izz = p.mass_properties().inertia_cog[(2, 2)];
+    // The stick lies along x: z stays a principal axis.
+    assert!(p.mass_properties().inertia_cog[(0, 2)].abs() < 1e-15);
+    run(&mut p, 3.0);
+    let (_, q, _, w) = p.body_state();
+    let t = 3.0;
+    assert!((w.z - 0.05 / izz * t).abs() < 1e-9, "{w:?}");
+    let yaw = q.euler_angles().2;
+    let expect = 0.5 * 0.05 / izz * t * t;
+    let wrapped = (expect + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+    assert!((yaw - wrapped).abs() < 1e-8, "{yaw} vs {wrapped}");
+    assert!(w.x.abs() < 1e-12 && w.y.abs() < 1e-12);
+}
+
+#[test]
+fn torque_free_tumbling_conserves_momentum_and_energy() {
+    let mut c = cfg();
+    c.arm = ArmParams::default_delta(); // a less symmetric body
+    c.initial_position_w_m = [0.0, 0.0, 1000.0]; // 10 s of free fall stays clear of the ground
+    let mut p = Plant::new(&c).unwrap();
+    let (x, v) = p.cog_state();
+    p.set_state(x, v, Quat::identity(), V3::new(1.5, -0.3, 2.0));
+    let (h0, e0) = p.rotational_invariants();
+    run(&mut p, 10.0);
+    let (h1, e1) = p.rotational_invariants();
+    assert!((h1 - h0).norm() / h0.norm() < 1e-6, "{}", (h1 - h0).norm() / h0.norm());
+    assert!(((e1 - e0) / e0).abs() < 1e-6, "{}", (e1 - e0) / e0);
+}
+
+#[test]
+fn force_step_gives_the_expected_acceleration() {
+    let mut c = cfg();
+    c.wind.gust = vec![GustSpec { start_s: 0.5, duration_s: 5.0, rise_s: 0.0, force_w_n: [3.0, -2.0, 1.0], torque_b_nm: [0.0; 3] }];
+    let mut p = Plant::new(&c).unwrap();
+    let m = p.mass_properties().mass_kg;
+    run(&mut p, 0.4);
+    let a0 = p.outputs().truth.accel_w_mps2;
+    assert!(a0[0].abs() < 1e-12 && (a0[2] + 9.81).abs() < 1e-12);
+    let (_, v_before) = p.cog_state();
+    run(&mut p, 1.0);
+    let a1 = p.outputs().truth.accel_w_mps2;
+    assert!((a1[0] - 3.0 / m).abs() < 1e-12 && (a1[1] + 2.0 / m).abs() < 1e-12 && (a1[2] - (1.0 / m - 9.81)).abs() < 1e-12);
+    let (_, v_after) = p.cog_state();
+    // Over [0.4, 1.4] s the force acted for 0.9 s of it (from 0.5 s, step at a tick boundary).
+    let dv = v_after - v_before;
+    assert!((dv.x - 3.0 / m * 0.9).abs() < 2e-3 * 3.0 / m, "{dv:?}");
+}
+
+fn wall_cfg(push_n: f64, side_n: f64) -> PlantConfig {
+    let mut c = cfg();
+    c.initial_position_w_m = [0.0, 0.0, 0.2]; // resting on the legs
+    c.plant.ground.friction_mu = 0.0; // legs slide freely: the wall takes all the push
+    // A vertical wall facing −x, 2 mm beyond the tool tip (at x = 0.555).
+    let q = Quat::from_axis_angle(&V3::y_axis(), -std::f64::consts::FRAC_PI_2);
+    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0] }];
+    c.wind.mean_force_w_n = [push_n, side_n, 0.0];
+    c
+}
+
+#[test]
+fn pressed_tool_settles_at_the_expected_penetration() {
+    let c = wall_cfg(5.0, 0.0);
+    let k = c.plant.contact.stiffness_n_per_m;
+    let mut p = Plant::new(&c).unwrap();
+    run(&mut p, 4.0);
+    let t = p.outputs().truth;
+    assert_eq!(t.in_contact, 1);
+    assert_eq!(t.contact_surface, 1);
+    assert!((t.penetration_m - 5.0 / k).abs() < 0.01 * 5.0 / k, "{} vs {}", t.penetration_m, 5.0 / k);
+    assert!((t.contact_force_b_n[0] + 5.0).abs() < 0.05, "{:?}", t.contact_force_b_n);
+    assert_eq!(t.collisions, 0);
+}
+
+#[test]
+fn sliding_friction_is_mu_times_normal() {
+    let c = wall_cfg(5.0, 3.0);
+    let mu = c.plant.contact.friction_mu;
+    let mut p = Plant::new(&c).unwrap();
+    run(&mut p, 1.5);
+    let t = p.outputs().truth;
+    assert_eq!(t.in_contact, 1);
+    assert!(t.velocity_w_mps[1] > 0.2, "not sliding: {:?}", t.velocity_w_mps);
+    // In the world frame: the wall's normal is −x; the vehicle may yaw as it slides.
+    let f = quat_from_wxyz(&t.q_wb) * v3(&t.contact_force_b_n);
+    let ratio = (f.y.powi(2) + f.z.powi(2)).sqrt() / f.x.abs();
+    assert!((ratio - mu).abs() < 0.01 * mu, "{ratio}");
+    assert!(f.y < 0.0, "friction opposes the sliding");
+}
+
+#[test]
+fn no_contact_force_when_apart_and_at_rest_on_the_ground() {
+    let mut c = wall_cfg(0.0, 0.0);
+    c.workpieces[0].position_w_m[0] = 1.0;
+    let mut p = Plant::new(&c).unwrap();
+    run(&mut p, 2.0);
+    let t = p.outputs().truth;
+    assert_eq!(t.in_contact, 0);
+    assert_eq!(t.contact_force_b_n, [0.0; 3]);
+    // Resting on the legs: the ground carries the weight.
+    let m = p.mass_properties().mass_kg;
+    assert!((t.ground_force_w_n[2] - m * 9.81).abs() < 1e-3 * m * 9.81);
+    assert_eq!(t.collisions, 0);
+}
+
+#[test]
+fn a_rotor_touching_a_surface_is_a_collision() {
+    let mut c = cfg();
+    c.initial_position_w_m = [0.0, 0.0, 0.2];
+    // A table 0.3 m above the rotors, then the vehicle is thrown up into it.
+    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.0, 0.0, 0.6], q_wp: [0.0, 1.0, 0.0, 0.0], half_size_m: [1.0, 1.0] }];
+    let mut p = Plant::new(&c).unwrap();
+    let (x, _) = p.cog_state();
+    p.set_state(x, V3::new(0.0, 0.0, 4.0), Quat::identity(), V3::zeros());
+    run(&mut p, 0.3);
+    assert_eq!(p.outputs().truth.collisions, 1);
+}
+
+#[test]
+fn sensors_arrive_at_their_rates_with_latency() {
+    let mut p = Plant::new(&cfg()).unwrap();
+    let (mut ft, mut imu, mut mocap) = (0, 0, 0);
+    let mut last_stamp = 0;
+    for _ in 0..1000 {
+        let o = p.outputs();
+        ft += o.ft.is_some() as u32;
+        imu += o.imu.is_some() as u32;
+        if let Some(m) = o.mocap {
+            mocap += 1;
+            assert_eq!(m.header.publish_ns - m.header.stamp_ns, 5_000_000);
+            assert!(m.header.stamp_ns > last_stamp || mocap == 1);
+            last_stamp = m.header.stamp_ns;
+        }
+        p.advance();
+    }
+    assert_eq!((ft, imu), (1000, 500));
+    assert_eq!(mocap, 100); // frames from 0 ms .. 990 ms, the last arriving at 995 ms
+}
+
+#[test]
+fn same_seed_same_run_and_mismatch_differs_by_seed() {
+    let mut c = cfg();
+    c.mismatch = true;
+    let a = Plant::new(&c).unwrap().true_model().clone();
+    let b = Plant::new(&c).unwrap().true_model().clone();
+    assert_eq!(a, b);
+    c.seed = 2;
+    let d = Plant::new(&c).unwrap().true_model().clone();
+    assert_ne!(a.k_f, d.k_f);
+    let n = VehicleParams::default();
+    assert!((a.k_f / n.rotor.k_f - 1.0).abs() <= 0.10);
+    assert!(a.cog_offset_b.norm() <= 0.01);
+}
+
+#[test]
+fn bad_sensor_rate_is_an_error() {
+    let mut c = cfg();
+    c.sensors.imu.rate_hz = 300.0;
+    assert_eq!(Plant::new(&c).err(), Some(PlantError::RateNotDivisor("imu.rate_hz", 300.0)));
+}
+
