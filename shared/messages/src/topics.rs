@@ -40,28 +40,28 @@ pub struct TopicInfo {
     pub size_bytes: usize,
 }
 
-/// Calls `$m!(CONST, Type)` once per topic, so code generic over every topic (the recorder,
+/// Calls `$m!(topic_const, Type)` once per topic (both as full paths), so code generic over every topic (the recorder,
 /// the manifest check) cannot forget one.
 #[macro_export]
 macro_rules! for_each_topic {
     ($m:ident) => {
-        $m!(SIM_CLOCK, SimClock);
-        $m!(HW_FT, HwFt);
-        $m!(HW_MOCAP, HwMocap);
-        $m!(HW_IMU, HwImu);
-        $m!(HW_ACTUATORS, HwActuators);
-        $m!(SENSORS_FT, SensorsFt);
-        $m!(SENSORS_MOCAP, SensorsMocap);
-        $m!(SENSORS_IMU, SensorsImu);
-        $m!(ARM_JOINT_STATE, ArmJointState);
-        $m!(ARM_COMMAND, ArmCommand);
-        $m!(REFERENCE_SETPOINT, ReferenceSetpoint);
-        $m!(ESTIMATE_STATE, EstimateState);
-        $m!(CONTROL_WRENCH, ControlWrench);
-        $m!(ACTUATORS_COMMAND, ActuatorsCommand);
-        $m!(SYSTEM_MODE, SystemMode);
-        $m!(SYSTEM_HEALTH, SystemHealth);
-        $m!(SIM_TRUTH, SimTruth);
+        $m!($crate::topics::SIM_CLOCK, $crate::SimClock);
+        $m!($crate::topics::HW_FT, $crate::HwFt);
+        $m!($crate::topics::HW_MOCAP, $crate::HwMocap);
+        $m!($crate::topics::HW_IMU, $crate::HwImu);
+        $m!($crate::topics::HW_ACTUATORS, $crate::HwActuators);
+        $m!($crate::topics::SENSORS_FT, $crate::SensorsFt);
+        $m!($crate::topics::SENSORS_MOCAP, $crate::SensorsMocap);
+        $m!($crate::topics::SENSORS_IMU, $crate::SensorsImu);
+        $m!($crate::topics::ARM_JOINT_STATE, $crate::ArmJointState);
+        $m!($crate::topics::ARM_COMMAND, $crate::ArmCommand);
+        $m!($crate::topics::REFERENCE_SETPOINT, $crate::ReferenceSetpoint);
+        $m!($crate::topics::ESTIMATE_STATE, $crate::EstimateState);
+        $m!($crate::topics::CONTROL_WRENCH, $crate::ControlWrench);
+        $m!($crate::topics::ACTUATORS_COMMAND, $crate::ActuatorsCommand);
+        $m!($crate::topics::SYSTEM_MODE, $crate::SystemMode);
+        $m!($crate::topics::SYSTEM_HEALTH, $crate::SystemHealth);
+        $m!($crate::topics::SIM_TRUTH, $crate::SimTruth);
     };
 }
 
@@ -87,7 +87,7 @@ pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth");
 pub fn all() -> Vec<TopicInfo> {
     let mut v = Vec::new();
     macro_rules! push {
-        ($c:ident, $t:ty) => {
+        ($c:expr, $t:ty) => {
             v.push($c.info());
         };
     }

@@ -1,0 +1,182 @@
+//! MCAP logs of every topic, encoded as ROS 2 messages: one channel per topic, a `ros2msg`
+//! schema on every channel, CDR payloads, zstd chunks, a summary with a Statistics record, and
+//! the run's manifest, parameters and git revision as MCAP metadata. Foxglove, PlotJuggler and
+//! the rosbag2 MCAP plugin open these files as they are.
+//!
+//! `omav experiment --log` and the recorder service write through the same [`McapLog`], so
+//! the two produce the same payloads.
+
+use mcap::records::{MessageHeader, Metadata};
+use mcap::{Compression, WriteOptions, Writer};
+use omav_messages::topics::Topic;
+use omav_messages::{for_each_topic, Message, RosType};
+use std::collections::BTreeMap;
+use std::io::{Seek, Write};
+
+pub use mcap::McapError;
+
+/// Channels in one log: one per topic.
+pub const MAX_CHANNELS: usize = 32;
+/// Uncompressed chunk size (bytes): large enough for good zstd ratios, small enough that a
+/// crash loses little.
+pub const CHUNK_SIZE_BYTES: u64 = 1 << 20;
+
+/// Why logging failed.
+#[derive(Debug)]
+pub enum LogError {
+    /// The MCAP writer failed (I/O or format).
+    Mcap(McapError),
+    /// A message was logged on a topic this log has no channel for.
+    UnknownTopic(&'static str),
+}
+
+impl std::fmt::Display for LogError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LogError::Mcap(e) => write!(f, "MCAP: {e}"),
+            LogError::UnknownTopic(t) => write!(f, "no channel for topic {t}"),
+        }
+    }
+}
+
+impl std::error::Error for LogError {}
+
+impl From<McapError> for LogError {
+    fn from(e: McapError) -> Self {
+        LogError::Mcap(e)
+    }
+}
+
+/// An MCAP writer with a channel for every topic.
+pub struct McapLog<W: Write + Seek> {
+    writer: Writer<W>,
+    channels: [(&'static str, u16, u32); MAX_CHANNELS],
+    n_channels: usize,
+    buf: Vec<u8>,
+    finished: bool,
+}
+
+impl<W: Write + Seek> McapLog<W> {
+    /// Opens the log and registers every topic's schema and channel.
+    pub fn new(w: W) -> Result<Self, LogError> {
+        let opts = WriteOptions::new()
+            .profile("ros2")
+            .compression(Some(Compression::Zstd))
+            .chunk_size(Some(CHUNK_SIZE_BYTES));
+        let writer = Writer::with_options(w, opts)?;
+        let mut log = Self { writer, channels: [("", 0, 0); MAX_CHANNELS], n_channels: 0, buf: Vec::with_capacity(4096), finished: false };
+        macro_rules! reg {
+            ($c:expr, $t:ty) => {
+                log.register::<$t>($c.name)?;
+            };
+        }
+        for_each_topic!(reg);
+        Ok(log)
+    }
+
+    fn register<M: RosType>(&mut self, topic: &'static str) -> Result<(), LogError> {
+        let schema = self.writer.add_schema(&M::ros_full_name(), "ros2msg", M::ros2msg_schema().as_bytes())?;
+        // rosbag2 reads the QoS profile from channel metadata; an empty list means defaults.
+        let mut meta = BTreeMap::new();
+        meta.insert("offered_qos_profiles".to_string(), String::new());
+        let ch = self.writer.add_channel(schema, &format!("/{topic}"), "cdr", &meta)?;
+        self.channels[self.n_channels] = (topic, ch, 0);
+        self.n_channels += 1;
+        Ok(())
+    }
+
+    /// Adds a metadata record (`name` → key/value pairs), e.g. the manifest or parameters.
+    pub fn metadata(&mut self, name: &str, pairs: BTreeMap<String, String>) -> Result<(), LogError> {
+        self.writer.write_metadata(&Metadata { name: name.to_string(), metadata: pairs })?;
+        Ok(())
+    }
+
+    /// Logs one message; its log time is its header's `publish_ns`.
+    pub fn log<M: Message>(&mut self, topic: &Topic<M>, msg: &M) -> Result<(), LogError> {
+        let i = self.channels[..self.n_channels]
+            .iter()
+            .position(|c| c.0 == topic.name)
+            .ok_or(LogError::UnknownTopic(topic.name))?;
+        msg.encode_cdr(&mut self.buf);
+        let h = msg.header();
+        let (_, id, seq) = &mut self.channels[i];
+        *seq = seq.wrapping_add(1);
+        let header = MessageHeader { channel_id: *id, sequence: *seq, log_time: h.publish_ns, publish_time: h.publish_ns };
+        self.writer.write_to_known_channel(&header, &self.buf)?;
+        Ok(())
+    }
+
+    /// Writes the summary (statistics, indexes) and the footer.
+    pub fn finish(mut self) -> Result<(), LogError> {
+        self.finished = true;
+        self.writer.finish()?;
+        Ok(())
+    }
+}
+
+/// Decodes a payload by its schema name, for checkers and tests: Ok when it is a complete,
+/// valid CDR message of that type.
+pub fn decode_by_schema(schema_name: &str, data: &[u8]) -> Result<(), String> {
+    macro_rules! try_type {
+        ($c:expr, $t:ty) => {
+            if schema_name == <$t as RosType>::ros_full_name() {
+                return <$t as RosType>::decode_cdr(data).map(|_| ()).map_err(|e| e.to_string());
+            }
+        };
+    }
+    for_each_topic!(try_type);
+    Err(format!("unknown schema {schema_name}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omav_messages::topics;
+    use omav_messages::*;
+    use std::io::Cursor;
+
+    #[test]
+    fn log_reads_back_with_schemas_statistics_and_decodable_messages() {
+        let mut cur = Cursor::new(Vec::new());
+        {
+            let mut log = McapLog::new(&mut cur).unwrap();
+            let mut meta = BTreeMap::new();
+            meta.insert("seed".to_string(), "1".to_string());
+            log.metadata("run", meta).unwrap();
+            for k in 0..100u64 {
+                let mut ft = SensorsFt::default();
+                ft.header.seq = k + 1;
+                ft.header.publish_ns = k * 1_000_000;
+                ft.force_b_n = [k as f64, 0.0, 1.0];
+                log.log(&topics::SENSORS_FT, &ft).unwrap();
+                let mut t = SimTruth::default();
+                t.header.publish_ns = k * 1_000_000;
+                t.q_wb = Q_IDENTITY;
+                log.log(&topics::SIM_TRUTH, &t).unwrap();
+            }
+            log.finish().unwrap();
+        }
+        let bytes = cur.into_inner();
+        let summary = mcap::Summary::read(&bytes).unwrap().expect("summary");
+        let stats = summary.stats.expect("statistics record");
+        assert_eq!(stats.message_count, 200);
+        assert_eq!(summary.channels.len(), topics::all().len());
+        for ch in summary.channels.values() {
+            let s = ch.schema.as_ref().expect("schema on every channel");
+            assert_eq!(s.encoding, "ros2msg");
+            assert_eq!(ch.message_encoding, "cdr");
+        }
+        let mut n = 0;
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            let s = m.channel.schema.as_ref().unwrap();
+            decode_by_schema(&s.name, &m.data).unwrap();
+            if m.channel.topic == "/sensors/ft" {
+                let ft = SensorsFt::decode_cdr(&m.data).unwrap();
+                assert_eq!(ft.force_b_n[0], (m.sequence - 1) as f64);
+            }
+            n += 1;
+        }
+        assert_eq!(n, 200);
+    }
+}
