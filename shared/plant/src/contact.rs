@@ -2,13 +2,15 @@
 //! Coulomb friction; and sphere-against-rectangle tests for collision detection.
 
 use crate::params::{ContactParams, WorkpieceSpec};
-use omav_models::math::{quat_from_wxyz, Quat, V3};
+use omav_models::math::{quat_from_wxyz, Quat, M3, V3};
 
 /// A rectangle in the world: frame P, outward normal z_P, extents ±half along x_P, y_P.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Surface {
     pub origin_w: V3,
     pub q_wp: Quat,
+    /// R_WPᵀ, cached: every contact evaluation maps points into the surface frame.
+    r_pw: M3,
     pub half: [f64; 2],
     pub params: ContactParams,
 }
@@ -25,27 +27,27 @@ pub struct ContactForce {
 }
 
 impl Surface {
+    pub fn new(origin_w: V3, q_wp: Quat, half: [f64; 2], params: &ContactParams) -> Self {
+        let r_pw = q_wp.to_rotation_matrix().matrix().transpose();
+        Self { origin_w, q_wp, r_pw, half, params: params.clone() }
+    }
+
     pub fn from_spec(s: &WorkpieceSpec, params: &ContactParams) -> Self {
-        Self {
-            origin_w: V3::new(s.position_w_m[0], s.position_w_m[1], s.position_w_m[2]),
-            q_wp: quat_from_wxyz(&s.q_wp),
-            half: s.half_size_m,
-            params: params.clone(),
-        }
+        Self::new(V3::new(s.position_w_m[0], s.position_w_m[1], s.position_w_m[2]), quat_from_wxyz(&s.q_wp), s.half_size_m, params)
     }
 
     /// The ground: a large horizontal rectangle at z = 0.
     pub fn ground(params: &ContactParams) -> Self {
-        Self { origin_w: V3::zeros(), q_wp: Quat::identity(), half: [1e3, 1e3], params: params.clone() }
+        Self::new(V3::zeros(), Quat::identity(), [1e3, 1e3], params)
     }
 
     pub fn normal_w(&self) -> V3 {
-        self.q_wp * V3::z()
+        self.r_pw.row(2).transpose()
     }
 
     /// A world point in the surface frame.
     pub fn to_local(&self, x_w: &V3) -> V3 {
-        self.q_wp.inverse() * (x_w - self.origin_w)
+        self.r_pw * (x_w - self.origin_w)
     }
 
     /// Contact force on a point at `x_w` moving at `v_w`.
@@ -82,12 +84,7 @@ mod tests {
     use crate::params::PlantParams;
 
     fn table() -> Surface {
-        Surface {
-            origin_w: V3::zeros(),
-            q_wp: Quat::identity(),
-            half: [0.5, 0.5],
-            params: PlantParams::default().contact,
-        }
+        Surface::new(V3::zeros(), Quat::identity(), [0.5, 0.5], &PlantParams::default().contact)
     }
 
     #[test]
@@ -122,8 +119,8 @@ mod tests {
 
     #[test]
     fn tilted_surface_pushes_along_its_normal() {
-        let mut s = table();
-        s.q_wp = Quat::from_axis_angle(&V3::y_axis(), -core::f64::consts::FRAC_PI_2); // z_P = −x_W
+        let q = Quat::from_axis_angle(&V3::y_axis(), -core::f64::consts::FRAC_PI_2); // z_P = −x_W
+        let s = Surface::new(V3::zeros(), q, [0.5, 0.5], &PlantParams::default().contact);
         let n = s.normal_w();
         let x = n * -0.001;
         let c = s.contact(&x, &V3::zeros());

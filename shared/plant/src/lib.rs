@@ -165,6 +165,11 @@ pub struct Plant {
     last: ContactInfo,
     acc_cog_w: V3,
     alpha_b: V3,
+    /// Per-tick gains of the first-order lags, 1 − exp(−dt/τ), computed once.
+    k_rotor_up: f64,
+    k_rotor_down: f64,
+    k_tilt: f64,
+    k_joint: f64,
 }
 
 fn period(name: &'static str, plant_hz: f64, rate_hz: f64) -> Result<u64, PlantError> {
@@ -217,8 +222,8 @@ impl Plant {
         let q0 = Quat::from_axis_angle(&V3::z_axis(), cfg.initial_yaw_rad);
         let mut plant = Self {
             airframe,
-            truth_model,
-            arm,
+            truth_model: truth_model.clone(),
+            arm: arm.clone(),
             arm_cfg,
             joints,
             joint_targets: joints,
@@ -260,6 +265,13 @@ impl Plant {
             last: ContactInfo::default(),
             acc_cog_w: V3::zeros(),
             alpha_b: V3::zeros(),
+            k_rotor_up: lag_gain(truth_model.vehicle.rotor.tau_up_s, 1.0 / hz),
+            k_rotor_down: lag_gain(truth_model.vehicle.rotor.tau_down_s, 1.0 / hz),
+            k_tilt: lag_gain(truth_model.vehicle.tilt.tau_s, 1.0 / hz),
+            k_joint: match &arm.kind {
+                ArmKind::Delta(d) => lag_gain(d.p.servo_tau_s, 1.0 / hz),
+                ArmKind::Stick(_) => 1.0,
+            },
         };
         plant.update_mass();
         let r0 = omav_models::math::v3(&cfg.initial_position_w_m);
@@ -343,20 +355,19 @@ impl Plant {
     /// Advances one tick: actuators and arm servos first, then the rigid body.
     pub fn advance(&mut self) {
         let dt = self.dt;
-        let r = &self.truth_model.vehicle.rotor;
         for i in 0..12 {
-            let tau = if self.rotor_cmd[i] > self.rotor[i] { r.tau_up_s } else { r.tau_down_s };
-            self.rotor[i] += (self.rotor_cmd[i] - self.rotor[i]) * (1.0 - (-dt / tau).exp());
+            let k = if self.rotor_cmd[i] > self.rotor[i] { self.k_rotor_up } else { self.k_rotor_down };
+            self.rotor[i] += (self.rotor_cmd[i] - self.rotor[i]) * k;
         }
         let t = &self.truth_model.vehicle.tilt;
         for i in 0..6 {
-            self.tilt[i] = servo(self.tilt[i], self.tilt_cmd[i], t.tau_s, t.max_rate_radps, dt);
+            self.tilt[i] = servo(self.tilt[i], self.tilt_cmd[i], self.k_tilt, t.max_rate_radps, dt);
         }
         if let ArmKind::Delta(d) = &self.arm.kind {
             let mut j = self.joints;
             for k in 0..3 {
                 let tgt = self.joint_targets[k].clamp(d.p.joint_min_rad, d.p.joint_max_rad);
-                j[k] = servo(j[k], tgt, d.p.servo_tau_s, d.p.servo_max_rate_radps, dt);
+                j[k] = servo(j[k], tgt, self.k_joint, d.p.servo_max_rate_radps, dt);
             }
             // A target the arm cannot reach leaves the joints where they were.
             if let Ok(c) = self.arm.config(&j) {
@@ -396,14 +407,16 @@ impl Plant {
         self.rb = s;
     }
 
-    /// World position and velocity of a body-frame point.
-    fn point(&self, s: &Rb, r: &Quat, x_b: &V3) -> (V3, V3) {
+    /// World position and velocity of a body-frame point (`r` = R_WB as a matrix: cheaper
+    /// than rotating by the quaternion for the several points of every evaluation).
+    fn point(&self, s: &Rb, r: &M3, x_b: &V3) -> (V3, V3) {
         let d = x_b - self.mass.cog_b;
         (s.p + r * d, s.v + r * s.w.cross(&d))
     }
 
     fn deriv(&self, s: &Rb) -> (Deriv, ContactInfo) {
-        let r = Quat::from_quaternion(s.q);
+        let r: M3 = *Quat::from_quaternion(s.q).to_rotation_matrix().matrix();
+        let rt = r.transpose();
         let c = self.mass.cog_b;
         let m = self.mass.mass_kg;
         let f_act_b = self.act.fixed_rows::<3>(0).into_owned();
@@ -423,7 +436,7 @@ impl Plant {
             }
         }
         f_w += info.tip_force_w;
-        t_b += (self.arm_cfg.tip_b - c).cross(&(r.inverse() * info.tip_force_w));
+        t_b += (self.arm_cfg.tip_b - c).cross(&(rt * info.tip_force_w));
 
         if let Some(ground) = &self.surfaces[0] {
             for foot in &self.truth_model.vehicle.geometry.leg_feet_b_m {
@@ -432,7 +445,7 @@ impl Plant {
                 let cf = ground.contact(&x, &v);
                 if cf.touching {
                     f_w += cf.force_w;
-                    t_b += (fb - c).cross(&(r.inverse() * cf.force_w));
+                    t_b += (fb - c).cross(&(rt * cf.force_w));
                     info.ground_w += cf.force_w;
                 }
             }
@@ -453,7 +466,7 @@ impl Plant {
 
     fn check_collisions(&mut self) {
         let s = self.rb;
-        let r = Quat::from_quaternion(s.q);
+        let r: M3 = *Quat::from_quaternion(s.q).to_rotation_matrix().matrix();
         let g = &self.truth_model.vehicle.geometry;
         let mut hit = false;
         let check = |x_b: V3, rad: f64, ground_too: bool, this: &Self| {
@@ -620,9 +633,14 @@ fn add(s: &Rb, d: &Deriv, h: f64) -> Rb {
     Rb { p: s.p + d.dp * h, v: s.v + d.dv * h, q: s.q + d.dq * h, w: s.w + d.dw * h }
 }
 
-/// A first-order position servo with a rate limit, one step of `dt`.
-fn servo(x: f64, target: f64, tau: f64, max_rate: f64, dt: f64) -> f64 {
-    let step = (target - x) * (1.0 - (-dt / tau).exp());
+/// The exact per-step gain of a first-order lag with time constant `tau`.
+fn lag_gain(tau: f64, dt: f64) -> f64 {
+    1.0 - (-dt / tau).exp()
+}
+
+/// A first-order position servo (per-step gain `k`) with a rate limit, one step of `dt`.
+fn servo(x: f64, target: f64, k: f64, max_rate: f64, dt: f64) -> f64 {
+    let step = (target - x) * k;
     x + step.clamp(-max_rate * dt, max_rate * dt)
 }
 

@@ -51,7 +51,7 @@ pub struct MismatchParams {
 impl Default for PlantParams {
     fn default() -> Self {
         Self {
-            integration: IntegrationParams { rate_hz: 1000.0, substeps: 2 },
+            integration: IntegrationParams { rate_hz: 1000.0, substeps: 1 },
             contact: ContactParams {
                 stiffness_n_per_m: 3000.0,
                 damping_ns_per_m: 30.0,

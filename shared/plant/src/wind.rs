@@ -18,6 +18,8 @@ pub struct Wind {
     turb_f: V3,
     turb_t: V3,
     noise: Noise,
+    /// (dt, a, √(1−a²)) of the last step: the step size is fixed, so exp runs once.
+    coeff: (f64, f64, f64),
 }
 
 impl Wind {
@@ -41,6 +43,7 @@ impl Wind {
             turb_f,
             turb_t,
             noise,
+            coeff: (0.0, 0.0, 0.0),
         }
     }
 
@@ -49,8 +52,11 @@ impl Wind {
         if self.tau <= 0.0 {
             return;
         }
-        let a = (-dt / self.tau).exp();
-        let b = (1.0 - a * a).sqrt();
+        if self.coeff.0 != dt {
+            let a = (-dt / self.tau).exp();
+            self.coeff = (dt, a, (1.0 - a * a).sqrt());
+        }
+        let (_, a, b) = self.coeff;
         for i in 0..3 {
             self.turb_f[i] = a * self.turb_f[i] + self.sigma_f * b * self.noise.gauss();
             self.turb_t[i] = a * self.turb_t[i] + self.sigma_t * b * self.noise.gauss();

@@ -1,0 +1,9 @@
+//! `omav experiment`'s engine: the plant and the flight cores in one process, in lockstep,
+//! as fast as the CPU allows. Deterministic for a seed; the process set reproduces it.
+
+pub mod reference;
+pub mod runner;
+pub mod scenario;
+
+pub use runner::{run, run_metadata, NoSink, Report, RunError, Sink};
+pub use scenario::{resolve, Resolved, Scenario};

@@ -1,0 +1,146 @@
+//! Scenario files (`deploy/scenarios/*.toml`): which parameters, which arm, the waypoints, the
+//! world and the wind. Loaded once and resolved (parameter files read and checked) before a
+//! run starts; any error names the file and the key.
+
+use omav_control::MotionGains;
+use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyError, ParamError};
+use omav_models::{ArmParams, SensorParams, VehicleParams};
+use omav_plant::params::{PlantParams, WindParams, WorkpieceSpec};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Waypoints a scenario may list (the reference allocates nothing once built).
+pub const MAX_WAYPOINTS: usize = 64;
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub duration_s: f64,
+    /// Directory of the parameter files, relative to the scenario file.
+    pub params_dir: String,
+    /// The arm's parameter file in `params_dir`.
+    pub arm: String,
+    /// Rate of the control loop (the paper's: 200 Hz).
+    pub control_rate_hz: f64,
+    /// Whether the plant perturbs its parameters per seed (DESIGN.md §5). Results with false
+    /// are for debugging only.
+    pub mismatch: bool,
+    pub initial: Initial,
+    pub waypoint: Vec<Waypoint>,
+    #[serde(default)]
+    pub wind: WindParams,
+    #[serde(default)]
+    pub workpiece: Vec<WorkpieceSpec>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Initial {
+    pub position_w_m: [f64; 3],
+    pub yaw_deg: f64,
+}
+
+/// Vehicle pose at a time; the reference moves between waypoints on minimum-jerk profiles.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Waypoint {
+    pub time_s: f64,
+    pub position_w_m: [f64; 3],
+    /// Roll, pitch, yaw (deg), applied as yaw · pitch · roll.
+    pub rpy_deg: [f64; 3],
+}
+
+impl Check for Scenario {
+    fn check(&self) -> Result<(), KeyError> {
+        within("duration_s", self.duration_s, 0.01, 86_400.0)?;
+        within("control_rate_hz", self.control_rate_hz, 10.0, 1000.0)?;
+        all_within("position_w_m", &self.initial.position_w_m, -1e3, 1e3).map_err(|e| e.within("initial"))?;
+        within("yaw_deg", self.initial.yaw_deg, -360.0, 360.0).map_err(|e| e.within("initial"))?;
+        if self.waypoint.is_empty() || self.waypoint.len() > MAX_WAYPOINTS {
+            return Err(KeyError { key: "waypoint".into(), msg: format!("between 1 and {MAX_WAYPOINTS} waypoints") });
+        }
+        let mut t_prev = -1.0;
+        for (i, w) in self.waypoint.iter().enumerate() {
+            let k = |e: KeyError| e.within(&format!("waypoint[{i}]"));
+            within("time_s", w.time_s, 0.0, 86_400.0).map_err(k)?;
+            if w.time_s <= t_prev {
+                return Err(KeyError { key: format!("waypoint[{i}].time_s"), msg: "waypoint times must increase".into() });
+            }
+            t_prev = w.time_s;
+            all_within("position_w_m", &w.position_w_m, -1e3, 1e3).map_err(k)?;
+            all_within("rpy_deg", &w.rpy_deg, -360.0, 360.0).map_err(k)?;
+        }
+        self.wind.check().map_err(|e| e.within("wind"))?;
+        for (i, w) in self.workpiece.iter().enumerate() {
+            w.check().map_err(|e| e.within(&format!("workpiece[{i}]")))?;
+        }
+        Ok(())
+    }
+}
+
+/// The controller's parameter file.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerParams {
+    pub motion: MotionGains,
+}
+
+impl Check for ControllerParams {
+    fn check(&self) -> Result<(), KeyError> {
+        self.motion.check().map_err(|e| e.within("motion"))
+    }
+}
+
+/// A scenario with every parameter file read and checked.
+#[derive(Debug, Clone)]
+pub struct Resolved {
+    pub path: PathBuf,
+    pub text: String,
+    pub scenario: Scenario,
+    pub vehicle: VehicleParams,
+    pub arm: ArmParams,
+    pub sensors: SensorParams,
+    pub plant: PlantParams,
+    pub controller: ControllerParams,
+    /// (file name, text) of every parameter file used, for the log's metadata.
+    pub param_files: Vec<(String, String)>,
+}
+
+fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut Vec<(String, String)>) -> Result<T, ParamError> {
+    let v = load_toml(p)?;
+    let text = std::fs::read_to_string(p).unwrap_or_default();
+    files.push((p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(), text));
+    Ok(v)
+}
+
+/// Reads a scenario and every parameter file it names.
+pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
+    let text = std::fs::read_to_string(path).map_err(|e| ParamError {
+        file: path.to_path_buf(),
+        key: String::new(),
+        kind: omav_models::params::ParamErrorKind::Io(e.to_string()),
+    })?;
+    let scenario: Scenario = parse_toml(&text, path)?;
+    let dir = path.parent().unwrap_or(Path::new(".")).join(&scenario.params_dir);
+    let mut files = Vec::new();
+    let vehicle = load_with_text(&dir.join("vehicle.toml"), &mut files)?;
+    let arm = load_with_text(&dir.join(&scenario.arm), &mut files)?;
+    let sensors = load_with_text(&dir.join("sensors.toml"), &mut files)?;
+    let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
+    let controller = load_with_text(&dir.join("controller.toml"), &mut files)?;
+    let ratio = plant.integration.rate_hz / scenario.control_rate_hz;
+    if (ratio - ratio.round()).abs() > 1e-9 {
+        return Err(ParamError {
+            file: path.to_path_buf(),
+            key: "control_rate_hz".into(),
+            kind: omav_models::params::ParamErrorKind::OutOfRange(format!(
+                "must divide the plant rate ({} Hz)",
+                plant.integration.rate_hz
+            )),
+        });
+    }
+    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, param_files: files })
+}
