@@ -70,9 +70,17 @@ fn experiment(scenario: &Path, seed: u64, json: bool, log: Option<&Path>) -> Res
     Ok(())
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    match cli.cmd {
+    let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
+    };
+    match r {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            // The chain of causes, without a backtrace: these are user errors, not bugs.
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
     }
 }

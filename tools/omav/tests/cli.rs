@@ -1,0 +1,148 @@
+//! End-to-end tests of the `omav` command: the real binary, spawned, with a watchdog.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Longest any single command may take before the test kills it and fails.
+const WATCHDOG: Duration = Duration::from_secs(300);
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
+}
+
+struct Out {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+fn omav(args: &[&str]) -> Out {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(args)
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn omav");
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if start.elapsed() > WATCHDOG {
+            child.kill().ok();
+            panic!("omav {args:?} hung for {WATCHDOG:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut stdout = String::new();
+    let mut stderr = String::new();
+    child.stdout.take().unwrap().read_to_string(&mut stdout).unwrap();
+    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    Out { code: status.code().unwrap_or(-1), stdout, stderr }
+}
+
+fn json(o: &Out) -> serde_json::Value {
+    assert_eq!(o.code, 0, "stderr: {}", o.stderr);
+    let lines: Vec<&str> = o.stdout.lines().collect();
+    assert_eq!(lines.len(), 1, "exactly one JSON object: {}", o.stdout);
+    serde_json::from_str(lines[0]).expect("valid JSON")
+}
+
+fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
+    let m = v.as_object_mut().unwrap();
+    m.remove("wall_time_s");
+    m.remove("realtime_factor");
+    v
+}
+
+#[test]
+fn hover_json_has_the_fields_and_the_same_seed_gives_the_same_figures() {
+    let a = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", "1"]));
+    for k in ["duration_s", "realtime_factor", "position_error_rms_m", "attitude_error_max_deg", "collisions"] {
+        assert!(a.get(k).is_some(), "missing {k}");
+    }
+    assert_eq!(a["duration_s"], 25.0);
+    assert_eq!(a["collisions"], 0);
+    let b = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", "1"]));
+    assert_eq!(without_timing(a.clone()), without_timing(b));
+    let c = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", "2"]));
+    assert_ne!(without_timing(a)["position_error_rms_m"], without_timing(c)["position_error_rms_m"]);
+}
+
+fn write_tmp(name: &str, text: &str) -> PathBuf {
+    // Beside the shipped scenarios, so their relative params_dir resolves.
+    let dir = root().join("target/test-scenarios");
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join(name);
+    std::fs::write(&p, text.replace("params_dir = \"../params\"", "params_dir = \"../../deploy/params\"")).unwrap();
+    p
+}
+
+#[test]
+fn a_bad_scenario_is_an_error_naming_file_and_key() {
+    let hover = std::fs::read_to_string(root().join("deploy/scenarios/hover.toml")).unwrap();
+    let p = write_tmp("unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"));
+    let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("unknown_key.toml") && o.stderr.contains("duraton"), "{}", o.stderr);
+    assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
+
+    let p = write_tmp("bad_range.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = -5.0"));
+    let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("bad_range.toml") && o.stderr.contains("control_rate_hz"), "{}", o.stderr);
+
+    let p = write_tmp("bad_rate.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = 300.0"));
+    let o = omav(&["experiment", p.to_str().unwrap()]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("control_rate_hz") && o.stderr.contains("divide"), "{}", o.stderr);
+
+    let o = omav(&["experiment", "deploy/scenarios/does_not_exist.toml"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("does_not_exist.toml"), "{}", o.stderr);
+}
+
+#[test]
+fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
+    let log = root().join("target/test-scenarios/hover_log.mcap");
+    std::fs::create_dir_all(log.parent().unwrap()).unwrap();
+    let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "3", "--log", log.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let bytes = std::fs::read(&log).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("summary section");
+    let stats = summary.stats.as_ref().expect("a Statistics record");
+    assert!(stats.message_count > 100_000, "{}", stats.message_count);
+    for ch in summary.channels.values() {
+        let s = ch.schema.as_ref().unwrap_or_else(|| panic!("channel {} has no schema", ch.topic));
+        assert_eq!(s.encoding, "ros2msg");
+        assert_eq!(ch.message_encoding, "cdr");
+    }
+    let names: Vec<String> = summary.channels.values().map(|c| c.topic.clone()).collect();
+    for t in ["/sim/truth", "/sensors/ft", "/hw/mocap", "/control/wrench", "/actuators/command"] {
+        assert!(names.iter().any(|n| n == t), "no channel {t}");
+    }
+    // Every message decodes; per channel, the MCAP sequence and the header seq have no gaps.
+    let mut last: std::collections::HashMap<u16, (u32, u64)> = Default::default();
+    let mut n = 0u64;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let schema = m.channel.schema.as_ref().unwrap();
+        omav_log::decode_by_schema(&schema.name, &m.data).unwrap_or_else(|e| panic!("{}: {e}", m.channel.topic));
+        // The header is the first field: seq is the first uint64 after the 4-byte encapsulation.
+        let seq = u64::from_le_bytes(m.data[4..12].try_into().unwrap());
+        if let Some((s, h)) = last.get(&m.channel.id) {
+            assert_eq!(m.sequence, s + 1, "{}", m.channel.topic);
+            assert_eq!(seq, h + 1, "header seq gap on {}", m.channel.topic);
+        }
+        last.insert(m.channel.id, (m.sequence, seq));
+        n += 1;
+    }
+    assert_eq!(n, stats.message_count);
+    let meta: Vec<&str> = summary.metadata_indexes.iter().map(|m| m.name.as_str()).collect();
+    for k in ["run", "scenario", "params"] {
+        assert!(meta.contains(&k), "metadata {k} missing: {meta:?}");
+    }
+}
