@@ -1,12 +1,12 @@
 //! The geometric PD motion controller of eq. 18–23 (Lee et al. 2010 errors, Bodie et al.
 //! 2018), with COG compensation, and a bounded integral on the position and attitude errors.
 //!
-//! Differences from the paper, and why (docs/control.md):
+//! Differences from the paper, and why (docs/models.md):
 //! - the body force is f_M = m R_WBᵀ(−k_r e_r − k_v e_v − k_i ∫e_r + v̇_ref − g_W): eq. 39
 //!   makes this exact, so eq. 22's ω × R_WBᵀ v̇ term is left out;
 //! - the integral terms (off when their gain is 0) absorb the constant part of the model
 //!   mismatch (thrust constant ±10 %, COG ±1 cm) while no disturbance estimate is fed back;
-//!   they are clamped (anti-windup) and frozen while the vehicle rests on the ground.
+//!   they are clamped (anti-windup), and the caller can freeze them (`integrate = false`).
 
 use omav_models::math::{vee, Quat, M3, V3, g_w};
 use omav_models::params::{positive, within, Check, KeyError};

@@ -1,0 +1,561 @@
+//! The unified EKF of paper §4 (eq. 38–74) in error-state form.
+//!
+//! Nominal state x = [r_W, q_WB, v_W, ω_B, f_i (B), f_d (W), τ_d (B)]; the error state δx has
+//! 21 components [δr, δθ, δv, δω, δf_i, δf_d, δτ_d] with a multiplicative attitude error,
+//! q = q̂ ⊗ Exp(δθ) (body-frame perturbation), so the quaternion stays unit and the covariance
+//! is 21×21 rather than 22×22 with a singular direction.
+//!
+//! Process model (eq. 38–51), discretised with one explicit Euler step of the control period
+//! and an exact quaternion step:
+//!   r' = r + v dt
+//!   v' = v + dt [ (R (f_act + f_i) + f_d) / m + g_W ]
+//!   q' = q ⊗ Exp(ω dt)
+//!   ω' = ω + dt I⁻¹ (τ_act − c × f_act + (r_E − c) × f_i + τ_d − ω × I ω)
+//!   f_i' = f_i, f_d' = f_d, τ_d' = τ_d (random walks)
+//! The rotational equation is written about the COG c (the actuation wrench is about the body
+//! origin, hence −c × f_act): this is eq. 47 with the COG term derived from first principles
+//! rather than taken from the paper's loosely signed −m r_COG × g_B (docs/estimation.md).
+//! [`Ekf::transition`] is the exact Jacobian of this discrete map (tested against central
+//! differences).
+//!
+//! Measurements (eq. 53–60): mocap position and attitude, mocap velocity, gyro body rate, and
+//! the pre-compensated FT force and torque, h = [f_i, (r_E − p_FT) × f_i]. Updates use the
+//! Joseph form; P is symmetrised after every step. A measurement is rejected and counted when
+//! it is non-finite, when its stamp predates the state history, or when its normalised
+//! innovation fails the chi-square gate.
+//!
+//! Time rule (multi-rate): the filter predicts at the control rate and keeps its estimate at
+//! each of the last [`HISTORY`] prediction times. A measurement stamped at or before the
+//! filter's time is compared with the stored estimate nearest its stamp, and the correction
+//! is applied to the current state (and to the stored ones). A measurement stamped after the
+//! filter's time is first predicted up to. One older than the history window is rejected as
+//! `too_old` and counted: never silently dropped.
+
+use nalgebra::{SMatrix, SVector};
+use omav_models::math::{skew, Quat, M3, V3};
+use omav_models::Wrench;
+
+/// Error-state dimension.
+pub const N: usize = 21;
+pub type Cov = SMatrix<f64, N, N>;
+pub type ErrVec = SVector<f64, N>;
+
+/// Estimates kept for delayed measurements: 8 control periods (40 ms at 200 Hz), well beyond
+/// the 5 ms mocap latency plus scheduling jitter. Each correction is applied to every stored
+/// estimate too, so a late measurement never re-applies an innovation already absorbed.
+pub const HISTORY: usize = 8;
+
+// Offsets of the error-state blocks.
+pub const IR: usize = 0;
+pub const ITH: usize = 3;
+pub const IV: usize = 6;
+pub const IW: usize = 9;
+pub const IFI: usize = 12;
+pub const IFD: usize = 15;
+pub const ITD: usize = 18;
+
+/// The nominal state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct State {
+    pub r: V3,
+    pub q: Quat,
+    pub v: V3,
+    pub w: V3,
+    pub f_i: V3,
+    pub f_d: V3,
+    pub tau_d: V3,
+}
+
+impl State {
+    /// x ⊞ δx.
+    pub fn plus(&self, d: &ErrVec) -> State {
+        let b = |i: usize| V3::new(d[i], d[i + 1], d[i + 2]);
+        State {
+            r: self.r + b(IR),
+            q: self.q * Quat::from_scaled_axis(b(ITH)),
+            v: self.v + b(IV),
+            w: self.w + b(IW),
+            f_i: self.f_i + b(IFI),
+            f_d: self.f_d + b(IFD),
+            tau_d: self.tau_d + b(ITD),
+        }
+    }
+
+    /// x ⊟ y: the error δx with y ⊞ δx = x.
+    pub fn minus(&self, y: &State) -> ErrVec {
+        let mut d = ErrVec::zeros();
+        let mut put = |i: usize, v: V3| d.fixed_rows_mut::<3>(i).copy_from(&v);
+        put(IR, self.r - y.r);
+        put(ITH, (y.q.inverse() * self.q).scaled_axis());
+        put(IV, self.v - y.v);
+        put(IW, self.w - y.w);
+        put(IFI, self.f_i - y.f_i);
+        put(IFD, self.f_d - y.f_d);
+        put(ITD, self.tau_d - y.tau_d);
+        d
+    }
+}
+
+/// The nominal model the filter predicts with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EkfModel {
+    pub mass_kg: f64,
+    /// Inertia about the COG.
+    pub inertia: M3,
+    pub cog_b: V3,
+    /// Tool tip r_E (eq. 49) and FT origin, body frame.
+    pub tip_b: V3,
+    pub ft_pos_b: V3,
+}
+
+/// Noise densities and initial uncertainty (`deploy/params/ekf.toml`, documented there).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EkfNoise {
+    pub thrust_n: f64,
+    pub torque_nm: f64,
+    pub f_i_rw: f64,
+    pub f_d_rw: f64,
+    pub tau_d_rw: f64,
+    pub pos_m: f64,
+    pub att_rad: f64,
+    pub vel_mps: f64,
+    pub gyro_radps: f64,
+    pub ft_force_n: f64,
+    pub ft_torque_nm: f64,
+    pub init_pos_m: f64,
+    pub init_att_rad: f64,
+    pub init_vel_mps: f64,
+    pub init_rate_radps: f64,
+    pub init_force_n: f64,
+    pub init_torque_nm: f64,
+    /// Chi-square gates on the normalised innovation (per update, its own dimension).
+    pub gate_motion: f64,
+    pub gate_ft: f64,
+}
+
+/// Why a measurement was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum UpdateRejection {
+    NonFinite,
+    /// Stamped before the oldest stored prediction.
+    TooOld,
+    /// Failed the chi-square gate.
+    Gated,
+    /// The innovation covariance was not invertible (should not happen with R > 0).
+    Singular,
+}
+
+/// Counts of used and rejected measurements, and NIS statistics.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EkfStats {
+    pub updates: u64,
+    pub non_finite: u64,
+    pub too_old: u64,
+    pub gated: u64,
+    /// Sum of NIS / dimension over accepted updates (mean ≈ 1 when consistent).
+    pub nis_per_dof_sum: f64,
+}
+
+impl EkfStats {
+    pub fn rejected(&self) -> u64 {
+        self.non_finite + self.too_old + self.gated
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Past {
+    t_ns: u64,
+    x: State,
+}
+
+/// The filter.
+#[derive(Debug, Clone)]
+pub struct Ekf {
+    pub x: State,
+    pub p: Cov,
+    pub t_ns: u64,
+    pub model: EkfModel,
+    pub noise: EkfNoise,
+    pub stats: EkfStats,
+    history: [Option<Past>; HISTORY],
+    head: usize,
+}
+
+fn jr(phi: &V3) -> M3 {
+    // Right Jacobian of SO(3).
+    let th = phi.norm();
+    let k = skew(phi);
+    if th < 1e-6 {
+        return M3::identity() - k * 0.5 + k * k / 6.0;
+    }
+    M3::identity() - k * ((1.0 - th.cos()) / (th * th)) + k * k * ((th - th.sin()) / (th * th * th))
+}
+
+impl Ekf {
+    /// Starts from a first pose and body rate, with no interaction and no disturbance (the
+    /// paper's initialisation assumption).
+    pub fn new(t_ns: u64, r: V3, q: Quat, w: V3, model: EkfModel, noise: EkfNoise) -> Self {
+        let x = State { r, q, v: V3::zeros(), w, f_i: V3::zeros(), f_d: V3::zeros(), tau_d: V3::zeros() };
+        let mut d = ErrVec::zeros();
+        let n = &noise;
+        for (i, s) in [
+            (IR, n.init_pos_m),
+            (ITH, n.init_att_rad),
+            (IV, n.init_vel_mps),
+            (IW, n.init_rate_radps),
+            (IFI, n.init_force_n),
+            (IFD, n.init_force_n),
+            (ITD, n.init_torque_nm),
+        ] {
+            for k in 0..3 {
+                d[i + k] = s * s;
+            }
+        }
+        let mut e = Self { x, p: Cov::from_diagonal(&d), t_ns, model, noise, stats: EkfStats::default(), history: [None; HISTORY], head: 0 };
+        e.remember();
+        e
+    }
+
+    fn remember(&mut self) {
+        self.head = (self.head + 1) % HISTORY;
+        self.history[self.head] = Some(Past { t_ns: self.t_ns, x: self.x });
+    }
+
+    /// The stored estimate nearest a stamp, or None when the stamp predates them all (by
+    /// more than half a period).
+    fn past(&self, t_ns: u64) -> Option<State> {
+        let mut best: Option<Past> = None;
+        let mut oldest = u64::MAX;
+        for p in self.history.iter().flatten() {
+            oldest = oldest.min(p.t_ns);
+            if best.is_none_or(|b| p.t_ns.abs_diff(t_ns) < b.t_ns.abs_diff(t_ns)) {
+                best = Some(*p);
+            }
+        }
+        let period = self.history.iter().flatten().map(|p| self.t_ns - p.t_ns).filter(|d| *d > 0).min().unwrap_or(0);
+        if t_ns + period / 2 < oldest {
+            return None;
+        }
+        best.map(|p| p.x)
+    }
+
+    /// The continuous dynamics' accelerations for a state and input.
+    fn accel(&self, x: &State, u: &Wrench) -> (V3, V3) {
+        let m = &self.model;
+        let f_act = V3::new(u[0], u[1], u[2]);
+        let t_act = V3::new(u[3], u[4], u[5]);
+        let a = (x.q * (f_act + x.f_i) + x.f_d) / m.mass_kg + omav_models::math::g_w();
+        let iw = m.inertia * x.w;
+        let tau = t_act - m.cog_b.cross(&f_act) + (m.tip_b - m.cog_b).cross(&x.f_i) + x.tau_d - x.w.cross(&iw);
+        let inv = m.inertia.try_inverse().unwrap_or_else(M3::identity);
+        (a, inv * tau)
+    }
+
+    /// The discrete process model: one step of `dt` with input wrench `u` (body, about the
+    /// body origin).
+    pub fn propagate(&self, x: &State, u: &Wrench, dt: f64) -> State {
+        let (a, alpha) = self.accel(x, u);
+        State {
+            r: x.r + x.v * dt,
+            q: x.q * Quat::from_scaled_axis(x.w * dt),
+            v: x.v + a * dt,
+            w: x.w + alpha * dt,
+            ..*x
+        }
+    }
+
+    /// ∂(propagate(x ⊞ δ) ⊟ propagate(x))/∂δ at δ = 0: the exact Jacobian of [`propagate`].
+    pub fn transition(&self, x: &State, u: &Wrench, dt: f64) -> Cov {
+        let m = &self.model;
+        let mut f = Cov::identity();
+        let rot = *x.q.to_rotation_matrix().matrix();
+        let f_act = V3::new(u[0], u[1], u[2]);
+        let inv = m.inertia.try_inverse().unwrap_or_else(M3::identity);
+        let mut put = |r: usize, c: usize, b: M3| f.fixed_view_mut::<3, 3>(r, c).copy_from(&b);
+        put(IR, IV, M3::identity() * dt);
+        put(IV, ITH, -rot * skew(&(f_act + x.f_i)) * (dt / m.mass_kg));
+        put(IV, IFI, rot * (dt / m.mass_kg));
+        put(IV, IFD, M3::identity() * (dt / m.mass_kg));
+        let phi = x.w * dt;
+        put(ITH, ITH, Quat::from_scaled_axis(phi).to_rotation_matrix().matrix().transpose());
+        put(ITH, IW, jr(&phi) * dt);
+        let iw = m.inertia * x.w;
+        put(IW, IW, M3::identity() - inv * (skew(&x.w) * m.inertia - skew(&iw)) * dt);
+        put(IW, IFI, inv * skew(&(m.tip_b - m.cog_b)) * dt);
+        put(IW, ITD, inv * dt);
+        f
+    }
+
+    /// Discrete process noise for a step of `dt` (densities × dt).
+    fn process_noise(&self, x: &State, dt: f64) -> Cov {
+        let m = &self.model;
+        let n = &self.noise;
+        let mut q = Cov::zeros();
+        let rot = *x.q.to_rotation_matrix().matrix();
+        let inv = m.inertia.try_inverse().unwrap_or_else(M3::identity);
+        // Thrust noise in the body frame enters δv through R/m; torque noise δω through I⁻¹.
+        let gv = rot / m.mass_kg;
+        q.fixed_view_mut::<3, 3>(IV, IV).copy_from(&(gv * gv.transpose() * (n.thrust_n.powi(2) * dt)));
+        q.fixed_view_mut::<3, 3>(IW, IW).copy_from(&(inv * inv.transpose() * (n.torque_nm.powi(2) * dt)));
+        for k in 0..3 {
+            q[(IFI + k, IFI + k)] = n.f_i_rw.powi(2) * dt;
+            q[(IFD + k, IFD + k)] = n.f_d_rw.powi(2) * dt;
+            q[(ITD + k, ITD + k)] = n.tau_d_rw.powi(2) * dt;
+        }
+        q
+    }
+
+    /// Predicts to `t_ns` with the input wrench `u` held (eq. 64–65).
+    pub fn predict(&mut self, t_ns: u64, u: &Wrench) {
+        if t_ns <= self.t_ns {
+            return;
+        }
+        let dt = (t_ns - self.t_ns) as f64 * 1e-9;
+        let f = self.transition(&self.x, u, dt);
+        let q = self.process_noise(&self.x, dt);
+        self.x = self.propagate(&self.x, u, dt);
+        self.p = f * self.p * f.transpose() + q;
+        self.p = (self.p + self.p.transpose()) * 0.5;
+        self.t_ns = t_ns;
+        self.remember();
+    }
+
+    /// The generic update: residual `y` (dimension M) with Jacobian `h` and noise σ per row.
+    fn update<const M: usize>(&mut self, y: &SVector<f64, M>, h: &SMatrix<f64, M, N>, sigma: &SVector<f64, M>, gate: f64) -> Result<f64, UpdateRejection> {
+        if !y.iter().all(|v| v.is_finite()) {
+            self.stats.non_finite += 1;
+            return Err(UpdateRejection::NonFinite);
+        }
+        let r = SMatrix::<f64, M, M>::from_diagonal(&sigma.map(|s| s * s));
+        let s = h * self.p * h.transpose() + r;
+        let s_inv = s.try_inverse().ok_or(UpdateRejection::Singular)?;
+        let nis = (y.transpose() * s_inv * y)[(0, 0)];
+        if !(nis <= gate) {
+            self.stats.gated += 1;
+            return Err(UpdateRejection::Gated);
+        }
+        let k = self.p * h.transpose() * s_inv;
+        let dx = k * y;
+        self.x = self.x.plus(&dx);
+        for p in self.history.iter_mut().flatten() {
+            p.x = p.x.plus(&dx);
+        }
+        // Joseph form: P = (I − KH) P (I − KH)ᵀ + K R Kᵀ, then symmetrise.
+        let ikh = Cov::identity() - k * h;
+        self.p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
+        self.p = (self.p + self.p.transpose()) * 0.5;
+        self.stats.updates += 1;
+        self.stats.nis_per_dof_sum += nis / M as f64;
+        Ok(nis)
+    }
+
+    /// The state a measurement stamped at `stamp_ns` is compared with (the time rule).
+    fn reference_state(&mut self, stamp_ns: u64, u: &Wrench) -> Result<State, UpdateRejection> {
+        if stamp_ns > self.t_ns {
+            self.predict(stamp_ns, u);
+            return Ok(self.x);
+        }
+        match self.past(stamp_ns) {
+            Some(x) => Ok(x),
+            None => {
+                self.stats.too_old += 1;
+                Err(UpdateRejection::TooOld)
+            }
+        }
+    }
+
+    /// Mocap pose (eq. 54–55): position and attitude.
+    pub fn update_pose(&mut self, stamp_ns: u64, r: &V3, q: &Quat, u: &Wrench) -> Result<f64, UpdateRejection> {
+        let xr = self.reference_state(stamp_ns, u)?;
+        let mut y = SVector::<f64, 6>::zeros();
+        y.fixed_rows_mut::<3>(0).copy_from(&(r - xr.r));
+        y.fixed_rows_mut::<3>(3).copy_from(&(xr.q.inverse() * q).scaled_axis());
+        let mut h = SMatrix::<f64, 6, N>::zeros();
+        h.fixed_view_mut::<3, 3>(0, IR).copy_from(&M3::identity());
+        h.fixed_view_mut::<3, 3>(3, ITH).copy_from(&M3::identity());
+        let n = &self.noise;
+        let s = SVector::<f64, 6>::from_column_slice(&[n.pos_m, n.pos_m, n.pos_m, n.att_rad, n.att_rad, n.att_rad]);
+        let g = self.noise.gate_motion;
+        self.update(&y, &h, &s, g)
+    }
+
+    /// Mocap velocity (eq. 56).
+    pub fn update_velocity(&mut self, stamp_ns: u64, v: &V3, u: &Wrench) -> Result<f64, UpdateRejection> {
+        let xr = self.reference_state(stamp_ns, u)?;
+        let y = v - xr.v;
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        h.fixed_view_mut::<3, 3>(0, IV).copy_from(&M3::identity());
+        let s = SVector::<f64, 3>::repeat(self.noise.vel_mps);
+        let g = self.noise.gate_motion;
+        self.update(&y, &h, &s, g)
+    }
+
+    /// Gyro body rate (eq. 57).
+    pub fn update_gyro(&mut self, stamp_ns: u64, w: &V3, u: &Wrench) -> Result<f64, UpdateRejection> {
+        let xr = self.reference_state(stamp_ns, u)?;
+        let y = w - xr.w;
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        h.fixed_view_mut::<3, 3>(0, IW).copy_from(&M3::identity());
+        let s = SVector::<f64, 3>::repeat(self.noise.gyro_radps);
+        let g = self.noise.gate_motion;
+        self.update(&y, &h, &s, g)
+    }
+
+    /// The FT measurement model h(x) = [f_i, (r_E − p_FT) × f_i] (eq. 60).
+    pub fn ft_model(&self, x: &State) -> SVector<f64, 6> {
+        let lever = self.model.tip_b - self.model.ft_pos_b;
+        let t = lever.cross(&x.f_i);
+        SVector::<f64, 6>::from_column_slice(&[x.f_i.x, x.f_i.y, x.f_i.z, t.x, t.y, t.z])
+    }
+
+    pub fn ft_jacobian(&self) -> SMatrix<f64, 6, N> {
+        let lever = self.model.tip_b - self.model.ft_pos_b;
+        let mut h = SMatrix::<f64, 6, N>::zeros();
+        h.fixed_view_mut::<3, 3>(0, IFI).copy_from(&M3::identity());
+        h.fixed_view_mut::<3, 3>(3, IFI).copy_from(&skew(&lever));
+        h
+    }
+
+    /// The pre-compensated FT wrench (eq. 58–60): bias, arm gravity and inertia removed.
+    pub fn update_ft(&mut self, stamp_ns: u64, z: &Wrench, u: &Wrench) -> Result<f64, UpdateRejection> {
+        let xr = self.reference_state(stamp_ns, u)?;
+        let y = z - self.ft_model(&xr);
+        let h = self.ft_jacobian();
+        let n = &self.noise;
+        let s = SVector::<f64, 6>::from_column_slice(&[n.ft_force_n, n.ft_force_n, n.ft_force_n, n.ft_torque_nm, n.ft_torque_nm, n.ft_torque_nm]);
+        let g = self.noise.gate_ft;
+        self.update(&y, &h, &s, g)
+    }
+
+    /// Inflates the covariance (a sensor lost: the estimate is trusted less as it ages).
+    pub fn inflate(&mut self, factor: f64) {
+        self.p *= factor;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn noise() -> EkfNoise {
+        let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/params/ekf.toml")).unwrap();
+        let p: crate::EstimationParams = omav_models::params::parse_toml(&text, std::path::Path::new("ekf.toml")).unwrap();
+        p.ekf
+    }
+
+    fn model() -> EkfModel {
+        EkfModel {
+            mass_kg: 4.34,
+            inertia: M3::new(0.08, 0.001, -0.002, 0.001, 0.09, 0.003, -0.002, 0.003, 0.16),
+            cog_b: V3::new(0.014, -0.003, 0.002),
+            tip_b: V3::new(0.555, 0.0, 0.0),
+            ft_pos_b: V3::new(0.16, 0.0, 0.0),
+        }
+    }
+
+    fn state() -> State {
+        State {
+            r: V3::new(0.3, -0.2, 1.1),
+            q: Quat::from_euler_angles(0.2, -0.3, 0.7),
+            v: V3::new(0.4, 0.1, -0.2),
+            w: V3::new(0.8, -0.5, 1.2),
+            f_i: V3::new(-3.0, 0.5, 0.2),
+            f_d: V3::new(1.0, -2.0, 0.7),
+            tau_d: V3::new(0.1, 0.05, -0.2),
+        }
+    }
+
+    fn rel_err<const R: usize, const C: usize>(a: &SMatrix<f64, R, C>, b: &SMatrix<f64, R, C>) -> f64 {
+        (a - b).amax() / b.amax()
+    }
+
+    #[test]
+    fn process_jacobian_matches_central_differences() {
+        let e = Ekf::new(0, V3::zeros(), Quat::identity(), V3::zeros(), model(), noise());
+        let x = state();
+        let u = Wrench::new(1.0, -0.5, 43.0, 0.2, -0.1, 0.05);
+        for dt in [0.005, 0.02] {
+            let f = e.transition(&x, &u, dt);
+            let x1 = e.propagate(&x, &u, dt);
+            let h = 1e-6;
+            let mut num = Cov::zeros();
+            for j in 0..N {
+                let mut d = ErrVec::zeros();
+                d[j] = h;
+                let p = e.propagate(&x.plus(&d), &u, dt).minus(&x1);
+                let m = e.propagate(&x.plus(&-d), &u, dt).minus(&x1);
+                num.set_column(j, &((p - m) / (2.0 * h)));
+            }
+            let r = rel_err(&f, &num);
+            assert!(r < 1e-6, "dt {dt}: relative error {r}");
+        }
+    }
+
+    #[test]
+    fn measurement_jacobians_match_central_differences() {
+        let e = Ekf::new(0, V3::zeros(), Quat::identity(), V3::zeros(), model(), noise());
+        let x = state();
+        let h = 1e-6;
+        // FT: h(x) = [f_i, lever × f_i].
+        let hf = e.ft_jacobian();
+        let mut num = SMatrix::<f64, 6, N>::zeros();
+        for j in 0..N {
+            let mut d = ErrVec::zeros();
+            d[j] = h;
+            num.set_column(j, &((e.ft_model(&x.plus(&d)) - e.ft_model(&x.plus(&-d))) / (2.0 * h)));
+        }
+        assert!(rel_err(&hf, &num) < 1e-6);
+        // Pose: the residual Log(q̂⁻¹ q) of a perturbed state, against H = [I, I].
+        let mut num = SMatrix::<f64, 6, N>::zeros();
+        let pose = |s: &State| {
+            let a = (x.q.inverse() * s.q).scaled_axis();
+            SVector::<f64, 6>::from_column_slice(&[s.r.x, s.r.y, s.r.z, a.x, a.y, a.z])
+        };
+        for j in 0..N {
+            let mut d = ErrVec::zeros();
+            d[j] = h;
+            num.set_column(j, &((pose(&x.plus(&d)) - pose(&x.plus(&-d))) / (2.0 * h)));
+        }
+        let mut hp = SMatrix::<f64, 6, N>::zeros();
+        hp.fixed_view_mut::<3, 3>(0, IR).copy_from(&M3::identity());
+        hp.fixed_view_mut::<3, 3>(3, ITH).copy_from(&M3::identity());
+        assert!(rel_err(&hp, &num) < 1e-6);
+    }
+
+    #[test]
+    fn covariance_stays_symmetric_positive_definite() {
+        let mut e = Ekf::new(0, V3::new(0.0, 0.0, 1.0), Quat::identity(), V3::zeros(), model(), noise());
+        let u = Wrench::new(0.0, 0.0, 4.34 * 9.81, 0.0, 0.0, 0.0);
+        let mut t = 0;
+        for k in 0..4000u64 {
+            t += 5_000_000;
+            e.predict(t, &u);
+            let _ = e.update_gyro(t, &V3::zeros(), &u);
+            let _ = e.update_ft(t, &Wrench::new(-2.0, 0.0, 0.0, 0.0, 0.0, 0.0), &u);
+            if k % 2 == 0 {
+                let _ = e.update_pose(t - 5_000_000, &V3::new(0.0, 0.0, 1.0), &Quat::identity(), &u);
+                let _ = e.update_velocity(t, &V3::zeros(), &u);
+            }
+        }
+        assert_eq!(e.p, e.p.transpose());
+        let eig = e.p.symmetric_eigenvalues();
+        assert!(eig.iter().all(|v| *v > 0.0), "{eig:?}");
+        assert!((e.x.f_i.x + 2.0).abs() < 0.01);
+    }
+
+    #[test]
+    fn non_finite_too_old_and_gated_are_counted() {
+        let mut e = Ekf::new(1_000_000_000, V3::new(0.0, 0.0, 1.0), Quat::identity(), V3::zeros(), model(), noise());
+        let u = Wrench::new(0.0, 0.0, 4.34 * 9.81, 0.0, 0.0, 0.0);
+        assert_eq!(e.update_gyro(1_000_000_000, &V3::new(f64::NAN, 0.0, 0.0), &u), Err(UpdateRejection::NonFinite));
+        for k in 1..20 {
+            e.predict(1_000_000_000 + k * 5_000_000, &u);
+        }
+        assert_eq!(e.update_gyro(1_000_000_000, &V3::zeros(), &u), Err(UpdateRejection::TooOld));
+        let t = e.t_ns;
+        assert_eq!(e.update_pose(t, &V3::new(5.0, 0.0, 1.0), &Quat::identity(), &u), Err(UpdateRejection::Gated));
+        assert_eq!((e.stats.non_finite, e.stats.too_old, e.stats.gated), (1, 1, 1));
+        assert!(e.update_gyro(t, &V3::zeros(), &u).is_ok());
+    }
+}

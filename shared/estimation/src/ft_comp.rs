@@ -1,0 +1,84 @@
+//! FT pre-compensation before the EKF update (paper §2.3, eq. 14–16):
+//! - the arm's gravity and inertial reaction, −m_a s_a and (c_a − p_FT) × (−m_a s_a), where
+//!   s_a is the specific force at the arm's COG from the accelerometer (s_B at the body origin
+//!   plus ω × (ω × c_a); the angular-acceleration term is neglected). At rest s_a = −g_B and
+//!   this is exactly w_a of eq. 14; in motion it also removes the arm's inertial reaction;
+//! - the bias, tared as the mean of the gravity-compensated readings over the first
+//!   `tare_samples` samples, while the vehicle is free of contact and disturbance (the
+//!   paper's initialisation assumption: the vehicle rests on its legs before take-off).
+
+use omav_models::math::V3;
+use omav_models::Wrench;
+
+#[derive(Debug, Clone)]
+pub struct FtCompensator {
+    arm_mass_kg: f64,
+    arm_cog_b: V3,
+    ft_pos_b: V3,
+    tare_samples: u32,
+    n: u32,
+    sum: Wrench,
+    pub bias: Option<Wrench>,
+}
+
+impl FtCompensator {
+    pub fn new(arm_mass_kg: f64, arm_cog_b: V3, ft_pos_b: V3, tare_samples: u32) -> Self {
+        Self { arm_mass_kg, arm_cog_b, ft_pos_b, tare_samples: tare_samples.max(1), n: 0, sum: Wrench::zeros(), bias: None }
+    }
+
+    /// The reading with the arm's gravity and inertia removed (bias still in).
+    pub fn without_arm(&self, ft: &Wrench, spec_b: &V3, w_b: &V3) -> Wrench {
+        let s_a = spec_b + w_b.cross(&w_b.cross(&self.arm_cog_b));
+        let fa = -s_a * self.arm_mass_kg;
+        let ta = (self.arm_cog_b - self.ft_pos_b).cross(&fa);
+        ft - Wrench::new(fa.x, fa.y, fa.z, ta.x, ta.y, ta.z)
+    }
+
+    /// Feeds one reading; returns the fully compensated wrench once the tare is done.
+    pub fn compensate(&mut self, ft: &Wrench, spec_b: &V3, w_b: &V3) -> Option<Wrench> {
+        let z = self.without_arm(ft, spec_b, w_b);
+        match self.bias {
+            Some(b) => Some(z - b),
+            None => {
+                self.sum += z;
+                self.n += 1;
+                if self.n >= self.tare_samples {
+                    self.bias = Some(self.sum / self.n as f64);
+                }
+                None
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omav_models::arm::Arm;
+    use omav_models::ft::ft_ideal;
+    use omav_models::math::{g_w, Quat};
+    use omav_models::params::ArmParams;
+
+    #[test]
+    fn at_rest_in_any_attitude_the_arm_and_bias_vanish() {
+        let arm = Arm::new(&ArmParams::default_delta());
+        let c = arm.home();
+        let bias = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
+        let mut comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, 10);
+        let q0 = Quat::identity();
+        let g_b = q0.inverse() * g_w();
+        for _ in 0..10 {
+            let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &V3::zeros()) + bias;
+            assert!(comp.compensate(&m, &(-g_b), &V3::zeros()).is_none());
+        }
+        for (ax, a) in [(V3::x_axis(), 0.5), (V3::y_axis(), -0.8)] {
+            let q = Quat::from_axis_angle(&ax, a);
+            let g_b = q.inverse() * g_w();
+            let f = V3::new(0.0, 0.0, 3.0);
+            let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &f) + bias;
+            let z = comp.compensate(&m, &(-g_b), &V3::zeros()).unwrap();
+            let expect = ft_ideal(&arm, &c, &V3::zeros(), &V3::zeros(), &f);
+            assert!((z - expect).norm() < 1e-12, "{z:?}");
+        }
+    }
+}

@@ -1,0 +1,72 @@
+//! Estimation for the OMAV: the paper's unified EKF (§4, eq. 38–74), which separates the
+//! interaction force at the tool tip from the disturbance wrench, and the momentum-based
+//! observer of eq. 77 beside it on the same inputs. Pure step functions, allocation-free after
+//! construction; docs/estimation.md maps every equation to code.
+
+pub mod service;
+pub mod ekf;
+pub mod ft_comp;
+pub mod momentum;
+
+pub use service::{Estimator, Meas};
+pub use ekf::{Ekf, EkfModel, EkfNoise, State};
+pub use momentum::MomentumObserver;
+
+use omav_models::params::{positive, within, Check, KeyError};
+use serde::Deserialize;
+
+/// `deploy/params/ekf.toml`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EstimationParams {
+    pub ekf: EkfNoise,
+    pub ft: FtCompParams,
+    pub momentum: MomentumParams,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FtCompParams {
+    /// Tare duration at start-up (s), at the FT rate.
+    pub tare_s: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MomentumParams {
+    /// The published observer's gain K_I (1/s), the same on all six axes.
+    pub gain_per_s: f64,
+}
+
+impl Check for EstimationParams {
+    fn check(&self) -> Result<(), KeyError> {
+        let e = &self.ekf;
+        let k = |x: KeyError| x.within("ekf");
+        for (name, v) in [
+            ("thrust_n", e.thrust_n),
+            ("torque_nm", e.torque_nm),
+            ("f_i_rw", e.f_i_rw),
+            ("f_d_rw", e.f_d_rw),
+            ("tau_d_rw", e.tau_d_rw),
+            ("pos_m", e.pos_m),
+            ("att_rad", e.att_rad),
+            ("vel_mps", e.vel_mps),
+            ("gyro_radps", e.gyro_radps),
+            ("ft_force_n", e.ft_force_n),
+            ("ft_torque_nm", e.ft_torque_nm),
+            ("init_pos_m", e.init_pos_m),
+            ("init_att_rad", e.init_att_rad),
+            ("init_vel_mps", e.init_vel_mps),
+            ("init_rate_radps", e.init_rate_radps),
+            ("init_force_n", e.init_force_n),
+            ("init_torque_nm", e.init_torque_nm),
+            ("gate_motion", e.gate_motion),
+            ("gate_ft", e.gate_ft),
+        ] {
+            positive(name, v).map_err(k)?;
+        }
+        within("tare_s", self.ft.tare_s, 0.001, 60.0).map_err(|x| x.within("ft"))?;
+        within("gain_per_s", self.momentum.gain_per_s, 0.01, 1000.0).map_err(|x| x.within("momentum"))?;
+        Ok(())
+    }
+}

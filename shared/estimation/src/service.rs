@@ -1,0 +1,240 @@
+//! The estimator service's core: buffers the sensor messages of a control period, then at the
+//! control tick predicts, applies them in stamp order, runs the momentum observers on the same
+//! data, and returns `estimate/state`. Pure: the EKF service and `omav experiment` both call
+//! it; nothing here does IO or allocates after construction.
+
+use crate::ekf::{Ekf, EkfModel, EkfNoise, UpdateRejection, N};
+use crate::ft_comp::FtCompensator;
+use crate::momentum::MomentumObserver;
+use omav_messages::{EstimateState, Header, SensorsFt, SensorsImu, SensorsMocap, Validate};
+use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
+use omav_models::Wrench;
+
+/// Sensor messages one control period may bring (1 kHz FT + 500 Hz IMU + 100 Hz mocap at a
+/// 200 Hz control rate is 8; the margin covers jitter in real time). More are counted as
+/// overflow and not used.
+pub const PENDING: usize = 64;
+/// Momentum observers run side by side (the default gain and a sweep).
+pub const MAX_OBSERVERS: usize = 8;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Meas {
+    Ft(SensorsFt),
+    Imu(SensorsImu),
+    Mocap(SensorsMocap),
+}
+
+impl Meas {
+    fn stamp(&self) -> u64 {
+        match self {
+            Meas::Ft(m) => m.header.stamp_ns,
+            Meas::Imu(m) => m.header.stamp_ns,
+            Meas::Mocap(m) => m.header.stamp_ns,
+        }
+    }
+    fn origin(&self) -> u64 {
+        match self {
+            Meas::Ft(m) => m.header.origin_ns,
+            Meas::Imu(m) => m.header.origin_ns,
+            Meas::Mocap(m) => m.header.origin_ns,
+        }
+    }
+}
+
+/// Counters beyond the EKF's own.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct CoreStats {
+    /// Messages that failed validation on arrival.
+    pub invalid: u64,
+    /// Messages that found the pending queue full.
+    pub overflow: u64,
+    /// FT samples used for the tare.
+    pub tare_samples: u64,
+}
+
+pub struct Estimator {
+    pub ekf: Option<Ekf>,
+    model: EkfModel,
+    noise: EkfNoise,
+    pub comp: FtCompensator,
+    pub observers: [Option<MomentumObserver>; MAX_OBSERVERS],
+    pending: [Option<Meas>; PENDING],
+    u: Wrench,
+    spec_b: V3,
+    gyro_b: V3,
+    have_imu: bool,
+    last_mocap: Option<SensorsMocap>,
+    ft_wrench: Wrench,
+    last_t_ns: Option<u64>,
+    seq: u64,
+    pub stats: CoreStats,
+    /// The last FT wrench after compensation (what the EKF and the observers used).
+    pub last_ft_compensated: Option<Wrench>,
+}
+
+impl Estimator {
+    /// `gains` are the momentum observers' gains (1/s): the first is the one published.
+    pub fn new(model: EkfModel, noise: EkfNoise, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
+        let mut observers: [Option<MomentumObserver>; MAX_OBSERVERS] = Default::default();
+        for (o, g) in observers.iter_mut().zip(gains.iter()) {
+            *o = Some(MomentumObserver::new(*g, model.mass_kg, model.inertia, model.cog_b));
+        }
+        Self {
+            ekf: None,
+            comp: FtCompensator::new(arm_mass_kg, arm_cog_b, model.ft_pos_b, tare_samples),
+            model,
+            noise,
+            observers,
+            pending: [None; PENDING],
+            u: Wrench::zeros(),
+            spec_b: V3::new(0.0, 0.0, omav_models::math::GRAVITY_MPS2),
+            gyro_b: V3::zeros(),
+            have_imu: false,
+            last_mocap: None,
+            ft_wrench: Wrench::zeros(),
+            last_t_ns: None,
+            seq: 0,
+            stats: CoreStats::default(),
+            last_ft_compensated: None,
+        }
+    }
+
+    /// Queues a sensor message for the next step; an invalid one is counted and dropped here.
+    pub fn push(&mut self, m: Meas) {
+        let ok = match &m {
+            Meas::Ft(x) => x.validate().is_ok(),
+            Meas::Imu(x) => x.validate().is_ok(),
+            Meas::Mocap(x) => x.validate().is_ok(),
+        };
+        if !ok {
+            self.stats.invalid += 1;
+            return;
+        }
+        match self.pending.iter_mut().find(|p| p.is_none()) {
+            Some(slot) => *slot = Some(m),
+            None => self.stats.overflow += 1,
+        }
+    }
+
+    /// The wrench commanded for the coming period (the EKF's input, eq. 39/47): the
+    /// controller's output without any virtual disturbance.
+    pub fn set_input(&mut self, u: &Wrench) {
+        self.u = *u;
+    }
+
+    fn apply(&mut self, m: &Meas) {
+        let u = self.u;
+        match m {
+            Meas::Imu(x) => {
+                self.spec_b = v3(&x.accel_b_mps2);
+                self.gyro_b = v3(&x.omega_b_radps);
+                self.have_imu = true;
+                if let Some(e) = &mut self.ekf {
+                    let _ = e.update_gyro(x.header.stamp_ns, &self.gyro_b, &u);
+                }
+            }
+            Meas::Mocap(x) => {
+                self.last_mocap = Some(*x);
+                if let Some(e) = &mut self.ekf {
+                    let _ = e.update_pose(x.header.stamp_ns, &v3(&x.position_w_m), &quat_from_wxyz(&x.q_wb), &u);
+                    let _ = e.update_velocity(x.header.stamp_ns, &v3(&x.velocity_w_mps), &u);
+                }
+            }
+            Meas::Ft(x) => {
+                if !self.have_imu {
+                    return; // compensation needs the specific force: wait for the IMU
+                }
+                let raw = Wrench::new(x.force_b_n[0], x.force_b_n[1], x.force_b_n[2], x.torque_b_nm[0], x.torque_b_nm[1], x.torque_b_nm[2]);
+                match self.comp.compensate(&raw, &self.spec_b, &self.gyro_b) {
+                    None => self.stats.tare_samples += 1,
+                    Some(z) => {
+                        self.ft_wrench = z;
+                        self.last_ft_compensated = Some(z);
+                        if x.saturated == 0 {
+                            if let Some(e) = &mut self.ekf {
+                                let _: Result<f64, UpdateRejection> = e.update_ft(x.header.stamp_ns, &z, &u);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// One control tick at `t_ns`: predict, apply the queued messages in stamp order, step
+    /// the observers. None until the first mocap frame has initialised the filter.
+    pub fn step(&mut self, t_ns: u64) -> Option<EstimateState> {
+        // Insertion sort by stamp on the fixed queue (at most a few dozen entries).
+        let mut n = 0;
+        for i in 0..PENDING {
+            if let Some(m) = self.pending[i].take() {
+                self.pending[n] = Some(m);
+                n += 1;
+            }
+        }
+        for i in 1..n {
+            let mut j = i;
+            while j > 0 && self.pending[j - 1].unwrap().stamp() > self.pending[j].unwrap().stamp() {
+                self.pending.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+        let mut origin = u64::MAX;
+        if self.ekf.is_none() {
+            // Initialise from the newest mocap frame and the gyro, at the frame's stamp.
+            let init = (0..n).rev().find_map(|i| match self.pending[i] {
+                Some(Meas::Mocap(m)) => Some(m),
+                _ => None,
+            });
+            if let Some(m) = init {
+                let e = Ekf::new(m.header.stamp_ns, v3(&m.position_w_m), quat_from_wxyz(&m.q_wb), self.gyro_b, self.model, self.noise.clone());
+                self.ekf = Some(e);
+            }
+        }
+        if let Some(e) = &mut self.ekf {
+            e.predict(t_ns, &self.u);
+        }
+        for i in 0..n {
+            let m = self.pending[i].take().unwrap();
+            origin = origin.min(m.origin());
+            self.apply(&m);
+        }
+
+        let dt = self.last_t_ns.map(|t| (t_ns.saturating_sub(t)) as f64 * 1e-9).unwrap_or(0.0);
+        self.last_t_ns = Some(t_ns);
+        if let (Some(mc), true) = (self.last_mocap, dt > 0.0) {
+            let z = self.ft_wrench;
+            let f_i = V3::new(z[0], z[1], z[2]);
+            // The FT torque is about the sensor: move it to the COG.
+            let tau_i = V3::new(z[3], z[4], z[5]) + (self.model.ft_pos_b - self.model.cog_b).cross(&f_i);
+            let q = quat_from_wxyz(&mc.q_wb);
+            let v = v3(&mc.velocity_w_mps);
+            for o in self.observers.iter_mut().flatten() {
+                o.step(dt, &v, &self.gyro_b, &q, &self.u, &f_i, &tau_i);
+            }
+        }
+
+        let e = self.ekf.as_ref()?;
+        self.seq += 1;
+        let x = &e.x;
+        let mut cov = [0.0; N];
+        for (i, c) in cov.iter_mut().enumerate() {
+            *c = e.p[(i, i)];
+        }
+        let (mf, mt) = self.observers[0].as_ref().map(|o| (o.force_w, o.torque_b)).unwrap_or((V3::zeros(), V3::zeros()));
+        Some(EstimateState {
+            header: Header { seq: self.seq, stamp_ns: t_ns, origin_ns: if origin == u64::MAX { t_ns } else { origin }, publish_ns: t_ns },
+            position_w_m: arr3(&x.r),
+            q_wb: quat_to_wxyz(&x.q),
+            velocity_w_mps: arr3(&x.v),
+            omega_b_radps: arr3(&x.w),
+            force_i_b_n: arr3(&x.f_i),
+            force_d_w_n: arr3(&x.f_d),
+            torque_d_b_nm: arr3(&x.tau_d),
+            cov_diag: cov,
+            momentum_force_w_n: arr3(&mf),
+            momentum_torque_b_nm: arr3(&mt),
+            rejected: (e.stats.rejected() + self.stats.invalid + self.stats.overflow) as u32,
+        })
+    }
+}
