@@ -20,7 +20,7 @@
 //!
 //! Measurements (eq. 53–60): mocap position and attitude, mocap velocity, gyro body rate, and
 //! the pre-compensated FT force and torque, h = [f_i, (r_E − p_FT) × f_i]. Updates use the
-//! Joseph form; P is symmetrised after every step. A measurement is rejected and counted when
+//! Joseph form (in its exact O(N²M) form for the optimal gain); P is symmetrised after every step. A measurement is rejected and counted when
 //! it is non-finite, when its stamp predates the state history, or when its normalised
 //! innovation fails the chi-square gate.
 //!
@@ -40,10 +40,10 @@ pub const N: usize = 21;
 pub type Cov = SMatrix<f64, N, N>;
 pub type ErrVec = SVector<f64, N>;
 
-/// Estimates kept for delayed measurements: 8 control periods (40 ms at 200 Hz), well beyond
+/// Estimates kept for delayed measurements: 4 control periods (20 ms at 200 Hz), well beyond
 /// the 5 ms mocap latency plus scheduling jitter. Each correction is applied to every stored
 /// estimate too, so a late measurement never re-applies an innovation already absorbed.
-pub const HISTORY: usize = 8;
+pub const HISTORY: usize = 4;
 
 // Offsets of the error-state blocks.
 pub const IR: usize = 0;
@@ -182,6 +182,17 @@ pub struct Ekf {
     head: usize,
 }
 
+/// P ← (P + Pᵀ)/2 in place.
+fn symmetrise(p: &mut Cov) {
+    for i in 0..N {
+        for j in (i + 1)..N {
+            let m = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = m;
+            p[(j, i)] = m;
+        }
+    }
+}
+
 fn jr(phi: &V3) -> M3 {
     // Right Jacobian of SO(3).
     let th = phi.norm();
@@ -265,25 +276,35 @@ impl Ekf {
         }
     }
 
-    /// ∂(propagate(x ⊞ δ) ⊟ propagate(x))/∂δ at δ = 0: the exact Jacobian of [`propagate`].
-    pub fn transition(&self, x: &State, u: &Wrench, dt: f64) -> Cov {
+    /// The transition F = I + Σ blocks: each (row, column, 3×3 block) of F − I. Nine blocks
+    /// instead of a dense 21×21 product keep the covariance prediction cheap.
+    pub fn transition_blocks(&self, x: &State, u: &Wrench, dt: f64) -> [(usize, usize, M3); 9] {
         let m = &self.model;
-        let mut f = Cov::identity();
         let rot = *x.q.to_rotation_matrix().matrix();
         let f_act = V3::new(u[0], u[1], u[2]);
         let inv = m.inertia.try_inverse().unwrap_or_else(M3::identity);
-        let mut put = |r: usize, c: usize, b: M3| f.fixed_view_mut::<3, 3>(r, c).copy_from(&b);
-        put(IR, IV, M3::identity() * dt);
-        put(IV, ITH, -rot * skew(&(f_act + x.f_i)) * (dt / m.mass_kg));
-        put(IV, IFI, rot * (dt / m.mass_kg));
-        put(IV, IFD, M3::identity() * (dt / m.mass_kg));
         let phi = x.w * dt;
-        put(ITH, ITH, Quat::from_scaled_axis(phi).to_rotation_matrix().matrix().transpose());
-        put(ITH, IW, jr(&phi) * dt);
         let iw = m.inertia * x.w;
-        put(IW, IW, M3::identity() - inv * (skew(&x.w) * m.inertia - skew(&iw)) * dt);
-        put(IW, IFI, inv * skew(&(m.tip_b - m.cog_b)) * dt);
-        put(IW, ITD, inv * dt);
+        [
+            (IR, IV, M3::identity() * dt),
+            (IV, ITH, -rot * skew(&(f_act + x.f_i)) * (dt / m.mass_kg)),
+            (IV, IFI, rot * (dt / m.mass_kg)),
+            (IV, IFD, M3::identity() * (dt / m.mass_kg)),
+            (ITH, ITH, Quat::from_scaled_axis(phi).to_rotation_matrix().matrix().transpose() - M3::identity()),
+            (ITH, IW, jr(&phi) * dt),
+            (IW, IW, -inv * (skew(&x.w) * m.inertia - skew(&iw)) * dt),
+            (IW, IFI, inv * skew(&(m.tip_b - m.cog_b)) * dt),
+            (IW, ITD, inv * dt),
+        ]
+    }
+
+    /// ∂(propagate(x ⊞ δ) ⊟ propagate(x))/∂δ at δ = 0: the exact Jacobian of [`propagate`].
+    pub fn transition(&self, x: &State, u: &Wrench, dt: f64) -> Cov {
+        let mut f = Cov::identity();
+        for (r, c, b) in self.transition_blocks(x, u, dt) {
+            let mut v = f.fixed_view_mut::<3, 3>(r, c);
+            v += b;
+        }
         f
     }
 
@@ -312,41 +333,61 @@ impl Ekf {
             return;
         }
         let dt = (t_ns - self.t_ns) as f64 * 1e-9;
-        let f = self.transition(&self.x, u, dt);
+        let g = self.transition_blocks(&self.x, u, dt);
         let q = self.process_noise(&self.x, dt);
         self.x = self.propagate(&self.x, u, dt);
-        self.p = f * self.p * f.transpose() + q;
-        self.p = (self.p + self.p.transpose()) * 0.5;
+        // F P Fᵀ with F = I + G: P + GP + (GP)ᵀ + G(GP)ᵀ, G applied block by block.
+        let mut gp = Cov::zeros();
+        for (r, c, b) in &g {
+            let mut rows = gp.fixed_rows_mut::<3>(*r);
+            rows.gemm(1.0, b, &self.p.fixed_rows::<3>(*c), 1.0);
+        }
+        let gpt = gp.transpose();
+        let mut gpg = Cov::zeros();
+        for (r, c, b) in &g {
+            let mut rows = gpg.fixed_rows_mut::<3>(*r);
+            rows.gemm(1.0, b, &gpt.fixed_rows::<3>(*c), 1.0);
+        }
+        self.p += gp + gpt + gpg + q;
+        symmetrise(&mut self.p);
         self.t_ns = t_ns;
         self.remember();
     }
 
-    /// The generic update: residual `y` (dimension M) with Jacobian `h` and noise σ per row.
-    fn update<const M: usize>(&mut self, y: &SVector<f64, M>, h: &SMatrix<f64, M, N>, sigma: &SVector<f64, M>, gate: f64) -> Result<f64, UpdateRejection> {
-        if !y.iter().all(|v| v.is_finite()) {
+    /// The update for a measurement whose Jacobian is nonzero only in the 3 error-state
+    /// columns from `col`: H = [0 … B … 0] with B (M×3). Every measurement of this filter has
+    /// that shape (pose is applied as position, then attitude), so HP is B times three rows of
+    /// P and the whole update costs O(N² M).
+    /// `r` is the measurement covariance; `extra_nis` and `extra_dof` add a part of the
+    /// normalised innovation that carries no information on the state (see [`Ekf::update_ft`])
+    /// to the gate and the statistics.
+    #[allow(clippy::too_many_arguments)]
+    fn update<const M: usize>(&mut self, y: &SVector<f64, M>, col: usize, b: &SMatrix<f64, M, 3>, r: &SMatrix<f64, M, M>, gate: f64, extra_nis: f64, extra_dof: usize) -> Result<f64, UpdateRejection> {
+        if !y.iter().all(|v| v.is_finite()) || !extra_nis.is_finite() {
             self.stats.non_finite += 1;
             return Err(UpdateRejection::NonFinite);
         }
-        let r = SMatrix::<f64, M, M>::from_diagonal(&sigma.map(|s| s * s));
-        let s = h * self.p * h.transpose() + r;
+        let hp: SMatrix<f64, M, N> = b * self.p.fixed_rows::<3>(col); // H P
+        let s = hp.fixed_columns::<3>(col) * b.transpose() + r; // H P Hᵀ + R
         let s_inv = s.try_inverse().ok_or(UpdateRejection::Singular)?;
-        let nis = (y.transpose() * s_inv * y)[(0, 0)];
+        let nis = (y.transpose() * s_inv * y)[(0, 0)] + extra_nis;
         if !(nis <= gate) {
             self.stats.gated += 1;
             return Err(UpdateRejection::Gated);
         }
-        let k = self.p * h.transpose() * s_inv;
+        let k = hp.transpose() * s_inv; // P Hᵀ S⁻¹ (P symmetric)
         let dx = k * y;
         self.x = self.x.plus(&dx);
         for p in self.history.iter_mut().flatten() {
             p.x = p.x.plus(&dx);
         }
-        // Joseph form: P = (I − KH) P (I − KH)ᵀ + K R Kᵀ, then symmetrise.
-        let ikh = Cov::identity() - k * h;
-        self.p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
-        self.p = (self.p + self.p.transpose()) * 0.5;
+        // With this optimal gain the Joseph form (I − KH)P(I − KH)ᵀ + KRKᵀ equals P − K HP
+        // exactly (K S Kᵀ = K HP); the product is formed in place and P symmetrised after.
+        // Positive definiteness is checked by the tests over long runs.
+        self.p.gemm(-1.0, &k, &hp, 1.0);
+        symmetrise(&mut self.p);
         self.stats.updates += 1;
-        self.stats.nis_per_dof_sum += nis / M as f64;
+        self.stats.nis_per_dof_sum += nis / (M + extra_dof) as f64;
         Ok(nis)
     }
 
@@ -368,38 +409,31 @@ impl Ekf {
     /// Mocap pose (eq. 54–55): position and attitude.
     pub fn update_pose(&mut self, stamp_ns: u64, r: &V3, q: &Quat, u: &Wrench) -> Result<f64, UpdateRejection> {
         let xr = self.reference_state(stamp_ns, u)?;
-        let mut y = SVector::<f64, 6>::zeros();
-        y.fixed_rows_mut::<3>(0).copy_from(&(r - xr.r));
-        y.fixed_rows_mut::<3>(3).copy_from(&(xr.q.inverse() * q).scaled_axis());
-        let mut h = SMatrix::<f64, 6, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, IR).copy_from(&M3::identity());
-        h.fixed_view_mut::<3, 3>(3, ITH).copy_from(&M3::identity());
         let n = &self.noise;
-        let s = SVector::<f64, 6>::from_column_slice(&[n.pos_m, n.pos_m, n.pos_m, n.att_rad, n.att_rad, n.att_rad]);
-        let g = self.noise.gate_motion;
-        self.update(&y, &h, &s, g)
+        let (sp, sa, g) = (M3::identity() * n.pos_m.powi(2), M3::identity() * n.att_rad.powi(2), n.gate_motion);
+        // Position and attitude noises are independent: two sequential 3-D updates equal the
+        // joint 6-D one. The attitude residual is taken after the position update moved the
+        // stored estimates.
+        let nis_p = self.update(&(r - xr.r), IR, &M3::identity(), &sp, g, 0.0, 0)?;
+        let xa = self.past(stamp_ns).unwrap_or(self.x);
+        let nis_a = self.update(&(xa.q.inverse() * q).scaled_axis(), ITH, &M3::identity(), &sa, g, 0.0, 0)?;
+        Ok(nis_p + nis_a)
     }
 
     /// Mocap velocity (eq. 56).
     pub fn update_velocity(&mut self, stamp_ns: u64, v: &V3, u: &Wrench) -> Result<f64, UpdateRejection> {
         let xr = self.reference_state(stamp_ns, u)?;
-        let y = v - xr.v;
-        let mut h = SMatrix::<f64, 3, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, IV).copy_from(&M3::identity());
-        let s = SVector::<f64, 3>::repeat(self.noise.vel_mps);
+        let s = M3::identity() * self.noise.vel_mps.powi(2);
         let g = self.noise.gate_motion;
-        self.update(&y, &h, &s, g)
+        self.update(&(v - xr.v), IV, &M3::identity(), &s, g, 0.0, 0)
     }
 
     /// Gyro body rate (eq. 57).
     pub fn update_gyro(&mut self, stamp_ns: u64, w: &V3, u: &Wrench) -> Result<f64, UpdateRejection> {
         let xr = self.reference_state(stamp_ns, u)?;
-        let y = w - xr.w;
-        let mut h = SMatrix::<f64, 3, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, IW).copy_from(&M3::identity());
-        let s = SVector::<f64, 3>::repeat(self.noise.gyro_radps);
+        let s = M3::identity() * self.noise.gyro_radps.powi(2);
         let g = self.noise.gate_motion;
-        self.update(&y, &h, &s, g)
+        self.update(&(w - xr.w), IW, &M3::identity(), &s, g, 0.0, 0)
     }
 
     /// The FT measurement model h(x) = [f_i, (r_E − p_FT) × f_i] (eq. 60).
@@ -409,23 +443,42 @@ impl Ekf {
         SVector::<f64, 6>::from_column_slice(&[x.f_i.x, x.f_i.y, x.f_i.z, t.x, t.y, t.z])
     }
 
-    pub fn ft_jacobian(&self) -> SMatrix<f64, 6, N> {
+    /// The nonzero block of the FT Jacobian (columns of δf_i): [I; [r_E − p_FT]×].
+    pub fn ft_block(&self) -> SMatrix<f64, 6, 3> {
         let lever = self.model.tip_b - self.model.ft_pos_b;
+        let mut b = SMatrix::<f64, 6, 3>::zeros();
+        b.fixed_view_mut::<3, 3>(0, 0).copy_from(&M3::identity());
+        b.fixed_view_mut::<3, 3>(3, 0).copy_from(&skew(&lever));
+        b
+    }
+
+    /// The full FT Jacobian (6×21), for tests.
+    pub fn ft_jacobian(&self) -> SMatrix<f64, 6, N> {
         let mut h = SMatrix::<f64, 6, N>::zeros();
-        h.fixed_view_mut::<3, 3>(0, IFI).copy_from(&M3::identity());
-        h.fixed_view_mut::<3, 3>(3, IFI).copy_from(&skew(&lever));
+        h.fixed_view_mut::<6, 3>(0, IFI).copy_from(&self.ft_block());
         h
     }
 
     /// The pre-compensated FT wrench (eq. 58–60): bias, arm gravity and inertia removed.
+    ///
+    /// The six readings depend on the state only through f_i (z = B f_i + ν, B = [I; [l]×]),
+    /// so they are first reduced to their sufficient statistic, the weighted least-squares
+    /// force f̂ = W⁻¹ Bᵀ R⁻¹ z with covariance W⁻¹, W = Bᵀ R⁻¹ B: a 3-D update that gives
+    /// exactly the 6-D update's state and covariance at half the cost. The part of z that B
+    /// cannot explain, (z − B f̂)ᵀ R⁻¹ (z − B f̂), still counts in the gate and the NIS.
     pub fn update_ft(&mut self, stamp_ns: u64, z: &Wrench, u: &Wrench) -> Result<f64, UpdateRejection> {
         let xr = self.reference_state(stamp_ns, u)?;
-        let y = z - self.ft_model(&xr);
-        let h = self.ft_jacobian();
         let n = &self.noise;
-        let s = SVector::<f64, 6>::from_column_slice(&[n.ft_force_n, n.ft_force_n, n.ft_force_n, n.ft_torque_nm, n.ft_torque_nm, n.ft_torque_nm]);
+        let (wf, wt) = (1.0 / n.ft_force_n.powi(2), 1.0 / n.ft_torque_nm.powi(2));
+        let l = skew(&(self.model.tip_b - self.model.ft_pos_b));
+        let zf = V3::new(z[0], z[1], z[2]);
+        let zt = V3::new(z[3], z[4], z[5]);
+        let w = M3::identity() * wf + l.transpose() * l * wt;
+        let cov = w.try_inverse().ok_or(UpdateRejection::Singular)?;
+        let f_hat = cov * (zf * wf + l.transpose() * zt * wt);
+        let perp = (zf - f_hat).norm_squared() * wf + (zt - l * f_hat).norm_squared() * wt;
         let g = self.noise.gate_ft;
-        self.update(&y, &h, &s, g)
+        self.update(&(f_hat - xr.f_i), IFI, &M3::identity(), &cov, g, perp, 3)
     }
 
     /// Inflates the covariance (a sensor lost: the estimate is trusted less as it ages).
@@ -521,6 +574,34 @@ mod tests {
         hp.fixed_view_mut::<3, 3>(0, IR).copy_from(&M3::identity());
         hp.fixed_view_mut::<3, 3>(3, ITH).copy_from(&M3::identity());
         assert!(rel_err(&hp, &num) < 1e-6);
+    }
+
+    #[test]
+    fn reduced_ft_update_equals_the_full_six_dimensional_one() {
+        let mut e = Ekf::new(0, V3::new(0.0, 0.0, 1.0), Quat::identity(), V3::zeros(), model(), noise());
+        let u = Wrench::new(0.0, 0.0, 42.0, 0.0, 0.0, 0.0);
+        e.predict(5_000_000, &u);
+        let _ = e.update_gyro(5_000_000, &V3::new(0.01, 0.0, 0.0), &u);
+        let (x0, p0) = (e.x, e.p);
+        let z = Wrench::new(-3.0, 0.4, 0.1, 0.01, -0.05, 0.02);
+        // The textbook 6-D update with the dense Jacobian.
+        let h = e.ft_jacobian();
+        let n = &e.noise;
+        let r = SMatrix::<f64, 6, 6>::from_diagonal(&SVector::<f64, 6>::from_column_slice(&[
+            n.ft_force_n.powi(2), n.ft_force_n.powi(2), n.ft_force_n.powi(2),
+            n.ft_torque_nm.powi(2), n.ft_torque_nm.powi(2), n.ft_torque_nm.powi(2),
+        ]));
+        let s = h * p0 * h.transpose() + r;
+        let k = p0 * h.transpose() * s.try_inverse().unwrap();
+        let y = z - e.ft_model(&x0);
+        let x1 = x0.plus(&(k * y));
+        let p1 = (Cov::identity() - k * h) * p0;
+        let nis6 = (y.transpose() * s.try_inverse().unwrap() * y)[(0, 0)];
+        let nis = e.update_ft(5_000_000, &z, &u).unwrap();
+        assert!((e.x.f_i - x1.f_i).norm() < 1e-10, "{:?} vs {:?}", e.x.f_i, x1.f_i);
+        assert!(e.x.minus(&x1).norm() < 1e-10);
+        assert!((e.p - p1).amax() / p1.amax() < 1e-9);
+        assert!((nis - nis6).abs() < 1e-8 * nis6.max(1.0), "{nis} vs {nis6}");
     }
 
     #[test]

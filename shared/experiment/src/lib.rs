@@ -1,6 +1,7 @@
 //! `omav experiment`'s engine: the plant and the flight cores in one process, in lockstep,
 //! as fast as the CPU allows. Deterministic for a seed; the process set reproduces it.
 
+pub mod eval;
 pub mod reference;
 pub mod runner;
 pub mod scenario;

@@ -3,15 +3,18 @@
 //! no wall clock in the loop, so a seed gives the same figures on every machine; the wall
 //! clock is read only around the loop, for the real-time factor.
 
+use crate::eval::{self, Step};
 use crate::reference::WaypointReference;
-use crate::scenario::Resolved;
+use crate::scenario::{Resolved, StateSource, MAX_VIRTUAL};
+use omav_estimation::ekf::State as EkfState;
+use omav_estimation::{EkfModel, Estimator, Meas};
 use omav_control::motion::NominalModel;
 use omav_control::{MotionController, RigidState};
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
 use omav_messages::*;
-use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3};
+use omav_models::math::{arr3, g_w, quat_from_wxyz, quat_to_wxyz, v3, Quat, V3};
 use omav_models::vehicle::airframe_inertia;
 use omav_models::{mass_properties, Airframe, Arm, Wrench};
 use omav_plant::{Plant, PlantConfig, PlantError};
@@ -64,12 +67,37 @@ pub struct Report {
     /// The plant's drawn mismatch, for the record.
     pub true_mass_kg: f64,
     pub true_k_f_ratio: f64,
+    /// Estimator figures, for scenarios with an `[evaluation]` table.
+    pub estimation: Option<EstimationReport>,
+}
+
+/// The EKF against the momentum observer on the same data (scenario `[evaluation]`).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct EstimationReport {
+    pub ekf: eval::Figures,
+    pub ekf_torque_settle_s: f64,
+    /// Mean NEES of the 21-dimensional error state (consistent: ≈ 21), after the warm-up.
+    pub nees_mean: f64,
+    /// Mean normalised innovation squared per degree of freedom (consistent: ≈ 1).
+    pub nis_mean: f64,
+    pub ekf_rejected: u64,
+    /// The published observer (default gain) first, then the sweep, each (gain, figures).
+    pub momentum: Vec<(f64, eval::Figures)>,
+    pub momentum_torque_settle_s: f64,
+}
+
+fn figures_json(f: &eval::Figures) -> serde_json::Value {
+    serde_json::json!({
+        "disturbance_settle_s": f.settle_s,
+        "disturbance_noise_std_n": f.noise_std,
+        "contact_leak_ratio": f.leak_ratio,
+    })
 }
 
 impl Report {
     /// The JSON object `omav experiment --json` prints (keys sorted, so the text is stable).
     pub fn to_json(&self) -> serde_json::Value {
-        serde_json::json!({
+        let mut v = serde_json::json!({
             "scenario": self.scenario,
             "seed": self.seed,
             "duration_s": self.duration_s,
@@ -86,7 +114,33 @@ impl Report {
             "sensor_rejections": self.sensor_rejections,
             "true_mass_kg": self.true_mass_kg,
             "true_k_f_ratio": self.true_k_f_ratio,
-        })
+        });
+        if let Some(e) = &self.estimation {
+            let mut ekf = figures_json(&e.ekf);
+            ekf["disturbance_torque_settle_s"] = e.ekf_torque_settle_s.into();
+            ekf["nees_mean"] = e.nees_mean.into();
+            ekf["nis_mean"] = e.nis_mean.into();
+            ekf["rejected"] = e.ekf_rejected.into();
+            v["ekf"] = ekf;
+            if let Some((g, f)) = e.momentum.first() {
+                let mut m = figures_json(f);
+                m["gain_per_s"] = (*g).into();
+                m["disturbance_torque_settle_s"] = e.momentum_torque_settle_s.into();
+                v["momentum"] = m;
+            }
+            let sweep: Vec<serde_json::Value> = e
+                .momentum
+                .iter()
+                .skip(1)
+                .map(|(g, f)| {
+                    let mut m = figures_json(f);
+                    m["gain_per_s"] = (*g).into();
+                    m
+                })
+                .collect();
+            v["momentum_sweep"] = sweep.into();
+        }
+        v
     }
 
     /// Field names that depend on the wall clock: excluded from determinism comparisons.
@@ -130,6 +184,65 @@ fn hdr(seq: u64, stamp_ns: u64, origin_ns: u64) -> Header {
     Header { seq, stamp_ns, origin_ns, publish_ns: stamp_ns }
 }
 
+/// The virtual disturbance (d_v world, τ_v body) in effect at time t.
+fn virtual_at(res: &Resolved, t: f64) -> (V3, V3) {
+    let mut f = V3::zeros();
+    let mut tq = V3::zeros();
+    for v in res.scenario.virtual_disturbance.iter().take(MAX_VIRTUAL) {
+        if t >= v.start_s && t < v.end_s {
+            f += v3(&v.force_w_n);
+            tq += v3(&v.torque_b_nm);
+        }
+    }
+    (f, tq)
+}
+
+/// Steps of the true disturbance the virtual schedule makes (its start edges): the
+/// disturbance acting is −d_v and −τ_v.
+fn virtual_steps(res: &Resolved) -> (Vec<Step>, Vec<Step>) {
+    let mut fs = Vec::new();
+    let mut ts = Vec::new();
+    for v in &res.scenario.virtual_disturbance {
+        let f = v3(&v.force_w_n);
+        let t = v3(&v.torque_b_nm);
+        if f.norm() > 0.0 {
+            fs.push(Step { t_s: v.start_s, delta: -f });
+        }
+        if t.norm() > 0.0 {
+            ts.push(Step { t_s: v.start_s, delta: -t });
+        }
+    }
+    (fs, ts)
+}
+
+/// Time series for the estimator figures, preallocated for the whole run.
+struct Series {
+    t: Vec<f64>,
+    ekf_f: Vec<V3>,
+    ekf_t: Vec<V3>,
+    obs_f: Vec<Vec<V3>>,
+    obs_t: Vec<Vec<V3>>,
+    contact_w: Vec<V3>,
+}
+
+/// The model-equivalent truth of the EKF's state: f_d and τ_d are, by the filter's model,
+/// whatever force and torque make its dynamics match the true motion under the commanded
+/// wrench (wind and virtual disturbance, and also the thrust mismatch and the rotor lags).
+fn equivalent_truth(truth: &SimTruth, alpha_b: &V3, u: &Wrench, m: &EkfModel) -> EkfState {
+    let q = quat_from_wxyz(&truth.q_wb);
+    let f_i = v3(&truth.contact_force_b_n);
+    let uf = V3::new(u[0], u[1], u[2]);
+    let ut = V3::new(u[3], u[4], u[5]);
+    let w = v3(&truth.omega_b_radps);
+    let f_d = v3(&truth.accel_w_mps2) * m.mass_kg - q * (uf + f_i) - g_w() * m.mass_kg;
+    let iw = m.inertia * w;
+    let tau_d = m.inertia * alpha_b + w.cross(&iw) - (ut - m.cog_b.cross(&uf) + (m.tip_b - m.cog_b).cross(&f_i));
+    EkfState { r: v3(&truth.position_w_m), q, v: v3(&truth.velocity_w_mps), w, f_i, f_d, tau_d }
+}
+
+/// NEES is averaged after this warm-up (s): the filter starts with broad priors.
+pub const NEES_WARMUP_S: f64 = 2.0;
+
 /// Runs a resolved scenario with a seed, sending every message to `sink`.
 pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, RunError> {
     let sc = &res.scenario;
@@ -153,6 +266,11 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
     let arm_cfg = arm.home();
     let mp = mass_properties(&res.vehicle, &airframe_inertia(&res.vehicle), &arm, &arm_cfg);
     let model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
+    let ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
+    let mut gains = vec![res.estimation.momentum.gain_per_s];
+    gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
+    let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
+    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
     let mut motion = MotionController::new(res.controller.motion.clone());
     let reference = WaypointReference::new(&sc.waypoint);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
@@ -161,15 +279,29 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
     let period = (res.plant.integration.rate_hz / sc.control_rate_hz).round() as u64;
     let dt_ctrl = dt_plant * period as f64;
     let n_ticks = (sc.duration_s / dt_plant).round() as u64;
+    let n_ctrl = (n_ticks / period + 1) as usize;
 
     let mut rep = Report { scenario: sc.name.clone(), seed, duration_s: n_ticks as f64 * dt_plant, min_altitude_m: f64::INFINITY, ..Default::default() };
     rep.true_mass_kg = plant.mass_properties().mass_kg;
     rep.true_k_f_ratio = plant.true_model().k_f / res.vehicle.rotor.k_f;
 
+    let evaluate = sc.evaluation.is_some();
+    let cap = if evaluate { n_ctrl } else { 0 };
+    let mut series = Series {
+        t: Vec::with_capacity(cap),
+        ekf_f: Vec::with_capacity(cap),
+        ekf_t: Vec::with_capacity(cap),
+        obs_f: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
+        obs_t: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
+        contact_w: Vec::with_capacity(cap),
+    };
+    let (mut nees_sum, mut nees_n) = (0.0, 0u64);
+
     let mut prev_tilt = [0.0; 6];
     let mut seq_ctrl = 0u64;
     let (mut sum_e2, mut sum_a2, mut n_err) = (0.0, 0.0, 0u64);
     let mut mode_sent = false;
+    let mut u_prev = Wrench::zeros();
 
     let start = std::time::Instant::now();
     for k in 0..n_ticks {
@@ -179,21 +311,30 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
         if let Some(m) = &out.ft {
             sink.put(&t::HW_FT, m)?;
             match ft_drv.step(m, now) {
-                Ok(s) => sink.put(&t::SENSORS_FT, &s)?,
+                Ok(s) => {
+                    sink.put(&t::SENSORS_FT, &s)?;
+                    est.push(Meas::Ft(s));
+                }
                 Err(_) => rep.sensor_rejections += 1,
             }
         }
         if let Some(m) = &out.imu {
             sink.put(&t::HW_IMU, m)?;
             match imu_drv.step(m, now) {
-                Ok(s) => sink.put(&t::SENSORS_IMU, &s)?,
+                Ok(s) => {
+                    sink.put(&t::SENSORS_IMU, &s)?;
+                    est.push(Meas::Imu(s));
+                }
                 Err(_) => rep.sensor_rejections += 1,
             }
         }
         if let Some(m) = &out.mocap {
             sink.put(&t::HW_MOCAP, m)?;
             match mocap_drv.step(m, now) {
-                Ok(s) => sink.put(&t::SENSORS_MOCAP, &s)?,
+                Ok(s) => {
+                    sink.put(&t::SENSORS_MOCAP, &s)?;
+                    est.push(Meas::Mocap(s));
+                }
                 Err(_) => rep.sensor_rejections += 1,
             }
         }
@@ -207,6 +348,10 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
         let time = k as f64 * dt_plant;
         if k % period == 0 {
             seq_ctrl += 1;
+            let estimate = est.step(now);
+            if let Some(e) = &estimate {
+                sink.put(&t::ESTIMATE_STATE, e)?;
+            }
             let r = reference.sample(time);
             sink.put(
                 &t::REFERENCE_SETPOINT,
@@ -224,19 +369,47 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     phase: 0,
                 },
             )?;
-            // The controller reads the true state until the estimator is in the loop.
-            let x = RigidState {
-                position_w: v3(&truth.position_w_m),
-                q_wb: quat_from_wxyz(&truth.q_wb),
-                velocity_w: v3(&truth.velocity_w_mps),
-                omega_b: v3(&truth.omega_b_radps),
+            let x = match (sc.state_source, &estimate) {
+                (StateSource::Ekf, Some(e)) => Some(RigidState {
+                    position_w: v3(&e.position_w_m),
+                    q_wb: quat_from_wxyz(&e.q_wb),
+                    velocity_w: v3(&e.velocity_w_mps),
+                    omega_b: v3(&e.omega_b_radps),
+                }),
+                (StateSource::Ekf, None) => None,
+                (StateSource::Truth, _) => Some(RigidState {
+                    position_w: v3(&truth.position_w_m),
+                    q_wb: quat_from_wxyz(&truth.q_wb),
+                    velocity_w: v3(&truth.velocity_w_mps),
+                    omega_b: v3(&truth.omega_b_radps),
+                }),
             };
-            let mo = motion.step(dt_ctrl, &x, &r, &model, true);
-            let w: Wrench = mo.wrench_b;
+            // Until the estimate exists the rotors idle (the vehicle is on its legs).
+            let (w, q_ctrl) = match &x {
+                Some(x) => (motion.step(dt_ctrl, x, &r, &model, true).wrench_b, x.q_wb),
+                None => (Wrench::zeros(), Quat::identity()),
+            };
+
+            // NEES against the model-equivalent truth, for the input of the period just
+            // predicted (u_prev), before the new command replaces it.
+            if let (Some(e), true) = (&est.ekf, evaluate && time >= NEES_WARMUP_S) {
+                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &u_prev, &ekf_model);
+                let err = tr.minus(&e.x);
+                if let Some(ch) = e.p.cholesky() {
+                    let nees = err.dot(&ch.solve(&err));
+                    if nees.is_finite() {
+                        nees_sum += nees;
+                        nees_n += 1;
+                    }
+                }
+            }
+            est.set_input(&w);
+            u_prev = w;
+
             sink.put(
                 &t::CONTROL_WRENCH,
                 &ControlWrench {
-                    header: hdr(seq_ctrl, now, now),
+                    header: hdr(seq_ctrl, now, estimate.map(|e| e.header.origin_ns).unwrap_or(now)),
                     force_b_n: [w[0], w[1], w[2]],
                     torque_b_nm: [w[3], w[4], w[5]],
                     motion_force_b_n: [w[0], w[1], w[2]],
@@ -250,7 +423,12 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     phase: 0,
                 },
             )?;
-            let al = airframe.allocate(&w, &prev_tilt);
+            // eq. 76: the virtual disturbance enters at the actuators, not at the EKF's input.
+            let (d_v, tau_v) = virtual_at(res, time);
+            plant.set_virtual_disturbance(&d_v, &tau_v);
+            let dvb = q_ctrl.inverse() * d_v;
+            let w_alloc = w - Wrench::new(dvb.x, dvb.y, dvb.z, tau_v.x, tau_v.y, tau_v.z);
+            let al = airframe.allocate(&w_alloc, &prev_tilt);
             prev_tilt = al.tilt_rad;
             if al.saturated_mask != 0 {
                 rep.saturated_steps += 1;
@@ -268,13 +446,26 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     saturated_mask: al.saturated_mask,
                 },
             )?;
-            let hw = HwActuators { header: hdr(seq_ctrl, now, now), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed: 1 };
+            let armed = x.is_some() as u8;
+            let hw = HwActuators { header: hdr(seq_ctrl, now, now), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed };
             sink.put(&t::HW_ACTUATORS, &hw)?;
             plant.set_actuators(&hw);
             sink.put(
                 &t::ARM_JOINT_STATE,
                 &ArmJointState { header: hdr(seq_ctrl, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) },
             )?;
+
+            if evaluate {
+                series.t.push(time);
+                let (ef, et) = est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
+                series.ekf_f.push(ef);
+                series.ekf_t.push(et);
+                for (i, o) in est.observers.iter().flatten().enumerate() {
+                    series.obs_f[i].push(o.force_w);
+                    series.obs_t[i].push(o.torque_b);
+                }
+                series.contact_w.push(quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n));
+            }
 
             // Metrics at the control rate, on the true state against the reference.
             let e = (v3(&truth.position_w_m) - r.position_w).norm();
@@ -293,5 +484,26 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
     rep.position_error_rms_m = (sum_e2 / n_err.max(1) as f64).sqrt();
     rep.attitude_error_rms_deg = (sum_a2 / n_err.max(1) as f64).sqrt();
     rep.collisions = plant.outputs().truth.collisions;
+    if let Some(e) = &est.ekf {
+        rep.sensor_rejections += e.stats.rejected();
+    }
+
+    if let Some(ev) = &sc.evaluation {
+        let (fsteps, tsteps) = virtual_steps(res);
+        let stats = est.ekf.as_ref().map(|e| e.stats).unwrap_or_default();
+        let mut er = EstimationReport {
+            ekf: eval::figures(&series.t, &series.ekf_f, &series.contact_w, &fsteps, ev),
+            ekf_torque_settle_s: eval::settle(&series.t, &series.ekf_t, &tsteps, ev),
+            nees_mean: if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN },
+            nis_mean: if stats.updates > 0 { stats.nis_per_dof_sum / stats.updates as f64 } else { f64::NAN },
+            ekf_rejected: stats.rejected(),
+            ..Default::default()
+        };
+        for (i, g) in gains.iter().enumerate() {
+            er.momentum.push((*g, eval::figures(&series.t, &series.obs_f[i], &series.contact_w, &fsteps, ev)));
+        }
+        er.momentum_torque_settle_s = eval::settle(&series.t, &series.obs_t[0], &tsteps, ev);
+        rep.estimation = Some(er);
+    }
     Ok(rep)
 }

@@ -28,12 +28,66 @@ pub struct Scenario {
     /// Whether the plant perturbs its parameters per seed (DESIGN.md §5). Results with false
     /// are for debugging only.
     pub mismatch: bool,
+    /// What the controller flies on: the EKF's estimate, or the plant's true state (for
+    /// comparison only).
+    pub state_source: StateSource,
     pub initial: Initial,
     pub waypoint: Vec<Waypoint>,
     #[serde(default)]
     pub wind: WindParams,
     #[serde(default)]
     pub workpiece: Vec<WorkpieceSpec>,
+    /// The virtual disturbance of eq. 75–76 (and a virtual torque), as steps on and off.
+    #[serde(default)]
+    pub virtual_disturbance: Vec<VirtualDisturbance>,
+    #[serde(default)]
+    pub estimator: EstimatorOptions,
+    /// Estimator evaluation windows; present in the estimator scenarios.
+    #[serde(default)]
+    pub evaluation: Option<Evaluation>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StateSource {
+    Ekf,
+    Truth,
+}
+
+/// d_v (world, N) and τ_v (body, N m) from `start_s` to `end_s`.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VirtualDisturbance {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub force_w_n: [f64; 3],
+    pub torque_b_nm: [f64; 3],
+}
+
+/// Virtual disturbance intervals a scenario may list.
+pub const MAX_VIRTUAL: usize = 16;
+
+#[derive(Debug, Clone, PartialEq, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+pub struct EstimatorOptions {
+    /// Extra momentum-observer gains (1/s) run on the same data, for the sweep.
+    #[serde(default)]
+    pub momentum_sweep_per_s: Vec<f64>,
+}
+
+/// Where the estimator figures are measured.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Evaluation {
+    /// Times at which the contact force reference steps (the leak ratio is measured after
+    /// each).
+    pub contact_steps_s: Vec<f64>,
+    /// A steady window (no steps) for the noise of the disturbance estimate.
+    pub quiet_window_s: [f64; 2],
+    /// Baseline averaged over this long before each step (s).
+    pub baseline_s: f64,
+    /// Responses are searched this long after each step (s).
+    pub response_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -77,6 +131,37 @@ impl Check for Scenario {
         for (i, w) in self.workpiece.iter().enumerate() {
             w.check().map_err(|e| e.within(&format!("workpiece[{i}]")))?;
         }
+        if self.virtual_disturbance.len() > MAX_VIRTUAL {
+            return Err(KeyError { key: "virtual_disturbance".into(), msg: format!("at most {MAX_VIRTUAL} entries") });
+        }
+        for (i, v) in self.virtual_disturbance.iter().enumerate() {
+            let k = |e: KeyError| e.within(&format!("virtual_disturbance[{i}]"));
+            within("start_s", v.start_s, 0.0, self.duration_s).map_err(k)?;
+            within("end_s", v.end_s, v.start_s, 1e6).map_err(k)?;
+            all_within("force_w_n", &v.force_w_n, -50.0, 50.0).map_err(k)?;
+            all_within("torque_b_nm", &v.torque_b_nm, -5.0, 5.0).map_err(k)?;
+        }
+        if self.estimator.momentum_sweep_per_s.len() + 1 > omav_estimation::service::MAX_OBSERVERS {
+            return Err(KeyError {
+                key: "estimator.momentum_sweep_per_s".into(),
+                msg: format!("at most {} gains", omav_estimation::service::MAX_OBSERVERS - 1),
+            });
+        }
+        for (i, g) in self.estimator.momentum_sweep_per_s.iter().enumerate() {
+            within(&format!("momentum_sweep_per_s[{i}]"), *g, 0.01, 1000.0).map_err(|e| e.within("estimator"))?;
+        }
+        if let Some(ev) = &self.evaluation {
+            let k = |e: KeyError| e.within("evaluation");
+            for (i, t) in ev.contact_steps_s.iter().enumerate() {
+                within(&format!("contact_steps_s[{i}]"), *t, 0.0, self.duration_s).map_err(k)?;
+            }
+            all_within("quiet_window_s", &ev.quiet_window_s, 0.0, self.duration_s).map_err(k)?;
+            if ev.quiet_window_s[1] <= ev.quiet_window_s[0] {
+                return Err(KeyError { key: "evaluation.quiet_window_s".into(), msg: "end must follow start".into() });
+            }
+            within("baseline_s", ev.baseline_s, 0.01, 10.0).map_err(k)?;
+            within("response_s", ev.response_s, 0.01, 60.0).map_err(k)?;
+        }
         Ok(())
     }
 }
@@ -105,6 +190,7 @@ pub struct Resolved {
     pub sensors: SensorParams,
     pub plant: PlantParams,
     pub controller: ControllerParams,
+    pub estimation: omav_estimation::EstimationParams,
     /// (file name, text) of every parameter file used, for the log's metadata.
     pub param_files: Vec<(String, String)>,
 }
@@ -131,6 +217,7 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
     let sensors = load_with_text(&dir.join("sensors.toml"), &mut files)?;
     let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
     let controller = load_with_text(&dir.join("controller.toml"), &mut files)?;
+    let estimation = load_with_text(&dir.join("ekf.toml"), &mut files)?;
     let ratio = plant.integration.rate_hz / scenario.control_rate_hz;
     if (ratio - ratio.round()).abs() > 1e-9 {
         return Err(ParamError {
@@ -142,5 +229,5 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
             )),
         });
     }
-    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, param_files: files })
+    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files })
 }

@@ -34,6 +34,10 @@ pub const MAX_WORKPIECES: usize = 8;
 pub const MOCAP_QUEUE: usize = 32;
 /// Radius of a landing-leg foot for collision checks against workpieces (m).
 pub const FOOT_RADIUS_M: f64 = 0.01;
+/// No part of the vehicle but the tool lies farther than this from the body origin (m): a
+/// surface farther away than this cannot be touched by rotors, body or legs, so the checks
+/// skip it.
+pub const VEHICLE_RADIUS_M: f64 = 0.6;
 
 /// Everything the plant needs to start.
 #[derive(Debug, Clone)]
@@ -141,6 +145,7 @@ pub struct Plant {
     wind_t_b: V3,
     /// Extra world force added to the actuators' input upstream (eq. 76), for the truth only.
     virtual_force_w: V3,
+    virtual_torque_b: V3,
     tick: u64,
     dt: f64,
     dt_ns: u64,
@@ -241,6 +246,7 @@ impl Plant {
             wind_f_w: V3::zeros(),
             wind_t_b: V3::zeros(),
             virtual_force_w: V3::zeros(),
+            virtual_torque_b: V3::zeros(),
             tick: 0,
             dt: 1.0 / hz,
             dt_ns,
@@ -336,11 +342,18 @@ impl Plant {
         self.joint_targets = *j;
     }
 
-    /// The virtual disturbance d_v of eq. 75 (world) that the runner feeds into the allocation
-    /// as −R_WBᵀ d_v (eq. 76): set here so the truth can report the −d_v it adds as a
-    /// disturbance. The plant applies nothing itself: the rotors do.
-    pub fn set_virtual_force(&mut self, f_w: &V3) {
-        self.virtual_force_w = *f_w;
+    /// The virtual disturbance d_v of eq. 75 (world force) and a virtual torque τ_v (body)
+    /// that the runner feeds into the allocation as −[R_WBᵀ d_v; τ_v] (eq. 76): set here so
+    /// the truth can report the −d_v, −τ_v they add as a disturbance. The plant applies
+    /// nothing itself: the rotors do (so the truth's actuation contains it too).
+    pub fn set_virtual_disturbance(&mut self, d_v_w: &V3, tau_v_b: &V3) {
+        self.virtual_force_w = *d_v_w;
+        self.virtual_torque_b = *tau_v_b;
+    }
+
+    /// Angular acceleration of the body (body frame) at the current state, for evaluation.
+    pub fn angular_accel_b(&self) -> V3 {
+        self.alpha_b
     }
 
     /// Body origin position, attitude, world velocity of the origin and body rate.
@@ -438,7 +451,8 @@ impl Plant {
         f_w += info.tip_force_w;
         t_b += (self.arm_cfg.tip_b - c).cross(&(rt * info.tip_force_w));
 
-        if let Some(ground) = &self.surfaces[0] {
+        let origin_w = s.p - r * c;
+        if let Some(ground) = self.surfaces[0].as_ref().filter(|_| origin_w.z < VEHICLE_RADIUS_M) {
             for foot in &self.truth_model.vehicle.geometry.leg_feet_b_m {
                 let fb = omav_models::math::v3(foot);
                 let (x, v) = self.point(s, &r, &fb);
@@ -469,10 +483,19 @@ impl Plant {
         let r: M3 = *Quat::from_quaternion(s.q).to_rotation_matrix().matrix();
         let g = &self.truth_model.vehicle.geometry;
         let mut hit = false;
+        let (origin_w, _) = self.point(&s, &r, &V3::zeros());
+        let mut near = [false; MAX_WORKPIECES + 1];
+        for (i, surf) in self.surfaces.iter().enumerate() {
+            near[i] = surf.as_ref().is_some_and(|sf| sf.sphere_touches(&origin_w, VEHICLE_RADIUS_M));
+        }
+        if !near.iter().any(|n| *n) {
+            self.colliding = false;
+            return;
+        }
         let check = |x_b: V3, rad: f64, ground_too: bool, this: &Self| {
             let (x, _) = this.point(&s, &r, &x_b);
             for (i, surf) in this.surfaces.iter().enumerate() {
-                let Some(surf) = surf else { continue };
+                let Some(surf) = surf.as_ref().filter(|_| near[i]) else { continue };
                 if (i > 0 || ground_too) && surf.sphere_touches(&x, rad) {
                     return true;
                 }
@@ -595,7 +618,7 @@ impl Plant {
             actuation_torque_b_nm: [self.act[3], self.act[4], self.act[5]],
             contact_force_b_n: arr3(&f_tip_b),
             disturbance_force_w_n: arr3(&(self.wind_f_w - self.virtual_force_w)),
-            disturbance_torque_b_nm: arr3(&self.wind_t_b),
+            disturbance_torque_b_nm: arr3(&(self.wind_t_b - self.virtual_torque_b)),
             virtual_force_w_n: arr3(&(-self.virtual_force_w)),
             gravity_force_w_n: arr3(&(g_w() * m)),
             ground_force_w_n: arr3(&self.last.ground_w),
