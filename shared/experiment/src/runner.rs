@@ -428,7 +428,12 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
             plant.set_virtual_disturbance(&d_v, &tau_v);
             let dvb = q_ctrl.inverse() * d_v;
             let w_alloc = w - Wrench::new(dvb.x, dvb.y, dvb.z, tau_v.x, tau_v.y, tau_v.z);
-            let al = airframe.allocate(&w_alloc, &prev_tilt);
+            let armed = x.is_some() as u8;
+            let mut al = airframe.allocate(&w_alloc, &prev_tilt);
+            if armed == 0 {
+                // Disarmed on the ground: nothing spins, nothing saturates.
+                al = omav_models::Allocation { rotor_speed_radps: [0.0; 12], tilt_rad: prev_tilt, saturated_mask: 0, achieved: Wrench::zeros() };
+            }
             prev_tilt = al.tilt_rad;
             if al.saturated_mask != 0 {
                 rep.saturated_steps += 1;
@@ -446,7 +451,6 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     saturated_mask: al.saturated_mask,
                 },
             )?;
-            let armed = x.is_some() as u8;
             let hw = HwActuators { header: hdr(seq_ctrl, now, now), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed };
             sink.put(&t::HW_ACTUATORS, &hw)?;
             plant.set_actuators(&hw);
