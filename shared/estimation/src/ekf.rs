@@ -121,6 +121,8 @@ pub struct EkfNoise {
     pub att_rad: f64,
     pub vel_mps: f64,
     pub gyro_radps: f64,
+    /// Accelerometer noise (m/s²); 0 leaves the accelerometer out (the paper's set).
+    pub accel_mps2: f64,
     pub ft_force_n: f64,
     pub ft_torque_nm: f64,
     pub init_pos_m: f64,
@@ -363,12 +365,24 @@ impl Ekf {
     /// to the gate and the statistics.
     #[allow(clippy::too_many_arguments)]
     fn update<const M: usize>(&mut self, y: &SVector<f64, M>, col: usize, b: &SMatrix<f64, M, 3>, r: &SMatrix<f64, M, M>, gate: f64, extra_nis: f64, extra_dof: usize) -> Result<f64, UpdateRejection> {
+        self.update_blocks(y, &[(col, *b)], r, gate, extra_nis, extra_dof)
+    }
+
+    /// The update for H made of 3-column blocks: H = Σ [0 … B_j (at column c_j) … 0].
+    #[allow(clippy::too_many_arguments)]
+    fn update_blocks<const M: usize>(&mut self, y: &SVector<f64, M>, blocks: &[(usize, SMatrix<f64, M, 3>)], r: &SMatrix<f64, M, M>, gate: f64, extra_nis: f64, extra_dof: usize) -> Result<f64, UpdateRejection> {
         if !y.iter().all(|v| v.is_finite()) || !extra_nis.is_finite() {
             self.stats.non_finite += 1;
             return Err(UpdateRejection::NonFinite);
         }
-        let hp: SMatrix<f64, M, N> = b * self.p.fixed_rows::<3>(col); // H P
-        let s = hp.fixed_columns::<3>(col) * b.transpose() + r; // H P Hᵀ + R
+        let mut hp = SMatrix::<f64, M, N>::zeros(); // H P
+        for (c, b) in blocks {
+            hp.gemm(1.0, b, &self.p.fixed_rows::<3>(*c), 1.0);
+        }
+        let mut s = *r; // H P Hᵀ + R
+        for (c, b) in blocks {
+            s.gemm(1.0, &hp.fixed_columns::<3>(*c), &b.transpose(), 1.0);
+        }
         let s_inv = s.try_inverse().ok_or(UpdateRejection::Singular)?;
         let nis = (y.transpose() * s_inv * y)[(0, 0)] + extra_nis;
         if !(nis <= gate) {
@@ -434,6 +448,29 @@ impl Ekf {
         let s = M3::identity() * self.noise.gyro_radps.powi(2);
         let g = self.noise.gate_motion;
         self.update(&(w - xr.w), IW, &M3::identity(), &s, g, 0.0, 0)
+    }
+
+    /// The accelerometer's model (an extension of eq. 53, see docs/estimation.md): the
+    /// specific force at the body origin, h = (f_act + f_i + R_WBᵀ f_d) / m, body frame.
+    pub fn accel_model(&self, x: &State, u: &Wrench) -> V3 {
+        (V3::new(u[0], u[1], u[2]) + x.f_i + x.q.inverse() * x.f_d) / self.model.mass_kg
+    }
+
+    /// Its Jacobian blocks: δθ → [R_WBᵀ f_d]× / m, δf_i → I / m, δf_d → R_WBᵀ / m.
+    pub fn accel_blocks(&self, x: &State) -> [(usize, M3); 3] {
+        let m = self.model.mass_kg;
+        let rt = *x.q.inverse().to_rotation_matrix().matrix();
+        [(ITH, skew(&(rt * x.f_d)) / m), (IFI, M3::identity() / m), (IFD, rt / m)]
+    }
+
+    /// Accelerometer specific force (body frame, m/s²). Off unless `accel_mps2` > 0.
+    pub fn update_accel(&mut self, stamp_ns: u64, s_b: &V3, u: &Wrench) -> Result<f64, UpdateRejection> {
+        let xr = self.reference_state(stamp_ns, u)?;
+        let y = s_b - self.accel_model(&xr, u);
+        let r = M3::identity() * self.noise.accel_mps2.powi(2);
+        let g = self.noise.gate_motion;
+        let blocks = self.accel_blocks(&xr);
+        self.update_blocks(&y, &blocks, &r, g, 0.0, 0)
     }
 
     /// The FT measurement model h(x) = [f_i, (r_E − p_FT) × f_i] (eq. 60).
@@ -574,6 +611,25 @@ mod tests {
         hp.fixed_view_mut::<3, 3>(0, IR).copy_from(&M3::identity());
         hp.fixed_view_mut::<3, 3>(3, ITH).copy_from(&M3::identity());
         assert!(rel_err(&hp, &num) < 1e-6);
+    }
+
+    #[test]
+    fn accelerometer_jacobian_matches_central_differences() {
+        let e = Ekf::new(0, V3::zeros(), Quat::identity(), V3::zeros(), model(), noise());
+        let x = state();
+        let u = Wrench::new(1.0, -0.5, 43.0, 0.2, -0.1, 0.05);
+        let mut h = SMatrix::<f64, 3, N>::zeros();
+        for (c, b) in e.accel_blocks(&x) {
+            h.fixed_view_mut::<3, 3>(0, c).copy_from(&b);
+        }
+        let d = 1e-6;
+        let mut num = SMatrix::<f64, 3, N>::zeros();
+        for j in 0..N {
+            let mut dx = ErrVec::zeros();
+            dx[j] = d;
+            num.set_column(j, &((e.accel_model(&x.plus(&dx), &u) - e.accel_model(&x.plus(&-dx), &u)) / (2.0 * d)));
+        }
+        assert!(rel_err(&h, &num) < 1e-6, "{}", rel_err(&h, &num));
     }
 
     #[test]

@@ -20,8 +20,16 @@ use serde::Deserialize;
 #[serde(deny_unknown_fields)]
 pub struct EstimationParams {
     pub ekf: EkfNoise,
+    pub input: InputParams,
     pub ft: FtCompParams,
     pub momentum: MomentumParams,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputParams {
+    /// Nominal first-order lag of the actuators applied to the commanded wrench (s); 0 off.
+    pub lag_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -53,6 +61,7 @@ impl Check for EstimationParams {
             ("vel_mps", e.vel_mps),
             ("gyro_radps", e.gyro_radps),
             ("ft_force_n", e.ft_force_n),
+            ("accel_mps2 (0 = off)", if e.accel_mps2 == 0.0 { 1.0 } else { e.accel_mps2 }),
             ("ft_torque_nm", e.ft_torque_nm),
             ("init_pos_m", e.init_pos_m),
             ("init_att_rad", e.init_att_rad),
@@ -65,6 +74,7 @@ impl Check for EstimationParams {
         ] {
             positive(name, v).map_err(k)?;
         }
+        within("lag_s", self.input.lag_s, 0.0, 1.0).map_err(|x| x.within("input"))?;
         within("tare_s", self.ft.tare_s, 0.001, 60.0).map_err(|x| x.within("ft"))?;
         within("gain_per_s", self.momentum.gain_per_s, 0.01, 1000.0).map_err(|x| x.within("momentum"))?;
         Ok(())

@@ -59,7 +59,10 @@ pub struct Estimator {
     pub comp: FtCompensator,
     pub observers: [Option<MomentumObserver>; MAX_OBSERVERS],
     pending: [Option<Meas>; PENDING],
+    /// The input the models use (the command through the nominal lag) and the command.
     u: Wrench,
+    u_cmd: Wrench,
+    input_lag_s: f64,
     spec_b: V3,
     gyro_b: V3,
     have_imu: bool,
@@ -74,7 +77,7 @@ pub struct Estimator {
 
 impl Estimator {
     /// `gains` are the momentum observers' gains (1/s): the first is the one published.
-    pub fn new(model: EkfModel, noise: EkfNoise, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
+    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
         let mut observers: [Option<MomentumObserver>; MAX_OBSERVERS] = Default::default();
         for (o, g) in observers.iter_mut().zip(gains.iter()) {
             *o = Some(MomentumObserver::new(*g, model.mass_kg, model.inertia, model.cog_b));
@@ -87,6 +90,8 @@ impl Estimator {
             observers,
             pending: [None; PENDING],
             u: Wrench::zeros(),
+            u_cmd: Wrench::zeros(),
+            input_lag_s,
             spec_b: V3::new(0.0, 0.0, omav_models::math::GRAVITY_MPS2),
             gyro_b: V3::zeros(),
             have_imu: false,
@@ -119,7 +124,25 @@ impl Estimator {
     /// The wrench commanded for the coming period (the EKF's input, eq. 39/47): the
     /// controller's output without any virtual disturbance.
     pub fn set_input(&mut self, u: &Wrench) {
-        self.u = *u;
+        self.u_cmd = *u;
+    }
+
+    /// The input wrench the models used over the last period (the lagged command).
+    pub fn input(&self) -> Wrench {
+        self.u
+    }
+
+    /// Advances the nominal actuator lag on the commanded wrench by `dt`: the wrench the
+    /// rotors really produce follows the command with the rotors' lag (12.5–25 ms), which the
+    /// paper's model (instantaneous wrench) books as disturbance. `input_lag_s` = 0 turns it
+    /// off. Both the EKF and the momentum observers get this same input.
+    fn advance_input(&mut self, dt: f64) {
+        if self.input_lag_s <= 0.0 || dt <= 0.0 {
+            self.u = self.u_cmd;
+        } else {
+            let a = 1.0 - (-dt / self.input_lag_s).exp();
+            self.u += (self.u_cmd - self.u) * a;
+        }
     }
 
     fn apply(&mut self, m: &Meas) {
@@ -131,6 +154,9 @@ impl Estimator {
                 self.have_imu = true;
                 if let Some(e) = &mut self.ekf {
                     let _ = e.update_gyro(x.header.stamp_ns, &self.gyro_b, &u);
+                    if e.noise.accel_mps2 > 0.0 {
+                        let _ = e.update_accel(x.header.stamp_ns, &self.spec_b, &u);
+                    }
                 }
             }
             Meas::Mocap(x) => {
@@ -191,6 +217,11 @@ impl Estimator {
                 self.ekf = Some(e);
             }
         }
+        let dt = self.last_t_ns.map(|t| (t_ns.saturating_sub(t)) as f64 * 1e-9).unwrap_or(0.0);
+        self.last_t_ns = Some(t_ns);
+        // The input over the period just ended: the lag state at its end (one step, exact for
+        // the held command).
+        self.advance_input(dt);
         if let Some(e) = &mut self.ekf {
             e.predict(t_ns, &self.u);
         }
@@ -200,8 +231,6 @@ impl Estimator {
             self.apply(&m);
         }
 
-        let dt = self.last_t_ns.map(|t| (t_ns.saturating_sub(t)) as f64 * 1e-9).unwrap_or(0.0);
-        self.last_t_ns = Some(t_ns);
         if let (Some(mc), true) = (self.last_mocap, dt > 0.0) {
             let z = self.ft_wrench;
             let f_i = V3::new(z[0], z[1], z[2]);

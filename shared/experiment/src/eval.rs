@@ -8,10 +8,15 @@
 //! - noise: standard deviation of each axis over the quiet window, mean over the axes.
 //! - leak ratio: for a contact step at t_c, the peak |estimate − baseline| within `response_s`
 //!   after t_c, divided by |Δ true contact force| (means over `baseline_s` before the step and
-//!   at the end of the response window). The largest over the steps.
+//!   at the end of the response window). The largest over the steps. The estimate is first
+//!   averaged over [`LEAK_SMOOTHING_S`]: a response is what lasts; a single noisy sample's
+//!   excursion is the noise figure's business, not the leak's.
 
 use crate::scenario::Evaluation;
 use omav_models::math::V3;
+
+/// Window of the moving average applied before the leak's peak is taken (s).
+pub const LEAK_SMOOTHING_S: f64 = 0.05;
 
 /// One step of the true disturbance: when and by how much.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -86,9 +91,10 @@ pub fn leak_ratio(t: &[f64], est: &[V3], contact: &[V3], ev: &Evaluation) -> f64
             continue;
         }
         let mut peak: f64 = 0.0;
-        for (ti, xi) in t.iter().zip(est) {
+        for (i, ti) in t.iter().enumerate() {
             if *ti >= tc && *ti <= tc + ev.response_s {
-                peak = peak.max((xi - base).norm());
+                let Some(m) = mean_over(&t[..=i], &est[..=i], ti - LEAK_SMOOTHING_S, ti + 1e-9) else { continue };
+                peak = peak.max((m - base).norm());
             }
         }
         worst = worst.max(peak / dc);
@@ -122,6 +128,9 @@ mod tests {
         let t: Vec<f64> = (0..4000).map(|i| i as f64 * 0.001).collect();
         let contact: Vec<V3> = t.iter().map(|&ti| V3::new(if ti < 2.0 { 3.0 } else { 6.0 }, 0.0, 0.0)).collect();
         let est: Vec<V3> = t.iter().map(|&ti| V3::new(0.0, if (2.1..2.2).contains(&ti) { 0.3 } else { 0.0 }, 0.0)).collect();
-        assert!((leak_ratio(&t, &est, &contact, &ev()) - 0.1).abs() < 1e-12);
+        assert!((leak_ratio(&t, &est, &contact, &ev()) - 0.1).abs() < 1e-9);
+        // A single-sample spike is smoothed away: 0.3 N for 1 ms in a 50 ms mean is 6 mN.
+        let spike: Vec<V3> = t.iter().map(|&ti| V3::new(if (ti - 2.5).abs() < 1e-4 { 0.3 } else { 0.0 }, 0.0, 0.0)).collect();
+        assert!(leak_ratio(&t, &spike, &contact, &ev()) < 0.003);
     }
 }

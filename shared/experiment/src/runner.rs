@@ -76,6 +76,9 @@ pub struct Report {
 pub struct EstimationReport {
     pub ekf: eval::Figures,
     pub ekf_torque_settle_s: f64,
+    /// Noise (same definition) of the model-equivalent true f_d: what any estimator of the
+    /// model's f_d must follow, the floor for `ekf.noise_std`.
+    pub truth_equivalent_noise_std_n: f64,
     /// Mean NEES of the 21-dimensional error state (consistent: ≈ 21), after the warm-up.
     pub nees_mean: f64,
     /// Mean normalised innovation squared per degree of freedom (consistent: ≈ 1).
@@ -121,6 +124,7 @@ impl Report {
             ekf["nees_mean"] = e.nees_mean.into();
             ekf["nis_mean"] = e.nis_mean.into();
             ekf["rejected"] = e.ekf_rejected.into();
+            ekf["truth_equivalent_noise_std_n"] = e.truth_equivalent_noise_std_n.into();
             v["ekf"] = ekf;
             if let Some((g, f)) = e.momentum.first() {
                 let mut m = figures_json(f);
@@ -223,6 +227,9 @@ struct Series {
     obs_f: Vec<Vec<V3>>,
     obs_t: Vec<Vec<V3>>,
     contact_w: Vec<V3>,
+    /// The model-equivalent true f_d (see [`equivalent_truth`]), and the physical one.
+    eq_fd: Vec<V3>,
+    phys_fd: Vec<V3>,
 }
 
 /// The model-equivalent truth of the EKF's state: f_d and τ_d are, by the filter's model,
@@ -270,7 +277,7 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
     let mut gains = vec![res.estimation.momentum.gain_per_s];
     gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
     let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
+    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), res.estimation.input.lag_s, arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
     let mut motion = MotionController::new(res.controller.motion.clone());
     let reference = WaypointReference::new(&sc.waypoint);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
@@ -294,14 +301,16 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
         obs_f: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
         obs_t: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
         contact_w: Vec::with_capacity(cap),
+        eq_fd: Vec::with_capacity(cap),
+        phys_fd: Vec::with_capacity(cap),
     };
+    let mut eq_fd_now = V3::zeros();
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
 
     let mut prev_tilt = [0.0; 6];
     let mut seq_ctrl = 0u64;
     let (mut sum_e2, mut sum_a2, mut n_err) = (0.0, 0.0, 0u64);
     let mut mode_sent = false;
-    let mut u_prev = Wrench::zeros();
 
     let start = std::time::Instant::now();
     for k in 0..n_ticks {
@@ -386,14 +395,15 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
             };
             // Until the estimate exists the rotors idle (the vehicle is on its legs).
             let (w, q_ctrl) = match &x {
-                Some(x) => (motion.step(dt_ctrl, x, &r, &model, true).wrench_b, x.q_wb),
+                Some(x) => (motion.step(dt_ctrl, x, &r, &model, sc.motion_integral).wrench_b, x.q_wb),
                 None => (Wrench::zeros(), Quat::identity()),
             };
 
             // NEES against the model-equivalent truth, for the input of the period just
-            // predicted (u_prev), before the new command replaces it.
+            // predicted, before the new command replaces it.
             if let (Some(e), true) = (&est.ekf, evaluate && time >= NEES_WARMUP_S) {
-                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &u_prev, &ekf_model);
+                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &est.input(), &ekf_model);
+                eq_fd_now = tr.f_d;
                 let err = tr.minus(&e.x);
                 if let Some(ch) = e.p.cholesky() {
                     let nees = err.dot(&ch.solve(&err));
@@ -404,7 +414,6 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                 }
             }
             est.set_input(&w);
-            u_prev = w;
 
             sink.put(
                 &t::CONTROL_WRENCH,
@@ -459,6 +468,10 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                 &ArmJointState { header: hdr(seq_ctrl, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) },
             )?;
 
+            if std::env::var_os("OMAV_DEBUG").is_some() && k % 100 == 0 {
+                let e = est.ekf.as_ref().map(|e| e.x);
+                eprintln!("t {time:.1} pos {:.4?} contact {:.3?} fd_ekf {:.2?} fi_ekf {:.2?} in {}", truth.position_w_m, truth.contact_force_b_n, e.map(|x| x.f_d), e.map(|x| x.f_i), truth.in_contact);
+            }
             if evaluate {
                 series.t.push(time);
                 let (ef, et) = est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
@@ -469,6 +482,8 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     series.obs_t[i].push(o.torque_b);
                 }
                 series.contact_w.push(quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n));
+                series.eq_fd.push(eq_fd_now);
+                series.phys_fd.push(v3(&truth.disturbance_force_w_n));
             }
 
             // Metrics at the control rate, on the true state against the reference.
@@ -501,6 +516,7 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
             nees_mean: if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN },
             nis_mean: if stats.updates > 0 { stats.nis_per_dof_sum / stats.updates as f64 } else { f64::NAN },
             ekf_rejected: stats.rejected(),
+            truth_equivalent_noise_std_n: eval::noise_std(&series.t, &series.eq_fd, ev),
             ..Default::default()
         };
         for (i, g) in gains.iter().enumerate() {

@@ -31,6 +31,10 @@ pub struct Scenario {
     /// What the controller flies on: the EKF's estimate, or the plant's true state (for
     /// comparison only).
     pub state_source: StateSource,
+    /// Whether the motion controller's integrators run (controller.toml gains). Off in the
+    /// contact benches: against a stiff wall an integrator winds the contact force up.
+    #[serde(default = "yes")]
+    pub motion_integral: bool,
     pub initial: Initial,
     pub waypoint: Vec<Waypoint>,
     #[serde(default)]
@@ -45,6 +49,10 @@ pub struct Scenario {
     /// Estimator evaluation windows; present in the estimator scenarios.
     #[serde(default)]
     pub evaluation: Option<Evaluation>,
+}
+
+fn yes() -> bool {
+    true
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
