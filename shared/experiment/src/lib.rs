@@ -6,5 +6,5 @@ pub mod reference;
 pub mod runner;
 pub mod scenario;
 
-pub use runner::{run, run_metadata, NoSink, Report, RunError, Sink};
+pub use runner::{run, run_metadata, run_observed, NoSink, Report, RunError, Sink, StepView, NEES_WARMUP_S};
 pub use scenario::{resolve, Resolved, Scenario};

@@ -67,6 +67,9 @@ pub struct Report {
     /// The plant's drawn mismatch, for the record.
     pub true_mass_kg: f64,
     pub true_k_f_ratio: f64,
+    /// Mean NEES of the EKF's 21-D error state against the model-equivalent truth, after
+    /// [`NEES_WARMUP_S`] (consistent: ≈ 21).
+    pub ekf_nees_mean: f64,
     /// Estimator figures, for scenarios with an `[evaluation]` table.
     pub estimation: Option<EstimationReport>,
 }
@@ -117,6 +120,7 @@ impl Report {
             "sensor_rejections": self.sensor_rejections,
             "true_mass_kg": self.true_mass_kg,
             "true_k_f_ratio": self.true_k_f_ratio,
+            "ekf_nees_mean": self.ekf_nees_mean,
         });
         if let Some(e) = &self.estimation {
             let mut ekf = figures_json(&e.ekf);
@@ -250,8 +254,22 @@ fn equivalent_truth(truth: &SimTruth, alpha_b: &V3, u: &Wrench, m: &EkfModel) ->
 /// NEES is averaged after this warm-up (s): the filter starts with broad priors.
 pub const NEES_WARMUP_S: f64 = 2.0;
 
+/// What an observer of a run sees at each control step (tests and evaluation tools).
+pub struct StepView<'a> {
+    pub time_s: f64,
+    pub truth: &'a SimTruth,
+    pub ekf: Option<&'a omav_estimation::Ekf>,
+    /// The model-equivalent truth of the EKF's state (after [`NEES_WARMUP_S`]).
+    pub equivalent_truth: Option<EkfState>,
+}
+
 /// Runs a resolved scenario with a seed, sending every message to `sink`.
 pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, RunError> {
+    run_observed(res, seed, sink, |_| {})
+}
+
+/// [`run`], calling `observe` at every control step.
+pub fn run_observed<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, mut observe: F) -> Result<Report, RunError> {
     let sc = &res.scenario;
     let cfg = PlantConfig {
         vehicle: res.vehicle.clone(),
@@ -401,8 +419,10 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
 
             // NEES against the model-equivalent truth, for the input of the period just
             // predicted, before the new command replaces it.
-            if let (Some(e), true) = (&est.ekf, evaluate && time >= NEES_WARMUP_S) {
+            let mut eq_now = None;
+            if let (Some(e), true) = (&est.ekf, time >= NEES_WARMUP_S) {
                 let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &est.input(), &ekf_model);
+                eq_now = Some(tr);
                 eq_fd_now = tr.f_d;
                 let err = tr.minus(&e.x);
                 if let Some(ch) = e.p.cholesky() {
@@ -413,6 +433,7 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
                     }
                 }
             }
+            observe(&StepView { time_s: time, truth: &truth, ekf: est.ekf.as_ref(), equivalent_truth: eq_now });
             est.set_input(&w);
 
             sink.put(
@@ -506,6 +527,7 @@ pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, R
     if let Some(e) = &est.ekf {
         rep.sensor_rejections += e.stats.rejected();
     }
+    rep.ekf_nees_mean = if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN };
 
     if let Some(ev) = &sc.evaluation {
         let (fsteps, tsteps) = virtual_steps(res);
