@@ -116,7 +116,7 @@ fn estimator_bench_meets_the_settle_and_noise_figures_over_seeds() {
 fn nees_is_consistent_over_20_seeds() {
     let res = scenario("hover.toml");
     let n = 20;
-    let m: f64 = (1..=n).map(|s| run(&res, s, &mut NoSink).unwrap().ekf_nees_mean).sum::<f64>() / n as f64;
+    let m: f64 = (1..=n).map(|s| run_observed(&res, s, &mut NoSink, |_| {}).unwrap().ekf_nees_mean).sum::<f64>() / n as f64;
     // Two-sided 95 % interval of χ²(21 n)/n by the Wilson–Hilferty approximation.
     let k = 21.0 * n as f64;
     let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3) / n as f64;

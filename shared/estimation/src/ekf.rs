@@ -72,7 +72,7 @@ impl State {
         let b = |i: usize| V3::new(d[i], d[i + 1], d[i + 2]);
         State {
             r: self.r + b(IR),
-            q: self.q * Quat::from_scaled_axis(b(ITH)),
+            q: self.q * exp_q(&b(ITH)),
             v: self.v + b(IV),
             w: self.w + b(IW),
             f_i: self.f_i + b(IFI),
@@ -184,6 +184,19 @@ pub struct Ekf {
     head: usize,
 }
 
+/// Exp of a rotation vector as a unit quaternion. Below 0.01 rad (every filter correction and
+/// prediction step) a series exact to round-off replaces sin, cos and the normalisation.
+fn exp_q(v: &V3) -> Quat {
+    let t2 = v.norm_squared();
+    if t2 < 1e-4 {
+        let c = 1.0 - t2 / 8.0 + t2 * t2 / 384.0;
+        let s = 0.5 - t2 / 48.0 + t2 * t2 / 3840.0;
+        Quat::new_unchecked(nalgebra::Quaternion::new(c, v.x * s, v.y * s, v.z * s))
+    } else {
+        Quat::from_scaled_axis(*v)
+    }
+}
+
 /// P ← (P + Pᵀ)/2 in place.
 fn symmetrise(p: &mut Cov) {
     for i in 0..N {
@@ -271,7 +284,7 @@ impl Ekf {
         let (a, alpha) = self.accel(x, u);
         State {
             r: x.r + x.v * dt,
-            q: x.q * Quat::from_scaled_axis(x.w * dt),
+            q: x.q * exp_q(&(x.w * dt)),
             v: x.v + a * dt,
             w: x.w + alpha * dt,
             ..*x
@@ -396,10 +409,21 @@ impl Ekf {
             p.x = p.x.plus(&dx);
         }
         // With this optimal gain the Joseph form (I − KH)P(I − KH)ᵀ + KRKᵀ equals P − K HP
-        // exactly (K S Kᵀ = K HP); the product is formed in place and P symmetrised after.
-        // Positive definiteness is checked by the tests over long runs.
-        self.p.gemm(-1.0, &k, &hp, 1.0);
-        symmetrise(&mut self.p);
+        // exactly (K S Kᵀ = K HP). Positive definiteness is checked by the tests over long
+        // runs.
+        // K HP = HPᵀ S⁻¹ HP is symmetric: form its upper triangle only and mirror it, which
+        // halves the work and keeps P exactly symmetric.
+        for i in 0..N {
+            for j in i..N {
+                let mut acc = 0.0;
+                for m in 0..M {
+                    acc += k[(i, m)] * hp[(m, j)];
+                }
+                let v = self.p[(i, j)] - acc;
+                self.p[(i, j)] = v;
+                self.p[(j, i)] = v;
+            }
+        }
         self.stats.updates += 1;
         self.stats.nis_per_dof_sum += nis / (M + extra_dof) as f64;
         Ok(nis)
@@ -558,6 +582,16 @@ mod tests {
 
     fn rel_err<const R: usize, const C: usize>(a: &SMatrix<f64, R, C>, b: &SMatrix<f64, R, C>) -> f64 {
         (a - b).amax() / b.amax()
+    }
+
+    #[test]
+    fn series_exp_matches_the_exact_one() {
+        for v in [V3::new(1e-3, -2e-3, 5e-4), V3::new(0.007, 0.0, -0.007), V3::new(1e-9, 0.0, 0.0)] {
+            let a = exp_q(&v);
+            let b = Quat::from_scaled_axis(v);
+            assert!((a.coords - b.coords).norm() < 1e-15, "{v:?}");
+            assert!((a.norm() - 1.0).abs() < 1e-15);
+        }
     }
 
     #[test]

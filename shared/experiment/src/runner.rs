@@ -264,12 +264,19 @@ pub struct StepView<'a> {
 }
 
 /// Runs a resolved scenario with a seed, sending every message to `sink`.
+/// The EKF's consistency (NEES against the model-equivalent truth, a 21×21 Cholesky per
+/// control step) is computed for scenarios with an `[evaluation]` table only: elsewhere it
+/// would cost a tenth of the run.
 pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, RunError> {
-    run_observed(res, seed, sink, |_| {})
+    run_inner(res, seed, sink, res.scenario.evaluation.is_some(), |_| {})
 }
 
-/// [`run`], calling `observe` at every control step.
-pub fn run_observed<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, mut observe: F) -> Result<Report, RunError> {
+/// [`run`], calling `observe` at every control step, with the NEES always computed.
+pub fn run_observed<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, observe: F) -> Result<Report, RunError> {
+    run_inner(res, seed, sink, true, observe)
+}
+
+fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, consistency: bool, mut observe: F) -> Result<Report, RunError> {
     let sc = &res.scenario;
     let cfg = PlantConfig {
         vehicle: res.vehicle.clone(),
@@ -420,7 +427,7 @@ pub fn run_observed<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sin
             // NEES against the model-equivalent truth, for the input of the period just
             // predicted, before the new command replaces it.
             let mut eq_now = None;
-            if let (Some(e), true) = (&est.ekf, time >= NEES_WARMUP_S) {
+            if let (Some(e), true) = (&est.ekf, consistency && time >= NEES_WARMUP_S) {
                 let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &est.input(), &ekf_model);
                 eq_now = Some(tr);
                 eq_fd_now = tr.f_d;
