@@ -1,4 +1,5 @@
-//! One EKF prediction plus one full measurement update (pose, velocity, gyro and FT: every
+//! One EKF prediction plus one full measurement update (pose, velocity, gyro, accelerometer
+//! and FT: every
 //! measurement the filter takes), on a state in contact with a disturbance.
 
 use criterion::{criterion_group, criterion_main, Criterion};
@@ -32,6 +33,7 @@ fn bench(c: &mut Criterion) {
             let _ = ekf.update_pose(t, black_box(&V3::new(0.001, 0.0, 1.0)), black_box(&q), &u);
             let _ = ekf.update_velocity(t, black_box(&V3::new(0.0, 0.01, 0.0)), &u);
             let _ = ekf.update_gyro(t, black_box(&V3::new(0.0, 0.0, 0.01)), &u);
+            let _ = ekf.update_accel(t, black_box(&V3::new(0.1, 0.0, 9.8)), &u);
             let _ = ekf.update_ft(t, black_box(&Wrench::new(-3.0, 0.0, 0.0, 0.0, 0.0, 0.0)), &u);
         })
     });

@@ -23,6 +23,9 @@ pub struct Scenario {
     pub params_dir: String,
     /// The arm's parameter file in `params_dir`.
     pub arm: String,
+    /// The estimator's parameter file in `params_dir`.
+    #[serde(default = "default_ekf")]
+    pub ekf: String,
     /// Rate of the control loop (the paper's: 200 Hz).
     pub control_rate_hz: f64,
     /// Whether the plant perturbs its parameters per seed (DESIGN.md §5). Results with false
@@ -49,6 +52,10 @@ pub struct Scenario {
     /// Estimator evaluation windows; present in the estimator scenarios.
     #[serde(default)]
     pub evaluation: Option<Evaluation>,
+}
+
+fn default_ekf() -> String {
+    "ekf.toml".into()
 }
 
 fn yes() -> bool {
@@ -225,7 +232,7 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
     let sensors = load_with_text(&dir.join("sensors.toml"), &mut files)?;
     let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
     let controller = load_with_text(&dir.join("controller.toml"), &mut files)?;
-    let estimation = load_with_text(&dir.join("ekf.toml"), &mut files)?;
+    let estimation = load_with_text(&dir.join(&scenario.ekf), &mut files)?;
     let ratio = plant.integration.rate_hz / scenario.control_rate_hz;
     if (ratio - ratio.round()).abs() > 1e-9 {
         return Err(ParamError {

@@ -30,6 +30,74 @@ enum Cmd {
         #[arg(long)]
         log: Option<PathBuf>,
     },
+    /// Run a scenario over seeds 1..=N and report every figure's mean, spread and range.
+    Montecarlo {
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        seeds: u64,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// Every numeric leaf of a JSON value, by dotted path (arrays by index).
+fn numeric_leaves(v: &serde_json::Value, prefix: &str, out: &mut Vec<(String, f64)>) {
+    match v {
+        serde_json::Value::Number(n) => out.push((prefix.to_string(), n.as_f64().unwrap_or(f64::NAN))),
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                numeric_leaves(x, &p, out);
+            }
+        }
+        serde_json::Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                numeric_leaves(x, &format!("{prefix}[{i}]"), out);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// Runs seeds 1..=n and reports, per figure, mean, standard deviation, min and max.
+fn montecarlo(scenario: &Path, seeds: u64, json: bool) -> Result<()> {
+    anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+    let res = omav_experiment::resolve(scenario)?;
+    let mut rows: Vec<Vec<(String, f64)>> = Vec::new();
+    for seed in 1..=seeds {
+        let r = omav_experiment::run(&res, seed, &mut omav_experiment::NoSink)?;
+        let mut leaves = Vec::new();
+        numeric_leaves(&r.to_json(), "", &mut leaves);
+        rows.push(leaves);
+    }
+    let mut out = serde_json::Map::new();
+    out.insert("scenario".into(), res.scenario.name.clone().into());
+    out.insert("seeds".into(), seeds.into());
+    let mut table = Vec::new();
+    for (i, (name, _)) in rows[0].iter().enumerate() {
+        if name == "seed" {
+            continue;
+        }
+        let xs: Vec<f64> = rows.iter().filter_map(|r| r.get(i).map(|x| x.1)).collect();
+        let n = xs.len() as f64;
+        let mean = xs.iter().sum::<f64>() / n;
+        let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+        let min = xs.iter().cloned().fold(f64::INFINITY, f64::min);
+        let max = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        out.insert(name.clone(), serde_json::json!({"mean": mean, "std": sd, "min": min, "max": max}));
+        table.push((name.clone(), mean, sd, min, max));
+    }
+    if json {
+        println!("{}", serde_json::Value::Object(out));
+    } else {
+        println!("{} over seeds 1..={seeds}", res.scenario.name);
+        println!("{:<48} {:>12} {:>12} {:>12} {:>12}", "figure", "mean", "std", "min", "max");
+        for (n, m, s, lo, hi) in table {
+            println!("{n:<48} {m:>12.5} {s:>12.5} {lo:>12.5} {hi:>12.5}");
+        }
+    }
+    Ok(())
 }
 
 fn git_revision() -> String {
@@ -74,6 +142,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
+        Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,
