@@ -542,6 +542,11 @@ impl Ekf {
         self.update(&(f_hat - xr.f_i), IFI, &M3::identity(), &cov, g, perp, 3)
     }
 
+    /// The stored estimates, for corrections applied outside an update.
+    pub fn history_mut(&mut self) -> impl Iterator<Item = &mut State> {
+        self.history.iter_mut().flatten().map(|p| &mut p.x)
+    }
+
     /// Inflates the covariance (a sensor lost: the estimate is trusted less as it ages).
     pub fn inflate(&mut self, factor: f64) {
         self.p *= factor;

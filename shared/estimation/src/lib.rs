@@ -30,6 +30,8 @@ pub struct EstimationParams {
 pub struct InputParams {
     /// Nominal first-order lag of the actuators applied to the commanded wrench (s); 0 off.
     pub lag_s: f64,
+    /// Duration of the in-flight thrust calibration (s); 0 off.
+    pub thrust_calibration_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -75,6 +77,7 @@ impl Check for EstimationParams {
             positive(name, v).map_err(k)?;
         }
         within("lag_s", self.input.lag_s, 0.0, 1.0).map_err(|x| x.within("input"))?;
+        within("thrust_calibration_s", self.input.thrust_calibration_s, 0.0, 60.0).map_err(|x| x.within("input"))?;
         within("tare_s", self.ft.tare_s, 0.001, 60.0).map_err(|x| x.within("ft"))?;
         within("gain_per_s", self.momentum.gain_per_s, 0.01, 1000.0).map_err(|x| x.within("momentum"))?;
         Ok(())

@@ -16,6 +16,20 @@ use omav_models::Wrench;
 pub const PENDING: usize = 64;
 /// Momentum observers run side by side (the default gain and a sweep).
 pub const MAX_OBSERVERS: usize = 8;
+/// Thrust calibration runs only while |f̂_i| (N), |v̂| (m/s) and |ω̂| (rad/s) stay below these.
+pub const CAL_MAX_FORCE_N: f64 = 0.5;
+pub const CAL_MAX_SPEED_MPS: f64 = 0.1;
+pub const CAL_MAX_RATE_RADPS: f64 = 0.2;
+/// A thrust error beyond ±30 % is a fault, not a calibration: it is left alone.
+pub const CAL_MAX_ERROR: f64 = 0.3;
+
+#[derive(Debug, Clone, Copy, Default)]
+struct ThrustCal {
+    proj: f64,
+    mag: f64,
+    t: f64,
+    done: bool,
+}
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Meas {
@@ -63,6 +77,9 @@ pub struct Estimator {
     u: Wrench,
     u_cmd: Wrench,
     input_lag_s: f64,
+    thrust_scale: f64,
+    cal_s: f64,
+    cal: ThrustCal,
     spec_b: V3,
     gyro_b: V3,
     have_imu: bool,
@@ -77,7 +94,8 @@ pub struct Estimator {
 
 impl Estimator {
     /// `gains` are the momentum observers' gains (1/s): the first is the one published.
-    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, thrust_calibration_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
         let mut observers: [Option<MomentumObserver>; MAX_OBSERVERS] = Default::default();
         for (o, g) in observers.iter_mut().zip(gains.iter()) {
             *o = Some(MomentumObserver::new(*g, model.mass_kg, model.inertia, model.cog_b));
@@ -92,6 +110,9 @@ impl Estimator {
             u: Wrench::zeros(),
             u_cmd: Wrench::zeros(),
             input_lag_s,
+            thrust_scale: 1.0,
+            cal_s: thrust_calibration_s,
+            cal: ThrustCal::default(),
             spec_b: V3::new(0.0, 0.0, omav_models::math::GRAVITY_MPS2),
             gyro_b: V3::zeros(),
             have_imu: false,
@@ -127,9 +148,48 @@ impl Estimator {
         self.u_cmd = *u;
     }
 
-    /// The input wrench the models used over the last period (the lagged command).
+    /// The input wrench the models used over the last period: the lagged command, scaled by
+    /// the thrust calibration.
     pub fn input(&self) -> Wrench {
-        self.u
+        self.u * self.thrust_scale
+    }
+
+    /// The calibrated thrust scale (1 until the calibration has run).
+    pub fn thrust_scale(&self) -> f64 {
+        self.thrust_scale
+    }
+
+    /// Thrust calibration (PX4 estimates its hover thrust the same way): after take-off, in a
+    /// quiet hover free of contact, the part of f̂_d along the thrust is the thrust-constant
+    /// error times the thrust. Averaged over `cal_s`, it gives a scale for the commanded
+    /// wrench, and f̂_d is relieved of it. Once per flight. It relies on the paper's
+    /// initialisation assumption (no disturbance then): a steady wind along the thrust during
+    /// the calibration would be booked as thrust error.
+    fn calibrate_thrust(&mut self, dt: f64) {
+        let (Some(e), false) = (&mut self.ekf, self.cal.done || self.cal_s <= 0.0) else { return };
+        let uf = V3::new(self.u[0], self.u[1], self.u[2]);
+        let fw = e.x.q * uf;
+        let airborne = uf.norm() > 0.5 * self.model.mass_kg * omav_models::math::GRAVITY_MPS2;
+        let quiet = e.x.f_i.norm() < CAL_MAX_FORCE_N && e.x.v.norm() < CAL_MAX_SPEED_MPS && e.x.w.norm() < CAL_MAX_RATE_RADPS;
+        if !(airborne && quiet) {
+            self.cal = ThrustCal::default();
+            return;
+        }
+        let n = fw.normalize();
+        self.cal.proj += e.x.f_d.dot(&n) * dt;
+        self.cal.mag += uf.norm() * dt;
+        self.cal.t += dt;
+        if self.cal.t >= self.cal_s {
+            let k = self.cal.proj / self.cal.mag;
+            if k.abs() <= CAL_MAX_ERROR {
+                self.thrust_scale = 1.0 + k;
+                e.x.f_d -= fw * k;
+                for p in e.history_mut() {
+                    p.f_d -= fw * k;
+                }
+            }
+            self.cal.done = true;
+        }
     }
 
     /// Advances the nominal actuator lag on the commanded wrench by `dt`: the wrench the
@@ -146,7 +206,7 @@ impl Estimator {
     }
 
     fn apply(&mut self, m: &Meas) {
-        let u = self.u;
+        let u = self.input();
         match m {
             Meas::Imu(x) => {
                 self.spec_b = v3(&x.accel_b_mps2);
@@ -223,7 +283,8 @@ impl Estimator {
         // the held command).
         self.advance_input(dt);
         if let Some(e) = &mut self.ekf {
-            e.predict(t_ns, &self.u);
+            let u = self.u * self.thrust_scale;
+            e.predict(t_ns, &u);
         }
         for i in 0..n {
             let m = self.pending[i].take().unwrap();
@@ -231,6 +292,8 @@ impl Estimator {
             self.apply(&m);
         }
 
+        self.calibrate_thrust(dt);
+        let u = self.input();
         if let (Some(mc), true) = (self.last_mocap, dt > 0.0) {
             let z = self.ft_wrench;
             let f_i = V3::new(z[0], z[1], z[2]);
@@ -239,7 +302,7 @@ impl Estimator {
             let q = quat_from_wxyz(&mc.q_wb);
             let v = v3(&mc.velocity_w_mps);
             for o in self.observers.iter_mut().flatten() {
-                o.step(dt, &v, &self.gyro_b, &q, &self.u, &f_i, &tau_i);
+                o.step(dt, &v, &self.gyro_b, &q, &u, &f_i, &tau_i);
             }
         }
 

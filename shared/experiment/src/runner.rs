@@ -82,6 +82,10 @@ pub struct EstimationReport {
     /// Noise (same definition) of the model-equivalent true f_d: what any estimator of the
     /// model's f_d must follow, the floor for `ekf.noise_std`.
     pub truth_equivalent_noise_std_n: f64,
+    /// The leak measured on the estimation error against the model-equivalent truth: the
+    /// part of the response that the filter gets wrong, without the thrust-mismatch share a
+    /// contact step really adds to the unmodelled force.
+    pub contact_leak_ratio_vs_model_truth: f64,
     /// Mean NEES of the 21-dimensional error state (consistent: ≈ 21), after the warm-up.
     pub nees_mean: f64,
     /// Mean normalised innovation squared per degree of freedom (consistent: ≈ 1).
@@ -129,6 +133,7 @@ impl Report {
             ekf["nis_mean"] = e.nis_mean.into();
             ekf["rejected"] = e.ekf_rejected.into();
             ekf["truth_equivalent_noise_std_n"] = e.truth_equivalent_noise_std_n.into();
+            ekf["contact_leak_ratio_vs_model_truth"] = e.contact_leak_ratio_vs_model_truth.into();
             v["ekf"] = ekf;
             if let Some((g, f)) = e.momentum.first() {
                 let mut m = figures_json(f);
@@ -302,7 +307,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let mut gains = vec![res.estimation.momentum.gain_per_s];
     gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
     let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), res.estimation.input.lag_s, arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
+    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), res.estimation.input.lag_s, res.estimation.input.thrust_calibration_s, arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
     let mut motion = MotionController::new(res.controller.motion.clone());
     let reference = WaypointReference::new(&sc.waypoint);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
@@ -546,6 +551,10 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             nis_mean: if stats.updates > 0 { stats.nis_per_dof_sum / stats.updates as f64 } else { f64::NAN },
             ekf_rejected: stats.rejected(),
             truth_equivalent_noise_std_n: eval::noise_std(&series.t, &series.eq_fd, ev),
+            contact_leak_ratio_vs_model_truth: {
+                let err: Vec<V3> = series.ekf_f.iter().zip(&series.eq_fd).map(|(a, b)| a - b).collect();
+                eval::leak_ratio(&series.t, &err, &series.contact_w, ev)
+            },
             ..Default::default()
         };
         for (i, g) in gains.iter().enumerate() {
