@@ -501,10 +501,6 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 &ArmJointState { header: hdr(seq_ctrl, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) },
             )?;
 
-            if std::env::var_os("OMAV_DEBUG").is_some() && k % 100 == 0 {
-                let e = est.ekf.as_ref().map(|e| e.x);
-                eprintln!("t {time:.1} pos {:.4?} contact {:.3?} fd_ekf {:.2?} fi_ekf {:.2?} in {}", truth.position_w_m, truth.contact_force_b_n, e.map(|x| x.f_d), e.map(|x| x.f_i), truth.in_contact);
-            }
             if evaluate {
                 series.t.push(time);
                 let (ef, et) = est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
