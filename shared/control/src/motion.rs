@@ -41,11 +41,18 @@ impl Check for MotionGains {
     fn check(&self) -> Result<(), KeyError> {
         positive("k_r", self.k_r)?;
         positive("k_v", self.k_v)?;
-        within("k_ri", self.k_ri, 0.0, self.k_r * self.k_v)?; // Routh: k_ri < k_r k_v
+        within("k_ri", self.k_ri, 0.0, self.k_r * self.k_v)?;
+        if self.k_ri > 0.0 && self.k_ri >= self.k_r * self.k_v {
+            // Routh: s³ + k_v s² + k_r s + k_ri is stable only for k_ri < k_r k_v.
+            return Err(KeyError { key: "k_ri".into(), msg: format!("must be below k_r * k_v = {}", self.k_r * self.k_v) });
+        }
         within("ri_max_mps2", self.ri_max_mps2, 0.0, 20.0)?;
         positive("k_att", self.k_att)?;
         positive("k_omega", self.k_omega)?;
         within("k_atti", self.k_atti, 0.0, self.k_att * self.k_omega)?;
+        if self.k_atti > 0.0 && self.k_atti >= self.k_att * self.k_omega {
+            return Err(KeyError { key: "k_atti".into(), msg: format!("must be below k_att * k_omega = {}", self.k_att * self.k_omega) });
+        }
         within("atti_max_radps2", self.atti_max_radps2, 0.0, 500.0)?;
         Ok(())
     }

@@ -25,11 +25,16 @@ pub struct DriverStats {
     pub seq_gaps: u64,
 }
 
-fn next_header(stats: &mut DriverStats, last_seq: &mut u64, seq_out: &mut u64, h: &Header, now_ns: u64) -> Header {
+/// Counts frames missing upstream from the sequence numbers of every frame received
+/// (accepted or not: a frame this driver rejects is not lost upstream).
+fn track_seq(stats: &mut DriverStats, last_seq: &mut u64, h: &Header) {
     if *last_seq != 0 && h.seq > *last_seq + 1 {
         stats.seq_gaps += h.seq - *last_seq - 1;
     }
-    *last_seq = h.seq;
+    *last_seq = (*last_seq).max(h.seq);
+}
+
+fn next_header(seq_out: &mut u64, h: &Header, now_ns: u64) -> Header {
     *seq_out += 1;
     // The driver is where a raw sample enters the stack: its origin is now.
     Header { seq: *seq_out, stamp_ns: h.stamp_ns, origin_ns: now_ns, publish_ns: now_ns }
@@ -46,6 +51,7 @@ pub struct FtDriver {
 
 impl FtDriver {
     pub fn step(&mut self, hw: &HwFt, now_ns: u64) -> Result<SensorsFt, Rejection> {
+        track_seq(&mut self.stats, &mut self.last_seq, &hw.header);
         let r = (|| {
             hw.validate().map_err(Rejection::Invalid)?;
             if hw.status != 0 {
@@ -62,7 +68,7 @@ impl FtDriver {
         }
         self.last_stamp = Some(hw.header.stamp_ns);
         self.stats.accepted += 1;
-        let header = next_header(&mut self.stats, &mut self.last_seq, &mut self.seq_out, &hw.header, now_ns);
+        let header = next_header(&mut self.seq_out, &hw.header, now_ns);
         Ok(SensorsFt { header, force_b_n: hw.force_s_n, torque_b_nm: hw.torque_s_nm, saturated: hw.saturated })
     }
 }
@@ -78,6 +84,7 @@ pub struct ImuDriver {
 
 impl ImuDriver {
     pub fn step(&mut self, hw: &HwImu, now_ns: u64) -> Result<SensorsImu, Rejection> {
+        track_seq(&mut self.stats, &mut self.last_seq, &hw.header);
         if let Err(e) = hw.validate() {
             self.stats.rejected += 1;
             return Err(Rejection::Invalid(e));
@@ -88,7 +95,7 @@ impl ImuDriver {
         }
         self.last_stamp = Some(hw.header.stamp_ns);
         self.stats.accepted += 1;
-        let header = next_header(&mut self.stats, &mut self.last_seq, &mut self.seq_out, &hw.header, now_ns);
+        let header = next_header(&mut self.seq_out, &hw.header, now_ns);
         Ok(SensorsImu { header, omega_b_radps: hw.gyro_i_radps, accel_b_mps2: hw.accel_i_mps2 })
     }
 }
@@ -109,6 +116,7 @@ pub struct MocapDriver {
 
 impl MocapDriver {
     pub fn step(&mut self, hw: &HwMocap, now_ns: u64) -> Result<SensorsMocap, Rejection> {
+        track_seq(&mut self.stats, &mut self.last_seq, &hw.header);
         if let Err(e) = hw.validate() {
             self.stats.rejected += 1;
             return Err(Rejection::Invalid(e));
@@ -130,7 +138,7 @@ impl MocapDriver {
         }
         self.last = Some((hw.header.stamp_ns, p));
         self.stats.accepted += 1;
-        let header = next_header(&mut self.stats, &mut self.last_seq, &mut self.seq_out, &hw.header, now_ns);
+        let header = next_header(&mut self.seq_out, &hw.header, now_ns);
         let q = quat_from_wxyz(&hw.q_wm);
         Ok(SensorsMocap { header, position_w_m: hw.position_w_m, q_wb: quat_to_wxyz(&q), velocity_w_mps: arr3(&self.vel) })
     }
@@ -159,7 +167,8 @@ mod tests {
         assert_eq!(d.step(&ft(4, 1000), 4500), Err(Rejection::StaleStamp));
         let m = d.step(&ft(7, 7000), 7500).unwrap();
         assert_eq!(m.header.seq, 2);
-        assert_eq!(d.stats, DriverStats { accepted: 2, rejected: 3, seq_gaps: 5 });
+        // Frames 5 and 6 never arrived; 2, 3 and 4 arrived and were rejected here.
+        assert_eq!(d.stats, DriverStats { accepted: 2, rejected: 3, seq_gaps: 2 });
     }
 
     #[test]

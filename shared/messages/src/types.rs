@@ -364,6 +364,8 @@ ros_struct! {
         pub q_wb: [f64; 4],
         pub velocity_w_mps: [f64; 3],
         pub omega_b_radps: [f64; 3],
+        /// Acceleration of the whole vehicle's COG (position and velocity above are the body
+        /// origin's), world frame.
         pub accel_w_mps2: [f64; 3],
         /// Whole-vehicle COG in the body frame (moves with the arm).
         pub cog_b_m: [f64; 3],

@@ -129,7 +129,7 @@ impl Airframe {
             let (fz, ft) = (f[2 * i], f[2 * i + 1]);
             let mut thrust = fz.hypot(ft);
             // Below the idle thrust the direction is noise: keep the previous tilt.
-            let mut a = if thrust > 1e-9 { ft.atan2(fz) } else { prev_tilt_rad[i] };
+            let mut a = if thrust > t_min.max(1e-9) { ft.atan2(fz) } else { prev_tilt_rad[i] };
             if a.abs() > lim {
                 a = a.clamp(-lim, lim);
                 mask |= 1 << i;
