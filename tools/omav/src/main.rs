@@ -66,7 +66,8 @@ fn montecarlo(scenario: &Path, seeds: u64, json: bool) -> Result<()> {
     let res = omav_experiment::resolve(scenario)?;
     let mut rows: Vec<Vec<(String, f64)>> = Vec::new();
     for seed in 1..=seeds {
-        let r = omav_experiment::run(&res, seed, &mut omav_experiment::NoSink)?;
+        // With the consistency figures (NEES): an evaluation tool can afford them.
+        let r = omav_experiment::run_observed(&res, seed, &mut omav_experiment::NoSink, |_| {})?;
         let mut leaves = Vec::new();
         numeric_leaves(&r.to_json(), "", &mut leaves);
         rows.push(leaves);
