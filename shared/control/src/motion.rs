@@ -92,6 +92,9 @@ pub struct NominalModel {
 pub struct MotionOutput {
     /// w_M about the body origin, body frame.
     pub wrench_b: Wrench,
+    /// The part of w_M that compensates gravity (m R_WBᵀ(−g_W) and its COG lever): the hybrid
+    /// law keeps it whatever the selection, or a force-controlled vertical axis would drop.
+    pub gravity_b: Wrench,
     pub e_r: V3,
     pub e_att: V3,
 }
@@ -143,7 +146,9 @@ impl MotionController {
         let tau = m.inertia * (-e_att * g.k_att - e_w * g.k_omega - self.int_att * g.k_atti)
             + wb.cross(&(m.inertia * wb))
             + m.cog_b.cross(&f);
-        MotionOutput { wrench_b: Wrench::new(f.x, f.y, f.z, tau.x, tau.y, tau.z), e_r, e_att }
+        let fg = rm.transpose() * (-g_w()) * m.mass_kg;
+        let tg = m.cog_b.cross(&fg);
+        MotionOutput { wrench_b: Wrench::new(f.x, f.y, f.z, tau.x, tau.y, tau.z), gravity_b: Wrench::new(fg.x, fg.y, fg.z, tg.x, tg.y, tg.z), e_r, e_att }
     }
 }
 

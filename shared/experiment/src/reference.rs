@@ -9,6 +9,8 @@ use omav_models::math::{Quat, V3};
 
 #[derive(Debug, Clone)]
 pub struct WaypointReference {
+    force: [f64; MAX_WAYPOINTS],
+    workpiece: [Option<usize>; MAX_WAYPOINTS],
     t: [f64; MAX_WAYPOINTS],
     p: [V3; MAX_WAYPOINTS],
     q: [Quat; MAX_WAYPOINTS],
@@ -22,13 +24,32 @@ fn rpy(r: &[f64; 3]) -> Quat {
 impl WaypointReference {
     /// `wps` is checked by the scenario: 1..=MAX_WAYPOINTS, increasing times.
     pub fn new(wps: &[Waypoint]) -> Self {
-        let mut s = Self { t: [0.0; MAX_WAYPOINTS], p: [V3::zeros(); MAX_WAYPOINTS], q: [Quat::identity(); MAX_WAYPOINTS], n: wps.len() };
+        let mut s = Self { force: [0.0; MAX_WAYPOINTS], workpiece: [None; MAX_WAYPOINTS], t: [0.0; MAX_WAYPOINTS], p: [V3::zeros(); MAX_WAYPOINTS], q: [Quat::identity(); MAX_WAYPOINTS], n: wps.len() };
         for (i, w) in wps.iter().enumerate() {
             s.t[i] = w.time_s;
             s.p[i] = V3::new(w.position_w_m[0], w.position_w_m[1], w.position_w_m[2]);
             s.q[i] = rpy(&w.rpy_deg);
+            s.force[i] = w.force_n;
+            s.workpiece[i] = w.workpiece;
         }
         s
+    }
+
+    /// The push magnitude (N) and its workpiece at time t: the force ramps between waypoints
+    /// on the same minimum-jerk profile as the position; the workpiece is the segment end's
+    /// (or start's) one.
+    pub fn force(&self, t: f64) -> (f64, Option<usize>) {
+        let n = self.n;
+        if t <= self.t[0] {
+            return (self.force[0], self.workpiece[0]);
+        }
+        if t >= self.t[n - 1] {
+            return (self.force[n - 1], self.workpiece[n - 1]);
+        }
+        let i = (0..n - 1).find(|&i| t < self.t[i + 1]).unwrap_or(n - 2);
+        let u = (t - self.t[i]) / (self.t[i + 1] - self.t[i]);
+        let s = u * u * u * (10.0 - 15.0 * u + 6.0 * u * u);
+        (self.force[i] + (self.force[i + 1] - self.force[i]) * s, self.workpiece[i + 1].or(self.workpiece[i]))
     }
 
     pub fn sample(&self, t: f64) -> MotionReference {
@@ -73,7 +94,7 @@ mod tests {
     use super::*;
 
     fn wp(t: f64, p: [f64; 3], yaw: f64) -> Waypoint {
-        Waypoint { time_s: t, position_w_m: p, rpy_deg: [0.0, 0.0, yaw] }
+        Waypoint { time_s: t, position_w_m: p, rpy_deg: [0.0, 0.0, yaw], force_n: 0.0, workpiece: None }
     }
 
     #[test]

@@ -9,7 +9,7 @@ use crate::scenario::{Resolved, StateSource, MAX_VIRTUAL};
 use omav_estimation::ekf::State as EkfState;
 use omav_estimation::{EkfModel, Estimator, Meas};
 use omav_control::motion::NominalModel;
-use omav_control::{MotionController, RigidState};
+use omav_control::{ForceReference, HybridController, HybridOutput, MotionController, RigidState, WrenchEstimate};
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
@@ -67,6 +67,11 @@ pub struct Report {
     /// The plant's drawn mismatch, for the record.
     pub true_mass_kg: f64,
     pub true_k_f_ratio: f64,
+    /// Force tracking while a force is commanded, from the first contact on: RMS and largest
+    /// error of the true normal push against the reference (N), and the contact losses.
+    pub force_rmse_n: f64,
+    pub force_error_max_n: f64,
+    pub contact_losses: u32,
     /// Mean NEES of the EKF's 21-D error state against the model-equivalent truth, after
     /// [`NEES_WARMUP_S`] (consistent: ≈ 21).
     pub ekf_nees_mean: f64,
@@ -126,6 +131,11 @@ impl Report {
             "true_k_f_ratio": self.true_k_f_ratio,
             "ekf_nees_mean": self.ekf_nees_mean,
         });
+        if self.force_rmse_n.is_finite() {
+            v["force_rmse_n"] = self.force_rmse_n.into();
+            v["force_error_max_n"] = self.force_error_max_n.into();
+            v["contact_losses"] = self.contact_losses.into();
+        }
         if let Some(e) = &self.estimation {
             let mut ekf = figures_json(&e.ekf);
             ekf["disturbance_torque_settle_s"] = e.ekf_torque_settle_s.into();
@@ -308,7 +318,10 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
     let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
     let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), res.estimation.input.lag_s, res.estimation.input.thrust_calibration_s, arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
-    let mut motion = MotionController::new(res.controller.motion.clone());
+    let mut force_gains = res.controller.force.clone();
+    force_gains.reject_disturbance &= sc.disturbance_rejection;
+    let mut ctrl = HybridController::new(MotionController::new(res.controller.motion.clone()), force_gains);
+    let workpiece_q: Vec<Quat> = sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp)).collect();
     let reference = WaypointReference::new(&sc.waypoint);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
 
@@ -342,6 +355,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let (mut sum_e2, mut sum_a2, mut n_err) = (0.0, 0.0, 0u64);
     let mut mode_sent = false;
 
+    // Force tracking: from the first contact while a force is commanded.
+    let (mut f_sum2, mut f_n, mut touched, mut was_in) = (0.0, 0u64, false, false);
     let start = std::time::Instant::now();
     for k in 0..n_ticks {
         let out = plant.outputs();
@@ -403,7 +418,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     accel_w_mps2: arr3(&r.accel_w),
                     workpiece_position_w_m: [0.0; 3],
                     workpiece_q_wp: Q_IDENTITY,
-                    force_ref_p_n: [0.0; 3],
+                    force_ref_p_n: [0.0, 0.0, -reference.force(time).0],
                     tip_target_b_m: arr3(&arm_cfg.tip_b),
                     phase: 0,
                 },
@@ -424,9 +439,20 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 }),
             };
             // Until the estimate exists the rotors idle (the vehicle is on its legs).
-            let (w, q_ctrl) = match &x {
-                Some(x) => (motion.step(dt_ctrl, x, &r, &model, sc.motion_integral).wrench_b, x.q_wb),
-                None => (Wrench::zeros(), Quat::identity()),
+            let (push_n, wp) = reference.force(time);
+            let fr = ForceReference {
+                q_wp: wp.map(|i| workpiece_q[i]).unwrap_or_else(Quat::identity),
+                force_p: V3::new(0.0, 0.0, -push_n),
+            };
+            let west = est.ekf.as_ref().map(|e| WrenchEstimate { f_i_b: e.x.f_i, f_d_w: e.x.f_d, tau_d_b: e.x.tau_d }).unwrap_or(WrenchEstimate {
+                f_i_b: V3::zeros(),
+                f_d_w: V3::zeros(),
+                tau_d_b: V3::zeros(),
+            });
+            let ctrl_out: Option<HybridOutput> = x.as_ref().map(|x| ctrl.step(dt_ctrl, x, &r, &fr, &west, &model, &arm_cfg.tip_b, sc.motion_integral));
+            let (w, q_ctrl) = match (&x, &ctrl_out) {
+                (Some(x), Some(o)) => (o.w_act, x.q_wb),
+                _ => (Wrench::zeros(), Quat::identity()),
             };
 
             // NEES against the model-equivalent truth, for the input of the period just
@@ -454,15 +480,15 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     header: hdr(seq_ctrl, now, estimate.map(|e| e.header.origin_ns).unwrap_or(now)),
                     force_b_n: [w[0], w[1], w[2]],
                     torque_b_nm: [w[3], w[4], w[5]],
-                    motion_force_b_n: [w[0], w[1], w[2]],
-                    motion_torque_b_nm: [w[3], w[4], w[5]],
-                    force_ctrl_force_b_n: [0.0; 3],
-                    force_ctrl_torque_b_nm: [0.0; 3],
-                    zeta_axis: 255,
-                    sigma_p: 0,
-                    sigma_r: 0,
-                    force_ref_b_n: [0.0; 3],
-                    phase: 0,
+                    motion_force_b_n: ctrl_out.map(|o| [o.w_m[0], o.w_m[1], o.w_m[2]]).unwrap_or_default(),
+                    motion_torque_b_nm: ctrl_out.map(|o| [o.w_m[3], o.w_m[4], o.w_m[5]]).unwrap_or_default(),
+                    force_ctrl_force_b_n: ctrl_out.map(|o| [o.w_f[0], o.w_f[1], o.w_f[2]]).unwrap_or_default(),
+                    force_ctrl_torque_b_nm: ctrl_out.map(|o| [o.w_f[3], o.w_f[4], o.w_f[5]]).unwrap_or_default(),
+                    zeta_axis: ctrl_out.and_then(|o| o.zeta).map(|z| z as u8).unwrap_or(255),
+                    sigma_p: ctrl_out.is_some_and(|o| o.sigma_p) as u8,
+                    sigma_r: ctrl_out.is_some_and(|o| o.sigma_r) as u8,
+                    force_ref_b_n: ctrl_out.map(|o| arr3(&o.push_ref_b)).unwrap_or_default(),
+                    phase: ctrl_out.is_some_and(|o| o.in_contact) as u8,
                 },
             )?;
             // eq. 76: the virtual disturbance enters at the actuators, not at the EKF's input.
@@ -515,6 +541,28 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 series.phys_fd.push(v3(&truth.disturbance_force_w_n));
             }
 
+            if push_n > 0.0 {
+                let in_c = truth.in_contact == 1;
+                touched |= in_c;
+                if touched {
+                    if let Some(i) = wp {
+                        let n_w = quat_from_wxyz(&sc.workpiece[i].q_wp) * V3::z();
+                        let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
+                        let e = push - push_n;
+                        f_sum2 += e * e;
+                        f_n += 1;
+                        rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
+                    }
+                    if was_in && !in_c {
+                        rep.contact_losses += 1;
+                    }
+                }
+                was_in = in_c;
+            } else {
+                touched = false;
+                was_in = false;
+            }
+
             // Metrics at the control rate, on the true state against the reference.
             let e = (v3(&truth.position_w_m) - r.position_w).norm();
             let ea = quat_from_wxyz(&truth.q_wb).angle_to(&r.q_wr).to_degrees();
@@ -530,6 +578,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     rep.wall_time_s = start.elapsed().as_secs_f64();
     rep.realtime_factor = rep.duration_s / rep.wall_time_s.max(1e-9);
     rep.position_error_rms_m = (sum_e2 / n_err.max(1) as f64).sqrt();
+    rep.force_rmse_n = if f_n > 0 { (f_sum2 / f_n as f64).sqrt() } else { f64::NAN };
     rep.attitude_error_rms_deg = (sum_a2 / n_err.max(1) as f64).sqrt();
     rep.collisions = plant.outputs().truth.collisions;
     if let Some(e) = &est.ekf {

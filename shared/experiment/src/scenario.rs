@@ -38,6 +38,11 @@ pub struct Scenario {
     /// contact benches: against a stiff wall an integrator winds the contact force up.
     #[serde(default = "yes")]
     pub motion_integral: bool,
+    /// Whether the controller feeds the EKF's disturbance estimate back (eq. 37; also needs
+    /// `reject_disturbance` in controller.toml). Off in the estimator benches, so that the
+    /// disturbance steps stay in the data both estimators see.
+    #[serde(default = "yes")]
+    pub disturbance_rejection: bool,
     pub initial: Initial,
     pub waypoint: Vec<Waypoint>,
     #[serde(default)]
@@ -120,6 +125,13 @@ pub struct Waypoint {
     pub position_w_m: [f64; 3],
     /// Roll, pitch, yaw (deg), applied as yaw · pitch · roll.
     pub rpy_deg: [f64; 3],
+    /// Force the tool should push on the workpiece with, along −z_P (N); 0 = motion only.
+    /// Interpolated between waypoints like the position.
+    #[serde(default)]
+    pub force_n: f64,
+    /// Index of the workpiece (in `[[workpiece]]`) the force refers to.
+    #[serde(default)]
+    pub workpiece: Option<usize>,
 }
 
 impl Check for Scenario {
@@ -141,6 +153,14 @@ impl Check for Scenario {
             t_prev = w.time_s;
             all_within("position_w_m", &w.position_w_m, -1e3, 1e3).map_err(k)?;
             all_within("rpy_deg", &w.rpy_deg, -360.0, 360.0).map_err(k)?;
+            within("force_n", w.force_n, 0.0, 50.0).map_err(k)?;
+            if let Some(i) = w.workpiece {
+                if i >= self.workpiece.len() {
+                    return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: format!("no workpiece {i} (there are {})", self.workpiece.len()) });
+                }
+            } else if w.force_n > 0.0 {
+                return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: "a force needs the workpiece it pushes on".into() });
+            }
         }
         self.wind.check().map_err(|e| e.within("wind"))?;
         for (i, w) in self.workpiece.iter().enumerate() {
@@ -186,11 +206,13 @@ impl Check for Scenario {
 #[serde(deny_unknown_fields)]
 pub struct ControllerParams {
     pub motion: MotionGains,
+    pub force: omav_control::ForceGains,
 }
 
 impl Check for ControllerParams {
     fn check(&self) -> Result<(), KeyError> {
-        self.motion.check().map_err(|e| e.within("motion"))
+        self.motion.check().map_err(|e| e.within("motion"))?;
+        self.force.check().map_err(|e| e.within("force"))
     }
 }
 

@@ -1,0 +1,355 @@
+//! The hybrid force-motion controller of paper §3 (eq. 24–37).
+//!
+//! Sign convention (docs/conventions.md): estimates and truth carry f_i as the force ON the
+//! vehicle; the force reference is the force the tool exerts ON the surface, given in the
+//! workpiece frame (`force_ref_p_n`, normally (0, 0, −F): into the surface, whose normal z_P
+//! points out). The force controller works in "push" terms, p = −f_i, which is the paper's
+//! f_i of eq. 25–26. A static push test (tests/control.rs) pins the sign.
+//!
+//! - eq. 30: p_ref,B = R_WBᵀ R_WP f_ref,P.
+//! - eq. 31–33: ζ = the body axis with the largest |⟨p_ref, λ⟩|; χ = the leading axis (body
+//!   origin → tool tip). ζ = χ: force along χ (σ_p = 1); otherwise the force acts only through
+//!   the torques about the two axes normal to χ (σ_r = 1), the motion controller holding
+//!   position and yaw.
+//! - eq. 27–29: Σ_p, Σ_r in the frame E whose z axis is χ; S_F = blkdiag(R_BE Σ_p R_BEᵀ,
+//!   R_BE Σ_r R_BEᵀ) (the similarity transform: the paper's "R_BE [Σ]" read as a change of
+//!   frame), S_M = I − S_F.
+//! - eq. 24–26: w_F = J_iᵀ (p_ref + k_p e + k_i ∫e), e = p_ref − p̂, J_iᵀ = [I; [r_E]×], the
+//!   integral clamped (anti-windup) and the reference rate-limited.
+//! - eq. 34–36: in contact, the push measured off the controlled axis is removed from the
+//!   reference and the remainder projected on ζ with 1/cos θ, θ ≤ 45°.
+//! - eq. 37: w_act = S_M (w_M − w_g) + w_g + S_F w_F − ŵ_d, with w_g the motion controller's
+//!   gravity compensation, kept whatever the selection (else a vertical force axis would drop
+//!   the vehicle), and ŵ_d = [R_WBᵀ f̂_d; τ̂_d] when disturbance rejection is on.
+//! - Contact: detected from |p̂| with hysteresis (on above `contact_on_n` for `contact_on_s`,
+//!   off below `contact_off_n` for `contact_off_s`). On contact loss the force loop is released
+//!   (its integrator reset) and motion control takes every axis again.
+
+use crate::motion::{MotionController, MotionReference, NominalModel, RigidState};
+use omav_models::math::{skew, Quat, M3, V3};
+use omav_models::params::{positive, within, Check, KeyError};
+use omav_models::Wrench;
+use serde::Deserialize;
+
+/// `[force]` in controller.toml.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ForceGains {
+    /// PI gains of eq. 25 (k_p dimensionless, k_i in 1/s).
+    pub k_p: f64,
+    pub k_i: f64,
+    /// Anti-windup: the integral's contribution is clamped to ±this (N).
+    pub i_max_n: f64,
+    /// The force reference moves at most this fast (N/s).
+    pub ref_rate_n_per_s: f64,
+    pub contact_on_n: f64,
+    pub contact_on_s: f64,
+    pub contact_off_n: f64,
+    pub contact_off_s: f64,
+    /// Feed the disturbance estimate back (eq. 37).
+    pub reject_disturbance: bool,
+    /// Reference adaptation (eq. 34–36).
+    pub adapt_reference: bool,
+}
+
+impl Default for ForceGains {
+    fn default() -> Self {
+        Self {
+            k_p: 0.5,
+            k_i: 4.0,
+            i_max_n: 5.0,
+            ref_rate_n_per_s: 20.0,
+            contact_on_n: 1.0,
+            contact_on_s: 0.02,
+            contact_off_n: 0.3,
+            contact_off_s: 0.05,
+            reject_disturbance: true,
+            adapt_reference: true,
+        }
+    }
+}
+
+impl Check for ForceGains {
+    fn check(&self) -> Result<(), KeyError> {
+        within("k_p", self.k_p, 0.0, 10.0)?;
+        within("k_i", self.k_i, 0.0, 100.0)?;
+        within("i_max_n", self.i_max_n, 0.0, 50.0)?;
+        positive("ref_rate_n_per_s", self.ref_rate_n_per_s)?;
+        positive("contact_on_n", self.contact_on_n)?;
+        within("contact_off_n", self.contact_off_n, 0.0, self.contact_on_n)?;
+        within("contact_on_s", self.contact_on_s, 0.0, 1.0)?;
+        within("contact_off_s", self.contact_off_s, 0.0, 1.0)?;
+        Ok(())
+    }
+}
+
+/// What the hybrid controller needs beyond the motion reference.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ForceReference {
+    /// Workpiece orientation q_WP.
+    pub q_wp: Quat,
+    /// Force on the surface, workpiece frame (zero: pure motion control).
+    pub force_p: V3,
+}
+
+/// The estimates the controller uses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WrenchEstimate {
+    /// Interaction force on the vehicle, body.
+    pub f_i_b: V3,
+    pub f_d_w: V3,
+    pub tau_d_b: V3,
+}
+
+/// Interaction axis choice of eq. 31–33.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Axis {
+    X = 0,
+    Y = 1,
+    Z = 2,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HybridOutput {
+    pub w_act: Wrench,
+    pub w_m: Wrench,
+    pub w_f: Wrench,
+    /// ζ, or None when no force is commanded or contact is not established.
+    pub zeta: Option<Axis>,
+    pub sigma_p: bool,
+    pub sigma_r: bool,
+    /// The (adapted) push reference, body frame.
+    pub push_ref_b: V3,
+    pub in_contact: bool,
+}
+
+#[derive(Debug, Clone)]
+pub struct HybridController {
+    pub motion: MotionController,
+    pub gains: ForceGains,
+    integ: V3,
+    push_ref: V3,
+    contact: bool,
+    above_s: f64,
+    below_s: f64,
+}
+
+/// The body axis of a unit vector's largest component.
+fn dominant_axis(v: &V3) -> Axis {
+    let a = v.map(f64::abs);
+    if a.x >= a.y && a.x >= a.z {
+        Axis::X
+    } else if a.y >= a.z {
+        Axis::Y
+    } else {
+        Axis::Z
+    }
+}
+
+fn unit(axis: Axis) -> V3 {
+    match axis {
+        Axis::X => V3::x(),
+        Axis::Y => V3::y(),
+        Axis::Z => V3::z(),
+    }
+}
+
+/// A rotation R_BE whose third column is `chi`.
+fn frame_with_z(chi: &V3) -> M3 {
+    let z = chi.normalize();
+    let helper = if z.x.abs() < 0.9 { V3::x() } else { V3::y() };
+    let x = helper.cross(&z).normalize();
+    let y = z.cross(&x);
+    M3::from_columns(&[x, y, z])
+}
+
+impl HybridController {
+    pub fn new(motion: MotionController, gains: ForceGains) -> Self {
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0 }
+    }
+
+    /// Contact detection with hysteresis on the measured push |p̂|.
+    fn detect(&mut self, push: f64, dt: f64) {
+        let g = &self.gains;
+        if push > g.contact_on_n {
+            self.above_s += dt;
+        } else {
+            self.above_s = 0.0;
+        }
+        if push < g.contact_off_n {
+            self.below_s += dt;
+        } else {
+            self.below_s = 0.0;
+        }
+        if !self.contact && self.above_s >= g.contact_on_s {
+            self.contact = true;
+        }
+        if self.contact && self.below_s >= g.contact_off_s {
+            self.contact = false;
+            self.integ = V3::zeros(); // release the force loop on contact loss
+        }
+    }
+
+    /// One control step. `tip_b` is the tool tip r_E (body), from the arm's configuration.
+    #[allow(clippy::too_many_arguments)]
+    pub fn step(&mut self, dt: f64, x: &RigidState, r: &MotionReference, fr: &ForceReference, est: &WrenchEstimate, m: &NominalModel, tip_b: &V3, integrate_motion: bool) -> HybridOutput {
+        let push_hat = -est.f_i_b;
+        self.detect(push_hat.norm(), dt);
+        let rt = x.q_wb.inverse();
+        // eq. 30, rate-limited
+        let target = rt * (fr.q_wp * fr.force_p);
+        let step = (target - self.push_ref).cap_magnitude(self.gains.ref_rate_n_per_s * dt);
+        self.push_ref += step;
+        let commanded = self.push_ref.norm() > 1e-6;
+        let active = commanded && self.contact;
+
+        let chi = tip_b.normalize();
+        let chi_axis = dominant_axis(&chi);
+        let mut s_f = (M3::zeros(), M3::zeros());
+        let mut w_f = Wrench::zeros();
+        let mut zeta = None;
+        let (mut sp, mut sr) = (false, false);
+        let mut p_ref = self.push_ref;
+        if active {
+            let z = dominant_axis(&p_ref); // eq. 31
+            zeta = Some(z);
+            sp = z == chi_axis; // eq. 32–33
+            sr = !sp;
+            if self.gains.adapt_reference {
+                // eq. 34–36: remove the push measured off ζ, project the rest on ζ.
+                let zu = unit(z);
+                let off = push_hat - zu * push_hat.dot(&zu);
+                let p_new = p_ref - off;
+                let cos_t = (p_ref.normalize().dot(&zu)).abs().max(core::f64::consts::FRAC_1_SQRT_2);
+                p_ref = zu * (p_new.dot(&zu) / cos_t);
+            }
+            let e = p_ref - push_hat; // eq. 26
+            self.integ = (self.integ + e * dt).map(|v| v.clamp(-self.gains.i_max_n / self.gains.k_i.max(1e-9), self.gains.i_max_n / self.gains.k_i.max(1e-9)));
+            let cmd = p_ref + e * self.gains.k_p + self.integ * self.gains.k_i; // eq. 25
+            let t = skew(tip_b) * cmd; // eq. 24: J_iᵀ = [I; [r_E]×]
+            w_f = Wrench::new(cmd.x, cmd.y, cmd.z, t.x, t.y, t.z);
+            let rbe = frame_with_z(&chi);
+            let sig_p = M3::from_diagonal(&V3::new(0.0, 0.0, sp as u8 as f64));
+            let sig_r = M3::from_diagonal(&V3::new(sr as u8 as f64, sr as u8 as f64, 0.0));
+            s_f = (rbe * sig_p * rbe.transpose(), rbe * sig_r * rbe.transpose()); // eq. 27–28
+        } else {
+            self.integ = V3::zeros();
+        }
+
+        // The motion integrators must not wind against an axis the force loop owns.
+        let mo = self.motion.step(dt, x, r, m, integrate_motion && !active);
+        let w_m = mo.wrench_b;
+        let fb = w_m - mo.gravity_b;
+        let fbf = V3::new(fb[0], fb[1], fb[2]);
+        let fbt = V3::new(fb[3], fb[4], fb[5]);
+        let (spm, srm) = s_f;
+        let f_sel = (M3::identity() - spm) * fbf + spm * V3::new(w_f[0], w_f[1], w_f[2]);
+        let t_sel = (M3::identity() - srm) * fbt + srm * V3::new(w_f[3], w_f[4], w_f[5]);
+        let mut w = Wrench::new(f_sel.x, f_sel.y, f_sel.z, t_sel.x, t_sel.y, t_sel.z) + mo.gravity_b; // eq. 29
+        if self.gains.reject_disturbance {
+            let fd = rt * est.f_d_w;
+            w -= Wrench::new(fd.x, fd.y, fd.z, est.tau_d_b.x, est.tau_d_b.y, est.tau_d_b.z); // eq. 37
+        }
+        HybridOutput { w_act: w, w_m, w_f, zeta, sigma_p: sp, sigma_r: sr, push_ref_b: p_ref, in_contact: self.contact }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motion::MotionGains;
+
+    fn setup() -> (HybridController, RigidState, MotionReference, NominalModel) {
+        let c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
+        let x = RigidState { position_w: V3::new(1.0, 0.0, 1.0), q_wb: Quat::identity(), velocity_w: V3::zeros(), omega_b: V3::zeros() };
+        let r = MotionReference { position_w: x.position_w, q_wr: Quat::identity(), velocity_w: V3::zeros(), omega_r: V3::zeros(), accel_w: V3::zeros() };
+        let m = NominalModel { mass_kg: 4.34, inertia: M3::identity() * 0.1, cog_b: V3::zeros() };
+        (c, x, r, m)
+    }
+
+    fn wall() -> ForceReference {
+        // A wall facing −x (z_P = −x_W); push 5 N into it: f_P = (0, 0, −5).
+        ForceReference { q_wp: Quat::from_axis_angle(&V3::y_axis(), -core::f64::consts::FRAC_PI_2), force_p: V3::new(0.0, 0.0, -5.0) }
+    }
+
+    #[test]
+    fn pushing_along_the_tool_axis_commands_force_along_it() {
+        let (mut c, x, r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        // In contact: the wall pushes back on the vehicle along −x.
+        let est = WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let mut o = c.step(0.005, &x, &r, &wall(), &est, &m, &tip, true);
+        for _ in 0..400 {
+            o = c.step(0.005, &x, &r, &wall(), &est, &m, &tip, true);
+        }
+        assert!(o.in_contact);
+        assert_eq!(o.zeta, Some(Axis::X));
+        assert!(o.sigma_p && !o.sigma_r);
+        // Push along +x_B only, from the force loop (the PI integral keeps what the reference
+        // ramp left it); gravity compensated along z; no torque.
+        assert!(o.w_act[0] > 1.0 && (o.w_act[0] - o.w_f[0]).abs() < 1e-12, "{o:?}");
+        assert!(o.w_act[1].abs() < 1e-12);
+        // Pushing less than asked makes the command grow: the integral acts.
+        let weak = WrenchEstimate { f_i_b: V3::new(-3.0, 0.0, 0.0), ..est };
+        let before = o.w_act[0];
+        for _ in 0..100 {
+            o = c.step(0.005, &x, &r, &wall(), &weak, &m, &tip, true);
+        }
+        assert!(o.w_act[0] > before + 1.0, "{before} -> {}", o.w_act[0]);
+        assert!((o.w_act[2] - m.mass_kg * 9.81).abs() < 1e-9);
+        assert!(o.w_act.fixed_rows::<3>(3).norm() < 1e-9);
+    }
+
+    #[test]
+    fn a_sideways_force_is_applied_through_torque_only() {
+        let (mut c, x, r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        // A table under the vehicle: push down (−z_W) 3 N, but the tool points along x_B.
+        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0) };
+        let est = WrenchEstimate { f_i_b: V3::new(0.0, 0.0, 2.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let mut o = c.step(0.005, &x, &r, &fr, &est, &m, &tip, true);
+        for _ in 0..400 {
+            o = c.step(0.005, &x, &r, &fr, &est, &m, &tip, true);
+        }
+        assert_eq!(o.zeta, Some(Axis::Z));
+        assert!(!o.sigma_p && o.sigma_r);
+        // No linear force beyond gravity compensation; a pitch torque r_E × p (nose down).
+        assert!((o.w_act[2] - m.mass_kg * 9.81).abs() < 1e-9, "{o:?}");
+        assert!(o.w_act[0].abs() < 1e-9 && o.w_act[1].abs() < 1e-9);
+        assert!(o.w_act[4] > 0.5, "pitch torque {:?}", o.w_act);
+    }
+
+    #[test]
+    fn contact_hysteresis_and_release() {
+        let (mut c, x, r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        let touching = WrenchEstimate { f_i_b: V3::new(-2.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let apart = WrenchEstimate { f_i_b: V3::zeros(), ..touching };
+        let o = c.step(0.005, &x, &r, &wall(), &touching, &m, &tip, true);
+        assert!(!o.in_contact, "not after one sample");
+        for _ in 0..5 {
+            c.step(0.005, &x, &r, &wall(), &touching, &m, &tip, true);
+        }
+        assert!(c.contact);
+        // A brief dip does not drop contact; a sustained one does, and releases the loop.
+        c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        assert!(c.contact);
+        for _ in 0..12 {
+            c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        }
+        assert!(!c.contact);
+        let o = c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        assert_eq!(o.zeta, None);
+        assert!(o.w_f.norm() == 0.0);
+    }
+
+    #[test]
+    fn disturbance_is_rejected() {
+        let (mut c, x, r, m) = setup();
+        let est = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::new(2.0, 0.0, -1.0), tau_d_b: V3::new(0.0, 0.1, 0.0) };
+        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::zeros() };
+        let o = c.step(0.005, &x, &r, &fr, &est, &m, &V3::new(0.555, 0.0, 0.0), false);
+        assert!((o.w_act[0] + 2.0).abs() < 1e-9 && (o.w_act[2] - (m.mass_kg * 9.81 + 1.0)).abs() < 1e-9);
+        assert!((o.w_act[4] + 0.1).abs() < 1e-9);
+    }
+}
