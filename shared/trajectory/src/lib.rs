@@ -1,0 +1,214 @@
+//! Minimum-snap polynomial trajectories (Richter, Bry and Roy, 2016) through timed waypoints:
+//! per axis, degree-9 polynomials on each segment that minimise ∫ snap² subject to the
+//! waypoint positions, rest (zero velocity to snap) at both ends, and continuity of velocity
+//! through snap at every interior waypoint. Solved once, at planning time, as the equality-
+//! constrained quadratic program's KKT system; sampling afterwards allocates nothing.
+//!
+//! Segment times come from the task file; [`heuristic_times`] gives a documented default
+//! where it has none (the rest-to-rest time of a trapezoidal profile at the given limits).
+
+use nalgebra::{DMatrix, DVector};
+
+/// Coefficients per segment: degree 9.
+pub const N_COEFF: usize = 10;
+/// Derivatives constrained at the ends and kept continuous inside: velocity through snap.
+pub const N_CONT: usize = 4;
+
+/// Why a trajectory could not be planned.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PlanError {
+    /// Fewer than two waypoints, or times not strictly increasing.
+    BadWaypoints(String),
+    /// The KKT system was singular (should not happen for increasing times).
+    Singular,
+}
+
+impl std::fmt::Display for PlanError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            PlanError::BadWaypoints(m) => write!(f, "bad waypoints: {m}"),
+            PlanError::Singular => write!(f, "the minimum-snap system is singular"),
+        }
+    }
+}
+
+impl std::error::Error for PlanError {}
+
+/// One axis: segments with coefficients c_0..c_9 in local time t ∈ [0, T_k].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Poly1D {
+    pub times: Vec<f64>,
+    pub durations: Vec<f64>,
+    pub coeffs: Vec<[f64; N_COEFF]>,
+}
+
+/// d-th derivative of t^i: i!/(i−d)! t^(i−d).
+fn dpow(i: usize, d: usize, t: f64) -> f64 {
+    if d > i {
+        return 0.0;
+    }
+    let mut k = 1.0;
+    for j in 0..d {
+        k *= (i - j) as f64;
+    }
+    k * t.powi((i - d) as i32)
+}
+
+impl Poly1D {
+    /// Plans through `pos` at `times` (strictly increasing), rest to rest.
+    pub fn plan(times: &[f64], pos: &[f64]) -> Result<Self, PlanError> {
+        let n_wp = times.len();
+        if n_wp < 2 || pos.len() != n_wp {
+            return Err(PlanError::BadWaypoints(format!("{n_wp} times for {} positions (need ≥ 2)", pos.len())));
+        }
+        let durations: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+        if let Some(i) = durations.iter().position(|d| !(*d > 0.0)) {
+            return Err(PlanError::BadWaypoints(format!("time {} does not follow {}", times[i + 1], times[i])));
+        }
+        let ns = durations.len();
+        let nv = N_COEFF * ns;
+        // Cost: Σ ∫ (p'''')² dt, Q_ij = i!/(i−4)! j!/(j−4)! T^(i+j−7)/(i+j−7).
+        let mut q = DMatrix::<f64>::zeros(nv, nv);
+        for (k, &t) in durations.iter().enumerate() {
+            for i in 4..N_COEFF {
+                for j in 4..N_COEFF {
+                    let p = (i + j - 7) as i32;
+                    let ci = dpow(i, 4, 1.0) * dpow(j, 4, 1.0);
+                    q[(k * N_COEFF + i, k * N_COEFF + j)] = ci * t.powi(p) / p as f64;
+                }
+            }
+        }
+        // Constraints: endpoints p, v..snap; each segment's start and end positions; interior
+        // continuity of v..snap.
+        let n_con = 2 * ns + 2 * N_CONT + N_CONT * (ns - 1);
+        let mut a = DMatrix::<f64>::zeros(n_con, nv);
+        let mut b = DVector::<f64>::zeros(n_con);
+        let mut r = 0;
+        for k in 0..ns {
+            a[(r, k * N_COEFF)] = 1.0;
+            b[r] = pos[k];
+            r += 1;
+            for i in 0..N_COEFF {
+                a[(r, k * N_COEFF + i)] = dpow(i, 0, durations[k]);
+            }
+            b[r] = pos[k + 1];
+            r += 1;
+        }
+        for d in 1..=N_CONT {
+            for i in 0..N_COEFF {
+                a[(r, i)] = dpow(i, d, 0.0);
+                a[(r + 1, (ns - 1) * N_COEFF + i)] = dpow(i, d, durations[ns - 1]);
+            }
+            r += 2;
+        }
+        for k in 0..ns - 1 {
+            for d in 1..=N_CONT {
+                for i in 0..N_COEFF {
+                    a[(r, k * N_COEFF + i)] = dpow(i, d, durations[k]);
+                    a[(r, (k + 1) * N_COEFF + i)] = -dpow(i, d, 0.0);
+                }
+                r += 1;
+            }
+        }
+        debug_assert_eq!(r, n_con);
+        let n = nv + n_con;
+        let mut kkt = DMatrix::<f64>::zeros(n, n);
+        kkt.view_mut((0, 0), (nv, nv)).copy_from(&(q * 2.0));
+        kkt.view_mut((0, nv), (nv, n_con)).copy_from(&a.transpose());
+        kkt.view_mut((nv, 0), (n_con, nv)).copy_from(&a);
+        let mut rhs = DVector::<f64>::zeros(n);
+        rhs.rows_mut(nv, n_con).copy_from(&b);
+        let sol = kkt.lu().solve(&rhs).ok_or(PlanError::Singular)?;
+        let coeffs = (0..ns).map(|k| core::array::from_fn(|i| sol[k * N_COEFF + i])).collect();
+        Ok(Self { times: times.to_vec(), durations, coeffs })
+    }
+
+    /// The d-th derivative at absolute time t (held at the ends).
+    pub fn eval(&self, t: f64, d: usize) -> f64 {
+        let n = self.durations.len();
+        let (k, tl) = if t <= self.times[0] {
+            (0, 0.0)
+        } else if t >= self.times[n] {
+            (n - 1, self.durations[n - 1])
+        } else {
+            let k = (0..n).find(|&k| t < self.times[k + 1]).unwrap_or(n - 1);
+            (k, t - self.times[k])
+        };
+        let outside = t < self.times[0] || t > self.times[n];
+        if outside && d > 0 {
+            return 0.0;
+        }
+        (0..N_COEFF).map(|i| self.coeffs[k][i] * dpow(i, d, tl)).sum()
+    }
+
+    /// One segment's d-th derivative at its local time (for continuity checks).
+    pub fn eval_segment(&self, k: usize, tl: f64, d: usize) -> f64 {
+        (0..N_COEFF).map(|i| self.coeffs[k][i] * dpow(i, d, tl)).sum()
+    }
+}
+
+/// A default duration for a rest-to-rest move of `dist` at speed and acceleration limits:
+/// the trapezoidal profile's time, d/v + v/a (or 2√(d/a) when the limit speed is not
+/// reached), stretched by 1.5 because a minimum-snap profile peaks higher than a trapezoid.
+pub fn heuristic_times(dist: f64, v_max: f64, a_max: f64) -> f64 {
+    let t = if dist > v_max * v_max / a_max { dist / v_max + v_max / a_max } else { 2.0 * (dist / a_max).sqrt() };
+    1.5 * t
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn golden_case_matches_mav_trajectory_generation() {
+        // 1-D, 0 → 5 m rest to rest in 5 s (../shared/reference/anchors.md).
+        let p = Poly1D::plan(&[0.0, 5.0], &[0.0, 5.0]).unwrap();
+        let c = p.coeffs[0];
+        for (i, want) in [(5, 0.2016), (6, -0.1344), (7, 0.03456), (8, -0.004032), (9, 0.0001792)] {
+            assert!((c[i] - want).abs() < 1e-9 * want.abs().max(1.0), "c{i} = {} vs {want}", c[i]);
+        }
+        for i in 0..5 {
+            assert!(c[i].abs() < 1e-10, "c{i} = {}", c[i]);
+        }
+        // Peak speed 2.4609 m/s at 2.5 s.
+        let (mut vmax, mut tmax) = (0.0, 0.0);
+        for k in 0..=5000 {
+            let t = k as f64 * 0.001;
+            let v = p.eval(t, 1);
+            if v > vmax {
+                vmax = v;
+                tmax = t;
+            }
+        }
+        assert!((vmax - 2.4609).abs() < 1e-4, "{vmax}");
+        assert!((tmax - 2.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn interior_waypoints_are_hit_and_continuous_up_to_snap() {
+        let times = [0.0, 2.0, 3.5, 6.0, 7.0];
+        let pos = [0.0, 1.0, -0.5, 2.0, 2.0];
+        let p = Poly1D::plan(&times, &pos).unwrap();
+        for (k, (&t, &x)) in times.iter().zip(&pos).enumerate() {
+            assert!((p.eval(t, 0) - x).abs() < 1e-9, "waypoint {k}");
+        }
+        for k in 0..times.len() - 2 {
+            for d in 0..=N_CONT {
+                let left = p.eval_segment(k, p.durations[k], d);
+                let right = p.eval_segment(k + 1, 0.0, d);
+                assert!((left - right).abs() < 1e-7 * left.abs().max(1.0), "joint {k}, derivative {d}: {left} vs {right}");
+            }
+        }
+        // Rest at both ends.
+        for d in 1..=N_CONT {
+            assert!(p.eval(0.0, d).abs() < 1e-9 && p.eval(7.0, d).abs() < 1e-7);
+        }
+    }
+
+    #[test]
+    fn bad_waypoints_are_refused() {
+        assert!(Poly1D::plan(&[0.0], &[0.0]).is_err());
+        assert!(matches!(Poly1D::plan(&[0.0, 1.0, 1.0], &[0.0, 1.0, 2.0]), Err(PlanError::BadWaypoints(_))));
+        assert!(heuristic_times(5.0, 1.0, 1.0) > 5.0);
+    }
+}
