@@ -26,3 +26,18 @@ fn static_push_holds_5_n_on_the_wall_with_the_documented_sign() {
         assert_eq!(r.collisions, 0);
     }
 }
+
+#[test]
+fn force_range_holds_1_to_10_n_without_contact_loss_within_10_percent() {
+    let res = scenario("force_range.toml");
+    for seed in 1..=2 {
+        let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+        assert_eq!(r.collisions, 0, "seed {seed}");
+        let levels: Vec<_> = r.force_levels.iter().filter(|l| l.level_n >= 1.0 && l.level_n <= 10.0).collect();
+        assert_eq!(levels.len(), 4, "seed {seed}: {:?}", r.force_levels);
+        for l in levels {
+            assert_eq!(l.contact_losses, 0, "seed {seed}: {l:?}");
+            assert!(l.mean_relative_error <= 0.10, "seed {seed}: {l:?}");
+        }
+    }
+}

@@ -22,7 +22,7 @@
 //!   gravity compensation, kept whatever the selection (else a vertical force axis would drop
 //!   the vehicle), and ŵ_d = [R_WBᵀ f̂_d; τ̂_d] when disturbance rejection is on.
 //! - Contact: detected from |p̂| with hysteresis (on above `contact_on_n` for `contact_on_s`,
-//!   off below `contact_off_n` for `contact_off_s`). On contact loss the force loop is released
+//!   off below `contact_off_n` for `contact_off_s`; both scaled down for small references). On contact loss the force loop is released
 //!   (its integrator reset) and motion control takes every axis again.
 
 use crate::motion::{MotionController, MotionReference, NominalModel, RigidState};
@@ -168,15 +168,21 @@ impl HybridController {
         Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0 }
     }
 
-    /// Contact detection with hysteresis on the measured push |p̂|.
-    fn detect(&mut self, push: f64, dt: f64) {
+    /// Contact detection with hysteresis on the measured push |p̂|. The thresholds scale
+    /// down with a small reference (at most 80 % and 30 % of it), so a 0.5 N push can be held.
+    fn detect(&mut self, push: f64, reference: f64, dt: f64) {
         let g = &self.gains;
-        if push > g.contact_on_n {
+        let (on, off) = if reference > 1e-6 {
+            (g.contact_on_n.min(0.8 * reference), g.contact_off_n.min(0.3 * reference))
+        } else {
+            (g.contact_on_n, g.contact_off_n)
+        };
+        if push > on {
             self.above_s += dt;
         } else {
             self.above_s = 0.0;
         }
-        if push < g.contact_off_n {
+        if push < off {
             self.below_s += dt;
         } else {
             self.below_s = 0.0;
@@ -194,12 +200,12 @@ impl HybridController {
     #[allow(clippy::too_many_arguments)]
     pub fn step(&mut self, dt: f64, x: &RigidState, r: &MotionReference, fr: &ForceReference, est: &WrenchEstimate, m: &NominalModel, tip_b: &V3, integrate_motion: bool) -> HybridOutput {
         let push_hat = -est.f_i_b;
-        self.detect(push_hat.norm(), dt);
         let rt = x.q_wb.inverse();
         // eq. 30, rate-limited
         let target = rt * (fr.q_wp * fr.force_p);
         let step = (target - self.push_ref).cap_magnitude(self.gains.ref_rate_n_per_s * dt);
         self.push_ref += step;
+        self.detect(push_hat.norm(), target.norm(), dt);
         let commanded = self.push_ref.norm() > 1e-6;
         let active = commanded && self.contact;
 
@@ -236,8 +242,10 @@ impl HybridController {
             self.integ = V3::zeros();
         }
 
-        // The motion integrators must not wind against an axis the force loop owns.
-        let mo = self.motion.step(dt, x, r, m, integrate_motion && !active);
+        // The motion integrators must not wind against an axis the force loop owns, nor
+        // while a commanded force is being approached (the position reference then lies
+        // beyond the surface, and an integrator would ram the tool into it).
+        let mo = self.motion.step(dt, x, r, m, integrate_motion && !commanded);
         let w_m = mo.wrench_b;
         let fb = w_m - mo.gravity_b;
         let fbf = V3::new(fb[0], fb[1], fb[2]);

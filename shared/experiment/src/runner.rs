@@ -72,11 +72,24 @@ pub struct Report {
     pub force_rmse_n: f64,
     pub force_error_max_n: f64,
     pub contact_losses: u32,
+    /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
+    /// second half, the mean true push, its mean relative error and the contact losses.
+    pub force_levels: Vec<ForceLevel>,
     /// Mean NEES of the EKF's 21-D error state against the model-equivalent truth, after
     /// [`NEES_WARMUP_S`] (consistent: ≈ 21).
     pub ekf_nees_mean: f64,
     /// Estimator figures, for scenarios with an `[evaluation]` table.
     pub estimation: Option<EstimationReport>,
+}
+
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ForceLevel {
+    pub level_n: f64,
+    pub window_s: [f64; 2],
+    pub mean_push_n: f64,
+    pub mean_relative_error: f64,
+    pub contact_losses: u32,
+    samples: u64,
 }
 
 /// The EKF against the momentum observer on the same data (scenario `[evaluation]`).
@@ -135,6 +148,20 @@ impl Report {
             v["force_rmse_n"] = self.force_rmse_n.into();
             v["force_error_max_n"] = self.force_error_max_n.into();
             v["contact_losses"] = self.contact_losses.into();
+            let levels: Vec<serde_json::Value> = self
+                .force_levels
+                .iter()
+                .map(|l| {
+                    serde_json::json!({
+                        "level_n": l.level_n,
+                        "window_s": l.window_s,
+                        "mean_push_n": l.mean_push_n,
+                        "mean_relative_error": l.mean_relative_error,
+                        "contact_losses": l.contact_losses,
+                    })
+                })
+                .collect();
+            v["force_levels"] = levels.into();
         }
         if let Some(e) = &self.estimation {
             let mut ekf = figures_json(&e.ekf);
@@ -357,6 +384,12 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
 
     // Force tracking: from the first contact while a force is commanded.
     let (mut f_sum2, mut f_n, mut touched, mut was_in) = (0.0, 0u64, false, false);
+    for w in sc.waypoint.windows(2) {
+        if w[0].force_n > 0.0 && w[0].force_n == w[1].force_n && w[0].workpiece == w[1].workpiece {
+            let mid = 0.5 * (w[0].time_s + w[1].time_s);
+            rep.force_levels.push(ForceLevel { level_n: w[0].force_n, window_s: [mid, w[1].time_s], ..Default::default() });
+        }
+    }
     let start = std::time::Instant::now();
     for k in 0..n_ticks {
         let out = plant.outputs();
@@ -553,8 +586,18 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                         f_n += 1;
                         rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
                     }
-                    if was_in && !in_c {
+                    let lost = was_in && !in_c;
+                    if lost {
                         rep.contact_losses += 1;
+                    }
+                    if let Some(i) = wp {
+                        let n_w = quat_from_wxyz(&sc.workpiece[i].q_wp) * V3::z();
+                        let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
+                        for l in rep.force_levels.iter_mut().filter(|l| time >= l.window_s[0] && time < l.window_s[1]) {
+                            l.mean_push_n += push;
+                            l.samples += 1;
+                            l.contact_losses += lost as u32;
+                        }
                     }
                 }
                 was_in = in_c;
@@ -579,6 +622,10 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     rep.realtime_factor = rep.duration_s / rep.wall_time_s.max(1e-9);
     rep.position_error_rms_m = (sum_e2 / n_err.max(1) as f64).sqrt();
     rep.force_rmse_n = if f_n > 0 { (f_sum2 / f_n as f64).sqrt() } else { f64::NAN };
+    for l in &mut rep.force_levels {
+        l.mean_push_n /= l.samples.max(1) as f64;
+        l.mean_relative_error = if l.samples > 0 { (l.mean_push_n - l.level_n).abs() / l.level_n } else { f64::NAN };
+    }
     rep.attitude_error_rms_deg = (sum_a2 / n_err.max(1) as f64).sqrt();
     rep.collisions = plant.outputs().truth.collisions;
     if let Some(e) = &est.ekf {
