@@ -11,9 +11,10 @@
 //!   origin → tool tip). ζ = χ: force along χ (σ_p = 1); otherwise the force acts only through
 //!   the torques about the two axes normal to χ (σ_r = 1), the motion controller holding
 //!   position and yaw.
-//! - eq. 27–29: Σ_p, Σ_r in the frame E whose z axis is χ; S_F = blkdiag(R_BE Σ_p R_BEᵀ,
-//!   R_BE Σ_r R_BEᵀ) (the similarity transform: the paper's "R_BE [Σ]" read as a change of
-//!   frame), S_M = I − S_F.
+//! - eq. 27–29: Σ_p, Σ_r in the frame E whose z axis is χ; S_F = blkdiag(R_BE Σ_p R_BEᵀ, S_r)
+//!   (the similarity transform: the paper's "R_BE [Σ]" read as a change of frame), S_M = I − S_F.
+//!   S_r selects, within Σ_r's plane normal to χ, only the axis a = χ × p̂ about which r_E × p
+//!   acts; the other axis stays with the motion controller.
 //! - eq. 24–26: w_F = J_iᵀ (p_ref + k_p e + k_i ∫e), e = p_ref − p̂, J_iᵀ = [I; [r_E]×], the
 //!   integral clamped (anti-windup) and the reference rate-limited.
 //! - eq. 34–36: in contact, the push measured off the controlled axis is removed from the
@@ -236,8 +237,22 @@ impl HybridController {
             w_f = Wrench::new(cmd.x, cmd.y, cmd.z, t.x, t.y, t.z);
             let rbe = frame_with_z(&chi);
             let sig_p = M3::from_diagonal(&V3::new(0.0, 0.0, sp as u8 as f64));
-            let sig_r = M3::from_diagonal(&V3::new(sr as u8 as f64, sr as u8 as f64, 0.0));
-            s_f = (rbe * sig_p * rbe.transpose(), rbe * sig_r * rbe.transpose()); // eq. 27–28
+            let s_r = if sr {
+                // Of the two axes normal to χ (Σ_r), the torque r_E × p acts about a = χ × p̂
+                // only: select that one and leave the other (yaw, when pressing down with a
+                // horizontal tool) to the motion controller, which the paper's "stable body
+                // pose in the remaining directions" asks for.
+                let a = chi.cross(&p_ref);
+                if a.norm() > 1e-9 {
+                    let a = a.normalize();
+                    a * a.transpose()
+                } else {
+                    M3::zeros()
+                }
+            } else {
+                M3::zeros()
+            };
+            s_f = (rbe * sig_p * rbe.transpose(), s_r); // eq. 27–28
         } else {
             self.integ = V3::zeros();
         }
