@@ -41,3 +41,17 @@ fn force_range_holds_1_to_10_n_without_contact_loss_within_10_percent() {
         }
     }
 }
+
+#[test]
+fn table_push_makes_a_sideways_force_through_pitch() {
+    // ζ = z_B ≠ χ = x_B: the tool is horizontal and pushes down on a table by pitching.
+    let res = scenario("table_push.toml");
+    for seed in 1..=3 {
+        let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+        let l = &r.force_levels[0];
+        assert!(l.samples_used() > 500, "seed {seed}: too little contact {l:?}");
+        assert!((l.mean_push_n - 3.0).abs() < 0.3, "seed {seed}: {l:?}");
+        assert_eq!(l.contact_losses, 0, "seed {seed}");
+        assert_eq!(r.collisions, 0, "seed {seed}");
+    }
+}

@@ -83,6 +83,7 @@ pub struct Report {
 }
 
 #[derive(Debug, Clone, PartialEq, Default)]
+/// One force hold of a scenario and how it went.
 pub struct ForceLevel {
     pub level_n: f64,
     pub window_s: [f64; 2],
@@ -90,6 +91,13 @@ pub struct ForceLevel {
     pub mean_relative_error: f64,
     pub contact_losses: u32,
     samples: u64,
+}
+
+impl ForceLevel {
+    /// Control steps in contact that the figures were taken over.
+    pub fn samples_used(&self) -> u64 {
+        self.samples
+    }
 }
 
 /// The EKF against the momentum observer on the same data (scenario `[evaluation]`).
