@@ -51,6 +51,9 @@ pub struct ForceGains {
     pub reject_disturbance: bool,
     /// Reference adaptation (eq. 34–36).
     pub adapt_reference: bool,
+    /// Safety: when the attitude strays this far from its reference (deg) while the force loop
+    /// owns a torque axis, the loop is released as on a contact loss.
+    pub max_attitude_error_deg: f64,
 }
 
 impl Default for ForceGains {
@@ -66,6 +69,7 @@ impl Default for ForceGains {
             contact_off_s: 0.05,
             reject_disturbance: true,
             adapt_reference: true,
+            max_attitude_error_deg: 15.0,
         }
     }
 }
@@ -80,6 +84,7 @@ impl Check for ForceGains {
         within("contact_off_n", self.contact_off_n, 0.0, self.contact_on_n)?;
         within("contact_on_s", self.contact_on_s, 0.0, 1.0)?;
         within("contact_off_s", self.contact_off_s, 0.0, 1.0)?;
+        within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
         Ok(())
     }
 }
@@ -208,6 +213,13 @@ impl HybridController {
         self.push_ref += step;
         self.detect(push_hat.norm(), target.norm(), dt);
         let commanded = self.push_ref.norm() > 1e-6;
+        if self.contact && x.q_wb.angle_to(&r.q_wr) > self.gains.max_attitude_error_deg.to_radians() {
+            // The vehicle is tipping away from its reference: give every axis back to motion
+            // control, as on a contact loss.
+            self.contact = false;
+            self.above_s = 0.0;
+            self.integ = V3::zeros();
+        }
         let active = commanded && self.contact;
 
         let chi = tip_b.normalize();

@@ -64,6 +64,8 @@ pub struct Report {
     pub saturated_steps: u64,
     pub control_steps: u64,
     pub sensor_rejections: u64,
+    /// Actuator frames the bridge refused to send (non-finite or out of range).
+    pub actuator_rejections: u64,
     /// The plant's drawn mismatch, for the record.
     pub true_mass_kg: f64,
     pub true_k_f_ratio: f64,
@@ -148,6 +150,7 @@ impl Report {
             "saturated_steps": self.saturated_steps,
             "control_steps": self.control_steps,
             "sensor_rejections": self.sensor_rejections,
+            "actuator_rejections": self.actuator_rejections,
             "true_mass_kg": self.true_mass_kg,
             "true_k_f_ratio": self.true_k_f_ratio,
             "ekf_nees_mean": self.ekf_nees_mean,
@@ -561,8 +564,14 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 },
             )?;
             let hw = HwActuators { header: hdr(seq_ctrl, now, now), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed };
-            sink.put(&t::HW_ACTUATORS, &hw)?;
-            plant.set_actuators(&hw);
+            // The bridge's last check: a non-finite or out-of-range frame is never sent. The
+            // previous frame stays in effect and the rejection is counted.
+            if hw.validate().is_ok() {
+                sink.put(&t::HW_ACTUATORS, &hw)?;
+                plant.set_actuators(&hw);
+            } else {
+                rep.actuator_rejections += 1;
+            }
             sink.put(
                 &t::ARM_JOINT_STATE,
                 &ArmJointState { header: hdr(seq_ctrl, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) },
