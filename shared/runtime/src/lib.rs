@@ -1,0 +1,223 @@
+//! The process set's transport: typed publishers and subscribers over iceoryx2 shared memory
+//! (ipc services), one service per topic of `omav_messages::topics`, every QoS number explicit.
+//!
+//! A publisher stamps `seq` and `publish_ns` (CLOCK_MONOTONIC) on each message; a subscriber
+//! validates every message it receives and counts, never returns, what fails. Nothing here
+//! allocates after the ports are built.
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use omav_messages::topics::Topic;
+use omav_messages::Message;
+
+/// Quality of service of one topic's service. Every number is given; none is left to
+/// iceoryx2's defaults (which allow 2 publishers and 8 subscribers).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Qos {
+    /// Samples a late-joining subscriber receives on connect.
+    pub history_size: usize,
+    /// Samples a subscriber can hold before the oldest is overwritten (safe overflow).
+    pub subscriber_buffer: usize,
+    pub max_publishers: usize,
+    /// The consumer, the recorder, the latency tool and a spare.
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+    /// Overwrite the oldest sample of a full subscriber rather than block the publisher: a
+    /// flight loop never waits on a slow reader.
+    pub safe_overflow: bool,
+}
+
+/// The QoS every topic uses unless the manifest says otherwise.
+pub const DEFAULT_QOS: Qos = Qos { history_size: 1, subscriber_buffer: 16, max_publishers: 1, max_subscribers: 4, max_nodes: 8, safe_overflow: true };
+
+/// Prefix of every service name, so the stack's services never collide with another
+/// application's on the same machine.
+pub const SERVICE_PREFIX: &str = "omav";
+
+/// Why a port could not be built or used.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RuntimeError {
+    /// The node could not be created (the string is iceoryx2's reason).
+    Node(String),
+    /// The topic's service could not be opened or created, e.g. its QoS or payload type
+    /// differs from an existing one's.
+    Service { topic: &'static str, reason: String },
+    /// The port could not be created (e.g. more publishers than `max_publishers`).
+    Port { topic: &'static str, reason: String },
+    /// Sending or receiving failed.
+    Io { topic: &'static str, reason: String },
+}
+
+impl std::fmt::Display for RuntimeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            RuntimeError::Node(r) => write!(f, "iceoryx2 node: {r}"),
+            RuntimeError::Service { topic, reason } => write!(f, "service {topic}: {reason}"),
+            RuntimeError::Port { topic, reason } => write!(f, "port on {topic}: {reason}"),
+            RuntimeError::Io { topic, reason } => write!(f, "{topic}: {reason}"),
+        }
+    }
+}
+
+impl std::error::Error for RuntimeError {}
+
+/// CLOCK_MONOTONIC in nanoseconds: the stack's wall clock for `publish_ns` and latency.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc_timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes one timespec to the pointer we own.
+    unsafe { clock_gettime(CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+#[repr(C)]
+struct libc_timespec {
+    tv_sec: i64,
+    tv_nsec: i64,
+}
+const CLOCK_MONOTONIC: i32 = 1;
+extern "C" {
+    fn clock_gettime(clk: i32, ts: *mut libc_timespec) -> i32;
+}
+
+/// One process's iceoryx2 node, the factory of its ports.
+pub struct Ports {
+    node: Node<ipc::Service>,
+    /// Prepended to service names (after [`SERVICE_PREFIX`]): tests use a unique one so that
+    /// runs in parallel never meet.
+    namespace: String,
+}
+
+impl Ports {
+    pub fn new(node_name: &str, namespace: &str) -> Result<Self, RuntimeError> {
+        let name = NodeName::new(node_name).map_err(|e| RuntimeError::Node(format!("{e:?}")))?;
+        let node = NodeBuilder::new().name(&name).create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("{e:?}")))?;
+        Ok(Self { node, namespace: namespace.to_string() })
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    fn service<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, M, ()>, RuntimeError> {
+        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{}", topic.name) } else { format!("{SERVICE_PREFIX}/{}/{}", self.namespace, topic.name) };
+        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: topic.name, reason: format!("{e:?}") })?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<M>()
+            .history_size(q.history_size)
+            .subscriber_max_buffer_size(q.subscriber_buffer)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .max_nodes(q.max_nodes)
+            .enable_safe_overflow(q.safe_overflow)
+            .open_or_create()
+            .map_err(|e| RuntimeError::Service { topic: topic.name, reason: format!("{e:?}") })
+    }
+
+    pub fn publisher<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedPublisher<M>, RuntimeError> {
+        let s = self.service(topic, q)?;
+        let p = s.publisher_builder().create().map_err(|e| RuntimeError::Port { topic: topic.name, reason: format!("{e:?}") })?;
+        Ok(TypedPublisher { inner: p, topic: topic.name, seq: 0 })
+    }
+
+    pub fn subscriber<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedSubscriber<M>, RuntimeError> {
+        let s = self.service(topic, q)?;
+        let p = s
+            .subscriber_builder()
+            .buffer_size(q.subscriber_buffer)
+            .create()
+            .map_err(|e| RuntimeError::Port { topic: topic.name, reason: format!("{e:?}") })?;
+        Ok(TypedSubscriber { inner: p, topic: topic.name, rejected: 0, received: 0 })
+    }
+}
+
+/// Publishes one topic; stamps `seq` (+1 per message) and `publish_ns`.
+pub struct TypedPublisher<M: Message> {
+    inner: Publisher<ipc::Service, M, ()>,
+    topic: &'static str,
+    seq: u64,
+}
+
+impl<M: Message> TypedPublisher<M> {
+    /// Sends a copy of `msg` with its header's `seq` and `publish_ns` set here.
+    pub fn publish(&mut self, mut msg: M) -> Result<(), RuntimeError> {
+        self.seq += 1;
+        let h = msg.header_mut();
+        h.seq = self.seq;
+        h.publish_ns = monotonic_ns();
+        self.inner.send_copy(msg).map_err(|e| RuntimeError::Io { topic: self.topic, reason: format!("{e:?}") })?;
+        Ok(())
+    }
+}
+
+/// Receives one topic, validating every message.
+pub struct TypedSubscriber<M: Message> {
+    inner: Subscriber<ipc::Service, M, ()>,
+    topic: &'static str,
+    /// Messages that failed validation (never returned).
+    pub rejected: u64,
+    pub received: u64,
+}
+
+impl<M: Message> TypedSubscriber<M> {
+    /// The next valid message, if any; invalid ones are counted and skipped.
+    pub fn receive(&mut self) -> Result<Option<M>, RuntimeError> {
+        loop {
+            match self.inner.receive().map_err(|e| RuntimeError::Io { topic: self.topic, reason: format!("{e:?}") })? {
+                None => return Ok(None),
+                Some(s) => {
+                    let m = *s.payload();
+                    self.received += 1;
+                    if m.validate().is_ok() {
+                        return Ok(Some(m));
+                    }
+                    self.rejected += 1;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omav_messages::topics;
+    use omav_messages::SensorsFt;
+
+    fn unique() -> String {
+        format!("test{}x{}", std::process::id(), monotonic_ns() % 1_000_000_007)
+    }
+
+    #[test]
+    fn publish_receive_round_trip_stamps_and_validates() {
+        let ns = unique();
+        let ports = Ports::new("omav-runtime-test", &ns).unwrap();
+        let mut publ = ports.publisher(&topics::SENSORS_FT, &DEFAULT_QOS).unwrap();
+        let mut sub = ports.subscriber(&topics::SENSORS_FT, &DEFAULT_QOS).unwrap();
+        let before = monotonic_ns();
+        let msg = SensorsFt { force_b_n: [1.0, 2.0, 3.0], ..Default::default() };
+        publ.publish(msg).unwrap();
+        let mut bad = msg;
+        bad.torque_b_nm[1] = f64::NAN;
+        publ.publish(bad).unwrap();
+        publ.publish(msg).unwrap();
+        let a = sub.receive().unwrap().expect("first message");
+        assert_eq!(a.force_b_n, [1.0, 2.0, 3.0]);
+        assert_eq!(a.header.seq, 1);
+        assert!(a.header.publish_ns >= before);
+        let b = sub.receive().unwrap().expect("the third message; the NaN one is skipped");
+        assert_eq!(b.header.seq, 3);
+        assert_eq!(sub.rejected, 1);
+        assert!(sub.receive().unwrap().is_none());
+    }
+
+    #[test]
+    fn a_second_publisher_beyond_max_publishers_is_refused() {
+        let ns = unique();
+        let ports = Ports::new("omav-runtime-test2", &ns).unwrap();
+        let _a = ports.publisher(&topics::SENSORS_IMU, &DEFAULT_QOS).unwrap();
+        let err = ports.publisher(&topics::SENSORS_IMU, &DEFAULT_QOS).err().expect("only one publisher per topic");
+        assert!(matches!(err, RuntimeError::Port { topic: "sensors/imu", .. }), "{err}");
+    }
+}
