@@ -80,6 +80,22 @@ extern "C" {
     fn clock_gettime(clk: i32, ts: *mut libc_timespec) -> i32;
 }
 
+/// The names of the services that exist now under `omav/<namespace>/` (all of the stack's
+/// when `namespace` is empty): what a clean shutdown must leave empty.
+pub fn live_services(namespace: &str) -> Result<Vec<String>, RuntimeError> {
+    let prefix = if namespace.is_empty() { format!("{SERVICE_PREFIX}/") } else { format!("{SERVICE_PREFIX}/{namespace}/") };
+    let mut out = Vec::new();
+    ipc::Service::list(iceoryx2::config::Config::global_config(), |s| {
+        let n = s.static_details.name().to_string();
+        if n.starts_with(&prefix) {
+            out.push(n);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| RuntimeError::Node(format!("{e:?}")))?;
+    Ok(out)
+}
+
 /// One process's iceoryx2 node, the factory of its ports.
 pub struct Ports {
     node: Node<ipc::Service>,
@@ -210,6 +226,18 @@ mod tests {
         assert_eq!(b.header.seq, 3);
         assert_eq!(sub.rejected, 1);
         assert!(sub.receive().unwrap().is_none());
+    }
+
+    #[test]
+    fn dropping_the_ports_leaves_no_service_behind() {
+        let ns = unique();
+        {
+            let ports = Ports::new("omav-runtime-test3", &ns).unwrap();
+            let _p = ports.publisher(&topics::SENSORS_MOCAP, &DEFAULT_QOS).unwrap();
+            let _s = ports.subscriber(&topics::SENSORS_MOCAP, &DEFAULT_QOS).unwrap();
+            assert_eq!(live_services(&ns).unwrap(), vec![format!("omav/{ns}/sensors/mocap")]);
+        }
+        assert!(live_services(&ns).unwrap().is_empty());
     }
 
     #[test]
