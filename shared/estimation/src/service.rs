@@ -84,7 +84,6 @@ pub struct Estimator {
     gyro_b: V3,
     have_imu: bool,
     last_mocap: Option<SensorsMocap>,
-    ft_wrench: Wrench,
     last_t_ns: Option<u64>,
     seq: u64,
     pub stats: CoreStats,
@@ -117,7 +116,6 @@ impl Estimator {
             gyro_b: V3::zeros(),
             have_imu: false,
             last_mocap: None,
-            ft_wrench: Wrench::zeros(),
             last_t_ns: None,
             seq: 0,
             stats: CoreStats::default(),
@@ -234,7 +232,6 @@ impl Estimator {
                 match self.comp.compensate(&raw, &self.spec_b, &self.gyro_b) {
                     None => self.stats.tare_samples += 1,
                     Some(z) => {
-                        self.ft_wrench = z;
                         self.last_ft_compensated = Some(z);
                         if x.saturated == 0 {
                             if let Some(e) = &mut self.ekf {
@@ -295,7 +292,7 @@ impl Estimator {
         self.calibrate_thrust(dt);
         let u = self.input();
         if let (Some(mc), true) = (self.last_mocap, dt > 0.0) {
-            let z = self.ft_wrench;
+            let z = self.last_ft_compensated.unwrap_or_default();
             let f_i = V3::new(z[0], z[1], z[2]);
             // The FT torque is about the sensor: move it to the COG.
             let tau_i = V3::new(z[3], z[4], z[5]) + (self.model.ft_pos_b - self.model.cog_b).cross(&f_i);

@@ -91,9 +91,13 @@ pub fn leak_ratio(t: &[f64], est: &[V3], contact: &[V3], ev: &Evaluation) -> f64
             continue;
         }
         let mut peak: f64 = 0.0;
+        let mut j = 0; // first sample of the moving window [ti − LEAK_SMOOTHING_S, ti]
         for (i, ti) in t.iter().enumerate() {
+            while t[j] < ti - LEAK_SMOOTHING_S {
+                j += 1;
+            }
             if *ti >= tc && *ti <= tc + ev.response_s {
-                let Some(m) = mean_over(&t[..=i], &est[..=i], ti - LEAK_SMOOTHING_S, ti + 1e-9) else { continue };
+                let m = est[j..=i].iter().sum::<V3>() / (i + 1 - j) as f64;
                 peak = peak.max((m - base).norm());
             }
         }

@@ -385,7 +385,6 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         eq_fd: Vec::with_capacity(cap),
         phys_fd: Vec::with_capacity(cap),
     };
-    let mut eq_fd_now = V3::zeros();
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
 
     let mut prev_tilt = [0.0; 6];
@@ -406,36 +405,25 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         let out = plant.outputs();
         let now = out.clock.header.stamp_ns;
         sink.put(&t::SIM_CLOCK, &out.clock)?;
-        if let Some(m) = &out.ft {
-            sink.put(&t::HW_FT, m)?;
-            match ft_drv.step(m, now) {
-                Ok(s) => {
-                    sink.put(&t::SENSORS_FT, &s)?;
-                    est.push(Meas::Ft(s));
+        // Each raw frame: logged, through its driver, logged again and queued for the
+        // estimator; a rejected frame is counted.
+        macro_rules! drive {
+            ($hw:expr, $hw_topic:expr, $drv:expr, $s_topic:expr, $wrap:path) => {
+                if let Some(m) = $hw {
+                    sink.put(&$hw_topic, m)?;
+                    match $drv.step(m, now) {
+                        Ok(s) => {
+                            sink.put(&$s_topic, &s)?;
+                            est.push($wrap(s));
+                        }
+                        Err(_) => rep.sensor_rejections += 1,
+                    }
                 }
-                Err(_) => rep.sensor_rejections += 1,
-            }
+            };
         }
-        if let Some(m) = &out.imu {
-            sink.put(&t::HW_IMU, m)?;
-            match imu_drv.step(m, now) {
-                Ok(s) => {
-                    sink.put(&t::SENSORS_IMU, &s)?;
-                    est.push(Meas::Imu(s));
-                }
-                Err(_) => rep.sensor_rejections += 1,
-            }
-        }
-        if let Some(m) = &out.mocap {
-            sink.put(&t::HW_MOCAP, m)?;
-            match mocap_drv.step(m, now) {
-                Ok(s) => {
-                    sink.put(&t::SENSORS_MOCAP, &s)?;
-                    est.push(Meas::Mocap(s));
-                }
-                Err(_) => rep.sensor_rejections += 1,
-            }
-        }
+        drive!(&out.ft, t::HW_FT, ft_drv, t::SENSORS_FT, Meas::Ft);
+        drive!(&out.imu, t::HW_IMU, imu_drv, t::SENSORS_IMU, Meas::Imu);
+        drive!(&out.mocap, t::HW_MOCAP, mocap_drv, t::SENSORS_MOCAP, Meas::Mocap);
         let truth = out.truth;
         sink.put(&t::SIM_TRUTH, &truth)?;
         if !mode_sent {
@@ -451,6 +439,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 sink.put(&t::ESTIMATE_STATE, e)?;
             }
             let r = reference.sample(time);
+            let (push_n, wp) = reference.force(time);
             sink.put(
                 &t::REFERENCE_SETPOINT,
                 &ReferenceSetpoint {
@@ -462,7 +451,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     accel_w_mps2: arr3(&r.accel_w),
                     workpiece_position_w_m: [0.0; 3],
                     workpiece_q_wp: Q_IDENTITY,
-                    force_ref_p_n: [0.0, 0.0, -reference.force(time).0],
+                    force_ref_p_n: [0.0, 0.0, -push_n],
                     tip_target_b_m: arr3(&arm_cfg.tip_b),
                     phase: 0,
                 },
@@ -483,7 +472,6 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 }),
             };
             // Until the estimate exists the rotors idle (the vehicle is on its legs).
-            let (push_n, wp) = reference.force(time);
             let fr = ForceReference {
                 q_wp: wp.map(|i| workpiece_q[i]).unwrap_or_else(Quat::identity),
                 force_p: V3::new(0.0, 0.0, -push_n),
@@ -505,7 +493,6 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             if let (Some(e), true) = (&est.ekf, consistency && time >= NEES_WARMUP_S) {
                 let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &est.input(), &ekf_model);
                 eq_now = Some(tr);
-                eq_fd_now = tr.f_d;
                 let err = tr.minus(&e.x);
                 if let Some(ch) = e.p.cholesky() {
                     let nees = err.dot(&ch.solve(&err));
@@ -587,7 +574,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     series.obs_t[i].push(o.torque_b);
                 }
                 series.contact_w.push(quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n));
-                series.eq_fd.push(eq_fd_now);
+                series.eq_fd.push(eq_now.map(|e| e.f_d).unwrap_or_default());
                 series.phys_fd.push(v3(&truth.disturbance_force_w_n));
             }
 
@@ -595,21 +582,17 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 let in_c = truth.in_contact == 1;
                 touched |= in_c;
                 if touched {
-                    if let Some(i) = wp {
-                        let n_w = quat_from_wxyz(&sc.workpiece[i].q_wp) * V3::z();
-                        let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
-                        let e = push - push_n;
-                        f_sum2 += e * e;
-                        f_n += 1;
-                        rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
-                    }
                     let lost = was_in && !in_c;
                     if lost {
                         rep.contact_losses += 1;
                     }
                     if let Some(i) = wp {
-                        let n_w = quat_from_wxyz(&sc.workpiece[i].q_wp) * V3::z();
+                        let n_w = workpiece_q[i] * V3::z();
                         let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
+                        let e = push - push_n;
+                        f_sum2 += e * e;
+                        f_n += 1;
+                        rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
                         for l in rep.force_levels.iter_mut().filter(|l| time >= l.window_s[0] && time < l.window_s[1]) {
                             l.mean_push_n += push;
                             l.samples += 1;
