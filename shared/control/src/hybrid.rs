@@ -54,6 +54,13 @@ pub struct ForceGains {
     /// Safety: when the attitude strays this far from its reference (deg) while the force loop
     /// owns a torque axis, the loop is released as on a contact loss.
     pub max_attitude_error_deg: f64,
+    /// Velocity damping kept on the force-controlled axis (1/s, times the mass): −d m v·ζ.
+    /// Our extension: eq. 29 hands that axis wholly to the force PI, which leaves the vehicle on
+    /// the contact spring with only the surface's own damping, and the rotor lag then turns the
+    /// PI into a limit cycle (≈ 5 Hz, ±3 N with the delta on a table).
+    pub damping_per_s: f64,
+    /// The same for a force made through torque (σ_r): −d J ω about the selected axis (1/s).
+    pub rate_damping_per_s: f64,
 }
 
 impl Default for ForceGains {
@@ -70,6 +77,8 @@ impl Default for ForceGains {
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
+            damping_per_s: 8.0,
+            rate_damping_per_s: 10.0,
         }
     }
 }
@@ -85,6 +94,8 @@ impl Check for ForceGains {
         within("contact_on_s", self.contact_on_s, 0.0, 1.0)?;
         within("contact_off_s", self.contact_off_s, 0.0, 1.0)?;
         within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
+        within("damping_per_s", self.damping_per_s, 0.0, 100.0)?;
+        within("rate_damping_per_s", self.rate_damping_per_s, 0.0, 100.0)?;
         Ok(())
     }
 }
@@ -115,6 +126,27 @@ pub enum Axis {
     Z = 2,
 }
 
+/// The task phase the controller is in (`reference/setpoint.phase`, `control/wrench.phase`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u8)]
+pub enum Phase {
+    /// No force commanded and none measured: motion control on every axis.
+    #[default]
+    Free = 0,
+    /// A force is commanded, contact not yet detected: the motion loop brings the tool in.
+    Approach = 1,
+    /// In contact and the reference at rest: the force loop holds the push.
+    Contact = 2,
+    /// In contact while the reference moves along the surface.
+    Slide = 3,
+    /// The force reference has ended after a contact: the push ramps down and the tool leaves
+    /// the surface under motion control; Free once the measured push is gone.
+    Retract = 4,
+}
+
+/// Reference speed above which a contact counts as sliding (m/s).
+pub const SLIDE_SPEED_MPS: f64 = 0.01;
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HybridOutput {
     pub w_act: Wrench,
@@ -127,6 +159,7 @@ pub struct HybridOutput {
     /// The (adapted) push reference, body frame.
     pub push_ref_b: V3,
     pub in_contact: bool,
+    pub phase: Phase,
 }
 
 #[derive(Debug, Clone)]
@@ -138,6 +171,7 @@ pub struct HybridController {
     contact: bool,
     above_s: f64,
     below_s: f64,
+    phase: Phase,
 }
 
 /// The body axis of a unit vector's largest component.
@@ -171,15 +205,18 @@ fn frame_with_z(chi: &V3) -> M3 {
 
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0 }
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free }
     }
 
     /// Contact detection with hysteresis on the measured push |p̂|. The thresholds scale
     /// down with a small reference (at most 80 % and 30 % of it), so a 0.5 N push can be held.
     fn detect(&mut self, push: f64, reference: f64, dt: f64) {
         let g = &self.gains;
+        // The on-threshold never drops below contact_off_n: while the reference ramps up from
+        // zero, a scaled threshold would fall under the FT noise and declare a contact in free
+        // air, handing the force axis to a loop with nothing to push on.
         let (on, off) = if reference > 1e-6 {
-            (g.contact_on_n.min(0.8 * reference), g.contact_off_n.min(0.3 * reference))
+            ((0.8 * reference).clamp(g.contact_off_n, g.contact_on_n), g.contact_off_n.min(0.3 * reference))
         } else {
             (g.contact_on_n, g.contact_off_n)
         };
@@ -278,14 +315,24 @@ impl HybridController {
         let fbf = V3::new(fb[0], fb[1], fb[2]);
         let fbt = V3::new(fb[3], fb[4], fb[5]);
         let (spm, srm) = s_f;
-        let f_sel = (M3::identity() - spm) * fbf + spm * V3::new(w_f[0], w_f[1], w_f[2]);
-        let t_sel = (M3::identity() - srm) * fbt + srm * V3::new(w_f[3], w_f[4], w_f[5]);
+        let damp_f = -(rt * x.velocity_w) * (self.gains.damping_per_s * m.mass_kg);
+        let damp_t = -(m.inertia * x.omega_b) * self.gains.rate_damping_per_s;
+        let f_sel = (M3::identity() - spm) * fbf + spm * (V3::new(w_f[0], w_f[1], w_f[2]) + damp_f);
+        let t_sel = (M3::identity() - srm) * fbt + srm * (V3::new(w_f[3], w_f[4], w_f[5]) + damp_t);
         let mut w = Wrench::new(f_sel.x, f_sel.y, f_sel.z, t_sel.x, t_sel.y, t_sel.z) + mo.gravity_b; // eq. 29
         if self.gains.reject_disturbance {
             let fd = rt * est.f_d_w;
             w -= Wrench::new(fd.x, fd.y, fd.z, est.tau_d_b.x, est.tau_d_b.y, est.tau_d_b.z); // eq. 37
         }
-        HybridOutput { w_act: w, w_m, w_f, zeta, sigma_p: sp, sigma_r: sr, push_ref_b: p_ref, in_contact: self.contact }
+        let wanted = target.norm() > 1e-6;
+        self.phase = match (wanted, self.contact) {
+            (true, false) => Phase::Approach,
+            (true, true) if r.velocity_w.norm() > SLIDE_SPEED_MPS => Phase::Slide,
+            (true, true) => Phase::Contact,
+            (false, _) if matches!(self.phase, Phase::Contact | Phase::Slide | Phase::Retract) && (self.contact || commanded) => Phase::Retract,
+            (false, _) => Phase::Free,
+        };
+        HybridOutput { w_act: w, w_m, w_f, zeta, sigma_p: sp, sigma_r: sr, push_ref_b: p_ref, in_contact: self.contact, phase: self.phase }
     }
 }
 

@@ -7,5 +7,5 @@
 pub mod hybrid;
 pub mod motion;
 
-pub use hybrid::{Axis, ForceGains, ForceReference, HybridController, HybridOutput, WrenchEstimate};
+pub use hybrid::{Axis, ForceGains, ForceReference, HybridController, HybridOutput, Phase, WrenchEstimate};
 pub use motion::{MotionController, MotionGains, MotionOutput, MotionReference, RigidState};

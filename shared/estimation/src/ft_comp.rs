@@ -26,6 +26,11 @@ impl FtCompensator {
         Self { arm_mass_kg, arm_cog_b, ft_pos_b, tare_samples: tare_samples.max(1), n: 0, sum: Wrench::zeros(), bias: None }
     }
 
+    /// The arm's COG moved (a delta's joints). The tared bias is the sensor's and stays.
+    pub fn set_arm_cog(&mut self, arm_cog_b: V3) {
+        self.arm_cog_b = arm_cog_b;
+    }
+
     /// The reading with the arm's gravity and inertia removed (bias still in).
     pub fn without_arm(&self, ft: &Wrench, spec_b: &V3, w_b: &V3) -> Wrench {
         let s_a = spec_b + w_b.cross(&w_b.cross(&self.arm_cog_b));

@@ -27,6 +27,13 @@ impl MomentumObserver {
         Self { gain_per_s, mass_kg, inertia, cog_b, p0: None, int_f: V3::zeros(), int_t: V3::zeros(), force_w: V3::zeros(), torque_b: V3::zeros() }
     }
 
+    /// The vehicle's mass properties changed (the arm moved); the integrals carry on.
+    pub fn set_model(&mut self, mass_kg: f64, inertia: M3, cog_b: V3) {
+        self.mass_kg = mass_kg;
+        self.inertia = inertia;
+        self.cog_b = cog_b;
+    }
+
     /// One step of `dt`: velocity (world), body rate, attitude, the actuation wrench (body,
     /// about the origin) and the FT interaction wrench (force body, torque about the COG).
     pub fn step(&mut self, dt: f64, v_w: &V3, w_b: &V3, q: &Quat, u: &Wrench, f_i_b: &V3, tau_i_b: &V3) {

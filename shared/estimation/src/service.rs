@@ -20,11 +20,17 @@ pub const MAX_OBSERVERS: usize = 8;
 pub const CAL_MAX_FORCE_N: f64 = 0.5;
 pub const CAL_MAX_SPEED_MPS: f64 = 0.1;
 pub const CAL_MAX_RATE_RADPS: f64 = 0.2;
+/// ... and only once the vehicle has climbed this far above where the filter started (m): on
+/// the legs, with the thrust still below the weight, the ground's reaction is booked as f̂_d
+/// and would be taken for a thrust error (a slow take-off found this).
+pub const CAL_MIN_CLIMB_M: f64 = 0.2;
 /// A thrust error beyond ±30 % is a fault, not a calibration: it is left alone.
 pub const CAL_MAX_ERROR: f64 = 0.3;
 
 #[derive(Debug, Clone, Copy, Default)]
 struct ThrustCal {
+    /// Height at which the filter started (the take-off spot).
+    z0: Option<f64>,
     proj: f64,
     mag: f64,
     t: f64,
@@ -123,6 +129,27 @@ impl Estimator {
         }
     }
 
+    /// The arm moved (a delta's joints, from their encoders): the tool lever of eq. 49/60, the
+    /// arm's COG for the FT compensation, and the whole vehicle's COG, mass and inertia for the
+    /// process model and the observers. The EKF's state is kept: only the model changes.
+    pub fn set_arm(&mut self, tip_b: V3, arm_cog_b: V3, mass_kg: f64, inertia_cog: omav_models::math::M3, cog_b: V3) {
+        self.model.tip_b = tip_b;
+        self.model.mass_kg = mass_kg;
+        self.model.inertia = inertia_cog;
+        self.model.cog_b = cog_b;
+        self.comp.set_arm_cog(arm_cog_b);
+        if !self.cal.done {
+            // A moving arm is not a quiet hover: its reaction would be booked as thrust error.
+            self.cal = ThrustCal { z0: self.cal.z0, ..ThrustCal::default() };
+        }
+        if let Some(e) = self.ekf.as_mut() {
+            e.model = self.model;
+        }
+        for o in self.observers.iter_mut().flatten() {
+            o.set_model(mass_kg, inertia_cog, cog_b);
+        }
+    }
+
     /// Queues a sensor message for the next step; an invalid one is counted and dropped here.
     pub fn push(&mut self, m: Meas) {
         let ok = match &m {
@@ -167,10 +194,11 @@ impl Estimator {
         let (Some(e), false) = (&mut self.ekf, self.cal.done || self.cal_s <= 0.0) else { return };
         let uf = V3::new(self.u[0], self.u[1], self.u[2]);
         let fw = e.x.q * uf;
-        let airborne = uf.norm() > 0.5 * self.model.mass_kg * omav_models::math::GRAVITY_MPS2;
+        let climbed = self.cal.z0.is_some_and(|z0| e.x.r.z > z0 + CAL_MIN_CLIMB_M);
+        let airborne = climbed && uf.norm() > 0.5 * self.model.mass_kg * omav_models::math::GRAVITY_MPS2;
         let quiet = e.x.f_i.norm() < CAL_MAX_FORCE_N && e.x.v.norm() < CAL_MAX_SPEED_MPS && e.x.w.norm() < CAL_MAX_RATE_RADPS;
         if !(airborne && quiet) {
-            self.cal = ThrustCal::default();
+            self.cal = ThrustCal { z0: self.cal.z0, ..ThrustCal::default() };
             return;
         }
         let n = fw.normalize();
@@ -272,6 +300,7 @@ impl Estimator {
             if let Some(m) = init {
                 let e = Ekf::new(m.header.stamp_ns, v3(&m.position_w_m), quat_from_wxyz(&m.q_wb), self.gyro_b, self.model, self.noise.clone());
                 self.ekf = Some(e);
+                self.cal.z0 = Some(m.position_w_m[2]);
             }
         }
         let dt = self.last_t_ns.map(|t| (t_ns.saturating_sub(t)) as f64 * 1e-9).unwrap_or(0.0);

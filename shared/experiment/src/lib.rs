@@ -2,7 +2,6 @@
 //! as fast as the CPU allows. Deterministic for a seed; the process set reproduces it.
 
 pub mod eval;
-pub mod reference;
 pub mod runner;
 pub mod scenario;
 

@@ -4,12 +4,12 @@
 //! clock is read only around the loop, for the real-time factor.
 
 use crate::eval::{self, Step};
-use crate::reference::WaypointReference;
 use crate::scenario::{Resolved, StateSource, MAX_VIRTUAL};
 use omav_estimation::ekf::State as EkfState;
 use omav_estimation::{EkfModel, Estimator, Meas};
 use omav_control::motion::NominalModel;
-use omav_control::{ForceReference, HybridController, HybridOutput, MotionController, RigidState, WrenchEstimate};
+use omav_control::hybrid::SLIDE_SPEED_MPS;
+use omav_control::{ForceReference, HybridController, HybridOutput, MotionController, MotionReference, Phase, RigidState, WrenchEstimate};
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
@@ -66,9 +66,14 @@ pub struct Report {
     pub sensor_rejections: u64,
     /// Actuator frames the bridge refused to send (non-finite or out of range).
     pub actuator_rejections: u64,
+    /// Control steps whose tool target the arm's inverse kinematics refused (the joints then
+    /// hold their last targets).
+    pub arm_rejections: u64,
     /// The plant's drawn mismatch, for the record.
     pub true_mass_kg: f64,
     pub true_k_f_ratio: f64,
+    /// The estimator's in-flight thrust calibration (1 = never ran or no error found).
+    pub thrust_scale: f64,
     /// Force tracking while a force is commanded, from the first contact on: RMS and largest
     /// error of the true normal push against the reference (N), and the contact losses.
     pub force_rmse_n: f64,
@@ -151,8 +156,10 @@ impl Report {
             "control_steps": self.control_steps,
             "sensor_rejections": self.sensor_rejections,
             "actuator_rejections": self.actuator_rejections,
+            "arm_rejections": self.arm_rejections,
             "true_mass_kg": self.true_mass_kg,
             "true_k_f_ratio": self.true_k_f_ratio,
+            "thrust_scale": self.thrust_scale,
             "ekf_nees_mean": self.ekf_nees_mean,
         });
         if self.force_rmse_n.is_finite() {
@@ -340,6 +347,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         wind: sc.wind.clone(),
         initial_position_w_m: sc.initial.position_w_m,
         initial_yaw_rad: sc.initial.yaw_deg.to_radians(),
+        // The delta starts where the task's first tool target puts it.
+        initial_joints_rad: Arm::new(&res.arm).joints_for_tip(&res.reference.sample(0.0).tool_b).ok(),
         seed,
         mismatch: sc.mismatch,
     };
@@ -348,10 +357,11 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     // The flight side: nominal parameters only.
     let airframe = Airframe::new(&res.vehicle);
     let arm = Arm::new(&res.arm);
-    let arm_cfg = arm.home();
-    let mp = mass_properties(&res.vehicle, &airframe_inertia(&res.vehicle), &arm, &arm_cfg);
-    let model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
-    let ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
+    let mut arm_cfg = *plant.arm_config();
+    let af_inertia = airframe_inertia(&res.vehicle);
+    let mp = mass_properties(&res.vehicle, &af_inertia, &arm, &arm_cfg);
+    let mut model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
+    let mut ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
     let mut gains = vec![res.estimation.momentum.gain_per_s];
     gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
     let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
@@ -360,7 +370,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     force_gains.reject_disturbance &= sc.disturbance_rejection;
     let mut ctrl = HybridController::new(MotionController::new(res.controller.motion.clone()), force_gains);
     let workpiece_q: Vec<Quat> = sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp)).collect();
-    let reference = WaypointReference::new(&sc.waypoint);
+    let reference = &res.reference;
+    let moving_arm = !matches!(arm.kind, omav_models::ArmKind::Stick(_));
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
 
     let dt_plant = plant.dt_s();
@@ -438,8 +449,37 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             if let Some(e) = &estimate {
                 sink.put(&t::ESTIMATE_STATE, e)?;
             }
-            let r = reference.sample(time);
-            let (push_n, wp) = reference.force(time);
+            let sp = reference.sample(time);
+            let r = MotionReference { position_w: sp.position_w, q_wr: sp.q_wr, velocity_w: sp.velocity_w, omega_r: sp.omega_r, accel_w: sp.accel_w };
+            let (push_n, wp) = (sp.push_n, sp.workpiece);
+            // The phase the task plans (the controller reports the one it is in).
+            let planned = if push_n > 0.0 {
+                if sp.velocity_w.norm() > SLIDE_SPEED_MPS { Phase::Slide } else { Phase::Contact }
+            } else if sc.waypoint[sp.segment].force_n > 0.0 {
+                Phase::Retract
+            } else {
+                Phase::Free
+            };
+            if moving_arm {
+                // The arm service: the tool target through the inverse kinematics to the joint
+                // servos (the scenario checked the whole path is reachable). The flight side
+                // then uses the configuration the joint encoders report, not the target.
+                sink.put(&t::ARM_COMMAND, &ArmCommand { header: hdr(seq_ctrl, now, now), tip_target_b_m: arr3(&sp.tool_b) })?;
+                match arm.joints_for_tip(&sp.tool_b) {
+                    Ok(j) => plant.set_arm_joint_targets(&j),
+                    Err(_) => rep.arm_rejections += 1,
+                }
+                let measured = plant.arm_config().joints_rad;
+                if measured != arm_cfg.joints_rad {
+                    if let Ok(c) = arm.config(&measured) {
+                        arm_cfg = c;
+                        let mp = mass_properties(&res.vehicle, &af_inertia, &arm, &arm_cfg);
+                        model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
+                        ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
+                        est.set_arm(arm_cfg.tip_b, arm_cfg.cog_b, mp.mass_kg, mp.inertia_cog, mp.cog_b);
+                    }
+                }
+            }
             sink.put(
                 &t::REFERENCE_SETPOINT,
                 &ReferenceSetpoint {
@@ -452,8 +492,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     workpiece_position_w_m: [0.0; 3],
                     workpiece_q_wp: Q_IDENTITY,
                     force_ref_p_n: [0.0, 0.0, -push_n],
-                    tip_target_b_m: arr3(&arm_cfg.tip_b),
-                    phase: 0,
+                    tip_target_b_m: arr3(&sp.tool_b),
+                    phase: planned as u8,
                 },
             )?;
             let x = match (sc.state_source, &estimate) {
@@ -503,7 +543,11 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 }
             }
             observe(&StepView { time_s: time, truth: &truth, ekf: est.ekf.as_ref(), equivalent_truth: eq_now });
-            est.set_input(&w);
+            // The thrust calibration's scale acts on the command (the rotors make `scale` times
+            // what the nominal k_f says), so the wrench asked of the allocation is w / scale;
+            // the estimator's input is that command, which its model scales back to w.
+            let thrust_scale = est.thrust_scale();
+            est.set_input(&(w / thrust_scale));
 
             sink.put(
                 &t::CONTROL_WRENCH,
@@ -519,7 +563,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     sigma_p: ctrl_out.is_some_and(|o| o.sigma_p) as u8,
                     sigma_r: ctrl_out.is_some_and(|o| o.sigma_r) as u8,
                     force_ref_b_n: ctrl_out.map(|o| arr3(&o.push_ref_b)).unwrap_or_default(),
-                    phase: ctrl_out.is_some_and(|o| o.in_contact) as u8,
+                    phase: ctrl_out.map(|o| o.phase).unwrap_or_default() as u8,
                 },
             )?;
             // eq. 76: the virtual disturbance enters at the actuators, not at the EKF's input.
@@ -528,7 +572,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             let dvb = q_ctrl.inverse() * d_v;
             let w_alloc = w - Wrench::new(dvb.x, dvb.y, dvb.z, tau_v.x, tau_v.y, tau_v.z);
             let armed = x.is_some() as u8;
-            let mut al = airframe.allocate(&w_alloc, &prev_tilt);
+            let mut al = airframe.allocate(&(w_alloc / thrust_scale), &prev_tilt);
             if armed == 0 {
                 // Disarmed on the ground: nothing spins, nothing saturates.
                 al = omav_models::Allocation { rotor_speed_radps: [0.0; 12], tilt_rad: prev_tilt, saturated_mask: 0, achieved: Wrench::zeros() };
@@ -578,7 +622,10 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 series.phys_fd.push(v3(&truth.disturbance_force_w_n));
             }
 
-            if push_n > 0.0 {
+            // Force tracking is scored from the first touch while a force is commanded, except
+            // on the ramp down to a motion-only waypoint: leaving the surface there is the plan.
+            let ramp_out = sc.waypoint.get(sp.segment + 1).is_some_and(|w| w.force_n == 0.0) && time < sc.waypoint[sc.waypoint.len() - 1].time_s;
+            if push_n > 0.0 && !ramp_out {
                 let in_c = truth.in_contact == 1;
                 touched |= in_c;
                 if touched {
@@ -616,6 +663,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             rep.attitude_error_max_deg = rep.attitude_error_max_deg.max(ea);
         }
         rep.min_altitude_m = rep.min_altitude_m.min(truth.position_w_m[2]);
+        rep.thrust_scale = est.thrust_scale();
         plant.advance();
     }
     rep.wall_time_s = start.elapsed().as_secs_f64();

@@ -4,13 +4,16 @@
 
 use omav_control::MotionGains;
 use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyError, ParamError};
-use omav_models::{ArmParams, SensorParams, VehicleParams};
+use omav_models::arm::{Arm, ArmKind};
+use omav_models::math::{quat_from_wxyz, Quat, V3};
+use omav_models::{mass_properties, Airframe, ArmParams, SensorParams, VehicleParams, Wrench};
+use omav_plant::contact::Surface;
+use omav_trajectory::task::TaskReference;
 use omav_plant::params::{PlantParams, WindParams, WorkpieceSpec};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
-/// Waypoints a scenario may list (the reference allocates nothing once built).
-pub const MAX_WAYPOINTS: usize = 64;
+pub use omav_trajectory::task::MAX_WAYPOINTS;
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -21,6 +24,10 @@ pub struct Scenario {
     pub duration_s: f64,
     /// Directory of the parameter files, relative to the scenario file.
     pub params_dir: String,
+    /// The vehicle's parameter file in `params_dir` (the delta-arm vehicle stands on longer
+    /// legs).
+    #[serde(default = "default_vehicle")]
+    pub vehicle: String,
     /// The arm's parameter file in `params_dir`.
     pub arm: String,
     /// The estimator's parameter file in `params_dir`.
@@ -57,6 +64,10 @@ pub struct Scenario {
     /// Estimator evaluation windows; present in the estimator scenarios.
     #[serde(default)]
     pub evaluation: Option<Evaluation>,
+}
+
+fn default_vehicle() -> String {
+    "vehicle.toml".into()
 }
 
 fn default_ekf() -> String {
@@ -117,22 +128,7 @@ pub struct Initial {
     pub yaw_deg: f64,
 }
 
-/// Vehicle pose at a time; the reference moves between waypoints on minimum-jerk profiles.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Waypoint {
-    pub time_s: f64,
-    pub position_w_m: [f64; 3],
-    /// Roll, pitch, yaw (deg), applied as yaw · pitch · roll.
-    pub rpy_deg: [f64; 3],
-    /// Force the tool should push on the workpiece with, along −z_P (N); 0 = motion only.
-    /// Interpolated between waypoints like the position.
-    #[serde(default)]
-    pub force_n: f64,
-    /// Index of the workpiece (in `[[workpiece]]`) the force refers to.
-    #[serde(default)]
-    pub workpiece: Option<usize>,
-}
+pub use omav_trajectory::task::Waypoint;
 
 impl Check for Scenario {
     fn check(&self) -> Result<(), KeyError> {
@@ -230,6 +226,8 @@ pub struct Resolved {
     pub estimation: omav_estimation::EstimationParams,
     /// (file name, text) of every parameter file used, for the log's metadata.
     pub param_files: Vec<(String, String)>,
+    /// The task's reference, planned and checked for feasibility.
+    pub reference: TaskReference,
 }
 
 fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut Vec<(String, String)>) -> Result<T, ParamError> {
@@ -249,7 +247,7 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
     let scenario: Scenario = parse_toml(&text, path)?;
     let dir = path.parent().unwrap_or(Path::new(".")).join(&scenario.params_dir);
     let mut files = Vec::new();
-    let vehicle = load_with_text(&dir.join("vehicle.toml"), &mut files)?;
+    let vehicle = load_with_text(&dir.join(&scenario.vehicle), &mut files)?;
     let arm = load_with_text(&dir.join(&scenario.arm), &mut files)?;
     let sensors = load_with_text(&dir.join("sensors.toml"), &mut files)?;
     let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
@@ -266,5 +264,85 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
             )),
         });
     }
-    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files })
+    let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| ParamError {
+        file: path.to_path_buf(),
+        key: e.key,
+        kind: omav_models::params::ParamErrorKind::OutOfRange(e.msg),
+    })?;
+    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files, reference })
+}
+
+/// How finely the arm's path is checked against its workspace (s).
+const TOOL_CHECK_STEP_S: f64 = 0.01;
+
+/// Plans the task and refuses what the vehicle cannot do: a tool target the arm cannot reach
+/// (anywhere along the way, not only at the waypoints), a tool target for the stick, a push the
+/// rotors cannot make at the waypoint's attitude, and a waypoint that puts the body or a rotor
+/// inside a workpiece.
+fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: &PlantParams) -> Result<TaskReference, KeyError> {
+    let arm = Arm::new(arm_p);
+    let home = arm.home();
+    let reference = TaskReference::new(&sc.waypoint, home.tip_b).map_err(|e| KeyError { key: "waypoint".into(), msg: e.to_string() })?;
+    let is_stick = matches!(arm.kind, ArmKind::Stick(_));
+    for (i, w) in sc.waypoint.iter().enumerate() {
+        if is_stick && w.tool_b_m.is_some() {
+            return Err(KeyError { key: format!("waypoint[{i}].tool_b_m"), msg: "the stick arm has no joints: its tool cannot be moved".into() });
+        }
+        if w.pass_through && (i == 0 || i + 1 == sc.waypoint.len()) {
+            return Err(KeyError { key: format!("waypoint[{i}].pass_through"), msg: "the first and last waypoints are always stops".into() });
+        }
+    }
+    if !is_stick {
+        let (t0, t1) = reference.span_s();
+        let n = ((t1 - t0) / TOOL_CHECK_STEP_S).ceil() as usize;
+        for k in 0..=n {
+            let t = (t0 + k as f64 * TOOL_CHECK_STEP_S).min(t1);
+            let sp = reference.sample(t);
+            if let Err(e) = arm.joints_for_tip(&sp.tool_b) {
+                let i = (sp.segment + 1).min(sc.waypoint.len() - 1);
+                let tb = sp.tool_b;
+                return Err(KeyError {
+                    key: format!("waypoint[{i}].tool_b_m"),
+                    msg: format!("at t = {t:.2} s the tool target [{:.3}, {:.3}, {:.3}] m is out of reach: {e}", tb.x, tb.y, tb.z),
+                });
+            }
+        }
+    }
+    let airframe = Airframe::new(vehicle);
+    let mp = mass_properties(vehicle, &omav_models::vehicle::airframe_inertia(vehicle), &arm, &home);
+    let g = vehicle.geometry.clone();
+    let surfaces: Vec<Surface> = sc.workpiece.iter().map(|w| Surface::from_spec(w, &plant.contact)).collect();
+    for (i, w) in sc.waypoint.iter().enumerate() {
+        let q = Quat::from_euler_angles(w.rpy_deg[0].to_radians(), w.rpy_deg[1].to_radians(), w.rpy_deg[2].to_radians());
+        let p = V3::from(w.position_w_m);
+        for (j, s) in surfaces.iter().enumerate() {
+            let mut part = s.sphere_touches(&p, g.body_radius_m).then_some("body".to_string());
+            for a in 0..6 {
+                let c = p + q * airframe.arm_pos_b[a];
+                if part.is_none() && s.sphere_touches(&c, g.rotor_radius_m) {
+                    part = Some(format!("rotor pair {a}"));
+                }
+            }
+            if let Some(part) = part {
+                return Err(KeyError { key: format!("waypoint[{i}].position_w_m"), msg: format!("puts the vehicle's {part} inside workpiece {j}") });
+            }
+        }
+        if let (Some(j), true) = (w.workpiece, w.force_n > 0.0) {
+            // Static balance at the waypoint's attitude: the rotors hold the weight and the
+            // surface's push back (+z_P f at the tool tip), force and torque about the COG.
+            let n_w = quat_from_wxyz(&sc.workpiece[j].q_wp) * V3::z();
+            let f_contact_b = q.inverse() * (n_w * w.force_n);
+            let weight_b = q.inverse() * V3::new(0.0, 0.0, -mp.mass_kg * omav_models::math::GRAVITY_MPS2);
+            let f = -(f_contact_b + weight_b);
+            let tau = -(home.tip_b - mp.cog_b).cross(&f_contact_b);
+            let al = airframe.allocate(&Wrench::new(f.x, f.y, f.z, tau.x, tau.y, tau.z), &[0.0; 6]);
+            if al.saturated_mask != 0 {
+                return Err(KeyError {
+                    key: format!("waypoint[{i}].force_n"),
+                    msg: format!("pushing {} N on workpiece {j} at this attitude needs more than the rotors give (arms clipped: mask {:#08b})", w.force_n, al.saturated_mask),
+                });
+            }
+        }
+    }
+    Ok(reference)
 }

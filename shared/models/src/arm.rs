@@ -20,6 +20,8 @@ pub enum KinematicsError {
     Unreachable,
     /// A joint would leave its limits (the joint index).
     JointLimit(usize),
+    /// The arm has no joints (the stick): its tip cannot be moved.
+    NoJoints,
 }
 
 impl core::fmt::Display for KinematicsError {
@@ -27,6 +29,7 @@ impl core::fmt::Display for KinematicsError {
         match self {
             KinematicsError::Unreachable => write!(f, "target outside the delta arm's workspace"),
             KinematicsError::JointLimit(k) => write!(f, "joint {k} would leave its limits"),
+            KinematicsError::NoJoints => write!(f, "the stick arm has no joints to move its tip"),
         }
     }
 }
@@ -216,6 +219,14 @@ impl Arm {
                 let e = d.forward(joints_rad)?;
                 Ok(ArmConfig { joints_rad: *joints_rad, tip_b: d.tip_b(&e), cog_b: d.cog_b(joints_rad, &e) })
             }
+        }
+    }
+
+    /// Joint angles that put the tool tip at `tip_b` (inverse kinematics, elbow-out branch).
+    pub fn joints_for_tip(&self, tip_b: &V3) -> Result<[f64; 3], KinematicsError> {
+        match &self.kind {
+            ArmKind::Stick(_) => Err(KinematicsError::NoJoints),
+            ArmKind::Delta(d) => d.inverse(&(tip_b + V3::z() * d.p.tool_length_m)),
         }
     }
 

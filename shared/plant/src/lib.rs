@@ -52,6 +52,8 @@ pub struct PlantConfig {
     /// Body origin at start (m) and yaw (rad); the vehicle starts level and at rest.
     pub initial_position_w_m: [f64; 3],
     pub initial_yaw_rad: f64,
+    /// The delta arm's joints at start (rad); None = its home. Ignored for the stick.
+    pub initial_joints_rad: Option<[f64; 3]>,
     pub seed: u64,
     pub mismatch: bool,
 }
@@ -65,12 +67,15 @@ pub enum PlantError {
     TooManyWorkpieces(usize),
     /// The mocap latency needs more frames in flight than [`MOCAP_QUEUE`].
     LatencyTooLong,
+    /// The initial joint angles put the delta arm outside its workspace.
+    InitialJoints(omav_models::KinematicsError),
 }
 
 impl std::fmt::Display for PlantError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             PlantError::RateNotDivisor(n, r) => write!(f, "sensor rate {n} = {r} Hz does not divide the plant rate"),
+            PlantError::InitialJoints(e) => write!(f, "initial arm joints: {e}"),
             PlantError::TooManyWorkpieces(n) => write!(f, "{n} workpieces: at most {MAX_WORKPIECES}"),
             PlantError::LatencyTooLong => write!(f, "mocap latency too long for the frame queue ({MOCAP_QUEUE})"),
         }
@@ -194,9 +199,9 @@ impl Plant {
         let arm = Arm::new(&cfg.arm);
         let joints = match &arm.kind {
             ArmKind::Stick(_) => [0.0; 3],
-            ArmKind::Delta(d) => d.home_joints(),
+            ArmKind::Delta(d) => cfg.initial_joints_rad.unwrap_or_else(|| d.home_joints()),
         };
-        let arm_cfg = arm.config(&joints).expect("home configuration is reachable");
+        let arm_cfg = arm.config(&joints).map_err(PlantError::InitialJoints)?;
         let ai = airframe_inertia(&truth_model.vehicle);
 
         if cfg.workpieces.len() > MAX_WORKPIECES {

@@ -14,6 +14,7 @@ fn cfg() -> PlantConfig {
         wind: WindParams::default(),
         initial_position_w_m: [0.0, 0.0, 100.0],
         initial_yaw_rad: 0.0,
+        initial_joints_rad: None,
         seed: 1,
         mismatch: false,
     }

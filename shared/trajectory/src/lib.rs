@@ -7,6 +7,8 @@
 //! Segment times come from the task file; [`heuristic_times`] gives a documented default
 //! where it has none (the rest-to-rest time of a trapezoidal profile at the given limits).
 
+pub mod task;
+
 use nalgebra::{DMatrix, DVector};
 
 /// Coefficients per segment: degree 9.
