@@ -1,11 +1,15 @@
 //! `omav`: the one command of the flight stack. `omav experiment` runs a scenario in one
 //! process, in lockstep, and reports its figures; later subcommands bring up the process set
-//! (`up`), run one service (`service`), and the latency, fault and log tools.
+//! (`up`), run one service (`service`), and the latency, fault and log tools. `omav plot`
+//! draws a logged run's figures.
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+
+mod plot;
+mod svg;
 
 #[derive(Parser)]
 #[command(name = "omav", version, about = "OMAV interaction flight stack")]
@@ -38,6 +42,15 @@ enum Cmd {
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Draw a logged run's figures (force tracking, disturbance, pose, observers) as SVG files
+    /// and an index.html.
+    Plot {
+        /// MCAP log written by `omav experiment --log`.
+        log: PathBuf,
+        /// Directory to write the figures into (created if absent).
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -144,6 +157,7 @@ fn main() -> std::process::ExitCode {
     let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
+        Cmd::Plot { log, out } => plot::run(&log, &out),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -1,0 +1,175 @@
+//! End-to-end tests of `omav plot`: log a real static-push run with the built binary, plot it,
+//! and check that every figure is a complete SVG with real lines, and that the force figure's
+//! reference line, read back through its own axis labels, reaches the scenario's 5 N push.
+//! Also: a missing log is a clean error (exit code 2) naming the file.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Longest any single command may take before the test kills it and fails.
+const WATCHDOG: Duration = Duration::from_secs(300);
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
+}
+
+struct Out {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+fn omav(args: &[&str]) -> Out {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(args)
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn omav");
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if start.elapsed() > WATCHDOG {
+            child.kill().ok();
+            panic!("omav {args:?} hung for {WATCHDOG:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut stdout = String::new();
+    let mut stderr = String::new();
+    child.stdout.take().unwrap().read_to_string(&mut stdout).unwrap();
+    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    Out { code: status.code().unwrap_or(-1), stdout, stderr }
+}
+
+/// A fresh directory under the system temp dir, removed on drop (also when the test fails).
+struct TmpDir(PathBuf);
+
+impl TmpDir {
+    fn new(tag: &str) -> Self {
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+        let p = std::env::temp_dir().join(format!("omav-plot-{tag}-{}-{nanos}", std::process::id()));
+        std::fs::create_dir_all(&p).unwrap();
+        TmpDir(p)
+    }
+}
+
+impl Drop for TmpDir {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.0).ok();
+    }
+}
+
+/// The value of attribute `name` in the tag text `tag`.
+fn attr<'a>(tag: &'a str, name: &str) -> Option<&'a str> {
+    let key = format!(" {name}=\"");
+    let i = tag.find(&key)? + key.len();
+    Some(&tag[i..i + tag[i..].find('"')?])
+}
+
+/// Every polyline of an SVG fragment: (data-label, [(x, y) pixels]).
+fn polylines(svg: &str) -> Vec<(String, Vec<(f64, f64)>)> {
+    svg.split("<polyline")
+        .skip(1)
+        .map(|rest| {
+            let tag = &rest[..rest.find('>').unwrap()];
+            let label = attr(tag, "data-label").unwrap_or("").to_string();
+            let pts = attr(tag, "points")
+                .unwrap()
+                .split_whitespace()
+                .map(|p| {
+                    let (x, y) = p.split_once(',').unwrap();
+                    (x.parse().unwrap(), y.parse().unwrap())
+                })
+                .collect();
+            (label, pts)
+        })
+        .collect()
+}
+
+/// The y axis of an SVG fragment as (pixel y, value) pairs, from its tick labels.
+fn y_ticks(svg: &str) -> Vec<(f64, f64)> {
+    svg.split("<text class=\"ytick\"")
+        .skip(1)
+        .map(|rest| {
+            let tag = &rest[..rest.find('>').unwrap()];
+            let y: f64 = attr(tag, "y").unwrap().parse().unwrap();
+            let text = &rest[rest.find('>').unwrap() + 1..rest.find("</text>").unwrap()];
+            (y, text.parse().unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn a_static_push_log_plots_into_four_figures_and_the_reference_reaches_5_n() {
+    let tmp = TmpDir::new("push");
+    let log = tmp.0.join("run.mcap");
+    let plots = tmp.0.join("plots");
+    let o = omav(&["experiment", "deploy/scenarios/static_push.toml", "--log", log.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "experiment: {}", o.stderr);
+
+    let o = omav(&["plot", log.to_str().unwrap(), "--out", plots.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "plot: {}", o.stderr);
+    let figures = ["force_tracking.svg", "disturbance.svg", "pose.svg", "observers.svg"];
+    for f in figures.iter().copied().chain(["index.html"]) {
+        assert!(o.stdout.contains(plots.join(f).to_str().unwrap()), "{f} not reported written: {}", o.stdout);
+    }
+    for f in figures {
+        let svg = std::fs::read_to_string(plots.join(f)).unwrap_or_else(|e| panic!("{f}: {e}"));
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{f} is not a complete SVG");
+        assert!(!svg.contains("no data"), "{f} says no data although every topic was logged");
+        let lines = polylines(&svg);
+        assert!(lines.iter().any(|l| l.1.len() > 1000), "{f}: no line with many points");
+        // Decimation bounds every line.
+        assert!(lines.iter().all(|l| l.1.len() <= 4000), "{f}: a line has more than 4000 points");
+    }
+    let index = std::fs::read_to_string(plots.join("index.html")).unwrap();
+    for f in figures {
+        assert!(index.contains(&format!("<img src=\"{f}\"")), "index.html does not embed {f}");
+    }
+
+    // The force panel: map the reference line's pixels back to newtons through the y tick
+    // labels (a straight line through the first and last tick), and check the push level.
+    let svg = std::fs::read_to_string(plots.join("force_tracking.svg")).unwrap();
+    let ticks = y_ticks(&svg);
+    assert!(ticks.len() >= 3, "too few y ticks: {ticks:?}");
+    let ((ya, va), (yb, vb)) = (ticks[0], ticks[ticks.len() - 1]);
+    let value = |y: f64| va + (y - ya) * (vb - va) / (yb - ya);
+    let lines = polylines(&svg);
+    let reference = &lines.iter().find(|l| l.0.starts_with("push reference")).expect("a reference line").1;
+    let (xmin, xmax) = (reference.first().unwrap().0, reference.last().unwrap().0);
+    let peak = reference.iter().map(|p| value(p.1)).fold(f64::NEG_INFINITY, f64::max);
+    assert!((peak - 5.0).abs() < 0.1, "the reference peaks at {peak} N, not 5 N");
+    // It starts at zero (free flight) and holds 5 N over the last half of the run.
+    assert!(value(reference[0].1).abs() < 0.1, "reference starts at {} N", value(reference[0].1));
+    let late: Vec<f64> = reference.iter().filter(|p| p.0 > xmin + 0.6 * (xmax - xmin)).map(|p| value(p.1)).collect();
+    assert!(!late.is_empty() && late.iter().all(|v| (v - 5.0).abs() < 0.1), "reference not held at 5 N late in the run");
+    // The measured contact force pushes back with about the same force on average.
+    let truth = &lines.iter().find(|l| l.0.starts_with("true |f_i|")).expect("a contact line").1;
+    let late_truth: Vec<f64> = truth.iter().filter(|p| p.0 > xmin + 0.6 * (xmax - xmin)).map(|p| value(p.1)).collect();
+    let mean = late_truth.iter().sum::<f64>() / late_truth.len() as f64;
+    assert!((2.5..7.5).contains(&mean), "late mean contact force {mean} N");
+}
+
+#[test]
+fn a_missing_log_is_an_error_naming_the_file() {
+    let tmp = TmpDir::new("missing");
+    let out = tmp.0.join("x");
+    let o = omav(&["plot", "missing.mcap", "--out", out.to_str().unwrap()]);
+    assert_eq!(o.code, 2, "stderr: {}", o.stderr);
+    assert!(o.stderr.contains("missing.mcap"), "{}", o.stderr);
+    assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
+    assert!(!out.exists(), "no output directory for a failed read");
+
+    // A file that is not an MCAP is named too.
+    let bogus = tmp.0.join("not_a_log.mcap");
+    std::fs::write(&bogus, "hello").unwrap();
+    let o = omav(&["plot", bogus.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    assert_eq!(o.code, 2, "stderr: {}", o.stderr);
+    assert!(o.stderr.contains("not_a_log.mcap") && o.stderr.contains("not an MCAP"), "{}", o.stderr);
+}
