@@ -19,12 +19,19 @@ fn hover_holds_within_2_cm_rms_over_seeds_with_no_collision() {
 }
 
 #[test]
-fn without_integral_action_the_mismatch_shows() {
+fn without_what_absorbs_the_mismatch_it_shows() {
     // A control that does not absorb the thrust mismatch must do visibly worse: the test
-    // proves the mismatch is real, not that a number looks good.
+    // proves the mismatch is real, not that a number looks good. Three things absorb it: the
+    // integrators, the thrust calibration (its scale applied to the command) and eq. 37's
+    // rejection of the disturbance estimate. Without all three the worst seed is far off;
+    // with the calibration alone it holds.
     let mut res = scenario("hover.toml");
     res.controller.motion.k_ri = 0.0;
     res.controller.motion.k_atti = 0.0;
-    let worst = (1..=4).map(|s| run(&res, s, &mut NoSink).unwrap().position_error_rms_m).fold(0.0, f64::max);
-    assert!(worst > 0.03, "{worst}");
+    res.controller.force.reject_disturbance = false;
+    let calibrated = (1..=4).map(|s| run(&res, s, &mut NoSink).unwrap().position_error_rms_m).fold(0.0, f64::max);
+    res.estimation.input.thrust_calibration_s = 0.0;
+    let bare = (1..=4).map(|s| run(&res, s, &mut NoSink).unwrap().position_error_rms_m).fold(0.0, f64::max);
+    assert!(bare > 0.03, "{bare}");
+    assert!(calibrated < 0.5 * bare, "calibrated {calibrated} vs bare {bare}");
 }

@@ -55,3 +55,49 @@ fn table_push_makes_a_sideways_force_through_pitch() {
         assert_eq!(r.collisions, 0, "seed {seed}");
     }
 }
+
+#[test]
+fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_disturbance() {
+    // Issue 4's acceptance: force RMSE ≤ 0.5 N (≤ 0.7 N disturbed), no contact loss, no
+    // collision; on hardware the paper reports 0.54 and 0.79 N.
+    for (name, limit) in [("l_slide.toml", 0.5), ("l_slide_disturbed.toml", 0.7)] {
+        let res = scenario(name);
+        for seed in 1..=3 {
+            let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+            assert!(r.force_rmse_n <= limit, "{name} seed {seed}: rmse {}", r.force_rmse_n);
+            assert!(r.force_rmse_n > 0.0, "{name} seed {seed}: nothing scored");
+            assert_eq!(r.contact_losses, 0, "{name} seed {seed}");
+            assert_eq!(r.collisions, 0, "{name} seed {seed}");
+            assert_eq!(r.arm_rejections, 0, "{name} seed {seed}");
+        }
+    }
+}
+
+/// Writes a variant of a shipped scenario next to it (so `params_dir` resolves) and loads it.
+fn variant(base: &str, tag: &str, edit: impl Fn(String) -> String) -> Result<omav_experiment::Resolved, String> {
+    let dir = omav_tests::root().join("deploy/scenarios");
+    let text = std::fs::read_to_string(dir.join(base)).unwrap();
+    let p = dir.join(format!(".test_{tag}_{}.toml", std::process::id()));
+    std::fs::write(&p, edit(text)).unwrap();
+    let r = omav_experiment::resolve(&p).map_err(|e| e.to_string());
+    std::fs::remove_file(&p).unwrap();
+    r
+}
+
+#[test]
+fn impossible_tasks_are_refused_with_the_key_and_the_reason() {
+    // A push the rotors cannot make.
+    let e = variant("static_push.toml", "force", |t| t.replace("force_n = 5.0", "force_n = 300.0")).unwrap_err();
+    assert!(e.contains("waypoint[") && e.contains("force_n") && e.contains("more than the rotors give"), "{e}");
+    // A waypoint that puts the body inside the wall.
+    let e = variant("static_push.toml", "inside", |t| t.replace("position_w_m = [1.02, 0.0, 1.0]", "position_w_m = [1.56, 0.0, 1.0]")).unwrap_err();
+    assert!(e.contains("position_w_m") && e.contains("inside workpiece 0"), "{e}");
+    // A tool target for the stick, which has no joints.
+    let e = variant("static_push.toml", "stick", |t| t.replace("time_s = 16.0\n", "time_s = 16.0\ntool_b_m = [0.5, 0.0, 0.0]\n")).unwrap_err();
+    assert!(e.contains("tool_b_m") && e.contains("no joints"), "{e}");
+    // A delta tool target out of reach, even if only on the way.
+    let e = variant("l_slide.toml", "reach", |t| t.replace("tool_b_m = [0.0, 0.0, -0.45]", "tool_b_m = [0.0, 0.0, -0.75]")).unwrap_err();
+    assert!(e.contains("tool_b_m") && e.contains("out of reach"), "{e}");
+    // The shipped files themselves pass.
+    assert!(variant("l_slide.toml", "ok", |t| t).is_ok());
+}

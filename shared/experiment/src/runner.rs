@@ -489,9 +489,9 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     velocity_w_mps: arr3(&r.velocity_w),
                     omega_r_radps: arr3(&r.omega_r),
                     accel_w_mps2: arr3(&r.accel_w),
-                    workpiece_position_w_m: [0.0; 3],
-                    workpiece_q_wp: Q_IDENTITY,
-                    force_ref_p_n: [0.0, 0.0, -push_n],
+                    workpiece_position_w_m: wp.map(|i| sc.workpiece[i].position_w_m).unwrap_or_default(),
+                    workpiece_q_wp: wp.map(|i| sc.workpiece[i].q_wp).unwrap_or(Q_IDENTITY),
+                    force_ref_p_n: arr3(&(wp.map(|i| workpiece_q[i]).unwrap_or_else(Quat::identity).inverse() * sp.push_w)),
                     tip_target_b_m: arr3(&sp.tool_b),
                     phase: planned as u8,
                 },
@@ -512,10 +512,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 }),
             };
             // Until the estimate exists the rotors idle (the vehicle is on its legs).
-            let fr = ForceReference {
-                q_wp: wp.map(|i| workpiece_q[i]).unwrap_or_else(Quat::identity),
-                force_p: V3::new(0.0, 0.0, -push_n),
-            };
+            // The push as a world vector (it turns from one surface to the next at a corner).
+            let fr = ForceReference { q_wp: Quat::identity(), force_p: sp.push_w };
             let west = est.ekf.as_ref().map(|e| WrenchEstimate { f_i_b: e.x.f_i, f_d_w: e.x.f_d, tau_d_b: e.x.tau_d }).unwrap_or(WrenchEstimate {
                 f_i_b: V3::zeros(),
                 f_d_w: V3::zeros(),
@@ -634,9 +632,11 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                         rep.contact_losses += 1;
                     }
                     if let Some(i) = wp {
-                        let n_w = workpiece_q[i] * V3::z();
+                        // Along the reference's push (the surface normal, or between two
+                        // at a corner), against its magnitude.
+                        let n_w = if sp.push_w.norm() > 1e-9 { -sp.push_w.normalize() } else { workpiece_q[i] * V3::z() };
                         let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
-                        let e = push - push_n;
+                        let e = push - sp.push_w.norm();
                         f_sum2 += e * e;
                         f_n += 1;
                         rep.force_error_max_n = rep.force_error_max_n.max(e.abs());

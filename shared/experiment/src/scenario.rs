@@ -149,7 +149,7 @@ impl Check for Scenario {
             t_prev = w.time_s;
             all_within("position_w_m", &w.position_w_m, -1e3, 1e3).map_err(k)?;
             all_within("rpy_deg", &w.rpy_deg, -360.0, 360.0).map_err(k)?;
-            within("force_n", w.force_n, 0.0, 50.0).map_err(k)?;
+            within("force_n", w.force_n, 0.0, 1000.0).map_err(k)?;
             if let Some(i) = w.workpiece {
                 if i >= self.workpiece.len() {
                     return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: format!("no workpiece {i} (there are {})", self.workpiece.len()) });
@@ -282,7 +282,8 @@ const TOOL_CHECK_STEP_S: f64 = 0.01;
 fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: &PlantParams) -> Result<TaskReference, KeyError> {
     let arm = Arm::new(arm_p);
     let home = arm.home();
-    let reference = TaskReference::new(&sc.waypoint, home.tip_b).map_err(|e| KeyError { key: "waypoint".into(), msg: e.to_string() })?;
+    let normals: Vec<V3> = sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp) * V3::z()).collect();
+    let reference = TaskReference::new(&sc.waypoint, home.tip_b, &normals).map_err(|e| KeyError { key: "waypoint".into(), msg: e.to_string() })?;
     let is_stick = matches!(arm.kind, ArmKind::Stick(_));
     for (i, w) in sc.waypoint.iter().enumerate() {
         if is_stick && w.tool_b_m.is_some() {

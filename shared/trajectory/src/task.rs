@@ -55,6 +55,9 @@ pub struct Setpoint {
     pub accel_w: V3,
     /// Push magnitude along −z_P (N) and the workpiece it refers to.
     pub push_n: f64,
+    /// The push as a world vector (N): between waypoints on different workpieces it turns
+    /// from one surface's −z_P to the other's, so a corner is passed without letting go.
+    pub push_w: V3,
     pub workpiece: Option<usize>,
     /// Tool-tip target, body frame.
     pub tool_b: V3,
@@ -76,6 +79,7 @@ pub struct TaskReference {
     p: [V3; MAX_WAYPOINTS],
     q: [Quat; MAX_WAYPOINTS],
     force: [f64; MAX_WAYPOINTS],
+    push: [V3; MAX_WAYPOINTS],
     workpiece: [Option<usize>; MAX_WAYPOINTS],
     tool: [V3; MAX_WAYPOINTS],
     n: usize,
@@ -101,8 +105,9 @@ fn smooth9(u: f64) -> (f64, f64, f64) {
 
 impl TaskReference {
     /// Plans the reference. `wps` must have 1..=[`MAX_WAYPOINTS`] waypoints with increasing
-    /// times (the scenario checks this and names the key); `home_tool_b` is the arm's home tip.
-    pub fn new(wps: &[Waypoint], home_tool_b: V3) -> Result<Self, PlanError> {
+    /// times (the scenario checks this and names the key); `home_tool_b` is the arm's home tip;
+    /// `normals_w` the workpieces' outward normals z_P (world), by index.
+    pub fn new(wps: &[Waypoint], home_tool_b: V3, normals_w: &[V3]) -> Result<Self, PlanError> {
         let n = wps.len();
         if n == 0 || n > MAX_WAYPOINTS {
             return Err(PlanError::BadWaypoints(format!("{n} waypoints (1 to {MAX_WAYPOINTS})")));
@@ -112,6 +117,7 @@ impl TaskReference {
             p: [V3::zeros(); MAX_WAYPOINTS],
             q: [Quat::identity(); MAX_WAYPOINTS],
             force: [0.0; MAX_WAYPOINTS],
+            push: [V3::zeros(); MAX_WAYPOINTS],
             workpiece: [None; MAX_WAYPOINTS],
             tool: [home_tool_b; MAX_WAYPOINTS],
             n,
@@ -124,6 +130,10 @@ impl TaskReference {
             s.q[i] = rpy(&w.rpy_deg);
             s.force[i] = w.force_n;
             s.workpiece[i] = w.workpiece;
+            if let Some(j) = w.workpiece {
+                let n = normals_w.get(j).ok_or_else(|| PlanError::BadWaypoints(format!("waypoint {i} names workpiece {j}, which does not exist")))?;
+                s.push[i] = -n * w.force_n;
+            }
             if let Some(tb) = w.tool_b_m {
                 tool = V3::from(tb);
             }
@@ -152,6 +162,7 @@ impl TaskReference {
             omega_r: V3::zeros(),
             accel_w: V3::zeros(),
             push_n: self.force[i],
+            push_w: self.push[i],
             workpiece: self.workpiece[i],
             tool_b: self.tool[i],
             segment: i,
@@ -178,6 +189,7 @@ impl TaskReference {
             omega_r: rv * ds,
             accel_w: pos(2),
             push_n: self.force[i] + (self.force[i + 1] - self.force[i]) * s,
+            push_w: self.push[i] + (self.push[i + 1] - self.push[i]) * s,
             workpiece: self.workpiece[i + 1].or(self.workpiece[i]),
             tool_b: self.tool[i] + (self.tool[i + 1] - self.tool[i]) * s,
             segment: i,
@@ -217,7 +229,7 @@ mod tests {
 
     #[test]
     fn stops_rest_and_the_samples_are_consistent() {
-        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 0.2], 0.0), wp(4.0, [1.0, 0.0, 1.0], 90.0), wp(10.0, [1.0, 0.0, 1.0], 90.0)], V3::zeros()).unwrap();
+        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 0.2], 0.0), wp(4.0, [1.0, 0.0, 1.0], 90.0), wp(10.0, [1.0, 0.0, 1.0], 90.0)], V3::zeros(), &[]).unwrap();
         let a = r.sample(4.0);
         assert!((a.position_w - V3::new(1.0, 0.0, 1.0)).norm() < 1e-9);
         assert!(a.velocity_w.norm() < 1e-9);
@@ -243,7 +255,7 @@ mod tests {
         w1.force_n = 4.0;
         w1.workpiece = Some(0);
         w1.tool_b_m = Some([0.0, 0.0, -0.5]);
-        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 1.0], 0.0), w1, wp(4.0, [2.0, 0.0, 1.0], 0.0)], V3::new(0.0, 0.0, -0.3)).unwrap();
+        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 1.0], 0.0), w1, wp(4.0, [2.0, 0.0, 1.0], 0.0)], V3::new(0.0, 0.0, -0.3), &[V3::z()]).unwrap();
         // It does not stop at the interior waypoint, and passes through it.
         let m = r.sample(2.0);
         assert!((m.position_w - V3::new(1.0, 1.0, 1.0)).norm() < 1e-9);
@@ -256,6 +268,7 @@ mod tests {
             assert!((a - b).abs() < 1e-6 * (1.0 + a.abs()), "derivative {d}: {a} vs {b}");
         }
         assert!((r.sample(1.0).push_n - 2.0).abs() < 1e-12);
+        assert!((r.sample(1.0).push_w - V3::new(0.0, 0.0, -2.0)).norm() < 1e-12);
         assert_eq!(r.sample(1.0).workpiece, Some(0));
         assert!((r.sample(1.0).tool_b.z + 0.4).abs() < 1e-12);
         // The tool target is inherited where a waypoint gives none.

@@ -220,7 +220,11 @@ fn force_figure(d: &Log, t0: u64, bands: &[(f64, f64)]) -> Figure {
         lines: vec![
             Line { width: 3.0, ..line("true |f_i| (contact)", C_TRUTH, None, series(&d.truth, t0, |m| norm(&m.contact_force_b_n))) },
             line("EKF |f̂_i|", C_EKF, None, series(&d.estimate, t0, |m| norm(&m.force_i_b_n))),
-            line("push reference −f_ref,z (P)", C_REF, DASH_REF, series(&d.setpoint, t0, |m| -m.force_ref_p_n[2])),
+            line("push reference |f_ref|", C_REF, DASH_REF, series(&d.setpoint, t0, |m| {
+                // The magnitude: at a corner the push turns between two surfaces' normals.
+                let f = m.force_ref_p_n;
+                (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+            })),
         ],
     };
     figure(vec![panel], bands)
