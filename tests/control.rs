@@ -101,3 +101,30 @@ fn impossible_tasks_are_refused_with_the_key_and_the_reason() {
     // The shipped files themselves pass.
     assert!(variant("l_slide.toml", "ok", |t| t).is_ok());
 }
+
+#[test]
+fn triangle_moves_the_tool_with_the_arm_while_the_force_holds() {
+    // §5.3: the body holds still, the delta arm traces the triangle on the table at 3 N.
+    let res = scenario("triangle.toml");
+    for seed in 1..=2 {
+        let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+        assert!(r.force_rmse_n < 0.6, "seed {seed}: rmse {}", r.force_rmse_n);
+        assert!(r.ee_position_rmse_m < 0.02, "seed {seed}: tool off its path by {} m", r.ee_position_rmse_m);
+        assert_eq!(r.contact_losses, 0, "seed {seed}");
+        assert_eq!(r.collisions, 0, "seed {seed}");
+        assert_eq!(r.arm_rejections, 0, "seed {seed}");
+    }
+}
+
+#[test]
+fn consecutive_workpieces_tracks_3_n_on_both_surfaces_within_the_attitude_bound() {
+    // §5.4. What holds today: force tracking, attitude within the paper's 4.5°, no collision.
+    // The corner transitions still lose the contact briefly (docs/experiments.md): asserted
+    // as at most one loss per corner so that a regression shows.
+    let res = scenario("consecutive_workpieces.toml");
+    let r = omav_experiment::run(&res, 1, &mut NoSink).unwrap();
+    assert!(r.force_rmse_n < 0.4, "rmse {}", r.force_rmse_n);
+    assert!(r.attitude_error_max_deg <= 4.5, "attitude {}", r.attitude_error_max_deg);
+    assert!(r.contact_losses <= 2, "losses {}", r.contact_losses);
+    assert_eq!(r.collisions, 0);
+}

@@ -124,3 +124,17 @@ fn nees_is_consistent_over_20_seeds() {
     let (lo, hi) = (q(-1.96), q(1.96));
     assert!(m > lo && m < hi, "mean NEES {m:.2} outside [{lo:.2}, {hi:.2}]: {per_seed:.1?}");
 }
+
+#[test]
+fn on_the_consecutive_workpieces_path_the_ekf_beats_both_observer_tunings() {
+    // §5.5 / Fig. 14: against the published gain the EKF settles faster and is far less
+    // noisy; against the low-noise tuning it is as quiet and many times faster.
+    let res = omav_tests::scenario("observer_comparison.toml");
+    let r = omav_experiment::run(&res, 1, &mut omav_experiment::NoSink).unwrap();
+    let e = r.estimation.as_ref().expect("evaluation figures");
+    let (fast, slow) = (&e.momentum[0].1, &e.momentum[1].1);
+    assert!(e.ekf.settle_s < 0.5 * fast.settle_s, "{} vs {}", e.ekf.settle_s, fast.settle_s);
+    assert!(e.ekf.noise_std < 0.3 * fast.noise_std, "{} vs {}", e.ekf.noise_std, fast.noise_std);
+    assert!(e.ekf.settle_s < 0.1 * slow.settle_s, "{} vs {}", e.ekf.settle_s, slow.settle_s);
+    assert!(e.ekf.noise_std < 1.5 * slow.noise_std, "{} vs {}", e.ekf.noise_std, slow.noise_std);
+}

@@ -61,6 +61,10 @@ pub struct ForceGains {
     pub damping_per_s: f64,
     /// The same for a force made through torque (σ_r): −d J ω about the selected axis (1/s).
     pub rate_damping_per_s: f64,
+    /// When the force is made through torque (σ_r), also push the body toward the surface with
+    /// the reference push p_ref (our extension). Otherwise the surface's reaction is left to the
+    /// position loop, which gives way by p / (k_r m) (≈ 4 cm at 3 N) and then holds that offset.
+    pub interaction_feedforward: bool,
 }
 
 impl Default for ForceGains {
@@ -79,6 +83,7 @@ impl Default for ForceGains {
             max_attitude_error_deg: 15.0,
             damping_per_s: 8.0,
             rate_damping_per_s: 10.0,
+            interaction_feedforward: true,
         }
     }
 }
@@ -317,7 +322,10 @@ impl HybridController {
         let (spm, srm) = s_f;
         let damp_f = -(rt * x.velocity_w) * (self.gains.damping_per_s * m.mass_kg);
         let damp_t = -(m.inertia * x.omega_b) * self.gains.rate_damping_per_s;
-        let f_sel = (M3::identity() - spm) * fbf + spm * (V3::new(w_f[0], w_f[1], w_f[2]) + damp_f);
+        let mut f_sel = (M3::identity() - spm) * fbf + spm * (V3::new(w_f[0], w_f[1], w_f[2]) + damp_f);
+        if sr && self.gains.interaction_feedforward {
+            f_sel += p_ref;
+        }
         let t_sel = (M3::identity() - srm) * fbt + srm * (V3::new(w_f[3], w_f[4], w_f[5]) + damp_t);
         let mut w = Wrench::new(f_sel.x, f_sel.y, f_sel.z, t_sel.x, t_sel.y, t_sel.z) + mo.gravity_b; // eq. 29
         if self.gains.reject_disturbance {
@@ -395,9 +403,15 @@ mod tests {
         }
         assert_eq!(o.zeta, Some(Axis::Z));
         assert!(!o.sigma_p && o.sigma_r);
-        // No linear force beyond gravity compensation; a pitch torque r_E × p (nose down).
-        assert!((o.w_act[2] - m.mass_kg * 9.81).abs() < 1e-9, "{o:?}");
+        // The linear force: gravity compensation plus the interaction feed-forward (the rotors
+        // push the body toward the table with p_ref = 3 N down); a pitch torque r_E × p.
+        assert!((o.w_act[2] - (m.mass_kg * 9.81 - 3.0)).abs() < 1e-9, "{o:?}");
         assert!(o.w_act[0].abs() < 1e-9 && o.w_act[1].abs() < 1e-9);
+        assert!(o.w_act[4] > 0.5, "pitch torque {:?}", o.w_act);
+        // Without the feed-forward, the paper's eq. 29: no linear force beyond gravity.
+        c.gains.interaction_feedforward = false;
+        let o = c.step(0.005, &x, &r, &fr, &est, &m, &tip, true);
+        assert!((o.w_act[2] - m.mass_kg * 9.81).abs() < 1e-9, "{o:?}");
         assert!(o.w_act[4] > 0.5, "pitch torque {:?}", o.w_act);
     }
 

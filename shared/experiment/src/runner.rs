@@ -77,6 +77,10 @@ pub struct Report {
     /// Force tracking while a force is commanded, from the first contact on: RMS and largest
     /// error of the true normal push against the reference (N), and the contact losses.
     pub force_rmse_n: f64,
+    /// Tool-tip error (m) while the arm moves the tool: the true tip against the planned one
+    /// (reference pose ∘ tool target), in the workpiece's plane when pushing (the force loop
+    /// owns the normal). NaN (absent from the JSON) when no segment moves the arm.
+    pub ee_position_rmse_m: f64,
     pub force_error_max_n: f64,
     pub contact_losses: u32,
     /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
@@ -162,6 +166,9 @@ impl Report {
             "thrust_scale": self.thrust_scale,
             "ekf_nees_mean": self.ekf_nees_mean,
         });
+        if self.ee_position_rmse_m.is_finite() {
+            v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
+        }
         if self.force_rmse_n.is_finite() {
             v["force_rmse_n"] = self.force_rmse_n.into();
             v["force_error_max_n"] = self.force_error_max_n.into();
@@ -405,6 +412,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
 
     // Force tracking: from the first contact while a force is commanded.
     let (mut f_sum2, mut f_n, mut touched, mut was_in) = (0.0, 0u64, false, false);
+    let (mut ee_sum2, mut ee_n) = (0.0, 0u64);
     for w in sc.waypoint.windows(2) {
         if w[0].force_n > 0.0 && w[0].force_n == w[1].force_n && w[0].workpiece == w[1].workpiece {
             let mid = 0.5 * (w[0].time_s + w[1].time_s);
@@ -653,6 +661,16 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 was_in = false;
             }
 
+            if sp.tool_moving {
+                let planned = r.position_w + r.q_wr * sp.tool_b;
+                let mut d = v3(&truth.tip_w_m) - planned;
+                if let (Some(i), true) = (wp, push_n > 0.0) {
+                    let n_w = workpiece_q[i] * V3::z();
+                    d -= n_w * d.dot(&n_w);
+                }
+                ee_sum2 += d.norm_squared();
+                ee_n += 1;
+            }
             // Metrics at the control rate, on the true state against the reference.
             let e = (v3(&truth.position_w_m) - r.position_w).norm();
             let ea = quat_from_wxyz(&truth.q_wb).angle_to(&r.q_wr).to_degrees();
@@ -670,6 +688,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     rep.realtime_factor = rep.duration_s / rep.wall_time_s.max(1e-9);
     rep.position_error_rms_m = (sum_e2 / n_err.max(1) as f64).sqrt();
     rep.force_rmse_n = if f_n > 0 { (f_sum2 / f_n as f64).sqrt() } else { f64::NAN };
+    rep.ee_position_rmse_m = if ee_n > 0 { (ee_sum2 / ee_n as f64).sqrt() } else { f64::NAN };
     for l in &mut rep.force_levels {
         l.mean_push_n /= l.samples.max(1) as f64;
         l.mean_relative_error = if l.samples > 0 { (l.mean_push_n - l.level_n).abs() / l.level_n } else { f64::NAN };

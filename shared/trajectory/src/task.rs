@@ -61,6 +61,8 @@ pub struct Setpoint {
     pub workpiece: Option<usize>,
     /// Tool-tip target, body frame.
     pub tool_b: V3,
+    /// Whether the tool target moves in this segment (the arm is working).
+    pub tool_moving: bool,
     /// Index of the segment (the waypoint it left), for the phase logic and the logs.
     pub segment: usize,
 }
@@ -165,6 +167,7 @@ impl TaskReference {
             push_w: self.push[i],
             workpiece: self.workpiece[i],
             tool_b: self.tool[i],
+            tool_moving: false,
             segment: i,
         };
         if n == 1 || t <= self.t[0] {
@@ -192,6 +195,7 @@ impl TaskReference {
             push_w: self.push[i] + (self.push[i + 1] - self.push[i]) * s,
             workpiece: self.workpiece[i + 1].or(self.workpiece[i]),
             tool_b: self.tool[i] + (self.tool[i + 1] - self.tool[i]) * s,
+            tool_moving: self.tool[i] != self.tool[i + 1],
             segment: i,
         }
     }
