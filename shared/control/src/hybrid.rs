@@ -177,6 +177,8 @@ pub struct HybridController {
     above_s: f64,
     below_s: f64,
     phase: Phase,
+    /// ζ of the previous step while the loop was active.
+    zeta_prev: Option<Axis>,
 }
 
 /// The body axis of a unit vector's largest component.
@@ -210,7 +212,7 @@ fn frame_with_z(chi: &V3) -> M3 {
 
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free }
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None }
     }
 
     /// Contact detection with hysteresis on the measured push |p̂|. The thresholds scale
@@ -272,7 +274,20 @@ impl HybridController {
         let (mut sp, mut sr) = (false, false);
         let mut p_ref = self.push_ref;
         if active {
-            let z = dominant_axis(&p_ref); // eq. 31
+            let mut z = dominant_axis(&p_ref); // eq. 31
+            // At a corner the reference turns from one surface's normal to the other's. ζ
+            // follows it only once the tool is felt on the new surface (|p̂ · ζ_new| above the
+            // contact threshold); until then it stays on the surface being pressed, else the
+            // loop lets go of one surface before the tool reaches the other. Our extension.
+            if let Some(prev) = self.zeta_prev.filter(|p| *p != z) {
+                if push_hat.dot(&unit(z)).abs() < self.gains.contact_on_n.min(0.8 * p_ref.norm()) {
+                    // Keep pressing the old surface with the whole push until then.
+                    let u = unit(prev);
+                    p_ref = u * (push_hat.dot(&u).signum() * p_ref.norm());
+                    z = prev;
+                }
+            }
+            self.zeta_prev = Some(z);
             zeta = Some(z);
             sp = z == chi_axis; // eq. 32–33
             sr = !sp;
@@ -309,6 +324,7 @@ impl HybridController {
             s_f = (rbe * sig_p * rbe.transpose(), s_r); // eq. 27–28
         } else {
             self.integ = V3::zeros();
+            self.zeta_prev = None;
         }
 
         // The motion integrators must not wind against an axis the force loop owns, nor
@@ -324,6 +340,9 @@ impl HybridController {
         let damp_t = -(m.inertia * x.omega_b) * self.gains.rate_damping_per_s;
         let mut f_sel = (M3::identity() - spm) * fbf + spm * (V3::new(w_f[0], w_f[1], w_f[2]) + damp_f);
         if sr && self.gains.interaction_feedforward {
+            // The reference, not the measured push: feeding p̂ forward held the body 1 mm
+            // closer but, at a corner, carried the old surface's push into the new one
+            // (attitude 5° against 4°, consecutive_workpieces).
             f_sel += p_ref;
         }
         let t_sel = (M3::identity() - srm) * fbt + srm * (V3::new(w_f[3], w_f[4], w_f[5]) + damp_t);
