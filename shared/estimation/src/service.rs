@@ -353,6 +353,7 @@ impl Estimator {
             momentum_force_w_n: arr3(&mf),
             momentum_torque_b_nm: arr3(&mt),
             rejected: (e.stats.rejected() + self.stats.invalid + self.stats.overflow) as u32,
+            thrust_scale: self.thrust_scale,
         })
     }
 }

@@ -2,8 +2,9 @@
 //! as fast as the CPU allows. Deterministic for a seed; the process set reproduces it.
 
 pub mod eval;
+pub mod flight;
 pub mod runner;
 pub mod scenario;
 
-pub use runner::{run, run_metadata, run_observed, NoSink, Report, RunError, Sink, StepView, NEES_WARMUP_S};
+pub use runner::{control_period, joint_state, n_ticks, plant_config, plant_control_inputs, run, run_metadata, run_observed, Metrics, NoSink, Report, RunError, Sink, StepView, NEES_WARMUP_S};
 pub use scenario::{resolve, Resolved, Scenario};

@@ -4,19 +4,16 @@
 //! clock is read only around the loop, for the real-time factor.
 
 use crate::eval::{self, Step};
-use crate::scenario::{Resolved, StateSource, MAX_VIRTUAL};
+use crate::flight;
+use crate::scenario::Resolved;
 use omav_estimation::ekf::State as EkfState;
-use omav_estimation::{EkfModel, Estimator, Meas};
-use omav_control::motion::NominalModel;
-use omav_control::hybrid::SLIDE_SPEED_MPS;
-use omav_control::{ForceReference, HybridController, HybridOutput, MotionController, MotionReference, Phase, RigidState, WrenchEstimate};
+use omav_estimation::{EkfModel, Meas};
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
 use omav_messages::*;
-use omav_models::math::{arr3, g_w, quat_from_wxyz, quat_to_wxyz, v3, Quat, V3};
-use omav_models::vehicle::airframe_inertia;
-use omav_models::{mass_properties, Airframe, Arm, Wrench};
+use omav_models::math::{arr3, g_w, quat_from_wxyz, v3, Quat, V3};
+use omav_models::{Arm, Wrench};
 use omav_plant::{Plant, PlantConfig, PlantError};
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
@@ -259,19 +256,6 @@ fn hdr(seq: u64, stamp_ns: u64, origin_ns: u64) -> Header {
     Header { seq, stamp_ns, origin_ns, publish_ns: stamp_ns }
 }
 
-/// The virtual disturbance (d_v world, τ_v body) in effect at time t.
-fn virtual_at(res: &Resolved, t: f64) -> (V3, V3) {
-    let mut f = V3::zeros();
-    let mut tq = V3::zeros();
-    for v in res.scenario.virtual_disturbance.iter().take(MAX_VIRTUAL) {
-        if t >= v.start_s && t < v.end_s {
-            f += v3(&v.force_w_n);
-            tq += v3(&v.torque_b_nm);
-        }
-    }
-    (f, tq)
-}
-
 /// Steps of the true disturbance the virtual schedule makes (its start edges): the
 /// disturbance acting is −d_v and −τ_v.
 fn virtual_steps(res: &Resolved) -> (Vec<Step>, Vec<Step>) {
@@ -343,9 +327,10 @@ pub fn run_observed<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sin
     run_inner(res, seed, sink, true, observe)
 }
 
-fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, consistency: bool, mut observe: F) -> Result<Report, RunError> {
+/// The plant's configuration for a scenario and seed (the plant service builds the same).
+pub fn plant_config(res: &Resolved, seed: u64) -> PlantConfig {
     let sc = &res.scenario;
-    let cfg = PlantConfig {
+    PlantConfig {
         vehicle: res.vehicle.clone(),
         arm: res.arm.clone(),
         sensors: res.sensors.clone(),
@@ -355,41 +340,211 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         initial_position_w_m: sc.initial.position_w_m,
         initial_yaw_rad: sc.initial.yaw_deg.to_radians(),
         // The delta starts where the task's first tool target puts it.
-        initial_joints_rad: Arm::new(&res.arm).joints_for_tip(&res.reference.sample(0.0).tool_b).ok(),
+        initial_joints_rad: flight::initial_joints(res),
         seed,
         mismatch: sc.mismatch,
-    };
-    let mut plant = Plant::new(&cfg).map_err(RunError::Plant)?;
+    }
+}
 
-    // The flight side: nominal parameters only.
-    let airframe = Airframe::new(&res.vehicle);
+/// Plant ticks per control step.
+pub fn control_period(res: &Resolved) -> u64 {
+    (res.plant.integration.rate_hz / res.scenario.control_rate_hz).round() as u64
+}
+
+/// Plant ticks in the scenario.
+pub fn n_ticks(res: &Resolved) -> u64 {
+    (res.scenario.duration_s * res.plant.integration.rate_hz).round() as u64
+}
+
+/// The figures of a run, accumulated from what any observer of the topics sees: the true
+/// state every tick, and at each control step the reference (re-sampled from the task, which
+/// is deterministic) and the actuator command. `omav experiment` and the process set's
+/// collector both fill one, so their figures agree bit for bit.
+pub struct Metrics {
+    waypoints: Vec<omav_trajectory::task::Waypoint>,
+    workpiece_q: Vec<Quat>,
+    reference: omav_trajectory::task::TaskReference,
+    rep: Report,
+    sum_e2: f64,
+    sum_a2: f64,
+    n_err: u64,
+    f_sum2: f64,
+    f_n: u64,
+    touched: bool,
+    was_in: bool,
+    ee_sum2: f64,
+    ee_n: u64,
+    collisions: u32,
+}
+
+impl Metrics {
+    /// `plant` gives the drawn mismatch, for the record.
+    pub fn new(res: &Resolved, seed: u64, plant: &Plant) -> Self {
+        let sc = &res.scenario;
+        let mut rep = Report { scenario: sc.name.clone(), seed, duration_s: n_ticks(res) as f64 / res.plant.integration.rate_hz, min_altitude_m: f64::INFINITY, ..Default::default() };
+        rep.true_mass_kg = plant.mass_properties().mass_kg;
+        rep.true_k_f_ratio = plant.true_model().k_f / res.vehicle.rotor.k_f;
+        rep.thrust_scale = 1.0;
+        for w in sc.waypoint.windows(2) {
+            if w[0].force_n > 0.0 && w[0].force_n == w[1].force_n && w[0].workpiece == w[1].workpiece {
+                let mid = 0.5 * (w[0].time_s + w[1].time_s);
+                rep.force_levels.push(ForceLevel { level_n: w[0].force_n, window_s: [mid, w[1].time_s], ..Default::default() });
+            }
+        }
+        Self {
+            waypoints: sc.waypoint.clone(),
+            workpiece_q: sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp)).collect(),
+            reference: res.reference.clone(),
+            rep,
+            sum_e2: 0.0,
+            sum_a2: 0.0,
+            n_err: 0,
+            f_sum2: 0.0,
+            f_n: 0,
+            touched: false,
+            was_in: false,
+            ee_sum2: 0.0,
+            ee_n: 0,
+            collisions: 0,
+        }
+    }
+
+    /// Every plant tick.
+    pub fn tick(&mut self, truth: &SimTruth) {
+        self.rep.min_altitude_m = self.rep.min_altitude_m.min(truth.position_w_m[2]);
+        self.collisions = truth.collisions;
+    }
+
+    /// Every control step: the truth at that tick and the command the bridge made.
+    pub fn control(&mut self, time: f64, truth: &SimTruth, cmd: &ActuatorsCommand, estimate: Option<&EstimateState>) {
+        let sp = self.reference.sample(time);
+        let rep = &mut self.rep;
+        rep.control_steps += 1;
+        if cmd.saturated_mask != 0 {
+            rep.saturated_steps += 1;
+        }
+        if let Some(e) = estimate {
+            rep.thrust_scale = e.thrust_scale;
+        }
+        let (push_n, wp) = (sp.push_n, sp.workpiece);
+        // Force tracking is scored from the first touch while a force is commanded, except
+        // on the ramp down to a motion-only waypoint: leaving the surface there is the plan.
+        let ramp_out = self.waypoints.get(sp.segment + 1).is_some_and(|w| w.force_n == 0.0) && time < self.waypoints[self.waypoints.len() - 1].time_s;
+        if push_n > 0.0 && !ramp_out {
+            let in_c = truth.in_contact == 1;
+            self.touched |= in_c;
+            if self.touched {
+                let lost = self.was_in && !in_c;
+                if lost {
+                    rep.contact_losses += 1;
+                }
+                if let Some(i) = wp {
+                    // Along the reference's push (the surface normal, or between two at a
+                    // corner), against its magnitude.
+                    let n_w = if sp.push_w.norm() > 1e-9 { -sp.push_w.normalize() } else { self.workpiece_q[i] * V3::z() };
+                    let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
+                    let e = push - sp.push_w.norm();
+                    self.f_sum2 += e * e;
+                    self.f_n += 1;
+                    rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
+                    for l in rep.force_levels.iter_mut().filter(|l| time >= l.window_s[0] && time < l.window_s[1]) {
+                        l.mean_push_n += push;
+                        l.samples += 1;
+                        l.contact_losses += lost as u32;
+                    }
+                }
+            }
+            self.was_in = in_c;
+        } else {
+            self.touched = false;
+            self.was_in = false;
+        }
+        let (p_ref, q_ref) = (sp.position_w, sp.q_wr);
+        if sp.tool_moving {
+            let planned = p_ref + q_ref * sp.tool_b;
+            let mut d = v3(&truth.tip_w_m) - planned;
+            if let (Some(i), true) = (wp, push_n > 0.0) {
+                let n_w = self.workpiece_q[i] * V3::z();
+                d -= n_w * d.dot(&n_w);
+            }
+            self.ee_sum2 += d.norm_squared();
+            self.ee_n += 1;
+        }
+        // On the true state against the reference.
+        let e = (v3(&truth.position_w_m) - p_ref).norm();
+        let ea = quat_from_wxyz(&truth.q_wb).angle_to(&q_ref).to_degrees();
+        self.sum_e2 += e * e;
+        self.sum_a2 += ea * ea;
+        self.n_err += 1;
+        rep.position_error_max_m = rep.position_error_max_m.max(e);
+        rep.attitude_error_max_deg = rep.attitude_error_max_deg.max(ea);
+    }
+
+    /// The figures. `rejections` = (sensor frames the drivers refused, measurements the
+    /// estimator rejected, actuator frames the bridge refused, tool targets the arm refused).
+    pub fn finish(mut self, rejections: (u64, u64, u64, u64), wall_time_s: f64) -> Report {
+        let rep = &mut self.rep;
+        rep.wall_time_s = wall_time_s;
+        rep.realtime_factor = rep.duration_s / wall_time_s.max(1e-9);
+        rep.position_error_rms_m = (self.sum_e2 / self.n_err.max(1) as f64).sqrt();
+        rep.attitude_error_rms_deg = (self.sum_a2 / self.n_err.max(1) as f64).sqrt();
+        rep.force_rmse_n = if self.f_n > 0 { (self.f_sum2 / self.f_n as f64).sqrt() } else { f64::NAN };
+        rep.ee_position_rmse_m = if self.ee_n > 0 { (self.ee_sum2 / self.ee_n as f64).sqrt() } else { f64::NAN };
+        for l in &mut rep.force_levels {
+            l.mean_push_n /= l.samples.max(1) as f64;
+            l.mean_relative_error = if l.samples > 0 { (l.mean_push_n - l.level_n).abs() / l.level_n } else { f64::NAN };
+        }
+        rep.collisions = self.collisions;
+        rep.sensor_rejections = rejections.0 + rejections.1;
+        rep.actuator_rejections = rejections.2;
+        rep.arm_rejections = rejections.3;
+        rep.ekf_nees_mean = f64::NAN;
+        self.rep
+    }
+}
+
+/// The plant's side of a control step: the tool target to the arm's servos through the
+/// inverse kinematics (the scenario checked the path is reachable; a refusal is counted and
+/// the joints hold), and the virtual disturbance's bookkeeping. Returns whether the arm
+/// refused the target.
+pub fn plant_control_inputs(plant: &mut Plant, arm: &Arm, sp: &ReferenceSetpoint, d_v: &V3, tau_v: &V3) -> bool {
+    plant.set_virtual_disturbance(d_v, tau_v);
+    if matches!(arm.kind, omav_models::ArmKind::Stick(_)) {
+        return false;
+    }
+    match arm.joints_for_tip(&v3(&sp.tip_target_b_m)) {
+        Ok(j) => {
+            plant.set_arm_joint_targets(&j);
+            false
+        }
+        Err(_) => true,
+    }
+}
+
+/// The arm's joint encoders at a control tick.
+pub fn joint_state(plant: &Plant, seq: u64, now: u64) -> ArmJointState {
+    ArmJointState { header: hdr(seq, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) }
+}
+
+fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, consistency: bool, mut observe: F) -> Result<Report, RunError> {
+    let sc = &res.scenario;
+    let mut plant = Plant::new(&plant_config(res, seed)).map_err(RunError::Plant)?;
+    // The flight side: nominal parameters only, one core per service.
     let arm = Arm::new(&res.arm);
-    let mut arm_cfg = *plant.arm_config();
-    let af_inertia = airframe_inertia(&res.vehicle);
-    let mp = mass_properties(&res.vehicle, &af_inertia, &arm, &arm_cfg);
-    let mut model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
-    let mut ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
-    let mut gains = vec![res.estimation.momentum.gain_per_s];
-    gains.extend_from_slice(&sc.estimator.momentum_sweep_per_s);
-    let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-    let mut est = Estimator::new(ekf_model, res.estimation.ekf.clone(), res.estimation.input.lag_s, res.estimation.input.thrust_calibration_s, arm.mass_kg(), arm_cfg.cog_b, tare, &gains);
-    let mut force_gains = res.controller.force.clone();
-    force_gains.reject_disturbance &= sc.disturbance_rejection;
-    let mut ctrl = HybridController::new(MotionController::new(res.controller.motion.clone()), force_gains);
-    let workpiece_q: Vec<Quat> = sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp)).collect();
-    let reference = &res.reference;
-    let moving_arm = !matches!(arm.kind, omav_models::ArmKind::Stick(_));
+    let mut traj = flight::TrajectoryCore::new(res);
+    let mut ekf = flight::EkfCore::new(res);
+    let mut ctrl = flight::ControllerCore::new(res);
+    let mut bridge = flight::BridgeCore::new(res);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
+    let mut metrics = Metrics::new(res, seed, &plant);
+    let (mut driver_rejections, mut arm_rejections) = (0u64, 0u64);
+    let mut last_estimate: Option<EstimateState> = None;
 
     let dt_plant = plant.dt_s();
-    let period = (res.plant.integration.rate_hz / sc.control_rate_hz).round() as u64;
-    let dt_ctrl = dt_plant * period as f64;
-    let n_ticks = (sc.duration_s / dt_plant).round() as u64;
+    let period = control_period(res);
+    let n_ticks = n_ticks(res);
     let n_ctrl = (n_ticks / period + 1) as usize;
-
-    let mut rep = Report { scenario: sc.name.clone(), seed, duration_s: n_ticks as f64 * dt_plant, min_altitude_m: f64::INFINITY, ..Default::default() };
-    rep.true_mass_kg = plant.mass_properties().mass_kg;
-    rep.true_k_f_ratio = plant.true_model().k_f / res.vehicle.rotor.k_f;
+    let gains: Vec<f64> = std::iter::once(res.estimation.momentum.gain_per_s).chain(sc.estimator.momentum_sweep_per_s.iter().copied()).collect();
 
     let evaluate = sc.evaluation.is_some();
     let cap = if evaluate { n_ctrl } else { 0 };
@@ -404,21 +559,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         phys_fd: Vec::with_capacity(cap),
     };
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
-
-    let mut prev_tilt = [0.0; 6];
-    let mut seq_ctrl = 0u64;
-    let (mut sum_e2, mut sum_a2, mut n_err) = (0.0, 0.0, 0u64);
     let mut mode_sent = false;
 
-    // Force tracking: from the first contact while a force is commanded.
-    let (mut f_sum2, mut f_n, mut touched, mut was_in) = (0.0, 0u64, false, false);
-    let (mut ee_sum2, mut ee_n) = (0.0, 0u64);
-    for w in sc.waypoint.windows(2) {
-        if w[0].force_n > 0.0 && w[0].force_n == w[1].force_n && w[0].workpiece == w[1].workpiece {
-            let mid = 0.5 * (w[0].time_s + w[1].time_s);
-            rep.force_levels.push(ForceLevel { level_n: w[0].force_n, window_s: [mid, w[1].time_s], ..Default::default() });
-        }
-    }
     let start = std::time::Instant::now();
     for k in 0..n_ticks {
         let out = plant.outputs();
@@ -433,9 +575,9 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     match $drv.step(m, now) {
                         Ok(s) => {
                             sink.put(&$s_topic, &s)?;
-                            est.push($wrap(s));
+                            ekf.push($wrap(s));
                         }
-                        Err(_) => rep.sensor_rejections += 1,
+                        Err(_) => driver_rejections += 1,
                     }
                 }
             };
@@ -449,95 +591,32 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             sink.put(&t::SYSTEM_MODE, &SystemMode { header: hdr(1, now, now), mode: 0, reason: 0 })?;
             mode_sent = true;
         }
+        metrics.tick(&truth);
 
         let time = k as f64 * dt_plant;
         if k % period == 0 {
-            seq_ctrl += 1;
-            let estimate = est.step(now);
+            // The order of the process set's lockstep: the plant's joint encoders, the
+            // estimator, the trajectory, the controller, the estimator's input, the bridge.
+            let js = joint_state(&plant, k / period + 1, now);
+            let estimate = ekf.step(now);
             if let Some(e) = &estimate {
                 sink.put(&t::ESTIMATE_STATE, e)?;
+                last_estimate = Some(*e);
             }
-            let sp = reference.sample(time);
-            let r = MotionReference { position_w: sp.position_w, q_wr: sp.q_wr, velocity_w: sp.velocity_w, omega_r: sp.omega_r, accel_w: sp.accel_w };
-            let (push_n, wp) = (sp.push_n, sp.workpiece);
-            // The phase the task plans (the controller reports the one it is in).
-            let planned = if push_n > 0.0 {
-                if sp.velocity_w.norm() > SLIDE_SPEED_MPS { Phase::Slide } else { Phase::Contact }
-            } else if sc.waypoint[sp.segment].force_n > 0.0 {
-                Phase::Retract
-            } else {
-                Phase::Free
-            };
-            if moving_arm {
-                // The arm service: the tool target through the inverse kinematics to the joint
-                // servos (the scenario checked the whole path is reachable). The flight side
-                // then uses the configuration the joint encoders report, not the target.
-                sink.put(&t::ARM_COMMAND, &ArmCommand { header: hdr(seq_ctrl, now, now), tip_target_b_m: arr3(&sp.tool_b) })?;
-                match arm.joints_for_tip(&sp.tool_b) {
-                    Ok(j) => plant.set_arm_joint_targets(&j),
-                    Err(_) => rep.arm_rejections += 1,
-                }
-                let measured = plant.arm_config().joints_rad;
-                if measured != arm_cfg.joints_rad {
-                    if let Ok(c) = arm.config(&measured) {
-                        arm_cfg = c;
-                        let mp = mass_properties(&res.vehicle, &af_inertia, &arm, &arm_cfg);
-                        model = NominalModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b };
-                        ekf_model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm_cfg.tip_b, ft_pos_b: arm.ft_pos_b };
-                        est.set_arm(arm_cfg.tip_b, arm_cfg.cog_b, mp.mass_kg, mp.inertia_cog, mp.cog_b);
-                    }
-                }
+            ekf.on_joint_state(&js);
+            let (spm, _) = traj.step(time, now);
+            sink.put(&t::REFERENCE_SETPOINT, &spm)?;
+            if !matches!(arm.kind, omav_models::ArmKind::Stick(_)) {
+                sink.put(&t::ARM_COMMAND, &ArmCommand { header: spm.header, tip_target_b_m: spm.tip_target_b_m })?;
             }
-            sink.put(
-                &t::REFERENCE_SETPOINT,
-                &ReferenceSetpoint {
-                    header: hdr(seq_ctrl, now, now),
-                    position_w_m: arr3(&r.position_w),
-                    q_wb: quat_to_wxyz(&r.q_wr),
-                    velocity_w_mps: arr3(&r.velocity_w),
-                    omega_r_radps: arr3(&r.omega_r),
-                    accel_w_mps2: arr3(&r.accel_w),
-                    workpiece_position_w_m: wp.map(|i| sc.workpiece[i].position_w_m).unwrap_or_default(),
-                    workpiece_q_wp: wp.map(|i| sc.workpiece[i].q_wp).unwrap_or(Q_IDENTITY),
-                    force_ref_p_n: arr3(&(wp.map(|i| workpiece_q[i]).unwrap_or_else(Quat::identity).inverse() * sp.push_w)),
-                    tip_target_b_m: arr3(&sp.tool_b),
-                    phase: planned as u8,
-                },
-            )?;
-            let x = match (sc.state_source, &estimate) {
-                (StateSource::Ekf, Some(e)) => Some(RigidState {
-                    position_w: v3(&e.position_w_m),
-                    q_wb: quat_from_wxyz(&e.q_wb),
-                    velocity_w: v3(&e.velocity_w_mps),
-                    omega_b: v3(&e.omega_b_radps),
-                }),
-                (StateSource::Ekf, None) => None,
-                (StateSource::Truth, _) => Some(RigidState {
-                    position_w: v3(&truth.position_w_m),
-                    q_wb: quat_from_wxyz(&truth.q_wb),
-                    velocity_w: v3(&truth.velocity_w_mps),
-                    omega_b: v3(&truth.omega_b_radps),
-                }),
-            };
-            // Until the estimate exists the rotors idle (the vehicle is on its legs).
-            // The push as a world vector (it turns from one surface to the next at a corner).
-            let fr = ForceReference { q_wp: Quat::identity(), force_p: sp.push_w };
-            let west = est.ekf.as_ref().map(|e| WrenchEstimate { f_i_b: e.x.f_i, f_d_w: e.x.f_d, tau_d_b: e.x.tau_d }).unwrap_or(WrenchEstimate {
-                f_i_b: V3::zeros(),
-                f_d_w: V3::zeros(),
-                tau_d_b: V3::zeros(),
-            });
-            let ctrl_out: Option<HybridOutput> = x.as_ref().map(|x| ctrl.step(dt_ctrl, x, &r, &fr, &west, &model, &arm_cfg.tip_b, sc.motion_integral));
-            let (w, q_ctrl) = match (&x, &ctrl_out) {
-                (Some(x), Some(o)) => (o.w_act, x.q_wb),
-                _ => (Wrench::zeros(), Quat::identity()),
-            };
+            ctrl.on_joint_state(&js);
+            let (cw, _) = ctrl.step(now, last_estimate.as_ref(), Some(&truth), &spm);
 
             // NEES against the model-equivalent truth, for the input of the period just
             // predicted, before the new command replaces it.
             let mut eq_now = None;
-            if let (Some(e), true) = (&est.ekf, consistency && time >= NEES_WARMUP_S) {
-                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &est.input(), &ekf_model);
+            if let (Some(e), true) = (&ekf.est.ekf, consistency && time >= NEES_WARMUP_S) {
+                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &ekf.est.input(), &ekf.model);
                 eq_now = Some(tr);
                 let err = tr.minus(&e.x);
                 if let Some(ch) = e.p.cholesky() {
@@ -548,78 +627,26 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                     }
                 }
             }
-            observe(&StepView { time_s: time, truth: &truth, ekf: est.ekf.as_ref(), equivalent_truth: eq_now });
-            // The thrust calibration's scale acts on the command (the rotors make `scale` times
-            // what the nominal k_f says), so the wrench asked of the allocation is w / scale;
-            // the estimator's input is that command, which its model scales back to w.
-            let thrust_scale = est.thrust_scale();
-            est.set_input(&(w / thrust_scale));
+            observe(&StepView { time_s: time, truth: &truth, ekf: ekf.est.ekf.as_ref(), equivalent_truth: eq_now });
+            ekf.on_wrench(&cw);
+            sink.put(&t::CONTROL_WRENCH, &cw)?;
 
-            sink.put(
-                &t::CONTROL_WRENCH,
-                &ControlWrench {
-                    header: hdr(seq_ctrl, now, estimate.map(|e| e.header.origin_ns).unwrap_or(now)),
-                    force_b_n: [w[0], w[1], w[2]],
-                    torque_b_nm: [w[3], w[4], w[5]],
-                    motion_force_b_n: ctrl_out.map(|o| [o.w_m[0], o.w_m[1], o.w_m[2]]).unwrap_or_default(),
-                    motion_torque_b_nm: ctrl_out.map(|o| [o.w_m[3], o.w_m[4], o.w_m[5]]).unwrap_or_default(),
-                    force_ctrl_force_b_n: ctrl_out.map(|o| [o.w_f[0], o.w_f[1], o.w_f[2]]).unwrap_or_default(),
-                    force_ctrl_torque_b_nm: ctrl_out.map(|o| [o.w_f[3], o.w_f[4], o.w_f[5]]).unwrap_or_default(),
-                    zeta_axis: ctrl_out.and_then(|o| o.zeta).map(|z| z as u8).unwrap_or(255),
-                    sigma_p: ctrl_out.is_some_and(|o| o.sigma_p) as u8,
-                    sigma_r: ctrl_out.is_some_and(|o| o.sigma_r) as u8,
-                    force_ref_b_n: ctrl_out.map(|o| arr3(&o.push_ref_b)).unwrap_or_default(),
-                    phase: ctrl_out.map(|o| o.phase).unwrap_or_default() as u8,
-                },
-            )?;
-            // eq. 76: the virtual disturbance enters at the actuators, not at the EKF's input.
-            let (d_v, tau_v) = virtual_at(res, time);
-            plant.set_virtual_disturbance(&d_v, &tau_v);
-            let dvb = q_ctrl.inverse() * d_v;
-            let w_alloc = w - Wrench::new(dvb.x, dvb.y, dvb.z, tau_v.x, tau_v.y, tau_v.z);
-            let armed = x.is_some() as u8;
-            let mut al = airframe.allocate(&(w_alloc / thrust_scale), &prev_tilt);
-            if armed == 0 {
-                // Disarmed on the ground: nothing spins, nothing saturates.
-                al = omav_models::Allocation { rotor_speed_radps: [0.0; 12], tilt_rad: prev_tilt, saturated_mask: 0, achieved: Wrench::zeros() };
+            let b = bridge.step(time, now, &cw);
+            arm_rejections += plant_control_inputs(&mut plant, &arm, &spm, &b.virtual_force_w_n, &b.virtual_torque_b_nm) as u64;
+            sink.put(&t::ACTUATORS_COMMAND, &b.command)?;
+            if let Some(hw) = &b.hw {
+                sink.put(&t::HW_ACTUATORS, hw)?;
+                plant.set_actuators(hw);
             }
-            prev_tilt = al.tilt_rad;
-            if al.saturated_mask != 0 {
-                rep.saturated_steps += 1;
-            }
-            rep.control_steps += 1;
-            let a = al.achieved;
-            sink.put(
-                &t::ACTUATORS_COMMAND,
-                &ActuatorsCommand {
-                    header: hdr(seq_ctrl, now, now),
-                    rotor_speed_radps: al.rotor_speed_radps,
-                    tilt_rad: al.tilt_rad,
-                    achieved_force_b_n: [a[0], a[1], a[2]],
-                    achieved_torque_b_nm: [a[3], a[4], a[5]],
-                    saturated_mask: al.saturated_mask,
-                },
-            )?;
-            let hw = HwActuators { header: hdr(seq_ctrl, now, now), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed };
-            // The bridge's last check: a non-finite or out-of-range frame is never sent. The
-            // previous frame stays in effect and the rejection is counted.
-            if hw.validate().is_ok() {
-                sink.put(&t::HW_ACTUATORS, &hw)?;
-                plant.set_actuators(&hw);
-            } else {
-                rep.actuator_rejections += 1;
-            }
-            sink.put(
-                &t::ARM_JOINT_STATE,
-                &ArmJointState { header: hdr(seq_ctrl, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) },
-            )?;
+            sink.put(&t::ARM_JOINT_STATE, &js)?;
+            metrics.control(time, &truth, &b.command, estimate.as_ref());
 
             if evaluate {
                 series.t.push(time);
-                let (ef, et) = est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
+                let (ef, et) = ekf.est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
                 series.ekf_f.push(ef);
                 series.ekf_t.push(et);
-                for (i, o) in est.observers.iter().flatten().enumerate() {
+                for (i, o) in ekf.est.observers.iter().flatten().enumerate() {
                     series.obs_f[i].push(o.force_w);
                     series.obs_t[i].push(o.torque_b);
                 }
@@ -627,82 +654,18 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 series.eq_fd.push(eq_now.map(|e| e.f_d).unwrap_or_default());
                 series.phys_fd.push(v3(&truth.disturbance_force_w_n));
             }
-
-            // Force tracking is scored from the first touch while a force is commanded, except
-            // on the ramp down to a motion-only waypoint: leaving the surface there is the plan.
-            let ramp_out = sc.waypoint.get(sp.segment + 1).is_some_and(|w| w.force_n == 0.0) && time < sc.waypoint[sc.waypoint.len() - 1].time_s;
-            if push_n > 0.0 && !ramp_out {
-                let in_c = truth.in_contact == 1;
-                touched |= in_c;
-                if touched {
-                    let lost = was_in && !in_c;
-                    if lost {
-                        rep.contact_losses += 1;
-                    }
-                    if let Some(i) = wp {
-                        // Along the reference's push (the surface normal, or between two
-                        // at a corner), against its magnitude.
-                        let n_w = if sp.push_w.norm() > 1e-9 { -sp.push_w.normalize() } else { workpiece_q[i] * V3::z() };
-                        let push = (quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n)).dot(&n_w);
-                        let e = push - sp.push_w.norm();
-                        f_sum2 += e * e;
-                        f_n += 1;
-                        rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
-                        for l in rep.force_levels.iter_mut().filter(|l| time >= l.window_s[0] && time < l.window_s[1]) {
-                            l.mean_push_n += push;
-                            l.samples += 1;
-                            l.contact_losses += lost as u32;
-                        }
-                    }
-                }
-                was_in = in_c;
-            } else {
-                touched = false;
-                was_in = false;
-            }
-
-            if sp.tool_moving {
-                let planned = r.position_w + r.q_wr * sp.tool_b;
-                let mut d = v3(&truth.tip_w_m) - planned;
-                if let (Some(i), true) = (wp, push_n > 0.0) {
-                    let n_w = workpiece_q[i] * V3::z();
-                    d -= n_w * d.dot(&n_w);
-                }
-                ee_sum2 += d.norm_squared();
-                ee_n += 1;
-            }
-            // Metrics at the control rate, on the true state against the reference.
-            let e = (v3(&truth.position_w_m) - r.position_w).norm();
-            let ea = quat_from_wxyz(&truth.q_wb).angle_to(&r.q_wr).to_degrees();
-            sum_e2 += e * e;
-            sum_a2 += ea * ea;
-            n_err += 1;
-            rep.position_error_max_m = rep.position_error_max_m.max(e);
-            rep.attitude_error_max_deg = rep.attitude_error_max_deg.max(ea);
         }
-        rep.min_altitude_m = rep.min_altitude_m.min(truth.position_w_m[2]);
-        rep.thrust_scale = est.thrust_scale();
         plant.advance();
     }
-    rep.wall_time_s = start.elapsed().as_secs_f64();
-    rep.realtime_factor = rep.duration_s / rep.wall_time_s.max(1e-9);
-    rep.position_error_rms_m = (sum_e2 / n_err.max(1) as f64).sqrt();
-    rep.force_rmse_n = if f_n > 0 { (f_sum2 / f_n as f64).sqrt() } else { f64::NAN };
-    rep.ee_position_rmse_m = if ee_n > 0 { (ee_sum2 / ee_n as f64).sqrt() } else { f64::NAN };
-    for l in &mut rep.force_levels {
-        l.mean_push_n /= l.samples.max(1) as f64;
-        l.mean_relative_error = if l.samples > 0 { (l.mean_push_n - l.level_n).abs() / l.level_n } else { f64::NAN };
-    }
-    rep.attitude_error_rms_deg = (sum_a2 / n_err.max(1) as f64).sqrt();
+    let wall = start.elapsed().as_secs_f64();
+    let ekf_rejected = last_estimate.map(|e| e.rejected as u64).unwrap_or(0);
+    let mut rep = metrics.finish((driver_rejections, ekf_rejected, bridge.rejections, arm_rejections), wall);
     rep.collisions = plant.outputs().truth.collisions;
-    if let Some(e) = &est.ekf {
-        rep.sensor_rejections += e.stats.rejected();
-    }
     rep.ekf_nees_mean = if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN };
 
     if let Some(ev) = &sc.evaluation {
         let (fsteps, tsteps) = virtual_steps(res);
-        let stats = est.ekf.as_ref().map(|e| e.stats).unwrap_or_default();
+        let stats = ekf.est.ekf.as_ref().map(|e| e.stats).unwrap_or_default();
         let mut er = EstimationReport {
             ekf: eval::figures(&series.t, &series.ekf_f, &series.contact_w, &fsteps, ev),
             ekf_torque_settle_s: eval::settle(&series.t, &series.ekf_t, &tsteps, ev),

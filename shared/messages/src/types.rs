@@ -257,6 +257,9 @@ ros_struct! {
         pub momentum_torque_b_nm: [f64; 3],
         /// Measurements rejected so far (non-finite, out of range, or gated).
         pub rejected: u32,
+        /// The in-flight thrust calibration's scale (1 until it has run): the rotors make this
+        /// many times what the nominal k_f says.
+        pub thrust_scale: f64,
     }
 }
 impl RangeCheck for EstimateState {
@@ -289,12 +292,21 @@ ros_struct! {
         /// The adapted force reference (eq. 36), body frame.
         pub force_ref_b_n: [f64; 3],
         pub phase: u8,
+        /// 0 until the controller has a state to fly on: the bridge keeps the rotors stopped.
+        pub armed: u8,
+        /// The attitude the wrench was computed for (the virtual disturbance of eq. 76 is
+        /// rotated into the body with it).
+        pub q_wb_state: [f64; 4],
+        /// The estimator's thrust scale, passed on to the allocation.
+        pub thrust_scale: f64,
     }
 }
 impl RangeCheck for ControlWrench {
     fn check_ranges(&self) -> Result<(), Invalid> {
         check_range(&self.force_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_b_n")?;
-        check_range(&self.torque_b_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_b_nm")
+        check_range(&self.torque_b_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_b_nm")?;
+        check_unit_quat(&self.q_wb_state, "q_wb_state")?;
+        check_range(&[self.thrust_scale], 0.5, 2.0, "thrust_scale")
     }
 }
 
