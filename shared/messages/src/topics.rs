@@ -62,6 +62,7 @@ macro_rules! for_each_topic {
         $m!($crate::topics::SYSTEM_MODE, $crate::SystemMode);
         $m!($crate::topics::SYSTEM_HEALTH, $crate::SystemHealth);
         $m!($crate::topics::SIM_TRUTH, $crate::SimTruth);
+        $m!($crate::topics::SIM_ACK, $crate::TickAck);
     };
 }
 
@@ -82,6 +83,7 @@ pub const ACTUATORS_COMMAND: Topic<ActuatorsCommand> = Topic::new("actuators/com
 pub const SYSTEM_MODE: Topic<SystemMode> = Topic::new("system/mode");
 pub const SYSTEM_HEALTH: Topic<SystemHealth> = Topic::new("system/health");
 pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth");
+pub const SIM_ACK: Topic<TickAck> = Topic::new("sim/ack");
 
 /// Every topic, in declaration order.
 pub fn all() -> Vec<TopicInfo> {

@@ -414,8 +414,21 @@ impl RangeCheck for SimTruth {
     }
 }
 
+ros_struct! {
+    /// `sim/ack`: in lockstep, a service says it has done everything for a plant tick, so
+    /// the plant may advance (and no subscriber queue ever overflows).
+    pub struct TickAck {
+        pub header: Header,
+        pub tick: u64,
+        /// Who acknowledges (`omav_services::ServiceId`).
+        pub service: u8,
+    }
+}
+impl RangeCheck for TickAck {}
+
 impl_message!(
     SimClock,
+    TickAck,
     HwFt,
     HwMocap,
     HwImu,

@@ -5,9 +5,12 @@
 //! validates every message it receives and counts, never returns, what fails. Nothing here
 //! allocates after the ports are built.
 
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
 use omav_messages::topics::Topic;
 use omav_messages::Message;
 
@@ -30,6 +33,17 @@ pub struct Qos {
 
 /// The QoS every topic uses unless the manifest says otherwise.
 pub const DEFAULT_QOS: Qos = Qos { history_size: 1, subscriber_buffer: 16, max_publishers: 1, max_subscribers: 4, max_nodes: 8, safe_overflow: true };
+
+/// Limits of a process's wake-up event: every process that feeds it holds a notifier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct WakeQos {
+    pub max_notifiers: usize,
+    pub max_listeners: usize,
+    pub max_nodes: usize,
+}
+
+/// The wake-up events' limits: the stack has at most 16 processes.
+pub const WAKE_QOS: WakeQos = WakeQos { max_notifiers: 16, max_listeners: 1, max_nodes: 16 };
 
 /// Prefix of every service name, so the stack's services never collide with another
 /// application's on the same machine.
@@ -78,6 +92,65 @@ struct libc_timespec {
 const CLOCK_MONOTONIC: i32 = 1;
 extern "C" {
     fn clock_gettime(clk: i32, ts: *mut libc_timespec) -> i32;
+}
+
+extern "C" {
+    fn sched_setaffinity(pid: i32, cpusetsize: usize, mask: *const u64) -> i32;
+    fn sched_setscheduler(pid: i32, policy: i32, param: *const i32) -> i32;
+    fn mlockall(flags: i32) -> i32;
+    fn kill(pid: i32, sig: i32) -> i32;
+    fn __errno_location() -> *mut i32;
+}
+const SCHED_FIFO: i32 = 1;
+const MCL_CURRENT: i32 = 1;
+const MCL_FUTURE: i32 = 2;
+/// SIGTERM, for the supervisor's stop.
+pub const SIGTERM: i32 = 15;
+/// SIGKILL, for a child that ignores SIGTERM past its grace time.
+pub const SIGKILL: i32 = 9;
+
+fn errno() -> i32 {
+    // SAFETY: glibc's thread-local errno.
+    unsafe { *__errno_location() }
+}
+
+/// Real-time knobs for this process: pin to a CPU, SCHED_FIFO at a priority, lock memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RtKnobs {
+    pub cpu: Option<usize>,
+    /// 1–99; None keeps the normal scheduler.
+    pub fifo_priority: Option<u8>,
+    pub mlockall: bool,
+}
+
+/// Applies what is permitted and says, for each knob, what happened (an unprivileged
+/// process on a shared machine gets EPERM for SCHED_FIFO and mlockall: reported, not fatal).
+pub fn apply_rt(k: &RtKnobs) -> Vec<String> {
+    let mut report = Vec::new();
+    if let Some(cpu) = k.cpu {
+        let mask: [u64; 16] = core::array::from_fn(|i| if i == cpu / 64 { 1u64 << (cpu % 64) } else { 0 });
+        // SAFETY: the mask lives for the call; pid 0 is this thread.
+        let r = unsafe { sched_setaffinity(0, core::mem::size_of_val(&mask), mask.as_ptr()) };
+        report.push(if r == 0 { format!("cpu affinity {cpu}: applied") } else { format!("cpu affinity {cpu}: not applied (errno {})", errno()) });
+    }
+    if let Some(p) = k.fifo_priority {
+        let param = p as i32;
+        // SAFETY: sched_param is one int; pid 0 is this process.
+        let r = unsafe { sched_setscheduler(0, SCHED_FIFO, &param) };
+        report.push(if r == 0 { format!("SCHED_FIFO {p}: applied") } else { format!("SCHED_FIFO {p}: not permitted (errno {}), normal scheduler", errno()) });
+    }
+    if k.mlockall {
+        // SAFETY: no pointers.
+        let r = unsafe { mlockall(MCL_CURRENT | MCL_FUTURE) };
+        report.push(if r == 0 { "mlockall: applied".to_string() } else { format!("mlockall: not permitted (errno {})", errno()) });
+    }
+    report
+}
+
+/// Sends a signal to a process (the supervisor's stop); false if it is already gone.
+pub fn signal(pid: u32, sig: i32) -> bool {
+    // SAFETY: no pointers.
+    unsafe { kill(pid as i32, sig) == 0 }
 }
 
 /// The names of the services that exist now under `omav/<namespace>/` (all of the stack's
@@ -131,6 +204,30 @@ impl Ports {
             .map_err(|e| RuntimeError::Service { topic: topic.name, reason: format!("{e:?}") })
     }
 
+    fn wake_service(&self, process: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
+        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/wake/{process}") } else { format!("{SERVICE_PREFIX}/{}/wake/{process}", self.namespace) };
+        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: "wake", reason: format!("{e:?}") })?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(WAKE_QOS.max_notifiers)
+            .max_listeners(WAKE_QOS.max_listeners)
+            .max_nodes(WAKE_QOS.max_nodes)
+            .open_or_create()
+            .map_err(|e| RuntimeError::Service { topic: "wake", reason: format!("{e:?}") })
+    }
+
+    /// This process's wake-up event: whoever publishes what it consumes notifies it.
+    pub fn wake_listener(&self, process: &str) -> Result<Listener<ipc::Service>, RuntimeError> {
+        self.wake_service(process)?.listener_builder().create().map_err(|e| RuntimeError::Port { topic: "wake", reason: format!("{e:?}") })
+    }
+
+    /// A notifier on another process's wake-up event.
+    pub fn waker(&self, process: &str) -> Result<Waker, RuntimeError> {
+        let n = self.wake_service(process)?.notifier_builder().create().map_err(|e| RuntimeError::Port { topic: "wake", reason: format!("{e:?}") })?;
+        Ok(Waker { inner: n })
+    }
+
     pub fn publisher<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedPublisher<M>, RuntimeError> {
         let s = self.service(topic, q)?;
         let p = s.publisher_builder().create().map_err(|e| RuntimeError::Port { topic: topic.name, reason: format!("{e:?}") })?;
@@ -148,6 +245,70 @@ impl Ports {
     }
 }
 
+/// Wakes one consumer process after something it reads was published.
+pub struct Waker {
+    inner: Notifier<ipc::Service>,
+}
+
+impl Waker {
+    pub fn wake(&self) -> Result<(), RuntimeError> {
+        self.inner.notify().map(|_| ()).map_err(|e| RuntimeError::Io { topic: "wake", reason: format!("{e:?}") })
+    }
+}
+
+/// Why a service loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoopEnd {
+    /// SIGINT (Ctrl-C).
+    Interrupt,
+    /// SIGTERM (the supervisor's stop).
+    Terminate,
+    /// The step asked to stop (its work is done).
+    Done,
+}
+
+/// The service loop: a WaitSet with the process's wake-up event and an interval attached;
+/// `step` runs on every wake-up (an event or the interval) and returns false when the
+/// service's work is done. SIGINT and SIGTERM end the loop cleanly: the caller's ports drop
+/// after it returns, and iceoryx2 removes what they held.
+pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Listener<ipc::Service>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+    let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
+    let _event = ws.attach_notification(wake).map_err(|e| RuntimeError::Node(format!("waitset attach: {e:?}")))?;
+    let _tick = ws.attach_interval(interval).map_err(|e| RuntimeError::Node(format!("waitset interval: {e:?}")))?;
+    let mut failure = None;
+    let mut done = false;
+    loop {
+        let r = ws
+            .wait_and_process_once(|_id| {
+                // Empty the event's counter; the step drains every subscriber anyway.
+                let _ = wake.try_wait(|_| {});
+                match step() {
+                    Ok(true) => CallbackProgression::Continue,
+                    Ok(false) => {
+                        done = true;
+                        CallbackProgression::Stop
+                    }
+                    Err(e) => {
+                        failure = Some(e);
+                        CallbackProgression::Stop
+                    }
+                }
+            })
+            .map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
+        if let Some(e) = failure {
+            return Err(e);
+        }
+        if done {
+            return Ok(LoopEnd::Done);
+        }
+        match r {
+            WaitSetRunResult::Interrupt => return Ok(LoopEnd::Interrupt),
+            WaitSetRunResult::TerminationRequest => return Ok(LoopEnd::Terminate),
+            _ => {}
+        }
+    }
+}
+
 /// Publishes one topic; stamps `seq` (+1 per message) and `publish_ns`.
 pub struct TypedPublisher<M: Message> {
     inner: Publisher<ipc::Service, M, ()>,
@@ -162,6 +323,12 @@ impl<M: Message> TypedPublisher<M> {
         let h = msg.header_mut();
         h.seq = self.seq;
         h.publish_ns = monotonic_ns();
+        self.send_as_is(msg)
+    }
+
+    /// Sends `msg` with its header as the caller set it (the lockstep mode keeps the
+    /// simulated stamps, so the payloads equal an in-process run's).
+    pub fn send_as_is(&mut self, msg: M) -> Result<(), RuntimeError> {
         self.inner.send_copy(msg).map_err(|e| RuntimeError::Io { topic: self.topic, reason: format!("{e:?}") })?;
         Ok(())
     }

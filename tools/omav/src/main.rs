@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 mod plot;
 mod svg;
+mod up;
 
 #[derive(Parser)]
 #[command(name = "omav", version, about = "OMAV interaction flight stack")]
@@ -51,6 +52,55 @@ enum Cmd {
         /// Directory to write the figures into (created if absent).
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Bring up the process set from a manifest (every service its own process) and report
+    /// the figures, as `omav experiment` does.
+    Up {
+        #[arg(long, default_value = "deploy/sim.toml")]
+        manifest: PathBuf,
+        /// Scenario (default: the manifest's).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Real time: stop after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The plant advances only when every service is done with a tick: the figures equal
+        /// `omav experiment`'s.
+        #[arg(long)]
+        lockstep: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// List every topic with its payload type and size (what a manifest must declare).
+    Topics,
+    /// Run one service of the process set (what `omav up` starts).
+    Service {
+        name: String,
+        #[arg(long)]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// iceoryx2 namespace of the run.
+        #[arg(long, default_value = "")]
+        namespace: String,
+        #[arg(long)]
+        lockstep: bool,
+        /// Where end-of-run counters and the recorder's MCAP go.
+        #[arg(long, default_value = ".")]
+        run_dir: PathBuf,
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Pin to this CPU.
+        #[arg(long)]
+        cpu: Option<usize>,
+        /// SCHED_FIFO priority (1-99).
+        #[arg(long)]
+        priority: Option<u8>,
+        /// Lock the process's memory (mlockall).
+        #[arg(long)]
+        mlockall: bool,
     },
 }
 
@@ -158,6 +208,18 @@ fn main() -> std::process::ExitCode {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
+        Cmd::Topics => {
+            for t in omav_messages::topics::all() {
+                println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
+            }
+            Ok(())
+        }
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json }),
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall } => up::service(
+            &name,
+            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration },
+            &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall },
+        ),
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

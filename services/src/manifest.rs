@@ -1,0 +1,140 @@
+//! The manifest (`deploy/sim.toml`, `deploy/nuc.toml`): which services run, with which
+//! arguments, CPU and priority, what each publishes and subscribes, each topic's type, size,
+//! rate and deadline, and what happens when a service fails. Checked once at launch; every
+//! error names the file and the key.
+
+use omav_models::params::{load_toml, within, Check, KeyError, ParamError, ParamErrorKind};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Services a manifest may list.
+pub const MAX_MANIFEST_SERVICES: usize = 16;
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub run: RunSection,
+    pub service: Vec<ServiceEntry>,
+    pub topic: Vec<TopicEntry>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Scenario run when `omav up` is given none (relative to the manifest).
+    pub scenario: String,
+    /// The vehicle's hardware sources (documentation of intent until the drivers exist):
+    /// "sim" reads the plant's `hw/*` topics.
+    pub source: String,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Criticality {
+    /// Its loss is a failsafe.
+    Critical,
+    /// Its loss degrades the run (the recorder).
+    Optional,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    Never,
+    OnFailure,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServiceEntry {
+    pub name: String,
+    /// Extra arguments to `omav service NAME`.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Its loop rate (Hz), for the record and the deadline check.
+    pub rate_hz: f64,
+    pub criticality: Criticality,
+    pub restart: Restart,
+    /// CPU to pin it to (None: any).
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority 1–99 (0: the normal scheduler).
+    pub priority: u8,
+    pub publishes: Vec<String>,
+    pub subscribes: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TopicEntry {
+    pub name: String,
+    /// The payload's type name and size: checked against the code's.
+    #[serde(rename = "type")]
+    pub type_name: String,
+    pub size_bytes: usize,
+    pub rate_hz: f64,
+    /// A gap longer than this between two samples is a deadline miss (ms).
+    pub deadline_ms: f64,
+}
+
+impl Check for Manifest {
+    fn check(&self) -> Result<(), KeyError> {
+        if self.service.is_empty() || self.service.len() > MAX_MANIFEST_SERVICES {
+            return Err(KeyError { key: "service".into(), msg: format!("between 1 and {MAX_MANIFEST_SERVICES} services") });
+        }
+        for (i, s) in self.service.iter().enumerate() {
+            let k = |key: &str| format!("service[{i}].{key}");
+            if !crate::SERVICES.contains(&s.name.as_str()) {
+                return Err(KeyError { key: k("name"), msg: format!("no service `{}` (there are: {})", s.name, crate::SERVICES.join(", ")) });
+            }
+            if self.service[..i].iter().any(|o| o.name == s.name) {
+                return Err(KeyError { key: k("name"), msg: format!("`{}` is listed twice", s.name) });
+            }
+            within(&k("rate_hz"), s.rate_hz, 0.1, 10_000.0)?;
+            if s.priority > 99 {
+                return Err(KeyError { key: k("priority"), msg: format!("SCHED_FIFO priorities are 1-99, 0 = normal (got {})", s.priority) });
+            }
+            for (j, t) in s.publishes.iter().chain(&s.subscribes).enumerate() {
+                if !self.topic.iter().any(|e| &e.name == t) {
+                    return Err(KeyError { key: k(&format!("publishes/subscribes[{j}]")), msg: format!("topic `{t}` is not declared in [[topic]]") });
+                }
+            }
+            for (j, t) in s.subscribes.iter().enumerate() {
+                if !self.service.iter().any(|o| o.name != s.name && o.publishes.contains(t)) {
+                    return Err(KeyError { key: k(&format!("subscribes[{j}]")), msg: format!("nothing in the manifest publishes `{t}`") });
+                }
+            }
+        }
+        for (i, t) in self.topic.iter().enumerate() {
+            let k = |key: &str| format!("topic[{i}].{key}");
+            let Some(info) = omav_messages::topics::find(&t.name) else {
+                return Err(KeyError { key: k("name"), msg: format!("no topic `{}` in the message set", t.name) });
+            };
+            if info.type_name != t.type_name {
+                return Err(KeyError { key: k("type"), msg: format!("`{}` carries {}, not {}", t.name, info.type_name, t.type_name) });
+            }
+            if info.size_bytes != t.size_bytes {
+                return Err(KeyError { key: k("size_bytes"), msg: format!("{} is {} bytes, not {}", info.type_name, info.size_bytes, t.size_bytes) });
+            }
+            within(&k("rate_hz"), t.rate_hz, 0.0, 10_000.0)?;
+            within(&k("deadline_ms"), t.deadline_ms, 0.1, 60_000.0)?;
+        }
+        Ok(())
+    }
+}
+
+/// A manifest read and checked, with the scenario's path resolved.
+#[derive(Debug, Clone)]
+pub struct LoadedManifest {
+    pub path: PathBuf,
+    pub manifest: Manifest,
+    pub scenario: PathBuf,
+}
+
+pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
+    let manifest: Manifest = load_toml(path)?;
+    let scenario = path.parent().unwrap_or(Path::new(".")).join(&manifest.run.scenario);
+    if !scenario.exists() {
+        return Err(ParamError { file: path.to_path_buf(), key: "run.scenario".into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", scenario.display())) });
+    }
+    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario })
+}

@@ -1,0 +1,162 @@
+//! `omav up`: the supervisor. Reads and checks the manifest, spawns every service as its own
+//! process (`omav service NAME ...`), gathers the figures from the topics while they run,
+//! stops them cleanly (SIGTERM, then SIGKILL past a grace time), and checks that no process
+//! and no iceoryx2 service is left behind.
+
+use anyhow::{bail, Context, Result};
+use omav_services::{manifest, ServiceArgs};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+/// How long a service may take to exit after its work is done, or after SIGTERM.
+const GRACE: Duration = Duration::from_secs(10);
+
+pub struct UpOptions {
+    pub manifest: PathBuf,
+    pub scenario: Option<PathBuf>,
+    pub duration_s: Option<f64>,
+    pub seed: u64,
+    pub lockstep: bool,
+    pub json: bool,
+}
+
+struct Running {
+    name: String,
+    child: Child,
+}
+
+fn wait_all(children: &mut [Running], deadline: Instant) -> Vec<(String, Option<i32>)> {
+    let mut out = Vec::new();
+    for r in children.iter_mut() {
+        let status = loop {
+            match r.child.try_wait() {
+                Ok(Some(s)) => break s.code(),
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                _ => {
+                    omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+                    let t = Instant::now() + GRACE;
+                    let s = loop {
+                        match r.child.try_wait() {
+                            Ok(Some(s)) => break s.code(),
+                            Ok(None) if Instant::now() < t => std::thread::sleep(Duration::from_millis(5)),
+                            _ => {
+                                let _ = r.child.kill();
+                                break r.child.wait().ok().and_then(|s| s.code());
+                            }
+                        }
+                    };
+                    break s;
+                }
+            }
+        };
+        out.push((r.name.clone(), status));
+    }
+    out
+}
+
+fn counter(dir: &Path, name: &str, key: &str) -> u64 {
+    std::fs::read_to_string(dir.join(format!("{name}.json")))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get(key).and_then(|x| x.as_u64()))
+        .unwrap_or(0)
+}
+
+pub fn up(o: &UpOptions) -> Result<()> {
+    let m = manifest::load(&o.manifest)?;
+    let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
+    let res = omav_experiment::resolve(&scenario)?;
+    if !o.lockstep {
+        bail!("real-time mode is not implemented yet: run with --lockstep");
+    }
+    let namespace = format!("up{}", std::process::id());
+    let run_dir = std::env::temp_dir().join(format!("omav-{namespace}"));
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    let args = ServiceArgs { scenario: scenario.clone(), seed: o.seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s: o.duration_s };
+    let exe = std::env::current_exe().context("cannot find the omav executable")?;
+    let start = Instant::now();
+    let mut children = Vec::new();
+    for s in &m.manifest.service {
+        let mut cmd = Command::new(&exe);
+        cmd.arg("service").arg(&s.name).arg("--scenario").arg(&scenario).arg("--seed").arg(o.seed.to_string()).arg("--namespace").arg(&namespace).arg("--run-dir").arg(&run_dir);
+        if o.lockstep {
+            cmd.arg("--lockstep");
+        }
+        if let Some(c) = s.cpu {
+            cmd.arg("--cpu").arg(c.to_string());
+        }
+        if s.priority > 0 {
+            cmd.arg("--priority").arg(s.priority.to_string());
+        }
+        cmd.args(&s.args);
+        let child = cmd.spawn().with_context(|| format!("cannot start service {}", s.name))?;
+        children.push(Running { name: s.name.clone(), child });
+    }
+    // The figures, from the topics, on a thread of this process; this thread watches the
+    // children and stops the run when one fails.
+    let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let collector = {
+        let (res, args, abort) = (res.clone(), args.clone(), abort.clone());
+        std::thread::spawn(move || omav_services::collector::collect(&res, &args, &abort))
+    };
+    while !collector.is_finished() {
+        if children.iter_mut().any(|r| matches!(r.child.try_wait(), Ok(Some(s)) if !s.success())) {
+            abort.store(true, std::sync::atomic::Ordering::Relaxed);
+            for r in &children {
+                omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let collected = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))?;
+    // Every service but the recorder ends with the scenario; the recorder on SIGTERM.
+    let (mut rec, mut rest): (Vec<Running>, Vec<Running>) = children.into_iter().partition(|r| r.name == "recorder");
+    let mut statuses = wait_all(&mut rest, Instant::now() + GRACE);
+    for r in &rec {
+        omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+    }
+    statuses.extend(wait_all(&mut rec, Instant::now() + GRACE));
+    let wall = start.elapsed().as_secs_f64();
+    let (metrics, end) = collected?;
+    let failed: Vec<String> = statuses.iter().filter(|(_, c)| *c != Some(0)).map(|(n, c)| format!("{n} ({c:?})")).collect();
+    let leftover = omav_runtime::live_services(&namespace).unwrap_or_default();
+
+    let rejections = (
+        counter(&run_dir, "ft-driver", "rejections") + counter(&run_dir, "imu-driver", "rejections") + counter(&run_dir, "mocap-driver", "rejections"),
+        counter(&run_dir, "ekf", "rejected"),
+        counter(&run_dir, "actuator-bridge", "rejections"),
+        counter(&run_dir, "plant", "arm_rejections"),
+    );
+    let report = metrics.finish(rejections, wall);
+    let mut v = report.to_json();
+    v["mode"] = if o.lockstep { "lockstep" } else { "real time" }.into();
+    v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
+    v["mcap"] = run_dir.join("run.mcap").display().to_string().into();
+    v["leftover_services"] = leftover.clone().into();
+    v["end"] = format!("{end:?}").into();
+    if o.json {
+        println!("{v}");
+    } else {
+        println!("omav up ({}): {} services, {:.1} s simulated in {:.2} s", if o.lockstep { "lockstep" } else { "real time" }, statuses.len(), report.duration_s, wall);
+        println!("  position error rms {:.4} m, attitude error max {:.2} deg, collisions {}", report.position_error_rms_m, report.attitude_error_max_deg, report.collisions);
+        println!("  log: {}", run_dir.join("run.mcap").display());
+    }
+    if !failed.is_empty() {
+        bail!("services failed: {}", failed.join(", "));
+    }
+    if !leftover.is_empty() {
+        bail!("iceoryx2 services left behind: {}", leftover.join(", "));
+    }
+    Ok(())
+}
+
+/// `omav service NAME`: one service in this process (what the supervisor execs).
+pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) -> Result<()> {
+    for line in omav_runtime::apply_rt(knobs) {
+        eprintln!("{name}: {line}");
+    }
+    omav_services::run(name, args).with_context(|| format!("service {name}"))?;
+    Ok(())
+}
