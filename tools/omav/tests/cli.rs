@@ -111,10 +111,17 @@ fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
     std::fs::create_dir_all(log.parent().unwrap()).unwrap();
     let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "3", "--log", log.to_str().unwrap()]);
     assert_eq!(o.code, 0, "{}", o.stderr);
+    let stats = check_log(&log);
+    assert!(stats > 100_000, "{stats}");
+}
+
+/// Reads an MCAP back: a schema (ros2msg, CDR) on every channel, a Statistics record, every
+/// message decodes, no sequence gap per channel (MCAP's nor the header's), the run metadata.
+/// Returns the message count.
+fn check_log(log: &Path) -> u64 {
     let bytes = std::fs::read(&log).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().expect("summary section");
     let stats = summary.stats.as_ref().expect("a Statistics record");
-    assert!(stats.message_count > 100_000, "{}", stats.message_count);
     for ch in summary.channels.values() {
         let s = ch.schema.as_ref().unwrap_or_else(|| panic!("channel {} has no schema", ch.topic));
         assert_eq!(s.encoding, "ros2msg");
@@ -144,5 +151,51 @@ fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
     let meta: Vec<&str> = summary.metadata_indexes.iter().map(|m| m.name.as_str()).collect();
     for k in ["run", "scenario", "params"] {
         assert!(meta.contains(&k), "metadata {k} missing: {meta:?}");
+    }
+    n
+}
+
+#[test]
+fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behind() {
+    for seed in ["1", "2"] {
+        let a = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", seed]));
+        let o = omav(&["up", "--lockstep", "--scenario", "deploy/scenarios/hover.toml", "--json", "--seed", seed]);
+        let mut b = json(&o);
+        // Every service ran as its own process and none is left, nor any iceoryx2 service.
+        let procs: Vec<String> = b["processes"].as_array().unwrap().iter().map(|p| p.as_str().unwrap().to_string()).collect();
+        for s in ["plant", "ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "actuator-bridge", "recorder"] {
+            assert!(procs.iter().any(|p| p == s), "{s} did not run: {procs:?}");
+        }
+        assert_eq!(b["leftover_services"], serde_json::json!([]), "{}", o.stdout);
+        let log = PathBuf::from(b["mcap"].as_str().unwrap());
+        assert!(check_log(&log) > 100_000);
+        std::fs::remove_dir_all(log.parent().unwrap()).ok();
+        let m = b.as_object_mut().unwrap();
+        for k in ["mode", "processes", "mcap", "leftover_services", "end"] {
+            m.remove(k);
+        }
+        assert_eq!(without_timing(a), without_timing(b), "seed {seed}");
+    }
+}
+
+#[test]
+fn a_bad_manifest_is_an_error_naming_file_and_key() {
+    let text = std::fs::read_to_string(root().join("deploy/sim.toml")).unwrap();
+    let cases = [
+        ("unknown key", text.replacen("rate_hz = 1000.0", "rate_hz = 1000.0\nrat_hz = 3", 1), "rat_hz"),
+        ("no publisher", text.replacen("publishes = [\"sensors/ft\", \"sim/ack\"]", "publishes = [\"sim/ack\"]", 1), "publishes `sensors/ft`"),
+        ("wrong size", text.replacen("size_bytes = 88", "size_bytes = 87", 1), "size_bytes"),
+        ("wrong type", text.replacen("type = \"SimClock\"", "type = \"SimTruth\"", 1), "type"),
+        ("unknown service", text.replacen("name = \"ekf\"", "name = \"ekff\"", 1), "ekff"),
+    ];
+    for (what, t, key) in cases {
+        assert_ne!(t, text, "{what}: the edit did not apply");
+        let p = root().join(format!("deploy/.test_manifest_{}.toml", std::process::id()));
+        std::fs::write(&p, t).unwrap();
+        let o = omav(&["up", "--lockstep", "--manifest", p.to_str().unwrap(), "--json"]);
+        std::fs::remove_file(&p).unwrap();
+        assert_eq!(o.code, 2, "{what}: {}", o.stderr);
+        assert!(o.stderr.contains(".test_manifest_") && o.stderr.contains(key), "{what}: {}", o.stderr);
+        assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
     }
 }
