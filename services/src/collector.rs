@@ -80,3 +80,104 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
     })?;
     Ok((metrics, end))
 }
+
+/// What the real-time collector measured beside the figures.
+pub struct RtFigures {
+    /// Per hop (µs): ekf = its estimate after the tick's clock; controller = its wrench after
+    /// the estimate; bridge = its command after the wrench.
+    pub hops: [(&'static str, crate::realtime::Histogram); 3],
+    /// Per topic: gaps between two samples longer than the manifest's deadline.
+    pub deadline_misses: Vec<(String, u64)>,
+}
+
+/// Slots for matching messages of the same control tick by stamp.
+const STAMP_SLOTS: usize = 64;
+
+/// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
+/// the deadline misses of the topics it watches, until `abort` (the plant has finished).
+pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)], abort: &std::sync::atomic::AtomicBool) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
+    use crate::realtime::Histogram;
+    let me = "collector";
+    let p = Ports::new("omav-collector", &args.namespace)?;
+    let wake = p.wake_listener(me)?;
+    let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(ServiceError::Plant)?;
+    let mut metrics = Metrics::new(res, args.seed, &plant);
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
+    let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
+    let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
+    let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
+    let mut acks = Acks::new(&p, ServiceId::Collector, me)?;
+    let dl = |name: &str| deadlines.iter().find(|(n, _)| n == name).map(|(_, ms)| (*ms * 1e6) as u64).unwrap_or(u64::MAX);
+    let watched = ["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"];
+    let limits: Vec<u64> = watched.iter().map(|n| dl(n)).collect();
+    let mut last = [0u64; 5];
+    let mut misses = [0u64; 5];
+    let mut gap = |i: usize, publish_ns: u64| {
+        if last[i] != 0 && publish_ns.saturating_sub(last[i]) > limits[i] {
+            misses[i] += 1;
+        }
+        last[i] = publish_ns;
+    };
+    let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
+    let slot = |stamp: u64| ((stamp / dt_ns) as usize) % STAMP_SLOTS;
+    let mut clock_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
+    let mut est_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
+    let mut cw_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
+    let (mut h_ekf, mut h_ctrl, mut h_bridge) = (Histogram::new(), Histogram::new(), Histogram::new());
+    let mut truth: Option<SimTruth> = None;
+    let mut est: Option<EstimateState> = None;
+    let mut seen = false;
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        if abort.load(std::sync::atomic::Ordering::Relaxed) {
+            return Ok(false);
+        }
+        if !seen {
+            acks.ack(READY_TICK)?;
+        }
+        drain(&mut s_clock, |c| {
+            seen = true;
+            gap(0, c.header.publish_ns);
+            clock_pub[slot(c.header.stamp_ns)] = (c.header.stamp_ns, c.header.publish_ns);
+        })?;
+        drain(&mut s_truth, |x| {
+            gap(1, x.header.publish_ns);
+            metrics.tick(&x);
+            truth = Some(x);
+        })?;
+        drain(&mut s_est, |e| {
+            gap(2, e.header.publish_ns);
+            let (st, pb) = clock_pub[slot(e.header.stamp_ns)];
+            if st == e.header.stamp_ns {
+                h_ekf.add_ns(e.header.publish_ns.saturating_sub(pb));
+            }
+            est_pub[slot(e.header.stamp_ns)] = (e.header.stamp_ns, e.header.publish_ns);
+            est = Some(e);
+        })?;
+        drain(&mut s_cw, |w| {
+            gap(3, w.header.publish_ns);
+            let (st, pb) = est_pub[slot(w.header.stamp_ns)];
+            if st == w.header.stamp_ns {
+                h_ctrl.add_ns(w.header.publish_ns.saturating_sub(pb));
+            }
+            cw_pub[slot(w.header.stamp_ns)] = (w.header.stamp_ns, w.header.publish_ns);
+        })?;
+        drain(&mut s_cmd, |c| {
+            gap(4, c.header.publish_ns);
+            let (st, pb) = cw_pub[slot(c.header.stamp_ns)];
+            if st == c.header.stamp_ns {
+                h_bridge.add_ns(c.header.publish_ns.saturating_sub(pb));
+            }
+            if let Some(tr) = &truth {
+                let time = (c.header.stamp_ns / dt_ns) as f64 * (1.0 / res.plant.integration.rate_hz);
+                metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref());
+            }
+        })?;
+        Ok(true)
+    })?;
+    let rt = RtFigures {
+        hops: [("ekf", h_ekf), ("controller", h_ctrl), ("actuator-bridge", h_bridge)],
+        deadline_misses: watched.iter().zip(misses).map(|(n, m)| (n.to_string(), m)).collect(),
+    };
+    Ok((metrics, rt, end))
+}

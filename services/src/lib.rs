@@ -17,6 +17,7 @@
 
 pub mod collector;
 pub mod manifest;
+pub mod realtime;
 pub mod services;
 
 use omav_messages::topics as t;

@@ -47,6 +47,9 @@ fn bit(id: ServiceId) -> u32 {
 
 /// `plant`: the simulator standing in for the vehicle.
 pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    if !args.lockstep {
+        return crate::realtime::plant(res, args);
+    }
     let me = "plant";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
@@ -155,6 +158,9 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
 macro_rules! driver_service {
     ($fn_name:ident, $name:literal, $id:expr, $core:ty, $hw_topic:expr, $s_topic:expr) => {
         pub fn $fn_name(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+            if !args.lockstep {
+                return crate::realtime::$fn_name(res, args);
+            }
             let me = $name;
             let p = ports(args, me)?;
             let wake = p.wake_listener(me)?;
@@ -198,6 +204,9 @@ driver_service!(mocap_driver, "mocap-driver", ServiceId::MocapDriver, omav_drive
 
 /// `ekf`: the unified EKF (and the momentum observers) on the drivers' output.
 pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    if !args.lockstep {
+        return crate::realtime::ekf(res, args);
+    }
     let me = "ekf";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
@@ -281,6 +290,9 @@ pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
 
 /// `trajectory`: samples the task file at the control rate into `reference/setpoint`.
 pub fn trajectory(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    if !args.lockstep {
+        return crate::realtime::trajectory(res, args);
+    }
     let me = "trajectory";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
@@ -316,6 +328,9 @@ pub fn trajectory(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Service
 
 /// `controller`: the hybrid force-motion controller.
 pub fn controller(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    if !args.lockstep {
+        return crate::realtime::controller(res, args);
+    }
     let me = "controller";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
@@ -372,6 +387,9 @@ pub fn controller(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Service
 
 /// `actuator-bridge`: allocation, the last check, `hw/actuators`.
 pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    if !args.lockstep {
+        return crate::realtime::bridge(res, args);
+    }
     let me = "actuator-bridge";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;

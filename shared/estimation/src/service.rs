@@ -290,7 +290,9 @@ impl Estimator {
                 j -= 1;
             }
         }
-        let mut origin = u64::MAX;
+        // The estimate's origin: the newest sample it includes (end-to-end latency is measured
+        // from there to the actuator frame the estimate leads to).
+        let mut origin = 0u64;
         if self.ekf.is_none() {
             // Initialise from the newest mocap frame and the gyro, at the frame's stamp.
             let init = (0..n).rev().find_map(|i| match self.pending[i] {
@@ -314,7 +316,7 @@ impl Estimator {
         }
         for i in 0..n {
             let m = self.pending[i].take().unwrap();
-            origin = origin.min(m.origin());
+            origin = origin.max(m.origin());
             self.apply(&m);
         }
 
@@ -341,7 +343,7 @@ impl Estimator {
         }
         let (mf, mt) = self.observers[0].as_ref().map(|o| (o.force_w, o.torque_b)).unwrap_or((V3::zeros(), V3::zeros()));
         Some(EstimateState {
-            header: Header { seq: self.seq, stamp_ns: t_ns, origin_ns: if origin == u64::MAX { t_ns } else { origin }, publish_ns: t_ns },
+            header: Header { seq: self.seq, stamp_ns: t_ns, origin_ns: if origin == 0 { t_ns } else { origin }, publish_ns: t_ns },
             position_w_m: arr3(&x.r),
             q_wb: quat_to_wxyz(&x.q),
             velocity_w_mps: arr3(&x.v),

@@ -67,9 +67,6 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
     let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
-    if !o.lockstep {
-        bail!("real-time mode is not implemented yet: run with --lockstep");
-    }
     let namespace = format!("up{}", std::process::id());
     let run_dir = std::env::temp_dir().join(format!("omav-{namespace}"));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
@@ -83,6 +80,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         if o.lockstep {
             cmd.arg("--lockstep");
         }
+        if let Some(d) = o.duration_s {
+            cmd.arg("--duration").arg(d.to_string());
+        }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
         }
@@ -92,6 +92,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         cmd.args(&s.args);
         let child = cmd.spawn().with_context(|| format!("cannot start service {}", s.name))?;
         children.push(Running { name: s.name.clone(), child });
+    }
+    if !o.lockstep {
+        return up_realtime(o, &m, &res, &args, children, start);
     }
     // The figures, from the topics, on a thread of this process; this thread watches the
     // children and stops the run when one fails.
@@ -144,6 +147,80 @@ pub fn up(o: &UpOptions) -> Result<()> {
         println!("  log: {}", run_dir.join("run.mcap").display());
     }
     if !failed.is_empty() {
+        bail!("services failed: {}", failed.join(", "));
+    }
+    if !leftover.is_empty() {
+        bail!("iceoryx2 services left behind: {}", leftover.join(", "));
+    }
+    Ok(())
+}
+
+/// Real time: the plant ends the run (after `--duration` or the scenario); then the rest get
+/// SIGTERM. Reports the latencies and deadline misses beside the figures.
+fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, mut children: Vec<Running>, start: Instant) -> Result<()> {
+    let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
+    let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let collector = {
+        let (res, args, abort) = (res.clone(), args.clone(), abort.clone());
+        std::thread::spawn(move || omav_services::collector::collect_rt(&res, &args, &deadlines, &abort))
+    };
+    let plant_idx = children.iter().position(|r| r.name == "plant").context("the manifest has no plant")?;
+    let mut failed_early = false;
+    loop {
+        if matches!(children[plant_idx].child.try_wait(), Ok(Some(_))) {
+            break;
+        }
+        if children.iter_mut().any(|r| matches!(r.child.try_wait(), Ok(Some(s)) if !s.success())) {
+            failed_early = true;
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    abort.store(true, std::sync::atomic::Ordering::Relaxed);
+    for r in &children {
+        omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+    }
+    let statuses = wait_all(&mut children, Instant::now() + GRACE);
+    let wall = start.elapsed().as_secs_f64();
+    let (metrics, rt, end) = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))??;
+    let failed: Vec<String> = statuses.iter().filter(|(_, c)| *c != Some(0)).map(|(n, c)| format!("{n} ({c:?})")).collect();
+    let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
+    let dir = &args.run_dir;
+    let rejections = (
+        counter(dir, "ft-driver", "rejections") + counter(dir, "imu-driver", "rejections") + counter(dir, "mocap-driver", "rejections"),
+        counter(dir, "ekf", "rejected"),
+        counter(dir, "actuator-bridge", "rejections"),
+        counter(dir, "plant", "arm_rejections"),
+    );
+    let mut report = metrics.finish(rejections, wall);
+    let plant: serde_json::Value = std::fs::read_to_string(dir.join("plant.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
+    report.duration_s = plant["ticks"].as_f64().unwrap_or(0.0) / res.plant.integration.rate_hz;
+    report.realtime_factor = report.duration_s / wall.max(1e-9);
+    let mut v = report.to_json();
+    v["mode"] = "real time".into();
+    v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
+    v["late_ticks"] = plant["late_ticks"].clone();
+    let mut hops = serde_json::Map::new();
+    for (n, h) in &rt.hops {
+        hops.insert(n.to_string(), h.json());
+    }
+    v["latency_hops_us"] = hops.into();
+    let misses: u64 = rt.deadline_misses.iter().map(|(_, n)| n).sum();
+    v["deadline_misses"] = misses.into();
+    v["deadline_misses_by_topic"] = rt.deadline_misses.iter().map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
+    v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
+    v["mcap"] = dir.join("run.mcap").display().to_string().into();
+    v["leftover_services"] = leftover.clone().into();
+    v["end"] = format!("{end:?}").into();
+    if o.json {
+        println!("{v}");
+    } else {
+        println!("omav up (real time): {} services, {:.1} s", statuses.len(), report.duration_s);
+        println!("  latency e2e p50 {} us, p99 {} us, max {} us; deadline misses {misses}", v["latency_e2e_us"]["p50"], v["latency_e2e_us"]["p99"], v["latency_e2e_us"]["max"]);
+        println!("  position error rms {:.4} m, collisions {}", report.position_error_rms_m, report.collisions);
+        println!("  log: {}", dir.join("run.mcap").display());
+    }
+    if failed_early || !failed.is_empty() {
         bail!("services failed: {}", failed.join(", "));
     }
     if !leftover.is_empty() {

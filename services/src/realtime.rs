@@ -1,0 +1,390 @@
+//! Real-time mode: the plant ticks on CLOCK_MONOTONIC at its rate and stamps each raw frame's
+//! `origin_ns` with the monotonic time it left; every other service reacts to what arrives,
+//! without acknowledgements. The plant measures the end-to-end latency on each actuator frame
+//! it receives: now − the origin of the newest sample behind it.
+
+use crate::{drain, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use omav_estimation::Meas;
+use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
+use omav_experiment::{control_period, joint_state, plant_config, plant_control_inputs, Resolved};
+use omav_messages::topics as t;
+use omav_messages::*;
+use omav_models::Arm;
+use omav_plant::Plant;
+use omav_runtime::{monotonic_ns, run_loop, LoopEnd, Ports};
+
+/// The plant's wake-up interval: ticks start up to this late (an actuator frame wakes it at
+/// once, so the latency it measures is not held up by its own sleep).
+const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_micros(100);
+/// Below this much time to the next tick the plant sleeps rather than return to its WaitSet
+/// (0: it always returns, so an arriving frame is seen at once).
+const SPIN_NS: u64 = 0;
+
+/// Latencies in 1 µs buckets up to 100 ms (one more bucket holds everything slower),
+/// allocated once.
+pub struct Histogram {
+    counts: Vec<u32>,
+    pub max_us: u64,
+    pub n: u64,
+}
+
+impl Histogram {
+    pub const BUCKETS: usize = 100_000;
+
+    pub fn new() -> Self {
+        Self { counts: vec![0; Self::BUCKETS + 1], max_us: 0, n: 0 }
+    }
+
+    pub fn add_ns(&mut self, ns: u64) {
+        let us = ns / 1000;
+        self.counts[(us as usize).min(Self::BUCKETS)] += 1;
+        self.max_us = self.max_us.max(us);
+        self.n += 1;
+    }
+
+    /// The q-quantile (µs), 0 when empty.
+    pub fn quantile_us(&self, q: f64) -> u64 {
+        if self.n == 0 {
+            return 0;
+        }
+        let target = ((self.n as f64) * q).ceil().max(1.0) as u64;
+        let mut acc = 0u64;
+        for (i, c) in self.counts.iter().enumerate() {
+            acc += *c as u64;
+            if acc >= target {
+                return i as u64;
+            }
+        }
+        self.max_us
+    }
+
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::json!({"p50": self.quantile_us(0.5), "p99": self.quantile_us(0.99), "p999": self.quantile_us(0.999), "max": self.max_us, "samples": self.n})
+    }
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn ports(args: &ServiceArgs, me: &str) -> Result<Ports, ServiceError> {
+    Ok(Ports::new(&format!("omav-{me}"), &args.namespace)?)
+}
+
+/// Readiness until the first clock: the plant starts when every service is connected.
+fn poke(seen: bool, acks: &mut Acks) -> Result<(), omav_runtime::RuntimeError> {
+    if !seen {
+        acks.ack(READY_TICK)?;
+    }
+    Ok(())
+}
+
+pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "plant";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut plant = Plant::new(&plant_config(res, args.seed)).map_err(ServiceError::Plant)?;
+    let mut o_clock = Out::new(&p, &t::SIM_CLOCK, &TOPIC_QOS, false, me)?;
+    let mut o_ft = Out::new(&p, &t::HW_FT, &TOPIC_QOS, false, me)?;
+    let mut o_imu = Out::new(&p, &t::HW_IMU, &TOPIC_QOS, false, me)?;
+    let mut o_mocap = Out::new(&p, &t::HW_MOCAP, &TOPIC_QOS, false, me)?;
+    let mut o_truth = Out::new(&p, &t::SIM_TRUTH, &TOPIC_QOS, false, me)?;
+    let mut o_js = Out::new(&p, &t::ARM_JOINT_STATE, &TOPIC_QOS, false, me)?;
+    let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, me)?;
+    let mut s_ack = p.subscriber(&t::SIM_ACK, &crate::ACK_QOS)?;
+    let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
+    let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
+    let arm = Arm::new(&res.arm);
+    let period = control_period(res);
+    let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
+    let duration_s = args.duration_s.unwrap_or(res.scenario.duration_s);
+    let n = (duration_s * res.plant.integration.rate_hz).round() as u64;
+    let schedule = res.scenario.virtual_disturbance.clone();
+    let all_ready = (1u32 << ServiceId::FtDriver as u32) | (1 << ServiceId::ImuDriver as u32) | (1 << ServiceId::MocapDriver as u32) | (1 << ServiceId::Ekf as u32) | (1 << ServiceId::Trajectory as u32) | (1 << ServiceId::Controller as u32) | (1 << ServiceId::Bridge as u32) | (1 << ServiceId::Recorder as u32) | (1 << ServiceId::Collector as u32);
+    let mut ready = 0u32;
+    let mut hist = Histogram::new();
+    let (mut k, mut t0, mut late_ticks, mut arm_rejections) = (0u64, None::<u64>, 0u64, 0u64);
+    let mut sp_last: Option<ReferenceSetpoint> = None;
+    let end = run_loop(&wake, PLANT_INTERVAL, || {
+        drain(&mut s_ack, |a| {
+            if a.tick == READY_TICK {
+                ready |= 1 << a.service
+            }
+        })?;
+        if ready & all_ready != all_ready {
+            return Ok(true);
+        }
+        let start = *t0.get_or_insert_with(monotonic_ns);
+        // What arrived: the latest actuator frame is applied at the next tick.
+        drain(&mut s_hw, |h| {
+            // Armed frames only: before the estimator runs there is no sample behind them.
+            if h.armed == 1 {
+                hist.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
+            }
+            plant.set_actuators(&h);
+        })?;
+        drain(&mut s_sp, |s| sp_last = Some(s))?;
+        loop {
+            let due = start + k * dt_ns;
+            let now = monotonic_ns();
+            if now < due {
+                if due - now > SPIN_NS {
+                    return Ok(true);
+                }
+                std::thread::sleep(core::time::Duration::from_nanos(due - now));
+            } else if now > due + dt_ns {
+                late_ticks += 1;
+            }
+            let out = plant.outputs();
+            let stamp = out.clock.header.stamp_ns;
+            let origin = monotonic_ns();
+            let with_origin = |mut h: Header| {
+                h.origin_ns = origin;
+                h
+            };
+            if let Some(mut m) = out.ft {
+                m.header = with_origin(m.header);
+                o_ft.send(m)?;
+            }
+            if let Some(mut m) = out.imu {
+                m.header = with_origin(m.header);
+                o_imu.send(m)?;
+            }
+            if let Some(mut m) = out.mocap {
+                m.header = with_origin(m.header);
+                o_mocap.send(m)?;
+            }
+            let mut tr = out.truth;
+            tr.header = with_origin(tr.header);
+            o_truth.send(tr)?;
+            if k == 0 {
+                o_mode.send(SystemMode { header: Header { seq: 1, stamp_ns: stamp, origin_ns: origin, publish_ns: origin }, mode: 0, reason: 0 })?;
+            }
+            if k % period == 0 {
+                let mut js = joint_state(&plant, k / period + 1, stamp);
+                js.header = with_origin(js.header);
+                o_js.send(js)?;
+                let (d_v, tau_v) = flight::virtual_at(&schedule, k as f64 * (1.0 / res.plant.integration.rate_hz));
+                if let Some(sp) = &sp_last {
+                    arm_rejections += plant_control_inputs(&mut plant, &arm, sp, &d_v, &tau_v) as u64;
+                }
+            }
+            let mut c = out.clock;
+            c.header = with_origin(c.header);
+            o_clock.send(c)?;
+            plant.advance();
+            k += 1;
+            if k >= n {
+                return Ok(false);
+            }
+            if monotonic_ns() < start + k * dt_ns {
+                return Ok(true);
+            }
+        }
+    })?;
+    let truth = plant.outputs().truth;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions}))?;
+    Ok(end)
+}
+
+macro_rules! rt_driver {
+    ($fn_name:ident, $name:literal, $id:expr, $core:ty, $hw_topic:expr, $s_topic:expr) => {
+        pub fn $fn_name(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+            let me = $name;
+            let p = ports(args, me)?;
+            let wake = p.wake_listener(me)?;
+            let mut core = <$core>::default();
+            let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+            let mut s_hw = p.subscriber(&$hw_topic, &TOPIC_QOS)?;
+            let mut out = Out::new(&p, &$s_topic, &TOPIC_QOS, false, me)?;
+            let mut acks = Acks::new(&p, $id, me)?;
+            let (mut seen, mut now, mut rejections) = (false, 0u64, 0u64);
+            let end = run_loop(&wake, IDLE_INTERVAL, || {
+                poke(seen, &mut acks)?;
+                drain(&mut s_clock, |c| {
+                    seen = true;
+                    now = now.max(c.header.stamp_ns);
+                })?;
+                while let Some(hw) = s_hw.receive()? {
+                    match core.step(&hw, now.max(hw.header.stamp_ns)) {
+                        Ok(mut s) => {
+                            // The sample entered the stack when the plant sent it.
+                            s.header.origin_ns = hw.header.origin_ns;
+                            out.send(s)?
+                        }
+                        Err(_) => rejections += 1,
+                    }
+                }
+                Ok(true)
+            })?;
+            write_counters(args, me, serde_json::json!({"rejections": rejections}))?;
+            Ok(end)
+        }
+    };
+}
+
+rt_driver!(ft_driver, "ft-driver", ServiceId::FtDriver, omav_drivers::FtDriver, t::HW_FT, t::SENSORS_FT);
+rt_driver!(imu_driver, "imu-driver", ServiceId::ImuDriver, omav_drivers::ImuDriver, t::HW_IMU, t::SENSORS_IMU);
+rt_driver!(mocap_driver, "mocap-driver", ServiceId::MocapDriver, omav_drivers::MocapDriver, t::HW_MOCAP, t::SENSORS_MOCAP);
+
+pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "ekf";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = EkfCore::new(res);
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut s_ft = p.subscriber(&t::SENSORS_FT, &TOPIC_QOS)?;
+    let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
+    let mut s_mocap = p.subscriber(&t::SENSORS_MOCAP, &TOPIC_QOS)?;
+    let mut s_js = p.subscriber(&t::ARM_JOINT_STATE, &TOPIC_QOS)?;
+    let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
+    let mut o_est = Out::new(&p, &t::ESTIMATE_STATE, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::Ekf, me)?;
+    let period = control_period(res);
+    let mut seen = false;
+    // A control tick's step waits for that tick's FT sample (one driver hop behind the
+    // clock), at most FT_WAIT_NS: stepping without it would make every command answer a
+    // sample a millisecond old.
+    const FT_WAIT_NS: u64 = 400_000;
+    let (mut last_ft_stamp, mut due): (u64, Option<(u64, u64)>) = (0, None);
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        drain(&mut s_cw, |w| core.on_wrench(&w))?;
+        drain(&mut s_ft, |m| {
+            last_ft_stamp = last_ft_stamp.max(m.header.stamp_ns);
+            core.push(Meas::Ft(m))
+        })?;
+        drain(&mut s_imu, |m| core.push(Meas::Imu(m)))?;
+        drain(&mut s_mocap, |m| core.push(Meas::Mocap(m)))?;
+        drain(&mut s_js, |j| core.on_joint_state(&j))?;
+        while let Some(c) = s_clock.receive()? {
+            seen = true;
+            if c.tick % period == 0 {
+                if let Some((stamp, _)) = due.take() {
+                    // A newer tick came before the sample: step the old one now.
+                    if let Some(e) = core.step(stamp) {
+                        o_est.send(e)?;
+                    }
+                }
+                due = Some((c.header.stamp_ns, monotonic_ns() + FT_WAIT_NS));
+            }
+        }
+        if let Some((stamp, by)) = due {
+            if last_ft_stamp >= stamp || monotonic_ns() >= by {
+                due = None;
+                if let Some(e) = core.step(stamp) {
+                    o_est.send(e)?;
+                }
+            }
+        }
+        Ok(true)
+    })?;
+    let rejected = core.est.ekf.as_ref().map(|e| e.stats.rejected()).unwrap_or(0) + core.est.stats.invalid + core.est.stats.overflow;
+    write_counters(args, me, serde_json::json!({"rejected": rejected}))?;
+    Ok(end)
+}
+
+pub fn trajectory(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "trajectory";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = TrajectoryCore::new(res);
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut o_sp = Out::new(&p, &t::REFERENCE_SETPOINT, &TOPIC_QOS, false, me)?;
+    let mut o_arm = Out::new(&p, &t::ARM_COMMAND, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::Trajectory, me)?;
+    let moving_arm = !matches!(Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
+    let period = control_period(res);
+    let mut seen = false;
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        while let Some(c) = s_clock.receive()? {
+            seen = true;
+            if c.tick % period == 0 {
+                let (mut spm, _) = core.step(c.tick as f64 * (1.0 / res.plant.integration.rate_hz), c.header.stamp_ns);
+                spm.header.origin_ns = c.header.origin_ns;
+                o_sp.send(spm)?;
+                if moving_arm {
+                    o_arm.send(ArmCommand { header: spm.header, tip_target_b_m: spm.tip_target_b_m })?;
+                }
+            }
+        }
+        Ok(true)
+    })?;
+    Ok(end)
+}
+
+pub fn controller(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "controller";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = ControllerCore::new(res);
+    let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
+    let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
+    let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
+    let mut s_js = p.subscriber(&t::ARM_JOINT_STATE, &TOPIC_QOS)?;
+    let mut o_cw = Out::new(&p, &t::CONTROL_WRENCH, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::Controller, me)?;
+    let (mut est, mut truth, mut sp): (Option<EstimateState>, Option<SimTruth>, Option<ReferenceSetpoint>) = (None, None, None);
+    let mut last_stamp = u64::MAX;
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        poke(sp.is_some(), &mut acks)?;
+        let mut new_sp = false;
+        drain(&mut s_sp, |s| {
+            sp = Some(s);
+            new_sp = true
+        })?;
+        let mut new_est = None;
+        drain(&mut s_est, |e| new_est = Some(e))?;
+        drain(&mut s_truth, |x| truth = Some(x))?;
+        drain(&mut s_js, |j| core.on_joint_state(&j))?;
+        if new_est.is_some() {
+            est = new_est;
+        }
+        // A new estimate triggers the step; before the estimator runs, the setpoint does.
+        let trigger = match (&new_est, est.is_none() && new_sp) {
+            (Some(e), _) => Some(e.header.stamp_ns),
+            (None, true) => sp.map(|s| s.header.stamp_ns),
+            _ => None,
+        };
+        if let (Some(stamp), Some(s)) = (trigger, sp.as_ref()) {
+            if stamp != last_stamp {
+                last_stamp = stamp;
+                let (cw, _) = core.step(stamp, est.as_ref(), truth.as_ref(), s);
+                o_cw.send(cw)?;
+            }
+        }
+        Ok(true)
+    })?;
+    Ok(end)
+}
+
+pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "actuator-bridge";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = BridgeCore::new(res);
+    let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
+    let mut o_hw = Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?;
+    let mut o_cmd = Out::new(&p, &t::ACTUATORS_COMMAND, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::Bridge, me)?;
+    let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
+    let mut seen = false;
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        while let Some(cw) = s_cw.receive()? {
+            seen = true;
+            let tick = cw.header.stamp_ns / dt_ns;
+            let b = core.step(tick as f64 * (1.0 / res.plant.integration.rate_hz), cw.header.stamp_ns, &cw);
+            if let Some(hw) = b.hw {
+                o_hw.send(hw)?;
+            }
+            o_cmd.send(b.command)?;
+        }
+        Ok(true)
+    })?;
+    write_counters(args, me, serde_json::json!({"rejections": core.rejections}))?;
+    Ok(end)
+}
