@@ -76,6 +76,12 @@ impl std::fmt::Display for RuntimeError {
 
 impl std::error::Error for RuntimeError {}
 
+/// iceoryx2 logs warnings only (its "no config file, defaults used" notice is expected: every
+/// limit is set in code).
+pub fn quiet_logs() {
+    iceoryx2::prelude::set_log_level(iceoryx2::prelude::LogLevel::Error);
+}
+
 /// CLOCK_MONOTONIC in nanoseconds: the stack's wall clock for `publish_ns` and latency.
 pub fn monotonic_ns() -> u64 {
     let mut ts = libc_timespec { tv_sec: 0, tv_nsec: 0 };

@@ -204,6 +204,7 @@ fn experiment(scenario: &Path, seed: u64, json: bool, log: Option<&Path>) -> Res
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    omav_runtime::quiet_logs();
     let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),

@@ -199,3 +199,110 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
     }
 }
+
+/// Payloads per channel, in order.
+fn payloads(log: &Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
+    let bytes = std::fs::read(log).unwrap();
+    let mut out: std::collections::BTreeMap<String, Vec<Vec<u8>>> = Default::default();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        out.entry(m.channel.topic.clone()).or_default().push(m.data.to_vec());
+    }
+    out
+}
+
+#[test]
+fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
+    let a_log = root().join("target/test-scenarios/lockstep_ref.mcap");
+    std::fs::create_dir_all(a_log.parent().unwrap()).unwrap();
+    let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "4", "--log", a_log.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let b = json(&omav(&["up", "--lockstep", "--scenario", "deploy/scenarios/hover.toml", "--json", "--seed", "4"]));
+    let b_log = PathBuf::from(b["mcap"].as_str().unwrap());
+    let (pa, pb) = (payloads(&a_log), payloads(&b_log));
+    std::fs::remove_dir_all(b_log.parent().unwrap()).ok();
+    assert_eq!(pa.keys().collect::<Vec<_>>(), pb.keys().collect::<Vec<_>>());
+    for (topic, a) in &pa {
+        let b = &pb[topic];
+        assert_eq!(a.len(), b.len(), "{topic}: message count");
+        let first_diff = a.iter().zip(b).position(|(x, y)| x != y);
+        assert_eq!(first_diff, None, "{topic}: payload {first_diff:?} differs");
+    }
+}
+
+/// The `omav service` processes of a run still alive (from /proc).
+fn service_processes(namespace: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        if let Ok(c) = std::fs::read(e.path().join("cmdline")) {
+            let c = String::from_utf8_lossy(&c).replace('\0', " ");
+            if c.contains(" service ") && c.contains(namespace) {
+                out.push(c);
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() {
+    use std::os::unix::process::CommandExt;
+    // A real-time run of 30 s, interrupted after 4 s as a terminal's Ctrl-C would: SIGINT to
+    // the whole process group.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--duration", "30", "--json"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let ns = format!("up{}", child.id());
+    std::thread::sleep(Duration::from_secs(4));
+    let running = service_processes(&ns);
+    for s in ["plant", "ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "actuator-bridge", "recorder"] {
+        assert!(running.iter().any(|c| c.contains(&format!(" service {s} "))), "{s} is not running as its own process: {running:?}");
+    }
+    let k = Command::new("kill").args(["-INT", &format!("-{}", child.id())]).status().unwrap();
+    assert!(k.success());
+    let start = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "omav up did not stop after Ctrl-C");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut stdout = String::new();
+    child.stdout.take().unwrap().read_to_string(&mut stdout).unwrap();
+    let mut stderr = String::new();
+    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
+    assert!(status.success(), "{stderr}");
+    let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap_or("{}")).unwrap_or_else(|e| panic!("{e}: {stdout} {stderr}"));
+    assert_eq!(v["leftover_services"], serde_json::json!([]));
+    assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 100, "{v}");
+    assert!(service_processes(&ns).is_empty(), "left running: {:?}", service_processes(&ns));
+    assert!(omav_runtime::live_services(&ns).unwrap().is_empty());
+    let log = PathBuf::from(v["mcap"].as_str().unwrap());
+    assert!(check_log_loose(&log) > 1000);
+    std::fs::remove_dir_all(log.parent().unwrap()).ok();
+}
+
+/// As [`check_log`], without the per-channel header-seq check the lockstep run satisfies by
+/// construction (a real-time run stamps its own).
+fn check_log_loose(log: &Path) -> u64 {
+    let bytes = std::fs::read(log).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("summary section");
+    let stats = summary.stats.as_ref().expect("a Statistics record");
+    for ch in summary.channels.values() {
+        assert!(ch.schema.is_some(), "channel {} has no schema", ch.topic);
+    }
+    let mut n = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        omav_log::decode_by_schema(&m.channel.schema.as_ref().unwrap().name, &m.data).unwrap();
+        n += 1;
+    }
+    assert_eq!(n, stats.message_count);
+    n
+}
