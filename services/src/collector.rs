@@ -90,12 +90,26 @@ pub struct RtFigures {
     pub deadline_misses: Vec<(String, u64)>,
 }
 
+/// What a terminal shows while a real-time run goes on.
+#[derive(Debug, Clone, Default)]
+pub struct LiveStatus {
+    pub time_s: f64,
+    /// The controller's phase (omav_control::Phase as u8).
+    pub phase: u8,
+    /// |push reference| − |measured push| (N), from the controller's output and the estimate.
+    pub force_error_n: f64,
+    /// p99 of clock → estimate → wrench → command, summed over the three hops (µs).
+    pub loop_p99_us: u64,
+    /// system/mode: 0 nominal, 1 degraded, 2 failsafe.
+    pub mode: u8,
+}
+
 /// Slots for matching messages of the same control tick by stamp.
 const STAMP_SLOTS: usize = 64;
 
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
-pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)], abort: &std::sync::atomic::AtomicBool) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
+pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)], abort: &std::sync::atomic::AtomicBool, live: &std::sync::Mutex<LiveStatus>) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
     use crate::realtime::Histogram;
     let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
@@ -107,7 +121,10 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
+    let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut acks = Acks::new(&p, ServiceId::Collector, me)?;
+    let mut status = LiveStatus::default();
+    let mut since_status = 0u32;
     let dl = |name: &str| deadlines.iter().find(|(n, _)| n == name).map(|(_, ms)| (*ms * 1e6) as u64).unwrap_or(u64::MAX);
     let watched = ["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"];
     let limits: Vec<u64> = watched.iter().map(|n| dl(n)).collect();
@@ -161,7 +178,21 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
                 h_ctrl.add_ns(w.header.publish_ns.saturating_sub(pb));
             }
             cw_pub[slot(w.header.stamp_ns)] = (w.header.stamp_ns, w.header.publish_ns);
+            status.phase = w.phase;
+            let r = (w.force_ref_b_n[0].powi(2) + w.force_ref_b_n[1].powi(2) + w.force_ref_b_n[2].powi(2)).sqrt();
+            let f = est.map(|e| (e.force_i_b_n[0].powi(2) + e.force_i_b_n[1].powi(2) + e.force_i_b_n[2].powi(2)).sqrt()).unwrap_or(0.0);
+            status.force_error_n = r - f;
+            status.time_s = w.header.stamp_ns as f64 * 1e-9;
         })?;
+        drain(&mut s_mode, |m| status.mode = m.mode)?;
+        since_status += 1;
+        if since_status >= 100 {
+            since_status = 0;
+            status.loop_p99_us = h_ekf.quantile_us(0.99) + h_ctrl.quantile_us(0.99) + h_bridge.quantile_us(0.99);
+            if let Ok(mut l) = live.lock() {
+                *l = status.clone();
+            }
+        }
         drain(&mut s_cmd, |c| {
             gap(4, c.header.publish_ns);
             let (st, pb) = cw_pub[slot(c.header.stamp_ns)];

@@ -198,6 +198,19 @@ impl Acks {
     }
 }
 
+/// Where a driver's raw frames come from. In simulation: the plant's `hw/*` topic. On the
+/// vehicle: the device (Rokubi over EtherCAT, NatNet, MAVLink; issue 7), behind the same trait.
+pub trait Source<M> {
+    /// The next frame, if one is waiting.
+    fn next_frame(&mut self) -> Result<Option<M>, RuntimeError>;
+}
+
+impl<M: omav_messages::Message> Source<M> for TypedSubscriber<M> {
+    fn next_frame(&mut self) -> Result<Option<M>, RuntimeError> {
+        self.receive()
+    }
+}
+
 /// Drains a subscriber into a callback, in arrival order.
 pub fn drain<M: omav_messages::Message, F: FnMut(M)>(sub: &mut TypedSubscriber<M>, mut f: F) -> Result<(), RuntimeError> {
     while let Some(m) = sub.receive()? {

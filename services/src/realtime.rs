@@ -3,7 +3,7 @@
 //! without acknowledgements. The plant measures the end-to-end latency on each actuator frame
 //! it receives: now − the origin of the newest sample behind it.
 
-use crate::{drain, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use crate::{drain, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
 use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, plant_config, plant_control_inputs, Resolved};
@@ -207,7 +207,7 @@ macro_rules! rt_driver {
                     seen = true;
                     now = now.max(c.header.stamp_ns);
                 })?;
-                while let Some(hw) = s_hw.receive()? {
+                while let Some(hw) = Source::next_frame(&mut s_hw)? {
                     match core.step(&hw, now.max(hw.header.stamp_ns)) {
                         Ok(mut s) => {
                             // The sample entered the stack when the plant sent it.

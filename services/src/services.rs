@@ -2,7 +2,7 @@
 //! lockstep each one processes tick k exactly as `omav experiment` does and acknowledges it;
 //! in real time each reacts to what arrives.
 
-use crate::{drain, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use crate::{drain, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
 use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, n_ticks, plant_config, plant_control_inputs, Resolved};
@@ -178,7 +178,7 @@ macro_rules! driver_service {
                 while let Some(c) = s_clock.receive()? {
                     ready.seen_clock = true;
                     // Every frame of this tick was sent before its clock.
-                    while let Some(hw) = s_hw.receive()? {
+                    while let Some(hw) = Source::next_frame(&mut s_hw)? {
                         match core.step(&hw, c.header.stamp_ns) {
                             Ok(s) => out.send(s)?,
                             Err(_) => rejections += 1,

@@ -72,6 +72,9 @@ enum Cmd {
         lockstep: bool,
         #[arg(long)]
         json: bool,
+        /// Check the manifest and the scenario, start nothing.
+        #[arg(long)]
+        check: bool,
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
@@ -215,7 +218,7 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json }),
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check }),
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall } => up::service(
             &name,
             &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration },

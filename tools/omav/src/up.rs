@@ -19,6 +19,8 @@ pub struct UpOptions {
     pub seed: u64,
     pub lockstep: bool,
     pub json: bool,
+    /// Check the manifest and the scenario, then stop.
+    pub check: bool,
 }
 
 struct Running {
@@ -67,6 +69,18 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
     let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
+    if o.check {
+        println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
+        return Ok(());
+    }
+    if m.manifest.run.source != "sim" {
+        bail!(
+            "{}: key `run.source`: the hardware sources (`{}`) are not written yet (issue 7: Rokubi over EtherCAT, NatNet, MAVLink); `omav up --check --manifest {}` validates it",
+            o.manifest.display(),
+            m.manifest.run.source,
+            o.manifest.display()
+        );
+    }
     let namespace = format!("up{}", std::process::id());
     let run_dir = std::env::temp_dir().join(format!("omav-{namespace}"));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
@@ -160,10 +174,13 @@ pub fn up(o: &UpOptions) -> Result<()> {
 fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, mut children: Vec<Running>, start: Instant) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let live = std::sync::Arc::new(std::sync::Mutex::new(omav_services::collector::LiveStatus::default()));
     let collector = {
-        let (res, args, abort) = (res.clone(), args.clone(), abort.clone());
-        std::thread::spawn(move || omav_services::collector::collect_rt(&res, &args, &deadlines, &abort))
+        let (res, args, abort, live) = (res.clone(), args.clone(), abort.clone(), live.clone());
+        std::thread::spawn(move || omav_services::collector::collect_rt(&res, &args, &deadlines, &abort, &live))
     };
+    let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
+    let mut shown = Instant::now();
     let plant_idx = children.iter().position(|r| r.name == "plant").context("the manifest has no plant")?;
     let mut failed_early = false;
     loop {
@@ -174,7 +191,19 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
             failed_early = true;
             break;
         }
+        if tty && shown.elapsed() >= Duration::from_millis(500) {
+            shown = Instant::now();
+            if let Ok(l) = live.lock() {
+                let phase = ["free", "approach", "contact", "slide", "retract"].get(l.phase as usize).copied().unwrap_or("?");
+                let mode = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(l.mode as usize).copied().unwrap_or("?");
+                print!("\r  t {:7.2} s  phase {phase:<8}  force error {:+6.2} N  loop p99 {:5} us  mode {mode}   ", l.time_s, l.force_error_n, l.loop_p99_us);
+                let _ = std::io::Write::flush(&mut std::io::stdout());
+            }
+        }
         std::thread::sleep(Duration::from_millis(10));
+    }
+    if tty {
+        println!();
     }
     abort.store(true, std::sync::atomic::Ordering::Relaxed);
     for r in &children {

@@ -306,3 +306,15 @@ fn check_log_loose(log: &Path) -> u64 {
     assert_eq!(n, stats.message_count);
     n
 }
+
+#[test]
+fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
+    for m in ["deploy/sim.toml", "deploy/nuc.toml"] {
+        let o = omav(&["up", "--check", "--manifest", m]);
+        assert_eq!(o.code, 0, "{m}: {}", o.stderr);
+        assert!(o.stdout.contains("valid"), "{}", o.stdout);
+    }
+    let o = omav(&["up", "--manifest", "deploy/nuc.toml"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("nuc.toml") && o.stderr.contains("run.source"), "{}", o.stderr);
+}
