@@ -59,6 +59,10 @@ pub struct ServiceEntry {
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority 1–99 (0: the normal scheduler).
     pub priority: u8,
+    /// Nice value under the normal scheduler (−20..19; 0 = default): the recorder yields to
+    /// the flight chain with a positive one.
+    #[serde(default)]
+    pub nice: i8,
     pub publishes: Vec<String>,
     pub subscribes: Vec<String>,
 }
@@ -90,6 +94,9 @@ impl Check for Manifest {
                 return Err(KeyError { key: k("name"), msg: format!("`{}` is listed twice", s.name) });
             }
             within(&k("rate_hz"), s.rate_hz, 0.1, 10_000.0)?;
+            if !(-20..=19).contains(&s.nice) {
+                return Err(KeyError { key: k("nice"), msg: format!("nice values are -20..19 (got {})", s.nice) });
+            }
             if s.priority > 99 {
                 return Err(KeyError { key: k("priority"), msg: format!("SCHED_FIFO priorities are 1-99, 0 = normal (got {})", s.priority) });
             }

@@ -105,6 +105,7 @@ extern "C" {
     fn sched_setscheduler(pid: i32, policy: i32, param: *const i32) -> i32;
     fn mlockall(flags: i32) -> i32;
     fn kill(pid: i32, sig: i32) -> i32;
+    fn setpriority(which: i32, who: u32, prio: i32) -> i32;
     fn __errno_location() -> *mut i32;
 }
 const SCHED_FIFO: i32 = 1;
@@ -112,6 +113,8 @@ const MCL_CURRENT: i32 = 1;
 const MCL_FUTURE: i32 = 2;
 /// SIGTERM, for the supervisor's stop.
 pub const SIGTERM: i32 = 15;
+/// SIGINT, what a terminal's Ctrl-C sends to its foreground process group.
+pub const SIGINT: i32 = 2;
 /// SIGKILL, for a child that ignores SIGTERM past its grace time.
 pub const SIGKILL: i32 = 9;
 
@@ -127,6 +130,8 @@ pub struct RtKnobs {
     /// 1–99; None keeps the normal scheduler.
     pub fifo_priority: Option<u8>,
     pub mlockall: bool,
+    /// Nice value (−20..19) for a process that must yield to the flight chain (the recorder).
+    pub nice: Option<i8>,
 }
 
 /// Applies what is permitted and says, for each knob, what happened (an unprivileged
@@ -145,6 +150,11 @@ pub fn apply_rt(k: &RtKnobs) -> Vec<String> {
         let r = unsafe { sched_setscheduler(0, SCHED_FIFO, &param) };
         report.push(if r == 0 { format!("SCHED_FIFO {p}: applied") } else { format!("SCHED_FIFO {p}: not permitted (errno {}), normal scheduler", errno()) });
     }
+    if let Some(n) = k.nice {
+        // SAFETY: no pointers; PRIO_PROCESS (0) and who 0 = this process.
+        let r = unsafe { setpriority(0, 0, n as i32) };
+        report.push(if r == 0 { format!("nice {n}: applied") } else { format!("nice {n}: not permitted (errno {})", errno()) });
+    }
     if k.mlockall {
         // SAFETY: no pointers.
         let r = unsafe { mlockall(MCL_CURRENT | MCL_FUTURE) };
@@ -157,6 +167,16 @@ pub fn apply_rt(k: &RtKnobs) -> Vec<String> {
 pub fn signal(pid: u32, sig: i32) -> bool {
     // SAFETY: no pointers.
     unsafe { kill(pid as i32, sig) == 0 }
+}
+
+/// Sends a signal to a whole process group, as a terminal does. Refuses groups 0 and 1 (the
+/// caller's own group and "every process"), which no caller here means.
+pub fn signal_group(pgid: u32, sig: i32) -> bool {
+    if pgid <= 1 {
+        return false;
+    }
+    // SAFETY: no pointers; a negative pid addresses the process group.
+    unsafe { kill(-(pgid as i32), sig) == 0 }
 }
 
 /// The names of the services that exist now under `omav/<namespace>/` (all of the stack's

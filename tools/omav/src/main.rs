@@ -104,6 +104,9 @@ enum Cmd {
         /// Lock the process's memory (mlockall).
         #[arg(long)]
         mlockall: bool,
+        /// Nice value (-20..19).
+        #[arg(long, allow_hyphen_values = true)]
+        nice: Option<i8>,
     },
 }
 
@@ -219,10 +222,10 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }
         Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check }),
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall } => up::service(
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall, nice } => up::service(
             &name,
             &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration },
-            &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall },
+            &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };
     match r {

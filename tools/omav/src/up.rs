@@ -103,6 +103,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         if s.priority > 0 {
             cmd.arg("--priority").arg(s.priority.to_string());
         }
+        if s.nice != 0 {
+            cmd.arg("--nice").arg(s.nice.to_string());
+        }
         cmd.args(&s.args);
         let child = cmd.spawn().with_context(|| format!("cannot start service {}", s.name))?;
         children.push(Running { name: s.name.clone(), child });

@@ -263,8 +263,7 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
     for s in ["plant", "ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "actuator-bridge", "recorder"] {
         assert!(running.iter().any(|c| c.contains(&format!(" service {s} "))), "{s} is not running as its own process: {running:?}");
     }
-    let k = Command::new("kill").args(["-INT", &format!("-{}", child.id())]).status().unwrap();
-    assert!(k.success());
+    assert!(omav_runtime::signal_group(child.id(), omav_runtime::SIGINT), "the process group is gone");
     let start = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {
@@ -278,34 +277,19 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
     let mut stderr = String::new();
     child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
     assert!(status.success(), "{stderr}");
+    eprintln!("stopped {:?} after Ctrl-C", start.elapsed());
     let v: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap_or("{}")).unwrap_or_else(|e| panic!("{e}: {stdout} {stderr}"));
     assert_eq!(v["leftover_services"], serde_json::json!([]));
+    // It stopped when interrupted, not at the end of its 30 s.
+    assert!(v["duration_s"].as_f64().unwrap() < 15.0, "{v}");
     assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 100, "{v}");
     assert!(service_processes(&ns).is_empty(), "left running: {:?}", service_processes(&ns));
     assert!(omav_runtime::live_services(&ns).unwrap().is_empty());
     let log = PathBuf::from(v["mcap"].as_str().unwrap());
-    assert!(check_log_loose(&log) > 1000);
+    assert!(check_log(&log) > 1000);
     std::fs::remove_dir_all(log.parent().unwrap()).ok();
 }
 
-/// As [`check_log`], without the per-channel header-seq check the lockstep run satisfies by
-/// construction (a real-time run stamps its own).
-fn check_log_loose(log: &Path) -> u64 {
-    let bytes = std::fs::read(log).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().expect("summary section");
-    let stats = summary.stats.as_ref().expect("a Statistics record");
-    for ch in summary.channels.values() {
-        assert!(ch.schema.is_some(), "channel {} has no schema", ch.topic);
-    }
-    let mut n = 0;
-    for m in mcap::MessageStream::new(&bytes).unwrap() {
-        let m = m.unwrap();
-        omav_log::decode_by_schema(&m.channel.schema.as_ref().unwrap().name, &m.data).unwrap();
-        n += 1;
-    }
-    assert_eq!(n, stats.message_count);
-    n
-}
 
 #[test]
 fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
