@@ -54,10 +54,11 @@ pub const READY_TICK: u64 = u64::MAX;
 /// stalled peer).
 pub const IDLE_INTERVAL: core::time::Duration = core::time::Duration::from_millis(10);
 
-/// Topic queue sizes of the process set: a lockstep tick puts at most two messages of a topic
-/// in flight; real time at 1 kHz lets a consumer fall 30 ms behind before the oldest sample is
-/// overwritten (and counted missing by its sequence gap).
-pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 32, max_publishers: 1, max_subscribers: 10, max_nodes: 14, safe_overflow: true };
+/// Topic queue sizes of the process set. A lockstep tick puts at most two messages of a topic
+/// in flight. In real time at 1 kHz, a consumer may fall 256 ms behind before the oldest sample
+/// is overwritten (and then shows as a sequence gap): the recorder runs at nice 10 and under a
+/// loaded machine lost samples with 32. Eight processes read `sim/clock`.
+pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 1, max_subscribers: 10, max_nodes: 14, safe_overflow: true };
 
 /// `sim/ack` has a publisher in every service.
 pub const ACK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 14, max_subscribers: 4, max_nodes: 16, safe_overflow: true };
