@@ -117,14 +117,15 @@ fn triangle_moves_the_tool_with_the_arm_while_the_force_holds() {
 }
 
 #[test]
-fn consecutive_workpieces_tracks_3_n_on_both_surfaces_within_the_attitude_bound() {
-    // §5.4. What holds today: force tracking, attitude within the paper's 4.5°, no collision.
-    // The corner transitions still lose the contact briefly (docs/experiments.md): asserted
-    // as at most one loss per run (seed 1) so that a regression shows.
+fn consecutive_workpieces_meets_the_acceptance_over_seeds() {
+    // §5.4, issue 4: attitude error within 4.5°, no contact loss through the corner
+    // transitions, no collision.
     let res = scenario("consecutive_workpieces.toml");
-    let r = omav_experiment::run(&res, 1, &mut NoSink).unwrap();
-    assert!(r.force_rmse_n < 0.4, "rmse {}", r.force_rmse_n);
-    assert!(r.attitude_error_max_deg <= 4.5, "attitude {}", r.attitude_error_max_deg);
-    assert!(r.contact_losses <= 1, "losses {}", r.contact_losses);
-    assert_eq!(r.collisions, 0);
+    for seed in 1..=3 {
+        let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+        assert!(r.force_rmse_n < 0.3, "seed {seed}: rmse {}", r.force_rmse_n);
+        assert!(r.attitude_error_max_deg <= 4.5, "seed {seed}: attitude {}", r.attitude_error_max_deg);
+        assert_eq!(r.contact_losses, 0, "seed {seed}");
+        assert_eq!(r.collisions, 0, "seed {seed}");
+    }
 }

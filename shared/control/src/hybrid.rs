@@ -300,7 +300,12 @@ impl HybridController {
                 p_ref = zu * (p_new.dot(&zu) / cos_t);
             }
             let e = p_ref - push_hat; // eq. 26
-            self.integ = (self.integ + e * dt).map(|v| v.clamp(-self.gains.i_max_n / self.gains.k_i.max(1e-9), self.gains.i_max_n / self.gains.k_i.max(1e-9)));
+            // The integral acts along ζ only: off ζ the error is a push the loop does not own
+            // (a second surface, friction), and an integral of it carried into the next ζ at a
+            // corner lifted the tool off the new surface.
+            let zu = unit(z);
+            let lim = self.gains.i_max_n / self.gains.k_i.max(1e-9);
+            self.integ = zu * (self.integ.dot(&zu) + e.dot(&zu) * dt).clamp(-lim, lim);
             let cmd = p_ref + e * self.gains.k_p + self.integ * self.gains.k_i; // eq. 25
             let t = skew(tip_b) * cmd; // eq. 24: J_iᵀ = [I; [r_E]×]
             w_f = Wrench::new(cmd.x, cmd.y, cmd.z, t.x, t.y, t.z);
