@@ -18,6 +18,7 @@
 pub mod collector;
 pub mod manifest;
 pub mod realtime;
+pub mod latency;
 pub mod services;
 
 use omav_messages::topics as t;
@@ -126,22 +127,23 @@ impl From<omav_log::LogError> for ServiceError {
     }
 }
 
-/// Which processes consume a topic (and so are woken when it is published).
+/// Which processes consume a topic (and so are woken when it is published). `latency` is
+/// `omav latency`, which may attach to a running set at any time.
 pub fn consumers(topic: &str) -> &'static [&'static str] {
     match topic {
-        "sim/clock" => &["ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "recorder", "collector"],
+        "sim/clock" => &["ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "recorder", "collector", "latency"],
         "hw/ft" => &["ft-driver", "recorder"],
         "hw/imu" => &["imu-driver", "recorder"],
         "hw/mocap" => &["mocap-driver", "recorder"],
         "sim/truth" => &["controller", "recorder", "collector"],
         "arm/joint_state" => &["ekf", "controller", "recorder"],
         "sensors/ft" | "sensors/imu" | "sensors/mocap" => &["ekf", "recorder"],
-        "estimate/state" => &["controller", "recorder", "collector"],
+        "estimate/state" => &["controller", "recorder", "collector", "latency"],
         "reference/setpoint" => &["controller", "plant", "recorder"],
         "arm/command" => &["recorder"],
-        "control/wrench" => &["ekf", "actuator-bridge", "recorder"],
-        "actuators/command" => &["plant", "recorder", "collector"],
-        "hw/actuators" => &["plant", "recorder"],
+        "control/wrench" => &["ekf", "actuator-bridge", "recorder", "latency"],
+        "actuators/command" => &["plant", "recorder", "collector", "latency"],
+        "hw/actuators" => &["plant", "recorder", "latency"],
         "system/mode" => &["recorder"],
         "sim/ack" => &["plant", "ekf", "controller"],
         _ => &[],

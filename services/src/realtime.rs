@@ -58,8 +58,13 @@ impl Histogram {
         self.max_us
     }
 
+    /// The counts per 1 µs bucket up to the largest sample (for plotting).
+    pub fn buckets(&self) -> &[u32] {
+        &self.counts[..=(self.max_us as usize).min(Self::BUCKETS)]
+    }
+
     pub fn json(&self) -> serde_json::Value {
-        serde_json::json!({"p50": self.quantile_us(0.5), "p99": self.quantile_us(0.99), "p999": self.quantile_us(0.999), "max": self.max_us, "samples": self.n})
+        serde_json::json!({"p50": self.quantile_us(0.5), "p90": self.quantile_us(0.9), "p99": self.quantile_us(0.99), "p999": self.quantile_us(0.999), "max": self.max_us, "samples": self.n})
     }
 }
 

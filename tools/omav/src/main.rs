@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 mod plot;
 mod svg;
+mod latency;
 mod up;
 
 #[derive(Parser)]
@@ -78,6 +79,23 @@ enum Cmd {
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
+    /// Attach to a running process set (real time) and report its latencies and deadline
+    /// misses.
+    Latency {
+        /// The set's namespace (`omav up` prints it; default: the only one running).
+        #[arg(long)]
+        namespace: Option<String>,
+        #[arg(long, default_value_t = 10.0)]
+        duration: f64,
+        /// The manifest whose deadlines apply.
+        #[arg(long, default_value = "deploy/sim.toml")]
+        manifest: PathBuf,
+        #[arg(long)]
+        json: bool,
+        /// Write latency.json and latency.svg here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run one service of the process set (what `omav up` starts).
     Service {
         name: String,
@@ -215,6 +233,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
+        Cmd::Latency { namespace, duration, manifest, json, out } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out }),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);

@@ -86,6 +86,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     let args = ServiceArgs { scenario: scenario.clone(), seed: o.seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s: o.duration_s };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
+    eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
     let mut children = Vec::new();
     for s in &m.manifest.service {
@@ -152,6 +153,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let report = metrics.finish(rejections, wall);
     let mut v = report.to_json();
     v["mode"] = if o.lockstep { "lockstep" } else { "real time" }.into();
+    v["namespace"] = namespace.clone().into();
     v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
     v["mcap"] = run_dir.join("run.mcap").display().to_string().into();
     v["leftover_services"] = leftover.clone().into();
@@ -230,6 +232,7 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     report.realtime_factor = report.duration_s / wall.max(1e-9);
     let mut v = report.to_json();
     v["mode"] = "real time".into();
+    v["namespace"] = args.namespace.clone().into();
     v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
     v["late_ticks"] = plant["late_ticks"].clone();
     let mut hops = serde_json::Map::new();

@@ -171,7 +171,7 @@ fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behi
         assert!(check_log(&log) > 100_000);
         std::fs::remove_dir_all(log.parent().unwrap()).ok();
         let m = b.as_object_mut().unwrap();
-        for k in ["mode", "processes", "mcap", "leftover_services", "end"] {
+        for k in ["mode", "namespace", "processes", "mcap", "leftover_services", "end"] {
             m.remove(k);
         }
         assert_eq!(without_timing(a), without_timing(b), "seed {seed}");
@@ -301,4 +301,33 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     let o = omav(&["up", "--manifest", "deploy/nuc.toml"]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("nuc.toml") && o.stderr.contains("run.source"), "{}", o.stderr);
+}
+
+#[test]
+fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
+    let up = Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "12", "--json"]).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let ns = format!("up{}", up.id());
+    std::thread::sleep(Duration::from_secs(2));
+    let out = root().join(format!("target/test-scenarios/latency-{}", std::process::id()));
+    let l = json(&omav(&["latency", "--namespace", &ns, "--duration", "6", "--json", "--out", out.to_str().unwrap()]));
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let u: serde_json::Value = serde_json::from_str(String::from_utf8_lossy(&o.stdout).lines().last().unwrap()).unwrap();
+    for k in ["p50", "p90", "p99", "p999", "max"] {
+        assert!(l["latency_e2e_us"][k].as_u64().is_some(), "{k}: {l}");
+    }
+    // 6 s of a 200 Hz loop.
+    assert!(l["latency_e2e_us"]["samples"].as_u64().unwrap() > 600, "{l}");
+    for h in ["ekf", "controller", "actuator-bridge"] {
+        assert!(l["latency_hops_us"][h]["samples"].as_u64().unwrap() > 600, "{h}: {l}");
+    }
+    // The same quantity as the set's own: same order of magnitude (the figures themselves are
+    // reported by the tools, not asserted by a timed test).
+    let (a, b) = (l["latency_e2e_us"]["p50"].as_f64().unwrap(), u["latency_e2e_us"]["p50"].as_f64().unwrap());
+    assert!(a > 0.3 * b && a < 3.0 * b, "omav latency p50 {a} us against omav up's {b} us");
+    let svg = std::fs::read_to_string(out.join("latency.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("<polyline"));
+    assert!(out.join("latency.json").exists());
+    std::fs::remove_dir_all(&out).ok();
+    assert!(omav_runtime::live_services(&ns).unwrap().is_empty());
 }
