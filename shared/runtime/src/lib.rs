@@ -179,6 +179,30 @@ pub fn signal_group(pgid: u32, sig: i32) -> bool {
     unsafe { kill(-(pgid as i32), sig) == 0 }
 }
 
+/// How long cleaning one dead node's resources may take.
+pub const DEAD_NODE_CLEANUP_TIMEOUT: core::time::Duration = core::time::Duration::from_millis(500);
+
+/// Removes what dead nodes (processes that died without dropping their ports: SIGKILL) left
+/// in shared memory, as iceoryx2's health-monitoring example does. Returns how many nodes were
+/// cleaned.
+pub fn clean_dead_nodes() -> Result<usize, RuntimeError> {
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(iceoryx2::config::Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| RuntimeError::Node(format!("node list: {e:?}")))?;
+    let mut n = 0;
+    for view in dead {
+        if view.blocking_remove_stale_resources(DEAD_NODE_CLEANUP_TIMEOUT).is_ok() {
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
 /// The names of the services that exist now under `omav/<namespace>/` (all of the stack's
 /// when `namespace` is empty): what a clean shutdown must leave empty.
 pub fn live_services(namespace: &str) -> Result<Vec<String>, RuntimeError> {

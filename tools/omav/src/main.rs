@@ -76,9 +76,21 @@ enum Cmd {
         /// Check the manifest and the scenario, start nothing.
         #[arg(long)]
         check: bool,
+        /// A scripted fault, ACTION:SERVICE@Ts (kill or term), e.g. kill:ekf@8s; repeatable.
+        #[arg(long = "fault")]
+        faults: Vec<String>,
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
+    /// Inject a fault into a running set: kill (SIGKILL), term (SIGTERM), stop (SIGSTOP) or
+    /// cont (SIGCONT) one service.
+    Fault {
+        action: String,
+        service: String,
+        /// The set's namespace (default: the only one running the service).
+        #[arg(long)]
+        namespace: Option<String>,
+    },
     /// Attach to a running process set (real time) and report its latencies and deadline
     /// misses.
     Latency {
@@ -234,13 +246,14 @@ fn main() -> std::process::ExitCode {
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
         Cmd::Latency { namespace, duration, manifest, json, out } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out }),
+        Cmd::Fault { action, service, namespace } => up::fault(&action, &service, namespace.as_deref()),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check }),
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults }),
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall, nice } => up::service(
             &name,
             &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration },

@@ -21,40 +21,103 @@ pub struct UpOptions {
     pub json: bool,
     /// Check the manifest and the scenario, then stop.
     pub check: bool,
+    /// Scripted faults, `ACTION:SERVICE@Ts` (kill or term), real time only.
+    pub faults: Vec<String>,
 }
 
+/// A scripted fault and what came of it.
+#[derive(Debug, Clone)]
+struct Fault {
+    spec: String,
+    signal: i32,
+    service: String,
+    at_s: f64,
+    sent: Option<Instant>,
+}
+
+fn parse_fault(spec: &str) -> Result<Fault> {
+    let bad = || anyhow::anyhow!("--fault `{spec}`: expected ACTION:SERVICE@SECONDSs, e.g. kill:ekf@8s (ACTION: kill or term)");
+    let (action, rest) = spec.split_once(':').ok_or_else(bad)?;
+    let (service, at) = rest.split_once('@').ok_or_else(bad)?;
+    let at_s: f64 = at.trim_end_matches('s').parse().map_err(|_| bad())?;
+    let signal = match action {
+        "kill" => omav_runtime::SIGKILL,
+        "term" => omav_runtime::SIGTERM,
+        _ => bail!("--fault `{spec}`: `{action}` is not available yet (kill, term; stop and delay need the stall detector of issue 6)"),
+    };
+    if !omav_services::SERVICES.contains(&service) {
+        bail!("--fault `{spec}`: no service named `{service}` (there are: {})", omav_services::SERVICES.join(", "));
+    }
+    anyhow::ensure!(at_s.is_finite() && at_s >= 0.0, bad());
+    Ok(Fault { spec: spec.to_string(), signal, service: service.to_string(), at_s, sent: None })
+}
+
+/// A started service. A watcher thread per child blocks in `wait` (waitpid), so a death is
+/// known the moment it happens, not at the next poll.
 struct Running {
     name: String,
-    child: Child,
+    pid: u32,
 }
 
-fn wait_all(children: &mut [Running], deadline: Instant) -> Vec<(String, Option<i32>)> {
-    let mut out = Vec::new();
-    for r in children.iter_mut() {
-        let status = loop {
-            match r.child.try_wait() {
-                Ok(Some(s)) => break s.code(),
-                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
-                _ => {
-                    omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
-                    let t = Instant::now() + GRACE;
-                    let s = loop {
-                        match r.child.try_wait() {
-                            Ok(Some(s)) => break s.code(),
-                            Ok(None) if Instant::now() < t => std::thread::sleep(Duration::from_millis(5)),
-                            _ => {
-                                let _ = r.child.kill();
-                                break r.child.wait().ok().and_then(|s| s.code());
-                            }
-                        }
-                    };
-                    break s;
+/// A child's end, as its watcher saw it.
+#[derive(Debug, Clone)]
+struct Exit {
+    name: String,
+    code: Option<i32>,
+    signal: Option<i32>,
+    at: Instant,
+}
+
+impl Exit {
+    fn success(&self) -> bool {
+        self.code == Some(0)
+    }
+    fn describe(&self) -> String {
+        match (self.code, self.signal) {
+            (Some(c), _) => format!("{} (exit {c})", self.name),
+            (None, Some(sig)) => format!("{} (signal {sig})", self.name),
+            _ => format!("{} (unknown end)", self.name),
+        }
+    }
+}
+
+fn watch(name: String, mut child: Child, tx: std::sync::mpsc::Sender<Exit>) -> Running {
+    use std::os::unix::process::ExitStatusExt;
+    let pid = child.id();
+    let n = name.clone();
+    std::thread::spawn(move || {
+        let st = child.wait();
+        let (code, signal) = st.map(|s| (s.code(), s.signal())).unwrap_or((None, None));
+        let _ = tx.send(Exit { name: n, code, signal, at: Instant::now() });
+    });
+    Running { name, pid }
+}
+
+/// Waits for every child in `names` to end: until `deadline`, then SIGTERM, then after
+/// [`GRACE`] SIGKILL. Returns their ends, in the order they came.
+fn wait_all(children: &[Running], names: &[String], rx: &std::sync::mpsc::Receiver<Exit>, exits: &mut Vec<Exit>, deadline: Instant) {
+    let pending = |exits: &Vec<Exit>| names.iter().filter(|n| !exits.iter().any(|e| &e.name == *n)).cloned().collect::<Vec<_>>();
+    let mut stage = 0;
+    let mut until = deadline;
+    while !pending(exits).is_empty() {
+        match rx.recv_timeout(until.saturating_duration_since(Instant::now()).max(Duration::from_millis(1))) {
+            Ok(e) => exits.push(e),
+            Err(_) if Instant::now() >= until => {
+                let sig = if stage == 0 { omav_runtime::SIGTERM } else { omav_runtime::SIGKILL };
+                for n in pending(exits) {
+                    if let Some(r) = children.iter().find(|r| r.name == n) {
+                        omav_runtime::signal(r.pid, sig);
+                    }
+                }
+                stage += 1;
+                until = Instant::now() + GRACE;
+                if stage > 2 {
+                    break;
                 }
             }
-        };
-        out.push((r.name.clone(), status));
+            Err(_) => {}
+        }
     }
-    out
 }
 
 fn counter(dir: &Path, name: &str, key: &str) -> u64 {
@@ -67,6 +130,8 @@ fn counter(dir: &Path, name: &str, key: &str) -> u64 {
 
 pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
+    let faults = o.faults.iter().map(|f| parse_fault(f)).collect::<Result<Vec<_>>>()?;
+    anyhow::ensure!(faults.is_empty() || !o.lockstep, "--fault runs in real time only (a lockstep plant would wait for the killed service)");
     let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
     if o.check {
@@ -88,6 +153,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
+    let (tx, rx) = std::sync::mpsc::channel::<Exit>();
     let mut children = Vec::new();
     for s in &m.manifest.service {
         let mut cmd = Command::new(&exe);
@@ -109,10 +175,10 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         cmd.args(&s.args);
         let child = cmd.spawn().with_context(|| format!("cannot start service {}", s.name))?;
-        children.push(Running { name: s.name.clone(), child });
+        children.push(watch(s.name.clone(), child, tx.clone()));
     }
     if !o.lockstep {
-        return up_realtime(o, &m, &res, &args, children, start);
+        return up_realtime(o, &m, &res, &args, children, rx, start, faults);
     }
     // The figures, from the topics, on a thread of this process; this thread watches the
     // children and stops the run when one fails.
@@ -121,28 +187,40 @@ pub fn up(o: &UpOptions) -> Result<()> {
         let (res, args, abort) = (res.clone(), args.clone(), abort.clone());
         std::thread::spawn(move || omav_services::collector::collect(&res, &args, &abort))
     };
+    let mut exits: Vec<Exit> = Vec::new();
+    let mut failure: Option<Exit> = None;
     while !collector.is_finished() {
-        if children.iter_mut().any(|r| matches!(r.child.try_wait(), Ok(Some(s)) if !s.success())) {
-            abort.store(true, std::sync::atomic::Ordering::Relaxed);
-            for r in &children {
-                omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+        if let Ok(e) = rx.recv_timeout(Duration::from_millis(10)) {
+            if !e.success() && failure.is_none() {
+                // A service died: stop the run (its failsafe is issue 6).
+                abort.store(true, std::sync::atomic::Ordering::Relaxed);
+                for r in &children {
+                    omav_runtime::signal(r.pid, omav_runtime::SIGTERM);
+                }
+                failure = Some(e.clone());
             }
-            break;
+            exits.push(e);
         }
-        std::thread::sleep(Duration::from_millis(10));
     }
     let collected = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))?;
     // Every service but the recorder ends with the scenario; the recorder on SIGTERM.
-    let (mut rec, mut rest): (Vec<Running>, Vec<Running>) = children.into_iter().partition(|r| r.name == "recorder");
-    let mut statuses = wait_all(&mut rest, Instant::now() + GRACE);
-    for r in &rec {
-        omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+    let rest: Vec<String> = children.iter().filter(|r| r.name != "recorder").map(|r| r.name.clone()).collect();
+    wait_all(&children, &rest, &rx, &mut exits, Instant::now() + GRACE);
+    for r in children.iter().filter(|r| r.name == "recorder") {
+        omav_runtime::signal(r.pid, omav_runtime::SIGTERM);
     }
-    statuses.extend(wait_all(&mut rec, Instant::now() + GRACE));
+    let all: Vec<String> = children.iter().map(|r| r.name.clone()).collect();
+    wait_all(&children, &all, &rx, &mut exits, Instant::now() + GRACE);
+    let statuses: Vec<(String, Option<i32>)> = children.iter().map(|r| (r.name.clone(), exits.iter().find(|e| e.name == r.name).and_then(|e| e.code))).collect();
     let wall = start.elapsed().as_secs_f64();
     let (metrics, end) = collected?;
-    let failed: Vec<String> = statuses.iter().filter(|(_, c)| *c != Some(0)).map(|(n, c)| format!("{n} ({c:?})")).collect();
+    let failed: Vec<String> = exits.iter().filter(|e| !e.success()).map(|e| e.describe()).collect();
+    // A service killed outright leaves its ports in shared memory: clean them.
+    let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&namespace).unwrap_or_default();
+    if let Some(f) = &failure {
+        eprintln!("omav up: {} ended at {:.3} s; the set was stopped", f.describe(), f.at.duration_since(start).as_secs_f64());
+    }
 
     let rejections = (
         counter(&run_dir, "ft-driver", "rejections") + counter(&run_dir, "imu-driver", "rejections") + counter(&run_dir, "mocap-driver", "rejections"),
@@ -157,6 +235,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
     v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
     v["mcap"] = run_dir.join("run.mcap").display().to_string().into();
     v["leftover_services"] = leftover.clone().into();
+    v["dead_nodes_cleaned"] = cleaned.into();
+    v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at.duration_since(start).as_secs_f64()})).collect::<Vec<_>>().into();
     v["end"] = format!("{end:?}").into();
     if o.json {
         println!("{v}");
@@ -176,7 +256,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
 
 /// Real time: the plant ends the run (after `--duration` or the scenario); then the rest get
 /// SIGTERM. Reports the latencies and deadline misses beside the figures.
-fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, mut children: Vec<Running>, start: Instant) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, children: Vec<Running>, rx: std::sync::mpsc::Receiver<Exit>, start: Instant, mut faults: Vec<Fault>) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_services::collector::LiveStatus::default()));
@@ -186,15 +267,28 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();
-    let plant_idx = children.iter().position(|r| r.name == "plant").context("the manifest has no plant")?;
-    let mut failed_early = false;
+    anyhow::ensure!(children.iter().any(|r| r.name == "plant"), "the manifest has no plant");
+    let mut exits: Vec<Exit> = Vec::new();
+    let mut failure: Option<Exit> = None;
     loop {
-        if matches!(children[plant_idx].child.try_wait(), Ok(Some(_))) {
-            break;
+        for f in faults.iter_mut().filter(|f| f.sent.is_none() && start.elapsed().as_secs_f64() >= f.at_s) {
+            if let Some(r) = children.iter().find(|r| r.name == f.service) {
+                omav_runtime::signal(r.pid, f.signal);
+                f.sent = Some(Instant::now());
+            }
         }
-        if children.iter_mut().any(|r| matches!(r.child.try_wait(), Ok(Some(s)) if !s.success())) {
-            failed_early = true;
-            break;
+        match rx.recv_timeout(Duration::from_millis(1)) {
+            Ok(e) => {
+                let plant_done = e.name == "plant";
+                if !e.success() && failure.is_none() {
+                    failure = Some(e.clone());
+                }
+                exits.push(e);
+                if plant_done || failure.is_some() {
+                    break;
+                }
+            }
+            Err(_) => {}
         }
         if tty && shown.elapsed() >= Duration::from_millis(500) {
             shown = Instant::now();
@@ -205,19 +299,24 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
                 let _ = std::io::Write::flush(&mut std::io::stdout());
             }
         }
-        std::thread::sleep(Duration::from_millis(10));
     }
     if tty {
         println!();
     }
     abort.store(true, std::sync::atomic::Ordering::Relaxed);
     for r in &children {
-        omav_runtime::signal(r.child.id(), omav_runtime::SIGTERM);
+        omav_runtime::signal(r.pid, omav_runtime::SIGTERM);
     }
-    let statuses = wait_all(&mut children, Instant::now() + GRACE);
+    let all: Vec<String> = children.iter().map(|r| r.name.clone()).collect();
+    wait_all(&children, &all, &rx, &mut exits, Instant::now() + GRACE);
+    let statuses: Vec<(String, Option<i32>)> = children.iter().map(|r| (r.name.clone(), exits.iter().find(|e| e.name == r.name).and_then(|e| e.code))).collect();
+    if let Some(f) = &failure {
+        eprintln!("omav up: {} ended at {:.3} s; the set was stopped", f.describe(), f.at.duration_since(start).as_secs_f64());
+    }
     let wall = start.elapsed().as_secs_f64();
     let (metrics, rt, end) = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))??;
-    let failed: Vec<String> = statuses.iter().filter(|(_, c)| *c != Some(0)).map(|(n, c)| format!("{n} ({c:?})")).collect();
+    let failed: Vec<String> = exits.iter().filter(|e| !e.success()).map(|e| e.describe()).collect();
+    let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
     let rejections = (
@@ -246,6 +345,23 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
     v["mcap"] = dir.join("run.mcap").display().to_string().into();
     v["leftover_services"] = leftover.clone().into();
+    v["dead_nodes_cleaned"] = cleaned.into();
+    v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at.duration_since(start).as_secs_f64()})).collect::<Vec<_>>().into();
+    // Each fault: when it was sent and when the supervisor knew (the child's end). With no
+    // failsafe or restart yet (issue 6) the set then stops.
+    v["faults"] = faults
+        .iter()
+        .map(|f| {
+            let seen = exits.iter().find(|e| e.name == f.service);
+            serde_json::json!({
+                "fault": f.spec,
+                "sent_at_s": f.sent.map(|t| t.duration_since(start).as_secs_f64()),
+                "detected_ms": match (f.sent, seen) { (Some(t), Some(e)) => Some(e.at.saturating_duration_since(t).as_secs_f64() * 1e3), _ => None },
+                "outcome": "the set was stopped (failsafe and restart: issue 6)",
+            })
+        })
+        .collect::<Vec<_>>()
+        .into();
     v["end"] = format!("{end:?}").into();
     if o.json {
         println!("{v}");
@@ -255,8 +371,9 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
         println!("  position error rms {:.4} m, collisions {}", report.position_error_rms_m, report.collisions);
         println!("  log: {}", dir.join("run.mcap").display());
     }
-    if failed_early || !failed.is_empty() {
-        bail!("services failed: {}", failed.join(", "));
+    let unexpected: Vec<&String> = failed.iter().filter(|d| !faults.iter().any(|f| d.starts_with(&format!("{} (", f.service)))).collect();
+    if !unexpected.is_empty() {
+        bail!("services failed: {}", unexpected.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "));
     }
     if !leftover.is_empty() {
         bail!("iceoryx2 services left behind: {}", leftover.join(", "));
@@ -271,4 +388,38 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     }
     omav_services::run(name, args).with_context(|| format!("service {name}"))?;
     Ok(())
+}
+
+/// `omav fault kill|stop|cont|term SERVICE`: a signal to one service of a running set.
+pub fn fault(action: &str, service: &str, namespace: Option<&str>) -> Result<()> {
+    let sig = match action {
+        "kill" => omav_runtime::SIGKILL,
+        "term" => omav_runtime::SIGTERM,
+        "stop" => 19,
+        "cont" => 18,
+        other => bail!("unknown fault `{other}` (kill, term, stop, cont)"),
+    };
+    if !omav_services::SERVICES.contains(&service) {
+        bail!("no service named `{service}` (there are: {})", omav_services::SERVICES.join(", "));
+    }
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc").context("cannot read /proc")?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(c) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let args: Vec<String> = c.split(|b| *b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let is = args.windows(2).any(|w| w[0] == "service" && w[1] == service);
+        let ns = args.windows(2).find(|w| w[0] == "--namespace").map(|w| w[1].clone());
+        if is && namespace.is_none_or(|n| ns.as_deref() == Some(n)) {
+            found.push((pid, ns.unwrap_or_default()));
+        }
+    }
+    match found.as_slice() {
+        [] => bail!("no running `{service}` service{}", namespace.map(|n| format!(" in {n}")).unwrap_or_default()),
+        [(pid, ns)] => {
+            anyhow::ensure!(omav_runtime::signal(*pid, sig), "could not signal {service} (pid {pid})");
+            println!("{action} {service} (pid {pid}, set {ns})");
+            Ok(())
+        }
+        many => bail!("`{service}` runs in several sets ({}): choose one with --namespace", many.iter().map(|(_, n)| n.as_str()).collect::<Vec<_>>().join(", ")),
+    }
 }

@@ -331,3 +331,26 @@ fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     std::fs::remove_dir_all(&out).ok();
     assert!(omav_runtime::live_services(&ns).unwrap().is_empty());
 }
+
+#[test]
+fn a_scripted_kill_is_seen_at_once_and_the_set_stops_leaving_nothing_behind() {
+    let o = omav(&["up", "--duration", "20", "--json", "--fault", "kill:controller@3s"]);
+    let v = json(&o);
+    let f = &v["faults"][0];
+    assert_eq!(f["fault"], "kill:controller@3s", "{v}");
+    // Seen through the watcher's waitpid, not a poll (the figure is reported, not timed here).
+    assert!(f["detected_ms"].as_f64().is_some(), "{v}");
+    assert_eq!(v["failures"][0]["service"], "controller", "{v}");
+    assert!(v["duration_s"].as_f64().unwrap() < 10.0, "the set went on: {v}");
+    assert_eq!(v["leftover_services"], serde_json::json!([]));
+    let ns = v["namespace"].as_str().unwrap();
+    assert!(service_processes(ns).is_empty(), "{:?}", service_processes(ns));
+    std::fs::remove_dir_all(PathBuf::from(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+    // A bad fault is refused before anything starts.
+    let o = omav(&["up", "--fault", "kill:ekff@3s"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("ekff"), "{}", o.stderr);
+    let o = omav(&["fault", "kill", "ekf", "--namespace", "no-such-set"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("no running `ekf`"), "{}", o.stderr);
+}
