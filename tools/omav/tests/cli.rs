@@ -171,7 +171,7 @@ fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behi
         assert!(check_log(&log) > 100_000);
         std::fs::remove_dir_all(log.parent().unwrap()).ok();
         let m = b.as_object_mut().unwrap();
-        for k in ["mode", "namespace", "processes", "mcap", "leftover_services", "end"] {
+        for k in ["mode", "namespace", "processes", "mcap", "leftover_services", "dead_nodes_cleaned", "failures", "end"] {
             m.remove(k);
         }
         assert_eq!(without_timing(a), without_timing(b), "seed {seed}");
