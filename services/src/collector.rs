@@ -68,7 +68,7 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
                     }
                 })?;
                 let Some(cmd) = cmd else { return Ok(true) };
-                let time = c.tick as f64 * (1.0 / res.plant.integration.rate_hz);
+                let time = crate::tick_time(res, c.tick);
                 metrics.control(time, &tr, &cmd, est.filter(|e| e.header.stamp_ns == now).as_ref());
             }
             acks.ack(c.tick)?;
@@ -104,13 +104,10 @@ pub struct LiveStatus {
     pub mode: u8,
 }
 
-/// Slots for matching messages of the same control tick by stamp.
-const STAMP_SLOTS: usize = 64;
 
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
 pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)], abort: &std::sync::atomic::AtomicBool, live: &std::sync::Mutex<LiveStatus>) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
-    use crate::realtime::Histogram;
     let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
     let wake = p.wake_listener(me)?;
@@ -125,23 +122,8 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
     let mut acks = Acks::new(&p, ServiceId::Collector, me)?;
     let mut status = LiveStatus::default();
     let mut since_status = 0u32;
-    let dl = |name: &str| deadlines.iter().find(|(n, _)| n == name).map(|(_, ms)| (*ms * 1e6) as u64).unwrap_or(u64::MAX);
-    let watched = ["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"];
-    let limits: Vec<u64> = watched.iter().map(|n| dl(n)).collect();
-    let mut last = [0u64; 5];
-    let mut misses = [0u64; 5];
-    let mut gap = |i: usize, publish_ns: u64| {
-        if last[i] != 0 && publish_ns.saturating_sub(last[i]) > limits[i] {
-            misses[i] += 1;
-        }
-        last[i] = publish_ns;
-    };
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
-    let slot = |stamp: u64| ((stamp / dt_ns) as usize) % STAMP_SLOTS;
-    let mut clock_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
-    let mut est_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
-    let mut cw_pub = [(u64::MAX, 0u64); STAMP_SLOTS];
-    let (mut h_ekf, mut h_ctrl, mut h_bridge) = (Histogram::new(), Histogram::new(), Histogram::new());
+    let mut meter = crate::latency::LoopMeter::new(&["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"], deadlines, dt_ns);
     let mut truth: Option<SimTruth> = None;
     let mut est: Option<EstimateState> = None;
     let mut seen = false;
@@ -154,30 +136,22 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
         }
         drain(&mut s_clock, |c| {
             seen = true;
-            gap(0, c.header.publish_ns);
-            clock_pub[slot(c.header.stamp_ns)] = (c.header.stamp_ns, c.header.publish_ns);
+            meter.gap("sim/clock", c.header.publish_ns);
+            meter.stage(0, c.header.stamp_ns, c.header.publish_ns);
         })?;
         drain(&mut s_truth, |x| {
-            gap(1, x.header.publish_ns);
+            meter.gap("sim/truth", x.header.publish_ns);
             metrics.tick(&x);
             truth = Some(x);
         })?;
         drain(&mut s_est, |e| {
-            gap(2, e.header.publish_ns);
-            let (st, pb) = clock_pub[slot(e.header.stamp_ns)];
-            if st == e.header.stamp_ns {
-                h_ekf.add_ns(e.header.publish_ns.saturating_sub(pb));
-            }
-            est_pub[slot(e.header.stamp_ns)] = (e.header.stamp_ns, e.header.publish_ns);
+            meter.gap("estimate/state", e.header.publish_ns);
+            meter.stage(1, e.header.stamp_ns, e.header.publish_ns);
             est = Some(e);
         })?;
         drain(&mut s_cw, |w| {
-            gap(3, w.header.publish_ns);
-            let (st, pb) = est_pub[slot(w.header.stamp_ns)];
-            if st == w.header.stamp_ns {
-                h_ctrl.add_ns(w.header.publish_ns.saturating_sub(pb));
-            }
-            cw_pub[slot(w.header.stamp_ns)] = (w.header.stamp_ns, w.header.publish_ns);
+            meter.gap("control/wrench", w.header.publish_ns);
+            meter.stage(2, w.header.stamp_ns, w.header.publish_ns);
             status.phase = w.phase;
             let r = (w.force_ref_b_n[0].powi(2) + w.force_ref_b_n[1].powi(2) + w.force_ref_b_n[2].powi(2)).sqrt();
             let f = est.map(|e| (e.force_i_b_n[0].powi(2) + e.force_i_b_n[1].powi(2) + e.force_i_b_n[2].powi(2)).sqrt()).unwrap_or(0.0);
@@ -188,27 +162,22 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
         since_status += 1;
         if since_status >= 100 {
             since_status = 0;
-            status.loop_p99_us = h_ekf.quantile_us(0.99) + h_ctrl.quantile_us(0.99) + h_bridge.quantile_us(0.99);
+            status.loop_p99_us = meter.loop_p99_us();
             if let Ok(mut l) = live.lock() {
                 *l = status.clone();
             }
         }
         drain(&mut s_cmd, |c| {
-            gap(4, c.header.publish_ns);
-            let (st, pb) = cw_pub[slot(c.header.stamp_ns)];
-            if st == c.header.stamp_ns {
-                h_bridge.add_ns(c.header.publish_ns.saturating_sub(pb));
-            }
+            meter.gap("actuators/command", c.header.publish_ns);
+            meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
             if let Some(tr) = &truth {
-                let time = (c.header.stamp_ns / dt_ns) as f64 * (1.0 / res.plant.integration.rate_hz);
+                let time = crate::tick_time(res, c.header.stamp_ns / dt_ns);
                 metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref());
             }
         })?;
         Ok(true)
     })?;
-    let rt = RtFigures {
-        hops: [("ekf", h_ekf), ("controller", h_ctrl), ("actuator-bridge", h_bridge)],
-        deadline_misses: watched.iter().zip(misses).map(|(n, m)| (n.to_string(), m)).collect(),
-    };
+    let deadline_misses = meter.deadline_misses();
+    let rt = RtFigures { hops: meter.hops, deadline_misses };
     Ok((metrics, rt, end))
 }

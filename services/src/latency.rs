@@ -37,6 +37,67 @@ pub fn running_sets() -> Result<Vec<String>, ServiceError> {
     Ok(out)
 }
 
+/// Deadline gaps per watched topic, and the loop's hops matched by stamp: clock (stage 0) →
+/// estimate (1) → wrench (2) → command (3). The collector of `omav up` and `omav latency` both
+/// measure through it, so their figures are the same quantity.
+pub struct LoopMeter {
+    watched: Vec<&'static str>,
+    limits: Vec<u64>,
+    last: Vec<u64>,
+    misses: Vec<u64>,
+    dt_ns: u64,
+    stages: [[(u64, u64); SLOTS]; 4],
+    pub hops: [(&'static str, Histogram); 3],
+}
+
+impl LoopMeter {
+    /// `deadlines`: (topic, ms) of the manifest; `dt_ns`: the plant's tick (the stamp grid).
+    pub fn new(watched: &[&'static str], deadlines: &[(String, f64)], dt_ns: u64) -> Self {
+        let limits = watched.iter().map(|n| deadlines.iter().find(|(d, _)| d == n).map(|(_, ms)| (*ms * 1e6) as u64).unwrap_or(u64::MAX)).collect();
+        Self {
+            watched: watched.to_vec(),
+            limits,
+            last: vec![0; watched.len()],
+            misses: vec![0; watched.len()],
+            dt_ns: dt_ns.max(1),
+            stages: [[(u64::MAX, 0); SLOTS]; 4],
+            hops: [("ekf", Histogram::new()), ("controller", Histogram::new()), ("actuator-bridge", Histogram::new())],
+        }
+    }
+
+    /// A sample of `topic` was published at `publish_ns`: a gap over its deadline is a miss.
+    pub fn gap(&mut self, topic: &str, publish_ns: u64) {
+        if let Some(i) = self.watched.iter().position(|w| *w == topic) {
+            if self.last[i] != 0 && publish_ns.saturating_sub(self.last[i]) > self.limits[i] {
+                self.misses[i] += 1;
+            }
+            self.last[i] = publish_ns;
+        }
+    }
+
+    /// A message of loop stage `k` for the tick stamped `stamp_ns`; from stage 1 on, the hop
+    /// from the previous stage's message of the same tick is recorded.
+    pub fn stage(&mut self, k: usize, stamp_ns: u64, publish_ns: u64) {
+        let slot = ((stamp_ns / self.dt_ns) as usize) % SLOTS;
+        if k > 0 {
+            let (st, pb) = self.stages[k - 1][slot];
+            if st == stamp_ns {
+                self.hops[k - 1].1.add_ns(publish_ns.saturating_sub(pb));
+            }
+        }
+        self.stages[k][slot] = (stamp_ns, publish_ns);
+    }
+
+    /// The loop's p99, summed over the three hops (µs).
+    pub fn loop_p99_us(&self) -> u64 {
+        self.hops.iter().map(|(_, h)| h.quantile_us(0.99)).sum()
+    }
+
+    pub fn deadline_misses(&self) -> Vec<(String, u64)> {
+        self.watched.iter().zip(&self.misses).map(|(n, m)| (n.to_string(), *m)).collect()
+    }
+}
+
 /// Measures for `duration_s` of wall time. `deadlines`: (topic, ms) of the manifest.
 pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) -> Result<LatencyReport, ServiceError> {
     let p = Ports::new("omav-latency", namespace)?;
@@ -46,60 +107,41 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
-    let watched = ["sim/clock", "estimate/state", "control/wrench", "actuators/command", "hw/actuators"];
-    let limits: Vec<u64> = watched.iter().map(|n| deadlines.iter().find(|(d, _)| d == n).map(|(_, ms)| (*ms * 1e6) as u64).unwrap_or(u64::MAX)).collect();
-    let (mut last, mut misses) = ([0u64; 5], [0u64; 5]);
-    let mut gap = |i: usize, publish_ns: u64| {
-        if last[i] != 0 && publish_ns.saturating_sub(last[i]) > limits[i] {
-            misses[i] += 1;
-        }
-        last[i] = publish_ns;
-    };
-    let slot = |stamp: u64| ((stamp / 1_000_000) as usize) % SLOTS;
-    let (mut clock_pub, mut est_pub, mut cw_pub) = ([(u64::MAX, 0u64); SLOTS], [(u64::MAX, 0u64); SLOTS], [(u64::MAX, 0u64); SLOTS]);
-    let (mut e2e, mut h_ekf, mut h_ctrl, mut h_bridge) = (Histogram::new(), Histogram::new(), Histogram::new(), Histogram::new());
+    // The plant's 1 kHz tick: the stamps of the messages it leads to lie on this grid.
+    let mut meter = LoopMeter::new(&["sim/clock", "estimate/state", "control/wrench", "actuators/command", "hw/actuators"], deadlines, 1_000_000);
+    let mut e2e = Histogram::new();
     let start = monotonic_ns();
     let stop = start + (duration_s * 1e9) as u64;
     run_loop(&wake, INTERVAL, || {
         drain(&mut s_hw, |h| {
-            gap(4, h.header.publish_ns);
+            meter.gap("hw/actuators", h.header.publish_ns);
             if h.armed == 1 {
                 e2e.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
             }
         })?;
         drain(&mut s_clock, |c| {
-            gap(0, c.header.publish_ns);
-            clock_pub[slot(c.header.stamp_ns)] = (c.header.stamp_ns, c.header.publish_ns);
+            meter.gap("sim/clock", c.header.publish_ns);
+            meter.stage(0, c.header.stamp_ns, c.header.publish_ns);
         })?;
         drain(&mut s_est, |e| {
-            gap(1, e.header.publish_ns);
-            let (st, pb) = clock_pub[slot(e.header.stamp_ns)];
-            if st == e.header.stamp_ns {
-                h_ekf.add_ns(e.header.publish_ns.saturating_sub(pb));
-            }
-            est_pub[slot(e.header.stamp_ns)] = (e.header.stamp_ns, e.header.publish_ns);
+            meter.gap("estimate/state", e.header.publish_ns);
+            meter.stage(1, e.header.stamp_ns, e.header.publish_ns);
         })?;
         drain(&mut s_cw, |w| {
-            gap(2, w.header.publish_ns);
-            let (st, pb) = est_pub[slot(w.header.stamp_ns)];
-            if st == w.header.stamp_ns {
-                h_ctrl.add_ns(w.header.publish_ns.saturating_sub(pb));
-            }
-            cw_pub[slot(w.header.stamp_ns)] = (w.header.stamp_ns, w.header.publish_ns);
+            meter.gap("control/wrench", w.header.publish_ns);
+            meter.stage(2, w.header.stamp_ns, w.header.publish_ns);
         })?;
         drain(&mut s_cmd, |c| {
-            gap(3, c.header.publish_ns);
-            let (st, pb) = cw_pub[slot(c.header.stamp_ns)];
-            if st == c.header.stamp_ns {
-                h_bridge.add_ns(c.header.publish_ns.saturating_sub(pb));
-            }
+            meter.gap("actuators/command", c.header.publish_ns);
+            meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
         })?;
         Ok(monotonic_ns() < stop)
     })?;
+    let deadline_misses = meter.deadline_misses();
     Ok(LatencyReport {
         e2e,
-        hops: [("ekf", h_ekf), ("controller", h_ctrl), ("actuator-bridge", h_bridge)],
-        deadline_misses: watched.iter().zip(misses).map(|(n, m)| (n.to_string(), m)).collect(),
+        hops: meter.hops,
+        deadline_misses,
         duration_s: (monotonic_ns() - start) as f64 * 1e-9,
     })
 }

@@ -172,10 +172,7 @@ impl<M: omav_messages::Message> Out<M> {
         if self.as_is {
             self.publ.send_as_is(m)?;
         } else {
-            let origin = m.header().origin_ns;
-            let mut m = m;
-            // Real time: the header's times are CLOCK_MONOTONIC; keep the sample's origin.
-            m.header_mut().origin_ns = origin;
+            // Real time: seq and publish time stamped here; the sample's origin is kept.
             self.publ.publish(m)?;
         }
         for w in &self.wakers {
@@ -212,6 +209,11 @@ impl<M: omav_messages::Message> Source<M> for TypedSubscriber<M> {
     fn next_frame(&mut self) -> Result<Option<M>, RuntimeError> {
         self.receive()
     }
+}
+
+/// Simulated time of a plant tick, computed as the plant computes it (1 / rate per tick).
+pub fn tick_time(res: &omav_experiment::Resolved, tick: u64) -> f64 {
+    tick as f64 * (1.0 / res.plant.integration.rate_hz)
 }
 
 /// Drains a subscriber into a callback, in arrival order.

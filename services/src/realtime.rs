@@ -3,7 +3,7 @@
 //! without acknowledgements. The plant measures the end-to-end latency on each actuator frame
 //! it receives: now − the origin of the newest sample behind it.
 
-use crate::{drain, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use crate::{drain, tick_time, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
 use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, plant_config, plant_control_inputs, Resolved};
@@ -171,7 +171,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
                 let mut js = joint_state(&plant, k / period + 1, stamp);
                 js.header = with_origin(js.header);
                 o_js.send(js)?;
-                let (d_v, tau_v) = flight::virtual_at(&schedule, k as f64 * (1.0 / res.plant.integration.rate_hz));
+                let (d_v, tau_v) = flight::virtual_at(&schedule, tick_time(res, k));
                 if let Some(sp) = &sp_last {
                     arm_rejections += plant_control_inputs(&mut plant, &arm, sp, &d_v, &tau_v) as u64;
                 }
@@ -308,7 +308,7 @@ pub fn trajectory(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Service
         while let Some(c) = s_clock.receive()? {
             seen = true;
             if c.tick % period == 0 {
-                let (mut spm, _) = core.step(c.tick as f64 * (1.0 / res.plant.integration.rate_hz), c.header.stamp_ns);
+                let (mut spm, _) = core.step(tick_time(res, c.tick), c.header.stamp_ns);
                 spm.header.origin_ns = c.header.origin_ns;
                 o_sp.send(spm)?;
                 if moving_arm {
@@ -382,7 +382,7 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
         while let Some(cw) = s_cw.receive()? {
             seen = true;
             let tick = cw.header.stamp_ns / dt_ns;
-            let b = core.step(tick as f64 * (1.0 / res.plant.integration.rate_hz), cw.header.stamp_ns, &cw);
+            let b = core.step(tick_time(res, tick), cw.header.stamp_ns, &cw);
             if let Some(hw) = b.hw {
                 o_hw.send(hw)?;
             }

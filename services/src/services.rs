@@ -2,7 +2,7 @@
 //! lockstep each one processes tick k exactly as `omav experiment` does and acknowledges it;
 //! in real time each reacts to what arrives.
 
-use crate::{drain, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use crate::{drain, tick_time, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
 use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, n_ticks, plant_config, plant_control_inputs, Resolved};
@@ -18,11 +18,6 @@ const CLOCK_BACKLOG: usize = 64;
 
 fn ports(args: &ServiceArgs, me: &str) -> Result<Ports, ServiceError> {
     Ok(Ports::new(&format!("omav-{me}"), &args.namespace)?)
-}
-
-/// Simulated time of a tick, computed as the plant computes it.
-fn tick_time(res: &Resolved, tick: u64) -> f64 {
-    tick as f64 * (1.0 / res.plant.integration.rate_hz)
 }
 
 /// Sends readiness until the first clock is seen: the plant starts only when every service's
