@@ -96,7 +96,7 @@ impl ImuDriver {
         self.last_stamp = Some(hw.header.stamp_ns);
         self.stats.accepted += 1;
         let header = next_header(&mut self.seq_out, &hw.header, now_ns);
-        Ok(SensorsImu { header, omega_b_radps: hw.gyro_i_radps, accel_b_mps2: hw.accel_i_mps2 })
+        Ok(SensorsImu { header, omega_b_radps: hw.gyro_i_radps, accel_b_mps2: hw.accel_i_mps2, fc_mode: hw.fc_mode })
     }
 }
 

@@ -26,6 +26,22 @@ pub const CAL_MAX_RATE_RADPS: f64 = 0.2;
 pub const CAL_MIN_CLIMB_M: f64 = 0.2;
 /// A thrust error beyond ±30 % is a fault, not a calibration: it is left alone.
 pub const CAL_MAX_ERROR: f64 = 0.3;
+/// A sensor is lost when its newest sample is older than this at a control tick (ns): 20
+/// periods of the 1 kHz FT and 10 of the 500 Hz IMU, 5 of the 100 Hz mocap.
+pub const FT_TIMEOUT_NS: u64 = 20_000_000;
+pub const IMU_TIMEOUT_NS: u64 = 20_000_000;
+pub const MOCAP_TIMEOUT_NS: u64 = 50_000_000;
+/// The covariance is multiplied by this when a sensor is lost: what it kept in check is now
+/// trusted less (the prediction then grows it further).
+pub const LOSS_INFLATION: f64 = 4.0;
+
+/// What a flight's start calibrates and a restarted estimator must not redo in the air: the
+/// thrust scale (needs a quiet climb) and the FT bias (needs no contact).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    pub thrust_scale: f64,
+    pub ft_bias: [f64; 6],
+}
 
 #[derive(Debug, Clone, Copy, Default)]
 struct ThrustCal {
@@ -95,6 +111,10 @@ pub struct Estimator {
     pub stats: CoreStats,
     /// The last FT wrench after compensation (what the EKF and the observers used).
     pub last_ft_compensated: Option<Wrench>,
+    /// Newest stamp seen per sensor (FT, IMU, mocap), for loss detection.
+    newest_ns: [Option<u64>; 3],
+    /// [`lost`](omav_messages::lost) bits of the sensors lost now.
+    pub sensors_lost: u32,
 }
 
 impl Estimator {
@@ -126,7 +146,24 @@ impl Estimator {
             seq: 0,
             stats: CoreStats::default(),
             last_ft_compensated: None,
+            newest_ns: [None; 3],
+            sensors_lost: 0,
         }
+    }
+
+    /// The calibration, once both the tare and the thrust calibration are done.
+    pub fn calibration(&self) -> Option<Calibration> {
+        let b = self.comp.bias?;
+        self.cal.done.then(|| Calibration { thrust_scale: self.thrust_scale, ft_bias: [b[0], b[1], b[2], b[3], b[4], b[5]] })
+    }
+
+    /// A restarted estimator takes the flight's calibration instead of redoing it (in the air
+    /// and perhaps in contact, neither can be redone).
+    pub fn restore(&mut self, c: &Calibration) {
+        let b = c.ft_bias;
+        self.comp.bias = Some(Wrench::new(b[0], b[1], b[2], b[3], b[4], b[5]));
+        self.thrust_scale = c.thrust_scale;
+        self.cal.done = true;
     }
 
     /// The arm moved (a delta's joints, from their encoders): the tool lever of eq. 49/60, the
@@ -161,6 +198,12 @@ impl Estimator {
             self.stats.invalid += 1;
             return;
         }
+        let (i, st) = match &m {
+            Meas::Ft(x) => (0, x.header.stamp_ns),
+            Meas::Imu(x) => (1, x.header.stamp_ns),
+            Meas::Mocap(x) => (2, x.header.stamp_ns),
+        };
+        self.newest_ns[i] = Some(self.newest_ns[i].map_or(st, |n| n.max(st)));
         match self.pending.iter_mut().find(|p| p.is_none()) {
             Some(slot) => *slot = Some(m),
             None => self.stats.overflow += 1,
@@ -321,6 +364,7 @@ impl Estimator {
         }
 
         self.calibrate_thrust(dt);
+        self.watch_sensors(t_ns);
         let u = self.input();
         if let (Some(mc), true) = (self.last_mocap, dt > 0.0) {
             let z = self.last_ft_compensated.unwrap_or_default();
@@ -356,6 +400,25 @@ impl Estimator {
             momentum_torque_b_nm: arr3(&mt),
             rejected: (e.stats.rejected() + self.stats.invalid + self.stats.overflow) as u32,
             thrust_scale: self.thrust_scale,
+            sensors_lost: self.sensors_lost,
         })
+    }
+
+    /// Marks the sensors whose newest sample is older than their timeout (only once one has
+    /// been seen) and inflates the covariance at each new loss.
+    fn watch_sensors(&mut self, t_ns: u64) {
+        use omav_messages::lost;
+        let mut now = 0;
+        for (i, (bit, timeout)) in [(lost::FT, FT_TIMEOUT_NS), (lost::IMU, IMU_TIMEOUT_NS), (lost::MOCAP, MOCAP_TIMEOUT_NS)].into_iter().enumerate() {
+            if self.newest_ns[i].is_some_and(|n| t_ns > n + timeout) {
+                now |= bit;
+            }
+        }
+        if now & !self.sensors_lost != 0 {
+            if let Some(e) = self.ekf.as_mut() {
+                e.inflate(LOSS_INFLATION);
+            }
+        }
+        self.sensors_lost = now;
     }
 }

@@ -171,6 +171,45 @@ impl EkfCore {
     }
 }
 
+/// How far a hold backs off from the surface the tool pressed on (m): past the tool's
+/// compliance and the surface's, so the contact force is released.
+pub const RETREAT_M: f64 = 0.05;
+/// The controller holds pose on its last estimate at most this long (ns) before it asks the
+/// flight controller to hold: beyond it the stale state is no longer fit to fly on.
+pub const HOLD_ON_LAST_ESTIMATE_NS: u64 = 100_000_000;
+
+/// What the controller's shell knows about its inputs this step, on its own clock.
+/// `omav experiment` and lockstep runs pass [`Freshness::default`]: everything fresh.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Freshness {
+    /// Monotonic time now (ns), for the hold's time bound.
+    pub now_mono_ns: u64,
+    /// No estimate within its timeout (after one was seen).
+    pub estimate_stale: bool,
+    /// No setpoint within its timeout (after one was seen).
+    pub setpoint_stale: bool,
+    /// What the supervisor says is lost (`system/mode.reason`, [`lost`] bits).
+    pub supervisor_lost: u32,
+}
+
+/// A hold in progress: where, since when, and why.
+#[derive(Debug, Clone, Copy)]
+struct Hold {
+    since_mono_ns: u64,
+    position_w: [f64; 3],
+    q_wb: [f64; 4],
+    retreat_w: [f64; 3],
+}
+
+/// The retreat for a setpoint: against the push, [`RETREAT_M`] long (zero without a push).
+fn retreat_for(sp: &ReferenceSetpoint) -> [f64; 3] {
+    let push_w = quat_from_wxyz(&sp.workpiece_q_wp) * v3(&sp.force_ref_p_n);
+    if push_w.norm() < 0.1 {
+        return [0.0; 3];
+    }
+    arr3(&(-push_w.normalize() * RETREAT_M))
+}
+
 /// `controller`: the hybrid force-motion controller on messages.
 #[derive(Debug, Clone)]
 pub struct ControllerCore {
@@ -181,6 +220,7 @@ pub struct ControllerCore {
     motion_integral: bool,
     dt_s: f64,
     seq: u64,
+    hold: Option<Hold>,
 }
 
 impl ControllerCore {
@@ -197,6 +237,7 @@ impl ControllerCore {
             motion_integral: res.scenario.motion_integral,
             dt_s: 1.0 / res.scenario.control_rate_hz,
             seq: 0,
+            hold: None,
         }
     }
 
@@ -210,6 +251,56 @@ impl ControllerCore {
     /// One control step at `now_ns`. `estimate` is the EKF's latest (None before it starts);
     /// `truth` is read only when the scenario flies on the true state (comparison runs).
     pub fn step(&mut self, now_ns: u64, estimate: Option<&EstimateState>, truth: Option<&SimTruth>, sp: &ReferenceSetpoint) -> (ControlWrench, Option<HybridOutput>) {
+        self.step_guarded(now_ns, estimate, truth, sp, &Freshness::default())
+    }
+
+    /// [`step`](Self::step) with the failsafe of docs/safety.md: with the estimate, the
+    /// setpoint, the FT or the mocap lost, hold pose (backed off from the surface by
+    /// [`RETREAT_M`], the force reference released); with the estimate lost, on the last one
+    /// for at most [`HOLD_ON_LAST_ESTIMATE_NS`], then ask the flight controller to hold. Any
+    /// other loss flies on as DEGRADED.
+    pub fn step_guarded(&mut self, now_ns: u64, estimate: Option<&EstimateState>, truth: Option<&SimTruth>, sp_in: &ReferenceSetpoint, f: &Freshness) -> (ControlWrench, Option<HybridOutput>) {
+        let est_lost = f.estimate_stale || f.supervisor_lost & lost::ESTIMATE != 0;
+        let sp_lost = f.setpoint_stale || f.supervisor_lost & lost::SETPOINT != 0;
+        let sensors = estimate.map(|e| e.sensors_lost).unwrap_or(0) | (f.supervisor_lost & (lost::FT | lost::IMU | lost::MOCAP));
+        let lost_now = sensors | f.supervisor_lost | if est_lost { lost::ESTIMATE } else { 0 } | if sp_lost { lost::SETPOINT } else { 0 };
+        let needs_hold = est_lost || sp_lost || sensors & (lost::FT | lost::MOCAP) != 0;
+        let mut safety = if needs_hold {
+            safety::HOLD
+        } else if lost_now != 0 {
+            safety::DEGRADED
+        } else {
+            safety::NOMINAL
+        };
+        let mut sp = *sp_in;
+        let retreat;
+        if let (true, Some(e)) = (needs_hold, estimate) {
+            let h = *self.hold.get_or_insert_with(|| {
+                let r = retreat_for(sp_in);
+                Hold { since_mono_ns: f.now_mono_ns, position_w: arr3(&(v3(&e.position_w_m) + v3(&r))), q_wb: e.q_wb, retreat_w: r }
+            });
+            if est_lost && f.now_mono_ns.saturating_sub(h.since_mono_ns) > HOLD_ON_LAST_ESTIMATE_NS {
+                safety = safety::FC_HOLD;
+            }
+            sp.position_w_m = h.position_w;
+            sp.q_wb = h.q_wb;
+            sp.velocity_w_mps = [0.0; 3];
+            sp.accel_w_mps2 = [0.0; 3];
+            sp.omega_r_radps = [0.0; 3];
+            sp.force_ref_p_n = [0.0; 3];
+            retreat = h.retreat_w;
+        } else {
+            self.hold = None;
+            retreat = retreat_for(sp_in);
+        }
+        let (mut msg, out) = self.step_inner(now_ns, estimate, truth, &sp);
+        msg.safety = safety;
+        msg.lost = lost_now;
+        msg.retreat_w_m = retreat;
+        (msg, out)
+    }
+
+    fn step_inner(&mut self, now_ns: u64, estimate: Option<&EstimateState>, truth: Option<&SimTruth>, sp: &ReferenceSetpoint) -> (ControlWrench, Option<HybridOutput>) {
         self.seq += 1;
         let x = match (self.state_source, estimate, truth) {
             (StateSource::Ekf, Some(e), _) => Some(RigidState { position_w: v3(&e.position_w_m), q_wb: quat_from_wxyz(&e.q_wb), velocity_w: v3(&e.velocity_w_mps), omega_b: v3(&e.omega_b_radps) }),
@@ -240,6 +331,9 @@ impl ControllerCore {
             armed: x.is_some() as u8,
             q_wb_state: x.map(|x| quat_to_wxyz(&x.q_wb)).unwrap_or(Q_IDENTITY),
             thrust_scale,
+            safety: safety::NOMINAL,
+            lost: 0,
+            retreat_w_m: [0.0; 3],
         };
         (msg, out)
     }
@@ -270,21 +364,85 @@ pub struct BridgeOutput {
     pub virtual_torque_b_nm: V3,
 }
 
-/// `actuator-bridge`: allocation and the last check before the hardware.
+/// The flight controller holds at most this long (s) for the chain to come back; then it
+/// lands.
+pub const FC_HOLD_MAX_S: f64 = 10.0;
+
+/// `actuator-bridge`: allocation and the last check before the hardware, and the last line of
+/// the failsafe (docs/safety.md): it raises the controller's safety state with what the
+/// supervisor says is lost, refuses a disarm in the air, and asks the flight controller to
+/// hold (then land) when the chain cannot fly. With the controller silent past its timeout
+/// the shell calls [`BridgeCore::timeout`], which needs no supervisor.
 #[derive(Debug, Clone)]
 pub struct BridgeCore {
     airframe: Airframe,
     prev_tilt: [f64; 6],
     schedule: Vec<VirtualDisturbance>,
     pub rejections: u64,
+    /// Armed once: from then on a disarm is a fault, not a command.
+    flying: bool,
+    /// Since when (simulated s) the flight controller has been asked to hold.
+    fc_hold_since_s: Option<f64>,
+    last: Option<ControlWrench>,
 }
 
 impl BridgeCore {
     pub fn new(res: &Resolved) -> Self {
-        Self { airframe: Airframe::new(&res.vehicle), prev_tilt: [0.0; 6], schedule: res.scenario.virtual_disturbance.clone(), rejections: 0 }
+        Self { airframe: Airframe::new(&res.vehicle), prev_tilt: [0.0; 6], schedule: res.scenario.virtual_disturbance.clone(), rejections: 0, flying: false, fc_hold_since_s: None, last: None }
     }
 
     pub fn step(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench) -> BridgeOutput {
+        self.step_guarded(time_s, now_ns, cw, 0)
+    }
+
+    /// One wrench from the controller, with `supervisor_lost` ([`lost`] bits) from
+    /// `system/mode`.
+    pub fn step_guarded(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench, supervisor_lost: u32) -> BridgeOutput {
+        self.last = Some(*cw);
+        let mut c = *cw;
+        let mut s = c.safety;
+        let mut lost_now = c.lost | supervisor_lost;
+        if supervisor_lost & lost::CONTROL != 0 {
+            s = s.max(safety::FC_HOLD);
+        }
+        if self.flying && c.armed == 0 {
+            // A controller without a state (restarted, no estimate yet) in the air.
+            s = s.max(safety::FC_HOLD);
+            lost_now |= lost::ESTIMATE;
+            c.armed = 1;
+        }
+        if lost_now != 0 && s == safety::NOMINAL {
+            s = safety::DEGRADED;
+        }
+        self.flying |= c.armed == 1;
+        self.emit(time_s, now_ns, &c, s, lost_now)
+    }
+
+    /// The controller has been silent past its timeout: the last wrench's frame, with the
+    /// flight controller asked to hold. None on the ground (nothing to hold).
+    pub fn timeout(&mut self, time_s: f64, now_ns: u64, supervisor_lost: u32) -> Option<BridgeOutput> {
+        let c = self.last?;
+        if !self.flying {
+            return None;
+        }
+        let mut c = c;
+        c.armed = 1;
+        Some(self.emit(time_s, now_ns, &c, safety::FC_HOLD, c.lost | supervisor_lost | lost::CONTROL))
+    }
+
+    fn emit(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench, mut s: u8, lost_now: u32) -> BridgeOutput {
+        let fc_mode = if s >= safety::FC_HOLD {
+            let since = *self.fc_hold_since_s.get_or_insert(time_s);
+            if s == safety::FC_LAND || time_s - since > FC_HOLD_MAX_S {
+                s = safety::FC_LAND;
+                fc::LAND
+            } else {
+                fc::HOLD
+            }
+        } else {
+            self.fc_hold_since_s = None;
+            fc::OFFBOARD
+        };
         let w = Wrench::new(cw.force_b_n[0], cw.force_b_n[1], cw.force_b_n[2], cw.torque_b_nm[0], cw.torque_b_nm[1], cw.torque_b_nm[2]);
         // eq. 76: the virtual disturbance enters at the actuators, not at the EKF's input.
         let (d_v, tau_v) = virtual_at(&self.schedule, time_s);
@@ -306,8 +464,10 @@ impl BridgeCore {
             achieved_force_b_n: [a[0], a[1], a[2]],
             achieved_torque_b_nm: [a[3], a[4], a[5]],
             saturated_mask: al.saturated_mask,
+            safety: s,
+            lost: lost_now,
         };
-        let hw = HwActuators { header: hdr(seq, now_ns, cw.header.origin_ns), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed: cw.armed };
+        let hw = HwActuators { header: hdr(seq, now_ns, cw.header.origin_ns), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed: cw.armed, fc_mode, hold_offset_w_m: cw.retreat_w_m };
         let hw = if hw.validate().is_ok() {
             Some(hw)
         } else {

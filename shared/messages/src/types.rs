@@ -31,6 +31,52 @@ pub const N_COV: usize = 21;
 /// Services a `system/health` message can describe.
 pub const MAX_SERVICES: usize = 16;
 
+/// What the flight chain is doing about a fault, on `control/wrench` and `actuators/command`
+/// (`safety` fields), from the mildest to the strongest. docs/safety.md has the policy.
+pub mod safety {
+    /// Everything fresh.
+    pub const NOMINAL: u8 = 0;
+    /// Flying on with less: a sensor or an optional service lost, the task goes on.
+    pub const DEGRADED: u8 = 1;
+    /// The controller holds pose and releases the contact force (an input is lost).
+    pub const HOLD: u8 = 2;
+    /// The flight controller holds position on its own estimate (the chain cannot fly).
+    pub const FC_HOLD: u8 = 3;
+    /// The flight controller lands.
+    pub const FC_LAND: u8 = 4;
+}
+
+/// Bits naming what was lost: `lost` fields, `estimate/state.sensors_lost` and the
+/// `system/mode` reason.
+pub mod lost {
+    pub const FT: u32 = 1;
+    pub const IMU: u32 = 1 << 1;
+    pub const MOCAP: u32 = 1 << 2;
+    /// `estimate/state` (the EKF).
+    pub const ESTIMATE: u32 = 1 << 3;
+    /// `reference/setpoint` (the trajectory).
+    pub const SETPOINT: u32 = 1 << 4;
+    /// `control/wrench` (the controller).
+    pub const CONTROL: u32 = 1 << 5;
+    /// The actuator frames (the bridge), as the flight controller sees it.
+    pub const ACTUATORS: u32 = 1 << 6;
+    /// The recorder (nothing is logged).
+    pub const RECORDER: u32 = 1 << 7;
+    /// The plant (simulation only).
+    pub const PLANT: u32 = 1 << 8;
+}
+
+/// The flight controller's mode: asked for in `hw/actuators.fc_mode`, reported in
+/// `hw/imu.fc_mode` (its heartbeat).
+pub mod fc {
+    /// Rotor and tilt commands from the bridge.
+    pub const OFFBOARD: u8 = 0;
+    /// Position and attitude hold on its own estimate.
+    pub const HOLD: u8 = 1;
+    /// Descent at a fixed rate, then disarm.
+    pub const LAND: u8 = 2;
+}
+
 ros_struct! {
     /// The common header of every message.
     pub struct Header {
@@ -100,6 +146,8 @@ ros_struct! {
         pub header: Header,
         pub gyro_i_radps: [f64; 3],
         pub accel_i_mps2: [f64; 3],
+        /// The flight controller's mode ([`fc`]), as its heartbeat reports it.
+        pub fc_mode: u8,
     }
 }
 impl RangeCheck for HwImu {
@@ -115,14 +163,25 @@ ros_struct! {
         pub header: Header,
         pub rotor_speed_radps: [f64; N_ROTORS],
         pub tilt_rad: [f64; N_TILTS],
-        /// 1 when armed; 0 commands the flight controller's failsafe.
+        /// 1 when armed; 0 stops the rotors (on the ground).
         pub armed: u8,
+        /// The mode asked of the flight controller ([`fc`]); in HOLD and LAND it flies on its
+        /// own and ignores the rotor and tilt commands.
+        pub fc_mode: u8,
+        /// Where HOLD holds, relative to the position when it engaged (world frame): backed off
+        /// from the surface the tool pressed on, so the contact force is released.
+        pub hold_offset_w_m: [f64; 3],
     }
 }
 impl RangeCheck for HwActuators {
     fn check_ranges(&self) -> Result<(), Invalid> {
         check_range(&self.rotor_speed_radps, 0.0, MAX_ROTOR_SPEED_RADPS, "rotor_speed_radps")?;
-        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")
+        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")?;
+        check_range(&self.hold_offset_w_m, -1.0, 1.0, "hold_offset_w_m")?;
+        if self.fc_mode > fc::LAND {
+            return Err(Invalid::OutOfRange("fc_mode"));
+        }
+        Ok(())
     }
 }
 
@@ -166,6 +225,8 @@ ros_struct! {
         pub header: Header,
         pub omega_b_radps: [f64; 3],
         pub accel_b_mps2: [f64; 3],
+        /// The flight controller's mode ([`fc`]).
+        pub fc_mode: u8,
     }
 }
 impl RangeCheck for SensorsImu {
@@ -260,6 +321,9 @@ ros_struct! {
         /// The in-flight thrust calibration's scale (1 until it has run): the rotors make this
         /// many times what the nominal k_f says.
         pub thrust_scale: f64,
+        /// Sensors lost ([`lost`] bits FT, IMU, MOCAP): no sample within their timeout. The
+        /// covariance was inflated when each was lost.
+        pub sensors_lost: u32,
     }
 }
 impl RangeCheck for EstimateState {
@@ -299,6 +363,13 @@ ros_struct! {
         pub q_wb_state: [f64; 4],
         /// The estimator's thrust scale, passed on to the allocation.
         pub thrust_scale: f64,
+        /// What the controller is doing about a fault ([`safety`]).
+        pub safety: u8,
+        /// What it lost ([`lost`] bits).
+        pub lost: u32,
+        /// Where a flight-controller hold should back off to, relative to the vehicle, world
+        /// frame: away from the surface the tool presses on (zero off contact).
+        pub retreat_w_m: [f64; 3],
     }
 }
 impl RangeCheck for ControlWrench {
@@ -306,7 +377,12 @@ impl RangeCheck for ControlWrench {
         check_range(&self.force_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_b_n")?;
         check_range(&self.torque_b_nm, -MAX_TORQUE_NM, MAX_TORQUE_NM, "torque_b_nm")?;
         check_unit_quat(&self.q_wb_state, "q_wb_state")?;
-        check_range(&[self.thrust_scale], 0.5, 2.0, "thrust_scale")
+        check_range(&[self.thrust_scale], 0.5, 2.0, "thrust_scale")?;
+        check_range(&self.retreat_w_m, -1.0, 1.0, "retreat_w_m")?;
+        if self.safety > safety::FC_LAND {
+            return Err(Invalid::OutOfRange("safety"));
+        }
+        Ok(())
     }
 }
 
@@ -321,20 +397,53 @@ ros_struct! {
         pub achieved_torque_b_nm: [f64; 3],
         /// Bit i set: arm i saturated.
         pub saturated_mask: u32,
+        /// The bridge's safety state ([`safety`]): the controller's, raised by what the bridge
+        /// and the supervisor know.
+        pub safety: u8,
+        /// What was lost ([`lost`] bits).
+        pub lost: u32,
     }
 }
 impl RangeCheck for ActuatorsCommand {
     fn check_ranges(&self) -> Result<(), Invalid> {
         check_range(&self.rotor_speed_radps, 0.0, MAX_ROTOR_SPEED_RADPS, "rotor_speed_radps")?;
-        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")
+        check_range(&self.tilt_rad, -MAX_TILT_RAD, MAX_TILT_RAD, "tilt_rad")?;
+        if self.safety > safety::FC_LAND {
+            return Err(Invalid::OutOfRange("safety"));
+        }
+        Ok(())
     }
 }
 
+/// `system/mode.mode` values.
+pub mod mode {
+    pub const NOMINAL: u8 = 0;
+    /// A non-critical part lost: flying on.
+    pub const DEGRADED: u8 = 1;
+    /// A flight-critical part lost: the failsafe of docs/safety.md is in effect.
+    pub const FAILSAFE: u8 = 2;
+}
+
+/// `system/health.state` values, per service.
+pub mod service_state {
+    /// Spawned, not yet heard from.
+    pub const STARTING: u8 = 0;
+    pub const RUNNING: u8 = 1;
+    /// Alive but silent past its stall deadline.
+    pub const STALLED: u8 = 2;
+    /// Ended and not (yet) restarted.
+    pub const DEAD: u8 = 3;
+    /// Waiting out its restart backoff.
+    pub const RESTARTING: u8 = 4;
+}
+
 ros_struct! {
-    /// `system/mode`: NOMINAL (0), DEGRADED (1), FAILSAFE (2), with a reason code.
+    /// `system/mode`: NOMINAL (0), DEGRADED (1), FAILSAFE (2) ([`mode`]), published by the
+    /// supervisor on every change and at least every 100 ms.
     pub struct SystemMode {
         pub header: Header,
         pub mode: u8,
+        /// What is lost ([`lost`] bits).
         pub reason: u32,
     }
 }
@@ -356,6 +465,8 @@ ros_struct! {
         pub restarts: [u32; MAX_SERVICES],
         pub last_seen_ns: [u64; MAX_SERVICES],
         pub deadline_misses: [u32; MAX_SERVICES],
+        /// Times each was found stalled.
+        pub stalls: [u32; MAX_SERVICES],
     }
 }
 impl RangeCheck for SystemHealth {

@@ -15,6 +15,7 @@
 
 pub mod contact;
 pub mod params;
+pub mod fc;
 pub mod rng;
 pub mod wind;
 
@@ -180,6 +181,8 @@ pub struct Plant {
     k_rotor_down: f64,
     k_tilt: f64,
     k_joint: f64,
+    /// The flight controller's failsafe (hold, land, offboard loss).
+    pub fc: fc::FlightController,
 }
 
 fn period(name: &'static str, plant_hz: f64, rate_hz: f64) -> Result<u64, PlantError> {
@@ -283,6 +286,7 @@ impl Plant {
                 ArmKind::Delta(d) => lag_gain(d.p.servo_tau_s, 1.0 / hz),
                 ArmKind::Stick(_) => 1.0,
             },
+            fc: fc::FlightController::default(),
         };
         plant.update_mass();
         let r0 = omav_models::math::v3(&cfg.initial_position_w_m);
@@ -332,6 +336,11 @@ impl Plant {
     /// [0, max] and tilts to the mechanical range; disarmed stops the rotors. Invalid frames
     /// must be rejected upstream (the bridge validates before sending).
     pub fn set_actuators(&mut self, a: &HwActuators) {
+        let (p, q, _, _) = self.body_state();
+        self.fc.on_frame(self.time_s(), a.armed != 0, a.fc_mode, omav_models::math::v3(&a.hold_offset_w_m), p, q);
+        if self.fc.mode != omav_messages::fc::OFFBOARD {
+            return; // the flight controller flies on its own
+        }
         let r = &self.truth_model.vehicle.rotor;
         let lim = self.truth_model.vehicle.tilt.limit_rad;
         for i in 0..12 {
@@ -373,6 +382,16 @@ impl Plant {
     /// Advances one tick: actuators and arm servos first, then the rigid body.
     pub fn advance(&mut self) {
         let dt = self.dt;
+        let (p, q, v, w) = self.body_state();
+        match self.fc.step(self.time_s(), dt, p, q, v, w, self.mass.mass_kg, self.mass.cog_b, &self.mass.inertia_cog) {
+            fc::FcOutput::Offboard => {}
+            fc::FcOutput::Disarmed => self.rotor_cmd = [0.0; 12],
+            fc::FcOutput::Wrench(wr) => {
+                let al = self.airframe.allocate(&wr, &self.tilt_cmd);
+                self.rotor_cmd = al.rotor_speed_radps;
+                self.tilt_cmd = al.tilt_rad;
+            }
+        }
         for i in 0..12 {
             let k = if self.rotor_cmd[i] > self.rotor[i] { self.k_rotor_up } else { self.k_rotor_down };
             self.rotor[i] += (self.rotor_cmd[i] - self.rotor[i]) * k;
@@ -568,7 +587,7 @@ impl Plant {
             let gyro = w + self.gyro_bias + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.gyro_sigma_radps;
             let acc = spec + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.accel_sigma_mps2;
             self.seq_imu += 1;
-            out.imu = Some(HwImu { header: self.header(self.seq_imu, now_ns), gyro_i_radps: arr3(&gyro), accel_i_mps2: arr3(&acc) });
+            out.imu = Some(HwImu { header: self.header(self.seq_imu, now_ns), gyro_i_radps: arr3(&gyro), accel_i_mps2: arr3(&acc), fc_mode: self.fc.mode });
         }
 
         if self.tick % self.mocap_period == 0 {
