@@ -20,6 +20,7 @@ pub mod manifest;
 pub mod realtime;
 pub mod latency;
 pub mod services;
+pub mod supervisor;
 
 use omav_messages::topics as t;
 use omav_messages::{Header, TickAck};
@@ -76,6 +77,9 @@ pub struct ServiceArgs {
     pub run_dir: PathBuf,
     /// Real time: stop after this long (s); lockstep stops at the scenario's end.
     pub duration_s: Option<f64>,
+    /// How many times the supervisor has restarted this service (0: the first start). A
+    /// restarted EKF takes the flight's calibration; a restarted recorder writes a new file.
+    pub restart: u32,
 }
 
 /// Why a service could not run.
@@ -144,7 +148,8 @@ pub fn consumers(topic: &str) -> &'static [&'static str] {
         "control/wrench" => &["ekf", "actuator-bridge", "recorder", "latency"],
         "actuators/command" => &["plant", "recorder", "collector", "latency"],
         "hw/actuators" => &["plant", "recorder", "latency"],
-        "system/mode" => &["recorder"],
+        "system/mode" => &["controller", "actuator-bridge", "recorder"],
+        "system/health" => &["recorder"],
         "sim/ack" => &["plant", "ekf", "controller"],
         _ => &[],
     }
@@ -154,6 +159,9 @@ pub fn consumers(topic: &str) -> &'static [&'static str] {
 pub struct Out<M: omav_messages::Message> {
     publ: TypedPublisher<M>,
     wakers: Vec<Waker>,
+    /// The topic's "published" event, which the supervisor watches with the topic's deadline
+    /// (none on `sim/ack`, which every service publishes).
+    published: Option<Waker>,
     /// Keep the producer's header (lockstep) or stamp seq and publish time here (real time).
     as_is: bool,
 }
@@ -165,7 +173,8 @@ impl<M: omav_messages::Message> Out<M> {
         for c in consumers(topic.name).iter().filter(|c| **c != me) {
             wakers.push(ports.waker(c)?);
         }
-        Ok(Self { publ, wakers, as_is })
+        let published = if topic.name == t::SIM_ACK.name { None } else { Some(ports.published_notifier(topic.name)?) };
+        Ok(Self { publ, wakers, published, as_is })
     }
 
     pub fn send(&mut self, m: M) -> Result<(), RuntimeError> {
@@ -177,6 +186,9 @@ impl<M: omav_messages::Message> Out<M> {
         }
         for w in &self.wakers {
             w.wake()?;
+        }
+        if let Some(p) = &self.published {
+            p.wake()?;
         }
         Ok(())
     }

@@ -9,6 +9,10 @@ use std::path::{Path, PathBuf};
 
 /// Services a manifest may list.
 pub const MAX_MANIFEST_SERVICES: usize = 16;
+/// The longest restart backoff (ms).
+pub const MAX_BACKOFF_MS: f64 = 2000.0;
+/// Topics the supervisor (`omav up`) publishes: a service may subscribe to them.
+pub const SUPERVISOR_PUBLISHES: [&str; 2] = ["system/mode", "system/health"];
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -31,9 +35,11 @@ pub struct RunSection {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Criticality {
-    /// Its loss is a failsafe.
+    /// Its loss is a failsafe (system/mode FAILSAFE).
     Critical,
-    /// Its loss degrades the run (the recorder).
+    /// Its loss leaves the set flying with less (a driver: DEGRADED).
+    Degraded,
+    /// Its loss costs no flight function (the recorder: DEGRADED).
     Optional,
 }
 
@@ -55,6 +61,13 @@ pub struct ServiceEntry {
     pub rate_hz: f64,
     pub criticality: Criticality,
     pub restart: Restart,
+    /// First restart after this long (ms), doubled for each further restart (at most
+    /// [`MAX_BACKOFF_MS`]).
+    pub restart_backoff_ms: f64,
+    /// Restarts allowed in a run; past them the service stays down.
+    pub max_restarts: u32,
+    /// Silent (no heartbeat) this long, alive: stalled (ms). Its loop beats every 10 ms.
+    pub stall_ms: f64,
     /// CPU to pin it to (None: any).
     pub cpu: Option<usize>,
     /// SCHED_FIFO priority 1–99 (0: the normal scheduler).
@@ -94,6 +107,8 @@ impl Check for Manifest {
                 return Err(KeyError { key: k("name"), msg: format!("`{}` is listed twice", s.name) });
             }
             within(&k("rate_hz"), s.rate_hz, 0.1, 10_000.0)?;
+            within(&k("restart_backoff_ms"), s.restart_backoff_ms, 0.0, MAX_BACKOFF_MS)?;
+            within(&k("stall_ms"), s.stall_ms, 20.0, 10_000.0)?;
             if !(-20..=19).contains(&s.nice) {
                 return Err(KeyError { key: k("nice"), msg: format!("nice values are -20..19 (got {})", s.nice) });
             }
@@ -106,7 +121,7 @@ impl Check for Manifest {
                 }
             }
             for (j, t) in s.subscribes.iter().enumerate() {
-                if !self.service.iter().any(|o| o.name != s.name && o.publishes.contains(t)) {
+                if !SUPERVISOR_PUBLISHES.contains(&t.as_str()) && !self.service.iter().any(|o| o.name != s.name && o.publishes.contains(t)) {
                     return Err(KeyError { key: k(&format!("subscribes[{j}]")), msg: format!("nothing in the manifest publishes `{t}`") });
                 }
             }

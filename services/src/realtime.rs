@@ -5,7 +5,7 @@
 
 use crate::{drain, tick_time, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
-use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, TrajectoryCore};
+use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, Freshness, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, plant_config, plant_control_inputs, Resolved};
 use omav_messages::topics as t;
 use omav_messages::*;
@@ -16,6 +16,18 @@ use omav_runtime::{monotonic_ns, run_loop, LoopEnd, Ports};
 /// The plant's wake-up interval: ticks start up to this late (an actuator frame wakes it at
 /// once, so the latency it measures is not held up by its own sleep).
 const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_micros(100);
+/// The controller takes its estimate for lost past this silence (ns): two control periods
+/// and a margin for the real-time jitter.
+pub const ESTIMATE_TIMEOUT_NS: u64 = 12_000_000;
+/// ... and its setpoint.
+pub const SETPOINT_TIMEOUT_NS: u64 = 12_000_000;
+/// The bridge takes the controller for lost past this silence (ns), then asks the flight
+/// controller to hold: three control periods.
+pub const CONTROL_TIMEOUT_NS: u64 = 15_000_000;
+/// How often the controller and the bridge wake without an event to check their inputs'
+/// age: a fifth of the failsafe's 20 ms bound.
+const CONTROL_WATCH_INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
+const BRIDGE_WATCH_INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
 /// Below this much time to the next tick the plant sleeps rather than return to its WaitSet
 /// (0: it always returns, so an arriving frame is seen at once).
 const SPIN_NS: u64 = 0;
@@ -97,7 +109,6 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     let mut o_mocap = Out::new(&p, &t::HW_MOCAP, &TOPIC_QOS, false, me)?;
     let mut o_truth = Out::new(&p, &t::SIM_TRUTH, &TOPIC_QOS, false, me)?;
     let mut o_js = Out::new(&p, &t::ARM_JOINT_STATE, &TOPIC_QOS, false, me)?;
-    let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, me)?;
     let mut s_ack = p.subscriber(&t::SIM_ACK, &crate::ACK_QOS)?;
     let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
     let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
@@ -124,8 +135,9 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         let start = *t0.get_or_insert_with(monotonic_ns);
         // What arrived: the latest actuator frame is applied at the next tick.
         drain(&mut s_hw, |h| {
-            // Armed frames only: before the estimator runs there is no sample behind them.
-            if h.armed == 1 {
+            // Armed frames the flight controller flies only: before the estimator runs there is
+            // no sample behind them, and a failsafe frame answers no sample.
+            if h.armed == 1 && h.fc_mode == fc::OFFBOARD {
                 hist.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
             }
             plant.set_actuators(&h);
@@ -164,9 +176,6 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
             let mut tr = out.truth;
             tr.header = with_origin(tr.header);
             o_truth.send(tr)?;
-            if k == 0 {
-                o_mode.send(SystemMode { header: Header { seq: 1, stamp_ns: stamp, origin_ns: origin, publish_ns: origin }, mode: 0, reason: 0 })?;
-            }
             if k % period == 0 {
                 let mut js = joint_state(&plant, k / period + 1, stamp);
                 js.header = with_origin(js.header);
@@ -190,7 +199,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         }
     })?;
     let truth = plant.outputs().truth;
-    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions}))?;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses}))?;
     Ok(end)
 }
 
@@ -249,6 +258,26 @@ pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut acks = Acks::new(&p, ServiceId::Ekf, me)?;
     let period = control_period(res);
     let mut seen = false;
+    // The flight's calibration, kept in the run directory: a restarted EKF re-initialises
+    // from the current sensors but cannot redo the tare or the thrust calibration in the air.
+    let cal_path = args.run_dir.join("ekf-calibration.json");
+    let mut cal_saved = false;
+    if args.restart > 0 {
+        if let Some(c) = std::fs::read_to_string(&cal_path).ok().and_then(|t| serde_json::from_str::<omav_estimation::service::Calibration>(&t).ok()) {
+            core.est.restore(&c);
+            cal_saved = true;
+        }
+    }
+    let mut save_cal = |core: &EkfCore| {
+        if !cal_saved {
+            if let Some(c) = core.est.calibration() {
+                cal_saved = true;
+                if let Ok(t) = serde_json::to_string(&c) {
+                    let _ = std::fs::write(&cal_path, t);
+                }
+            }
+        }
+    };
     // A control tick's step waits for that tick's FT sample (one driver hop behind the
     // clock), at most FT_WAIT_NS: stepping without it would make every command answer a
     // sample a millisecond old.
@@ -271,6 +300,7 @@ pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                     // A newer tick came before the sample: step the old one now.
                     if let Some(e) = core.step(stamp) {
                         o_est.send(e)?;
+                        save_cal(&core);
                     }
                 }
                 due = Some((c.header.stamp_ns, monotonic_ns() + FT_WAIT_NS));
@@ -281,6 +311,7 @@ pub fn ekf(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                 due = None;
                 if let Some(e) = core.step(stamp) {
                     o_est.send(e)?;
+                    save_cal(&core);
                 }
             }
         }
@@ -330,34 +361,59 @@ pub fn controller(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Service
     let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
     let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
     let mut s_js = p.subscriber(&t::ARM_JOINT_STATE, &TOPIC_QOS)?;
+    let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut o_cw = Out::new(&p, &t::CONTROL_WRENCH, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, ServiceId::Controller, me)?;
     let (mut est, mut truth, mut sp): (Option<EstimateState>, Option<SimTruth>, Option<ReferenceSetpoint>) = (None, None, None);
+    let period_ns = (1e9 / res.scenario.control_rate_hz).round() as u64;
     let mut last_stamp = u64::MAX;
-    let end = run_loop(&wake, IDLE_INTERVAL, || {
+    // Arrival times (monotonic) of the newest estimate and setpoint, and of the last step.
+    let (mut est_at, mut sp_at, mut stepped_at) = (None::<u64>, None::<u64>, 0u64);
+    let mut supervisor_lost = 0u32;
+    let end = run_loop(&wake, CONTROL_WATCH_INTERVAL, || {
         poke(sp.is_some(), &mut acks)?;
+        let now = monotonic_ns();
         let mut new_sp = false;
         drain(&mut s_sp, |s| {
             sp = Some(s);
-            new_sp = true
+            new_sp = true;
+            sp_at = Some(now);
         })?;
         let mut new_est = None;
         drain(&mut s_est, |e| new_est = Some(e))?;
         drain(&mut s_truth, |x| truth = Some(x))?;
         drain(&mut s_js, |j| core.on_joint_state(&j))?;
+        let mut mode_changed = false;
+        drain(&mut s_mode, |m| {
+            mode_changed |= m.reason != supervisor_lost;
+            supervisor_lost = m.reason;
+        })?;
         if new_est.is_some() {
             est = new_est;
+            est_at = Some(now);
         }
-        // A new estimate triggers the step; before the estimator runs, the setpoint does.
+        let fresh = Freshness {
+            now_mono_ns: now,
+            estimate_stale: est_at.is_some_and(|a| now.saturating_sub(a) > ESTIMATE_TIMEOUT_NS),
+            setpoint_stale: sp_at.is_some_and(|a| now.saturating_sub(a) > SETPOINT_TIMEOUT_NS),
+            supervisor_lost,
+        };
+        // A new estimate triggers the step; before the estimator runs, the setpoint does. With
+        // the estimate lost, the setpoint, a change of mode, or a control period of silence
+        // does (the failsafe must act without it).
+        let est_lost = fresh.estimate_stale || supervisor_lost & omav_messages::lost::ESTIMATE != 0;
+        let silent = now.saturating_sub(stepped_at) >= period_ns;
         let trigger = match (&new_est, est.is_none() && new_sp) {
-            (Some(e), _) => Some(e.header.stamp_ns),
+            (Some(e), _) if !est_lost => Some(e.header.stamp_ns),
             (None, true) => sp.map(|s| s.header.stamp_ns),
+            _ if est.is_some() && (est_lost || fresh.setpoint_stale) && (new_sp || mode_changed || silent) => Some(if last_stamp == u64::MAX { 0 } else { last_stamp + period_ns }),
             _ => None,
         };
         if let (Some(stamp), Some(s)) = (trigger, sp.as_ref()) {
             if stamp != last_stamp {
                 last_stamp = stamp;
-                let (cw, _) = core.step(stamp, est.as_ref(), truth.as_ref(), s);
+                stepped_at = now;
+                let (cw, _) = core.step_guarded(stamp, est.as_ref(), truth.as_ref(), s, &fresh);
                 o_cw.send(cw)?;
             }
         }
@@ -372,21 +428,51 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
     let wake = p.wake_listener(me)?;
     let mut core = BridgeCore::new(res);
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
+    let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut o_hw = Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?;
     let mut o_cmd = Out::new(&p, &t::ACTUATORS_COMMAND, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, ServiceId::Bridge, me)?;
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
+    let period_ns = (1e9 / res.scenario.control_rate_hz).round() as u64;
     let mut seen = false;
-    let end = run_loop(&wake, IDLE_INTERVAL, || {
+    let mut supervisor_lost = 0u32;
+    // The newest wrench's stamp and arrival (monotonic), and the last failsafe frame sent.
+    let (mut last_stamp, mut last_at, mut failsafe_at) = (0u64, None::<u64>, 0u64);
+    let end = run_loop(&wake, BRIDGE_WATCH_INTERVAL, || {
         poke(seen, &mut acks)?;
+        let mut controller_lost_news = false;
+        drain(&mut s_mode, |m| {
+            controller_lost_news |= m.reason & omav_messages::lost::CONTROL != 0 && supervisor_lost & omav_messages::lost::CONTROL == 0;
+            supervisor_lost = m.reason;
+        })?;
+        let now = monotonic_ns();
+        let mut got = false;
         while let Some(cw) = s_cw.receive()? {
             seen = true;
+            got = true;
+            last_stamp = cw.header.stamp_ns;
+            last_at = Some(now);
             let tick = cw.header.stamp_ns / dt_ns;
-            let b = core.step(tick_time(res, tick), cw.header.stamp_ns, &cw);
+            let b = core.step_guarded(tick_time(res, tick), cw.header.stamp_ns, &cw, supervisor_lost);
             if let Some(hw) = b.hw {
                 o_hw.send(hw)?;
             }
             o_cmd.send(b.command)?;
+        }
+        // The controller silent past its timeout, or the supervisor says it is gone: the
+        // flight controller holds, frame by frame at the control rate. No supervisor needed.
+        if let (false, Some(at)) = (got, last_at) {
+            let silent = now.saturating_sub(at);
+            if (silent > CONTROL_TIMEOUT_NS || controller_lost_news) && now.saturating_sub(failsafe_at) >= period_ns.min(silent) {
+                failsafe_at = now;
+                let stamp = last_stamp + silent;
+                if let Some(b) = core.timeout(tick_time(res, stamp / dt_ns), stamp, supervisor_lost) {
+                    if let Some(hw) = b.hw {
+                        o_hw.send(hw)?;
+                    }
+                    o_cmd.send(b.command)?;
+                }
+            }
         }
         Ok(true)
     })?;

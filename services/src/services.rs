@@ -423,7 +423,8 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
     let me = "recorder";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
-    let path = args.run_dir.join("run.mcap");
+    // A restarted recorder starts a new file: the first one stays whole.
+    let path = if args.restart == 0 { args.run_dir.join("run.mcap") } else { args.run_dir.join(format!("run.{}.mcap", args.restart)) };
     let f = std::fs::File::create(&path)?;
     let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f))?;
     for (name, pairs) in omav_experiment::run_metadata(res, args.seed, "process set") {
@@ -450,6 +451,7 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
     let mut s_cw = sub!(t::CONTROL_WRENCH, ControlWrench);
     let mut s_cmd = sub!(t::ACTUATORS_COMMAND, ActuatorsCommand);
     let mut s_mode = sub!(t::SYSTEM_MODE, SystemMode);
+    let mut s_health = sub!(t::SYSTEM_HEALTH, SystemHealth);
     let mut s_truth = sub!(t::SIM_TRUTH, SimTruth);
     let mut acks = Acks::new(&p, ServiceId::Recorder, me)?;
     let mut ready = Ready { seen_clock: false };
@@ -474,6 +476,7 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
         rec!(s_mocap, t::SENSORS_MOCAP);
         rec!(s_truth, t::SIM_TRUTH);
         rec!(s_mode, t::SYSTEM_MODE);
+        rec!(s_health, t::SYSTEM_HEALTH);
         rec!(s_js, t::ARM_JOINT_STATE);
         rec!(s_est, t::ESTIMATE_STATE);
         rec!(s_sp, t::REFERENCE_SETPOINT);

@@ -42,8 +42,18 @@ pub struct WakeQos {
     pub max_nodes: usize,
 }
 
-/// The wake-up events' limits: the stack has at most 16 processes.
-pub const WAKE_QOS: WakeQos = WakeQos { max_notifiers: 16, max_listeners: 1, max_nodes: 16 };
+/// The wake-up events' limits: the stack has at most 16 processes, and a process holds one
+/// notifier per topic it publishes to a consumer (the recorder has 17). Two listeners: a restarted
+/// process may open its event before the dead one's port is cleaned.
+pub const WAKE_QOS: WakeQos = WakeQos { max_notifiers: 32, max_listeners: 2, max_nodes: 16 };
+
+/// Limits of the health events (a process's heartbeat, a topic's "published" event): the
+/// publisher (and its restarted successor), and the supervisor (and one adopting it).
+pub const HEALTH_QOS: WakeQos = WakeQos { max_notifiers: 2, max_listeners: 2, max_nodes: 4 };
+
+/// A process's loop notifies its heartbeat at most this often: the supervisor finds a stall
+/// when a heartbeat is missing past its stall deadline.
+pub const HEARTBEAT_PERIOD_NS: u64 = 10_000_000;
 
 /// Prefix of every service name, so the stack's services never collide with another
 /// application's on the same machine.
@@ -117,6 +127,9 @@ pub const SIGTERM: i32 = 15;
 pub const SIGINT: i32 = 2;
 /// SIGKILL, for a child that ignores SIGTERM past its grace time.
 pub const SIGKILL: i32 = 9;
+/// SIGSTOP and SIGCONT, for stall faults.
+pub const SIGSTOP: i32 = 19;
+pub const SIGCONT: i32 = 18;
 
 fn errno() -> i32 {
     // SAFETY: glibc's thread-local errno.
@@ -254,22 +267,49 @@ impl Ports {
             .map_err(|e| RuntimeError::Service { topic: topic.name, reason: format!("{e:?}") })
     }
 
-    fn wake_service(&self, process: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
-        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/wake/{process}") } else { format!("{SERVICE_PREFIX}/{}/wake/{process}", self.namespace) };
-        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: "wake", reason: format!("{e:?}") })?;
+    fn event_service(&self, kind: &'static str, what: &str, q: &WakeQos) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
+        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{kind}/{what}") } else { format!("{SERVICE_PREFIX}/{}/{kind}/{what}", self.namespace) };
+        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: kind, reason: format!("{e:?}") })?;
         self.node
             .service_builder(&name)
             .event()
-            .max_notifiers(WAKE_QOS.max_notifiers)
-            .max_listeners(WAKE_QOS.max_listeners)
-            .max_nodes(WAKE_QOS.max_nodes)
+            .max_notifiers(q.max_notifiers)
+            .max_listeners(q.max_listeners)
+            .max_nodes(q.max_nodes)
             .open_or_create()
-            .map_err(|e| RuntimeError::Service { topic: "wake", reason: format!("{e:?}") })
+            .map_err(|e| RuntimeError::Service { topic: kind, reason: format!("{e:?}") })
     }
 
-    /// This process's wake-up event: whoever publishes what it consumes notifies it.
-    pub fn wake_listener(&self, process: &str) -> Result<Listener<ipc::Service>, RuntimeError> {
-        self.wake_service(process)?.listener_builder().create().map_err(|e| RuntimeError::Port { topic: "wake", reason: format!("{e:?}") })
+    fn wake_service(&self, process: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
+        self.event_service("wake", process, &WAKE_QOS)
+    }
+
+    /// This process's wake-up event (whoever publishes what it consumes notifies it), with its
+    /// heartbeat (the loop notifies it; the supervisor watches it for stalls).
+    pub fn wake_listener(&self, process: &str) -> Result<Wake, RuntimeError> {
+        let listener = self.wake_service(process)?.listener_builder().create().map_err(|e| RuntimeError::Port { topic: "wake", reason: format!("{e:?}") })?;
+        let heartbeat = self.health_notifier("alive", process)?;
+        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0) })
+    }
+
+    fn health_notifier(&self, kind: &'static str, what: &str) -> Result<Notifier<ipc::Service>, RuntimeError> {
+        self.event_service(kind, what, &HEALTH_QOS)?.notifier_builder().create().map_err(|e| RuntimeError::Port { topic: kind, reason: format!("{e:?}") })
+    }
+
+    /// A listener on a process's heartbeat (the supervisor's stall watch).
+    pub fn heartbeat_listener(&self, process: &str) -> Result<Listener<ipc::Service>, RuntimeError> {
+        self.event_service("alive", process, &HEALTH_QOS)?.listener_builder().create().map_err(|e| RuntimeError::Port { topic: "alive", reason: format!("{e:?}") })
+    }
+
+    /// The notifier a topic's publisher signals on every sample (for deadline watching).
+    pub fn published_notifier(&self, topic: &str) -> Result<Waker, RuntimeError> {
+        Ok(Waker { inner: self.health_notifier("published", topic)? })
+    }
+
+    /// A listener on a topic's "published" event: attached to a WaitSet with the topic's
+    /// deadline, it tells a missed deadline (the supervisor's topic watch).
+    pub fn published_listener(&self, topic: &str) -> Result<Listener<ipc::Service>, RuntimeError> {
+        self.event_service("published", topic, &HEALTH_QOS)?.listener_builder().create().map_err(|e| RuntimeError::Port { topic: "published", reason: format!("{e:?}") })
     }
 
     /// A notifier on another process's wake-up event.
@@ -306,6 +346,25 @@ impl Waker {
     }
 }
 
+/// A process's wake-up event and its heartbeat.
+pub struct Wake {
+    pub listener: Listener<ipc::Service>,
+    heartbeat: Notifier<ipc::Service>,
+    last_beat_ns: core::cell::Cell<u64>,
+}
+
+impl Wake {
+    /// Notifies the heartbeat if [`HEARTBEAT_PERIOD_NS`] has passed since the last.
+    pub fn beat(&self) -> Result<(), RuntimeError> {
+        let now = monotonic_ns();
+        if now.saturating_sub(self.last_beat_ns.get()) >= HEARTBEAT_PERIOD_NS {
+            self.last_beat_ns.set(now);
+            self.heartbeat.notify().map_err(|e| RuntimeError::Io { topic: "alive", reason: format!("{e:?}") })?;
+        }
+        Ok(())
+    }
+}
+
 /// Why a service loop ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum LoopEnd {
@@ -321,9 +380,9 @@ pub enum LoopEnd {
 /// `step` runs on every wake-up (an event or the interval) and returns false when the
 /// service's work is done. SIGINT and SIGTERM end the loop cleanly: the caller's ports drop
 /// after it returns, and iceoryx2 removes what they held.
-pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Listener<ipc::Service>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
-    let _event = ws.attach_notification(wake).map_err(|e| RuntimeError::Node(format!("waitset attach: {e:?}")))?;
+    let _event = ws.attach_notification(&wake.listener).map_err(|e| RuntimeError::Node(format!("waitset attach: {e:?}")))?;
     let _tick = ws.attach_interval(interval).map_err(|e| RuntimeError::Node(format!("waitset interval: {e:?}")))?;
     let mut failure = None;
     let mut done = false;
@@ -331,7 +390,11 @@ pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Listener<ipc::S
         let r = ws
             .wait_and_process_once(|_id| {
                 // Empty the event's counter; the step drains every subscriber anyway.
-                let _ = wake.try_wait(|_| {});
+                let _ = wake.listener.try_wait(|_| {});
+                if let Err(e) = wake.beat() {
+                    failure = Some(e);
+                    return CallbackProgression::Stop;
+                }
                 match step() {
                     Ok(true) => CallbackProgression::Continue,
                     Ok(false) => {
@@ -349,6 +412,57 @@ pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Listener<ipc::S
             return Err(e);
         }
         if done {
+            return Ok(LoopEnd::Done);
+        }
+        match r {
+            WaitSetRunResult::Interrupt => return Ok(LoopEnd::Interrupt),
+            WaitSetRunResult::TerminationRequest => return Ok(LoopEnd::Terminate),
+            _ => {}
+        }
+    }
+}
+
+/// An event listener (a heartbeat or a topic's "published" event) for [`watch_loop`].
+pub type EventListener = Listener<ipc::Service>;
+
+/// What [`watch_loop`] saw in one wake-up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Watch {
+    /// Listener i was notified (its events were drained).
+    Seen(usize),
+    /// Listener i missed its deadline: no notification for that long.
+    Missed(usize),
+}
+
+/// The supervisor's loop: a WaitSet with each listener attached with its deadline
+/// (`attach_deadline`: iceoryx2 reports a listener silent past it) and an interval. `step`
+/// gets what happened in each wake-up (empty on the interval alone) and returns false to end.
+/// SIGINT and SIGTERM end it as in [`run_loop`].
+pub fn watch_loop<F: FnMut(&[Watch]) -> Result<bool, RuntimeError>>(listeners: &[(EventListener, core::time::Duration)], interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+    let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
+    let mut guards = Vec::with_capacity(listeners.len());
+    for (l, d) in listeners {
+        guards.push(ws.attach_deadline(l, *d).map_err(|e| RuntimeError::Node(format!("waitset deadline: {e:?}")))?);
+    }
+    let _tick = ws.attach_interval(interval).map_err(|e| RuntimeError::Node(format!("waitset interval: {e:?}")))?;
+    // Allocated once: at most a seen and a missed per listener per wake-up.
+    let mut seen: Vec<Watch> = Vec::with_capacity(2 * listeners.len() + 1);
+    loop {
+        seen.clear();
+        let r = ws
+            .wait_and_process_once(|id| {
+                for (i, g) in guards.iter().enumerate() {
+                    if id.has_event_from(g) {
+                        let _ = listeners[i].0.try_wait(|_| {});
+                        seen.push(Watch::Seen(i));
+                    } else if id.has_missed_deadline(g) {
+                        seen.push(Watch::Missed(i));
+                    }
+                }
+                CallbackProgression::Continue
+            })
+            .map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
+        if !step(&seen)? {
             return Ok(LoopEnd::Done);
         }
         match r {

@@ -125,6 +125,9 @@ enum Cmd {
         run_dir: PathBuf,
         #[arg(long)]
         duration: Option<f64>,
+        /// The supervisor's restart count (0: first start).
+        #[arg(long, default_value_t = 0)]
+        restart: u32,
         /// Pin to this CPU.
         #[arg(long)]
         cpu: Option<usize>,
@@ -254,9 +257,9 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }
         Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults }),
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, cpu, priority, mlockall, nice } => up::service(
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, cpu, priority, mlockall, nice } => up::service(
             &name,
-            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration },
+            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart },
             &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };

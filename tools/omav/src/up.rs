@@ -4,6 +4,7 @@
 //! and no iceoryx2 service is left behind.
 
 use anyhow::{bail, Context, Result};
+use omav_services::supervisor::{self, Exit};
 use omav_services::{manifest, ServiceArgs};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
@@ -21,75 +22,18 @@ pub struct UpOptions {
     pub json: bool,
     /// Check the manifest and the scenario, then stop.
     pub check: bool,
-    /// Scripted faults, `ACTION:SERVICE@Ts` (kill or term), real time only.
+    /// Scripted faults, `ACTION:SERVICE@Ts[+Dms]` (kill, term, stop, delay), real time only.
     pub faults: Vec<String>,
 }
 
-/// A scripted fault and what came of it.
-#[derive(Debug, Clone)]
-struct Fault {
-    spec: String,
-    signal: i32,
-    service: String,
-    at_s: f64,
-    sent: Option<Instant>,
-}
-
-fn parse_fault(spec: &str) -> Result<Fault> {
-    let bad = || anyhow::anyhow!("--fault `{spec}`: expected ACTION:SERVICE@SECONDSs, e.g. kill:ekf@8s (ACTION: kill or term)");
-    let (action, rest) = spec.split_once(':').ok_or_else(bad)?;
-    let (service, at) = rest.split_once('@').ok_or_else(bad)?;
-    let at_s: f64 = at.trim_end_matches('s').parse().map_err(|_| bad())?;
-    let signal = match action {
-        "kill" => omav_runtime::SIGKILL,
-        "term" => omav_runtime::SIGTERM,
-        _ => bail!("--fault `{spec}`: `{action}` is not available yet (kill, term; stop and delay need the stall detector of issue 6)"),
-    };
-    if !omav_services::SERVICES.contains(&service) {
-        bail!("--fault `{spec}`: no service named `{service}` (there are: {})", omav_services::SERVICES.join(", "));
-    }
-    anyhow::ensure!(at_s.is_finite() && at_s >= 0.0, bad());
-    Ok(Fault { spec: spec.to_string(), signal, service: service.to_string(), at_s, sent: None })
-}
-
-/// A started service. A watcher thread per child blocks in `wait` (waitpid), so a death is
-/// known the moment it happens, not at the next poll.
+/// A started service (lockstep mode).
 struct Running {
     name: String,
     pid: u32,
 }
 
-/// A child's end, as its watcher saw it.
-#[derive(Debug, Clone)]
-struct Exit {
-    name: String,
-    code: Option<i32>,
-    signal: Option<i32>,
-    at: Instant,
-}
-
-impl Exit {
-    fn success(&self) -> bool {
-        self.code == Some(0)
-    }
-    fn describe(&self) -> String {
-        match (self.code, self.signal) {
-            (Some(c), _) => format!("{} (exit {c})", self.name),
-            (None, Some(sig)) => format!("{} (signal {sig})", self.name),
-            _ => format!("{} (unknown end)", self.name),
-        }
-    }
-}
-
-fn watch(name: String, mut child: Child, tx: std::sync::mpsc::Sender<Exit>) -> Running {
-    use std::os::unix::process::ExitStatusExt;
-    let pid = child.id();
-    let n = name.clone();
-    std::thread::spawn(move || {
-        let st = child.wait();
-        let (code, signal) = st.map(|s| (s.code(), s.signal())).unwrap_or((None, None));
-        let _ = tx.send(Exit { name: n, code, signal, at: Instant::now() });
-    });
+fn watch(name: String, child: Child, tx: std::sync::mpsc::Sender<Exit>) -> Running {
+    let pid = omav_services::supervisor::watch_child(name.clone(), child, tx);
     Running { name, pid }
 }
 
@@ -130,7 +74,7 @@ fn counter(dir: &Path, name: &str, key: &str) -> u64 {
 
 pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
-    let faults = o.faults.iter().map(|f| parse_fault(f)).collect::<Result<Vec<_>>>()?;
+    let faults = o.faults.iter().map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(faults.is_empty() || !o.lockstep, "--fault runs in real time only (a lockstep plant would wait for the killed service)");
     let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
@@ -149,13 +93,11 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let namespace = format!("up{}", std::process::id());
     let run_dir = std::env::temp_dir().join(format!("omav-{namespace}"));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    let args = ServiceArgs { scenario: scenario.clone(), seed: o.seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s: o.duration_s };
+    let args = ServiceArgs { scenario: scenario.clone(), seed: o.seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s: o.duration_s, restart: 0 };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
-    let (tx, rx) = std::sync::mpsc::channel::<Exit>();
-    let mut children = Vec::new();
-    for s in &m.manifest.service {
+    let mut spawn = |s: &manifest::ServiceEntry, restart: u32| -> std::io::Result<Child> {
         let mut cmd = Command::new(&exe);
         cmd.arg("service").arg(&s.name).arg("--scenario").arg(&scenario).arg("--seed").arg(o.seed.to_string()).arg("--namespace").arg(&namespace).arg("--run-dir").arg(&run_dir);
         if o.lockstep {
@@ -163,6 +105,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if let Some(d) = o.duration_s {
             cmd.arg("--duration").arg(d.to_string());
+        }
+        if restart > 0 {
+            cmd.arg("--restart").arg(restart.to_string());
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
@@ -174,11 +119,17 @@ pub fn up(o: &UpOptions) -> Result<()> {
             cmd.arg("--nice").arg(s.nice.to_string());
         }
         cmd.args(&s.args);
-        let child = cmd.spawn().with_context(|| format!("cannot start service {}", s.name))?;
-        children.push(watch(s.name.clone(), child, tx.clone()));
-    }
+        cmd.spawn()
+    };
     if !o.lockstep {
-        return up_realtime(o, &m, &res, &args, children, rx, start, faults);
+        anyhow::ensure!(m.manifest.service.iter().any(|s| s.name == "plant"), "{}: the manifest has no plant", o.manifest.display());
+        return up_realtime(o, &m, &res, &args, &mut spawn, start, faults);
+    }
+    let (tx, rx) = std::sync::mpsc::channel::<Exit>();
+    let mut children = Vec::new();
+    for s in &m.manifest.service {
+        let child = spawn(s, 0).with_context(|| format!("cannot start service {}", s.name))?;
+        children.push(watch(s.name.clone(), child, tx.clone()));
     }
     // The figures, from the topics, on a thread of this process; this thread watches the
     // children and stops the run when one fails.
@@ -219,7 +170,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&namespace).unwrap_or_default();
     if let Some(f) = &failure {
-        eprintln!("omav up: {} ended at {:.3} s; the set was stopped", f.describe(), f.at.duration_since(start).as_secs_f64());
+        eprintln!("omav up: {} ended; the set was stopped", f.describe());
     }
 
     let rejections = (
@@ -236,7 +187,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     v["mcap"] = run_dir.join("run.mcap").display().to_string().into();
     v["leftover_services"] = leftover.clone().into();
     v["dead_nodes_cleaned"] = cleaned.into();
-    v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at.duration_since(start).as_secs_f64()})).collect::<Vec<_>>().into();
+    v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe()})).collect::<Vec<_>>().into();
     v["end"] = format!("{end:?}").into();
     if o.json {
         println!("{v}");
@@ -254,10 +205,11 @@ pub fn up(o: &UpOptions) -> Result<()> {
     Ok(())
 }
 
-/// Real time: the plant ends the run (after `--duration` or the scenario); then the rest get
-/// SIGTERM. Reports the latencies and deadline misses beside the figures.
-#[allow(clippy::too_many_arguments)]
-fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, children: Vec<Running>, rx: std::sync::mpsc::Receiver<Exit>, start: Instant, mut faults: Vec<Fault>) -> Result<()> {
+/// Real time: the supervisor's watch (`omav_services::supervisor`) runs the set until the
+/// plant ends (after `--duration` or the scenario), restarting what fails; the collector
+/// gathers the figures beside it. Reports the latencies, the deadline misses, each service's
+/// health and each fault's figures beside the experiment's.
+fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>, start: Instant, faults: Vec<supervisor::Fault>) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_services::collector::LiveStatus::default()));
@@ -267,55 +219,26 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();
-    anyhow::ensure!(children.iter().any(|r| r.name == "plant"), "the manifest has no plant");
-    let mut exits: Vec<Exit> = Vec::new();
-    let mut failure: Option<Exit> = None;
-    loop {
-        for f in faults.iter_mut().filter(|f| f.sent.is_none() && start.elapsed().as_secs_f64() >= f.at_s) {
-            if let Some(r) = children.iter().find(|r| r.name == f.service) {
-                omav_runtime::signal(r.pid, f.signal);
-                f.sent = Some(Instant::now());
-            }
-        }
-        match rx.recv_timeout(Duration::from_millis(1)) {
-            Ok(e) => {
-                let plant_done = e.name == "plant";
-                if !e.success() && failure.is_none() {
-                    failure = Some(e.clone());
-                }
-                exits.push(e);
-                if plant_done || failure.is_some() {
-                    break;
-                }
-            }
-            Err(_) => {}
-        }
+    let mut status = |h: &supervisor::Health| {
         if tty && shown.elapsed() >= Duration::from_millis(500) {
             shown = Instant::now();
             if let Ok(l) = live.lock() {
                 let phase = ["free", "approach", "contact", "slide", "retract"].get(l.phase as usize).copied().unwrap_or("?");
-                let mode = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(l.mode as usize).copied().unwrap_or("?");
+                let mode = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(h.mode() as usize).copied().unwrap_or("?");
                 print!("\r  t {:7.2} s  phase {phase:<8}  force error {:+6.2} N  loop p99 {:5} us  mode {mode}   ", l.time_s, l.force_error_n, l.loop_p99_us);
                 let _ = std::io::Write::flush(&mut std::io::stdout());
             }
         }
-    }
+    };
+    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, &mut status);
+    abort.store(true, std::sync::atomic::Ordering::Relaxed);
     if tty {
         println!();
     }
-    abort.store(true, std::sync::atomic::Ordering::Relaxed);
-    for r in &children {
-        omav_runtime::signal(r.pid, omav_runtime::SIGTERM);
-    }
-    let all: Vec<String> = children.iter().map(|r| r.name.clone()).collect();
-    wait_all(&children, &all, &rx, &mut exits, Instant::now() + GRACE);
-    let statuses: Vec<(String, Option<i32>)> = children.iter().map(|r| (r.name.clone(), exits.iter().find(|e| e.name == r.name).and_then(|e| e.code))).collect();
-    if let Some(f) = &failure {
-        eprintln!("omav up: {} ended at {:.3} s; the set was stopped", f.describe(), f.at.duration_since(start).as_secs_f64());
-    }
     let wall = start.elapsed().as_secs_f64();
-    let (metrics, rt, end) = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))??;
-    let failed: Vec<String> = exits.iter().filter(|e| !e.success()).map(|e| e.describe()).collect();
+    let collected = collector.join().map_err(|_| anyhow::anyhow!("the collector thread panicked"))?;
+    let sup = sup.context("the supervisor")?;
+    let (metrics, rt, _) = collected?;
     let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
@@ -329,51 +252,76 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     let plant: serde_json::Value = std::fs::read_to_string(dir.join("plant.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
     report.duration_s = plant["ticks"].as_f64().unwrap_or(0.0) / res.plant.integration.rate_hz;
     report.realtime_factor = report.duration_s / wall.max(1e-9);
+    if let Some(c) = plant["collisions"].as_u64() {
+        // The plant's own count (the collector may have missed the last truth samples).
+        report.collisions = report.collisions.max(c as u32);
+    }
     let mut v = report.to_json();
     v["mode"] = "real time".into();
     v["namespace"] = args.namespace.clone().into();
     v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
     v["late_ticks"] = plant["late_ticks"].clone();
+    v["fc_offboard_losses"] = plant["fc_offboard_losses"].clone();
     let mut hops = serde_json::Map::new();
     for (n, h) in &rt.hops {
         hops.insert(n.to_string(), h.json());
     }
     v["latency_hops_us"] = hops.into();
-    let misses: u64 = rt.deadline_misses.iter().map(|(_, n)| n).sum();
+    let misses: u64 = sup.topic_misses.iter().map(|(_, n)| n).sum();
     v["deadline_misses"] = misses.into();
-    v["deadline_misses_by_topic"] = rt.deadline_misses.iter().map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
-    v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
+    v["deadline_misses_by_topic"] = sup.topic_misses.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
+    v["processes"] = m.manifest.service.iter().map(|s| s.name.clone()).collect::<Vec<_>>().into();
     v["mcap"] = dir.join("run.mcap").display().to_string().into();
     v["leftover_services"] = leftover.clone().into();
     v["dead_nodes_cleaned"] = cleaned.into();
-    v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at.duration_since(start).as_secs_f64()})).collect::<Vec<_>>().into();
-    // Each fault: when it was sent and when the supervisor knew (the child's end). With no
-    // failsafe or restart yet (issue 6) the set then stops.
-    v["faults"] = faults
+    let expected_end = |e: &Exit| e.success() || sup.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some_and(|t| e.at_ns >= t));
+    v["failures"] = sup.exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "by_fault": expected_end(e)})).collect::<Vec<_>>().into();
+    v["health"] = sup
+        .health
+        .services
+        .iter()
+        .map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses}))
+        .collect::<Vec<_>>()
+        .into();
+    let start_ns = omav_runtime::monotonic_ns().saturating_sub(start.elapsed().as_nanos() as u64);
+    v["mode_changes"] = sup.timeline.modes.iter().map(|(t, md, r)| {
+        let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
+        serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
+    }).collect::<Vec<_>>().into();
+    // Each fault: fault → the supervisor knows (a death or a stall), → the policy's failsafe in
+    // effect at the bridge (or the flight controller), → NOMINAL again.
+    v["faults"] = sup
+        .faults
         .iter()
         .map(|f| {
-            let seen = exits.iter().find(|e| e.name == f.service);
+            let i = m.manifest.service.iter().position(|s| s.name == f.service).unwrap_or(usize::MAX);
+            let (d, fs, r) = f.sent_ns.map(|t| sup.timeline.outcome(i, &f.service, t)).unwrap_or((None, None, None));
             serde_json::json!({
                 "fault": f.spec,
-                "sent_at_s": f.sent.map(|t| t.duration_since(start).as_secs_f64()),
-                "detected_ms": match (f.sent, seen) { (Some(t), Some(e)) => Some(e.at.saturating_duration_since(t).as_secs_f64() * 1e3), _ => None },
-                "outcome": "the set was stopped (failsafe and restart: issue 6)",
+                "sent": f.sent_ns.is_some(),
+                "detected_ms": d,
+                "failsafe_ms": fs,
+                "recovered_ms": r,
+                "policy": supervisor::policy(&f.service).map(|p| format!("{p:?}")),
             })
         })
         .collect::<Vec<_>>()
         .into();
-    v["end"] = format!("{end:?}").into();
+    v["end"] = format!("{:?}", sup.end).into();
     if o.json {
         println!("{v}");
     } else {
-        println!("omav up (real time): {} services, {:.1} s", statuses.len(), report.duration_s);
+        println!("omav up (real time): {} services, {:.1} s", m.manifest.service.len(), report.duration_s);
         println!("  latency e2e p50 {} us, p99 {} us, max {} us; deadline misses {misses}", v["latency_e2e_us"]["p50"], v["latency_e2e_us"]["p99"], v["latency_e2e_us"]["max"]);
         println!("  position error rms {:.4} m, collisions {}", report.position_error_rms_m, report.collisions);
+        for f in v["faults"].as_array().into_iter().flatten() {
+            println!("  fault {}: detected {} ms, failsafe {} ms, recovered {} ms", f["fault"], f["detected_ms"], f["failsafe_ms"], f["recovered_ms"]);
+        }
         println!("  log: {}", dir.join("run.mcap").display());
     }
-    let unexpected: Vec<&String> = failed.iter().filter(|d| !faults.iter().any(|f| d.starts_with(&format!("{} (", f.service)))).collect();
+    let unexpected: Vec<String> = sup.exits.iter().filter(|e| !expected_end(e)).map(|e| e.describe()).collect();
     if !unexpected.is_empty() {
-        bail!("services failed: {}", unexpected.iter().map(|s| s.as_str()).collect::<Vec<_>>().join(", "));
+        bail!("services failed: {}", unexpected.join(", "));
     }
     if !leftover.is_empty() {
         bail!("iceoryx2 services left behind: {}", leftover.join(", "));
@@ -395,8 +343,8 @@ pub fn fault(action: &str, service: &str, namespace: Option<&str>) -> Result<()>
     let sig = match action {
         "kill" => omav_runtime::SIGKILL,
         "term" => omav_runtime::SIGTERM,
-        "stop" => 19,
-        "cont" => 18,
+        "stop" => omav_runtime::SIGSTOP,
+        "cont" => omav_runtime::SIGCONT,
         other => bail!("unknown fault `{other}` (kill, term, stop, cont)"),
     };
     if !omav_services::SERVICES.contains(&service) {

@@ -1,0 +1,595 @@
+//! The supervisor's watch in real time (`omav up`): it spawns the set, sees a child's death at
+//! once (a thread per child blocks in waitpid), watches every service's heartbeat and every
+//! topic's "published" event through iceoryx2 WaitSet deadlines (a stall is a heartbeat
+//! missing past the service's `stall_ms`; a deadline miss is a topic silent past its
+//! `deadline_ms`), restarts what fails per the manifest (with backoff, after cleaning the dead
+//! node's ports), injects scripted faults, and publishes `system/mode` and `system/health`.
+//!
+//! The mode follows docs/safety.md: a critical service lost is FAILSAFE, a driver or the
+//! recorder lost is DEGRADED, and the bridge's own safety state (on `actuators/command`) and
+//! the flight controller's mode (on `sensors/imu`) raise it; NOMINAL returns only when every
+//! service runs again and the bridge flies nominally. [`Health`] is the pure part.
+
+use crate::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
+use crate::{Out, ServiceError, TOPIC_QOS};
+use omav_messages::topics as t;
+use omav_messages::{fc, lost, mode, safety, service_state, Header, SystemHealth, SystemMode, MAX_SERVICES};
+use omav_runtime::{monotonic_ns, watch_loop, LoopEnd, Ports, Watch};
+use std::process::Child;
+use std::sync::mpsc;
+
+/// The supervisor's housekeeping interval: fault schedule, exits, restarts, publishing.
+pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(1);
+/// `system/mode` and `system/health` go out at least this often (ns), and `system/mode` at
+/// every change.
+pub const PUBLISH_PERIOD_NS: u64 = 100_000_000;
+/// A service stalled this long (ns) is killed, then restarted per its policy.
+pub const STALL_KILL_NS: u64 = 2_000_000_000;
+/// How long a service may take to exit after SIGTERM before SIGKILL.
+pub const GRACE_NS: u64 = 10_000_000_000;
+/// Topics silent for less than this before the plant's exit were stopped by its end (ns).
+pub const END_SLACK_NS: u64 = 100_000_000;
+/// A `delay` fault alternates stop and run for this long (ns).
+pub const DELAY_FAULT_SPAN_NS: u64 = 1_000_000_000;
+
+/// The [`lost`] bit that names a service.
+pub fn lost_bit(service: &str) -> u32 {
+    match service {
+        "plant" => lost::PLANT,
+        "ft-driver" => lost::FT,
+        "imu-driver" => lost::IMU,
+        "mocap-driver" => lost::MOCAP,
+        "ekf" => lost::ESTIMATE,
+        "trajectory" => lost::SETPOINT,
+        "controller" => lost::CONTROL,
+        "actuator-bridge" => lost::ACTUATORS,
+        "recorder" => lost::RECORDER,
+        _ => 0,
+    }
+}
+
+/// What docs/safety.md expects in effect once a service is lost: a safety state at the
+/// bridge at least this strong, or (the bridge itself lost) the flight controller out of
+/// OFFBOARD. None for the plant (the simulated world).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Expect {
+    Safety(u8),
+    FcTakesOver,
+}
+
+pub fn policy(service: &str) -> Option<Expect> {
+    match service {
+        "ekf" | "trajectory" | "ft-driver" | "mocap-driver" => Some(Expect::Safety(safety::HOLD)),
+        "controller" => Some(Expect::Safety(safety::FC_HOLD)),
+        "actuator-bridge" => Some(Expect::FcTakesOver),
+        "imu-driver" | "recorder" => Some(Expect::Safety(safety::DEGRADED)),
+        _ => None,
+    }
+}
+
+/// A child's end, as its watcher saw it.
+#[derive(Debug, Clone)]
+pub struct Exit {
+    pub name: String,
+    pub code: Option<i32>,
+    pub signal: Option<i32>,
+    /// CLOCK_MONOTONIC when waitpid returned (ns).
+    pub at_ns: u64,
+}
+
+impl Exit {
+    pub fn success(&self) -> bool {
+        self.code == Some(0)
+    }
+    pub fn describe(&self) -> String {
+        match (self.code, self.signal) {
+            (Some(c), _) => format!("{} (exit {c})", self.name),
+            (None, Some(sig)) => format!("{} (signal {sig})", self.name),
+            _ => format!("{} (unknown end)", self.name),
+        }
+    }
+}
+
+/// Starts a thread that blocks in waitpid on the child and reports its end.
+pub fn watch_child(name: String, mut child: Child, tx: mpsc::Sender<Exit>) -> u32 {
+    use std::os::unix::process::ExitStatusExt;
+    let pid = child.id();
+    std::thread::spawn(move || {
+        let st = child.wait();
+        let at_ns = monotonic_ns();
+        let (code, signal) = st.map(|s| (s.code(), s.signal())).unwrap_or((None, None));
+        let _ = tx.send(Exit { name, code, signal, at_ns });
+    });
+    pid
+}
+
+/// A scripted fault.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FaultAction {
+    Kill,
+    Term,
+    /// SIGSTOP, SIGCONT after this long (ms).
+    Stop(f64),
+    /// Stop this long (ms), run as long, over [`DELAY_FAULT_SPAN_NS`].
+    Delay(f64),
+}
+
+#[derive(Debug, Clone)]
+pub struct Fault {
+    pub spec: String,
+    pub action: FaultAction,
+    pub service: String,
+    pub at_s: f64,
+    /// When the signal went (monotonic ns).
+    pub sent_ns: Option<u64>,
+    /// Stop and delay: when the service next gets SIGCONT / SIGSTOP, and when it ends.
+    next_ns: Option<u64>,
+    paused: bool,
+    ends_ns: u64,
+}
+
+/// Parses `ACTION:SERVICE@Ts[+Dms]`: kill, term, stop (D default 300 ms), delay (D default
+/// 5 ms).
+pub fn parse_fault(spec: &str) -> Result<Fault, String> {
+    let bad = || format!("--fault `{spec}`: expected ACTION:SERVICE@SECONDSs[+MILLISECONDSms], e.g. kill:ekf@8s or stop:ekf@8s+300ms (ACTION: kill, term, stop, delay)");
+    let (action, rest) = spec.split_once(':').ok_or_else(bad)?;
+    let (service, at) = rest.split_once('@').ok_or_else(bad)?;
+    let (at, dur) = match at.split_once('+') {
+        Some((a, d)) => (a, Some(d.trim_end_matches("ms").parse::<f64>().map_err(|_| bad())?)),
+        None => (at, None),
+    };
+    let at_s: f64 = at.trim_end_matches('s').parse().map_err(|_| bad())?;
+    if !at_s.is_finite() || at_s < 0.0 || dur.is_some_and(|d| !d.is_finite() || d <= 0.0 || d > 60_000.0) {
+        return Err(bad());
+    }
+    let action = match action {
+        "kill" => FaultAction::Kill,
+        "term" => FaultAction::Term,
+        "stop" => FaultAction::Stop(dur.unwrap_or(300.0)),
+        "delay" => FaultAction::Delay(dur.unwrap_or(5.0)),
+        other => return Err(format!("--fault `{spec}`: unknown action `{other}` (kill, term, stop, delay)")),
+    };
+    if !crate::SERVICES.contains(&service) {
+        return Err(format!("--fault `{spec}`: no service named `{service}` (there are: {})", crate::SERVICES.join(", ")));
+    }
+    Ok(Fault { spec: spec.to_string(), action, service: service.to_string(), at_s, sent_ns: None, next_ns: None, paused: false, ends_ns: 0 })
+}
+
+/// One supervised service's health.
+#[derive(Debug, Clone)]
+pub struct Watched {
+    pub name: String,
+    pub bit: u32,
+    pub criticality: Criticality,
+    pub state: u8,
+    pub restarts: u32,
+    pub stalls: u32,
+    pub deadline_misses: u32,
+    pub last_seen_ns: u64,
+    /// Heard from at least once (a service still starting up at launch is not "lost").
+    pub ever_running: bool,
+    pub stalled_since_ns: Option<u64>,
+    pub pid: Option<u32>,
+}
+
+/// The set's health and the mode it implies; pure.
+#[derive(Debug, Clone)]
+pub struct Health {
+    pub services: Vec<Watched>,
+    /// The bridge's newest safety state and the flight controller's newest mode.
+    pub bridge_safety: u8,
+    pub fc_mode: u8,
+}
+
+impl Health {
+    pub fn new(m: &Manifest) -> Self {
+        let services = m
+            .service
+            .iter()
+            .map(|s| Watched {
+                name: s.name.clone(),
+                bit: lost_bit(&s.name),
+                criticality: s.criticality,
+                state: service_state::STARTING,
+                restarts: 0,
+                stalls: 0,
+                deadline_misses: 0,
+                last_seen_ns: 0,
+                ever_running: false,
+                stalled_since_ns: None,
+                pid: None,
+            })
+            .collect();
+        Self { services, bridge_safety: safety::NOMINAL, fc_mode: fc::OFFBOARD }
+    }
+
+    fn lost(&self, w: &Watched) -> bool {
+        w.state != service_state::RUNNING && (w.ever_running || w.restarts > 0)
+    }
+
+    /// What is lost ([`lost`] bits): every service not running that ran before.
+    pub fn reason(&self) -> u32 {
+        self.services.iter().filter(|w| self.lost(w)).fold(0, |r, w| r | w.bit)
+    }
+
+    /// NOMINAL, DEGRADED or FAILSAFE, by docs/safety.md.
+    pub fn mode(&self) -> u8 {
+        let critical = self.services.iter().any(|w| self.lost(w) && w.criticality == Criticality::Critical);
+        if critical || self.bridge_safety >= safety::FC_HOLD || self.fc_mode != fc::OFFBOARD {
+            mode::FAILSAFE
+        } else if self.reason() != 0 || self.bridge_safety != safety::NOMINAL {
+            mode::DEGRADED
+        } else {
+            mode::NOMINAL
+        }
+    }
+
+    pub fn heartbeat(&mut self, i: usize, now_ns: u64) {
+        let w = &mut self.services[i];
+        w.last_seen_ns = now_ns;
+        w.ever_running = true;
+        w.stalled_since_ns = None;
+        if w.state == service_state::STARTING || w.state == service_state::STALLED {
+            w.state = service_state::RUNNING;
+        }
+    }
+
+    /// A heartbeat deadline passed; true when this is a new stall.
+    pub fn stall(&mut self, i: usize, now_ns: u64) -> bool {
+        let w = &mut self.services[i];
+        if w.state == service_state::RUNNING {
+            w.state = service_state::STALLED;
+            w.stalls += 1;
+            w.stalled_since_ns = Some(now_ns);
+            return true;
+        }
+        false
+    }
+
+    pub fn message(&self, seq: u64, now_ns: u64) -> SystemHealth {
+        let mut h = SystemHealth { header: Header { seq, stamp_ns: now_ns, origin_ns: now_ns, publish_ns: now_ns }, n_services: self.services.len().min(MAX_SERVICES) as u32, ..Default::default() };
+        for (i, w) in self.services.iter().take(MAX_SERVICES).enumerate() {
+            h.state[i] = w.state;
+            h.restarts[i] = w.restarts;
+            h.last_seen_ns[i] = w.last_seen_ns;
+            h.deadline_misses[i] = w.deadline_misses;
+            h.stalls[i] = w.stalls;
+        }
+        h
+    }
+}
+
+/// What happened, when (monotonic ns), for the faults' figures.
+#[derive(Debug, Clone, Default)]
+pub struct Timeline {
+    /// (service index, time) of each death and each new stall.
+    pub exits: Vec<(usize, u64)>,
+    pub stalls: Vec<(usize, u64)>,
+    /// (service index, time) of each restart.
+    pub restarts: Vec<(usize, u64)>,
+    /// The bridge's safety state and the flight controller's mode at each change, stamped
+    /// with the message's publish time.
+    pub safety: Vec<(u64, u8)>,
+    pub fc_mode: Vec<(u64, u8)>,
+    /// (time, mode, reason) at each change of the published mode.
+    pub modes: Vec<(u64, u8, u32)>,
+}
+
+impl Timeline {
+    /// The first time at or after `from` that `pred` held for a value of a step signal (with
+    /// the value in effect at `from` counted at `from`).
+    fn first_at(sig: &[(u64, u8)], from: u64, pred: impl Fn(u8) -> bool) -> Option<u64> {
+        let before = sig.iter().rev().find(|(t, _)| *t <= from).map(|(_, v)| *v);
+        if before.is_some_and(&pred) {
+            return Some(from);
+        }
+        sig.iter().find(|(t, v)| *t > from && pred(*v)).map(|(t, _)| *t)
+    }
+
+    /// detected_ms, failsafe_ms and recovered_ms of a fault sent at `sent` to service `i`.
+    pub fn outcome(&self, i: usize, service: &str, sent: u64) -> (Option<f64>, Option<f64>, Option<f64>) {
+        let ms = |t: u64| t.saturating_sub(sent) as f64 * 1e-6;
+        let detected = self.exits.iter().chain(&self.stalls).filter(|(j, t)| *j == i && *t >= sent).map(|(_, t)| *t).min();
+        let failsafe = match policy(service) {
+            Some(Expect::Safety(level)) => Self::first_at(&self.safety, sent, |s| s >= level),
+            Some(Expect::FcTakesOver) => Self::first_at(&self.fc_mode, sent, |m| m != fc::OFFBOARD),
+            None => None,
+        };
+        let after = detected.into_iter().chain(failsafe).max();
+        let modes: Vec<(u64, u8)> = self.modes.iter().map(|(t, m, _)| (*t, *m)).collect();
+        let recovered = after.and_then(|a| modes.iter().find(|(t, m)| *t > a && *m == mode::NOMINAL).map(|(t, _)| *t));
+        (detected.map(ms), failsafe.map(ms), recovered.map(ms))
+    }
+}
+
+/// What the watch ends with.
+pub struct Supervised {
+    pub end: LoopEnd,
+    pub exits: Vec<Exit>,
+    pub timeline: Timeline,
+    pub health: Health,
+    /// Deadline misses per watched topic (episodes: silent past the deadline once counts once).
+    pub topic_misses: Vec<(String, u64)>,
+    pub faults: Vec<Fault>,
+}
+
+struct TopicWatch {
+    name: String,
+    publisher: Option<usize>,
+    seen: bool,
+    missing: bool,
+    missing_since: u64,
+    misses: u64,
+}
+
+/// Spawns the set and supervises it until the plant ends (or SIGINT / SIGTERM), then stops
+/// every service (SIGTERM, SIGKILL past [`GRACE_NS`]). `spawn` starts one service with a
+/// restart count; `status` runs at every housekeeping step (the live status line).
+pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>, mut faults: Vec<Fault>, status: &mut dyn FnMut(&Health)) -> Result<Supervised, ServiceError> {
+    let p = Ports::new("omav-supervisor", namespace)?;
+    let mut health = Health::new(m);
+    let (tx, rx) = mpsc::channel::<Exit>();
+    // The watch: every service's heartbeat with its stall deadline, then every topic that
+    // has a rate with its deadline (the supervisor's own topics aside).
+    let mut listeners = Vec::new();
+    for s in &m.service {
+        listeners.push((p.heartbeat_listener(&s.name)?, core::time::Duration::from_secs_f64(s.stall_ms * 1e-3)));
+    }
+    let mut topics = Vec::new();
+    for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !crate::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str())) {
+        listeners.push((p.published_listener(&tp.name)?, core::time::Duration::from_secs_f64(tp.deadline_ms * 1e-3)));
+        let publisher = m.service.iter().position(|s| s.publishes.contains(&tp.name));
+        topics.push(TopicWatch { name: tp.name.clone(), publisher, seen: false, missing: false, missing_since: 0, misses: 0 });
+    }
+    let n_services = m.service.len();
+    let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
+    let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
+    let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
+    let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
+
+    let start_ns = monotonic_ns();
+    for (i, s) in m.service.iter().enumerate() {
+        let child = spawn(s, 0).map_err(ServiceError::Io)?;
+        health.services[i].pid = Some(watch_child(s.name.clone(), child, tx.clone()));
+    }
+    let mut exits: Vec<Exit> = Vec::new();
+    let mut timeline = Timeline::default();
+    let mut restart_due: Vec<Option<u64>> = vec![None; n_services];
+    let (mut last_pub, mut seq, mut published) = (0u64, 0u64, (u8::MAX, u32::MAX));
+    let mut plant_done = false;
+    let plant_idx = m.service.iter().position(|s| s.name == "plant");
+
+    let end = watch_loop(&listeners, SUPERVISOR_INTERVAL, |events| {
+        let now = monotonic_ns();
+        for e in events {
+            match *e {
+                Watch::Seen(i) if i < n_services => health.heartbeat(i, now),
+                Watch::Missed(i) if i < n_services => {
+                    if health.stall(i, now) {
+                        timeline.stalls.push((i, now));
+                    }
+                }
+                Watch::Seen(i) => {
+                    let tw = &mut topics[i - n_services];
+                    tw.seen = true;
+                    tw.missing = false;
+                }
+                Watch::Missed(i) => {
+                    let tw = &mut topics[i - n_services];
+                    if tw.seen && !tw.missing && !plant_done {
+                        tw.missing = true;
+                        tw.missing_since = now;
+                        tw.misses += 1;
+                        if let Some(j) = tw.publisher {
+                            health.services[j].deadline_misses += 1;
+                        }
+                    }
+                }
+            }
+        }
+        // Scripted faults.
+        let elapsed_s = now.saturating_sub(start_ns) as f64 * 1e-9;
+        for f in faults.iter_mut() {
+            let Some(pid) = m.service.iter().position(|s| s.name == f.service).and_then(|i| health.services[i].pid) else { continue };
+            if f.sent_ns.is_none() && elapsed_s >= f.at_s {
+                f.sent_ns = Some(now);
+                match f.action {
+                    FaultAction::Kill => {
+                        omav_runtime::signal(pid, omav_runtime::SIGKILL);
+                    }
+                    FaultAction::Term => {
+                        omav_runtime::signal(pid, omav_runtime::SIGTERM);
+                    }
+                    FaultAction::Stop(ms) | FaultAction::Delay(ms) => {
+                        omav_runtime::signal(pid, omav_runtime::SIGSTOP);
+                        f.paused = true;
+                        f.next_ns = Some(now + (ms * 1e6) as u64);
+                        f.ends_ns = now + if matches!(f.action, FaultAction::Delay(_)) { DELAY_FAULT_SPAN_NS } else { 0 };
+                    }
+                }
+            } else if let Some(next) = f.next_ns.filter(|n| now >= *n) {
+                let ms = match f.action {
+                    FaultAction::Stop(ms) | FaultAction::Delay(ms) => ms,
+                    _ => 0.0,
+                };
+                if f.paused {
+                    omav_runtime::signal(pid, omav_runtime::SIGCONT);
+                    f.paused = false;
+                    f.next_ns = (next < f.ends_ns).then(|| now + (ms * 1e6) as u64);
+                } else {
+                    omav_runtime::signal(pid, omav_runtime::SIGSTOP);
+                    f.paused = true;
+                    f.next_ns = Some(now + (ms * 1e6) as u64);
+                }
+            }
+        }
+        // Deaths: the plant's ends the run; any other is a failure, restarted per policy.
+        while let Ok(e) = rx.try_recv() {
+            let Some(i) = m.service.iter().position(|s| s.name == e.name) else { continue };
+            let w = &mut health.services[i];
+            w.state = service_state::DEAD;
+            w.pid = None;
+            timeline.exits.push((i, e.at_ns));
+            if Some(i) == plant_idx {
+                plant_done = true;
+                // The plant's topics fall silent as it finishes, before it exits: not misses.
+                for tw in topics.iter_mut().filter(|tw| tw.missing && tw.missing_since + END_SLACK_NS > e.at_ns) {
+                    tw.misses -= 1;
+                    if let Some(j) = tw.publisher {
+                        health.services[j].deadline_misses -= 1;
+                    }
+                }
+            } else {
+                let s = &m.service[i];
+                if s.restart == Restart::OnFailure && w.restarts < s.max_restarts {
+                    let backoff = (s.restart_backoff_ms * 2f64.powi(w.restarts as i32)).min(MAX_BACKOFF_MS);
+                    restart_due[i] = Some(now + (backoff * 1e6) as u64);
+                    w.state = service_state::RESTARTING;
+                }
+            }
+            exits.push(e);
+        }
+        if plant_done {
+            return Ok(false);
+        }
+        for i in 0..n_services {
+            if restart_due[i].is_some_and(|d| now >= d) {
+                restart_due[i] = None;
+                // The dead process's ports stay in shared memory until cleaned; its successor
+                // could not open them (one publisher per topic).
+                let _ = omav_runtime::clean_dead_nodes();
+                let w = &mut health.services[i];
+                w.restarts += 1;
+                match spawn(&m.service[i], w.restarts) {
+                    Ok(child) => {
+                        w.pid = Some(watch_child(m.service[i].name.clone(), child, tx.clone()));
+                        w.state = service_state::STARTING;
+                        timeline.restarts.push((i, now));
+                    }
+                    Err(_) => w.state = service_state::DEAD,
+                }
+            }
+            let w = &health.services[i];
+            if let (Some(since), Some(pid)) = (w.stalled_since_ns, w.pid) {
+                if now.saturating_sub(since) > STALL_KILL_NS && m.service[i].restart == Restart::OnFailure {
+                    omav_runtime::signal(pid, omav_runtime::SIGKILL);
+                }
+            }
+        }
+        crate::drain(&mut s_cmd, |c| {
+            if timeline.safety.last().map(|(_, s)| *s) != Some(c.safety) {
+                timeline.safety.push((c.header.publish_ns, c.safety));
+            }
+            health.bridge_safety = c.safety;
+        })?;
+        crate::drain(&mut s_imu, |s| {
+            if timeline.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
+                timeline.fc_mode.push((s.header.publish_ns, s.fc_mode));
+            }
+            health.fc_mode = s.fc_mode;
+        })?;
+        let (md, reason) = (health.mode(), health.reason());
+        if (md, reason) != published || now.saturating_sub(last_pub) >= PUBLISH_PERIOD_NS {
+            if (md, reason) != published {
+                timeline.modes.push((now, md, reason));
+            }
+            published = (md, reason);
+            last_pub = now;
+            seq += 1;
+            o_mode.send(SystemMode { header: Header { seq, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: md, reason })?;
+            o_health.send(health.message(seq, now))?;
+        }
+        status(&health);
+        Ok(true)
+    })?;
+
+    // Stop the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first for anything a
+    // fault left stopped.
+    for w in health.services.iter() {
+        if let Some(pid) = w.pid {
+            omav_runtime::signal(pid, omav_runtime::SIGCONT);
+            omav_runtime::signal(pid, omav_runtime::SIGTERM);
+        }
+    }
+    let deadline = monotonic_ns() + GRACE_NS;
+    let mut killed = false;
+    while health.services.iter().any(|w| w.pid.is_some()) {
+        match rx.recv_timeout(core::time::Duration::from_millis(50)) {
+            Ok(e) => {
+                if let Some(i) = m.service.iter().position(|s| s.name == e.name) {
+                    health.services[i].pid = None;
+                }
+                exits.push(e);
+            }
+            Err(_) if monotonic_ns() > deadline && !killed => {
+                killed = true;
+                for w in health.services.iter().filter_map(|w| w.pid) {
+                    omav_runtime::signal(w, omav_runtime::SIGKILL);
+                }
+            }
+            Err(_) if monotonic_ns() > deadline + GRACE_NS => break,
+            Err(_) => {}
+        }
+    }
+    let topic_misses = topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
+    Ok(Supervised { end, exits, timeline, health, topic_misses, faults })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn manifest() -> Manifest {
+        crate::manifest::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/sim.toml")).unwrap().manifest
+    }
+
+    #[test]
+    fn a_lost_critical_service_is_failsafe_a_driver_degraded_and_startup_nominal() {
+        let m = manifest();
+        let mut h = Health::new(&m);
+        assert_eq!(h.mode(), mode::NOMINAL, "a set still starting is not a loss");
+        for i in 0..h.services.len() {
+            h.heartbeat(i, 1);
+        }
+        let ekf = m.service.iter().position(|s| s.name == "ekf").unwrap();
+        let ft = m.service.iter().position(|s| s.name == "ft-driver").unwrap();
+        assert!(h.stall(ft, 2));
+        assert!(!h.stall(ft, 3), "one stall, counted once");
+        assert_eq!((h.mode(), h.reason()), (mode::DEGRADED, lost::FT));
+        h.services[ekf].state = service_state::DEAD;
+        assert_eq!((h.mode(), h.reason()), (mode::FAILSAFE, lost::FT | lost::ESTIMATE));
+        h.heartbeat(ft, 4);
+        h.services[ekf].state = service_state::STARTING;
+        assert_eq!(h.mode(), mode::FAILSAFE, "restarted but not yet heard from");
+        h.heartbeat(ekf, 5);
+        assert_eq!(h.mode(), mode::NOMINAL);
+        h.bridge_safety = safety::HOLD;
+        assert_eq!(h.mode(), mode::DEGRADED, "the bridge still holds: not NOMINAL yet");
+        h.fc_mode = fc::HOLD;
+        assert_eq!(h.mode(), mode::FAILSAFE);
+    }
+
+    #[test]
+    fn fault_figures_come_from_the_timeline() {
+        let mut tl = Timeline::default();
+        let sent = 1_000_000_000;
+        tl.exits.push((4, sent + 1_000_000));
+        tl.safety = vec![(0, safety::NOMINAL), (sent + 3_000_000, safety::HOLD), (sent + 400_000_000, safety::NOMINAL)];
+        tl.modes = vec![(0, mode::NOMINAL, 0), (sent + 1_500_000, mode::FAILSAFE, lost::ESTIMATE), (sent + 420_000_000, mode::NOMINAL, 0)];
+        let (d, f, r) = tl.outcome(4, "ekf", sent);
+        assert_eq!((d, f, r), (Some(1.0), Some(3.0), Some(420.0)));
+        // The controller's policy asks for more than HOLD: not met by this timeline.
+        assert_eq!(tl.outcome(4, "controller", sent).1, None);
+    }
+
+    #[test]
+    fn fault_specs_parse_and_bad_ones_say_why() {
+        let f = parse_fault("stop:ekf@8s+300ms").unwrap();
+        assert_eq!((f.action, f.service.as_str(), f.at_s), (FaultAction::Stop(300.0), "ekf", 8.0));
+        assert_eq!(parse_fault("kill:controller@20s").unwrap().action, FaultAction::Kill);
+        assert!(parse_fault("explode:ekf@1s").unwrap_err().contains("unknown action"));
+        assert!(parse_fault("kill:nobody@1s").unwrap_err().contains("no service"));
+        assert!(parse_fault("kill:ekf").is_err());
+        assert!(parse_fault("stop:ekf@1s+-3ms").is_err());
+    }
+}
