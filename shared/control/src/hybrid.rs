@@ -215,6 +215,15 @@ impl HybridController {
         Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None }
     }
 
+    /// Forgets what was integrated (both loops) and ramps the force reference up from zero
+    /// again: after a time in which its commands were not flown (the flight controller held),
+    /// what the integrators gathered is not the vehicle's.
+    pub fn reset_integrators(&mut self) {
+        self.motion.reset();
+        self.integ = V3::zeros();
+        self.push_ref = V3::zeros();
+    }
+
     /// Contact detection with hysteresis on the measured push |p̂|. The thresholds scale
     /// down with a small reference (at most 80 % and 30 % of it), so a 0.5 N push can be held.
     fn detect(&mut self, push: f64, reference: f64, dt: f64) {

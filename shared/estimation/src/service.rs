@@ -115,6 +115,8 @@ pub struct Estimator {
     newest_ns: [Option<u64>; 3],
     /// [`lost`](omav_messages::lost) bits of the sensors lost now.
     pub sensors_lost: u32,
+    /// The flight controller's mode from the newest IMU sample.
+    fc_mode: u8,
 }
 
 impl Estimator {
@@ -148,6 +150,7 @@ impl Estimator {
             last_ft_compensated: None,
             newest_ns: [None; 3],
             sensors_lost: 0,
+            fc_mode: omav_messages::fc::OFFBOARD,
         }
     }
 
@@ -278,6 +281,7 @@ impl Estimator {
         let u = self.input();
         match m {
             Meas::Imu(x) => {
+                self.fc_mode = x.fc_mode;
                 self.spec_b = v3(&x.accel_b_mps2);
                 self.gyro_b = v3(&x.omega_b_radps);
                 self.have_imu = true;
@@ -401,6 +405,7 @@ impl Estimator {
             rejected: (e.stats.rejected() + self.stats.invalid + self.stats.overflow) as u32,
             thrust_scale: self.thrust_scale,
             sensors_lost: self.sensors_lost,
+            fc_mode: self.fc_mode,
         })
     }
 

@@ -178,6 +178,10 @@ pub const RETREAT_M: f64 = 0.05;
 /// flight controller to hold: beyond it the stale state is no longer fit to fly on.
 pub const HOLD_ON_LAST_ESTIMATE_NS: u64 = 100_000_000;
 
+/// After a hold the reference blends from the hold pose back to the plan over this long (ns):
+/// the plan moved on meanwhile, and a step back onto it would be a kick.
+pub const RESUME_NS: u64 = 1_000_000_000;
+
 /// What the controller's shell knows about its inputs this step, on its own clock.
 /// `omav experiment` and lockstep runs pass [`Freshness::default`]: everything fresh.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -199,6 +203,23 @@ struct Hold {
     position_w: [f64; 3],
     q_wb: [f64; 4],
     retreat_w: [f64; 3],
+    /// The commands were not flown at some point (the flight controller held).
+    not_flown: bool,
+}
+
+/// The setpoint a fraction `x` (0..1) of the way from a hold back to `sp`, on a smooth
+/// step: position and attitude interpolated, rates, acceleration and the push scaled.
+fn blend(sp: &mut ReferenceSetpoint, h: &Hold, x: f64) {
+    let s = x * x * (3.0 - 2.0 * x);
+    let (p0, p1) = (v3(&h.position_w), v3(&sp.position_w_m));
+    sp.position_w_m = arr3(&(p0 + (p1 - p0) * s));
+    let q = quat_from_wxyz(&h.q_wb).slerp(&quat_from_wxyz(&sp.q_wb), s);
+    sp.q_wb = quat_to_wxyz(&q);
+    for v in [&mut sp.velocity_w_mps, &mut sp.accel_w_mps2, &mut sp.omega_r_radps, &mut sp.force_ref_p_n] {
+        for c in v.iter_mut() {
+            *c *= s;
+        }
+    }
 }
 
 /// The retreat for a setpoint: against the push, [`RETREAT_M`] long (zero without a push).
@@ -221,6 +242,8 @@ pub struct ControllerCore {
     dt_s: f64,
     seq: u64,
     hold: Option<Hold>,
+    /// A blend back to the plan after a hold: since when, and from where.
+    resume: Option<(u64, Hold)>,
 }
 
 impl ControllerCore {
@@ -238,6 +261,7 @@ impl ControllerCore {
             dt_s: 1.0 / res.scenario.control_rate_hz,
             seq: 0,
             hold: None,
+            resume: None,
         }
     }
 
@@ -264,7 +288,9 @@ impl ControllerCore {
         let sp_lost = f.setpoint_stale || f.supervisor_lost & lost::SETPOINT != 0;
         let sensors = estimate.map(|e| e.sensors_lost).unwrap_or(0) | (f.supervisor_lost & (lost::FT | lost::IMU | lost::MOCAP));
         let lost_now = sensors | f.supervisor_lost | if est_lost { lost::ESTIMATE } else { 0 } | if sp_lost { lost::SETPOINT } else { 0 };
-        let needs_hold = est_lost || sp_lost || sensors & (lost::FT | lost::MOCAP) != 0;
+        // Commands not flown: the flight controller holds, or the bridge is gone.
+        let not_flown = estimate.is_some_and(|e| e.fc_mode != fc::OFFBOARD) || f.supervisor_lost & lost::ACTUATORS != 0;
+        let needs_hold = est_lost || sp_lost || not_flown || sensors & (lost::FT | lost::MOCAP) != 0;
         let mut safety = if needs_hold {
             safety::HOLD
         } else if lost_now != 0 {
@@ -275,10 +301,13 @@ impl ControllerCore {
         let mut sp = *sp_in;
         let retreat;
         if let (true, Some(e)) = (needs_hold, estimate) {
-            let h = *self.hold.get_or_insert_with(|| {
+            let h = self.hold.get_or_insert_with(|| {
                 let r = retreat_for(sp_in);
-                Hold { since_mono_ns: f.now_mono_ns, position_w: arr3(&(v3(&e.position_w_m) + v3(&r))), q_wb: e.q_wb, retreat_w: r }
+                Hold { since_mono_ns: f.now_mono_ns, position_w: arr3(&(v3(&e.position_w_m) + v3(&r))), q_wb: e.q_wb, retreat_w: r, not_flown: false }
             });
+            h.not_flown |= not_flown;
+            let h = *h;
+            self.resume = None;
             if est_lost && f.now_mono_ns.saturating_sub(h.since_mono_ns) > HOLD_ON_LAST_ESTIMATE_NS {
                 safety = safety::FC_HOLD;
             }
@@ -290,7 +319,20 @@ impl ControllerCore {
             sp.force_ref_p_n = [0.0; 3];
             retreat = h.retreat_w;
         } else {
-            self.hold = None;
+            if let Some(h) = self.hold.take() {
+                if h.not_flown {
+                    self.ctrl.reset_integrators();
+                }
+                self.resume = Some((f.now_mono_ns, h));
+            }
+            if let Some((since, h)) = self.resume {
+                let t = f.now_mono_ns.saturating_sub(since);
+                if t >= RESUME_NS {
+                    self.resume = None;
+                } else {
+                    blend(&mut sp, &h, t as f64 / RESUME_NS as f64);
+                }
+            }
             retreat = retreat_for(sp_in);
         }
         let (mut msg, out) = self.step_inner(now_ns, estimate, truth, &sp);

@@ -324,6 +324,9 @@ ros_struct! {
         /// Sensors lost ([`lost`] bits FT, IMU, MOCAP): no sample within their timeout. The
         /// covariance was inflated when each was lost.
         pub sensors_lost: u32,
+        /// The flight controller's mode ([`fc`]) from the newest IMU sample: not OFFBOARD
+        /// means the controller's commands are not being flown.
+        pub fc_mode: u8,
     }
 }
 impl RangeCheck for EstimateState {
