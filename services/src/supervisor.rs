@@ -73,13 +73,17 @@ pub struct Exit {
     pub name: String,
     pub code: Option<i32>,
     pub signal: Option<i32>,
-    /// CLOCK_MONOTONIC when waitpid returned (ns).
+    /// CLOCK_MONOTONIC when waitpid (or the pidfd) returned (ns).
     pub at_ns: u64,
+    /// Not our child (an adopted set): its exit status is unknown.
+    pub adopted: bool,
+    /// It ended after the supervisor's stop (SIGTERM at the end of the run).
+    pub at_stop: bool,
 }
 
 impl Exit {
     pub fn success(&self) -> bool {
-        self.code == Some(0)
+        self.code == Some(0) || (self.adopted && self.at_stop)
     }
     pub fn describe(&self) -> String {
         match (self.code, self.signal) {
@@ -98,9 +102,44 @@ pub fn watch_child(name: String, mut child: Child, tx: mpsc::Sender<Exit>) -> u3
         let st = child.wait();
         let at_ns = monotonic_ns();
         let (code, signal) = st.map(|s| (s.code(), s.signal())).unwrap_or((None, None));
-        let _ = tx.send(Exit { name, code, signal, at_ns });
+        let _ = tx.send(Exit { name, code, signal, at_ns, adopted: false, at_stop: false });
     });
     pid
+}
+
+/// Starts a thread that waits on a pidfd for a process that is not our child (an adopted
+/// set) and reports its end.
+pub fn watch_adopted(name: String, pid: u32, tx: mpsc::Sender<Exit>) {
+    std::thread::spawn(move || {
+        let _ = omav_runtime::wait_exit(pid);
+        let _ = tx.send(Exit { name, code: None, signal: None, at_ns: monotonic_ns(), adopted: true, at_stop: false });
+    });
+}
+
+/// A running `omav service` process, found in /proc.
+#[derive(Debug, Clone)]
+pub struct Found {
+    pub pid: u32,
+    pub service: String,
+    pub namespace: String,
+    /// Its command line after `service NAME`.
+    pub args: Vec<String>,
+}
+
+/// Every running `omav service NAME ... --namespace NS` process (of namespace `ns`, if given).
+pub fn find_services(ns: Option<&str>) -> std::io::Result<Vec<Found>> {
+    let mut found = Vec::new();
+    for e in std::fs::read_dir("/proc")?.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(c) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let args: Vec<String> = c.split(|b| *b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let Some(k) = args.windows(2).position(|w| w[0] == "service" && crate::SERVICES.contains(&w[1].as_str())) else { continue };
+        let namespace = args.windows(2).find(|w| w[0] == "--namespace").map(|w| w[1].clone()).unwrap_or_default();
+        if ns.is_none_or(|n| n == namespace) {
+            found.push(Found { pid, service: args[k + 1].clone(), namespace, args: args[k + 2..].to_vec() });
+        }
+    }
+    Ok(found)
 }
 
 /// A scripted fault.
@@ -325,7 +364,14 @@ struct TopicWatch {
 /// Spawns the set and supervises it until the plant ends (or SIGINT / SIGTERM), then stops
 /// every service (SIGTERM, SIGKILL past [`GRACE_NS`]). `spawn` starts one service with a
 /// restart count; `status` runs at every housekeeping step (the live status line).
-pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>, mut faults: Vec<Fault>, status: &mut dyn FnMut(&Health)) -> Result<Supervised, ServiceError> {
+///
+/// `adopt`: a set already running (its supervisor died), by manifest order, `None` for a
+/// service not running: those are watched through pidfds and the missing ones restarted,
+/// instead of spawning the set.
+pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>, mut faults: Vec<Fault>, adopt: Option<&[Option<u32>]>, status: &mut dyn FnMut(&Health)) -> Result<Supervised, ServiceError> {
+    // A dead supervisor (or service) left its ports in shared memory: its successor's
+    // publishers of system/mode and system/health could not be created otherwise.
+    let _ = omav_runtime::clean_dead_nodes();
     let p = Ports::new("omav-supervisor", namespace)?;
     let mut health = Health::new(m);
     let (tx, rx) = mpsc::channel::<Exit>();
@@ -348,13 +394,38 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
 
     let start_ns = monotonic_ns();
-    for (i, s) in m.service.iter().enumerate() {
-        let child = spawn(s, 0).map_err(ServiceError::Io)?;
-        health.services[i].pid = Some(watch_child(s.name.clone(), child, tx.clone()));
+    let mut restart_due: Vec<Option<u64>> = vec![None; n_services];
+    match adopt {
+        None => {
+            for (i, s) in m.service.iter().enumerate() {
+                let child = spawn(s, 0).map_err(ServiceError::Io)?;
+                health.services[i].pid = Some(watch_child(s.name.clone(), child, tx.clone()));
+            }
+        }
+        Some(pids) => {
+            for (i, s) in m.service.iter().enumerate() {
+                match pids.get(i).copied().flatten() {
+                    Some(pid) => {
+                        health.services[i].pid = Some(pid);
+                        health.services[i].ever_running = true;
+                        watch_adopted(s.name.clone(), pid, tx.clone());
+                    }
+                    None if s.restart == Restart::OnFailure => {
+                        // Lost while no supervisor ran: restart it now.
+                        health.services[i].state = service_state::RESTARTING;
+                        health.services[i].ever_running = true;
+                        restart_due[i] = Some(start_ns);
+                    }
+                    None => {
+                        health.services[i].state = service_state::DEAD;
+                        health.services[i].ever_running = true;
+                    }
+                }
+            }
+        }
     }
     let mut exits: Vec<Exit> = Vec::new();
     let mut timeline = Timeline::default();
-    let mut restart_due: Vec<Option<u64>> = vec![None; n_services];
     let (mut last_pub, mut seq, mut published) = (0u64, 0u64, (u8::MAX, u32::MAX));
     let mut plant_done = false;
     let plant_idx = m.service.iter().position(|s| s.name == "plant");
@@ -424,13 +495,15 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
             }
         }
         // Deaths: the plant's ends the run; any other is a failure, restarted per policy.
-        while let Ok(e) = rx.try_recv() {
+        while let Ok(mut e) = rx.try_recv() {
             let Some(i) = m.service.iter().position(|s| s.name == e.name) else { continue };
             let w = &mut health.services[i];
             w.state = service_state::DEAD;
             w.pid = None;
             timeline.exits.push((i, e.at_ns));
             if Some(i) == plant_idx {
+                // The plant's end is the run's end (an adopted one's status is unknown).
+                e.at_stop = true;
                 plant_done = true;
                 // The plant's topics fall silent as it finishes, before it exits: not misses.
                 for tw in topics.iter_mut().filter(|tw| tw.missing && tw.missing_since + END_SLACK_NS > e.at_ns) {
@@ -515,10 +588,11 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
     let mut killed = false;
     while health.services.iter().any(|w| w.pid.is_some()) {
         match rx.recv_timeout(core::time::Duration::from_millis(50)) {
-            Ok(e) => {
+            Ok(mut e) => {
                 if let Some(i) = m.service.iter().position(|s| s.name == e.name) {
                     health.services[i].pid = None;
                 }
+                e.at_stop = true;
                 exits.push(e);
             }
             Err(_) if monotonic_ns() > deadline && !killed => {

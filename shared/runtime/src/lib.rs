@@ -176,6 +176,44 @@ pub fn apply_rt(k: &RtKnobs) -> Vec<String> {
     report
 }
 
+#[repr(C)]
+struct PollFd {
+    fd: i32,
+    events: i16,
+    revents: i16,
+}
+extern "C" {
+    fn syscall(n: i64, ...) -> i64;
+    fn poll(fds: *mut PollFd, n: u64, timeout_ms: i32) -> i32;
+    fn close(fd: i32) -> i32;
+}
+/// pidfd_open(2) on x86_64 and aarch64.
+const SYS_PIDFD_OPEN: i64 = 434;
+const POLLIN: i16 = 1;
+
+/// Blocks until process `pid` (not necessarily a child) has ended, through a pidfd: what a
+/// supervisor that adopted a set uses in place of waitpid. Err if the pid cannot be opened
+/// (already gone, or no permission).
+pub fn wait_exit(pid: u32) -> std::io::Result<()> {
+    // SAFETY: pidfd_open takes a pid and flags, returns an fd or -1.
+    let fd = unsafe { syscall(SYS_PIDFD_OPEN, pid as i64, 0i64) };
+    if fd < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    let fd = fd as i32;
+    let mut p = PollFd { fd, events: POLLIN, revents: 0 };
+    loop {
+        // SAFETY: one pollfd we own; -1 waits without a timeout.
+        let r = unsafe { poll(&mut p, 1, -1) };
+        if r > 0 || (r < 0 && errno() != 4) {
+            break; // readable: it ended (EINTR: wait again)
+        }
+    }
+    // SAFETY: closing the fd we opened.
+    unsafe { close(fd) };
+    Ok(())
+}
+
 /// Sends a signal to a process (the supervisor's stop); false if it is already gone.
 pub fn signal(pid: u32, sig: i32) -> bool {
     // SAFETY: no pointers.

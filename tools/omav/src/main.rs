@@ -76,20 +76,35 @@ enum Cmd {
         /// Check the manifest and the scenario, start nothing.
         #[arg(long)]
         check: bool,
-        /// A scripted fault, ACTION:SERVICE@Ts (kill or term), e.g. kill:ekf@8s; repeatable.
+        /// A scripted fault, ACTION:SERVICE@Ts[+Dms] (kill, term, stop, delay), e.g.
+        /// kill:ekf@8s or stop:controller@12s+300ms; repeatable.
         #[arg(long = "fault")]
         faults: Vec<String>,
+        /// The set's iceoryx2 namespace (default: up<PID>).
+        #[arg(long)]
+        namespace: Option<String>,
+        /// Take over the running set NAMESPACE whose supervisor died: watch its processes,
+        /// restart what is missing, stop it when its plant ends. The scenario, seed and run
+        /// directory are the set's own.
+        #[arg(long, value_name = "NAMESPACE")]
+        adopt: Option<String>,
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
-    /// Inject a fault into a running set: kill (SIGKILL), term (SIGTERM), stop (SIGSTOP) or
-    /// cont (SIGCONT) one service.
+    /// Inject a fault into a running set: kill (SIGKILL), term (SIGTERM), stop (SIGSTOP),
+    /// cont (SIGCONT) or delay (stop --ms, run --ms, for --for-s seconds) one service.
     Fault {
         action: String,
         service: String,
         /// The set's namespace (default: the only one running the service).
         #[arg(long)]
         namespace: Option<String>,
+        /// delay: each pause (ms).
+        #[arg(long, default_value_t = 5.0)]
+        ms: f64,
+        /// delay: for how long (s).
+        #[arg(long = "for-s", default_value_t = 1.0)]
+        for_s: f64,
     },
     /// Attach to a running process set (real time) and report its latencies and deadline
     /// misses.
@@ -249,14 +264,14 @@ fn main() -> std::process::ExitCode {
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
         Cmd::Latency { namespace, duration, manifest, json, out } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out }),
-        Cmd::Fault { action, service, namespace } => up::fault(&action, &service, namespace.as_deref()),
+        Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults }),
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt }),
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, cpu, priority, mlockall, nice } => up::service(
             &name,
             &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart },

@@ -24,6 +24,33 @@ pub struct UpOptions {
     pub check: bool,
     /// Scripted faults, `ACTION:SERVICE@Ts[+Dms]` (kill, term, stop, delay), real time only.
     pub faults: Vec<String>,
+    /// The set's namespace (default `up<PID>`).
+    pub namespace: Option<String>,
+    /// Adopt the running set of this namespace (its supervisor died).
+    pub adopt: Option<String>,
+}
+
+/// A set to adopt: its parameters, read from its processes' command lines, and its pids in
+/// manifest order.
+struct Adoption {
+    scenario: PathBuf,
+    seed: u64,
+    run_dir: PathBuf,
+    duration_s: Option<f64>,
+    pids: Vec<Option<u32>>,
+}
+
+fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
+    let found = supervisor::find_services(Some(ns)).context("cannot read /proc")?;
+    let Some(first) = found.first() else { bail!("--adopt {ns}: no service of that set is running") };
+    let arg = |k: &str| first.args.windows(2).find(|w| w[0] == k).map(|w| w[1].clone());
+    anyhow::ensure!(!first.args.iter().any(|a| a == "--lockstep"), "--adopt {ns}: a lockstep set cannot be adopted (its plant waits on the dead supervisor's collector)");
+    let scenario = PathBuf::from(arg("--scenario").context("--adopt: the set's command line has no --scenario")?);
+    let seed = arg("--seed").and_then(|s| s.parse().ok()).unwrap_or(1);
+    let run_dir = PathBuf::from(arg("--run-dir").context("--adopt: the set's command line has no --run-dir")?);
+    let duration_s = arg("--duration").and_then(|s| s.parse().ok());
+    let pids = m.service.iter().map(|s| found.iter().find(|f| f.service == s.name).map(|f| f.pid)).collect();
+    Ok(Adoption { scenario, seed, run_dir, duration_s, pids })
 }
 
 /// A started service (lockstep mode).
@@ -76,7 +103,14 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
     let faults = o.faults.iter().map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(faults.is_empty() || !o.lockstep, "--fault runs in real time only (a lockstep plant would wait for the killed service)");
-    let scenario = o.scenario.clone().unwrap_or_else(|| m.scenario.clone());
+    let adoption = match &o.adopt {
+        Some(ns) => {
+            anyhow::ensure!(!o.lockstep, "--adopt runs in real time only");
+            Some(find_adoption(ns, &m.manifest)?)
+        }
+        None => None,
+    };
+    let scenario = adoption.as_ref().map(|a| a.scenario.clone()).or_else(|| o.scenario.clone()).unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
     if o.check {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
@@ -90,20 +124,25 @@ pub fn up(o: &UpOptions) -> Result<()> {
             o.manifest.display()
         );
     }
-    let namespace = format!("up{}", std::process::id());
-    let run_dir = std::env::temp_dir().join(format!("omav-{namespace}"));
+    let namespace = o.adopt.clone().or_else(|| o.namespace.clone()).unwrap_or_else(|| format!("up{}", std::process::id()));
+    if adoption.is_none() && !supervisor::find_services(Some(&namespace)).unwrap_or_default().is_empty() {
+        bail!("a set `{namespace}` is running already: `omav up --adopt {namespace}` takes it over");
+    }
+    let run_dir = adoption.as_ref().map(|a| a.run_dir.clone()).unwrap_or_else(|| std::env::temp_dir().join(format!("omav-{namespace}")));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    let args = ServiceArgs { scenario: scenario.clone(), seed: o.seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s: o.duration_s, restart: 0 };
+    let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
+    let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
+    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0 };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
     let mut spawn = |s: &manifest::ServiceEntry, restart: u32| -> std::io::Result<Child> {
         let mut cmd = Command::new(&exe);
-        cmd.arg("service").arg(&s.name).arg("--scenario").arg(&scenario).arg("--seed").arg(o.seed.to_string()).arg("--namespace").arg(&namespace).arg("--run-dir").arg(&run_dir);
+        cmd.arg("service").arg(&s.name).arg("--scenario").arg(&scenario).arg("--seed").arg(seed.to_string()).arg("--namespace").arg(&namespace).arg("--run-dir").arg(&run_dir);
         if o.lockstep {
             cmd.arg("--lockstep");
         }
-        if let Some(d) = o.duration_s {
+        if let Some(d) = duration_s {
             cmd.arg("--duration").arg(d.to_string());
         }
         if restart > 0 {
@@ -123,7 +162,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     };
     if !o.lockstep {
         anyhow::ensure!(m.manifest.service.iter().any(|s| s.name == "plant"), "{}: the manifest has no plant", o.manifest.display());
-        return up_realtime(o, &m, &res, &args, &mut spawn, start, faults);
+        return up_realtime(o, &m, &res, &args, &mut spawn, start, faults, adoption.as_ref().map(|a| a.pids.as_slice()));
     }
     let (tx, rx) = std::sync::mpsc::channel::<Exit>();
     let mut children = Vec::new();
@@ -209,7 +248,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
 /// plant ends (after `--duration` or the scenario), restarting what fails; the collector
 /// gathers the figures beside it. Reports the latencies, the deadline misses, each service's
 /// health and each fault's figures beside the experiment's.
-fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>, start: Instant, faults: Vec<supervisor::Fault>) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>, start: Instant, faults: Vec<supervisor::Fault>, adopt: Option<&[Option<u32>]>) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_services::collector::LiveStatus::default()));
@@ -230,7 +270,7 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
             }
         }
     };
-    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, &mut status);
+    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, adopt, &mut status);
     abort.store(true, std::sync::atomic::Ordering::Relaxed);
     if tty {
         println!();
@@ -259,6 +299,7 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     let mut v = report.to_json();
     v["mode"] = "real time".into();
     v["namespace"] = args.namespace.clone().into();
+    v["adopted"] = adopt.is_some().into();
     v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
     v["late_ticks"] = plant["late_ticks"].clone();
     v["fc_offboard_losses"] = plant["fc_offboard_losses"].clone();
@@ -338,33 +379,43 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     Ok(())
 }
 
-/// `omav fault kill|stop|cont|term SERVICE`: a signal to one service of a running set.
-pub fn fault(action: &str, service: &str, namespace: Option<&str>) -> Result<()> {
+/// `omav fault kill|term|stop|cont|delay SERVICE`: a signal to one service of a running set
+/// (delay: SIGSTOP and SIGCONT in turn, `ms` each, for `for_s`).
+pub fn fault(action: &str, service: &str, namespace: Option<&str>, ms: f64, for_s: f64) -> Result<()> {
     let sig = match action {
         "kill" => omav_runtime::SIGKILL,
         "term" => omav_runtime::SIGTERM,
-        "stop" => omav_runtime::SIGSTOP,
+        "stop" | "delay" => omav_runtime::SIGSTOP,
         "cont" => omav_runtime::SIGCONT,
-        other => bail!("unknown fault `{other}` (kill, term, stop, cont)"),
+        other => bail!("unknown fault `{other}` (kill, term, stop, cont, delay)"),
     };
+    anyhow::ensure!(ms.is_finite() && ms > 0.0 && ms <= 60_000.0, "--ms must be in (0, 60000]");
+    anyhow::ensure!(for_s.is_finite() && for_s > 0.0 && for_s <= 3600.0, "--for-s must be in (0, 3600]");
     if !omav_services::SERVICES.contains(&service) {
         bail!("no service named `{service}` (there are: {})", omav_services::SERVICES.join(", "));
     }
-    let mut found = Vec::new();
-    for e in std::fs::read_dir("/proc").context("cannot read /proc")?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(c) = std::fs::read(e.path().join("cmdline")) else { continue };
-        let args: Vec<String> = c.split(|b| *b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let is = args.windows(2).any(|w| w[0] == "service" && w[1] == service);
-        let ns = args.windows(2).find(|w| w[0] == "--namespace").map(|w| w[1].clone());
-        if is && namespace.is_none_or(|n| ns.as_deref() == Some(n)) {
-            found.push((pid, ns.unwrap_or_default()));
-        }
-    }
+    let found: Vec<(u32, String)> = supervisor::find_services(namespace).context("cannot read /proc")?.into_iter().filter(|f| f.service == service).map(|f| (f.pid, f.namespace)).collect();
     match found.as_slice() {
         [] => bail!("no running `{service}` service{}", namespace.map(|n| format!(" in {n}")).unwrap_or_default()),
         [(pid, ns)] => {
             anyhow::ensure!(omav_runtime::signal(*pid, sig), "could not signal {service} (pid {pid})");
+            if action == "delay" {
+                let end = Instant::now() + Duration::from_secs_f64(for_s);
+                let d = Duration::from_secs_f64(ms * 1e-3);
+                let mut pauses = 1;
+                loop {
+                    std::thread::sleep(d);
+                    omav_runtime::signal(*pid, omav_runtime::SIGCONT);
+                    if Instant::now() >= end {
+                        break;
+                    }
+                    std::thread::sleep(d);
+                    omav_runtime::signal(*pid, omav_runtime::SIGSTOP);
+                    pauses += 1;
+                }
+                println!("delay {service} (pid {pid}, set {ns}): {pauses} pauses of {ms} ms over {for_s} s");
+                return Ok(());
+            }
             println!("{action} {service} (pid {pid}, set {ns})");
             Ok(())
         }
