@@ -414,6 +414,22 @@ pub enum LoopEnd {
     Done,
 }
 
+/// Whether a WaitSet's result ends the loop. `Interrupt` is any EINTR of its wait, and a
+/// stopped process that is continued (SIGSTOP, SIGCONT: a stall, or a debugger) gets one
+/// without any signal to end it: only a SIGINT or SIGTERM received ends the loop.
+fn loop_end(r: WaitSetRunResult) -> Option<LoopEnd> {
+    use iceoryx2_bb_posix::signal::{NonFatalFetchableSignal, SignalHandler};
+    match r {
+        WaitSetRunResult::TerminationRequest => Some(LoopEnd::Terminate),
+        WaitSetRunResult::Interrupt => match SignalHandler::last_signal() {
+            Some(NonFatalFetchableSignal::Interrupt) => Some(LoopEnd::Interrupt),
+            Some(NonFatalFetchableSignal::Terminate) => Some(LoopEnd::Terminate),
+            _ => None,
+        },
+        _ => None,
+    }
+}
+
 /// The service loop: a WaitSet with the process's wake-up event and an interval attached;
 /// `step` runs on every wake-up (an event or the interval) and returns false when the
 /// service's work is done. SIGINT and SIGTERM end the loop cleanly: the caller's ports drop
@@ -452,10 +468,8 @@ pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval:
         if done {
             return Ok(LoopEnd::Done);
         }
-        match r {
-            WaitSetRunResult::Interrupt => return Ok(LoopEnd::Interrupt),
-            WaitSetRunResult::TerminationRequest => return Ok(LoopEnd::Terminate),
-            _ => {}
+        if let Some(end) = loop_end(r) {
+            return Ok(end);
         }
     }
 }
@@ -503,10 +517,8 @@ pub fn watch_loop<F: FnMut(&[Watch]) -> Result<bool, RuntimeError>>(listeners: &
         if !step(&seen)? {
             return Ok(LoopEnd::Done);
         }
-        match r {
-            WaitSetRunResult::Interrupt => return Ok(LoopEnd::Interrupt),
-            WaitSetRunResult::TerminationRequest => return Ok(LoopEnd::Terminate),
-            _ => {}
+        if let Some(end) = loop_end(r) {
+            return Ok(end);
         }
     }
 }

@@ -88,6 +88,10 @@ enum Cmd {
         /// directory are the set's own.
         #[arg(long, value_name = "NAMESPACE")]
         adopt: Option<String>,
+        /// Adopt the set of --namespace if one is running, else start it (what the systemd
+        /// unit runs, so a restarted supervisor takes over the set that kept flying).
+        #[arg(long, requires = "namespace")]
+        adopt_if_running: bool,
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
@@ -271,7 +275,10 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt } => up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt }),
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running } => {
+            let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_services::supervisor::find_services(Some(ns)).unwrap_or_default().is_empty()));
+            up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
+        }
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, cpu, priority, mlockall, nice } => up::service(
             &name,
             &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart },

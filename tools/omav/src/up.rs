@@ -53,6 +53,51 @@ fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
     Ok(Adoption { scenario, seed, run_dir, duration_s, pids })
 }
 
+/// systemd's notify protocol (`Type=notify`, `WatchdogSec`): READY=1 once the set is up,
+/// WATCHDOG=1 at a quarter of the watchdog period, from the supervisor's housekeeping loop
+/// (so a hung supervisor is restarted). Nothing without `NOTIFY_SOCKET`.
+struct SdNotify {
+    sock: Option<(std::os::unix::net::UnixDatagram, std::os::unix::net::SocketAddr)>,
+    ready: bool,
+    period: Duration,
+    last: Instant,
+}
+
+impl SdNotify {
+    fn from_env() -> Self {
+        use std::os::linux::net::SocketAddrExt;
+        let sock = std::env::var("NOTIFY_SOCKET").ok().and_then(|p| {
+            let addr = match p.strip_prefix('@') {
+                Some(name) => std::os::unix::net::SocketAddr::from_abstract_name(name.as_bytes()).ok()?,
+                None => std::os::unix::net::SocketAddr::from_pathname(&p).ok()?,
+            };
+            Some((std::os::unix::net::UnixDatagram::unbound().ok()?, addr))
+        });
+        let usec = std::env::var("WATCHDOG_USEC").ok().and_then(|u| u.parse::<u64>().ok()).unwrap_or(0);
+        Self { sock, ready: false, period: Duration::from_micros(usec / 4), last: Instant::now() }
+    }
+
+    fn send(&self, msg: &str) {
+        if let Some((s, a)) = &self.sock {
+            let _ = s.send_to_addr(msg.as_bytes(), a);
+        }
+    }
+
+    fn tick(&mut self) {
+        if self.sock.is_none() {
+            return;
+        }
+        if !self.ready {
+            self.ready = true;
+            self.send("READY=1");
+        }
+        if !self.period.is_zero() && self.last.elapsed() >= self.period {
+            self.last = Instant::now();
+            self.send("WATCHDOG=1");
+        }
+    }
+}
+
 /// A started service (lockstep mode).
 struct Running {
     name: String,
@@ -259,7 +304,9 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();
+    let mut notify = SdNotify::from_env();
     let mut status = |h: &supervisor::Health| {
+        notify.tick();
         if tty && shown.elapsed() >= Duration::from_millis(500) {
             shown = Instant::now();
             if let Ok(l) = live.lock() {
@@ -317,6 +364,13 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     v["dead_nodes_cleaned"] = cleaned.into();
     let expected_end = |e: &Exit| e.success() || sup.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some_and(|t| e.at_ns >= t));
     v["failures"] = sup.exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "by_fault": expected_end(e)})).collect::<Vec<_>>().into();
+    let start_ns = omav_runtime::monotonic_ns().saturating_sub(start.elapsed().as_nanos() as u64);
+    v["exits"] = sup
+        .exits
+        .iter()
+        .map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at_ns.saturating_sub(start_ns) as f64 * 1e-9, "at_stop": e.at_stop}))
+        .collect::<Vec<_>>()
+        .into();
     v["health"] = sup
         .health
         .services
@@ -324,7 +378,6 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
         .map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses}))
         .collect::<Vec<_>>()
         .into();
-    let start_ns = omav_runtime::monotonic_ns().saturating_sub(start.elapsed().as_nanos() as u64);
     v["mode_changes"] = sup.timeline.modes.iter().map(|(t, md, r)| {
         let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
         serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})

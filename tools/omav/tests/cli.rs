@@ -1,55 +1,11 @@
 //! End-to-end tests of the `omav` command: the real binary, spawned, with a watchdog.
 
+mod common;
+use common::*;
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// Longest any single command may take before the test kills it and fails.
-const WATCHDOG: Duration = Duration::from_secs(300);
-
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").canonicalize().unwrap()
-}
-
-struct Out {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
-
-fn omav(args: &[&str]) -> Out {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(args)
-        .current_dir(root())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("spawn omav");
-    let start = Instant::now();
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if start.elapsed() > WATCHDOG {
-            child.kill().ok();
-            panic!("omav {args:?} hung for {WATCHDOG:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut stdout = String::new();
-    let mut stderr = String::new();
-    child.stdout.take().unwrap().read_to_string(&mut stdout).unwrap();
-    child.stderr.take().unwrap().read_to_string(&mut stderr).unwrap();
-    Out { code: status.code().unwrap_or(-1), stdout, stderr }
-}
-
-fn json(o: &Out) -> serde_json::Value {
-    assert_eq!(o.code, 0, "stderr: {}", o.stderr);
-    let lines: Vec<&str> = o.stdout.lines().collect();
-    assert_eq!(lines.len(), 1, "exactly one JSON object: {}", o.stdout);
-    serde_json::from_str(lines[0]).expect("valid JSON")
-}
 
 fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     let m = v.as_object_mut().unwrap();
@@ -230,20 +186,6 @@ fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
     }
 }
 
-/// The `omav service` processes of a run still alive (from /proc).
-fn service_processes(namespace: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        if let Ok(c) = std::fs::read(e.path().join("cmdline")) {
-            let c = String::from_utf8_lossy(&c).replace('\0', " ");
-            if c.contains(" service ") && c.contains(namespace) {
-                out.push(c);
-            }
-        }
-    }
-    out
-}
-
 #[test]
 fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() {
     use std::os::unix::process::CommandExt;
@@ -333,24 +275,21 @@ fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
 }
 
 #[test]
-fn a_scripted_kill_is_seen_at_once_and_the_set_stops_leaving_nothing_behind() {
-    let o = omav(&["up", "--duration", "20", "--json", "--fault", "kill:controller@3s"]);
-    let v = json(&o);
-    let f = &v["faults"][0];
-    assert_eq!(f["fault"], "kill:controller@3s", "{v}");
-    // Seen through the watcher's waitpid, not a poll (the figure is reported, not timed here).
-    assert!(f["detected_ms"].as_f64().is_some(), "{v}");
-    assert_eq!(v["failures"][0]["service"], "controller", "{v}");
-    assert!(v["duration_s"].as_f64().unwrap() < 10.0, "the set went on: {v}");
-    assert_eq!(v["leftover_services"], serde_json::json!([]));
-    let ns = v["namespace"].as_str().unwrap();
-    assert!(service_processes(ns).is_empty(), "{:?}", service_processes(ns));
-    std::fs::remove_dir_all(PathBuf::from(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
-    // A bad fault is refused before anything starts.
+fn bad_faults_and_a_missing_set_are_clear_errors() {
+    // Refused before anything starts. (The faults themselves: tests/faults.rs.)
     let o = omav(&["up", "--fault", "kill:ekff@3s"]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("ekff"), "{}", o.stderr);
+    let o = omav(&["up", "--fault", "explode:ekf@3s"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("unknown action"), "{}", o.stderr);
+    let o = omav(&["up", "--lockstep", "--fault", "kill:ekf@3s"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("real time only"), "{}", o.stderr);
     let o = omav(&["fault", "kill", "ekf", "--namespace", "no-such-set"]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("no running `ekf`"), "{}", o.stderr);
+    let o = omav(&["up", "--adopt", "no-such-set"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("no service of that set is running"), "{}", o.stderr);
 }

@@ -1,0 +1,175 @@
+//! Fault injection end to end (docs/safety.md): for every service of the vehicle's set, a
+//! SIGKILL, a 300 ms SIGSTOP and a SIGTERM mid-contact in the `l_slide` scenario (real time,
+//! the real binaries), each detected, its failsafe in effect within its bound, no collision,
+//! recovered after the restart (or the resume); then the supervisor itself killed: the bridge
+//! reaches the failsafe on its own and a new supervisor adopts the set. After every run: no
+//! process, no iceoryx2 service and no dead node left behind.
+//!
+//! The bounds are the policy's, with a margin for a loaded 2-core CI machine; the figures
+//! measured are printed (`--nocapture`) and reported in docs/safety.md.
+
+mod common;
+use common::*;
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// The real-time runs share the machine's two cores: one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// What a service's three faults must meet (ms): failsafe after a kill, after a stop (its
+/// consumers' own timeouts act, not the supervisor) and after a term (a clean exit first).
+struct Bounds {
+    failsafe_kill: f64,
+    failsafe_stop: f64,
+    failsafe_term: f64,
+    /// The stall deadline (the manifest's stall_ms) plus a heartbeat period and a margin.
+    detect_stop: f64,
+}
+
+/// Contact starts at ≈ 12.5 s and the slide runs past 24 s: all three faults hit the contact.
+fn fault_matrix(service: &str, b: Bounds) {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let faults = [format!("kill:{service}@13s"), format!("stop:{service}@17s+300ms"), format!("term:{service}@21s")];
+    let mut args = vec!["up", "--scenario", "deploy/scenarios/l_slide.toml", "--duration", "24", "--json"];
+    for f in &faults {
+        args.extend(["--fault", f.as_str()]);
+    }
+    let v = json(&omav(&args));
+    let ns = v["namespace"].as_str().unwrap().to_string();
+    eprintln!("{service}: collisions {} attitude max {:.2} deg force rmse {} faults {}", v["collisions"], v["attitude_error_max_deg"].as_f64().unwrap(), v["force_rmse_n"], v["faults"]);
+    assert_eq!(v["collisions"], 0, "{service}: {v}");
+    // The vehicle stayed upright and in the air (it starts on its 0.34 m legs).
+    assert!(v["attitude_error_max_deg"].as_f64().unwrap() < 20.0, "{service}: {v}");
+    let f = v["faults"].as_array().unwrap();
+    assert_eq!(f.len(), 3);
+    let get = |i: usize, k: &str| f[i][k].as_f64().unwrap_or_else(|| panic!("{service}: {} has no {k}: {v}", f[i]["fault"]));
+    // Detected: a death through waitpid at once; a term after the service's clean exit; a
+    // stop as a stall (no heartbeat past stall_ms).
+    assert!(get(0, "detected_ms") <= 5.0, "{service}: kill detected late: {v}");
+    assert!(get(1, "detected_ms") <= b.detect_stop, "{service}: stall detected late: {v}");
+    assert!(get(2, "detected_ms") <= 50.0, "{service}: term detected late: {v}");
+    assert!(get(0, "failsafe_ms") <= b.failsafe_kill, "{service}: kill failsafe late: {v}");
+    assert!(get(1, "failsafe_ms") <= b.failsafe_stop, "{service}: stop failsafe late: {v}");
+    assert!(get(2, "failsafe_ms") <= b.failsafe_term, "{service}: term failsafe late: {v}");
+    for i in 0..3 {
+        assert!(get(i, "recovered_ms") <= 1000.0, "{service}: {} not recovered within 1 s: {v}", f[i]["fault"]);
+    }
+    let h = v["health"].as_array().unwrap().iter().find(|h| h["service"] == service).unwrap();
+    assert_eq!(h["restarts"], 2, "{service}: the kill and the term restart it: {v}");
+    assert!(h["stalls"].as_u64().unwrap() >= 1, "{service}: the stop is a stall: {v}");
+    assert_eq!(v["leftover_services"], serde_json::json!([]));
+    assert_nothing_left(&ns);
+    std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
+#[test]
+fn ekf_faults_mid_contact() {
+    // The controller holds on the last estimate (12 ms timeout alone).
+    fault_matrix("ekf", Bounds { failsafe_kill: 20.0, failsafe_stop: 30.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn controller_faults_mid_contact() {
+    // The bridge asks the flight controller to hold (15 ms timeout alone).
+    fault_matrix("controller", Bounds { failsafe_kill: 20.0, failsafe_stop: 30.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn actuator_bridge_faults_mid_contact() {
+    // The flight controller's own 20 ms offboard-loss timeout, seen on its IMU heartbeat.
+    fault_matrix("actuator-bridge", Bounds { failsafe_kill: 35.0, failsafe_stop: 35.0, failsafe_term: 35.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn trajectory_faults_mid_contact() {
+    fault_matrix("trajectory", Bounds { failsafe_kill: 20.0, failsafe_stop: 30.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn ft_driver_faults_mid_contact() {
+    // Alone: the EKF's 20 ms FT timeout, then the controller's next step.
+    fault_matrix("ft-driver", Bounds { failsafe_kill: 20.0, failsafe_stop: 40.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn imu_driver_faults_mid_contact() {
+    fault_matrix("imu-driver", Bounds { failsafe_kill: 20.0, failsafe_stop: 40.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn mocap_driver_faults_mid_contact() {
+    // Alone: the EKF's 50 ms mocap timeout.
+    fault_matrix("mocap-driver", Bounds { failsafe_kill: 20.0, failsafe_stop: 75.0, failsafe_term: 40.0, detect_stop: 90.0 });
+}
+
+#[test]
+fn recorder_faults_mid_contact() {
+    // Nothing flies differently: DEGRADED once the supervisor knows (stall_ms 200).
+    fault_matrix("recorder", Bounds { failsafe_kill: 20.0, failsafe_stop: 280.0, failsafe_term: 40.0, detect_stop: 260.0 });
+}
+
+/// The bridge's actuator commands in a recorded run: (stamp s, safety, lost bits).
+fn commands(log: &std::path::Path) -> Vec<(f64, u8, u32)> {
+    use omav_messages::RosType;
+    let bytes = std::fs::read(log).unwrap();
+    let mut out = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let Ok(m) = m else { break };
+        if m.channel.topic.trim_start_matches('/') == omav_messages::topics::ACTUATORS_COMMAND.name {
+            let c = omav_messages::ActuatorsCommand::decode_cdr(&m.data).unwrap();
+            out.push((c.header.stamp_ns as f64 * 1e-9, c.safety, c.lost));
+        }
+    }
+    out
+}
+
+#[test]
+fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_adopts_the_set() {
+    use std::os::unix::process::CommandExt;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = format!("adopt{}", std::process::id());
+    let mut up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--namespace", &ns, "--scenario", "deploy/scenarios/l_slide.toml", "--duration", "24", "--json"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    // Mid-contact, the supervisor dies (SIGKILL: no chance to stop its set), then the
+    // controller.
+    std::thread::sleep(Duration::from_secs(13));
+    assert!(omav_runtime::signal(up.id(), omav_runtime::SIGKILL));
+    up.wait().unwrap();
+    assert_eq!(service_processes(&ns).len(), 9, "the set flies on without its supervisor");
+    let o = omav(&["fault", "kill", "controller", "--namespace", &ns]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    std::thread::sleep(Duration::from_secs(1));
+    // A second supervisor on the same namespace is refused; --adopt takes the set over.
+    let o = omav(&["up", "--namespace", &ns, "--duration", "2"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("--adopt"), "{}", o.stderr);
+    let v = json(&omav(&["up", "--adopt", &ns, "--json"]));
+    eprintln!("adopted: collisions {} restarts {} modes {}", v["collisions"], v["health"], v["mode_changes"]);
+    assert_eq!(v["adopted"], true);
+    assert_eq!(v["collisions"], 0, "{v}");
+    let h = v["health"].as_array().unwrap().iter().find(|h| h["service"] == "controller").unwrap();
+    assert_eq!(h["restarts"], 1, "the adopter restarts the missing controller: {v}");
+    let last = v["mode_changes"].as_array().unwrap().last().unwrap().clone();
+    assert_eq!(last["mode"], "NOMINAL", "{v}");
+    // With no supervisor alive, the bridge's own timeout asked the flight controller to hold
+    // (safety FC_HOLD, lost CONTROL) within 20 ms of the controller's last command, and the
+    // set flew on the flight controller until the adopter restarted the controller.
+    let log = std::path::PathBuf::from(v["mcap"].as_str().unwrap());
+    let cmds = commands(&log);
+    let first_hold = cmds.iter().position(|c| c.1 >= omav_messages::safety::FC_HOLD && c.2 & omav_messages::lost::CONTROL != 0).expect("the bridge failed safe on its own");
+    let (t_hold, _, _) = cmds[first_hold];
+    let t_last = cmds[..first_hold].iter().rev().find(|c| c.1 < omav_messages::safety::FC_HOLD).map(|c| c.0).unwrap();
+    eprintln!("last controller command at {t_last:.3} s, bridge FC_HOLD at {t_hold:.3} s");
+    // (Simulated time lags the wall clock by the start-up: 13 s of wall clock is ≈ 12.8 s.)
+    assert!(t_hold > 12.0 && t_hold - t_last <= 0.025, "FC_HOLD {:.1} ms after the last command", (t_hold - t_last) * 1e3);
+    assert!(cmds.iter().any(|c| c.0 > t_hold && c.1 == omav_messages::safety::NOMINAL), "back to NOMINAL after the adoption");
+    assert_nothing_left(&ns);
+    assert_eq!(omav_runtime::clean_dead_nodes().unwrap(), 0, "stale iceoryx2 nodes left");
+    std::fs::remove_dir_all(log.parent().unwrap()).ok();
+}
