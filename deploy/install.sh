@@ -24,7 +24,7 @@ while [ $# -gt 0 ]; do
 done
 run() { if [ "$dry" = 1 ]; then echo "+ $*"; else "$@"; fi; }
 
-bin=target/release/omav
+bin="${OMAV_BIN:-target/release/omav}"   # OMAV_BIN: another build (the tests use their own)
 if [ ! -x "$bin" ]; then
   echo "install.sh: $bin not found: build it first with cargo build --release --workspace" >&2
   exit 2

@@ -173,3 +173,77 @@ fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_ado
     assert_eq!(omav_runtime::clean_dead_nodes().unwrap(), 0, "stale iceoryx2 nodes left");
     std::fs::remove_dir_all(log.parent().unwrap()).ok();
 }
+
+#[test]
+fn the_supervisor_speaks_systemds_notify_protocol() {
+    // What `Type=notify` and `WatchdogSec` need: READY=1 once the set is up, then WATCHDOG=1
+    // at a quarter of the period, on the socket systemd names.
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = TmpDir::new("notify");
+    let path = tmp.0.join("notify.sock");
+    let sock = std::os::unix::net::UnixDatagram::bind(&path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--duration", "3", "--json"])
+        .env("NOTIFY_SOCKET", &path)
+        .env("WATCHDOG_USEC", "400000")
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let reader = std::thread::spawn(move || {
+        let mut got = Vec::new();
+        let mut buf = [0u8; 256];
+        while let Ok(n) = sock.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+            if got.len() >= 6 {
+                break;
+            }
+        }
+        got
+    });
+    let v = json(&finish(child, "omav up with NOTIFY_SOCKET"));
+    let got = reader.join().unwrap();
+    assert_eq!(got.first().map(String::as_str), Some("READY=1"), "{got:?}");
+    // 3 s at one ping per 100 ms: the reader stops at five.
+    assert!(got.iter().filter(|m| *m == "WATCHDOG=1").count() >= 5, "{got:?}");
+    assert_nothing_left(v["namespace"].as_str().unwrap());
+}
+
+#[test]
+fn the_install_script_stages_the_set_and_the_unit_verifies() {
+    let tmp = TmpDir::new("install");
+    let o = std::process::Command::new("bash")
+        .arg(root().join("deploy/install.sh"))
+        .args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"])
+        .env("OMAV_BIN", env!("CARGO_BIN_EXE_omav"))
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for f in ["usr/local/bin/omav", "etc/omav/nuc.toml", "etc/omav/sim.toml", "etc/omav/params/vehicle.toml", "etc/omav/scenarios/hover.toml", "etc/systemd/system/omav-supervisor.service", "usr/local/share/doc/omav/deploy.md"] {
+        assert!(tmp.0.join(f).exists(), "{f} not installed");
+    }
+    // The staged manifest validates where the unit runs it from.
+    let o = std::process::Command::new(tmp.0.join("usr/local/bin/omav")).args(["up", "--check", "--manifest", "nuc.toml"]).current_dir(tmp.0.join("etc/omav")).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = std::process::Command::new("bash").arg(root().join("deploy/install.sh")).arg("--bogus").current_dir(root()).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown option --bogus"));
+    // The unit, with ExecStart pointing at the staged binary, passes systemd's own check
+    // (where systemd-analyze exists).
+    let unit = std::fs::read_to_string(tmp.0.join("etc/systemd/system/omav-supervisor.service")).unwrap();
+    let unit = unit.replace("/usr/local/bin/omav", tmp.0.join("usr/local/bin/omav").to_str().unwrap());
+    let check = tmp.0.join("omav-supervisor.service");
+    std::fs::write(&check, unit).unwrap();
+    match std::process::Command::new("systemd-analyze").arg("verify").arg(&check).output() {
+        Ok(o) => {
+            let err = String::from_utf8_lossy(&o.stderr).to_string();
+            // Only what concerns our unit: a container's systemd also complains about its own.
+            let ours: Vec<&str> = err.lines().filter(|l| l.contains("omav-supervisor")).collect();
+            assert!(ours.is_empty(), "systemd-analyze verify: {ours:?}");
+        }
+        Err(e) => eprintln!("systemd-analyze not available ({e}): the unit's syntax is not checked here"),
+    }
+}
