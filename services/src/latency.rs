@@ -115,7 +115,8 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
     run_loop(&wake, INTERVAL, || {
         drain(&mut s_hw, |h| {
             meter.gap("hw/actuators", h.header.publish_ns);
-            if h.armed == 1 {
+            // As the plant counts: frames the flight controller flies, not failsafe frames.
+            if h.armed == 1 && h.fc_mode == omav_messages::fc::OFFBOARD {
                 e2e.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
             }
         })?;

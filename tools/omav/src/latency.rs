@@ -11,6 +11,7 @@ pub struct LatencyOptions {
     pub manifest: PathBuf,
     pub json: bool,
     pub out: Option<PathBuf>,
+    pub nice: i8,
 }
 
 fn histogram_line(label: &str, color: &'static str, h: &omav_services::realtime::Histogram) -> svg::Line {
@@ -33,6 +34,8 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
             }
         }
     };
+    anyhow::ensure!((-20..=19).contains(&o.nice), "--nice must be -20..19");
+    let knobs = omav_runtime::apply_rt(&omav_runtime::RtKnobs { nice: Some(o.nice), ..Default::default() });
     let deadlines: Vec<(String, f64)> = omav_services::manifest::load(&o.manifest)?.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let r = omav_services::latency::measure(&ns, o.duration_s, &deadlines)?;
     let mut hops = serde_json::Map::new();
@@ -43,6 +46,7 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
     let v = serde_json::json!({
         "namespace": ns,
         "duration_s": r.duration_s,
+        "knobs": knobs,
         "latency_e2e_us": r.e2e.json(),
         "latency_hops_us": hops,
         "deadline_misses": misses,

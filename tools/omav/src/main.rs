@@ -126,6 +126,10 @@ enum Cmd {
         /// Write latency.json and latency.svg here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Receive at this nice value: the plant's (-10 in sim.toml), so that the frames are
+        /// timed on arrival as the plant times them (reported if not permitted).
+        #[arg(long, default_value_t = -10, allow_negative_numbers = true)]
+        nice: i8,
     },
     /// Run one service of the process set (what `omav up` starts).
     Service {
@@ -267,7 +271,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
-        Cmd::Latency { namespace, duration, manifest, json, out } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out }),
+        Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
