@@ -1,0 +1,11 @@
+//! The OMAV's wire protocols, as pure codecs (bytes in, typed messages and counted errors
+//! out; no sockets): what the drivers and the plant put on the wire instead of the `hw/*`
+//! topics.
+//!
+//! - [`mavlink`]: MAVLink 2 between the companion computer and the flight controller, with
+//!   the OMAV dialect generated from `mavlink/omav.xml`: HEARTBEAT and HIGHRES_IMU in, the
+//!   12 rotor speeds and 6 tilt angles out (OMAV_ACTUATOR_SETPOINT), arming and failsafe
+//!   commands (OMAV_FC_COMMAND). Every datagram is one frame: a bad CRC, a truncated frame,
+//!   an unknown message or a sequence gap is counted, never passed on.
+
+pub mod mavlink;

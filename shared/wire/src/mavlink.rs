@@ -1,0 +1,387 @@
+//! MAVLink 2 between the companion computer and the flight controller: one frame per
+//! datagram (UDP, as PX4 and ArduPilot SITL use it; a serial link would feed the same decoder
+//! frame by frame).
+//!
+//! The dialect is generated from `mavlink/omav.xml` by `build.rs`. HEARTBEAT and HIGHRES_IMU
+//! are wire-identical to the standard ones (same ids, fields and CRC_EXTRA); the bridge's
+//! OMAV_ACTUATOR_SETPOINT and OMAV_FC_COMMAND are this project's.
+//!
+//! Frames: HIGHRES_IMU is in the NED body frame (FRD); the stack's body frame is FLU (x
+//! forward between arms 5 and 0, z up, docs/conventions.md), so y and z change sign at this
+//! boundary and nowhere else.
+//!
+//! [`decode`] checks what mavlink-core's stream reader would skip silently (a bad checksum
+//! is dropped there and the next frame read): here every bad frame is an error with its
+//! reason, which [`LinkStats`] counts, and sequence gaps are counted per link.
+
+include!(concat!(env!("OUT_DIR"), "/mod.rs"));
+
+pub use mavlink_core::MavHeader;
+pub use omav::MavMessage;
+use omav::{HEARTBEAT_DATA, HIGHRES_IMU_DATA, OMAV_ACTUATOR_SETPOINT_DATA, OMAV_FC_COMMAND_DATA};
+use omav_messages::{fc, Header, HwActuators, HwImu, N_ROTORS, N_TILTS};
+
+/// Header (10 bytes) + the largest payload (255) + checksum (2): an unsigned MAVLink 2 frame.
+pub const MAX_FRAME: usize = 10 + 255 + 2;
+/// Start of a MAVLink 2 frame.
+pub const STX_V2: u8 = 0xFD;
+/// HEARTBEAT.type: MAV_TYPE_GENERIC_MULTIROTOR (flight controller) and MAV_TYPE_ONBOARD_CONTROLLER
+/// (companion), from minimal.xml.
+pub const MAV_TYPE_MULTIROTOR: u8 = 13;
+pub const MAV_TYPE_ONBOARD_CONTROLLER: u8 = 18;
+/// HEARTBEAT.autopilot: MAV_AUTOPILOT_GENERIC.
+pub const MAV_AUTOPILOT_GENERIC: u8 = 0;
+/// HEARTBEAT.base_mode bit: MAV_MODE_FLAG_SAFETY_ARMED.
+pub const MAV_MODE_FLAG_SAFETY_ARMED: u8 = 128;
+/// HEARTBEAT.system_status: MAV_STATE_ACTIVE.
+pub const MAV_STATE_ACTIVE: u8 = 4;
+
+/// Why a datagram is not a frame of this dialect.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrameError {
+    /// Shorter than a header and checksum, or than its header's payload length says.
+    Truncated { len: usize },
+    /// Longer than its header says: a datagram holds exactly one frame.
+    Trailing { len: usize, frame: usize },
+    /// Not a MAVLink 2 start byte (MAVLink 1, or noise).
+    NotV2(u8),
+    /// Signed, or with incompatibility flags this link does not use.
+    IncompatFlags(u8),
+    /// A message id the dialect does not define.
+    UnknownMessage(u32),
+    /// The checksum does not match.
+    Crc { id: u32 },
+    /// The payload does not decode as the message (an enum value out of range, say).
+    Payload { id: u32 },
+}
+
+impl std::fmt::Display for FrameError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FrameError::Truncated { len } => write!(f, "truncated frame ({len} bytes)"),
+            FrameError::Trailing { len, frame } => write!(f, "{len} bytes for a {frame}-byte frame"),
+            FrameError::NotV2(b) => write!(f, "start byte {b:#04x}, not MAVLink 2's 0xfd"),
+            FrameError::IncompatFlags(b) => write!(f, "incompatibility flags {b:#04x} (signing is not used on this link)"),
+            FrameError::UnknownMessage(id) => write!(f, "message id {id} is not in the OMAV dialect"),
+            FrameError::Crc { id } => write!(f, "checksum mismatch (message {id})"),
+            FrameError::Payload { id } => write!(f, "payload of message {id} does not decode"),
+        }
+    }
+}
+
+impl std::error::Error for FrameError {}
+
+/// Encodes one frame into `out`; returns its length.
+pub fn encode(header: MavHeader, msg: &MavMessage, out: &mut [u8; MAX_FRAME]) -> usize {
+    let mut raw = mavlink_core::MAVLinkV2MessageRaw::new();
+    raw.serialize_message(header, msg);
+    let b = raw.raw_bytes();
+    out[..b.len()].copy_from_slice(b);
+    b.len()
+}
+
+/// Decodes one datagram holding one frame.
+pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
+    use mavlink_core::{Message, MessageData};
+    let len = bytes.len();
+    if len < 12 {
+        return Err(FrameError::Truncated { len });
+    }
+    if bytes[0] != STX_V2 {
+        return Err(FrameError::NotV2(bytes[0]));
+    }
+    if bytes[2] != 0 {
+        return Err(FrameError::IncompatFlags(bytes[2]));
+    }
+    let frame = 10 + bytes[1] as usize + 2;
+    if len < frame {
+        return Err(FrameError::Truncated { len });
+    }
+    if len > frame {
+        return Err(FrameError::Trailing { len, frame });
+    }
+    let id = u32::from_le_bytes([bytes[7], bytes[8], bytes[9], 0]);
+    if ![omav::HEARTBEAT_DATA::ID, omav::HIGHRES_IMU_DATA::ID, omav::OMAV_ACTUATOR_SETPOINT_DATA::ID, omav::OMAV_FC_COMMAND_DATA::ID].contains(&id) {
+        return Err(FrameError::UnknownMessage(id));
+    }
+    let mut buf = [0u8; mavlink_core::consts::MAX_FRAME_SIZE];
+    buf[..len].copy_from_slice(bytes);
+    let raw = mavlink_core::MAVLinkV2MessageRaw::from_bytes_unparsed(buf);
+    if !raw.has_valid_crc::<MavMessage>() {
+        return Err(FrameError::Crc { id });
+    }
+    let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
+    let msg = MavMessage::parse(mavlink_core::MavlinkVersion::V2, id, raw.payload()).map_err(|_| FrameError::Payload { id })?;
+    Ok((header, msg))
+}
+
+/// One link's counters: what arrived, what was refused and why, and the sequence gaps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LinkStats {
+    pub frames: u64,
+    pub crc_errors: u64,
+    /// Truncated, trailing bytes, not MAVLink 2, signed.
+    pub framing_errors: u64,
+    pub unknown_messages: u64,
+    pub payload_errors: u64,
+    /// Times a frame's sequence number was not the previous one + 1, and the frames that
+    /// were missing (sequence numbers wrap at 256, so a gap of more than 255 reads short).
+    pub sequence_gaps: u64,
+    pub frames_lost: u64,
+    last_seq: Option<u8>,
+}
+
+impl LinkStats {
+    /// Decodes a datagram and counts what it was.
+    pub fn receive(&mut self, bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
+        match decode(bytes) {
+            Ok((h, m)) => {
+                self.frames += 1;
+                if let Some(prev) = self.last_seq {
+                    let expected = prev.wrapping_add(1);
+                    if h.sequence != expected {
+                        self.sequence_gaps += 1;
+                        self.frames_lost += h.sequence.wrapping_sub(expected) as u64;
+                    }
+                }
+                self.last_seq = Some(h.sequence);
+                Ok((h, m))
+            }
+            Err(e) => {
+                match e {
+                    FrameError::Crc { .. } => self.crc_errors += 1,
+                    FrameError::UnknownMessage(_) => self.unknown_messages += 1,
+                    FrameError::Payload { .. } => self.payload_errors += 1,
+                    _ => self.framing_errors += 1,
+                }
+                Err(e)
+            }
+        }
+    }
+
+    pub fn errors(&self) -> u64 {
+        self.crc_errors + self.framing_errors + self.unknown_messages + self.payload_errors
+    }
+}
+
+/// A sender's sequence counter (+1 per frame, wrapping).
+#[derive(Debug, Clone, Copy)]
+pub struct Sender {
+    pub system_id: u32,
+    pub component_id: u8,
+    seq: u8,
+}
+
+impl Sender {
+    pub fn new(system_id: u32, component_id: u8) -> Self {
+        Self { system_id, component_id, seq: 0 }
+    }
+
+    /// Encodes `msg` with the next sequence number.
+    pub fn frame(&mut self, msg: &MavMessage, out: &mut [u8; MAX_FRAME]) -> usize {
+        let h = MavHeader { system_id: self.system_id, component_id: self.component_id, sequence: self.seq };
+        self.seq = self.seq.wrapping_add(1);
+        encode(h, msg, out)
+    }
+}
+
+/// FLU (the stack's body axes) ↔ FRD (MAVLink's NED body frame).
+fn flu_frd(v: &[f64; 3]) -> [f32; 3] {
+    [v[0] as f32, -v[1] as f32, -v[2] as f32]
+}
+fn frd_flu(x: f32, y: f32, z: f32) -> [f64; 3] {
+    [x as f64, -(y as f64), -(z as f64)]
+}
+
+/// The flight controller's IMU sample as HIGHRES_IMU (`stamp_ns` becomes `time_usec`).
+pub fn imu_to_mavlink(m: &HwImu) -> MavMessage {
+    let a = flu_frd(&m.accel_i_mps2);
+    let g = flu_frd(&m.gyro_i_radps);
+    MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+        time_usec: m.header.stamp_ns / 1000,
+        xacc: a[0],
+        yacc: a[1],
+        zacc: a[2],
+        xgyro: g[0],
+        ygyro: g[1],
+        zgyro: g[2],
+        // Accelerometer and gyro updated (HIGHRES_IMU_UPDATED_FLAGS bits 0-5).
+        fields_updated: 0b11_1111,
+        ..Default::default()
+    })
+}
+
+/// HIGHRES_IMU back to the `hw/imu` frame the IMU driver converts (`fc_mode` from the newest
+/// heartbeat); None for any other message. The stamp keeps microsecond resolution.
+pub fn imu_from_mavlink(msg: &MavMessage, fc_mode: u8) -> Option<HwImu> {
+    let MavMessage::HIGHRES_IMU(d) = msg else { return None };
+    Some(HwImu {
+        header: Header { seq: 0, stamp_ns: d.time_usec * 1000, origin_ns: 0, publish_ns: 0 },
+        gyro_i_radps: frd_flu(d.xgyro, d.ygyro, d.zgyro),
+        accel_i_mps2: frd_flu(d.xacc, d.yacc, d.zacc),
+        fc_mode,
+    })
+}
+
+/// The flight controller's heartbeat: its mode in `custom_mode`, armed in `base_mode`.
+pub fn heartbeat(fc_mode: u8, armed: bool) -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        mavtype: MAV_TYPE_MULTIROTOR,
+        autopilot: MAV_AUTOPILOT_GENERIC,
+        base_mode: if armed { MAV_MODE_FLAG_SAFETY_ARMED } else { 0 },
+        custom_mode: fc_mode as u32,
+        system_status: MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+/// A heartbeat's flight-controller mode, if it carries a valid one.
+pub fn fc_mode_of(msg: &MavMessage) -> Option<u8> {
+    let MavMessage::HEARTBEAT(h) = msg else { return None };
+    (h.custom_mode <= fc::LAND as u32).then_some(h.custom_mode as u8)
+}
+
+/// The bridge's frame as OMAV_ACTUATOR_SETPOINT.
+pub fn actuators_to_mavlink(a: &HwActuators) -> MavMessage {
+    let mut d = OMAV_ACTUATOR_SETPOINT_DATA { time_usec: a.header.stamp_ns / 1000, origin_usec: a.header.origin_ns / 1000, armed: a.armed, ..Default::default() };
+    for i in 0..N_ROTORS {
+        d.rotor_speed[i] = a.rotor_speed_radps[i] as f32;
+    }
+    for i in 0..N_TILTS {
+        d.tilt[i] = a.tilt_rad[i] as f32;
+    }
+    for i in 0..3 {
+        d.hold_offset[i] = a.hold_offset_w_m[i] as f32;
+    }
+    d.fc_mode = match a.fc_mode {
+        fc::HOLD => omav::OmavFcMode::OMAV_FC_MODE_HOLD,
+        fc::LAND => omav::OmavFcMode::OMAV_FC_MODE_LAND,
+        _ => omav::OmavFcMode::OMAV_FC_MODE_OFFBOARD,
+    };
+    MavMessage::OMAV_ACTUATOR_SETPOINT(d)
+}
+
+/// OMAV_ACTUATOR_SETPOINT back to the `hw/actuators` frame the flight controller applies;
+/// None for any other message. (The origin keeps microsecond resolution.)
+pub fn actuators_from_mavlink(msg: &MavMessage) -> Option<HwActuators> {
+    let MavMessage::OMAV_ACTUATOR_SETPOINT(d) = msg else { return None };
+    let mut a = HwActuators { header: Header { seq: 0, stamp_ns: d.time_usec * 1000, origin_ns: d.origin_usec * 1000, publish_ns: 0 }, armed: d.armed, ..Default::default() };
+    for i in 0..N_ROTORS {
+        a.rotor_speed_radps[i] = d.rotor_speed[i] as f64;
+    }
+    for i in 0..N_TILTS {
+        a.tilt_rad[i] = d.tilt[i] as f64;
+    }
+    for i in 0..3 {
+        a.hold_offset_w_m[i] = d.hold_offset[i] as f64;
+    }
+    a.fc_mode = match d.fc_mode {
+        omav::OmavFcMode::OMAV_FC_MODE_HOLD => fc::HOLD,
+        omav::OmavFcMode::OMAV_FC_MODE_LAND => fc::LAND,
+        _ => fc::OFFBOARD,
+    };
+    Some(a)
+}
+
+/// The arming or failsafe command for a change of what the bridge asks for.
+pub fn fc_command(stamp_ns: u64, armed: bool, fc_mode: u8, hold_offset_w_m: &[f64; 3]) -> MavMessage {
+    use omav::OmavFcCommandId as C;
+    let command = match (armed, fc_mode) {
+        (false, _) => C::OMAV_FC_COMMAND_DISARM,
+        (true, fc::HOLD) => C::OMAV_FC_COMMAND_HOLD,
+        (true, fc::LAND) => C::OMAV_FC_COMMAND_LAND,
+        (true, _) => C::OMAV_FC_COMMAND_OFFBOARD,
+    };
+    MavMessage::OMAV_FC_COMMAND(OMAV_FC_COMMAND_DATA { time_usec: stamp_ns / 1000, hold_offset: [hold_offset_w_m[0] as f32, hold_offset_w_m[1] as f32, hold_offset_w_m[2] as f32], command })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn imu() -> HwImu {
+        HwImu { header: Header { seq: 3, stamp_ns: 1_234_567_000, origin_ns: 0, publish_ns: 0 }, gyro_i_radps: [0.1, -0.2, 0.3], accel_i_mps2: [0.5, 0.25, 9.81], fc_mode: fc::OFFBOARD }
+    }
+
+    #[test]
+    fn highres_imu_round_trips_through_frd_and_back() {
+        let mut s = Sender::new(1, 1);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf);
+        let (h, m) = decode(&buf[..n]).unwrap();
+        assert_eq!((h.system_id, h.component_id, h.sequence), (1, 1, 0));
+        let back = imu_from_mavlink(&m, fc::HOLD).unwrap();
+        assert_eq!(back.header.stamp_ns, 1_234_567_000);
+        for i in 0..3 {
+            assert!((back.gyro_i_radps[i] - imu().gyro_i_radps[i]).abs() < 1e-6);
+            assert!((back.accel_i_mps2[i] - imu().accel_i_mps2[i]).abs() < 1e-5);
+        }
+        assert_eq!(back.fc_mode, fc::HOLD);
+        // On the wire it is FRD: z (up in FLU) is down.
+        let MavMessage::HIGHRES_IMU(d) = m else { panic!() };
+        assert!((d.zacc + 9.81).abs() < 1e-5 && (d.yacc + 0.25).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_standard_messages_keep_their_ids_and_crc_extra() {
+        use mavlink_core::Message;
+        // CRC_EXTRA of HEARTBEAT and HIGHRES_IMU in the MAVLink standard (common.xml).
+        assert_eq!(MavMessage::extra_crc(0), 50);
+        assert_eq!(MavMessage::extra_crc(105), 93);
+    }
+
+    #[test]
+    fn actuator_setpoint_round_trips() {
+        let mut a = HwActuators { header: Header { seq: 1, stamp_ns: 5_000_000_000, origin_ns: 4_999_700_000, publish_ns: 0 }, armed: 1, fc_mode: fc::HOLD, hold_offset_w_m: [0.0, 0.0, 0.05], ..Default::default() };
+        for i in 0..N_ROTORS {
+            a.rotor_speed_radps[i] = 500.0 + i as f64;
+        }
+        a.tilt_rad[2] = -0.7;
+        let mut buf = [0u8; MAX_FRAME];
+        let n = Sender::new(2, 191).frame(&actuators_to_mavlink(&a), &mut buf);
+        let (_, m) = decode(&buf[..n]).unwrap();
+        let b = actuators_from_mavlink(&m).unwrap();
+        assert_eq!((b.armed, b.fc_mode, b.header.stamp_ns, b.header.origin_ns), (1, fc::HOLD, 5_000_000_000, 4_999_700_000));
+        assert_eq!(b.rotor_speed_radps[11], 511.0);
+        assert!((b.tilt_rad[2] + 0.7).abs() < 1e-6 && (b.hold_offset_w_m[2] - 0.05).abs() < 1e-7);
+        let n = Sender::new(2, 191).frame(&fc_command(1, true, fc::LAND, &[0.0; 3]), &mut buf);
+        let (_, c) = decode(&buf[..n]).unwrap();
+        assert!(matches!(c, MavMessage::OMAV_FC_COMMAND(d) if d.command == omav::OmavFcCommandId::OMAV_FC_COMMAND_LAND));
+        assert_eq!(fc_mode_of(&heartbeat(fc::LAND, true)), Some(fc::LAND));
+    }
+
+    #[test]
+    fn every_corruption_is_an_error_with_its_reason_and_counted() {
+        let mut s = Sender::new(1, 1);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf);
+        let good = buf[..n].to_vec();
+        let mut stats = LinkStats::default();
+        let mut flip = good.clone();
+        flip[20] ^= 0x40;
+        assert_eq!(stats.receive(&flip).unwrap_err(), FrameError::Crc { id: 105 });
+        assert!(matches!(stats.receive(&good[..n - 3]).unwrap_err(), FrameError::Truncated { .. }));
+        let mut long = good.clone();
+        long.push(0);
+        assert!(matches!(stats.receive(&long).unwrap_err(), FrameError::Trailing { .. }));
+        let mut v1 = good.clone();
+        v1[0] = 0xFE;
+        assert_eq!(stats.receive(&v1).unwrap_err(), FrameError::NotV2(0xFE));
+        let mut signed = good.clone();
+        signed[2] = 1;
+        assert_eq!(stats.receive(&signed).unwrap_err(), FrameError::IncompatFlags(1));
+        let mut unknown = good.clone();
+        unknown[7] = 0x22;
+        unknown[8] = 0x22;
+        assert!(matches!(stats.receive(&unknown).unwrap_err(), FrameError::UnknownMessage(_)));
+        assert_eq!((stats.crc_errors, stats.framing_errors, stats.unknown_messages, stats.frames), (1, 4, 1, 0));
+        // Sequence: 0 (good), then 1, then 4: one gap, two frames lost.
+        stats.receive(&good).unwrap();
+        for seq in [1u8, 4] {
+            let n = Sender { system_id: 1, component_id: 1, seq }.frame(&imu_to_mavlink(&imu()), &mut buf);
+            stats.receive(&buf[..n]).unwrap();
+        }
+        assert_eq!((stats.frames, stats.sequence_gaps, stats.frames_lost), (3, 1, 2));
+        assert_eq!(stats.errors(), 6);
+    }
+}
