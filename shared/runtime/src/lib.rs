@@ -434,9 +434,19 @@ fn loop_end(r: WaitSetRunResult) -> Option<LoopEnd> {
 /// `step` runs on every wake-up (an event or the interval) and returns false when the
 /// service's work is done. SIGINT and SIGTERM end the loop cleanly: the caller's ports drop
 /// after it returns, and iceoryx2 removes what they held.
-pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval: core::time::Duration, step: F) -> Result<LoopEnd, RuntimeError> {
+    run_loop_io(wake, &[], interval, step)
+}
+
+/// [`run_loop`] that also wakes when a datagram arrives on any of `links` (a wire protocol's
+/// socket), so a frame from the network is handled at once rather than at the next interval.
+pub fn run_loop_io<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
     let _event = ws.attach_notification(&wake.listener).map_err(|e| RuntimeError::Node(format!("waitset attach: {e:?}")))?;
+    let mut _links = Vec::with_capacity(links.len());
+    for l in links {
+        _links.push(ws.attach_notification(*l).map_err(|e| RuntimeError::Node(format!("waitset attach udp: {e:?}")))?);
+    }
     let _tick = ws.attach_interval(interval).map_err(|e| RuntimeError::Node(format!("waitset interval: {e:?}")))?;
     let mut failure = None;
     let mut done = false;
@@ -473,6 +483,49 @@ pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval:
         }
     }
 }
+
+/// A non-blocking UDP socket a WaitSet can wait on: the link of a wire protocol (MAVLink,
+/// NatNet). Receiving never blocks a flight loop: `try_recv` returns None when nothing waits.
+#[derive(Debug)]
+pub struct UdpLink {
+    sock: std::net::UdpSocket,
+    // A non-owning view of the socket's descriptor, for the WaitSet (the socket closes it).
+    fd: iceoryx2_bb_posix::file_descriptor::FileDescriptor,
+}
+
+impl UdpLink {
+    pub fn bind(addr: std::net::SocketAddr) -> std::io::Result<Self> {
+        use std::os::fd::AsRawFd;
+        let sock = std::net::UdpSocket::bind(addr)?;
+        sock.set_nonblocking(true)?;
+        let fd = iceoryx2_bb_posix::file_descriptor::FileDescriptor::non_owning_new(sock.as_raw_fd()).ok_or_else(|| std::io::Error::other("the socket's descriptor is not valid"))?;
+        Ok(Self { sock, fd })
+    }
+
+    pub fn local_addr(&self) -> std::io::Result<std::net::SocketAddr> {
+        self.sock.local_addr()
+    }
+
+    pub fn send_to(&self, buf: &[u8], to: std::net::SocketAddr) -> std::io::Result<usize> {
+        self.sock.send_to(buf, to)
+    }
+
+    /// The next datagram, if one is waiting.
+    pub fn try_recv(&self, buf: &mut [u8]) -> std::io::Result<Option<(usize, std::net::SocketAddr)>> {
+        match self.sock.recv_from(buf) {
+            Ok(r) => Ok(Some(r)),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for UdpLink {
+    fn file_descriptor(&self) -> &iceoryx2_bb_posix::file_descriptor::FileDescriptor {
+        &self.fd
+    }
+}
+impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for UdpLink {}
 
 /// An event listener (a heartbeat or a topic's "published" event) for [`watch_loop`].
 pub type EventListener = Listener<ipc::Service>;
@@ -607,6 +660,30 @@ mod tests {
         assert_eq!(b.header.seq, 3);
         assert_eq!(sub.rejected, 1);
         assert!(sub.receive().unwrap().is_none());
+    }
+
+    #[test]
+    fn a_waitset_wakes_on_a_datagram() {
+        let ns = unique();
+        let ports = Ports::new("omav-runtime-test4", &ns).unwrap();
+        let wake = ports.wake_listener("udp-test").unwrap();
+        let link = UdpLink::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let to = link.local_addr().unwrap();
+        let sender = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        sender.send_to(b"frame", to).unwrap();
+        let mut got = Vec::new();
+        let mut buf = [0u8; 64];
+        // A 10 s interval: only the datagram can wake the loop within the test.
+        let t0 = std::time::Instant::now();
+        run_loop_io(&wake, &[&link], core::time::Duration::from_secs(10), || {
+            while let Some((n, _)) = link.try_recv(&mut buf).map_err(|e| RuntimeError::Io { topic: "udp", reason: e.to_string() })? {
+                got.push(buf[..n].to_vec());
+            }
+            Ok(got.is_empty())
+        })
+        .unwrap();
+        assert_eq!(got, vec![b"frame".to_vec()]);
+        assert!(t0.elapsed() < std::time::Duration::from_secs(5));
     }
 
     #[test]
