@@ -21,6 +21,7 @@ pub mod realtime;
 pub mod latency;
 pub mod services;
 pub mod supervisor;
+pub mod wire;
 
 use omav_messages::topics as t;
 use omav_messages::{Header, TickAck};
@@ -80,6 +81,9 @@ pub struct ServiceArgs {
     /// How many times the supervisor has restarted this service (0: the first start). A
     /// restarted EKF takes the flight's calibration; a restarted recorder writes a new file.
     pub restart: u32,
+    /// The manifest's `run.source`: "sim" (the plant's `hw/*` topics) or "sim-wire" (the
+    /// plant speaks the wire protocols: MAVLink to the IMU driver and the bridge).
+    pub source: String,
 }
 
 /// Why a service could not run.
@@ -93,6 +97,8 @@ pub enum ServiceError {
     Log(omav_log::LogError),
     Io(std::io::Error),
     UnknownService(String),
+    /// A wire protocol's link could not be set up or used.
+    Wire(String),
 }
 
 impl std::fmt::Display for ServiceError {
@@ -103,6 +109,7 @@ impl std::fmt::Display for ServiceError {
             ServiceError::Plant(e) => write!(f, "plant: {e}"),
             ServiceError::Log(e) => write!(f, "log: {e}"),
             ServiceError::Io(e) => write!(f, "{e}"),
+            ServiceError::Wire(e) => write!(f, "wire: {e}"),
             ServiceError::UnknownService(n) => write!(f, "no service named `{n}` (there are: {})", SERVICES.join(", ")),
         }
     }

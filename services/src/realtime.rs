@@ -112,6 +112,15 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     let mut s_ack = p.subscriber(&t::SIM_ACK, &crate::ACK_QOS)?;
     let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
     let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
+    // sim-wire: the flight controller's MAVLink endpoint replaces hw/imu and hw/actuators.
+    let wired = crate::wire::wired(&args.source);
+    let fc_link = if wired { Some(crate::wire::bind_local()?) } else { None };
+    if let Some(l) = &fc_link {
+        crate::wire::publish_addr(&args.run_dir, crate::wire::FC_MAVLINK, l.local_addr()?)?;
+    }
+    let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_FC);
+    let mut imu_peer: Option<std::net::SocketAddr> = None;
+    let (mut hb_at, mut hb_mode, mut wire_rejections, mut arm_commands) = (0u64, u8::MAX, 0u64, 0u64);
     let arm = Arm::new(&res.arm);
     let period = control_period(res);
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
@@ -123,7 +132,8 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     let mut hist = Histogram::new();
     let (mut k, mut t0, mut late_ticks, mut arm_rejections) = (0u64, None::<u64>, 0u64, 0u64);
     let mut sp_last: Option<ReferenceSetpoint> = None;
-    let end = run_loop(&wake, PLANT_INTERVAL, || {
+    let links: Vec<&omav_runtime::UdpLink> = fc_link.iter().collect();
+    let end = omav_runtime::run_loop_io(&wake, &links, PLANT_INTERVAL, || {
         drain(&mut s_ack, |a| {
             if a.tick == READY_TICK {
                 ready |= 1 << a.service
@@ -142,6 +152,27 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
             }
             plant.set_actuators(&h);
         })?;
+        if let Some(link) = &fc_link {
+            while let Some((h, m, from)) = mav.recv(link)? {
+                if let Some(a) = omav_wire::mavlink::actuators_from_mavlink(&m) {
+                    // The same checks the topic's subscriber makes: a NaN never reaches the rotors.
+                    if a.validate().is_err() {
+                        wire_rejections += 1;
+                        continue;
+                    }
+                    if a.armed == 1 && a.fc_mode == fc::OFFBOARD {
+                        hist.add_ns(monotonic_ns().saturating_sub(a.header.origin_ns));
+                    }
+                    plant.set_actuators(&a);
+                } else if let Some((mode, off)) = omav_wire::mavlink::fc_command_mode(&m) {
+                    plant.fc_command(mode, &off);
+                } else if matches!(m, omav_wire::mavlink::MavMessage::OMAV_FC_COMMAND(_)) {
+                    arm_commands += 1; // arming travels in the setpoint's `armed`; counted
+                } else if h.component_id == crate::wire::COMP_IMU_DRIVER {
+                    imu_peer = Some(from); // its heartbeat: where the telemetry goes
+                }
+            }
+        }
         drain(&mut s_sp, |s| sp_last = Some(s))?;
         loop {
             let due = start + k * dt_ns;
@@ -167,7 +198,19 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
             }
             if let Some(mut m) = out.imu {
                 m.header = with_origin(m.header);
-                o_imu.send(m)?;
+                match (&fc_link, imu_peer) {
+                    (Some(link), Some(to)) => mav.send(link, &omav_wire::mavlink::imu_to_mavlink(&m), to),
+                    (Some(_), None) => {} // no companion has said where yet
+                    (None, _) => o_imu.send(m)?,
+                }
+            }
+            if let (Some(link), Some(to)) = (&fc_link, imu_peer) {
+                // The flight controller's heartbeat: at 10 Hz, and at once when its mode changes.
+                if plant.fc.mode != hb_mode || origin.saturating_sub(hb_at) >= 100_000_000 {
+                    hb_mode = plant.fc.mode;
+                    hb_at = origin;
+                    mav.send(link, &omav_wire::mavlink::heartbeat(plant.fc.mode, true), to);
+                }
             }
             if let Some(mut m) = out.mocap {
                 m.header = with_origin(m.header);
@@ -199,7 +242,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         }
     })?;
     let truth = plant.outputs().truth;
-    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses}))?;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands}))?;
     Ok(end)
 }
 
@@ -429,7 +472,29 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
     let mut core = BridgeCore::new(res);
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
-    let mut o_hw = Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?;
+    let wired = crate::wire::wired(&args.source);
+    // sim-wire: the frames go to the flight controller as MAVLink, not on hw/actuators.
+    let mut o_hw = if wired { None } else { Some(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?) };
+    let fc_link = if wired { Some((crate::wire::bind_local()?, crate::wire::wait_addr(&args.run_dir, crate::wire::FC_MAVLINK)?)) } else { None };
+    let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_BRIDGE);
+    let mut asked: (u8, u8) = (u8::MAX, u8::MAX);
+    let mut send_hw = |hw: HwActuators, mav: &mut crate::wire::MavEndpoint| -> Result<(), omav_runtime::RuntimeError> {
+        match (&mut o_hw, &fc_link) {
+            (Some(o), _) => o.send(hw)?,
+            (None, Some((link, fc))) => {
+                // An arming or failsafe command on each change of what is asked, then the frame.
+                if (hw.armed, hw.fc_mode) != asked {
+                    asked = (hw.armed, hw.fc_mode);
+                    mav.send(link, &omav_wire::mavlink::fc_command(hw.header.stamp_ns, hw.armed == 1, hw.fc_mode, &hw.hold_offset_w_m), *fc);
+                }
+                let mut h = hw;
+                h.header.publish_ns = monotonic_ns();
+                mav.send(link, &omav_wire::mavlink::actuators_to_mavlink(&h), *fc);
+            }
+            (None, None) => {}
+        }
+        Ok(())
+    };
     let mut o_cmd = Out::new(&p, &t::ACTUATORS_COMMAND, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, ServiceId::Bridge, me)?;
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
@@ -455,7 +520,7 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
             let tick = cw.header.stamp_ns / dt_ns;
             let b = core.step_guarded(tick_time(res, tick), cw.header.stamp_ns, &cw, supervisor_lost);
             if let Some(hw) = b.hw {
-                o_hw.send(hw)?;
+                send_hw(hw, &mut mav)?;
             }
             o_cmd.send(b.command)?;
         }
@@ -468,7 +533,7 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
                 let stamp = last_stamp + silent;
                 if let Some(b) = core.timeout(tick_time(res, stamp / dt_ns), stamp, supervisor_lost) {
                     if let Some(hw) = b.hw {
-                        o_hw.send(hw)?;
+                        send_hw(hw, &mut mav)?;
                     }
                     o_cmd.send(b.command)?;
                 }
@@ -476,6 +541,56 @@ pub fn bridge(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceErro
         }
         Ok(true)
     })?;
-    write_counters(args, me, serde_json::json!({"rejections": core.rejections}))?;
+    drop(send_hw);
+    write_counters(args, me, serde_json::json!({"rejections": core.rejections, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }}))?;
+    Ok(end)
+}
+
+/// `imu-driver` on the wire: HIGHRES_IMU and the flight controller's heartbeat from its
+/// MAVLink endpoint, through the same driver core as the topic's frames. Its own heartbeat
+/// (1 Hz) tells the flight controller where to send.
+pub fn imu_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = "imu-driver";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = omav_drivers::ImuDriver::default();
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut out = Out::new(&p, &t::SENSORS_IMU, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::ImuDriver, me)?;
+    let link = crate::wire::bind_local()?;
+    let fc = crate::wire::wait_addr(&args.run_dir, crate::wire::FC_MAVLINK)?;
+    let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_IMU_DRIVER);
+    let hb = omav_wire::mavlink::companion_heartbeat();
+    mav.send(&link, &hb, fc);
+    let (mut seen, mut now, mut rejections, mut hb_at, mut fc_mode) = (false, 0u64, 0u64, monotonic_ns(), fc::OFFBOARD);
+    let end = omav_runtime::run_loop_io(&wake, &[&link], IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        drain(&mut s_clock, |c| {
+            seen = true;
+            now = now.max(c.header.stamp_ns);
+        })?;
+        let t = monotonic_ns();
+        if t.saturating_sub(hb_at) >= 1_000_000_000 {
+            hb_at = t;
+            mav.send(&link, &hb, fc);
+        }
+        while let Some((_, m, _)) = mav.recv(&link)? {
+            if let Some(mode) = omav_wire::mavlink::fc_mode_of(&m) {
+                fc_mode = mode;
+            } else if let Some(mut hw) = omav_wire::mavlink::imu_from_mavlink(&m, fc_mode) {
+                // The sample entered the stack when this driver received it.
+                hw.header.origin_ns = monotonic_ns();
+                match core.step(&hw, now.max(hw.header.stamp_ns)) {
+                    Ok(mut s) => {
+                        s.header.origin_ns = hw.header.origin_ns;
+                        out.send(s)?
+                    }
+                    Err(_) => rejections += 1,
+                }
+            }
+        }
+        Ok(true)
+    })?;
+    write_counters(args, me, serde_json::json!({"rejections": rejections, "mavlink": mav.json()}))?;
     Ok(end)
 }

@@ -154,6 +154,9 @@ macro_rules! driver_service {
     ($fn_name:ident, $name:literal, $id:expr, $core:ty, $hw_topic:expr, $s_topic:expr) => {
         pub fn $fn_name(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
             if !args.lockstep {
+                if $name == "imu-driver" && crate::wire::wired(&args.source) {
+                    return crate::realtime::imu_driver_wire(res, args);
+                }
                 return crate::realtime::$fn_name(res, args);
             }
             let me = $name;

@@ -72,6 +72,22 @@ impl FlightController {
         }
     }
 
+    /// An explicit failsafe or hand-back command (MAVLink OMAV_FC_COMMAND): the same
+    /// transitions a frame's mode asks for, without counting as a frame for the
+    /// offboard-loss timer.
+    pub fn on_command(&mut self, fc_mode: u8, offset_w: V3, position: V3, q: Quat) {
+        self.offset_w = offset_w;
+        match fc_mode {
+            fc::HOLD | fc::LAND if self.mode == fc::OFFBOARD => self.engage(fc_mode, position, q),
+            fc::LAND if self.mode == fc::HOLD => self.mode = fc::LAND,
+            fc::OFFBOARD if self.armed => {
+                self.mode = fc::OFFBOARD;
+                self.target = None;
+            }
+            _ => {}
+        }
+    }
+
     fn engage(&mut self, mode: u8, position: V3, q: Quat) {
         self.mode = mode;
         self.target = Some((position + self.offset_w, q));

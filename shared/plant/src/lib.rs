@@ -351,6 +351,12 @@ impl Plant {
         }
     }
 
+    /// A flight-controller command from the companion (hold, land, hand back).
+    pub fn fc_command(&mut self, fc_mode: u8, hold_offset_w_m: &[f64; 3]) {
+        let (p, q, _, _) = self.body_state();
+        self.fc.on_command(fc_mode, omav_models::math::v3(hold_offset_w_m), p, q);
+    }
+
     /// Joint position targets for the delta arm's servos (ignored for the stick).
     pub fn set_arm_joint_targets(&mut self, j: &[f64; 3]) {
         self.joint_targets = *j;

@@ -7,5 +7,9 @@
 //!   12 rotor speeds and 6 tilt angles out (OMAV_ACTUATOR_SETPOINT), arming and failsafe
 //!   commands (OMAV_FC_COMMAND). Every datagram is one frame: a bad CRC, a truncated frame,
 //!   an unknown message or a sequence gap is counted, never passed on.
+//! - [`natnet`]: NatNet 4.1 from the motion-capture server: the connect handshake, the
+//!   rigid-body model description and the frames; frame-number gaps, stale frames and
+//!   untracked bodies are counted.
 
 pub mod mavlink;
+pub mod natnet;

@@ -115,8 +115,9 @@ pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
     Ok((header, msg))
 }
 
-/// One link's counters: what arrived, what was refused and why, and the sequence gaps.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// One link's counters: what arrived, what was refused and why, and the sequence gaps (per
+/// sending component: each keeps its own sequence).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LinkStats {
     pub frames: u64,
     pub crc_errors: u64,
@@ -128,7 +129,14 @@ pub struct LinkStats {
     /// were missing (sequence numbers wrap at 256, so a gap of more than 255 reads short).
     pub sequence_gaps: u64,
     pub frames_lost: u64,
-    last_seq: Option<u8>,
+    /// The last sequence number seen from each component id.
+    last_seq: [Option<u8>; 256],
+}
+
+impl Default for LinkStats {
+    fn default() -> Self {
+        Self { frames: 0, crc_errors: 0, framing_errors: 0, unknown_messages: 0, payload_errors: 0, sequence_gaps: 0, frames_lost: 0, last_seq: [None; 256] }
+    }
 }
 
 impl LinkStats {
@@ -137,14 +145,15 @@ impl LinkStats {
         match decode(bytes) {
             Ok((h, m)) => {
                 self.frames += 1;
-                if let Some(prev) = self.last_seq {
+                let last = &mut self.last_seq[h.component_id as usize];
+                if let Some(prev) = *last {
                     let expected = prev.wrapping_add(1);
                     if h.sequence != expected {
                         self.sequence_gaps += 1;
                         self.frames_lost += h.sequence.wrapping_sub(expected) as u64;
                     }
                 }
-                self.last_seq = Some(h.sequence);
+                *last = Some(h.sequence);
                 Ok((h, m))
             }
             Err(e) => {
@@ -295,6 +304,26 @@ pub fn fc_command(stamp_ns: u64, armed: bool, fc_mode: u8, hold_offset_w_m: &[f6
     MavMessage::OMAV_FC_COMMAND(OMAV_FC_COMMAND_DATA { time_usec: stamp_ns / 1000, hold_offset: [hold_offset_w_m[0] as f32, hold_offset_w_m[1] as f32, hold_offset_w_m[2] as f32], command })
 }
 
+/// The flight-controller mode an OMAV_FC_COMMAND asks for: Some(mode) for HOLD, LAND and
+/// OFFBOARD (with the offset), None for ARM and DISARM (which the setpoint's `armed` carries,
+/// and which the flight controller refuses in the air) and for any other message.
+pub fn fc_command_mode(msg: &MavMessage) -> Option<(u8, [f64; 3])> {
+    use omav::OmavFcCommandId as C;
+    let MavMessage::OMAV_FC_COMMAND(d) = msg else { return None };
+    let off = [d.hold_offset[0] as f64, d.hold_offset[1] as f64, d.hold_offset[2] as f64];
+    match d.command {
+        C::OMAV_FC_COMMAND_HOLD => Some((fc::HOLD, off)),
+        C::OMAV_FC_COMMAND_LAND => Some((fc::LAND, off)),
+        C::OMAV_FC_COMMAND_OFFBOARD => Some((fc::OFFBOARD, off)),
+        _ => None,
+    }
+}
+
+/// The companion's heartbeat (an onboard computer, armed or not).
+pub fn companion_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA { mavtype: MAV_TYPE_ONBOARD_CONTROLLER, autopilot: 8, base_mode: 0, custom_mode: 0, system_status: MAV_STATE_ACTIVE, mavlink_version: 3 })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -383,5 +412,9 @@ mod tests {
         }
         assert_eq!((stats.frames, stats.sequence_gaps, stats.frames_lost), (3, 1, 2));
         assert_eq!(stats.errors(), 6);
+        // Another component keeps its own sequence: no gap.
+        let n = Sender::new(1, 192).frame(&imu_to_mavlink(&imu()), &mut buf);
+        stats.receive(&buf[..n]).unwrap();
+        assert_eq!(stats.sequence_gaps, 1);
     }
 }

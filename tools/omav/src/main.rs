@@ -151,6 +151,10 @@ enum Cmd {
         /// The supervisor's restart count (0: first start).
         #[arg(long, default_value_t = 0)]
         restart: u32,
+        /// Where the raw frames come from: sim (the plant's hw/* topics) or sim-wire (the
+        /// plant speaks the wire protocols).
+        #[arg(long, default_value = "sim")]
+        source: String,
         /// Pin to this CPU.
         #[arg(long)]
         cpu: Option<usize>,
@@ -283,9 +287,9 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_services::supervisor::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, cpu, priority, mlockall, nice } => up::service(
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, cpu, priority, mlockall, nice } => up::service(
             &name,
-            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart },
+            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source },
             &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };

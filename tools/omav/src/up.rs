@@ -161,7 +161,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
         return Ok(());
     }
-    if m.manifest.run.source != "sim" {
+    let source = m.manifest.run.source.clone();
+    anyhow::ensure!(!(o.lockstep && source != "sim"), "{}: `run.source = \"{source}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
+    if source != "sim" && source != "sim-wire" {
         bail!(
             "{}: key `run.source`: the hardware sources (`{}`) are not written yet (issue 7: Rokubi over EtherCAT, NatNet, MAVLink); `omav up --check --manifest {}` validates it",
             o.manifest.display(),
@@ -177,7 +179,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
-    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0 };
+    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source: source.clone() };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
@@ -192,6 +194,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if restart > 0 {
             cmd.arg("--restart").arg(restart.to_string());
+        }
+        if source != "sim" {
+            cmd.arg("--source").arg(&source);
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
