@@ -119,6 +119,8 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         crate::wire::publish_addr(&args.run_dir, crate::wire::FC_MAVLINK, l.local_addr()?)?;
     }
     let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_FC);
+    // ... and the motion-capture system's NatNet server replaces hw/mocap.
+    let mut natnet = if wired { Some(crate::wire::NatNetServer::start(&args.run_dir)?) } else { None };
     let mut imu_peer: Option<std::net::SocketAddr> = None;
     let (mut hb_at, mut hb_mode, mut wire_rejections, mut arm_commands) = (0u64, u8::MAX, 0u64, 0u64);
     let arm = Arm::new(&res.arm);
@@ -132,8 +134,13 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     let mut hist = Histogram::new();
     let (mut k, mut t0, mut late_ticks, mut arm_rejections) = (0u64, None::<u64>, 0u64, 0u64);
     let mut sp_last: Option<ReferenceSetpoint> = None;
+    // The NatNet command socket is read at each wake-up (its requests are rare); only the
+    // flight controller's link wakes the plant.
     let links: Vec<&omav_runtime::UdpLink> = fc_link.iter().collect();
     let end = omav_runtime::run_loop_io(&wake, &links, PLANT_INTERVAL, || {
+        if let Some(n) = natnet.as_mut() {
+            n.serve()?;
+        }
         drain(&mut s_ack, |a| {
             if a.tick == READY_TICK {
                 ready |= 1 << a.service
@@ -214,7 +221,10 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
             }
             if let Some(mut m) = out.mocap {
                 m.header = with_origin(m.header);
-                o_mocap.send(m)?;
+                match natnet.as_mut() {
+                    Some(n) => n.send(&m, origin),
+                    None => o_mocap.send(m)?,
+                }
             }
             let mut tr = out.truth;
             tr.header = with_origin(tr.header);
@@ -242,7 +252,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         }
     })?;
     let truth = plant.outputs().truth;
-    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands}))?;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands, "natnet": natnet.as_ref().map(|n| serde_json::json!({"frames_sent": n.frames_sent, "request_errors": n.errors}))}))?;
     Ok(end)
 }
 
@@ -592,5 +602,79 @@ pub fn imu_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
         Ok(true)
     })?;
     write_counters(args, me, serde_json::json!({"rejections": rejections, "mavlink": mav.json()}))?;
+    Ok(end)
+}
+
+/// `mocap-driver` on the wire: a NatNet 4.1 client. It connects (NAT_CONNECT, again each
+/// second until the server answers), asks for the model description to find the vehicle's
+/// rigid body by name, then converts that body's frames through the same driver core as the
+/// topic's. Gaps, stale frames and untracked or missing bodies are counted, never passed on.
+pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    use omav_wire::natnet as nn;
+    let me = "mocap-driver";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = omav_drivers::MocapDriver::default();
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut out = Out::new(&p, &t::SENSORS_MOCAP, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::MocapDriver, me)?;
+    let link = crate::wire::bind_local()?;
+    let server = crate::wire::wait_addr(&args.run_dir, crate::wire::NATNET)?;
+    let mut buf = Vec::with_capacity(512);
+    let mut rx = vec![0u8; nn::MAX_PACKET];
+    let mut stats = nn::StreamStats::default();
+    let (mut seen, mut now, mut rejections, mut asked_at, mut body) = (false, 0u64, 0u64, 0u64, None::<i32>);
+    let mut connected = false;
+    let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "natnet", reason: e.to_string() };
+    let end = omav_runtime::run_loop_io(&wake, &[&link], IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        drain(&mut s_clock, |c| {
+            seen = true;
+            now = now.max(c.header.stamp_ns);
+        })?;
+        let t = monotonic_ns();
+        if body.is_none() && t.saturating_sub(asked_at) >= 1_000_000_000 {
+            asked_at = t;
+            if connected {
+                buf.clear();
+                buf.extend_from_slice(&nn::NAT_REQUEST_MODELDEF.to_le_bytes());
+                buf.extend_from_slice(&[0, 0]);
+            } else {
+                nn::encode_connect(&mut buf);
+            }
+            let _ = link.send_to(&buf, server);
+        }
+        while let Some((n, _)) = link.try_recv(&mut rx).map_err(io)? {
+            let d = &rx[..n];
+            match nn::split(d).map(|(id, _)| id) {
+                Ok(nn::NAT_SERVERINFO) if nn::decode_serverinfo(d).is_ok() => {
+                    connected = true;
+                    asked_at = 0; // ask for the model at once
+                }
+                Ok(nn::NAT_MODELDEF) => {
+                    if let Ok(bodies) = nn::decode_modeldef(d) {
+                        body = bodies.iter().find(|(_, name)| name == crate::wire::MOCAP_BODY_NAME).map(|(id, _)| *id);
+                    }
+                }
+                Ok(nn::NAT_FRAMEOFDATA) => {
+                    let Some(id) = body else { continue };
+                    if let Some(mut hw) = stats.receive(d, id) {
+                        hw.header.origin_ns = monotonic_ns();
+                        match core.step(&hw, now.max(hw.header.stamp_ns)) {
+                            Ok(mut s) => {
+                                s.header.origin_ns = hw.header.origin_ns;
+                                out.send(s)?
+                            }
+                            Err(_) => rejections += 1,
+                        }
+                    }
+                }
+                _ => stats.errors += 1,
+            }
+        }
+        Ok(true)
+    })?;
+    let s = stats;
+    write_counters(args, me, serde_json::json!({"rejections": rejections, "natnet": {"connected": connected, "body_found": body.is_some(), "frames": s.frames, "gaps": s.gaps, "frames_lost": s.frames_lost, "stale": s.stale, "untracked": s.untracked, "missing_body": s.missing_body, "errors": s.errors}}))?;
     Ok(end)
 }

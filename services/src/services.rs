@@ -157,6 +157,9 @@ macro_rules! driver_service {
                 if $name == "imu-driver" && crate::wire::wired(&args.source) {
                     return crate::realtime::imu_driver_wire(res, args);
                 }
+                if $name == "mocap-driver" && crate::wire::wired(&args.source) {
+                    return crate::realtime::mocap_driver_wire(res, args);
+                }
                 return crate::realtime::$fn_name(res, args);
             }
             let me = $name;

@@ -17,6 +17,13 @@ use std::path::Path;
 pub const ADDR_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
 /// The flight controller's MAVLink endpoint's address file.
 pub const FC_MAVLINK: &str = "fc-mavlink";
+/// The motion-capture server's NatNet command port's address file.
+pub const NATNET: &str = "natnet";
+/// The vehicle's rigid body in the motion-capture system: its streaming id and name.
+pub const MOCAP_BODY_ID: i32 = 1;
+pub const MOCAP_BODY_NAME: &str = "omav";
+/// The server's high-resolution clock (ticks per second): nanoseconds.
+pub const NATNET_CLOCK_HZ: u64 = 1_000_000_000;
 /// MAVLink system and component ids: the vehicle is system 1; the flight controller is its
 /// autopilot (component 1), the IMU driver and the bridge are onboard computers 191 and 192.
 pub const SYSTEM_ID: u32 = 1;
@@ -102,5 +109,69 @@ impl MavEndpoint {
     pub fn json(&self) -> serde_json::Value {
         let s = &self.stats;
         serde_json::json!({"frames": s.frames, "crc_errors": s.crc_errors, "framing_errors": s.framing_errors, "unknown_messages": s.unknown_messages, "payload_errors": s.payload_errors, "sequence_gaps": s.sequence_gaps, "frames_lost": s.frames_lost, "send_errors": self.send_errors})
+    }
+}
+
+/// The plant's NatNet server: a command socket (handshake, model description) and a data
+/// socket the frames leave from, unicast to the client that connected.
+pub struct NatNetServer {
+    pub cmd: UdpLink,
+    pub data: UdpLink,
+    client: Option<SocketAddr>,
+    buf: Vec<u8>,
+    rx: [u8; 2048],
+    frame: i32,
+    /// Requests it could not decode.
+    pub errors: u64,
+    pub frames_sent: u64,
+}
+
+impl NatNetServer {
+    /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
+    pub fn start(run_dir: &Path) -> Result<Self, ServiceError> {
+        let s = Self { cmd: bind_local()?, data: bind_local()?, client: None, buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET), rx: [0; 2048], frame: 0, errors: 0, frames_sent: 0 };
+        publish_addr(run_dir, NATNET, s.cmd.local_addr()?)?;
+        Ok(s)
+    }
+
+    /// Answers what arrived on the command socket.
+    pub fn serve(&mut self) -> Result<(), omav_runtime::RuntimeError> {
+        use omav_wire::natnet as nn;
+        let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "natnet", reason: e.to_string() };
+        while let Some((n, from)) = self.cmd.try_recv(&mut self.rx).map_err(io)? {
+            match nn::split(&self.rx[..n]) {
+                Ok((nn::NAT_CONNECT, _)) => {
+                    self.client = Some(from);
+                    let port = self.data.local_addr().map_err(io)?.port();
+                    nn::encode_serverinfo(&mut self.buf, "omav-plant", NATNET_CLOCK_HZ, port);
+                    let _ = self.cmd.send_to(&self.buf, from);
+                }
+                Ok((nn::NAT_REQUEST_MODELDEF, _)) => {
+                    nn::encode_modeldef(&mut self.buf, &[(MOCAP_BODY_NAME, MOCAP_BODY_ID)]);
+                    let _ = self.cmd.send_to(&self.buf, from);
+                }
+                Ok((nn::NAT_KEEPALIVE, _)) => {}
+                _ => self.errors += 1,
+            }
+        }
+        Ok(())
+    }
+
+    /// Streams one mocap frame to the connected client (none yet: nothing is sent).
+    pub fn send(&mut self, m: &omav_messages::HwMocap, now_ns: u64) {
+        let Some(to) = self.client else { return };
+        self.frame = (m.frame_number as i64).clamp(0, i32::MAX as i64) as i32;
+        let q = m.q_wm;
+        let body = omav_wire::natnet::RigidBody {
+            id: MOCAP_BODY_ID,
+            position_m: [m.position_w_m[0] as f32, m.position_w_m[1] as f32, m.position_w_m[2] as f32],
+            q_xyzw: [q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32],
+            mean_error_m: 0.0,
+            tracking_valid: m.tracked == 1,
+        };
+        omav_wire::natnet::encode_frame(&mut self.buf, self.frame, &[body], m.header.stamp_ns as f64 * 1e-9, now_ns);
+        if self.data.send_to(&self.buf, to).is_ok() {
+            self.frames_sent += 1;
+        }
     }
 }
