@@ -354,6 +354,19 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     v["adopted"] = adopt.is_some().into();
     v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
     v["late_ticks"] = plant["late_ticks"].clone();
+    if args.source != "sim" {
+        // The wire links' counters, as each end saw them.
+        let read = |n: &str| -> serde_json::Value { std::fs::read_to_string(dir.join(format!("{n}.json"))).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default() };
+        v["wire"] = serde_json::json!({
+            "source": args.source,
+            "mavlink_fc": plant["mavlink"],
+            "mavlink_imu_driver": read("imu-driver")["mavlink"],
+            "mavlink_bridge": read("actuator-bridge")["mavlink"],
+            "natnet_server": plant["natnet"],
+            "natnet_client": read("mocap-driver")["natnet"],
+            "wire_rejections": plant["wire_rejections"],
+        });
+    }
     v["fc_offboard_losses"] = plant["fc_offboard_losses"].clone();
     let mut hops = serde_json::Map::new();
     for (n, h) in &rt.hops {
