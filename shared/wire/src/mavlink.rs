@@ -115,6 +115,13 @@ pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
     Ok((header, msg))
 }
 
+/// The X.25 checksum of a frame's bytes after the start byte (header and payload), with the
+/// message's CRC_EXTRA: what a sender appends (the fuzz harness frames arbitrary payloads).
+pub fn frame_crc(header_and_payload: &[u8], id: u32) -> u16 {
+    use mavlink_core::Message;
+    mavlink_core::calculate_crc(header_and_payload, MavMessage::extra_crc(id))
+}
+
 /// One link's counters: what arrived, what was refused and why, and the sequence gaps (per
 /// sending component: each keeps its own sequence).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
