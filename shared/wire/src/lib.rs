@@ -13,3 +13,4 @@
 
 pub mod mavlink;
 pub mod natnet;
+pub mod ethercat;
