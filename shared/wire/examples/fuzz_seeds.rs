@@ -4,6 +4,7 @@
 //! `cargo run -p omav-wire --example fuzz_seeds`
 
 use omav_messages::{fc, Header, HwActuators, HwImu};
+use omav_wire::ethercat::{self, reg, Command, FrameBuilder};
 use omav_wire::{mavlink, natnet};
 
 fn main() -> std::io::Result<()> {
@@ -31,6 +32,59 @@ fn main() -> std::io::Result<()> {
     std::fs::write(n.join("modeldef"), &v)?;
     natnet::encode_connect(&mut v);
     std::fs::write(n.join("connect"), &v)?;
+    // EtherCAT: a bring-up as a master does it (count, address, EEPROM, sync managers, PRE-OP,
+    // an SDO upload, SAFE-OP, FMMU, OP, a logical read), each frame length-prefixed.
+    let e = dir.join("ethercat_frames");
+    std::fs::create_dir_all(&e)?;
+    let a = |ado| ethercat::node(0x1000, ado);
+    let mut seq: Vec<Vec<u8>> = Vec::new();
+    let mut one = |c: Command, addr: u32, data: &[u8]| {
+        let mut f = FrameBuilder::new();
+        f.push(c, 0, addr, data);
+        seq.push(f.bytes);
+    };
+    one(Command::Brd, 0, &[0; 2]);
+    one(Command::Apwr, ethercat::node(0, reg::STATION_ADDRESS), &0x1000u16.to_le_bytes());
+    one(Command::Fpwr, a(reg::EEPROM_CONTROL), &[0, 1, 8, 0, 0, 0]);
+    one(Command::Fprd, a(reg::EEPROM_DATA), &[0; 8]);
+    let sm = |start: u16, len: u16, ctrl: u8| {
+        let mut b = [0u8; 8];
+        b[0..2].copy_from_slice(&start.to_le_bytes());
+        b[2..4].copy_from_slice(&len.to_le_bytes());
+        b[4] = ctrl;
+        b[6] = 1;
+        b
+    };
+    let mut sms = sm(ethercat::MBX_OUT, ethercat::MBX_SIZE, 0x26).to_vec();
+    sms.extend_from_slice(&sm(ethercat::MBX_IN, ethercat::MBX_SIZE, 0x22));
+    one(Command::Fpwr, a(reg::SM0), &sms);
+    one(Command::Fpwr, a(reg::AL_CONTROL), &[2, 0]);
+    let mut mbx = vec![0u8; ethercat::MBX_SIZE as usize];
+    mbx[0] = 10;
+    mbx[5] = 0x13;
+    mbx[7] = 0x20;
+    mbx[8..12].copy_from_slice(&[0x40, 0x18, 0x10, 1]);
+    one(Command::Fpwr, a(ethercat::MBX_OUT), &mbx);
+    one(Command::Fprd, a(ethercat::MBX_IN), &[0; 128]);
+    let mut sms = sm(ethercat::PDO_OUT, 1, 0x64).to_vec();
+    sms.extend_from_slice(&sm(ethercat::PDO_IN, ethercat::TXPDO_BYTES as u16, 0x20));
+    one(Command::Fpwr, a(reg::SM0 + 16), &sms);
+    one(Command::Fpwr, a(reg::AL_CONTROL), &[4, 0]);
+    let mut fmmu = [0u8; 16];
+    fmmu[4] = ethercat::TXPDO_BYTES as u8;
+    fmmu[7] = 7;
+    fmmu[8..10].copy_from_slice(&ethercat::PDO_IN.to_le_bytes());
+    fmmu[11] = 1;
+    fmmu[12] = 1;
+    one(Command::Fpwr, a(reg::FMMU0), &fmmu);
+    one(Command::Fpwr, a(reg::AL_CONTROL), &[8, 0]);
+    one(Command::Lrw, 0, &[0; ethercat::TXPDO_BYTES]);
+    let mut all = Vec::new();
+    for f in &seq {
+        all.extend_from_slice(&(f.len() as u16).to_le_bytes());
+        all.extend_from_slice(f);
+    }
+    std::fs::write(e.join("bring-up"), &all)?;
     println!("seeds in {}", dir.display());
     Ok(())
 }
