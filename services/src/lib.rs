@@ -22,6 +22,7 @@ pub mod latency;
 pub mod services;
 pub mod supervisor;
 pub mod wire;
+pub mod ethercat_master;
 
 use omav_messages::topics as t;
 use omav_messages::{Header, TickAck};

@@ -5,6 +5,7 @@
 
 use crate::{drain, tick_time, Source, write_counters, Acks, Out, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_estimation::Meas;
+use omav_wire::ethercat::Reading;
 use omav_experiment::flight::{self, BridgeCore, ControllerCore, EkfCore, Freshness, TrajectoryCore};
 use omav_experiment::{control_period, joint_state, plant_config, plant_control_inputs, Resolved};
 use omav_messages::topics as t;
@@ -119,6 +120,13 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         crate::wire::publish_addr(&args.run_dir, crate::wire::FC_MAVLINK, l.local_addr()?)?;
     }
     let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_FC);
+    // ... the Rokubi on its EtherCAT wire replaces hw/ft ...
+    let (ecat_link, mut ecat) = if wired {
+        let (l, w) = crate::wire::EthercatWire::start(&args.run_dir, 4711)?;
+        (Some(l), Some(w))
+    } else {
+        (None, None)
+    };
     // ... and the motion-capture system's NatNet server replaces hw/mocap.
     let mut natnet = if wired { Some(crate::wire::NatNetServer::start(&args.run_dir)?) } else { None };
     let mut imu_peer: Option<std::net::SocketAddr> = None;
@@ -136,10 +144,13 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     let mut sp_last: Option<ReferenceSetpoint> = None;
     // The NatNet command socket is read at each wake-up (its requests are rare); only the
     // flight controller's link wakes the plant.
-    let links: Vec<&omav_runtime::UdpLink> = fc_link.iter().collect();
+    let links: Vec<&omav_runtime::UdpLink> = fc_link.iter().chain(ecat_link.iter()).collect();
     let end = omav_runtime::run_loop_io(&wake, &links, PLANT_INTERVAL, || {
         if let Some(n) = natnet.as_mut() {
             n.serve()?;
+        }
+        if let (Some(w), Some(l)) = (ecat.as_mut(), ecat_link.as_ref()) {
+            w.serve(l)?;
         }
         drain(&mut s_ack, |a| {
             if a.tick == READY_TICK {
@@ -201,7 +212,10 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
             };
             if let Some(mut m) = out.ft {
                 m.header = with_origin(m.header);
-                o_ft.send(m)?;
+                match ecat.as_mut() {
+                    Some(w) => w.set_reading(&m),
+                    None => o_ft.send(m)?,
+                }
             }
             if let Some(mut m) = out.imu {
                 m.header = with_origin(m.header);
@@ -252,7 +266,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         }
     })?;
     let truth = plant.outputs().truth;
-    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands, "natnet": natnet.as_ref().map(|n| serde_json::json!({"frames_sent": n.frames_sent, "request_errors": n.errors}))}))?;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands, "natnet": natnet.as_ref().map(|n| serde_json::json!({"frames_sent": n.frames_sent, "request_errors": n.errors})), "ethercat_subdevice": ecat.as_ref().map(|w| { let s = w.device.stats; serde_json::json!({"frames": s.frames, "bad_frames": s.bad_frames, "logical_cycles": s.logical_cycles, "sdo_requests": s.sdo_requests, "sdo_aborts": s.sdo_aborts, "eeprom_reads": s.eeprom_reads, "al_transitions": s.al_transitions, "al_errors": s.al_errors, "state": w.device.state()}) })}))?;
     Ok(end)
 }
 
@@ -676,5 +690,75 @@ pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd,
     })?;
     let s = stats;
     write_counters(args, me, serde_json::json!({"rejections": rejections, "natnet": {"connected": connected, "body_found": body.is_some(), "frames": s.frames, "gaps": s.gaps, "frames_lost": s.frames_lost, "stale": s.stale, "untracked": s.untracked, "missing_body": s.missing_body, "errors": s.errors}}))?;
+    Ok(end)
+}
+
+/// `ft-driver` on the wire: the Rokubi over EtherCAT through ethercrab
+/// (`crate::ethercat_master`). One sample per simulated tick goes out, stamped with the tick;
+/// a lost cycle, a working counter other than 3, or a sensor error bit is counted and the
+/// sample dropped; a saturated sample goes out marked saturated (the EKF skips it).
+pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    use crate::ethercat_master::{Cycle, EXPECTED_WKC};
+    /// Rokubi error bits that void a sample: ADC saturated or out of sync, range exceeded,
+    /// supply voltage (bits 0, 3, 4, 6).
+    const VOID: u32 = 0b101_1001;
+    let me = "ft-driver";
+    let p = ports(args, me)?;
+    let wake = p.wake_listener(me)?;
+    let mut core = omav_drivers::FtDriver::default();
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut out = Out::new(&p, &t::SENSORS_FT, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, ServiceId::FtDriver, me)?;
+    let plant = crate::wire::wait_addr(&args.run_dir, crate::wire::ETHERCAT)?;
+    let cycles = crate::ethercat_master::start(plant)?;
+    let (mut seen, mut now, mut last_sent, mut rejections) = (false, 0u64, 0u64, 0u64);
+    let (mut op, mut ident, mut n_cycles, mut lost, mut wkc_errors, mut sensor_errors, mut saturated, mut failed) = (false, (0u32, 0u32, 0u32), 0u64, 0u64, 0u64, 0u64, 0u64, None::<&str>);
+    let mut newest: Option<Reading> = None;
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        poke(seen, &mut acks)?;
+        drain(&mut s_clock, |c| {
+            seen = true;
+            now = now.max(c.header.stamp_ns);
+        })?;
+        while let Ok(c) = cycles.try_recv() {
+            match c {
+                Cycle::Op { vendor, product, serial } => {
+                    op = true;
+                    ident = (vendor, product, serial);
+                }
+                Cycle::Data { reading, wkc } => {
+                    n_cycles += 1;
+                    if wkc != EXPECTED_WKC {
+                        wkc_errors += 1;
+                    } else if reading.warnings_errors_fatals & VOID != 0 {
+                        sensor_errors += 1;
+                    } else {
+                        newest = Some(reading);
+                    }
+                }
+                Cycle::Lost => lost += 1,
+                Cycle::Failed(why) => failed = Some(why),
+            }
+        }
+        // One sample per tick: the newest cycle's.
+        if let (Some(r), true) = (newest.take(), now > last_sent) {
+            last_sent = now;
+            let d = |v: &[f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
+            if r.force_torque_saturated != 0 {
+                saturated += 1;
+            }
+            let origin = monotonic_ns();
+            let hw = HwFt { header: Header { seq: 0, stamp_ns: now, origin_ns: origin, publish_ns: origin }, force_s_n: d(&r.force_n), torque_s_nm: d(&r.torque_nm), status: r.warnings_errors_fatals, saturated: (r.force_torque_saturated != 0) as u8 };
+            match core.step(&hw, now) {
+                Ok(mut s) => {
+                    s.header.origin_ns = origin;
+                    out.send(s)?
+                }
+                Err(_) => rejections += 1,
+            }
+        }
+        Ok(true)
+    })?;
+    write_counters(args, me, serde_json::json!({"rejections": rejections, "ethercat": {"op": op, "vendor": ident.0, "product": ident.1, "serial": ident.2, "cycles": n_cycles, "lost": lost, "wkc_errors": wkc_errors, "sensor_errors": sensor_errors, "saturated": saturated, "failed": failed}}))?;
     Ok(end)
 }

@@ -157,6 +157,9 @@ macro_rules! driver_service {
                 if $name == "imu-driver" && crate::wire::wired(&args.source) {
                     return crate::realtime::imu_driver_wire(res, args);
                 }
+                if $name == "ft-driver" && crate::wire::wired(&args.source) {
+                    return crate::realtime::ft_driver_wire(res, args);
+                }
                 if $name == "mocap-driver" && crate::wire::wired(&args.source) {
                     return crate::realtime::mocap_driver_wire(res, args);
                 }

@@ -17,6 +17,10 @@ use std::path::Path;
 pub const ADDR_WAIT: std::time::Duration = std::time::Duration::from_secs(10);
 /// The flight controller's MAVLink endpoint's address file.
 pub const FC_MAVLINK: &str = "fc-mavlink";
+/// The FT sensor's EtherCAT link: in simulation the Ethernet frames travel whole in UDP
+/// datagrams on the loopback (a virtual wire: no raw socket, no root); on the vehicle
+/// ethercrab's raw-socket task on the NIC.
+pub const ETHERCAT: &str = "ethercat";
 /// The motion-capture server's NatNet command port's address file.
 pub const NATNET: &str = "natnet";
 /// The vehicle's rigid body in the motion-capture system: its streaming id and name.
@@ -173,5 +177,48 @@ impl NatNetServer {
         if self.data.send_to(&self.buf, to).is_ok() {
             self.frames_sent += 1;
         }
+    }
+}
+
+/// The plant's Rokubi: the simulated SubDevice on its end of the virtual wire. Every frame
+/// that arrives is answered in place and sent back, as an ESC passes a frame on.
+pub struct EthercatWire {
+    pub device: omav_wire::ethercat::SubDevice,
+    buf: [u8; 1600],
+}
+
+impl EthercatWire {
+    /// Binds the wire's socket (returned: the loop's WaitSet waits on it) and writes its
+    /// address to `run_dir/ethercat.addr`.
+    pub fn start(run_dir: &Path, serial: u32) -> Result<(UdpLink, Self), ServiceError> {
+        let link = bind_local()?;
+        publish_addr(run_dir, ETHERCAT, link.local_addr()?)?;
+        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600] }))
+    }
+
+    pub fn serve(&mut self, link: &UdpLink) -> Result<(), omav_runtime::RuntimeError> {
+        let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
+        while let Some((n, from)) = link.try_recv(&mut self.buf).map_err(io)? {
+            if self.device.process(&mut self.buf[..n]).is_ok() {
+                let _ = link.send_to(&self.buf[..n], from);
+            }
+        }
+        Ok(())
+    }
+
+    /// The plant's FT sample becomes the sensor's next TxPDO.
+    pub fn set_reading(&mut self, ft: &omav_messages::HwFt) {
+        let f = |v: &[f64; 3]| [v[0] as f32, v[1] as f32, v[2] as f32];
+        let r = omav_wire::ethercat::Reading {
+            status: 0,
+            warnings_errors_fatals: ft.status,
+            force_n: f(&ft.force_s_n),
+            torque_nm: f(&ft.torque_s_nm),
+            force_torque_saturated: ft.saturated as u16,
+            temperature_c: 30.0,
+            orientation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            ..Default::default()
+        };
+        self.device.set_reading(&r);
     }
 }

@@ -1,0 +1,133 @@
+//! The FT driver's EtherCAT MainDevice: ethercrab brings the Rokubi to OP and cycles its
+//! process data, on a thread of the driver with its own executor. Each cycle's TxPDO, its
+//! working counter and the group's state go to the driver's loop through a bounded channel;
+//! a lost frame (no answer within ethercrab's PDU timeout), a wrong working counter, a
+//! sensor error bit or saturation is counted and never passed on as a valid sample.
+//!
+//! The transport is the simulation's virtual wire (Ethernet frames in UDP datagrams on the
+//! loopback), driven through ethercrab's PduTx/PduRx; on the vehicle it is
+//! `ethercrab::std::tx_rx_task` on the NIC named in the manifest (needs CAP_NET_RAW).
+
+use ethercrab::{MainDevice, MainDeviceConfig, PduStorage, Timeouts};
+use omav_wire::ethercat::{Reading, TXPDO_BYTES};
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::mpsc::{Receiver, SyncSender};
+
+/// EtherCAT frames in flight at once, and the largest PDU payload.
+const MAX_FRAMES: usize = 16;
+const MAX_PDU_DATA: usize = PduStorage::element_size(1100);
+/// The process data image: the Rokubi's 77 input bytes and 1 output byte, with room.
+const PDI_LEN: usize = 128;
+/// SubDevices in the group (ethercrab needs more than one slot).
+const MAX_SUBDEVICES: usize = 2;
+/// The cycle (µs): the FT rate.
+pub const CYCLE_US: u64 = 1000;
+/// The working counter a cycle must return: inputs read (1) and the output written (2).
+pub const EXPECTED_WKC: u16 = 3;
+/// Cycle results buffered for the driver's loop before the oldest is dropped (and counted).
+pub const QUEUE: usize = 64;
+
+static PDU_STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
+
+/// What one cycle brought.
+#[derive(Debug, Clone, Copy)]
+pub enum Cycle {
+    /// The link came up: OP reached, with the SubDevice's identity.
+    Op { vendor: u32, product: u32, serial: u32 },
+    /// A cycle's TxPDO with its working counter.
+    Data { reading: Reading, wkc: u16 },
+    /// A cycle that failed (timeout: a lost frame; or another ethercrab error).
+    Lost,
+    /// Bring-up failed; the reason is in the string's code (see the driver's counters).
+    Failed(&'static str),
+}
+
+/// Starts the MainDevice thread; the driver reads its cycles from the receiver.
+pub fn start(plant: SocketAddr) -> std::io::Result<Receiver<Cycle>> {
+    let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
+    let sock = UdpSocket::bind("127.0.0.1:0")?;
+    sock.connect(plant)?;
+    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(sock, tx_out))?;
+    Ok(rx_out)
+}
+
+fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
+    let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
+        let _ = out.send(Cycle::Failed("the PDU storage was split twice"));
+        return;
+    };
+    let Ok(sock) = async_io::Async::new(sock) else {
+        let _ = out.send(Cycle::Failed("the UDP socket could not be made async"));
+        return;
+    };
+    let md = MainDevice::new(pdu_loop, Timeouts::default(), MainDeviceConfig { dc_static_sync_iterations: 0, ..MainDeviceConfig::default() });
+    let send = futures_lite::future::poll_fn(|cx| {
+        tx.replace_waker(cx.waker());
+        while let Some(frame) = tx.next_sendable_frame() {
+            let _ = frame.send_blocking(|bytes| {
+                let _ = sock.get_ref().send(bytes);
+                Ok(bytes.len())
+            });
+        }
+        std::task::Poll::<()>::Pending
+    });
+    let recv = async {
+        let mut buf = [0u8; 1600];
+        loop {
+            if let Ok(n) = sock.recv(&mut buf).await {
+                let _ = rx.receive_frame(&buf[..n]);
+            }
+        }
+    };
+    let master = async {
+        let group = match md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await {
+            Ok(g) => g,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("discovery and PRE-OP failed"));
+                return;
+            }
+        };
+        let id = match group.subdevice(&md, 0) {
+            Ok(sd) => {
+                let i = sd.identity();
+                (i.vendor_id, i.product_id, i.serial)
+            }
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("no SubDevice found"));
+                return;
+            }
+        };
+        let group = match group.into_op(&md).await {
+            Ok(g) => g,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("SAFE-OP or OP refused"));
+                return;
+            }
+        };
+        let _ = out.try_send(Cycle::Op { vendor: id.0, product: id.1, serial: id.2 });
+        let mut tick = async_io::Timer::interval(std::time::Duration::from_micros(CYCLE_US));
+        loop {
+            futures_lite::StreamExt::next(&mut tick).await;
+            let c = match group.tx_rx(&md).await {
+                Ok(r) => match group.subdevice(&md, 0) {
+                    Ok(sd) => {
+                        let io = sd.io_raw();
+                        let i = io.inputs();
+                        if i.len() == TXPDO_BYTES {
+                            Cycle::Data { reading: Reading::decode(i.try_into().expect("77 bytes")), wkc: r.working_counter }
+                        } else {
+                            Cycle::Lost
+                        }
+                    }
+                    Err(_) => Cycle::Lost,
+                },
+                Err(_) => Cycle::Lost,
+            };
+            // A full queue drops this cycle (the driver's loop is behind); a closed one ends it.
+            if let Err(std::sync::mpsc::TrySendError::Disconnected(_)) = out.try_send(c) {
+                return;
+            }
+        }
+    };
+    futures_lite::future::block_on(futures_lite::future::or(master, futures_lite::future::or(send, recv)));
+}
