@@ -527,6 +527,98 @@ impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for UdpLink {
 }
 impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for UdpLink {}
 
+/// A raw Ethernet socket (AF_PACKET) bound to one interface and one EtherType: what an
+/// EtherCAT SubDevice (or MainDevice) puts on a NIC or a veth. Needs CAP_NET_RAW. Its own
+/// outgoing frames are not looped back to it (PACKET_IGNORE_OUTGOING).
+#[derive(Debug)]
+pub struct RawLink {
+    fd: i32,
+    pub ifindex: u32,
+}
+
+#[repr(C)]
+struct SockaddrLl {
+    family: u16,
+    protocol: u16,
+    ifindex: i32,
+    hatype: u16,
+    pkttype: u8,
+    halen: u8,
+    addr: [u8; 8],
+}
+
+extern "C" {
+    fn socket(domain: i32, ty: i32, protocol: i32) -> i32;
+    fn bind(fd: i32, addr: *const SockaddrLl, len: u32) -> i32;
+    fn if_nametoindex(name: *const u8) -> u32;
+    fn setsockopt(fd: i32, level: i32, name: i32, val: *const i32, len: u32) -> i32;
+    fn recv(fd: i32, buf: *mut u8, len: usize, flags: i32) -> isize;
+    fn send(fd: i32, buf: *const u8, len: usize, flags: i32) -> isize;
+}
+
+impl RawLink {
+    pub fn open(interface: &str, ethertype: u16) -> std::io::Result<Self> {
+        const AF_PACKET: i32 = 17;
+        const SOCK_RAW: i32 = 3;
+        const SOL_PACKET: i32 = 263;
+        const PACKET_IGNORE_OUTGOING: i32 = 23;
+        let mut name = interface.as_bytes().to_vec();
+        name.push(0);
+        // SAFETY: a NUL-terminated name we own.
+        let ifindex = unsafe { if_nametoindex(name.as_ptr()) };
+        if ifindex == 0 {
+            return Err(std::io::Error::new(std::io::ErrorKind::NotFound, format!("no network interface `{interface}`")));
+        }
+        let proto = ethertype.to_be();
+        // SAFETY: plain syscalls; the fd is closed on drop.
+        let fd = unsafe { socket(AF_PACKET, SOCK_RAW, proto as i32) };
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let link = Self { fd, ifindex };
+        let sa = SockaddrLl { family: AF_PACKET as u16, protocol: proto, ifindex: ifindex as i32, hatype: 0, pkttype: 0, halen: 0, addr: [0; 8] };
+        // SAFETY: the address struct lives for the call.
+        if unsafe { bind(fd, &sa, core::mem::size_of::<SockaddrLl>() as u32) } < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let one = 1i32;
+        // SAFETY: an int option.
+        unsafe { setsockopt(fd, SOL_PACKET, PACKET_IGNORE_OUTGOING, &one, 4) };
+        // A receive timeout of 100 ms, so a caller's loop can look at its clock.
+        let tv: [i64; 2] = [0, 100_000];
+        // SAFETY: a struct timeval (two longs) for the call.
+        unsafe { setsockopt(fd, 1, 20, tv.as_ptr() as *const i32, 16) };
+        Ok(link)
+    }
+
+    /// Blocks until a frame arrives; Ok(0) after the 100 ms timeout or a signal.
+    pub fn recv(&self, buf: &mut [u8]) -> std::io::Result<usize> {
+        // SAFETY: the buffer is ours for the call.
+        let n = unsafe { recv(self.fd, buf.as_mut_ptr(), buf.len(), 0) };
+        if n < 0 {
+            let e = std::io::Error::last_os_error();
+            return if matches!(e.kind(), std::io::ErrorKind::Interrupted | std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut) { Ok(0) } else { Err(e) };
+        }
+        Ok(n as usize)
+    }
+
+    pub fn send(&self, frame: &[u8]) -> std::io::Result<usize> {
+        // SAFETY: the buffer is ours for the call.
+        let n = unsafe { send(self.fd, frame.as_ptr(), frame.len(), 0) };
+        if n < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(n as usize)
+    }
+}
+
+impl Drop for RawLink {
+    fn drop(&mut self) {
+        // SAFETY: our fd, closed once.
+        unsafe { close(self.fd) };
+    }
+}
+
 /// An event listener (a heartbeat or a topic's "published" event) for [`watch_loop`].
 pub type EventListener = Listener<ipc::Service>;
 

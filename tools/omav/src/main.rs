@@ -95,6 +95,18 @@ enum Cmd {
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
+    /// Run the simulated Rokubi EtherCAT SubDevice on a network interface (a raw socket; needs
+    /// CAP_NET_RAW): for a master's bench test (pysoem/SOEM, ethercrab, TwinCAT) on a veth or
+    /// a NIC. Its force reads 5 N along z with a 1 Hz, 0.5 N wave.
+    EthercatSim {
+        #[arg(long)]
+        interface: String,
+        #[arg(long, default_value_t = 4711)]
+        serial: u32,
+        /// Stop after this many seconds (default: run until killed).
+        #[arg(long)]
+        duration: Option<f64>,
+    },
     /// Inject a fault into a running set: kill (SIGKILL), term (SIGTERM), stop (SIGSTOP),
     /// cont (SIGCONT) or delay (stop --ms, run --ms, for --for-s seconds) one service.
     Fault {
@@ -276,6 +288,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
         Cmd::Plot { log, out } => plot::run(&log, &out),
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
+        Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
@@ -301,4 +314,30 @@ fn main() -> std::process::ExitCode {
             std::process::ExitCode::from(2)
         }
     }
+}
+
+/// `omav ethercat-sim`: the plant's Rokubi alone on an interface.
+fn ethercat_sim(interface: &str, serial: u32, duration: Option<f64>) -> anyhow::Result<()> {
+    use anyhow::Context;
+    use omav_wire::ethercat::{Reading, SubDevice, ETHERTYPE};
+    let link = omav_runtime::RawLink::open(interface, ETHERTYPE).with_context(|| format!("cannot open a raw EtherCAT socket on {interface} (needs CAP_NET_RAW)"))?;
+    let mut dev = SubDevice::new(serial);
+    let t0 = std::time::Instant::now();
+    let mut buf = [0u8; 1600];
+    eprintln!("omav ethercat-sim: Rokubi (vendor 0xB07A, product 1, serial {serial}) on {interface}");
+    while duration.is_none_or(|d| t0.elapsed().as_secs_f64() < d) {
+        let t = t0.elapsed().as_secs_f64();
+        dev.set_reading(&Reading { force_n: [0.0, 0.0, 5.0 + 0.5 * (2.0 * std::f64::consts::PI * t).sin() as f32], temperature_c: 30.0, orientation_xyzw: [0.0, 0.0, 0.0, 1.0], ..Default::default() });
+        let n = link.recv(&mut buf).context("raw socket receive")?;
+        // Frames this SubDevice already answered carry the ESC's mark in the source MAC.
+        if n == 0 || buf[6] & 0x02 != 0 {
+            continue;
+        }
+        if dev.process(&mut buf[..n]).is_ok() {
+            link.send(&buf[..n]).context("raw socket send")?;
+        }
+    }
+    let s = dev.stats;
+    println!("{}", serde_json::json!({"frames": s.frames, "bad_frames": s.bad_frames, "logical_cycles": s.logical_cycles, "sdo_requests": s.sdo_requests, "sdo_aborts": s.sdo_aborts, "eeprom_reads": s.eeprom_reads, "al_transitions": s.al_transitions, "al_errors": s.al_errors, "state": dev.state()}));
+    Ok(())
 }
