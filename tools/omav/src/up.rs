@@ -364,6 +364,8 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
             "mavlink_bridge": read("actuator-bridge")["mavlink"],
             "natnet_server": plant["natnet"],
             "natnet_client": read("mocap-driver")["natnet"],
+            "ethercat_ft": read("ft-driver")["ethercat"],
+            "ethercat_subdevice": plant["ethercat_subdevice"],
             "wire_rejections": plant["wire_rejections"],
         });
     }

@@ -1,7 +1,8 @@
 //! The process set over the wire protocols (`deploy/sim-wire.toml`, real time, the real
-//! binaries): the plant plays the flight controller over MAVLink 2 and the motion-capture
-//! system over NatNet 4.1 on the loopback, and the set flies on them with every frame
-//! accounted for.
+//! binaries): the plant plays the flight controller over MAVLink 2, the motion-capture system
+//! over NatNet 4.1 and the Rokubi over EtherCAT, and the set flies on them with every frame
+//! accounted for. Then an independent EtherCAT master (pysoem, i.e. SOEM) finds and runs the
+//! simulated Rokubi across a veth pair in a network namespace (root).
 
 mod common;
 use common::*;
@@ -29,8 +30,79 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
         assert_eq!(w["natnet_client"][k], 0, "natnet.{k}: {w}");
     }
     assert_eq!(w["wire_rejections"], 0);
+    // The FT sensor over EtherCAT: ethercrab reached OP with the Rokubi's identity and
+    // cycled at 1 kHz with no lost frame and no wrong working counter.
+    let e = &w["ethercat_ft"];
+    assert_eq!(e["op"], true, "{w}");
+    assert_eq!((e["vendor"].as_u64(), e["product"].as_u64()), (Some(0xB07A), Some(1)));
+    assert!(e["cycles"].as_u64().unwrap() > 6000, "{w}");
+    for k in ["lost", "wkc_errors", "sensor_errors"] {
+        assert_eq!(e[k], 0, "ethercat.{k}: {w}");
+    }
+    assert_eq!(w["ethercat_subdevice"]["state"], 8, "the SubDevice ends in OP");
+    assert_eq!(w["ethercat_subdevice"]["al_errors"], 0);
     // The end-to-end latency is still measured: the origin travels in the MAVLink frame.
     assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 1000, "{v}");
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
+/// Deletes the test's network namespace, also when the test fails.
+struct Netns(String);
+
+impl Drop for Netns {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("ip").args(["netns", "del", &self.0]).status();
+    }
+}
+
+fn root_tests_required() -> bool {
+    std::env::var_os("OMAV_REQUIRE_ROOT_TESTS").is_some()
+}
+
+#[test]
+fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
+    // As root only (a netns and a raw socket); CI sets OMAV_REQUIRE_ROOT_TESTS so that a
+    // skip there is a failure.
+    let is_root = std::fs::read_to_string("/proc/self/status").map(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))).unwrap_or(false);
+    let has_pysoem = std::process::Command::new("python3").args(["-c", "import pysoem"]).status().map(|s| s.success()).unwrap_or(false);
+    if !(is_root && has_pysoem) {
+        assert!(!root_tests_required(), "root {is_root}, pysoem {has_pysoem}: this test must run here");
+        eprintln!("skipped: needs root and pysoem (root {is_root}, pysoem {has_pysoem})");
+        return;
+    }
+    let ns = Netns(format!("omav{}", std::process::id()));
+    let ip = |args: &[&str]| {
+        let o = std::process::Command::new("ip").args(args).output().expect("ip");
+        assert!(o.status.success(), "ip {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    ip(&["netns", "add", &ns.0]);
+    ip(&["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"]);
+    ip(&["-n", &ns.0, "link", "set", "veth0", "up"]);
+    ip(&["-n", &ns.0, "link", "set", "veth1", "up"]);
+    let sim = std::process::Command::new("ip")
+        .args(["netns", "exec", &ns.0, env!("CARGO_BIN_EXE_omav"), "ethercat-sim", "--interface", "veth1", "--duration", "12"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let probe = root().join("tools/omav/tests/pysoem_probe.py");
+    let o = std::process::Command::new("ip").args(["netns", "exec", &ns.0, "timeout", "30", "python3", probe.to_str().unwrap(), "veth0"]).output().unwrap();
+    let out = String::from_utf8_lossy(&o.stdout).to_string();
+    eprintln!("pysoem: {out}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "pysoem failed: {out} {}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(v["found"], 1);
+    assert_eq!(v["name"], "Rokubi");
+    assert_eq!(v["vendor"], 0xB07A);
+    assert_eq!(v["product"], 1);
+    assert_eq!(v["serial"], 4711, "read by SDO 0x1018:04");
+    assert_eq!((v["inputs"].as_u64(), v["outputs"].as_u64()), (Some(77), Some(1)));
+    assert_eq!(v["state"], 8, "OP");
+    assert_eq!(v["wkc"], v["expected_wkc"]);
+    let fz = v["fz"].as_f64().unwrap();
+    assert!((4.4..=5.6).contains(&fz), "Fz {fz} (5 N, a 0.5 N wave)");
+    let s = finish(sim, "omav ethercat-sim");
+    assert_eq!(s.code, 0, "{}", s.stderr);
 }
