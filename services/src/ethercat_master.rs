@@ -1,5 +1,7 @@
-//! The FT driver's EtherCAT MainDevice: ethercrab brings the Rokubi to OP and cycles its
-//! process data, on a thread of the driver with its own executor. Each cycle's TxPDO, its
+//! The FT driver's EtherCAT MainDevice: ethercrab brings the Rokubi to PRE-OP, writes its
+//! filter by SDO and reads its rate, goes to OP, tares it (averages at rest, writes the
+//! offsets in PRE-OP as Bota's driver does, back to OP) and cycles its process data, on a
+//! thread of the driver with its own executor. Each cycle's TxPDO, its
 //! working counter and the group's state go to the driver's loop through a bounded channel;
 //! a lost frame (no answer within ethercrab's PDU timeout), a wrong working counter, a
 //! sensor error bit or saturation is counted and never passed on as a valid sample.
@@ -26,14 +28,23 @@ pub const CYCLE_US: u64 = 1000;
 pub const EXPECTED_WKC: u16 = 3;
 /// Cycle results buffered for the driver's loop before the oldest is dropped (and counted).
 pub const QUEUE: usize = 64;
+/// The F/T filter written in PRE-OP (Bota's objects 0x8006:01–04, sinc size last): sinc 64,
+/// FIR off, fast and CHOP off.
+pub const SINC: u16 = 64;
+/// Rokubi error bits that void a sample: ADC saturated or out of sync, range exceeded,
+/// supply voltage (bits 0, 3, 4, 6).
+pub const VOID: u32 = 0b101_1001;
+/// Cycles averaged for the tare at start (on the legs, at rest), then written as offsets.
+pub const TARE_CYCLES: usize = 200;
 
 static PDU_STORAGE: PduStorage<MAX_FRAMES, MAX_PDU_DATA> = PduStorage::new();
 
 /// What one cycle brought.
 #[derive(Debug, Clone, Copy)]
 pub enum Cycle {
-    /// The link came up: OP reached, with the SubDevice's identity.
-    Op { vendor: u32, product: u32, serial: u32 },
+    /// The link came up: OP reached, with the SubDevice's identity, its output rate (0x8011)
+    /// and the tare written (N, N m).
+    Op { vendor: u32, product: u32, serial: u32, rate_hz: i16, tare: [f32; 6] },
     /// A cycle's TxPDO with its working counter.
     Data { reading: Reading, wkc: u16 },
     /// A cycle that failed (timeout: a lost frame; or another ethercrab error).
@@ -87,10 +98,24 @@ fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
                 return;
             }
         };
-        let id = match group.subdevice(&md, 0) {
+        let (id, rate_hz) = match group.subdevice(&md, 0) {
             Ok(sd) => {
                 let i = sd.identity();
-                (i.vendor_id, i.product_id, i.serial)
+                // PRE-OP: the filter, sinc size last (its valid range depends on the others).
+                let cfg = async {
+                    sd.sdo_write(0x8006, 4, 0u8).await?;
+                    sd.sdo_write(0x8006, 3, 0u8).await?;
+                    sd.sdo_write(0x8006, 2, 1u8).await?;
+                    sd.sdo_write(0x8006, 1, SINC).await?;
+                    sd.sdo_read::<i16>(0x8011, 0).await
+                };
+                match cfg.await {
+                    Ok(rate) => ((i.vendor_id, i.product_id, i.serial), rate),
+                    Err(_) => {
+                        let _ = out.send(Cycle::Failed("the filter SDOs were refused"));
+                        return;
+                    }
+                }
             }
             Err(_) => {
                 let _ = out.send(Cycle::Failed("no SubDevice found"));
@@ -104,7 +129,58 @@ fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
                 return;
             }
         };
-        let _ = out.try_send(Cycle::Op { vendor: id.0, product: id.1, serial: id.2 });
+        // The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode),
+        // write the offsets (0x8000:01–06, the negated means), back to OP.
+        let mut sum = [0f64; 6];
+        let mut n = 0usize;
+        while n < TARE_CYCLES {
+            async_io::Timer::after(std::time::Duration::from_micros(CYCLE_US)).await;
+            if let (Ok(r), Ok(sd)) = (group.tx_rx(&md).await, group.subdevice(&md, 0)) {
+                let io = sd.io_raw();
+                if r.working_counter == EXPECTED_WKC && io.inputs().len() == TXPDO_BYTES {
+                    let rd = Reading::decode(io.inputs().try_into().expect("77 bytes"));
+                    if rd.warnings_errors_fatals & VOID != 0 {
+                        continue; // no valid measurement yet (or a sensor fault): not for the tare
+                    }
+                    for k in 0..3 {
+                        sum[k] += rd.force_n[k] as f64;
+                        sum[3 + k] += rd.torque_nm[k] as f64;
+                    }
+                    n += 1;
+                }
+            }
+        }
+        let tare: [f32; 6] = core::array::from_fn(|k| -(sum[k] / n as f64) as f32);
+        let group = match group.into_safe_op(&md).await {
+            Ok(g) => g,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("OP to SAFE-OP for the tare refused"));
+                return;
+            }
+        };
+        let group = match group.into_pre_op(&md).await {
+            Ok(g) => g,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("SAFE-OP to PRE-OP for the tare refused"));
+                return;
+            }
+        };
+        if let Ok(sd) = group.subdevice(&md, 0) {
+            for (k, v) in tare.iter().enumerate() {
+                if sd.sdo_write(0x8000, k as u8 + 1, *v).await.is_err() {
+                    let _ = out.send(Cycle::Failed("the tare SDOs were refused"));
+                    return;
+                }
+            }
+        }
+        let group = match group.into_op(&md).await {
+            Ok(g) => g,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("back to OP after the tare refused"));
+                return;
+            }
+        };
+        let _ = out.try_send(Cycle::Op { vendor: id.0, product: id.1, serial: id.2, rate_hz, tare });
         let mut tick = async_io::Timer::interval(std::time::Duration::from_micros(CYCLE_US));
         loop {
             futures_lite::StreamExt::next(&mut tick).await;

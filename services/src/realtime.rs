@@ -698,10 +698,7 @@ pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd,
 /// a lost cycle, a working counter other than 3, or a sensor error bit is counted and the
 /// sample dropped; a saturated sample goes out marked saturated (the EKF skips it).
 pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
-    use crate::ethercat_master::{Cycle, EXPECTED_WKC};
-    /// Rokubi error bits that void a sample: ADC saturated or out of sync, range exceeded,
-    /// supply voltage (bits 0, 3, 4, 6).
-    const VOID: u32 = 0b101_1001;
+    use crate::ethercat_master::{Cycle, EXPECTED_WKC, VOID};
     let me = "ft-driver";
     let p = ports(args, me)?;
     let wake = p.wake_listener(me)?;
@@ -714,6 +711,7 @@ pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Se
     let (mut seen, mut now, mut last_sent, mut rejections) = (false, 0u64, 0u64, 0u64);
     let (mut op, mut ident, mut n_cycles, mut lost, mut wkc_errors, mut sensor_errors, mut saturated, mut failed) = (false, (0u32, 0u32, 0u32), 0u64, 0u64, 0u64, 0u64, 0u64, None::<&str>);
     let mut newest: Option<Reading> = None;
+    let (mut rate_hz, mut tare) = (0i16, [0f32; 6]);
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         poke(seen, &mut acks)?;
         drain(&mut s_clock, |c| {
@@ -722,9 +720,11 @@ pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Se
         })?;
         while let Ok(c) = cycles.try_recv() {
             match c {
-                Cycle::Op { vendor, product, serial } => {
+                Cycle::Op { vendor, product, serial, rate_hz: r, tare: t } => {
                     op = true;
                     ident = (vendor, product, serial);
+                    rate_hz = r;
+                    tare = t;
                 }
                 Cycle::Data { reading, wkc } => {
                     n_cycles += 1;
@@ -759,6 +759,6 @@ pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Se
         }
         Ok(true)
     })?;
-    write_counters(args, me, serde_json::json!({"rejections": rejections, "ethercat": {"op": op, "vendor": ident.0, "product": ident.1, "serial": ident.2, "cycles": n_cycles, "lost": lost, "wkc_errors": wkc_errors, "sensor_errors": sensor_errors, "saturated": saturated, "failed": failed}}))?;
+    write_counters(args, me, serde_json::json!({"rejections": rejections, "ethercat": {"op": op, "rate_hz": rate_hz, "tare": tare, "vendor": ident.0, "product": ident.1, "serial": ident.2, "cycles": n_cycles, "lost": lost, "wkc_errors": wkc_errors, "sensor_errors": sensor_errors, "saturated": saturated, "failed": failed}}))?;
     Ok(end)
 }

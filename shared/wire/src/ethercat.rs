@@ -473,7 +473,11 @@ impl SubDevice {
         wr16(&mut mem, reg::DL_STATUS, 0x0210); // port 0: link up, communication established
         wr16(&mut mem, reg::AL_STATUS, al::INIT as u16);
         wr16(&mut mem, reg::EEPROM_CONTROL, 0x0040); // 8-byte reads
-        Self { mem, eeprom: sii(serial), serial, config: Config::default(), stats: SubDeviceStats::default(), mbx_counter: 0, datagrams: [None; 32] }
+        let mut s = Self { mem, eeprom: sii(serial), serial, config: Config::default(), stats: SubDeviceStats::default(), mbx_counter: 0, datagrams: [None; 32] };
+        // Until the first sample, the TxPDO says "ADC out of sync" (bit 3): there is no
+        // measurement yet, as at a real sensor's power-up.
+        s.set_reading(&Reading { warnings_errors_fatals: 1 << 3, ..Default::default() });
+        s
     }
 
     pub fn state(&self) -> u8 {
