@@ -53,25 +53,53 @@ pub enum Cycle {
     Failed(&'static str),
 }
 
+/// Where the MainDevice's frames go.
+#[derive(Debug, Clone)]
+pub enum Transport {
+    /// The simulation's virtual wire: the SubDevice's UDP address.
+    Udp(SocketAddr),
+    /// A network interface (raw socket, ethercrab's own TX/RX task): a NIC or a veth.
+    Interface(String),
+}
+
 /// Starts the MainDevice thread; the driver reads its cycles from the receiver.
-pub fn start(plant: SocketAddr) -> std::io::Result<Receiver<Cycle>> {
+pub fn start(transport: Transport) -> std::io::Result<Receiver<Cycle>> {
     let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
-    let sock = UdpSocket::bind("127.0.0.1:0")?;
-    sock.connect(plant)?;
-    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(sock, tx_out))?;
+    let sock = match &transport {
+        Transport::Udp(plant) => {
+            let s = UdpSocket::bind("127.0.0.1:0")?;
+            s.connect(plant)?;
+            Some(s)
+        }
+        Transport::Interface(_) => None,
+    };
+    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out))?;
     Ok(rx_out)
 }
 
-fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
+fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
     let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
         let _ = out.send(Cycle::Failed("the PDU storage was split twice"));
         return;
     };
-    let Ok(sock) = async_io::Async::new(sock) else {
+    let md = MainDevice::new(pdu_loop, Timeouts::default(), MainDeviceConfig { dc_static_sync_iterations: 0, ..MainDeviceConfig::default() });
+    if let Transport::Interface(iface) = &transport {
+        let task = match ethercrab::std::tx_rx_task(iface, tx, rx) {
+            Ok(t) => t,
+            Err(_) => {
+                let _ = out.send(Cycle::Failed("cannot open the EtherCAT interface (raw socket: CAP_NET_RAW?)"));
+                return;
+            }
+        };
+        futures_lite::future::block_on(futures_lite::future::or(master(&md, &out), async {
+            let _ = task.await;
+        }));
+        return;
+    }
+    let Some(Ok(sock)) = sock.map(async_io::Async::new) else {
         let _ = out.send(Cycle::Failed("the UDP socket could not be made async"));
         return;
     };
-    let md = MainDevice::new(pdu_loop, Timeouts::default(), MainDeviceConfig { dc_static_sync_iterations: 0, ..MainDeviceConfig::default() });
     let send = futures_lite::future::poll_fn(|cx| {
         tx.replace_waker(cx.waker());
         while let Some(frame) = tx.next_sendable_frame() {
@@ -90,7 +118,13 @@ fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
             }
         }
     };
-    let master = async {
+    futures_lite::future::block_on(futures_lite::future::or(master(&md, &out), futures_lite::future::or(send, recv)));
+}
+
+/// Bring-up, tare and the cycle, on whichever transport.
+async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
+    let md = md;
+    {
         let group = match md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await {
             Ok(g) => g,
             Err(_) => {
@@ -204,6 +238,5 @@ fn run(sock: UdpSocket, out: SyncSender<Cycle>) {
                 return;
             }
         }
-    };
-    futures_lite::future::block_on(futures_lite::future::or(master, futures_lite::future::or(send, recv)));
+    }
 }

@@ -64,6 +64,9 @@ pub const IDLE_INTERVAL: core::time::Duration = core::time::Duration::from_milli
 /// loaded machine lost samples with 32. Eight processes read `sim/clock`.
 pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 1, max_subscribers: 10, max_nodes: 14, safe_overflow: true };
 
+/// `system/link` has a publisher in each wire driver (three) and a spare.
+pub const LINK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 64, max_publishers: 4, max_subscribers: 4, max_nodes: 8, safe_overflow: true };
+
 /// `sim/ack` has a publisher in every service.
 pub const ACK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 14, max_subscribers: 4, max_nodes: 16, safe_overflow: true };
 
@@ -85,6 +88,10 @@ pub struct ServiceArgs {
     /// The manifest's `run.source`: "sim" (the plant's `hw/*` topics) or "sim-wire" (the
     /// plant speaks the wire protocols: MAVLink to the IMU driver and the bridge).
     pub source: String,
+    /// sim-wire: put the EtherCAT link on this network interface (a raw socket: the plant's
+    /// SubDevice on one end of a veth pair, the FT driver's MainDevice on the other) instead
+    /// of the UDP virtual wire. Needs CAP_NET_RAW.
+    pub ethercat_interface: Option<String>,
 }
 
 /// Why a service could not run.
@@ -158,6 +165,7 @@ pub fn consumers(topic: &str) -> &'static [&'static str] {
         "hw/actuators" => &["plant", "recorder", "latency"],
         "system/mode" => &["controller", "actuator-bridge", "recorder"],
         "system/health" => &["recorder"],
+        "system/link" => &["recorder"],
         "sim/ack" => &["plant", "ekf", "controller"],
         _ => &[],
     }
@@ -181,7 +189,8 @@ impl<M: omav_messages::Message> Out<M> {
         for c in consumers(topic.name).iter().filter(|c| **c != me) {
             wakers.push(ports.waker(c)?);
         }
-        let published = if topic.name == t::SIM_ACK.name { None } else { Some(ports.published_notifier(topic.name)?) };
+        // A topic with several publishers (sim/ack, system/link) has no deadline of its own.
+        let published = if q.max_publishers > 1 { None } else { Some(ports.published_notifier(topic.name)?) };
         Ok(Self { publ, wakers, published, as_is })
     }
 

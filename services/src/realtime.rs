@@ -121,11 +121,16 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     }
     let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_FC);
     // ... the Rokubi on its EtherCAT wire replaces hw/ft ...
-    let (ecat_link, mut ecat) = if wired {
-        let (l, w) = crate::wire::EthercatWire::start(&args.run_dir, 4711)?;
-        (Some(l), Some(w))
-    } else {
-        (None, None)
+    let (ecat_link, ecat_raw, mut ecat) = match (wired, &args.ethercat_interface) {
+        (true, Some(iface)) => {
+            let raw = omav_runtime::RawLink::open(iface, omav_wire::ethercat::ETHERTYPE).map_err(|e| ServiceError::Wire(format!("EtherCAT on {iface}: {e} (a raw socket needs CAP_NET_RAW)")))?;
+            (None, Some(raw), Some(crate::wire::EthercatWire::new(4711)))
+        }
+        (true, None) => {
+            let (l, w) = crate::wire::EthercatWire::start(&args.run_dir, 4711)?;
+            (Some(l), None, Some(w))
+        }
+        _ => (None, None, None),
     };
     // ... and the motion-capture system's NatNet server replaces hw/mocap.
     let mut natnet = if wired { Some(crate::wire::NatNetServer::start(&args.run_dir)?) } else { None };
@@ -145,12 +150,15 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
     // The NatNet command socket is read at each wake-up (its requests are rare); only the
     // flight controller's link wakes the plant.
     let links: Vec<&omav_runtime::UdpLink> = fc_link.iter().chain(ecat_link.iter()).collect();
-    let end = omav_runtime::run_loop_io(&wake, &links, PLANT_INTERVAL, || {
+    let end = omav_runtime::run_loop_io_raw(&wake, &links, ecat_raw.as_ref(), PLANT_INTERVAL, || {
         if let Some(n) = natnet.as_mut() {
             n.serve()?;
         }
         if let (Some(w), Some(l)) = (ecat.as_mut(), ecat_link.as_ref()) {
             w.serve(l)?;
+        }
+        if let (Some(w), Some(r)) = (ecat.as_mut(), ecat_raw.as_ref()) {
+            w.serve_raw(r)?;
         }
         drain(&mut s_ack, |a| {
             if a.tick == READY_TICK {
@@ -584,6 +592,7 @@ pub fn imu_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
     let link = crate::wire::bind_local()?;
     let fc = crate::wire::wait_addr(&args.run_dir, crate::wire::FC_MAVLINK)?;
     let mut mav = crate::wire::MavEndpoint::new(crate::wire::COMP_IMU_DRIVER);
+    let mut link_out = LinkOut::new(&p, omav_messages::link::MAVLINK_FC, me)?;
     let hb = omav_wire::mavlink::companion_heartbeat();
     mav.send(&link, &hb, fc);
     let (mut seen, mut now, mut rejections, mut hb_at, mut fc_mode) = (false, 0u64, 0u64, monotonic_ns(), fc::OFFBOARD);
@@ -598,6 +607,8 @@ pub fn imu_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
             hb_at = t;
             mav.send(&link, &hb, fc);
         }
+        let st = mav.stats;
+        link_out.report(if st.frames > 0 { omav_messages::link::UP } else { omav_messages::link::CONNECTING }, st.frames, st.errors(), st.frames_lost, 0)?;
         while let Some((_, m, _)) = mav.recv(&link)? {
             if let Some(mode) = omav_wire::mavlink::fc_mode_of(&m) {
                 fc_mode = mode;
@@ -637,6 +648,7 @@ pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd,
     let mut buf = Vec::with_capacity(512);
     let mut rx = vec![0u8; nn::MAX_PACKET];
     let mut stats = nn::StreamStats::default();
+    let mut link_out = LinkOut::new(&p, omav_messages::link::NATNET_MOCAP, me)?;
     let (mut seen, mut now, mut rejections, mut asked_at, mut body) = (false, 0u64, 0u64, 0u64, None::<i32>);
     let mut connected = false;
     let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "natnet", reason: e.to_string() };
@@ -646,6 +658,8 @@ pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd,
             seen = true;
             now = now.max(c.header.stamp_ns);
         })?;
+        let st = stats;
+        link_out.report(if body.is_some() { omav_messages::link::UP } else { omav_messages::link::CONNECTING }, st.frames, st.errors + st.stale + st.untracked + st.missing_body, st.frames_lost, 0)?;
         let t = monotonic_ns();
         if body.is_none() && t.saturating_sub(asked_at) >= 1_000_000_000 {
             asked_at = t;
@@ -693,6 +707,29 @@ pub fn mocap_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd,
     Ok(end)
 }
 
+/// A wire driver's `system/link` publisher, at most every 100 ms.
+struct LinkOut {
+    out: Out<LinkStatus>,
+    link: u8,
+    at: u64,
+}
+
+impl LinkOut {
+    fn new(p: &Ports, link: u8, me: &str) -> Result<Self, ServiceError> {
+        Ok(Self { out: Out::new(p, &t::SYSTEM_LINK, &crate::LINK_QOS, false, me)?, link, at: 0 })
+    }
+
+    fn report(&mut self, state: u8, frames: u64, errors: u64, lost: u64, wkc_errors: u64) -> Result<(), omav_runtime::RuntimeError> {
+        let now = monotonic_ns();
+        if now.saturating_sub(self.at) < 100_000_000 {
+            return Ok(());
+        }
+        self.at = now;
+        let c = |v: u64| v.min(u32::MAX as u64) as u32;
+        self.out.send(LinkStatus { header: Header { seq: 0, stamp_ns: now, origin_ns: now, publish_ns: now }, link: self.link, state, frames, errors: c(errors), lost: c(lost), wkc_errors: c(wkc_errors) })
+    }
+}
+
 /// `ft-driver` on the wire: the Rokubi over EtherCAT through ethercrab
 /// (`crate::ethercat_master`). One sample per simulated tick goes out, stamped with the tick;
 /// a lost cycle, a working counter other than 3, or a sensor error bit is counted and the
@@ -706,8 +743,12 @@ pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Se
     let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
     let mut out = Out::new(&p, &t::SENSORS_FT, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, ServiceId::FtDriver, me)?;
-    let plant = crate::wire::wait_addr(&args.run_dir, crate::wire::ETHERCAT)?;
-    let cycles = crate::ethercat_master::start(plant)?;
+    let transport = match &args.ethercat_interface {
+        Some(i) => crate::ethercat_master::Transport::Interface(i.clone()),
+        None => crate::ethercat_master::Transport::Udp(crate::wire::wait_addr(&args.run_dir, crate::wire::ETHERCAT)?),
+    };
+    let cycles = crate::ethercat_master::start(transport)?;
+    let mut link_out = LinkOut::new(&p, omav_messages::link::ETHERCAT_FT, me)?;
     let (mut seen, mut now, mut last_sent, mut rejections) = (false, 0u64, 0u64, 0u64);
     let (mut op, mut ident, mut n_cycles, mut lost, mut wkc_errors, mut sensor_errors, mut saturated, mut failed) = (false, (0u32, 0u32, 0u32), 0u64, 0u64, 0u64, 0u64, 0u64, None::<&str>);
     let mut newest: Option<Reading> = None;
@@ -740,6 +781,8 @@ pub fn ft_driver_wire(_res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, Se
                 Cycle::Failed(why) => failed = Some(why),
             }
         }
+        let state = if op { omav_messages::link::UP } else if failed.is_some() { omav_messages::link::DOWN } else { omav_messages::link::CONNECTING };
+        link_out.report(state, n_cycles, sensor_errors, lost, wkc_errors)?;
         // One sample per tick: the newest cycle's.
         if let (Some(r), true) = (newest.take(), now > last_sent) {
             last_sent = now;

@@ -441,7 +441,7 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
     }
     macro_rules! sub {
         ($c:expr, $ty:ty) => {
-            p.subscriber(&$c, if $c.name == "sim/ack" { &ACK_QOS } else { &TOPIC_QOS })?
+            p.subscriber(&$c, if $c.name == "sim/ack" { &ACK_QOS } else if $c.name == "system/link" { &crate::LINK_QOS } else { &TOPIC_QOS })?
         };
     }
     // One subscriber per topic the set publishes (the acks are the lockstep's, not data).
@@ -461,6 +461,7 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
     let mut s_cmd = sub!(t::ACTUATORS_COMMAND, ActuatorsCommand);
     let mut s_mode = sub!(t::SYSTEM_MODE, SystemMode);
     let mut s_health = sub!(t::SYSTEM_HEALTH, SystemHealth);
+    let mut s_link = sub!(t::SYSTEM_LINK, LinkStatus);
     let mut s_truth = sub!(t::SIM_TRUTH, SimTruth);
     let mut acks = Acks::new(&p, ServiceId::Recorder, me)?;
     let mut ready = Ready { seen_clock: false };
@@ -486,6 +487,7 @@ pub fn recorder(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceEr
         rec!(s_truth, t::SIM_TRUTH);
         rec!(s_mode, t::SYSTEM_MODE);
         rec!(s_health, t::SYSTEM_HEALTH);
+        rec!(s_link, t::SYSTEM_LINK);
         rec!(s_js, t::ARM_JOINT_STATE);
         rec!(s_est, t::ESTIMATE_STATE);
         rec!(s_sp, t::REFERENCE_SETPOINT);

@@ -218,6 +218,8 @@ pub struct Health {
     /// The bridge's newest safety state and the flight controller's newest mode.
     pub bridge_safety: u8,
     pub fc_mode: u8,
+    /// The newest `system/link` of each wire link.
+    pub links: [Option<omav_messages::LinkStatus>; omav_messages::MAX_LINKS],
 }
 
 impl Health {
@@ -239,7 +241,7 @@ impl Health {
                 pid: None,
             })
             .collect();
-        Self { services, bridge_safety: safety::NOMINAL, fc_mode: fc::OFFBOARD }
+        Self { services, bridge_safety: safety::NOMINAL, fc_mode: fc::OFFBOARD, links: [None; omav_messages::MAX_LINKS] }
     }
 
     fn lost(&self, w: &Watched) -> bool {
@@ -293,6 +295,15 @@ impl Health {
             h.last_seen_ns[i] = w.last_seen_ns;
             h.deadline_misses[i] = w.deadline_misses;
             h.stalls[i] = w.stalls;
+        }
+        for (i, l) in self.links.iter().enumerate() {
+            if let Some(l) = l {
+                h.link_state[i] = l.state;
+                h.link_frames[i] = l.frames;
+                h.link_errors[i] = l.errors;
+                h.link_lost[i] = l.lost;
+                h.link_wkc_errors[i] = l.wkc_errors;
+            }
         }
         h
     }
@@ -382,7 +393,9 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
         listeners.push((p.heartbeat_listener(&s.name)?, core::time::Duration::from_secs_f64(s.stall_ms * 1e-3)));
     }
     let mut topics = Vec::new();
-    for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !crate::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str())) {
+    // (A topic several services publish, system/link, has no single publisher to blame.)
+    let single = |name: &str| m.service.iter().filter(|s| s.publishes.iter().any(|p| p == name)).count() <= 1;
+    for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !crate::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str()) && single(&tp.name)) {
         listeners.push((p.published_listener(&tp.name)?, core::time::Duration::from_secs_f64(tp.deadline_ms * 1e-3)));
         let publisher = m.service.iter().position(|s| s.publishes.contains(&tp.name));
         topics.push(TopicWatch { name: tp.name.clone(), publisher, seen: false, missing: false, missing_since: 0, misses: 0 });
@@ -390,6 +403,7 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
     let n_services = m.service.len();
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
+    let mut s_link = p.subscriber(&t::SYSTEM_LINK, &crate::LINK_QOS)?;
     let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
 
@@ -555,6 +569,7 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
             }
             health.bridge_safety = c.safety;
         })?;
+        crate::drain(&mut s_link, |l| health.links[l.link as usize] = Some(l))?;
         crate::drain(&mut s_imu, |s| {
             if timeline.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
                 timeline.fc_mode.push((s.header.publish_ns, s.fc_mode));

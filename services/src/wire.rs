@@ -196,6 +196,23 @@ impl EthercatWire {
         Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600] }))
     }
 
+    /// On a raw socket instead (a NIC or a veth): no address file.
+    pub fn new(serial: u32) -> Self {
+        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600] }
+    }
+
+    /// Answers the frames waiting on a raw socket (its own answers, marked in the source MAC,
+    /// are not answered again).
+    pub fn serve_raw(&mut self, link: &omav_runtime::RawLink) -> Result<(), omav_runtime::RuntimeError> {
+        let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
+        while let Some(n) = link.try_recv(&mut self.buf).map_err(io)? {
+            if n > 6 && self.buf[6] & 0x02 == 0 && self.device.process(&mut self.buf[..n]).is_ok() {
+                link.send(&self.buf[..n]).map_err(io)?;
+            }
+        }
+        Ok(())
+    }
+
     pub fn serve(&mut self, link: &UdpLink) -> Result<(), omav_runtime::RuntimeError> {
         let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
         while let Some((n, from)) = link.try_recv(&mut self.buf).map_err(io)? {

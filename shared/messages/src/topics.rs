@@ -61,6 +61,7 @@ macro_rules! for_each_topic {
         $m!($crate::topics::ACTUATORS_COMMAND, $crate::ActuatorsCommand);
         $m!($crate::topics::SYSTEM_MODE, $crate::SystemMode);
         $m!($crate::topics::SYSTEM_HEALTH, $crate::SystemHealth);
+        $m!($crate::topics::SYSTEM_LINK, $crate::LinkStatus);
         $m!($crate::topics::SIM_TRUTH, $crate::SimTruth);
         $m!($crate::topics::SIM_ACK, $crate::TickAck);
     };
@@ -82,6 +83,7 @@ pub const CONTROL_WRENCH: Topic<ControlWrench> = Topic::new("control/wrench");
 pub const ACTUATORS_COMMAND: Topic<ActuatorsCommand> = Topic::new("actuators/command");
 pub const SYSTEM_MODE: Topic<SystemMode> = Topic::new("system/mode");
 pub const SYSTEM_HEALTH: Topic<SystemHealth> = Topic::new("system/health");
+pub const SYSTEM_LINK: Topic<LinkStatus> = Topic::new("system/link");
 pub const SIM_TRUTH: Topic<SimTruth> = Topic::new("sim/truth");
 pub const SIM_ACK: Topic<TickAck> = Topic::new("sim/ack");
 

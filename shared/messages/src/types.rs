@@ -30,6 +30,25 @@ pub const N_TILTS: usize = 6;
 pub const N_COV: usize = 21;
 /// Services a `system/health` message can describe.
 pub const MAX_SERVICES: usize = 16;
+/// Wire links a `system/health` message can describe.
+pub const MAX_LINKS: usize = 4;
+
+/// The wire links (`system/link.link`, the index of `system/health`'s link arrays), and their
+/// states.
+pub mod link {
+    /// The Rokubi FT sensor over EtherCAT (the FT driver's MainDevice).
+    pub const ETHERCAT_FT: u8 = 0;
+    /// The flight controller over MAVLink (as the IMU driver receives it).
+    pub const MAVLINK_FC: u8 = 1;
+    /// The motion-capture system over NatNet.
+    pub const NATNET_MOCAP: u8 = 2;
+    /// Not (yet) talking.
+    pub const DOWN: u8 = 0;
+    /// Connecting (EtherCAT: before OP; NatNet: before the model description).
+    pub const CONNECTING: u8 = 1;
+    /// Up (EtherCAT: in OP).
+    pub const UP: u8 = 2;
+}
 
 /// What the flight chain is doing about a fault, on `control/wrench` and `actuators/command`
 /// (`safety` fields), from the mildest to the strongest. docs/safety.md has the policy.
@@ -470,6 +489,13 @@ ros_struct! {
         pub deadline_misses: [u32; MAX_SERVICES],
         /// Times each was found stalled.
         pub stalls: [u32; MAX_SERVICES],
+        /// Per wire link ([`link`] index): its state, frames, errors (every kind its decoder
+        /// names), frames lost (gaps, timeouts) and, for EtherCAT, wrong working counters.
+        pub link_state: [u8; MAX_LINKS],
+        pub link_frames: [u64; MAX_LINKS],
+        pub link_errors: [u32; MAX_LINKS],
+        pub link_lost: [u32; MAX_LINKS],
+        pub link_wkc_errors: [u32; MAX_LINKS],
     }
 }
 impl RangeCheck for SystemHealth {
@@ -540,7 +566,34 @@ ros_struct! {
 }
 impl RangeCheck for TickAck {}
 
+ros_struct! {
+    /// `system/link`: a wire driver's link, at 10 Hz (the supervisor folds it into
+    /// `system/health`).
+    pub struct LinkStatus {
+        pub header: Header,
+        /// Which link ([`link`]).
+        pub link: u8,
+        pub state: u8,
+        pub frames: u64,
+        pub errors: u32,
+        pub lost: u32,
+        pub wkc_errors: u32,
+    }
+}
+impl RangeCheck for LinkStatus {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        if self.link as usize >= MAX_LINKS {
+            return Err(Invalid::OutOfRange("link"));
+        }
+        if self.state > link::UP {
+            return Err(Invalid::OutOfRange("state"));
+        }
+        Ok(())
+    }
+}
+
 impl_message!(
+    LinkStatus,
     SimClock,
     TickAck,
     HwFt,

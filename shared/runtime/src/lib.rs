@@ -440,13 +440,22 @@ pub fn run_loop<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, interval:
 
 /// [`run_loop`] that also wakes when a datagram arrives on any of `links` (a wire protocol's
 /// socket), so a frame from the network is handled at once rather than at the next interval.
-pub fn run_loop_io<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+pub fn run_loop_io<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], interval: core::time::Duration, step: F) -> Result<LoopEnd, RuntimeError> {
+    run_loop_io_raw(wake, links, None, interval, step)
+}
+
+/// [`run_loop_io`] that also wakes on a raw Ethernet socket's frames.
+pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], raw: Option<&RawLink>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(|e| RuntimeError::Node(format!("waitset: {e:?}")))?;
     let _event = ws.attach_notification(&wake.listener).map_err(|e| RuntimeError::Node(format!("waitset attach: {e:?}")))?;
     let mut _links = Vec::with_capacity(links.len());
     for l in links {
         _links.push(ws.attach_notification(*l).map_err(|e| RuntimeError::Node(format!("waitset attach udp: {e:?}")))?);
     }
+    let _raw = match raw {
+        Some(r) => Some(ws.attach_notification(r).map_err(|e| RuntimeError::Node(format!("waitset attach raw: {e:?}")))?),
+        None => None,
+    };
     let _tick = ws.attach_interval(interval).map_err(|e| RuntimeError::Node(format!("waitset interval: {e:?}")))?;
     let mut failure = None;
     let mut done = false;
@@ -534,6 +543,8 @@ impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for UdpLink
 pub struct RawLink {
     fd: i32,
     pub ifindex: u32,
+    // A non-owning view of the descriptor, for a WaitSet.
+    view: iceoryx2_bb_posix::file_descriptor::FileDescriptor,
 }
 
 #[repr(C)]
@@ -575,7 +586,8 @@ impl RawLink {
         if fd < 0 {
             return Err(std::io::Error::last_os_error());
         }
-        let link = Self { fd, ifindex };
+        let view = iceoryx2_bb_posix::file_descriptor::FileDescriptor::non_owning_new(fd).ok_or_else(|| std::io::Error::other("the socket's descriptor is not valid"))?;
+        let link = Self { fd, ifindex, view };
         let sa = SockaddrLl { family: AF_PACKET as u16, protocol: proto, ifindex: ifindex as i32, hatype: 0, pkttype: 0, halen: 0, addr: [0; 8] };
         // SAFETY: the address struct lives for the call.
         if unsafe { bind(fd, &sa, core::mem::size_of::<SockaddrLl>() as u32) } < 0 {
@@ -602,6 +614,18 @@ impl RawLink {
         Ok(n as usize)
     }
 
+    /// The next frame if one is waiting (never blocks: for a WaitSet's loop).
+    pub fn try_recv(&self, buf: &mut [u8]) -> std::io::Result<Option<usize>> {
+        const MSG_DONTWAIT: i32 = 0x40;
+        // SAFETY: the buffer is ours for the call.
+        let n = unsafe { recv(self.fd, buf.as_mut_ptr(), buf.len(), MSG_DONTWAIT) };
+        if n < 0 {
+            let e = std::io::Error::last_os_error();
+            return if matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::Interrupted) { Ok(None) } else { Err(e) };
+        }
+        Ok(Some(n as usize))
+    }
+
     pub fn send(&self, frame: &[u8]) -> std::io::Result<usize> {
         // SAFETY: the buffer is ours for the call.
         let n = unsafe { send(self.fd, frame.as_ptr(), frame.len(), 0) };
@@ -611,6 +635,13 @@ impl RawLink {
         Ok(n as usize)
     }
 }
+
+impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for RawLink {
+    fn file_descriptor(&self) -> &iceoryx2_bb_posix::file_descriptor::FileDescriptor {
+        &self.view
+    }
+}
+impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for RawLink {}
 
 impl Drop for RawLink {
     fn drop(&mut self) {

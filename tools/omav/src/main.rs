@@ -167,6 +167,9 @@ enum Cmd {
         /// plant speaks the wire protocols).
         #[arg(long, default_value = "sim")]
         source: String,
+        /// sim-wire: the EtherCAT link on this interface (raw socket) instead of UDP.
+        #[arg(long)]
+        ethercat_interface: Option<String>,
         /// Pin to this CPU.
         #[arg(long)]
         cpu: Option<usize>,
@@ -300,9 +303,9 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_services::supervisor::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, cpu, priority, mlockall, nice } => up::service(
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice } => up::service(
             &name,
-            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source },
+            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source, ethercat_interface },
             &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };

@@ -179,7 +179,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
-    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source: source.clone() };
+    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source: source.clone(), ethercat_interface: None };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
@@ -396,6 +396,20 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
         .services
         .iter()
         .map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses}))
+        .collect::<Vec<_>>()
+        .into();
+    // The wire links as the supervisor last published them on system/health.
+    v["links"] = sup
+        .health
+        .links
+        .iter()
+        .enumerate()
+        .filter_map(|(i, l)| l.map(|l| (i, l)))
+        .map(|(i, l)| {
+            let name = ["ethercat-ft", "mavlink-fc", "natnet-mocap", "link3"][i.min(3)];
+            let state = ["down", "connecting", "up"][(l.state as usize).min(2)];
+            serde_json::json!({"link": name, "state": state, "frames": l.frames, "errors": l.errors, "lost": l.lost, "wkc_errors": l.wkc_errors})
+        })
         .collect::<Vec<_>>()
         .into();
     v["mode_changes"] = sup.timeline.modes.iter().map(|(t, md, r)| {

@@ -41,10 +41,37 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     }
     assert_eq!(w["ethercat_subdevice"]["state"], 8, "the SubDevice ends in OP");
     assert_eq!(w["ethercat_subdevice"]["al_errors"], 0);
+    // ... and system/health says so: the last one the recorder logged.
+    let log = std::path::PathBuf::from(v["mcap"].as_str().unwrap());
+    let h = last_health(&log).expect("system/health was recorded");
+    use omav_messages::link;
+    assert_eq!(h.link_state[link::ETHERCAT_FT as usize], link::UP, "EtherCAT in OP: {h:?}");
+    assert_eq!(h.link_wkc_errors[link::ETHERCAT_FT as usize], 0);
+    assert_eq!(h.link_lost[link::ETHERCAT_FT as usize], 0);
+    assert!(h.link_frames[link::ETHERCAT_FT as usize] > 5000, "{h:?}");
+    for l in [link::MAVLINK_FC, link::NATNET_MOCAP] {
+        assert_eq!(h.link_state[l as usize], link::UP, "link {l}: {h:?}");
+        assert_eq!(h.link_errors[l as usize], 0, "link {l}: {h:?}");
+    }
+    assert!(v["links"].as_array().unwrap().iter().any(|l| l["link"] == "ethercat-ft" && l["state"] == "up" && l["wkc_errors"] == 0), "{}", v["links"]);
     // The end-to-end latency is still measured: the origin travels in the MAVLink frame.
     assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 1000, "{v}");
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
+/// The last `system/health` in a recorded run.
+fn last_health(log: &std::path::Path) -> Option<omav_messages::SystemHealth> {
+    use omav_messages::RosType;
+    let bytes = std::fs::read(log).ok()?;
+    let mut last = None;
+    for m in mcap::MessageStream::new(&bytes).ok()? {
+        let Ok(m) = m else { break };
+        if m.channel.topic.trim_start_matches('/') == omav_messages::topics::SYSTEM_HEALTH.name {
+            last = omav_messages::SystemHealth::decode_cdr(&m.data).ok();
+        }
+    }
+    last
 }
 
 /// Deletes the test's network namespace, also when the test fails.
@@ -105,4 +132,39 @@ fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
     assert!((4.4..=5.6).contains(&fz), "Fz {fz} (5 N, a 0.5 N wave)");
     let s = finish(sim, "omav ethercat-sim");
     assert_eq!(s.code, 0, "{}", s.stderr);
+}
+
+#[test]
+fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
+    // The whole set inside a network namespace with a veth pair: the plant's simulated Rokubi
+    // on veth1, the FT driver's ethercrab MainDevice on veth0, raw sockets (root).
+    let is_root = std::fs::read_to_string("/proc/self/status").map(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))).unwrap_or(false);
+    let ns = Netns(format!("omavset{}", std::process::id()));
+    let made = is_root && std::process::Command::new("ip").args(["netns", "add", &ns.0]).status().map(|s| s.success()).unwrap_or(false);
+    if !made {
+        assert!(!root_tests_required(), "root {is_root}: a network namespace could not be made");
+        eprintln!("skipped: needs root and network namespaces");
+        return;
+    }
+    for args in [vec!["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"], vec!["-n", &ns.0, "link", "set", "veth0", "up"], vec!["-n", &ns.0, "link", "set", "veth1", "up"]] {
+        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+    }
+    let child = std::process::Command::new("ip")
+        .args(["netns", "exec", &ns.0, env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/sim-wire-veth.toml", "--duration", "6", "--json"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let v = json(&finish(child, "omav up in the namespace"));
+    let e = &v["wire"]["ethercat_ft"];
+    eprintln!("ethercat over veth: {e}");
+    assert_eq!(e["op"], true, "{v}");
+    assert!(e["cycles"].as_u64().unwrap() > 3000, "{e}");
+    for k in ["lost", "wkc_errors", "sensor_errors"] {
+        assert_eq!(e[k], 0, "ethercat.{k}: {e}");
+    }
+    assert_eq!(v["collisions"], 0);
+    assert_nothing_left(v["namespace"].as_str().unwrap());
+    std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
