@@ -34,6 +34,8 @@ pub const SINC: u16 = 64;
 /// Rokubi error bits that void a sample: ADC saturated or out of sync, range exceeded,
 /// supply voltage (bits 0, 3, 4, 6).
 pub const VOID: u32 = 0b101_1001;
+/// Discovery attempts, half a second apart, before the link is given up.
+pub const INIT_ATTEMPTS: u32 = 20;
 /// Cycles averaged for the tare at start (on the legs, at rest), then written as offsets.
 pub const TARE_CYCLES: usize = 200;
 
@@ -125,11 +127,20 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
 async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
     let md = md;
     {
-        let group = match md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await {
-            Ok(g) => g,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("discovery and PRE-OP failed"));
-                return;
+        // The SubDevice may not be up yet (power-up, or the plant starting): discovery is
+        // tried again every half second, for INIT_ATTEMPTS.
+        let mut attempt = 0;
+        let group = loop {
+            match md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await {
+                Ok(g) if g.len() > 0 => break g,
+                _ if attempt + 1 < INIT_ATTEMPTS => {
+                    attempt += 1;
+                    async_io::Timer::after(std::time::Duration::from_millis(500)).await;
+                }
+                _ => {
+                    let _ = out.send(Cycle::Failed("discovery and PRE-OP failed"));
+                    return;
+                }
             }
         };
         let (id, rate_hz) = match group.subdevice(&md, 0) {
