@@ -274,7 +274,7 @@ pub fn plant(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError
         }
     })?;
     let truth = plant.outputs().truth;
-    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands, "natnet": natnet.as_ref().map(|n| serde_json::json!({"frames_sent": n.frames_sent, "request_errors": n.errors})), "ethercat_subdevice": ecat.as_ref().map(|w| { let s = w.device.stats; serde_json::json!({"frames": s.frames, "bad_frames": s.bad_frames, "logical_cycles": s.logical_cycles, "sdo_requests": s.sdo_requests, "sdo_aborts": s.sdo_aborts, "eeprom_reads": s.eeprom_reads, "al_transitions": s.al_transitions, "al_errors": s.al_errors, "state": w.device.state()}) })}))?;
+    write_counters(args, me, serde_json::json!({"arm_rejections": arm_rejections, "ticks": k, "late_ticks": late_ticks, "latency_e2e_us": hist.json(), "collisions": truth.collisions, "fc_offboard_losses": plant.fc.offboard_losses, "mavlink": if wired { mav.json() } else { serde_json::Value::Null }, "wire_rejections": wire_rejections, "fc_arm_commands": arm_commands, "natnet": natnet.as_ref().map(|n| serde_json::json!({"frames_sent": n.frames_sent, "request_errors": n.errors})), "ethercat_subdevice": ecat.as_ref().map(|w| crate::wire::subdevice_json(&w.device))}))?;
     Ok(end)
 }
 

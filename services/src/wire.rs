@@ -239,3 +239,9 @@ impl EthercatWire {
         self.device.set_reading(&r);
     }
 }
+
+/// A simulated Rokubi's counters and state as JSON (the plant's counters, `omav ethercat-sim`).
+pub fn subdevice_json(d: &omav_wire::ethercat::SubDevice) -> serde_json::Value {
+    let s = d.stats;
+    serde_json::json!({"frames": s.frames, "bad_frames": s.bad_frames, "logical_cycles": s.logical_cycles, "sdo_requests": s.sdo_requests, "sdo_aborts": s.sdo_aborts, "eeprom_reads": s.eeprom_reads, "al_transitions": s.al_transitions, "al_errors": s.al_errors, "state": d.state()})
+}

@@ -93,6 +93,12 @@ impl FlightController {
         self.target = Some((position + self.offset_w, q));
     }
 
+    /// Whether [`Self::step`] needs the vehicle's state at `t_s`: only when it flies on its own
+    /// or is about to (offboard loss). The plant skips computing the state otherwise.
+    pub fn active(&self, t_s: f64) -> bool {
+        self.mode != fc::OFFBOARD || (self.armed && t_s - self.last_frame_s > OFFBOARD_TIMEOUT_S)
+    }
+
     /// Once per tick at time `t_s`, with the vehicle's true state (origin position, attitude,
     /// origin velocity, body rate), mass, COG and inertia: the mode, and in HOLD or LAND the
     /// wrench to fly.

@@ -388,14 +388,17 @@ impl Plant {
     /// Advances one tick: actuators and arm servos first, then the rigid body.
     pub fn advance(&mut self) {
         let dt = self.dt;
-        let (p, q, v, w) = self.body_state();
-        match self.fc.step(self.time_s(), dt, p, q, v, w, self.mass.mass_kg, self.mass.cog_b, &self.mass.inertia_cog) {
-            fc::FcOutput::Offboard => {}
-            fc::FcOutput::Disarmed => self.rotor_cmd = [0.0; 12],
-            fc::FcOutput::Wrench(wr) => {
-                let al = self.airframe.allocate(&wr, &self.tilt_cmd);
-                self.rotor_cmd = al.rotor_speed_radps;
-                self.tilt_cmd = al.tilt_rad;
+        // The flight controller's own failsafe; in OFFBOARD (every normal tick) nothing to do.
+        if self.fc.active(self.time_s()) {
+            let (p, q, v, w) = self.body_state();
+            match self.fc.step(self.time_s(), dt, p, q, v, w, self.mass.mass_kg, self.mass.cog_b, &self.mass.inertia_cog) {
+                fc::FcOutput::Offboard => {}
+                fc::FcOutput::Disarmed => self.rotor_cmd = [0.0; 12],
+                fc::FcOutput::Wrench(wr) => {
+                    let al = self.airframe.allocate(&wr, &self.tilt_cmd);
+                    self.rotor_cmd = al.rotor_speed_radps;
+                    self.tilt_cmd = al.tilt_rad;
+                }
             }
         }
         for i in 0..12 {

@@ -340,7 +340,6 @@ fn ethercat_sim(interface: &str, serial: u32, duration: Option<f64>) -> anyhow::
             link.send(&buf[..n]).context("raw socket send")?;
         }
     }
-    let s = dev.stats;
-    println!("{}", serde_json::json!({"frames": s.frames, "bad_frames": s.bad_frames, "logical_cycles": s.logical_cycles, "sdo_requests": s.sdo_requests, "sdo_aborts": s.sdo_aborts, "eeprom_reads": s.eeprom_reads, "al_transitions": s.al_transitions, "al_errors": s.al_errors, "state": dev.state()}));
+    println!("{}", omav_services::wire::subdevice_json(&dev));
     Ok(())
 }

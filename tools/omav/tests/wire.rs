@@ -83,6 +83,10 @@ impl Drop for Netns {
     }
 }
 
+fn running_as_root() -> bool {
+    std::fs::read_to_string("/proc/self/status").map(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))).unwrap_or(false)
+}
+
 fn root_tests_required() -> bool {
     std::env::var_os("OMAV_REQUIRE_ROOT_TESTS").is_some()
 }
@@ -91,7 +95,7 @@ fn root_tests_required() -> bool {
 fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
     // As root only (a netns and a raw socket); CI sets OMAV_REQUIRE_ROOT_TESTS so that a
     // skip there is a failure.
-    let is_root = std::fs::read_to_string("/proc/self/status").map(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))).unwrap_or(false);
+    let is_root = running_as_root();
     let has_pysoem = std::process::Command::new("python3").args(["-c", "import pysoem"]).status().map(|s| s.success()).unwrap_or(false);
     if !(is_root && has_pysoem) {
         assert!(!root_tests_required(), "root {is_root}, pysoem {has_pysoem}: this test must run here");
@@ -138,7 +142,7 @@ fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
 fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
     // The whole set inside a network namespace with a veth pair: the plant's simulated Rokubi
     // on veth1, the FT driver's ethercrab MainDevice on veth0, raw sockets (root).
-    let is_root = std::fs::read_to_string("/proc/self/status").map(|s| s.lines().any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"))).unwrap_or(false);
+    let is_root = running_as_root();
     let ns = Netns(format!("omavset{}", std::process::id()));
     let made = is_root && std::process::Command::new("ip").args(["netns", "add", &ns.0]).status().map(|s| s.success()).unwrap_or(false);
     if !made {
