@@ -560,7 +560,7 @@ ros_struct! {
     pub struct TickAck {
         pub header: Header,
         pub tick: u64,
-        /// Who acknowledges (`omav_services::ServiceId`).
+        /// Who acknowledges (`omav_kit::ServiceId`).
         pub service: u8,
     }
 }

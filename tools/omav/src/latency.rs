@@ -14,10 +14,10 @@ pub struct LatencyOptions {
     pub nice: i8,
 }
 
-fn histogram_line(label: &str, color: &'static str, h: &omav_services::realtime::Histogram) -> svg::Line {
+fn histogram_line(label: &str, color: &'static str, h: &omav_kit::histogram::Histogram) -> svg::Line {
     // Density per 10 µs bin, as a fraction of the samples, so the hops compare.
     let b = h.buckets();
-    let n = h.n.max(1) as f64;
+    let n = h.n().max(1) as f64;
     let points = b.chunks(10).enumerate().map(|(i, c)| ((i * 10) as f64 + 5.0, c.iter().map(|x| *x as f64).sum::<f64>() / n)).collect();
     svg::Line { label: label.to_string(), color, dash: None, width: 1.6, points }
 }
@@ -26,7 +26,7 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
     let ns = match &o.namespace {
         Some(n) => n.clone(),
         None => {
-            let sets = omav_services::latency::running_sets()?;
+            let sets = omav_supervisor::latency::running_sets()?;
             match sets.as_slice() {
                 [one] => one.clone(),
                 [] => bail!("no process set is running (start one with `omav up`)"),
@@ -36,8 +36,8 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
     };
     anyhow::ensure!((-20..=19).contains(&o.nice), "--nice must be -20..19");
     let knobs = omav_runtime::apply_rt(&omav_runtime::RtKnobs { nice: Some(o.nice), ..Default::default() });
-    let deadlines: Vec<(String, f64)> = omav_services::manifest::load(&o.manifest)?.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
-    let r = omav_services::latency::measure(&ns, o.duration_s, &deadlines)?;
+    let deadlines: Vec<(String, f64)> = omav_kit::manifest::load(&o.manifest)?.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
+    let r = omav_supervisor::latency::measure(&ns, o.duration_s, &deadlines)?;
     let mut hops = serde_json::Map::new();
     for (n, h) in &r.hops {
         hops.insert(n.to_string(), h.json());
@@ -52,7 +52,7 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
         "deadline_misses": misses,
         "deadline_misses_by_topic": r.deadline_misses.iter().map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>(),
     });
-    if r.e2e.n == 0 {
+    if r.e2e.n() == 0 {
         bail!("no armed actuator frame arrived in {:.1} s: is the set `{ns}` running in real time?", r.duration_s);
     }
     if let Some(dir) = &o.out {
@@ -64,13 +64,13 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
         let e = &v["latency_e2e_us"];
         println!("{ns}, {:.1} s: end to end p50 {} us, p90 {} us, p99 {} us, p99.9 {} us, max {} us ({} frames); deadline misses {misses}", r.duration_s, e["p50"], e["p90"], e["p99"], e["p999"], e["max"], e["samples"]);
         for (n, h) in &r.hops {
-            println!("  {n:<16} p50 {:>5} us  p99 {:>5} us  max {:>6} us", h.quantile_us(0.5), h.quantile_us(0.99), h.max_us);
+            println!("  {n:<16} p50 {:>5} us  p99 {:>5} us  max {:>6} us", h.quantile_us(0.5), h.quantile_us(0.99), h.max_us());
         }
     }
     Ok(())
 }
 
-fn write_report(dir: &Path, v: &serde_json::Value, r: &omav_services::latency::LatencyReport) -> Result<()> {
+fn write_report(dir: &Path, v: &serde_json::Value, r: &omav_supervisor::latency::LatencyReport) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     std::fs::write(dir.join("latency.json"), v.to_string()).with_context(|| format!("cannot write {}", dir.join("latency.json").display()))?;
     let fig = svg::Figure {

@@ -300,12 +300,12 @@ fn main() -> std::process::ExitCode {
             Ok(())
         }
         Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running } => {
-            let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_services::supervisor::find_services(Some(ns)).unwrap_or_default().is_empty()));
+            let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice } => up::service(
             &name,
-            &omav_services::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source, ethercat_interface },
+            &omav_kit::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source: match omav_kit::SourceKind::parse(&source) { Ok(s) => s, Err(e) => { eprintln!("error: {e}"); return std::process::ExitCode::from(2) } }, ethercat_interface },
             &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };
@@ -340,6 +340,6 @@ fn ethercat_sim(interface: &str, serial: u32, duration: Option<f64>) -> anyhow::
             link.send(&buf[..n]).context("raw socket send")?;
         }
     }
-    println!("{}", omav_services::wire::subdevice_json(&dev));
+    println!("{}", serde_json::to_string(&omav_kit::counters::Subdevice::of(&dev)).expect("counters serialise"));
     Ok(())
 }

@@ -4,8 +4,8 @@
 //! and no iceoryx2 service is left behind.
 
 use anyhow::{bail, Context, Result};
-use omav_services::supervisor::{self, Exit};
-use omav_services::{manifest, ServiceArgs};
+use omav_kit::{counters, manifest, Service, ServiceArgs, SourceKind};
+use omav_supervisor::watch::{self as supervisor, Exit};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
@@ -105,7 +105,7 @@ struct Running {
 }
 
 fn watch(name: String, child: Child, tx: std::sync::mpsc::Sender<Exit>) -> Running {
-    let pid = omav_services::supervisor::watch_child(name.clone(), child, tx);
+    let pid = omav_supervisor::watch::watch_child(name.clone(), child, tx);
     Running { name, pid }
 }
 
@@ -136,12 +136,37 @@ fn wait_all(children: &[Running], names: &[String], rx: &std::sync::mpsc::Receiv
     }
 }
 
-fn counter(dir: &Path, name: &str, key: &str) -> u64 {
-    std::fs::read_to_string(dir.join(format!("{name}.json")))
-        .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| v.get(key).and_then(|x| x.as_u64()))
-        .unwrap_or(0)
+/// Every service's end-of-run counters, read back typed.
+struct RunCounters {
+    plant: counters::Plant,
+    drivers: [counters::Driver; 3],
+    ekf: counters::Ekf,
+    bridge: counters::Bridge,
+}
+
+impl RunCounters {
+    fn read(dir: &Path) -> Result<Self, counters::CounterError> {
+        Ok(Self {
+            plant: counters::read(dir, Service::Plant)?,
+            drivers: [counters::read(dir, Service::FtDriver)?, counters::read(dir, Service::ImuDriver)?, counters::read(dir, Service::MocapDriver)?],
+            ekf: counters::read(dir, Service::Ekf)?,
+            bridge: counters::read(dir, Service::ActuatorBridge)?,
+        })
+    }
+
+    /// (driver, estimator, bridge, arm) rejections, as the report counts them.
+    fn rejections(&self) -> (u64, u64, u64, u64) {
+        (self.drivers.iter().map(|d| d.rejections).sum(), self.ekf.rejected, self.bridge.rejections, self.plant.arm_rejections)
+    }
+}
+
+/// The counters, or (a service that did not finish its run) the error, kept for the report:
+/// the figures are printed, then the run fails.
+fn read_counters(dir: &Path) -> (Option<RunCounters>, Option<String>) {
+    match RunCounters::read(dir) {
+        Ok(c) => (Some(c), None),
+        Err(e) => (None, Some(e.to_string())),
+    }
 }
 
 pub fn up(o: &UpOptions) -> Result<()> {
@@ -161,9 +186,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
         return Ok(());
     }
-    let source = m.manifest.run.source.clone();
-    anyhow::ensure!(!(o.lockstep && source != "sim"), "{}: `run.source = \"{source}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
-    if source != "sim" && source != "sim-wire" {
+    let source_name = m.manifest.run.source.clone();
+    anyhow::ensure!(!(o.lockstep && source_name != "sim"), "{}: `run.source = \"{source_name}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
+    if source_name != "sim" && source_name != "sim-wire" {
         bail!(
             "{}: key `run.source`: the hardware sources (`{}`) are not written yet (issue 7: Rokubi over EtherCAT, NatNet, MAVLink); `omav up --check --manifest {}` validates it",
             o.manifest.display(),
@@ -171,6 +196,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
             o.manifest.display()
         );
     }
+    let source = SourceKind::parse(&source_name)?;
     let namespace = o.adopt.clone().or_else(|| o.namespace.clone()).unwrap_or_else(|| format!("up{}", std::process::id()));
     if adoption.is_none() && !supervisor::find_services(Some(&namespace)).unwrap_or_default().is_empty() {
         bail!("a set `{namespace}` is running already: `omav up --adopt {namespace}` takes it over");
@@ -179,7 +205,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
-    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source: source.clone(), ethercat_interface: None };
+    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source, ethercat_interface: None };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
@@ -195,8 +221,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
         if restart > 0 {
             cmd.arg("--restart").arg(restart.to_string());
         }
-        if source != "sim" {
-            cmd.arg("--source").arg(&source);
+        if source != SourceKind::Sim {
+            cmd.arg("--source").arg(source.name());
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
@@ -225,7 +251,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let collector = {
         let (res, args, abort) = (res.clone(), args.clone(), abort.clone());
-        std::thread::spawn(move || omav_services::collector::collect(&res, &args, &abort))
+        std::thread::spawn(move || omav_supervisor::collector::collect(&res, &args, &abort))
     };
     let mut exits: Vec<Exit> = Vec::new();
     let mut failure: Option<Exit> = None;
@@ -262,13 +288,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
         eprintln!("omav up: {} ended; the set was stopped", f.describe());
     }
 
-    let rejections = (
-        counter(&run_dir, "ft-driver", "rejections") + counter(&run_dir, "imu-driver", "rejections") + counter(&run_dir, "mocap-driver", "rejections"),
-        counter(&run_dir, "ekf", "rejected"),
-        counter(&run_dir, "actuator-bridge", "rejections"),
-        counter(&run_dir, "plant", "arm_rejections"),
-    );
-    let report = metrics.finish(rejections, wall);
+    let (counts, counters_error) = read_counters(&run_dir);
+    let report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let mut v = report.to_json();
     v["mode"] = if o.lockstep { "lockstep" } else { "real time" }.into();
     v["namespace"] = namespace.clone().into();
@@ -278,6 +299,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     v["dead_nodes_cleaned"] = cleaned.into();
     v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe()})).collect::<Vec<_>>().into();
     v["end"] = format!("{end:?}").into();
+    v["counters_error"] = counters_error.clone().into();
     if o.json {
         println!("{v}");
     } else {
@@ -291,6 +313,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
     if !leftover.is_empty() {
         bail!("iceoryx2 services left behind: {}", leftover.join(", "));
     }
+    if let Some(e) = counters_error {
+        bail!("{e}");
+    }
     Ok(())
 }
 
@@ -302,10 +327,10 @@ pub fn up(o: &UpOptions) -> Result<()> {
 fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>, start: Instant, faults: Vec<supervisor::Fault>, adopt: Option<&[Option<u32>]>) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let live = std::sync::Arc::new(std::sync::Mutex::new(omav_services::collector::LiveStatus::default()));
+    let live = std::sync::Arc::new(std::sync::Mutex::new(omav_supervisor::collector::LiveStatus::default()));
     let collector = {
         let (res, args, abort, live) = (res.clone(), args.clone(), abort.clone(), live.clone());
-        std::thread::spawn(move || omav_services::collector::collect_rt(&res, &args, &deadlines, &abort, &live))
+        std::thread::spawn(move || omav_supervisor::collector::collect_rt(&res, &args, &deadlines, &abort, &live))
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();
@@ -334,42 +359,35 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
-    let rejections = (
-        counter(dir, "ft-driver", "rejections") + counter(dir, "imu-driver", "rejections") + counter(dir, "mocap-driver", "rejections"),
-        counter(dir, "ekf", "rejected"),
-        counter(dir, "actuator-bridge", "rejections"),
-        counter(dir, "plant", "arm_rejections"),
-    );
-    let mut report = metrics.finish(rejections, wall);
-    let plant: serde_json::Value = std::fs::read_to_string(dir.join("plant.json")).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default();
-    report.duration_s = plant["ticks"].as_f64().unwrap_or(0.0) / res.plant.integration.rate_hz;
+    let (counts, counters_error) = read_counters(dir);
+    let mut report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
+    let plant = counts.as_ref().map(|c| c.plant.clone()).unwrap_or_default();
+    report.duration_s = plant.ticks as f64 / res.plant.integration.rate_hz;
     report.realtime_factor = report.duration_s / wall.max(1e-9);
-    if let Some(c) = plant["collisions"].as_u64() {
-        // The plant's own count (the collector may have missed the last truth samples).
-        report.collisions = report.collisions.max(c as u32);
-    }
+    // The plant's own count (the collector may have missed the last truth samples).
+    report.collisions = report.collisions.max(plant.collisions);
     let mut v = report.to_json();
     v["mode"] = "real time".into();
     v["namespace"] = args.namespace.clone().into();
     v["adopted"] = adopt.is_some().into();
-    v["latency_e2e_us"] = plant["latency_e2e_us"].clone();
-    v["late_ticks"] = plant["late_ticks"].clone();
-    if args.source != "sim" {
+    v["latency_e2e_us"] = serde_json::to_value(plant.latency_e2e_us).expect("numbers serialise");
+    v["late_ticks"] = plant.late_ticks.into();
+    if let (true, Some(c)) = (args.source.wired(), &counts) {
         // The wire links' counters, as each end saw them.
-        let read = |n: &str| -> serde_json::Value { std::fs::read_to_string(dir.join(format!("{n}.json"))).ok().and_then(|t| serde_json::from_str(&t).ok()).unwrap_or_default() };
         v["wire"] = serde_json::json!({
-            "source": args.source,
-            "mavlink_fc": plant["mavlink"],
-            "mavlink_imu_driver": read("imu-driver")["mavlink"],
-            "mavlink_bridge": read("actuator-bridge")["mavlink"],
-            "natnet_server": plant["natnet"],
-            "natnet_client": read("mocap-driver")["natnet"],
-            "ethercat_ft": read("ft-driver")["ethercat"],
-            "ethercat_subdevice": plant["ethercat_subdevice"],
-            "wire_rejections": plant["wire_rejections"],
+            "source": args.source.name(),
+            "mavlink_fc": plant.mavlink,
+            "mavlink_imu_driver": c.drivers[1].mavlink,
+            "mavlink_bridge": c.bridge.mavlink,
+            "natnet_server": plant.natnet,
+            "natnet_client": c.drivers[2].natnet,
+            "ethercat_ft": c.drivers[0].ethercat,
+            "ethercat_subdevice": plant.ethercat_subdevice,
+            "wire_rejections": plant.wire_rejections,
         });
     }
-    v["fc_offboard_losses"] = plant["fc_offboard_losses"].clone();
+    v["fc_offboard_losses"] = plant.fc_offboard_losses.into();
+    v["counters_error"] = counters_error.clone().into();
     let mut hops = serde_json::Map::new();
     for (n, h) in &rt.hops {
         hops.insert(n.to_string(), h.json());
@@ -454,6 +472,9 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     if !leftover.is_empty() {
         bail!("iceoryx2 services left behind: {}", leftover.join(", "));
     }
+    if let Some(e) = counters_error {
+        bail!("{e}");
+    }
     Ok(())
 }
 
@@ -462,8 +483,26 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     for line in omav_runtime::apply_rt(knobs) {
         eprintln!("{name}: {line}");
     }
-    omav_services::run(name, args).with_context(|| format!("service {name}"))?;
+    let service = Service::from_name(name)?;
+    let res = omav_experiment::resolve(&args.scenario).with_context(|| format!("service {name}"))?;
+    run_service(service, &res, args).with_context(|| format!("service {name}"))?;
     Ok(())
+}
+
+/// Runs one service until its work is done or a signal stops it. Every service of the
+/// registry is here; the compiler says so when one is added.
+fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) -> Result<omav_runtime::LoopEnd, omav_kit::ServiceError> {
+    match s {
+        Service::Plant => omav_svc_plant::run(res, args),
+        Service::FtDriver => omav_svc_ft_driver::run(res, args),
+        Service::ImuDriver => omav_svc_imu_driver::run(res, args),
+        Service::MocapDriver => omav_svc_mocap_driver::run(res, args),
+        Service::Ekf => omav_svc_ekf::run(res, args),
+        Service::Trajectory => omav_svc_trajectory::run(res, args),
+        Service::Controller => omav_svc_controller::run(res, args),
+        Service::ActuatorBridge => omav_svc_actuator_bridge::run(res, args),
+        Service::Recorder => omav_svc_recorder::run(res, args),
+    }
 }
 
 /// `omav fault kill|term|stop|cont|delay SERVICE`: a signal to one service of a running set
@@ -478,9 +517,7 @@ pub fn fault(action: &str, service: &str, namespace: Option<&str>, ms: f64, for_
     };
     anyhow::ensure!(ms.is_finite() && ms > 0.0 && ms <= 60_000.0, "--ms must be in (0, 60000]");
     anyhow::ensure!(for_s.is_finite() && for_s > 0.0 && for_s <= 3600.0, "--for-s must be in (0, 3600]");
-    if !omav_services::SERVICES.contains(&service) {
-        bail!("no service named `{service}` (there are: {})", omav_services::SERVICES.join(", "));
-    }
+    Service::from_name(service)?;
     let found: Vec<(u32, String)> = supervisor::find_services(namespace).context("cannot read /proc")?.into_iter().filter(|f| f.service == service).map(|f| (f.pid, f.namespace)).collect();
     match found.as_slice() {
         [] => bail!("no running `{service}` service{}", namespace.map(|n| format!(" in {n}")).unwrap_or_default()),

@@ -4,8 +4,8 @@
 //! (tick clock → estimate → wrench → command, matched by stamp), and the gaps over each
 //! watched topic's deadline. It publishes nothing; it is woken like any consumer.
 
-use crate::realtime::Histogram;
-use crate::{drain, ServiceError, TOPIC_QOS};
+use omav_kit::histogram::Histogram;
+use omav_kit::{drain, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_runtime::{monotonic_ns, run_loop, Ports};
 

@@ -10,10 +10,10 @@
 //! the flight controller's mode (on `sensors/imu`) raise it; NOMINAL returns only when every
 //! service runs again and the bridge flies nominally. [`Health`] is the pure part.
 
-use crate::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
-use crate::{Out, ServiceError, TOPIC_QOS};
+use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
+use omav_kit::{Expect, Out, Service, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, lost, mode, safety, service_state, Header, SystemHealth, SystemMode, MAX_SERVICES};
+use omav_messages::{fc, mode, safety, service_state, Header, SystemHealth, SystemMode, MAX_SERVICES};
 use omav_runtime::{monotonic_ns, watch_loop, LoopEnd, Ports, Watch};
 use std::process::Child;
 use std::sync::mpsc;
@@ -32,39 +32,14 @@ pub const END_SLACK_NS: u64 = 100_000_000;
 /// A `delay` fault alternates stop and run for this long (ns).
 pub const DELAY_FAULT_SPAN_NS: u64 = 1_000_000_000;
 
-/// The [`lost`] bit that names a service.
+/// The [`lost`] bit that names a service (0 for a name that is none).
 pub fn lost_bit(service: &str) -> u32 {
-    match service {
-        "plant" => lost::PLANT,
-        "ft-driver" => lost::FT,
-        "imu-driver" => lost::IMU,
-        "mocap-driver" => lost::MOCAP,
-        "ekf" => lost::ESTIMATE,
-        "trajectory" => lost::SETPOINT,
-        "controller" => lost::CONTROL,
-        "actuator-bridge" => lost::ACTUATORS,
-        "recorder" => lost::RECORDER,
-        _ => 0,
-    }
+    Service::from_name(service).map_or(0, |s| s.lost_bit())
 }
 
-/// What docs/safety.md expects in effect once a service is lost: a safety state at the
-/// bridge at least this strong, or (the bridge itself lost) the flight controller out of
-/// OFFBOARD. None for the plant (the simulated world).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Expect {
-    Safety(u8),
-    FcTakesOver,
-}
-
+/// The failsafe in effect once the named service is lost (docs/safety.md).
 pub fn policy(service: &str) -> Option<Expect> {
-    match service {
-        "ekf" | "trajectory" | "ft-driver" | "mocap-driver" => Some(Expect::Safety(safety::HOLD)),
-        "controller" => Some(Expect::Safety(safety::FC_HOLD)),
-        "actuator-bridge" => Some(Expect::FcTakesOver),
-        "imu-driver" | "recorder" => Some(Expect::Safety(safety::DEGRADED)),
-        _ => None,
-    }
+    Service::from_name(service).ok().and_then(|s| s.policy())
 }
 
 /// A child's end, as its watcher saw it.
@@ -133,7 +108,7 @@ pub fn find_services(ns: Option<&str>) -> std::io::Result<Vec<Found>> {
         let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
         let Ok(c) = std::fs::read(e.path().join("cmdline")) else { continue };
         let args: Vec<String> = c.split(|b| *b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let Some(k) = args.windows(2).position(|w| w[0] == "service" && crate::SERVICES.contains(&w[1].as_str())) else { continue };
+        let Some(k) = args.windows(2).position(|w| w[0] == "service" && Service::from_name(&w[1]).is_ok()) else { continue };
         let namespace = args.windows(2).find(|w| w[0] == "--namespace").map(|w| w[1].clone()).unwrap_or_default();
         if ns.is_none_or(|n| n == namespace) {
             found.push(Found { pid, service: args[k + 1].clone(), namespace, args: args[k + 2..].to_vec() });
@@ -188,10 +163,59 @@ pub fn parse_fault(spec: &str) -> Result<Fault, String> {
         "delay" => FaultAction::Delay(dur.unwrap_or(5.0)),
         other => return Err(format!("--fault `{spec}`: unknown action `{other}` (kill, term, stop, delay)")),
     };
-    if !crate::SERVICES.contains(&service) {
-        return Err(format!("--fault `{spec}`: no service named `{service}` (there are: {})", crate::SERVICES.join(", ")));
+    if Service::from_name(service).is_err() {
+        return Err(format!("--fault `{spec}`: no service named `{service}` (there are: {})", Service::names()));
     }
     Ok(Fault { spec: spec.to_string(), action, service: service.to_string(), at_s, sent_ns: None, next_ns: None, paused: false, ends_ns: 0 })
+}
+
+impl Fault {
+    /// The signal this fault sends at monotonic `now_ns`, `elapsed_s` into the run, if one
+    /// is due: its first (SIGKILL, SIGTERM or SIGSTOP) once `at_s` has passed, then for a
+    /// stop the SIGCONT after its length, and for a delay SIGCONT and SIGSTOP in turn over
+    /// [`DELAY_FAULT_SPAN_NS`], ending continued.
+    pub fn due(&mut self, now_ns: u64, elapsed_s: f64) -> Option<i32> {
+        if self.sent_ns.is_none() {
+            if elapsed_s < self.at_s {
+                return None;
+            }
+            self.sent_ns = Some(now_ns);
+            return Some(match self.action {
+                FaultAction::Kill => omav_runtime::SIGKILL,
+                FaultAction::Term => omav_runtime::SIGTERM,
+                FaultAction::Stop(ms) | FaultAction::Delay(ms) => {
+                    self.paused = true;
+                    self.next_ns = Some(now_ns + (ms * 1e6) as u64);
+                    self.ends_ns = now_ns + if matches!(self.action, FaultAction::Delay(_)) { DELAY_FAULT_SPAN_NS } else { 0 };
+                    omav_runtime::SIGSTOP
+                }
+            });
+        }
+        let next = self.next_ns.filter(|n| now_ns >= *n)?;
+        let ms = match self.action {
+            FaultAction::Stop(ms) | FaultAction::Delay(ms) => ms,
+            _ => 0.0,
+        };
+        if self.paused {
+            self.paused = false;
+            self.next_ns = (next < self.ends_ns).then(|| now_ns + (ms * 1e6) as u64);
+            Some(omav_runtime::SIGCONT)
+        } else {
+            self.paused = true;
+            self.next_ns = Some(now_ns + (ms * 1e6) as u64);
+            Some(omav_runtime::SIGSTOP)
+        }
+    }
+}
+
+/// When a dead service is restarted: per its policy, after its backoff (doubling with each
+/// restart, at most [`MAX_BACKOFF_MS`]), at most `max_restarts` times in a run.
+pub fn restart_at(s: &ServiceEntry, restarts: u32, died_ns: u64) -> Option<u64> {
+    if s.restart != Restart::OnFailure || restarts >= s.max_restarts {
+        return None;
+    }
+    let backoff = (s.restart_backoff_ms * 2f64.powi(restarts as i32)).min(MAX_BACKOFF_MS);
+    Some(died_ns + (backoff * 1e6) as u64)
 }
 
 /// One supervised service's health.
@@ -395,7 +419,7 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
     let mut topics = Vec::new();
     // (A topic several services publish, system/link, has no single publisher to blame.)
     let single = |name: &str| m.service.iter().filter(|s| s.publishes.iter().any(|p| p == name)).count() <= 1;
-    for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !crate::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str()) && single(&tp.name)) {
+    for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !omav_kit::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str()) && single(&tp.name)) {
         listeners.push((p.published_listener(&tp.name)?, core::time::Duration::from_secs_f64(tp.deadline_ms * 1e-3)));
         let publisher = m.service.iter().position(|s| s.publishes.contains(&tp.name));
         topics.push(TopicWatch { name: tp.name.clone(), publisher, seen: false, missing: false, missing_since: 0, misses: 0 });
@@ -403,7 +427,7 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
     let n_services = m.service.len();
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
-    let mut s_link = p.subscriber(&t::SYSTEM_LINK, &crate::LINK_QOS)?;
+    let mut s_link = p.subscriber(&t::SYSTEM_LINK, &omav_kit::LINK_QOS)?;
     let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
 
@@ -451,6 +475,7 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
                 Watch::Seen(i) if i < n_services => health.heartbeat(i, now),
                 Watch::Missed(i) if i < n_services => {
                     if health.stall(i, now) {
+                        tracing::warn!(service = %health.services[i].name, "service stalled (no heartbeat within its stall_ms)");
                         timeline.stalls.push((i, now));
                     }
                 }
@@ -476,36 +501,11 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
         let elapsed_s = now.saturating_sub(start_ns) as f64 * 1e-9;
         for f in faults.iter_mut() {
             let Some(pid) = m.service.iter().position(|s| s.name == f.service).and_then(|i| health.services[i].pid) else { continue };
-            if f.sent_ns.is_none() && elapsed_s >= f.at_s {
-                f.sent_ns = Some(now);
-                match f.action {
-                    FaultAction::Kill => {
-                        omav_runtime::signal(pid, omav_runtime::SIGKILL);
-                    }
-                    FaultAction::Term => {
-                        omav_runtime::signal(pid, omav_runtime::SIGTERM);
-                    }
-                    FaultAction::Stop(ms) | FaultAction::Delay(ms) => {
-                        omav_runtime::signal(pid, omav_runtime::SIGSTOP);
-                        f.paused = true;
-                        f.next_ns = Some(now + (ms * 1e6) as u64);
-                        f.ends_ns = now + if matches!(f.action, FaultAction::Delay(_)) { DELAY_FAULT_SPAN_NS } else { 0 };
-                    }
+            if let Some(sig) = f.due(now, elapsed_s) {
+                if f.sent_ns == Some(now) {
+                    tracing::warn!(fault = %f.spec, pid, "fault injected");
                 }
-            } else if let Some(next) = f.next_ns.filter(|n| now >= *n) {
-                let ms = match f.action {
-                    FaultAction::Stop(ms) | FaultAction::Delay(ms) => ms,
-                    _ => 0.0,
-                };
-                if f.paused {
-                    omav_runtime::signal(pid, omav_runtime::SIGCONT);
-                    f.paused = false;
-                    f.next_ns = (next < f.ends_ns).then(|| now + (ms * 1e6) as u64);
-                } else {
-                    omav_runtime::signal(pid, omav_runtime::SIGSTOP);
-                    f.paused = true;
-                    f.next_ns = Some(now + (ms * 1e6) as u64);
-                }
+                omav_runtime::signal(pid, sig);
             }
         }
         // Deaths: the plant's ends the run; any other is a failure, restarted per policy.
@@ -527,10 +527,9 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
                     }
                 }
             } else {
-                let s = &m.service[i];
-                if s.restart == Restart::OnFailure && w.restarts < s.max_restarts {
-                    let backoff = (s.restart_backoff_ms * 2f64.powi(w.restarts as i32)).min(MAX_BACKOFF_MS);
-                    restart_due[i] = Some(now + (backoff * 1e6) as u64);
+                tracing::warn!(service = %e.name, end = %e.describe(), restarts = w.restarts, "service died");
+                restart_due[i] = restart_at(&m.service[i], w.restarts, now);
+                if restart_due[i].is_some() {
                     w.state = service_state::RESTARTING;
                 }
             }
@@ -552,8 +551,12 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
                         w.pid = Some(watch_child(m.service[i].name.clone(), child, tx.clone()));
                         w.state = service_state::STARTING;
                         timeline.restarts.push((i, now));
+                        tracing::info!(service = %w.name, restart = w.restarts, pid = w.pid, "service restarted");
                     }
-                    Err(_) => w.state = service_state::DEAD,
+                    Err(e) => {
+                        tracing::error!(service = %w.name, error = %e, "service could not be restarted");
+                        w.state = service_state::DEAD
+                    }
                 }
             }
             let w = &health.services[i];
@@ -563,14 +566,14 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
                 }
             }
         }
-        crate::drain(&mut s_cmd, |c| {
+        omav_kit::drain(&mut s_cmd, |c| {
             if timeline.safety.last().map(|(_, s)| *s) != Some(c.safety) {
                 timeline.safety.push((c.header.publish_ns, c.safety));
             }
             health.bridge_safety = c.safety;
         })?;
-        crate::drain(&mut s_link, |l| health.links[l.link as usize] = Some(l))?;
-        crate::drain(&mut s_imu, |s| {
+        omav_kit::drain(&mut s_link, |l| health.links[l.link as usize] = Some(l))?;
+        omav_kit::drain(&mut s_imu, |s| {
             if timeline.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
                 timeline.fc_mode.push((s.header.publish_ns, s.fc_mode));
             }
@@ -580,6 +583,8 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
         if (md, reason) != published || now.saturating_sub(last_pub) >= PUBLISH_PERIOD_NS {
             if (md, reason) != published {
                 timeline.modes.push((now, md, reason));
+                let name = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(md as usize).copied().unwrap_or("?");
+                tracing::warn!(mode = name, lost = reason, "system mode {name}");
             }
             published = (md, reason);
             last_pub = now;
@@ -627,9 +632,10 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
 #[cfg(test)]
 mod tests {
     use super::*;
+    use omav_messages::lost;
 
     fn manifest() -> Manifest {
-        crate::manifest::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/sim.toml")).unwrap().manifest
+        omav_kit::manifest::load(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/sim.toml")).unwrap().manifest
     }
 
     #[test]
@@ -680,5 +686,55 @@ mod tests {
         assert!(parse_fault("kill:nobody@1s").unwrap_err().contains("no service"));
         assert!(parse_fault("kill:ekf").is_err());
         assert!(parse_fault("stop:ekf@1s+-3ms").is_err());
+    }
+
+    #[test]
+    fn a_stop_fault_stops_then_continues_once() {
+        let mut f = parse_fault("stop:ekf@2s+300ms").unwrap();
+        assert_eq!(f.due(1_000, 1.9), None, "not before its time");
+        assert_eq!(f.due(2_000_000_000, 2.0), Some(omav_runtime::SIGSTOP));
+        assert_eq!(f.sent_ns, Some(2_000_000_000));
+        assert_eq!(f.due(2_299_000_000, 2.299), None);
+        assert_eq!(f.due(2_300_000_000, 2.3), Some(omav_runtime::SIGCONT));
+        assert_eq!(f.due(9_000_000_000, 9.0), None, "a stop continues once and is done");
+    }
+
+    #[test]
+    fn a_delay_fault_alternates_over_its_span_and_ends_continued() {
+        let mut f = parse_fault("delay:controller@1s+100ms").unwrap();
+        let ms = 1_000_000u64;
+        let t0 = 1_000 * ms;
+        let mut sigs = vec![f.due(t0, 1.0).unwrap()];
+        let mut t = t0;
+        while t < t0 + 3 * DELAY_FAULT_SPAN_NS {
+            t += ms;
+            if let Some(s) = f.due(t, t as f64 * 1e-9) {
+                sigs.push(s);
+            }
+        }
+        assert_eq!(sigs.last(), Some(&omav_runtime::SIGCONT), "it never leaves the service stopped");
+        assert!(sigs.windows(2).all(|w| w[0] != w[1]), "stop and continue alternate");
+        assert_eq!(sigs.len(), 12, "six pauses of 100 ms, the last begun within the one-second span");
+    }
+
+    #[test]
+    fn kill_and_term_send_once() {
+        let mut f = parse_fault("kill:ekf@0s").unwrap();
+        assert_eq!(f.due(5, 0.0), Some(omav_runtime::SIGKILL));
+        assert_eq!(f.due(6, 1.0), None);
+        assert_eq!(parse_fault("term:ekf@1s").unwrap().due(1, 1.0), Some(omav_runtime::SIGTERM));
+        assert!(parse_fault("kill:nobody@1s").is_err());
+    }
+
+    #[test]
+    fn restarts_back_off_and_stop_at_the_limit() {
+        let m = manifest();
+        let s = m.service.iter().find(|s| s.restart == Restart::OnFailure).unwrap();
+        let b = (s.restart_backoff_ms * 1e6) as u64;
+        assert_eq!(restart_at(s, 0, 1_000), Some(1_000 + b));
+        assert!(restart_at(s, 1, 1_000) > restart_at(s, 0, 1_000), "the backoff grows");
+        assert_eq!(restart_at(s, s.max_restarts, 1_000), None, "no restart past max_restarts");
+        let never = ServiceEntry { restart: Restart::Never, ..s.clone() };
+        assert_eq!(restart_at(&never, 0, 1_000), None);
     }
 }

@@ -2,7 +2,7 @@
 //! [`omav_experiment::Metrics`] `omav experiment` fills, fed with the same messages, so a
 //! lockstep run's figures equal the in-process run's.
 
-use crate::{drain, Acks, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
+use omav_kit::{drain, Acks, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_experiment::{control_period, n_ticks, plant_config, Metrics, Resolved};
 use omav_messages::topics as t;
 use omav_messages::*;
@@ -68,7 +68,7 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
                     }
                 })?;
                 let Some(cmd) = cmd else { return Ok(true) };
-                let time = crate::tick_time(res, c.tick);
+                let time = omav_kit::tick_time(res, c.tick);
                 metrics.control(time, &tr, &cmd, est.filter(|e| e.header.stamp_ns == now).as_ref());
             }
             acks.ack(c.tick)?;
@@ -85,7 +85,7 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
 pub struct RtFigures {
     /// Per hop (µs): ekf = its estimate after the tick's clock; controller = its wrench after
     /// the estimate; bridge = its command after the wrench.
-    pub hops: [(&'static str, crate::realtime::Histogram); 3],
+    pub hops: [(&'static str, omav_kit::histogram::Histogram); 3],
     /// Per topic: gaps between two samples longer than the manifest's deadline.
     pub deadline_misses: Vec<(String, u64)>,
 }
@@ -171,7 +171,7 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
             meter.gap("actuators/command", c.header.publish_ns);
             meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
             if let Some(tr) = &truth {
-                let time = crate::tick_time(res, c.header.stamp_ns / dt_ns);
+                let time = omav_kit::tick_time(res, c.header.stamp_ns / dt_ns);
                 metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref());
             }
         })?;

@@ -100,8 +100,8 @@ impl Check for Manifest {
         }
         for (i, s) in self.service.iter().enumerate() {
             let k = |key: &str| format!("service[{i}].{key}");
-            if !crate::SERVICES.contains(&s.name.as_str()) {
-                return Err(KeyError { key: k("name"), msg: format!("no service `{}` (there are: {})", s.name, crate::SERVICES.join(", ")) });
+            if crate::Service::from_name(&s.name).is_err() {
+                return Err(KeyError { key: k("name"), msg: format!("no service `{}` (there are: {})", s.name, crate::Service::names()) });
             }
             if self.service[..i].iter().any(|o| o.name == s.name) {
                 return Err(KeyError { key: k("name"), msg: format!("`{}` is listed twice", s.name) });

@@ -1,0 +1,25 @@
+//! `ekf`: the unified EKF (and the momentum observers) on the drivers' samples, the arm's
+//! joints and the controller's wrench, publishing `estimate/state` at the control rate.
+//!
+//! - [`shell`]: the shell's decisions as plain state machines, unit-tested: when a control
+//!   tick's step may run in real time ([`shell::FtWait`]) and the flight's calibration kept
+//!   for a restart ([`shell::CalibrationStore`]).
+//! - `lockstep`: the tick-by-tick driver whose order equals `omav experiment`'s.
+//! - `realtime`: steps on each control clock once its FT sample is in.
+
+pub mod shell;
+mod lockstep;
+mod realtime;
+
+use omav_experiment::flight::EkfCore;
+use omav_experiment::Resolved;
+use omav_kit::{counters, ServiceArgs, ServiceError, Service};
+use omav_runtime::LoopEnd;
+
+pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let mut core = EkfCore::new(res);
+    let end = if args.lockstep { lockstep::run(res, args, &mut core)? } else { realtime::run(res, args, &mut core)? };
+    let rejected = core.est.ekf.as_ref().map(|e| e.stats.rejected()).unwrap_or(0) + core.est.stats.invalid + core.est.stats.overflow;
+    counters::write(args, Service::Ekf, &counters::Ekf { rejected })?;
+    Ok(end)
+}

@@ -1,0 +1,50 @@
+//! `ft-driver` on the wire: the Rokubi over EtherCAT through ethercrab ([`crate::master`]).
+//! One sample per simulated tick goes out, stamped with the tick; a lost cycle, a working
+//! counter other than 3, or a sensor error bit is counted and the sample dropped; a
+//! saturated sample goes out marked saturated (the EKF skips it).
+
+use crate::master::{self, Transport};
+use crate::shell::CycleBook;
+use omav_kit::wire::{wait_addr, ETHERCAT};
+use omav_kit::{counters, driver, drain, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_messages::topics as t;
+use omav_messages::{link, Header, HwFt};
+use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
+
+pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = Service::FtDriver.name();
+    let (p, wake) = open(args, me)?;
+    let mut core = omav_drivers::FtDriver::default();
+    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
+    let mut out = Out::new(&p, &t::SENSORS_FT, &TOPIC_QOS, false, me)?;
+    let mut acks = Acks::new(&p, Service::FtDriver.id(), me)?;
+    let mut ready = Ready::default();
+    let transport = match &args.ethercat_interface {
+        Some(i) => Transport::Interface(i.clone()),
+        None => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
+    };
+    let cycles = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
+    let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
+    let (mut book, mut now, mut rejections) = (CycleBook::default(), 0u64, 0u64);
+    let end = run_loop(&wake, IDLE_INTERVAL, || {
+        ready.poke(&mut acks)?;
+        drain(&mut s_clock, |c| {
+            ready.seen = true;
+            now = now.max(c.header.stamp_ns);
+        })?;
+        while let Ok(c) = cycles.try_recv() {
+            book.on_cycle(c);
+        }
+        let e = &book.c;
+        link_out.report(book.state(), e.cycles, e.sensor_errors, e.lost, e.wkc_errors)?;
+        if let Some(r) = book.take_for_tick(now) {
+            let d = |v: &[f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
+            let origin = monotonic_ns();
+            let hw = HwFt { header: Header { seq: 0, stamp_ns: now, origin_ns: origin, publish_ns: origin }, force_s_n: d(&r.force_n), torque_s_nm: d(&r.torque_nm), status: r.warnings_errors_fatals, saturated: (r.force_torque_saturated != 0) as u8 };
+            driver::feed(&mut core, &mut out, &hw, now, Some(origin), &mut rejections)?;
+        }
+        Ok(true)
+    })?;
+    counters::write(args, Service::FtDriver, &counters::Driver { rejections, ethercat: Some(book.c), ..Default::default() })?;
+    Ok(end)
+}

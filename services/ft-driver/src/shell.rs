@@ -1,0 +1,105 @@
+//! The FT driver's bookkeeping on the wire, free of ports and threads: what each EtherCAT
+//! cycle brought, the link's state, and which reading becomes the tick's sample.
+
+use crate::master::{Cycle, EXPECTED_WKC, VOID};
+use omav_kit::counters;
+use omav_messages::link;
+use omav_wire::ethercat::Reading;
+
+/// Every cycle's outcome, counted; the newest valid reading kept for the next tick.
+#[derive(Debug, Clone, Default)]
+pub struct CycleBook {
+    pub c: counters::Ethercat,
+    newest: Option<Reading>,
+    /// The stamp of the last tick a sample went out for.
+    last_sent: u64,
+}
+
+impl CycleBook {
+    pub fn on_cycle(&mut self, cycle: Cycle) {
+        match cycle {
+            Cycle::Op { vendor, product, serial, rate_hz, tare } => {
+                self.c.op = true;
+                (self.c.vendor, self.c.product, self.c.serial, self.c.rate_hz, self.c.tare) = (vendor, product, serial, rate_hz, tare);
+            }
+            Cycle::Data { reading, wkc } => {
+                self.c.cycles += 1;
+                if wkc != EXPECTED_WKC {
+                    self.c.wkc_errors += 1;
+                } else if reading.warnings_errors_fatals & VOID != 0 {
+                    self.c.sensor_errors += 1;
+                } else {
+                    self.newest = Some(reading);
+                }
+            }
+            Cycle::Lost => self.c.lost += 1,
+            Cycle::Failed(why) => self.c.failed = Some(why.to_string()),
+        }
+    }
+
+    /// The link's state for `system/link`.
+    pub fn state(&self) -> u8 {
+        if self.c.op {
+            link::UP
+        } else if self.c.failed.is_some() {
+            link::DOWN
+        } else {
+            link::CONNECTING
+        }
+    }
+
+    /// One sample per simulated tick: the newest valid reading, if a newer tick than the
+    /// last sample's has come (`now_ns`: the newest clock's stamp).
+    pub fn take_for_tick(&mut self, now_ns: u64) -> Option<Reading> {
+        if now_ns <= self.last_sent {
+            return None;
+        }
+        let r = self.newest.take()?;
+        self.last_sent = now_ns;
+        if r.force_torque_saturated != 0 {
+            self.c.saturated += 1;
+        }
+        Some(r)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data(f: f32, wkc: u16, err: u32) -> Cycle {
+        Cycle::Data { reading: Reading { force_n: [0.0, 0.0, f], warnings_errors_fatals: err, ..Default::default() }, wkc }
+    }
+
+    #[test]
+    fn bad_cycles_are_counted_never_passed_on() {
+        let mut b = CycleBook::default();
+        assert_eq!(b.state(), link::CONNECTING);
+        b.on_cycle(Cycle::Op { vendor: 0xB07A, product: 1, serial: 4711, rate_hz: 1000, tare: [0.0; 6] });
+        assert_eq!(b.state(), link::UP);
+        b.on_cycle(data(1.0, 2, 0));
+        b.on_cycle(data(2.0, EXPECTED_WKC, 1)); // ADC saturated
+        b.on_cycle(Cycle::Lost);
+        assert_eq!(b.take_for_tick(1_000_000), None, "no valid reading this tick");
+        assert_eq!((b.c.cycles, b.c.wkc_errors, b.c.sensor_errors, b.c.lost), (2, 1, 1, 1));
+    }
+
+    #[test]
+    fn one_sample_per_tick_the_newest() {
+        let mut b = CycleBook::default();
+        b.on_cycle(data(1.0, EXPECTED_WKC, 0));
+        b.on_cycle(data(2.0, EXPECTED_WKC, 0));
+        assert_eq!(b.take_for_tick(1_000_000).unwrap().force_n[2], 2.0);
+        b.on_cycle(data(3.0, EXPECTED_WKC, 0));
+        assert!(b.take_for_tick(1_000_000).is_none(), "the same tick gets one sample");
+        assert_eq!(b.take_for_tick(2_000_000).unwrap().force_n[2], 3.0);
+    }
+
+    #[test]
+    fn a_failed_bring_up_is_down() {
+        let mut b = CycleBook::default();
+        b.on_cycle(Cycle::Failed("no SubDevice"));
+        assert_eq!(b.state(), link::DOWN);
+        assert_eq!(b.c.failed.as_deref(), Some("no SubDevice"));
+    }
+}

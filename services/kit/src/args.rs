@@ -1,0 +1,62 @@
+//! What every service is started with (`omav service NAME ...`, built by the supervisor).
+
+use crate::ServiceError;
+use std::path::PathBuf;
+
+/// Where the drivers' raw frames come from, parsed once from the manifest's `run.source`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SourceKind {
+    /// The plant's `hw/*` topics.
+    Sim,
+    /// The plant speaks the wire protocols: MAVLink to the IMU driver and the bridge, NatNet
+    /// to the mocap driver, EtherCAT to the FT driver.
+    SimWire,
+}
+
+impl SourceKind {
+    pub fn parse(s: &str) -> Result<SourceKind, ServiceError> {
+        match s {
+            "sim" => Ok(SourceKind::Sim),
+            "sim-wire" => Ok(SourceKind::SimWire),
+            other => Err(ServiceError::UnknownSource(other.to_string())),
+        }
+    }
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            SourceKind::Sim => "sim",
+            SourceKind::SimWire => "sim-wire",
+        }
+    }
+
+    /// Is this run on the wire protocols?
+    pub const fn wired(self) -> bool {
+        matches!(self, SourceKind::SimWire)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ServiceArgs {
+    pub scenario: PathBuf,
+    pub seed: u64,
+    /// iceoryx2 service-name namespace of this run (so runs never meet).
+    pub namespace: String,
+    pub lockstep: bool,
+    /// Where a service writes its end-of-run counters (`NAME.json`) and the recorder its MCAP.
+    pub run_dir: PathBuf,
+    /// Real time: stop after this long (s); lockstep stops at the scenario's end.
+    pub duration_s: Option<f64>,
+    /// How many times the supervisor has restarted this service (0: the first start). A
+    /// restarted EKF takes the flight's calibration; a restarted recorder writes a new file.
+    pub restart: u32,
+    pub source: SourceKind,
+    /// sim-wire: put the EtherCAT link on this network interface (a raw socket: the plant's
+    /// SubDevice on one end of a veth pair, the FT driver's MainDevice on the other) instead
+    /// of the UDP virtual wire. Needs CAP_NET_RAW.
+    pub ethercat_interface: Option<String>,
+}
+
+/// Simulated time of a plant tick, computed as the plant computes it (1 / rate per tick).
+pub fn tick_time(res: &omav_experiment::Resolved, tick: u64) -> f64 {
+    tick as f64 * (1.0 / res.plant.integration.rate_hz)
+}

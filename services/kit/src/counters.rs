@@ -1,0 +1,195 @@
+//! Each service's end-of-run counters, typed: written by the service to `run_dir/NAME.json`
+//! when its loop ends, read back typed by the supervisor. A missing file or a missing field
+//! is an error that names the file, never a silent zero.
+
+use crate::{ServiceArgs, Service};
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum CounterError {
+    /// The counters could not be written.
+    #[error("cannot write {path}: {source}")]
+    Write { path: PathBuf, source: std::io::Error },
+    /// The file is not there: the service did not end its loop (it was killed, or failed).
+    #[error("{path}: no counters (the service did not finish its run): {source}")]
+    Missing { path: PathBuf, source: std::io::Error },
+    /// The file does not hold this service's counters (a renamed or missing field).
+    #[error("{path}: {source}")]
+    Malformed { path: PathBuf, source: serde_json::Error },
+}
+
+/// The path of a service's counters in a run directory.
+pub fn path(run_dir: &Path, service: Service) -> PathBuf {
+    run_dir.join(format!("{}.json", service.name()))
+}
+
+/// Writes a service's counters to `run_dir/NAME.json`.
+pub fn write<T: Serialize>(args: &ServiceArgs, service: Service, c: &T) -> Result<(), CounterError> {
+    let path = path(&args.run_dir, service);
+    let text = serde_json::to_string(c).expect("counters are plain numbers and strings");
+    crate::files::write_private(&path, text.as_bytes()).map_err(|source| CounterError::Write { path, source })
+}
+
+/// Reads a service's counters back, typed.
+pub fn read<T: DeserializeOwned>(run_dir: &Path, service: Service) -> Result<T, CounterError> {
+    let path = path(run_dir, service);
+    let text = std::fs::read_to_string(&path).map_err(|source| CounterError::Missing { path: path.clone(), source })?;
+    serde_json::from_str(&text).map_err(|source| CounterError::Malformed { path, source })
+}
+
+/// A latency distribution's summary (µs).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Latency {
+    pub p50: u64,
+    pub p90: u64,
+    pub p99: u64,
+    pub p999: u64,
+    pub max: u64,
+    pub samples: u64,
+}
+
+/// A MAVLink endpoint's link counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Mavlink {
+    pub frames: u64,
+    pub crc_errors: u64,
+    pub framing_errors: u64,
+    pub unknown_messages: u64,
+    pub payload_errors: u64,
+    pub sequence_gaps: u64,
+    pub frames_lost: u64,
+    pub send_errors: u64,
+}
+
+/// The plant's NatNet server.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct NatNetServer {
+    pub frames_sent: u64,
+    pub request_errors: u64,
+}
+
+/// The plant's simulated Rokubi SubDevice.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Subdevice {
+    pub frames: u64,
+    pub bad_frames: u64,
+    pub logical_cycles: u64,
+    pub sdo_requests: u64,
+    pub sdo_aborts: u64,
+    pub eeprom_reads: u64,
+    pub al_transitions: u64,
+    pub al_errors: u64,
+    /// Its AL state at the end (1 INIT, 2 PRE-OP, 4 SAFE-OP, 8 OP).
+    pub state: u8,
+}
+
+impl Subdevice {
+    pub fn of(d: &omav_wire::ethercat::SubDevice) -> Self {
+        let s = d.stats;
+        Subdevice { frames: s.frames, bad_frames: s.bad_frames, logical_cycles: s.logical_cycles, sdo_requests: s.sdo_requests, sdo_aborts: s.sdo_aborts, eeprom_reads: s.eeprom_reads, al_transitions: s.al_transitions, al_errors: s.al_errors, state: d.state() }
+    }
+}
+
+/// `plant`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Plant {
+    /// Tool targets the arm could not reach.
+    pub arm_rejections: u64,
+    pub ticks: u64,
+    pub wall_s: f64,
+    /// Real time: ticks started more than one period late.
+    pub late_ticks: u64,
+    /// Real time: sensor sample → actuator frame, on every frame the flight controller flies.
+    pub latency_e2e_us: Option<Latency>,
+    pub collisions: u32,
+    pub fc_offboard_losses: u32,
+    /// sim-wire: the flight controller's MAVLink endpoint.
+    pub mavlink: Option<Mavlink>,
+    /// sim-wire: actuator frames that failed validation.
+    pub wire_rejections: u64,
+    pub fc_arm_commands: u64,
+    pub natnet: Option<NatNetServer>,
+    pub ethercat_subdevice: Option<Subdevice>,
+}
+
+/// The NatNet client (the mocap driver on the wire).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct NatNetClient {
+    pub connected: bool,
+    pub body_found: bool,
+    pub frames: u64,
+    pub gaps: u64,
+    pub frames_lost: u64,
+    pub stale: u64,
+    pub untracked: u64,
+    pub missing_body: u64,
+    pub errors: u64,
+}
+
+/// The EtherCAT MainDevice (the FT driver on the wire).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Ethercat {
+    pub op: bool,
+    pub rate_hz: i16,
+    pub tare: [f32; 6],
+    pub vendor: u32,
+    pub product: u32,
+    pub serial: u32,
+    pub cycles: u64,
+    pub lost: u64,
+    pub wkc_errors: u64,
+    pub sensor_errors: u64,
+    pub saturated: u64,
+    pub failed: Option<String>,
+}
+
+/// `ft-driver`, `imu-driver`, `mocap-driver`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Driver {
+    /// Frames the driver core refused (invalid, sensor fault, stale).
+    pub rejections: u64,
+    /// Lockstep: the last tick handled.
+    pub last_tick: Option<u64>,
+    pub mavlink: Option<Mavlink>,
+    pub natnet: Option<NatNetClient>,
+    pub ethercat: Option<Ethercat>,
+}
+
+/// `ekf`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Ekf {
+    /// Measurements rejected: gated, too old, non-finite, invalid, overflow.
+    pub rejected: u64,
+}
+
+/// `actuator-bridge`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Bridge {
+    pub rejections: u64,
+    pub mavlink: Option<Mavlink>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(dir: &Path) -> ServiceArgs {
+        ServiceArgs { scenario: PathBuf::new(), seed: 1, namespace: String::new(), lockstep: true, run_dir: dir.to_path_buf(), duration_s: None, restart: 0, source: crate::SourceKind::Sim, ethercat_interface: None }
+    }
+
+    #[test]
+    fn round_trip_and_missing_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("omav-counters-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let a = args(&dir);
+        let c = Driver { rejections: 3, last_tick: Some(9), ..Default::default() };
+        write(&a, Service::FtDriver, &c).unwrap();
+        assert_eq!(read::<Driver>(&dir, Service::FtDriver).unwrap(), c);
+        assert!(matches!(read::<Driver>(&dir, Service::ImuDriver), Err(CounterError::Missing { .. })));
+        // A renamed field is not read as zero.
+        std::fs::write(path(&dir, Service::Ekf), r#"{"rejections": 4}"#).unwrap();
+        assert!(matches!(read::<Ekf>(&dir, Service::Ekf), Err(CounterError::Malformed { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,38 @@
+//! Why a service could not run. Each variant keeps the error value it came from.
+
+use crate::Service;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The scenario or a parameter file is wrong (names the file and key).
+    #[error(transparent)]
+    Config(#[from] omav_models::ParamError),
+    /// A port could not be built or used.
+    #[error(transparent)]
+    Runtime(#[from] omav_runtime::RuntimeError),
+    #[error("plant: {0}")]
+    Plant(#[from] omav_plant::PlantError),
+    #[error("log: {0}")]
+    Log(#[from] omav_log::LogError),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// A file the service needs (its path) could not be read or written.
+    #[error("{path}: {source}")]
+    File { path: std::path::PathBuf, source: std::io::Error },
+    #[error("no service named `{0}` (there are: {names})", names = Service::names())]
+    UnknownService(String),
+    #[error("no source `{0}` (there are: sim, sim-wire)")]
+    UnknownSource(String),
+    /// A wire protocol's link could not be set up or used: what was tried, and why not.
+    #[error("wire: {what}: {source}")]
+    Wire { what: String, source: std::io::Error },
+    /// A peer's address file did not appear or does not hold an address.
+    #[error("wire: {0}")]
+    Peer(String),
+    /// The EtherCAT MainDevice could not start.
+    #[error("EtherCAT: {0}")]
+    Ethercat(String),
+    /// End-of-run counters could not be written or read back.
+    #[error(transparent)]
+    Counters(#[from] crate::counters::CounterError),
+}

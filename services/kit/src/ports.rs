@@ -1,0 +1,163 @@
+//! The ports every service shell builds: publishers that wake their topic's consumers and
+//! notify its "published" event (the supervisor's deadline watch), the lockstep's tick
+//! acknowledgements and readiness, and the wire drivers' `system/link` reports. Every queue
+//! depth and limit is a named constant here, passed explicitly.
+
+use crate::{consumers, ServiceArgs, ServiceError, ServiceId};
+use omav_messages::topics as t;
+use omav_messages::{Header, LinkStatus, TickAck};
+use omav_runtime::{Ports, Qos, RuntimeError, TypedPublisher, TypedSubscriber, Wake, Waker};
+
+/// A tick value on `sim/ack` meaning "my ports are up" (sent until the first clock arrives).
+pub const READY_TICK: u64 = u64::MAX;
+
+/// How often a waiting service wakes without an event (to resend readiness and to notice a
+/// stalled peer).
+pub const IDLE_INTERVAL: core::time::Duration = core::time::Duration::from_millis(10);
+
+/// Topic queue sizes of the process set. A lockstep tick puts at most two messages of a topic
+/// in flight. In real time at 1 kHz, a consumer may fall 256 ms behind before the oldest sample
+/// is overwritten (and then shows as a sequence gap): the recorder runs at nice 10 and under a
+/// loaded machine lost samples with 32. Eight processes read `sim/clock`.
+pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 1, max_subscribers: 10, max_nodes: 14, safe_overflow: true };
+
+/// `system/link` has a publisher in each wire driver (three) and a spare.
+pub const LINK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 64, max_publishers: 4, max_subscribers: 4, max_nodes: 8, safe_overflow: true };
+
+/// `sim/ack` has a publisher in every service.
+pub const ACK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 14, max_subscribers: 4, max_nodes: 16, safe_overflow: true };
+
+/// How often a wire driver reports its link on `system/link` (ns).
+pub const LINK_REPORT_PERIOD_NS: u64 = 100_000_000;
+
+/// A service's node (named `omav-<me>` in the run's namespace) and its wake-up listener.
+pub fn open(args: &ServiceArgs, me: &str) -> Result<(Ports, Wake), ServiceError> {
+    let p = Ports::new(&format!("omav-{me}"), &args.namespace)?;
+    let wake = p.wake_listener(me)?;
+    Ok((p, wake))
+}
+
+/// A publisher and the wakers of its topic's consumers.
+pub struct Out<M: omav_messages::Message> {
+    publ: TypedPublisher<M>,
+    wakers: Vec<Waker>,
+    /// The topic's "published" event, which the supervisor watches with the topic's deadline
+    /// (none on `sim/ack`, which every service publishes).
+    published: Option<Waker>,
+    /// Keep the producer's header (lockstep) or stamp seq and publish time here (real time).
+    as_is: bool,
+}
+
+impl<M: omav_messages::Message> Out<M> {
+    pub fn new(ports: &Ports, topic: &t::Topic<M>, q: &Qos, as_is: bool, me: &str) -> Result<Self, RuntimeError> {
+        let publ = ports.publisher(topic, q)?;
+        let mut wakers = Vec::new();
+        for c in consumers(topic.name).into_iter().filter(|c| *c != me) {
+            wakers.push(ports.waker(c)?);
+        }
+        // A topic with several publishers (sim/ack, system/link) has no deadline of its own.
+        let published = if q.max_publishers > 1 { None } else { Some(ports.published_notifier(topic.name)?) };
+        Ok(Self { publ, wakers, published, as_is })
+    }
+
+    pub fn send(&mut self, m: M) -> Result<(), RuntimeError> {
+        if self.as_is {
+            self.publ.send_as_is(m)?;
+        } else {
+            // Real time: seq and publish time stamped here; the sample's origin is kept.
+            self.publ.publish(m)?;
+        }
+        for w in &self.wakers {
+            w.wake()?;
+        }
+        if let Some(p) = &self.published {
+            p.wake()?;
+        }
+        Ok(())
+    }
+}
+
+/// The tick acknowledgements a service sends.
+pub struct Acks {
+    out: Out<TickAck>,
+    id: ServiceId,
+}
+
+impl Acks {
+    pub fn new(ports: &Ports, id: ServiceId, me: &str) -> Result<Self, RuntimeError> {
+        Ok(Self { out: Out::new(ports, &t::SIM_ACK, &ACK_QOS, true, me)?, id })
+    }
+
+    pub fn ack(&mut self, tick: u64) -> Result<(), RuntimeError> {
+        self.out.send(TickAck { header: Header { seq: 0, stamp_ns: 0, origin_ns: 0, publish_ns: omav_runtime::monotonic_ns() }, tick, service: self.id as u8 })
+    }
+}
+
+/// Readiness: until its first clock (or first input), a service says "my ports are up" at
+/// every wake-up; the plant starts only when every service has, so nothing of tick 0 is lost.
+#[derive(Debug, Default)]
+pub struct Ready {
+    pub seen: bool,
+}
+
+impl Ready {
+    pub fn poke(&mut self, acks: &mut Acks) -> Result<(), RuntimeError> {
+        if !self.seen {
+            acks.ack(READY_TICK)?;
+        }
+        Ok(())
+    }
+}
+
+/// Where a driver's raw frames come from. In simulation: the plant's `hw/*` topic. On the
+/// wire: the device (Rokubi over EtherCAT, NatNet, MAVLink), behind the same trait.
+pub trait Source<M> {
+    /// The next frame, if one is waiting.
+    fn next_frame(&mut self) -> Result<Option<M>, RuntimeError>;
+}
+
+impl<M: omav_messages::Message> Source<M> for TypedSubscriber<M> {
+    fn next_frame(&mut self) -> Result<Option<M>, RuntimeError> {
+        self.receive()
+    }
+}
+
+/// Drains a subscriber into a callback, in arrival order.
+pub fn drain<M: omav_messages::Message, F: FnMut(M)>(sub: &mut TypedSubscriber<M>, mut f: F) -> Result<(), RuntimeError> {
+    while let Some(m) = sub.receive()? {
+        f(m);
+    }
+    Ok(())
+}
+
+/// A wire driver's `system/link` publisher, at most every [`LINK_REPORT_PERIOD_NS`].
+pub struct LinkOut {
+    out: Out<LinkStatus>,
+    link: u8,
+    at: u64,
+    state: Option<u8>,
+    me: &'static str,
+}
+
+impl LinkOut {
+    pub fn new(p: &Ports, link: u8, me: &'static str) -> Result<Self, ServiceError> {
+        Ok(Self { out: Out::new(p, &t::SYSTEM_LINK, &LINK_QOS, false, me)?, link, at: 0, state: None, me })
+    }
+
+    pub fn report(&mut self, state: u8, frames: u64, errors: u64, lost: u64, wkc_errors: u64) -> Result<(), RuntimeError> {
+        let now = omav_runtime::monotonic_ns();
+        if now.saturating_sub(self.at) < LINK_REPORT_PERIOD_NS {
+            return Ok(());
+        }
+        if self.state != Some(state) {
+            // A transition: logged. A flapping link logs at most once per report period,
+            // since a state is only taken when it is reported.
+            let name = ["down", "connecting", "up"].get(state as usize).copied().unwrap_or("?");
+            tracing::info!(service = self.me, link = self.link, state = name, frames, errors, lost, "link {name}");
+        }
+        self.state = Some(state);
+        self.at = now;
+        let c = |v: u64| v.min(u32::MAX as u64) as u32;
+        self.out.send(LinkStatus { header: Header { seq: 0, stamp_ns: now, origin_ns: now, publish_ns: now }, link: self.link, state, frames, errors: c(errors), lost: c(lost), wkc_errors: c(wkc_errors) })
+    }
+}

@@ -1,0 +1,236 @@
+//! Real time: the plant ticks on CLOCK_MONOTONIC at its rate ([`TickClock`]) and stamps each
+//! raw frame's `origin_ns` with the monotonic time it left; it applies the newest actuator
+//! frame at the next tick and measures the end-to-end latency on every frame the flight
+//! controller flies (now − the origin of the newest sample behind it).
+
+use crate::devices::{EthercatWire, NatNetServer};
+use crate::shell::TickClock;
+use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
+use omav_kit::wire::{bind_local, publish_addr, MavEndpoint, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK};
+use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
+use omav_messages::topics as t;
+use omav_messages::{fc, Header, HwActuators, ReferenceSetpoint, Validate};
+use omav_plant::Plant;
+use omav_runtime::{monotonic_ns, LoopEnd, RawLink, RuntimeError, UdpLink};
+use omav_wire::mavlink as mav;
+
+/// The plant's wake-up interval: ticks start up to this late (an actuator frame wakes it at
+/// once, so the latency it measures is not held up by its own sleep).
+const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_micros(100);
+/// The flight controller's heartbeat period (ns); it also goes out at once on a mode change.
+const FC_HEARTBEAT_NS: u64 = 100_000_000;
+
+/// The sockets the plant's WaitSet wakes on in wire mode: the flight controller's MAVLink
+/// endpoint, and the Rokubi's UDP virtual wire or raw socket.
+struct WireLinks {
+    fc: UdpLink,
+    ecat_udp: Option<UdpLink>,
+    ecat_raw: Option<RawLink>,
+}
+
+/// The plant's devices on the wire (`run.source = "sim-wire"`).
+struct Wire {
+    /// The flight controller's MAVLink codec, and where its companion (the IMU driver) said
+    /// to send (its heartbeat's source).
+    mav: MavEndpoint,
+    imu_peer: Option<std::net::SocketAddr>,
+    hb_at: u64,
+    hb_mode: u8,
+    ecat: EthercatWire,
+    natnet: NatNetServer,
+    rejections: u64,
+    arm_commands: u64,
+}
+
+impl Wire {
+    fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
+        let fc = bind_local()?;
+        publish_addr(&args.run_dir, FC_MAVLINK, fc.local_addr()?)?;
+        let (ecat_udp, ecat_raw, ecat) = match &args.ethercat_interface {
+            Some(iface) => {
+                let raw = RawLink::open(iface, omav_wire::ethercat::ETHERTYPE).map_err(|source| ServiceError::Wire { what: format!("EtherCAT on {iface} (a raw socket needs CAP_NET_RAW)"), source })?;
+                (None, Some(raw), EthercatWire::new(4711))
+            }
+            None => {
+                let (l, w) = EthercatWire::start(&args.run_dir, 4711)?;
+                (Some(l), None, w)
+            }
+        };
+        let natnet = NatNetServer::start(&args.run_dir)?;
+        Ok((WireLinks { fc, ecat_udp, ecat_raw }, Self { mav: MavEndpoint::new(COMP_FC), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 }))
+    }
+
+    /// Answers the requests and frames that arrived; applies the actuator frames.
+    fn serve(&mut self, links: &WireLinks, plant: &mut Plant, hist: &mut omav_kit::histogram::Histogram) -> Result<(), RuntimeError> {
+        self.natnet.serve()?;
+        if let Some(l) = &links.ecat_udp {
+            self.ecat.serve(l)?;
+        }
+        if let Some(r) = &links.ecat_raw {
+            self.ecat.serve_raw(r)?;
+        }
+        while let Some((h, m, from)) = self.mav.recv(&links.fc)? {
+            if let Some(a) = mav::actuators_from_mavlink(&m) {
+                // The same checks the topic's subscriber makes: a NaN never reaches the rotors.
+                if a.validate().is_err() {
+                    self.rejections += 1;
+                    continue;
+                }
+                fly(plant, &a, hist);
+            } else if let Some((mode, off)) = mav::fc_command_mode(&m) {
+                plant.fc_command(mode, &off);
+            } else if matches!(m, mav::MavMessage::OMAV_FC_COMMAND(_)) {
+                self.arm_commands += 1; // arming travels in the setpoint's `armed`; counted
+            } else if h.component_id == COMP_IMU_DRIVER {
+                self.imu_peer = Some(from); // its heartbeat: where the telemetry goes
+            }
+        }
+        Ok(())
+    }
+
+    /// The flight controller's telemetry of this tick: HIGHRES_IMU, and its heartbeat.
+    fn telemetry(&mut self, links: &WireLinks, imu: Option<&omav_messages::HwImu>, fc_mode: u8, origin: u64) {
+        let Some(to) = self.imu_peer else { return }; // no companion has said where yet
+        if let Some(m) = imu {
+            self.mav.send(&links.fc, &mav::imu_to_mavlink(m), to);
+        }
+        if fc_mode != self.hb_mode || origin.saturating_sub(self.hb_at) >= FC_HEARTBEAT_NS {
+            self.hb_mode = fc_mode;
+            self.hb_at = origin;
+            self.mav.send(&links.fc, &mav::heartbeat(fc_mode, true), to);
+        }
+    }
+}
+
+/// Applies an actuator frame; armed frames the flight controller flies are timed (before the
+/// estimator runs there is no sample behind them, and a failsafe frame answers no sample).
+fn fly(plant: &mut Plant, h: &HwActuators, hist: &mut omav_kit::histogram::Histogram) {
+    if h.armed == 1 && h.fc_mode == fc::OFFBOARD {
+        hist.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
+    }
+    plant.set_actuators(h);
+}
+
+pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = Service::Plant.name();
+    let (p, wake) = open(args, me)?;
+    let mut plant = Plant::new(&plant_config(res, args.seed))?;
+    let mut o_clock = Out::new(&p, &t::SIM_CLOCK, &TOPIC_QOS, false, me)?;
+    let mut o_ft = Out::new(&p, &t::HW_FT, &TOPIC_QOS, false, me)?;
+    let mut o_imu = Out::new(&p, &t::HW_IMU, &TOPIC_QOS, false, me)?;
+    let mut o_mocap = Out::new(&p, &t::HW_MOCAP, &TOPIC_QOS, false, me)?;
+    let mut o_truth = Out::new(&p, &t::SIM_TRUTH, &TOPIC_QOS, false, me)?;
+    let mut o_js = Out::new(&p, &t::ARM_JOINT_STATE, &TOPIC_QOS, false, me)?;
+    let mut s_ack = p.subscriber(&t::SIM_ACK, &ACK_QOS)?;
+    let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
+    let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
+    let (wire_links, mut wire) = match args.source.wired() {
+        true => Wire::start(args).map(|(l, w)| (Some(l), Some(w)))?,
+        false => (None, None),
+    };
+    let arm = omav_models::Arm::new(&res.arm);
+    let period = control_period(res);
+    let n = (args.duration_s.unwrap_or(res.scenario.duration_s) * res.plant.integration.rate_hz).round() as u64;
+    let schedule = res.scenario.virtual_disturbance.clone();
+    let all_ready = [ServiceId::FtDriver, ServiceId::ImuDriver, ServiceId::MocapDriver, ServiceId::Ekf, ServiceId::Trajectory, ServiceId::Controller, ServiceId::Bridge, ServiceId::Recorder, ServiceId::Collector].iter().fold(0, |a, s| a | s.bit());
+    let mut ready = 0u32;
+    let mut hist = omav_kit::histogram::Histogram::new();
+    let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);
+    let mut arm_rejections = 0u64;
+    let mut sp_last: Option<ReferenceSetpoint> = None;
+    // The NatNet command socket is read at each wake-up (its requests are rare); only the
+    // flight controller's link and the EtherCAT wire wake the plant.
+    let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| std::iter::once(&l.fc).chain(l.ecat_udp.iter())).collect();
+    let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
+    let end = omav_runtime::run_loop_io_raw(&wake, &links, raw, PLANT_INTERVAL, || {
+        if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
+            w.serve(l, &mut plant, &mut hist)?;
+        }
+        drain(&mut s_ack, |a| {
+            if a.tick == READY_TICK {
+                ready |= 1u32.checked_shl(a.service as u32).unwrap_or(0)
+            }
+        })?;
+        if ready & all_ready != all_ready {
+            return Ok(true);
+        }
+        // What arrived: the latest actuator frame is applied at the next tick.
+        drain(&mut s_hw, |h| fly(&mut plant, &h, &mut hist))?;
+        drain(&mut s_sp, |s| sp_last = Some(s))?;
+        while clock.due(monotonic_ns()) {
+            let k = clock.k;
+            let out = plant.outputs();
+            let stamp = out.clock.header.stamp_ns;
+            let origin = monotonic_ns();
+            let with_origin = |mut h: Header| {
+                h.origin_ns = origin;
+                h
+            };
+            if let Some(mut m) = out.ft {
+                m.header = with_origin(m.header);
+                match wire.as_mut() {
+                    Some(w) => w.ecat.set_reading(&m),
+                    None => o_ft.send(m)?,
+                }
+            }
+            let imu = out.imu.map(|mut m| {
+                m.header = with_origin(m.header);
+                m
+            });
+            match (wire.as_mut(), wire_links.as_ref(), imu) {
+                (Some(w), Some(l), imu) => w.telemetry(l, imu.as_ref(), plant.fc.mode, origin),
+                (None, _, Some(m)) => o_imu.send(m)?,
+                _ => {}
+            }
+            if let Some(mut m) = out.mocap {
+                m.header = with_origin(m.header);
+                match wire.as_mut() {
+                    Some(w) => w.natnet.send(&m, origin),
+                    None => o_mocap.send(m)?,
+                }
+            }
+            let mut tr = out.truth;
+            tr.header = with_origin(tr.header);
+            o_truth.send(tr)?;
+            if k % period == 0 {
+                let mut js = joint_state(&plant, k / period + 1, stamp);
+                js.header = with_origin(js.header);
+                o_js.send(js)?;
+                let (d_v, tau_v) = flight::virtual_at(&schedule, tick_time(res, k));
+                if let Some(sp) = &sp_last {
+                    arm_rejections += plant_control_inputs(&mut plant, &arm, sp, &d_v, &tau_v) as u64;
+                }
+            }
+            let mut c = out.clock;
+            c.header = with_origin(c.header);
+            o_clock.send(c)?;
+            plant.advance();
+            clock.advance();
+            if clock.k >= n {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    })?;
+    let l = |q| hist.quantile_us(q);
+    let w = wire.as_ref();
+    counters::write(
+        args,
+        Service::Plant,
+        &counters::Plant {
+            arm_rejections,
+            ticks: clock.k,
+            wall_s: 0.0,
+            late_ticks: clock.late_ticks,
+            latency_e2e_us: Some(counters::Latency { p50: l(0.5), p90: l(0.9), p99: l(0.99), p999: l(0.999), max: hist.max_us(), samples: hist.n() }),
+            collisions: plant.outputs().truth.collisions,
+            fc_offboard_losses: plant.fc.offboard_losses,
+            mavlink: w.map(|w| w.mav.counters()),
+            wire_rejections: w.map_or(0, |w| w.rejections),
+            fc_arm_commands: w.map_or(0, |w| w.arm_commands),
+            natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors }),
+            ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device)),
+        },
+    )?;
+    Ok(end)
+}

@@ -1,0 +1,101 @@
+//! `recorder`: every topic the set publishes to MCAP, with the encoding `omav experiment
+//! --log` uses (ROS 2 schemas, CDR, zstd chunks). Its one decision: a tick is acknowledged
+//! once its clock is logged, and the clock is drained last (everything of its tick was sent
+//! before it). A restarted recorder starts a new file, so the first one stays whole.
+
+use omav_experiment::Resolved;
+use omav_kit::{drain, open, Acks, Ready, Service, ServiceArgs, ServiceError, ACK_QOS, IDLE_INTERVAL, LINK_QOS, TOPIC_QOS};
+use omav_messages::topics as t;
+use omav_runtime::{run_loop, LoopEnd};
+use std::os::unix::fs::OpenOptionsExt;
+
+/// `recorder`: every topic to MCAP, with the encoding `omav experiment --log` uses.
+pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = Service::Recorder.name();
+    let (p, wake) = open(args, me)?;
+    // A restarted recorder starts a new file: the first one stays whole.
+    let path = if args.restart == 0 { args.run_dir.join("run.mcap") } else { args.run_dir.join(format!("run.{}.mcap", args.restart)) };
+    // A new file only, never through a symlink: a planted file or link at the path is refused.
+    let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&path).map_err(|source| ServiceError::File { path: path.clone(), source })?;
+    let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f))?;
+    for (name, pairs) in omav_experiment::run_metadata(res, args.seed, "process set") {
+        mcap.metadata(&name, pairs)?;
+    }
+    macro_rules! sub {
+        ($c:expr, $ty:ty) => {
+            p.subscriber(&$c, if $c.name == "sim/ack" { &ACK_QOS } else if $c.name == "system/link" { &LINK_QOS } else { &TOPIC_QOS })?
+        };
+    }
+    // One subscriber per topic the set publishes (the acks are the lockstep's, not data).
+    let mut s_clock = sub!(t::SIM_CLOCK, SimClock);
+    let mut s_hw_ft = sub!(t::HW_FT, HwFt);
+    let mut s_hw_imu = sub!(t::HW_IMU, HwImu);
+    let mut s_hw_mocap = sub!(t::HW_MOCAP, HwMocap);
+    let mut s_hw_act = sub!(t::HW_ACTUATORS, HwActuators);
+    let mut s_ft = sub!(t::SENSORS_FT, SensorsFt);
+    let mut s_imu = sub!(t::SENSORS_IMU, SensorsImu);
+    let mut s_mocap = sub!(t::SENSORS_MOCAP, SensorsMocap);
+    let mut s_js = sub!(t::ARM_JOINT_STATE, ArmJointState);
+    let mut s_arm = sub!(t::ARM_COMMAND, ArmCommand);
+    let mut s_sp = sub!(t::REFERENCE_SETPOINT, ReferenceSetpoint);
+    let mut s_est = sub!(t::ESTIMATE_STATE, EstimateState);
+    let mut s_cw = sub!(t::CONTROL_WRENCH, ControlWrench);
+    let mut s_cmd = sub!(t::ACTUATORS_COMMAND, ActuatorsCommand);
+    let mut s_mode = sub!(t::SYSTEM_MODE, SystemMode);
+    let mut s_health = sub!(t::SYSTEM_HEALTH, SystemHealth);
+    let mut s_link = sub!(t::SYSTEM_LINK, LinkStatus);
+    let mut s_truth = sub!(t::SIM_TRUTH, SimTruth);
+    let mut acks = Acks::new(&p, Service::Recorder.id(), me)?;
+    let mut ready = Ready::default();
+    let mut log_err = None;
+    let mut pending_ack: Option<u64> = None;
+    let mut body = |mcap: &mut omav_log::McapLog<_>| -> Result<bool, omav_runtime::RuntimeError> {
+        ready.poke(&mut acks)?;
+        macro_rules! rec {
+            ($s:expr, $topic:expr) => {
+                drain(&mut $s, |m| {
+                    if let Err(e) = mcap.log(&$topic, &m) {
+                        log_err.get_or_insert(e);
+                    }
+                })?;
+            };
+        }
+        rec!(s_hw_ft, t::HW_FT);
+        rec!(s_hw_imu, t::HW_IMU);
+        rec!(s_hw_mocap, t::HW_MOCAP);
+        rec!(s_ft, t::SENSORS_FT);
+        rec!(s_imu, t::SENSORS_IMU);
+        rec!(s_mocap, t::SENSORS_MOCAP);
+        rec!(s_truth, t::SIM_TRUTH);
+        rec!(s_mode, t::SYSTEM_MODE);
+        rec!(s_health, t::SYSTEM_HEALTH);
+        rec!(s_link, t::SYSTEM_LINK);
+        rec!(s_js, t::ARM_JOINT_STATE);
+        rec!(s_est, t::ESTIMATE_STATE);
+        rec!(s_sp, t::REFERENCE_SETPOINT);
+        rec!(s_arm, t::ARM_COMMAND);
+        rec!(s_cw, t::CONTROL_WRENCH);
+        rec!(s_hw_act, t::HW_ACTUATORS);
+        rec!(s_cmd, t::ACTUATORS_COMMAND);
+        // The clock last: everything of its tick was sent before it.
+        drain(&mut s_clock, |c| {
+            if let Err(e) = mcap.log(&t::SIM_CLOCK, &c) {
+                log_err.get_or_insert(e);
+            }
+            pending_ack = Some(c.tick);
+        })?;
+        if let Some(k) = pending_ack.take() {
+            ready.seen = true;
+            acks.ack(k)?;
+        }
+        Ok(true)
+    };
+    let end = run_loop(&wake, IDLE_INTERVAL, || body(&mut mcap))?;
+    // Whatever arrived after the last wake.
+    body(&mut mcap)?;
+    if let Some(e) = log_err {
+        return Err(e.into());
+    }
+    mcap.finish()?;
+    Ok(end)
+}
