@@ -13,15 +13,19 @@ struct ToTracing;
 impl Log for ToTracing {
     fn log(&self, level: LogLevel, origin: core::fmt::Arguments, message: core::fmt::Arguments) {
         // tracing wants the level and target as constants (they go into a static callsite), hence
-        // one macro call per level. `origin` is the iceoryx2 object that logged, often empty.
+        // one macro call per level. `origin` is the iceoryx2 object that logged, often empty: an
+        // empty one is left out (a `None` field records nothing). The String is one allocation per
+        // message that passed iceoryx2's level, which is rare.
+        let origin = origin.to_string();
+        let origin = (!origin.is_empty()).then_some(origin.as_str());
         match level {
-            LogLevel::Trace => tracing::trace!(target: "iceoryx2", origin = %origin, "{message}"),
-            LogLevel::Debug => tracing::debug!(target: "iceoryx2", origin = %origin, "{message}"),
-            LogLevel::Info => tracing::info!(target: "iceoryx2", origin = %origin, "{message}"),
-            LogLevel::Warn => tracing::warn!(target: "iceoryx2", origin = %origin, "{message}"),
+            LogLevel::Trace => tracing::trace!(target: "iceoryx2", origin, "{message}"),
+            LogLevel::Debug => tracing::debug!(target: "iceoryx2", origin, "{message}"),
+            LogLevel::Info => tracing::info!(target: "iceoryx2", origin, "{message}"),
+            LogLevel::Warn => tracing::warn!(target: "iceoryx2", origin, "{message}"),
             // tracing has nothing above error; iceoryx2 logs fatal right before it panics.
-            LogLevel::Error => tracing::error!(target: "iceoryx2", origin = %origin, "{message}"),
-            LogLevel::Fatal => tracing::error!(target: "iceoryx2", origin = %origin, fatal = true, "{message}"),
+            LogLevel::Error => tracing::error!(target: "iceoryx2", origin, "{message}"),
+            LogLevel::Fatal => tracing::error!(target: "iceoryx2", origin, fatal = true, "{message}"),
         }
     }
 }

@@ -10,6 +10,12 @@
 //! Writing is synchronous (no background thread, no buffer to lose on a crash): by design the
 //! services log transitions, not every tick, so a blocking `write(2)` per event is cheap, and a
 //! line is on disk before the process can die of whatever it reported.
+//!
+//! A JSON line (stderr when JSON, and always the file) is one object, keys in this order:
+//! `{"timestamp":"2026-12-16T09:45:04.123456Z","level":"WARN","service":"control","namespace":"ns",
+//! "pid":4242,"restart":0,"target":"omav_services::control","fields":{"message":"link down",...},
+//! "spans":[{"name":"bringup","link":"eth0"}]}` (`spans` only inside spans other than the root).
+//! The human line is `TIME LEVEL service[pid]#restart span{k=v}:target: message k=v ...`.
 
 mod format;
 mod iceoryx;

@@ -52,6 +52,7 @@ fn init_writes_identified_json_lines_and_routes_iceoryx2() {
     assert!(lines[0].get("spans").is_none(), "the root span is not repeated: {}", lines[0]);
     assert_eq!((lines[4]["target"].as_str(), lines[4]["level"].as_str(), lines[4]["fields"]["origin"].as_str()), (Some("iceoryx2"), Some("WARN"), Some("\"Node { name: n }\"")));
     assert_eq!(lines[5]["level"], "TRACE");
+    assert!(lines[5]["fields"].get("origin").is_none(), "an empty origin is left out: {}", lines[5]);
     assert!(lines[6]["fields"].get("suppressed").is_none());
     assert_eq!(lines[7]["fields"]["suppressed"], 4);
 
