@@ -73,14 +73,21 @@ fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_distu
     }
 }
 
-/// Writes a variant of a shipped scenario next to it (so `params_dir` resolves) and loads it.
+/// Writes a variant of a shipped scenario to a temp dir (never the source tree), its
+/// `params_dir` pointing at the shipped parameters, and loads it.
 fn variant(base: &str, tag: &str, edit: impl Fn(String) -> String) -> Result<omav_experiment::Resolved, String> {
-    let dir = omav_tests::root().join("deploy/scenarios");
-    let text = std::fs::read_to_string(dir.join(base)).unwrap();
-    let p = dir.join(format!(".test_{tag}_{}.toml", std::process::id()));
-    std::fs::write(&p, edit(text)).unwrap();
+    let root = omav_tests::root();
+    let text = std::fs::read_to_string(root.join("deploy/scenarios").join(base)).unwrap();
+    let params = format!("params_dir = {:?}", root.join("deploy/params").to_str().unwrap());
+    let t = text.replace("params_dir = \"../params\"", &params);
+    assert_ne!(t, text, "{base}: params_dir is not ../params");
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+    let dir = std::env::temp_dir().join(format!("omav-test-variant-{tag}-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join(format!("{tag}.toml"));
+    std::fs::write(&p, edit(t)).unwrap();
     let r = omav_experiment::resolve(&p).map_err(|e| e.to_string());
-    std::fs::remove_file(&p).unwrap();
+    std::fs::remove_dir_all(&dir).ok();
     r
 }
 

@@ -28,30 +28,33 @@ fn hover_json_has_the_fields_and_the_same_seed_gives_the_same_figures() {
     assert_ne!(without_timing(a)["position_error_rms_m"], without_timing(c)["position_error_rms_m"]);
 }
 
-fn write_tmp(name: &str, text: &str) -> PathBuf {
-    // Beside the shipped scenarios, so their relative params_dir resolves.
-    let dir = root().join("target/test-scenarios");
-    std::fs::create_dir_all(&dir).unwrap();
-    let p = dir.join(name);
-    std::fs::write(&p, text.replace("params_dir = \"../params\"", "params_dir = \"../../deploy/params\"")).unwrap();
+/// A variant of a shipped scenario in `dir` (a temp dir: never the source tree), its
+/// `params_dir` pointing at the shipped parameters.
+fn write_tmp(dir: &TmpDir, name: &str, text: &str) -> PathBuf {
+    let p = dir.0.join(name);
+    let params = root().join("deploy/params");
+    let t = text.replace("params_dir = \"../params\"", &format!("params_dir = {:?}", params.to_str().unwrap()));
+    assert_ne!(t, text, "the scenario's params_dir is not ../params");
+    std::fs::write(&p, t).unwrap();
     p
 }
 
 #[test]
 fn a_bad_scenario_is_an_error_naming_file_and_key() {
+    let tmp = TmpDir::new("scenario");
     let hover = std::fs::read_to_string(root().join("deploy/scenarios/hover.toml")).unwrap();
-    let p = write_tmp("unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"));
+    let p = write_tmp(&tmp, "unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"));
     let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("unknown_key.toml") && o.stderr.contains("duraton"), "{}", o.stderr);
     assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
 
-    let p = write_tmp("bad_range.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = -5.0"));
+    let p = write_tmp(&tmp, "bad_range.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = -5.0"));
     let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("bad_range.toml") && o.stderr.contains("control_rate_hz"), "{}", o.stderr);
 
-    let p = write_tmp("bad_rate.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = 300.0"));
+    let p = write_tmp(&tmp, "bad_rate.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = 300.0"));
     let o = omav(&["experiment", p.to_str().unwrap()]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("control_rate_hz") && o.stderr.contains("divide"), "{}", o.stderr);
@@ -63,8 +66,8 @@ fn a_bad_scenario_is_an_error_naming_file_and_key() {
 
 #[test]
 fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
-    let log = root().join("target/test-scenarios/hover_log.mcap");
-    std::fs::create_dir_all(log.parent().unwrap()).unwrap();
+    let tmp = TmpDir::new("log");
+    let log = tmp.0.join("hover_log.mcap");
     let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "3", "--log", log.to_str().unwrap()]);
     assert_eq!(o.code, 0, "{}", o.stderr);
     let stats = check_log(&log);
@@ -144,12 +147,14 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         ("wrong type", text.replacen("type = \"SimClock\"", "type = \"SimTruth\"", 1), "type"),
         ("unknown service", text.replacen("name = \"ekf\"", "name = \"ekff\"", 1), "ekff"),
     ];
+    // In a temp dir (never the source tree), its scenario pointing at the shipped one.
+    let tmp = TmpDir::new("manifest");
+    let scenario = format!("scenario = {:?}", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
     for (what, t, key) in cases {
         assert_ne!(t, text, "{what}: the edit did not apply");
-        let p = root().join(format!("deploy/.test_manifest_{}.toml", std::process::id()));
-        std::fs::write(&p, t).unwrap();
+        let p = tmp.0.join(format!(".test_manifest_{}.toml", std::process::id()));
+        std::fs::write(&p, t.replacen("scenario = \"scenarios/hover.toml\"", &scenario, 1)).unwrap();
         let o = omav(&["up", "--lockstep", "--manifest", p.to_str().unwrap(), "--json"]);
-        std::fs::remove_file(&p).unwrap();
         assert_eq!(o.code, 2, "{what}: {}", o.stderr);
         assert!(o.stderr.contains(".test_manifest_") && o.stderr.contains(key), "{what}: {}", o.stderr);
         assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
@@ -169,8 +174,8 @@ fn payloads(log: &Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
 
 #[test]
 fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
-    let a_log = root().join("target/test-scenarios/lockstep_ref.mcap");
-    std::fs::create_dir_all(a_log.parent().unwrap()).unwrap();
+    let tmp = TmpDir::new("lockstep");
+    let a_log = tmp.0.join("lockstep_ref.mcap");
     let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "4", "--log", a_log.to_str().unwrap()]);
     assert_eq!(o.code, 0, "{}", o.stderr);
     let b = json(&omav(&["up", "--lockstep", "--scenario", "deploy/scenarios/hover.toml", "--json", "--seed", "4"]));
@@ -189,8 +194,9 @@ fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
 #[test]
 fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() {
     use std::os::unix::process::CommandExt;
-    // A real-time run of 30 s, interrupted after 4 s as a terminal's Ctrl-C would: SIGINT to
-    // the whole process group.
+    // A real-time run of 30 s, interrupted once it flies (every service up, the recorder's
+    // log past 2 s of simulated time) as a terminal's Ctrl-C would: SIGINT to the whole
+    // process group.
     let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
         .args(["up", "--duration", "30", "--json"])
         .current_dir(root())
@@ -200,11 +206,8 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
         .spawn()
         .unwrap();
     let ns = format!("up{}", child.id());
-    std::thread::sleep(Duration::from_secs(4));
-    let running = service_processes(&ns);
-    for s in ["plant", "ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "actuator-bridge", "recorder"] {
-        assert!(running.iter().any(|c| c.contains(&format!(" service {s} "))), "{s} is not running as its own process: {running:?}");
-    }
+    wait_until("every service running as its own process", Duration::from_secs(60), || set_running(&ns));
+    wait_for_log(&ns, "2 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 2.0);
     assert!(omav_runtime::signal_group(child.id(), omav_runtime::SIGINT), "the process group is gone");
     let start = Instant::now();
     let status = loop {
@@ -249,8 +252,11 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
 fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     let up = Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "12", "--json"]).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let ns = format!("up{}", up.id());
-    std::thread::sleep(Duration::from_secs(2));
-    let out = root().join(format!("target/test-scenarios/latency-{}", std::process::id()));
+    // Attach once the set is up and flying (its recorder has logged a second of it).
+    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    wait_for_log(&ns, "1 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 1.0);
+    let tmp = TmpDir::new("latency");
+    let out = tmp.0.join("latency");
     let l = json(&omav(&["latency", "--namespace", &ns, "--duration", "6", "--json", "--out", out.to_str().unwrap()]));
     let o = up.wait_with_output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

@@ -111,13 +111,15 @@ fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
     ip(&["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"]);
     ip(&["-n", &ns.0, "link", "set", "veth0", "up"]);
     ip(&["-n", &ns.0, "link", "set", "veth1", "up"]);
-    let sim = std::process::Command::new("ip")
+    let mut sim = std::process::Command::new("ip")
         .args(["netns", "exec", &ns.0, env!("CARGO_BIN_EXE_omav"), "ethercat-sim", "--interface", "veth1", "--duration", "12"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(std::time::Duration::from_millis(500));
+    // The simulated Rokubi says so once its raw socket is open on veth1.
+    let sim_err = gather_stderr(&mut sim);
+    wait_until("omav ethercat-sim on veth1", std::time::Duration::from_secs(30), || sim_err.lock().unwrap().contains("on veth1") || sim.try_wait().ok().flatten().is_some());
     let probe = root().join("tools/omav/tests/pysoem_probe.py");
     let o = std::process::Command::new("ip").args(["netns", "exec", &ns.0, "timeout", "30", "python3", probe.to_str().unwrap(), "veth0"]).output().unwrap();
     let out = String::from_utf8_lossy(&o.stdout).to_string();
@@ -135,7 +137,7 @@ fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
     let fz = v["fz"].as_f64().unwrap();
     assert!((4.4..=5.6).contains(&fz), "Fz {fz} (5 N, a 0.5 N wave)");
     let s = finish(sim, "omav ethercat-sim");
-    assert_eq!(s.code, 0, "{}", s.stderr);
+    assert_eq!(s.code, 0, "{}", sim_err.lock().unwrap());
 }
 
 #[test]

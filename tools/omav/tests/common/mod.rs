@@ -31,16 +31,21 @@ pub fn omav(args: &[&str]) -> Out {
 pub fn finish(mut child: std::process::Child, what: &str) -> Out {
     let start = Instant::now();
     // Drain the pipes on threads: a chatty child must not block on a full pipe.
-    let mut so = child.stdout.take().unwrap();
-    let mut se = child.stderr.take().unwrap();
+    // (A pipe the caller took already, e.g. to wait on a line, reads as empty.)
+    let mut so = child.stdout.take();
+    let mut se = child.stderr.take();
     let to = std::thread::spawn(move || {
         let mut s = String::new();
-        so.read_to_string(&mut s).ok();
+        if let Some(so) = so.as_mut() {
+            so.read_to_string(&mut s).ok();
+        }
         s
     });
     let te = std::thread::spawn(move || {
         let mut s = String::new();
-        se.read_to_string(&mut s).ok();
+        if let Some(se) = se.as_mut() {
+            se.read_to_string(&mut s).ok();
+        }
         s
     });
     let status = loop {
@@ -100,4 +105,92 @@ impl Drop for TmpDir {
     fn drop(&mut self) {
         std::fs::remove_dir_all(&self.0).ok();
     }
+}
+
+/// Polls `cond` until it holds (every 50 ms); panics naming `what` past `timeout`. What the
+/// tests wait on instead of a fixed sleep: a state of the set, not a number of seconds.
+pub fn wait_until(what: &str, timeout: Duration, mut cond: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !cond() {
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The services of a process set, as `omav up` spawns them from deploy/sim.toml.
+pub const SET: [&str; 9] = ["plant", "ft-driver", "imu-driver", "mocap-driver", "ekf", "trajectory", "controller", "actuator-bridge", "recorder"];
+
+/// Whether every service of the set runs in `namespace` (one process each).
+pub fn set_running(namespace: &str) -> bool {
+    let running = service_processes(namespace);
+    SET.iter().all(|s| running.iter().any(|c| c.contains(&format!(" service {s} "))))
+}
+
+/// The run directory `omav up` uses for a namespace (the same temp dir as the test's).
+pub fn run_dir(namespace: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("omav-{namespace}"))
+}
+
+/// What a (possibly still growing) MCAP of a running set shows so far: the messages read,
+/// the last simulated time on `sim/truth` (s) and since when (s) the tool has touched a
+/// workpiece without a break (None: not in contact at the last truth sample).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct Progress {
+    pub messages: u64,
+    pub sim_time_s: f64,
+    pub contact_since_s: Option<f64>,
+}
+
+/// Reads what has reached the disk of an MCAP being written (the recorder writes whole
+/// chunks; a torn last record ends the read).
+pub fn progress(log: &Path) -> Progress {
+    use omav_messages::RosType;
+    let mut p = Progress::default();
+    let Ok(bytes) = std::fs::read(log) else { return p };
+    let Ok(stream) = mcap::MessageStream::new(&bytes) else { return p };
+    for m in stream {
+        let Ok(m) = m else { break };
+        p.messages += 1;
+        if m.channel.topic.trim_start_matches('/') == omav_messages::topics::SIM_TRUTH.name {
+            if let Ok(t) = omav_messages::SimTruth::decode_cdr(&m.data) {
+                p.sim_time_s = t.header.stamp_ns as f64 * 1e-9;
+                p.contact_since_s = if t.in_contact != 0 { p.contact_since_s.or(Some(p.sim_time_s)) } else { None };
+            }
+        }
+    }
+    p
+}
+
+/// Waits until a running set's recorder has logged `what` (re-reading its MCAP only when
+/// the file grew).
+pub fn wait_for_log(namespace: &str, what: &str, timeout: Duration, mut cond: impl FnMut(&Progress) -> bool) -> Progress {
+    let log = run_dir(namespace).join("run.mcap");
+    let (mut size, mut last) = (u64::MAX, Progress::default());
+    wait_until(what, timeout, || {
+        let s = std::fs::metadata(&log).map(|m| m.len()).unwrap_or(0);
+        if s != size {
+            size = s;
+            last = progress(&log);
+        }
+        cond(&last)
+    });
+    last
+}
+
+/// Takes a spawned child's piped stderr and gathers it on a thread: the text so far, to wait
+/// on a line (then [`finish`] reads that pipe as empty).
+pub fn gather_stderr(child: &mut std::process::Child) -> std::sync::Arc<std::sync::Mutex<String>> {
+    use std::io::BufRead;
+    let text = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let se = child.stderr.take().expect("stderr piped");
+    let t = text.clone();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(se).lines() {
+            let Ok(line) = line else { break };
+            let mut g = t.lock().unwrap();
+            g.push_str(&line);
+            g.push('\n');
+        }
+    });
+    text
 }
