@@ -163,8 +163,11 @@ fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_ado
     assert_eq!(v["collisions"], 0, "{v}");
     let h = v["health"].as_array().unwrap().iter().find(|h| h["service"] == "controller").unwrap();
     assert_eq!(h["restarts"], 1, "the adopter restarts the missing controller: {v}");
-    let last = v["mode_changes"].as_array().unwrap().last().unwrap().clone();
-    assert_eq!(last["mode"], "NOMINAL", "{v}");
+    // The adopter finds the controller missing (FAILSAFE), restarts it, NOMINAL again (the
+    // set's own end may add a DEGRADED as its services stop: not asserted on).
+    let modes = v["mode_changes"].as_array().unwrap();
+    let failsafe = modes.iter().position(|m| m["mode"] == "FAILSAFE").unwrap_or_else(|| panic!("the adopter never saw the controller missing: {v}"));
+    assert!(modes[failsafe..].iter().any(|m| m["mode"] == "NOMINAL"), "never NOMINAL after the adoption: {v}");
     // With no supervisor alive, the bridge's own timeout asked the flight controller to hold
     // (safety FC_HOLD, lost CONTROL) after the controller's last command, and the set flew on
     // the flight controller until the adopter restarted the controller; no collision at any
