@@ -346,15 +346,7 @@ pub fn plant_config(res: &Resolved, seed: u64) -> PlantConfig {
     }
 }
 
-/// Plant ticks per control step.
-pub fn control_period(res: &Resolved) -> u64 {
-    (res.plant.integration.rate_hz / res.scenario.control_rate_hz).round() as u64
-}
-
-/// Plant ticks in the scenario.
-pub fn n_ticks(res: &Resolved) -> u64 {
-    (res.scenario.duration_s * res.plant.integration.rate_hz).round() as u64
-}
+pub use omav_flight::{control_period, n_ticks};
 
 /// The figures of a run, accumulated from what any observer of the topics sees: the true
 /// state every tick, and at each control step the reference (re-sampled from the task, which

@@ -347,3 +347,13 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
     }
     Ok(reference)
 }
+
+/// Plant ticks per control step.
+pub fn control_period(res: &Resolved) -> u64 {
+    (res.plant.integration.rate_hz / res.scenario.control_rate_hz).round() as u64
+}
+
+/// Plant ticks in the scenario.
+pub fn n_ticks(res: &Resolved) -> u64 {
+    (res.scenario.duration_s * res.plant.integration.rate_hz).round() as u64
+}

@@ -1,0 +1,56 @@
+//! `ekf`: `sensors/*`, `arm/joint_state` and `control/wrench` in → `estimate/state`.
+
+use crate::arm::{start_joints, ArmModel};
+use crate::scenario::Resolved;
+use omav_estimation::{EkfModel, Estimator, Meas};
+use omav_messages::*;
+use omav_models::Wrench;
+
+/// `ekf`: the estimator core with the arm's configuration and the command fed from messages.
+pub struct EkfCore {
+    pub est: Estimator,
+    arm: ArmModel,
+    /// The nominal model the filter uses now (it moves with the arm).
+    pub model: EkfModel,
+}
+
+impl EkfCore {
+    pub fn new(res: &Resolved) -> Self {
+        let arm = ArmModel::new(res, &start_joints(res));
+        let mp = arm.mass();
+        let model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm.cfg.tip_b, ft_pos_b: arm.arm.ft_pos_b };
+        let mut gains = vec![res.estimation.momentum.gain_per_s];
+        gains.extend_from_slice(&res.scenario.estimator.momentum_sweep_per_s);
+        let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
+        let est = Estimator::new(model, res.estimation.ekf.clone(), res.estimation.input.lag_s, res.estimation.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, &gains);
+        Self { est, arm, model }
+    }
+
+    pub fn push(&mut self, m: Meas) {
+        self.est.push(m);
+    }
+
+    /// One control step: predict to `now_ns` and apply what was pushed.
+    pub fn step(&mut self, now_ns: u64) -> Option<EstimateState> {
+        self.est.step(now_ns)
+    }
+
+    /// The arm moved: tool lever, arm COG and the whole vehicle's mass properties follow.
+    pub fn on_joint_state(&mut self, js: &ArmJointState) {
+        if self.arm.update(js) {
+            let mp = self.arm.mass();
+            let c = &self.arm.cfg;
+            self.model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: c.tip_b, ft_pos_b: self.arm.arm.ft_pos_b };
+            self.est.set_arm(c.tip_b, c.cog_b, mp.mass_kg, mp.inertia_cog, mp.cog_b);
+        }
+    }
+
+    /// The command the controller sent: the models' input. The calibration's thrust scale
+    /// acts on the command (the allocation is asked for w / scale), so the estimator's input
+    /// is that command, which its model scales back to w.
+    pub fn on_wrench(&mut self, cw: &ControlWrench) {
+        let w = Wrench::new(cw.force_b_n[0], cw.force_b_n[1], cw.force_b_n[2], cw.torque_b_nm[0], cw.torque_b_nm[1], cw.torque_b_nm[2]);
+        let s = self.est.thrust_scale();
+        self.est.set_input(&(w / s));
+    }
+}
