@@ -11,7 +11,7 @@ pub mod shell;
 mod lockstep;
 mod realtime;
 
-use omav_experiment::Resolved;
+use omav_flight::Resolved;
 use omav_kit::{ServiceArgs, ServiceError};
 use omav_runtime::LoopEnd;
 

@@ -1,8 +1,8 @@
 //! Lockstep: one frame per wrench (the `hw/actuators` frame first: the plant takes the
 //! command's arrival as "everything is in"), ending at the scenario's last control tick.
 
-use omav_experiment::flight::BridgeCore;
-use omav_experiment::{control_period, n_ticks, Resolved};
+use omav_flight::BridgeCore;
+use omav_flight::{control_period, n_ticks, Resolved};
 use omav_kit::{counters, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_runtime::{run_loop, LoopEnd};

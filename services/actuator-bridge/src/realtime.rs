@@ -4,8 +4,8 @@
 //! controller, with an arming or failsafe command at each change of what is asked.
 
 use crate::shell::Watchdog;
-use omav_experiment::flight::BridgeCore;
-use omav_experiment::Resolved;
+use omav_flight::BridgeCore;
+use omav_flight::Resolved;
 use omav_kit::wire::{bind_local, wait_addr, MavEndpoint, COMP_BRIDGE, FC_MAVLINK};
 use omav_kit::{counters, drain, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;

@@ -1,8 +1,8 @@
 //! Lockstep: a control tick is stepped once the EKF has acknowledged its step of that tick
 //! and the tick's setpoint is in; the estimate, truth and joints are the newest.
 
-use omav_experiment::flight::ControllerCore;
-use omav_experiment::{control_period, n_ticks, Resolved};
+use omav_flight::ControllerCore;
+use omav_flight::{control_period, n_ticks, Resolved};
 use omav_kit::{drain, open, Acks, Out, Ready, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::*;

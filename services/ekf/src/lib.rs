@@ -11,8 +11,8 @@ pub mod shell;
 mod lockstep;
 mod realtime;
 
-use omav_experiment::flight::EkfCore;
-use omav_experiment::Resolved;
+use omav_flight::EkfCore;
+use omav_flight::Resolved;
 use omav_kit::{counters, ServiceArgs, ServiceError, Service};
 use omav_runtime::LoopEnd;
 

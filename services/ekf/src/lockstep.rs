@@ -2,8 +2,8 @@
 
 use crate::shell::{Lockstep, TickIo};
 use omav_estimation::Meas;
-use omav_experiment::flight::EkfCore;
-use omav_experiment::{control_period, n_ticks, Resolved};
+use omav_flight::EkfCore;
+use omav_flight::{control_period, n_ticks, Resolved};
 use omav_kit::{drain, open, Acks, Out, Ready, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::*;

@@ -3,8 +3,8 @@
 
 use crate::shell::{CalibrationStore, FtWait};
 use omav_estimation::Meas;
-use omav_experiment::flight::EkfCore;
-use omav_experiment::{control_period, Resolved};
+use omav_flight::EkfCore;
+use omav_flight::{control_period, Resolved};
 use omav_kit::{drain, open, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_runtime::{monotonic_ns, run_loop, LoopEnd};

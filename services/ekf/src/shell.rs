@@ -2,7 +2,7 @@
 
 use omav_estimation::service::Calibration;
 use omav_estimation::Meas;
-use omav_experiment::flight::EkfCore;
+use omav_flight::EkfCore;
 use omav_messages::{ArmJointState, ControlWrench, EstimateState, SimClock};
 use std::path::PathBuf;
 

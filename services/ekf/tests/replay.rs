@@ -5,7 +5,7 @@
 //! in-process run recorded.
 
 use omav_estimation::Meas;
-use omav_experiment::flight::EkfCore;
+use omav_flight::EkfCore;
 use omav_messages::topics::{self as t, Topic};
 use omav_messages::*;
 use omav_svc_ekf::shell::{Lockstep, TickIo};

@@ -7,7 +7,7 @@ pub mod master;
 pub mod shell;
 mod rokubi;
 
-use omav_experiment::Resolved;
+use omav_flight::Resolved;
 use omav_kit::{driver, ServiceArgs, ServiceError};
 use omav_runtime::LoopEnd;
 

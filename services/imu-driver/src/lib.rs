@@ -4,7 +4,7 @@
 
 mod fc_link;
 
-use omav_experiment::Resolved;
+use omav_flight::Resolved;
 use omav_kit::{driver, ServiceArgs, ServiceError};
 use omav_runtime::LoopEnd;
 

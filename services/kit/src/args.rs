@@ -57,6 +57,6 @@ pub struct ServiceArgs {
 }
 
 /// Simulated time of a plant tick, computed as the plant computes it (1 / rate per tick).
-pub fn tick_time(res: &omav_experiment::Resolved, tick: u64) -> f64 {
+pub fn tick_time(res: &omav_flight::Resolved, tick: u64) -> f64 {
     tick as f64 * (1.0 / res.plant.integration.rate_hz)
 }

@@ -72,7 +72,7 @@ pub fn feed<C: DriverCore>(core: &mut C, out: &mut Out<C::Sample>, raw: &C::Raw,
 /// A driver on its `hw/*` topic. Lockstep: every frame of tick k was sent before its clock,
 /// so the frames are stepped when the clock arrives, then the tick is acknowledged. Real
 /// time: each frame as it arrives, stamped no earlier than the newest clock.
-pub fn run_topic<C: DriverCore>(res: &omav_experiment::Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+pub fn run_topic<C: DriverCore>(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = C::SERVICE.name();
     let (p, wake) = open(args, me)?;
     let mut core = C::default();
@@ -81,7 +81,7 @@ pub fn run_topic<C: DriverCore>(res: &omav_experiment::Resolved, args: &ServiceA
     let mut out = Out::new(&p, &C::SAMPLE, &TOPIC_QOS, args.lockstep, me)?;
     let mut acks = Acks::new(&p, C::SERVICE.id(), me)?;
     let mut ready = Ready::default();
-    let n = omav_experiment::n_ticks(res);
+    let n = omav_flight::n_ticks(res);
     let (mut rejections, mut last_tick, mut now) = (0u64, None, 0u64);
     let lockstep = args.lockstep;
     let end = run_loop(&wake, IDLE_INTERVAL, || {

@@ -10,10 +10,10 @@ pub enum ServiceError {
     /// A port could not be built or used.
     #[error(transparent)]
     Runtime(#[from] omav_runtime::RuntimeError),
-    #[error("plant: {0}")]
-    Plant(#[from] omav_plant::PlantError),
-    #[error("log: {0}")]
-    Log(#[from] omav_log::LogError),
+    /// A service's own core failed (the plant's model, the recorder's MCAP writer): the
+    /// service's name and the core's error value.
+    #[error("{service}: {source}")]
+    Core { service: &'static str, source: Box<dyn std::error::Error + Send + Sync> },
     #[error(transparent)]
     Io(#[from] std::io::Error),
     /// A file the service needs (its path) could not be read or written.
@@ -35,4 +35,11 @@ pub enum ServiceError {
     /// End-of-run counters could not be written or read back.
     #[error(transparent)]
     Counters(#[from] crate::counters::CounterError),
+}
+
+impl ServiceError {
+    /// A core's error, kept as its value.
+    pub fn core(service: Service, e: impl std::error::Error + Send + Sync + 'static) -> Self {
+        ServiceError::Core { service: service.name(), source: Box::new(e) }
+    }
 }

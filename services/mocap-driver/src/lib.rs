@@ -5,7 +5,7 @@
 pub mod shell;
 mod motive;
 
-use omav_experiment::Resolved;
+use omav_flight::Resolved;
 use omav_kit::{driver, ServiceArgs, ServiceError};
 use omav_runtime::LoopEnd;
 

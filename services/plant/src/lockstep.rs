@@ -13,7 +13,7 @@ use omav_runtime::{run_loop, LoopEnd};
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::Plant.name();
     let (p, wake) = open(args, me)?;
-    let mut plant = Plant::new(&plant_config(res, args.seed))?;
+    let mut plant = Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(Service::Plant, e))?;
     assert_eq!(plant.dt_s(), 1.0 / res.plant.integration.rate_hz, "the services compute tick times as the plant does");
     let mut o_clock = Out::new(&p, &t::SIM_CLOCK, &TOPIC_QOS, true, me)?;
     let mut o_ft = Out::new(&p, &t::HW_FT, &TOPIC_QOS, true, me)?;

@@ -114,7 +114,7 @@ fn fly(plant: &mut Plant, h: &HwActuators, hist: &mut omav_kit::histogram::Histo
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::Plant.name();
     let (p, wake) = open(args, me)?;
-    let mut plant = Plant::new(&plant_config(res, args.seed))?;
+    let mut plant = Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(Service::Plant, e))?;
     let mut o_clock = Out::new(&p, &t::SIM_CLOCK, &TOPIC_QOS, false, me)?;
     let mut o_ft = Out::new(&p, &t::HW_FT, &TOPIC_QOS, false, me)?;
     let mut o_imu = Out::new(&p, &t::HW_IMU, &TOPIC_QOS, false, me)?;

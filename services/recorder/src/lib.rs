@@ -17,9 +17,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let path = if args.restart == 0 { args.run_dir.join("run.mcap") } else { args.run_dir.join(format!("run.{}.mcap", args.restart)) };
     // A new file only, never through a symlink: a planted file or link at the path is refused.
     let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&path).map_err(|source| ServiceError::File { path: path.clone(), source })?;
-    let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f))?;
+    let log_err = |e: omav_log::LogError| ServiceError::core(Service::Recorder, e);
+    let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f)).map_err(log_err)?;
     for (name, pairs) in omav_experiment::run_metadata(res, args.seed, "process set") {
-        mcap.metadata(&name, pairs)?;
+        mcap.metadata(&name, pairs).map_err(log_err)?;
     }
     macro_rules! sub {
         ($c:expr, $ty:ty) => {
@@ -47,7 +48,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut s_truth = sub!(t::SIM_TRUTH, SimTruth);
     let mut acks = Acks::new(&p, Service::Recorder.id(), me)?;
     let mut ready = Ready::default();
-    let mut log_err = None;
+    let mut first_err = None;
     let mut pending_ack: Option<u64> = None;
     let mut body = |mcap: &mut omav_log::McapLog<_>| -> Result<bool, omav_runtime::RuntimeError> {
         ready.poke(&mut acks)?;
@@ -55,7 +56,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             ($s:expr, $topic:expr) => {
                 drain(&mut $s, |m| {
                     if let Err(e) = mcap.log(&$topic, &m) {
-                        log_err.get_or_insert(e);
+                        first_err.get_or_insert(e);
                     }
                 })?;
             };
@@ -80,7 +81,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         // The clock last: everything of its tick was sent before it.
         drain(&mut s_clock, |c| {
             if let Err(e) = mcap.log(&t::SIM_CLOCK, &c) {
-                log_err.get_or_insert(e);
+                first_err.get_or_insert(e);
             }
             pending_ack = Some(c.tick);
         })?;
@@ -93,9 +94,9 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let end = run_loop(&wake, IDLE_INTERVAL, || body(&mut mcap))?;
     // Whatever arrived after the last wake.
     body(&mut mcap)?;
-    if let Some(e) = log_err {
-        return Err(e.into());
+    if let Some(e) = first_err {
+        return Err(log_err(e));
     }
-    mcap.finish()?;
+    mcap.finish().map_err(log_err)?;
     Ok(end)
 }

@@ -14,7 +14,7 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
     let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
     let wake = p.wake_listener(me)?;
-    let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(ServiceError::Plant)?;
+    let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(omav_kit::Service::Plant, e))?;
     let mut metrics = Metrics::new(res, args.seed, &plant);
     let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
     let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
@@ -111,7 +111,7 @@ pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)
     let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
     let wake = p.wake_listener(me)?;
-    let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(ServiceError::Plant)?;
+    let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(omav_kit::Service::Plant, e))?;
     let mut metrics = Metrics::new(res, args.seed, &plant);
     let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
     let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;

@@ -3,8 +3,8 @@
 //! arithmetic; both clock modes run the same loop: lockstep also acknowledges each control
 //! tick and ends with the scenario, real time passes the clock's origin on.
 
-use omav_experiment::flight::TrajectoryCore;
-use omav_experiment::{control_period, n_ticks, Resolved};
+use omav_flight::TrajectoryCore;
+use omav_flight::{control_period, n_ticks, Resolved};
 use omav_kit::{open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::ArmCommand;

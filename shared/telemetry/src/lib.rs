@@ -167,17 +167,22 @@ impl LogGuard {
     }
 }
 
-/// Builds the level filter from `RUST_LOG` (`None` or empty: `info`). A value that does not parse
-/// is ignored rather than fatal (a typo in a debug setting must not keep a flight service from
-/// starting): the filter is then `info` and the second value is the warning to log once the
-/// subscriber is up.
+/// The filter when `RUST_LOG` is unset or unreadable.
+pub const DEFAULT_DIRECTIVES: &str = "info,iceoryx2=error";
+
+/// Builds the level filter from `RUST_LOG` (`None` or empty: [`DEFAULT_DIRECTIVES`]). A value
+/// that does not parse is ignored rather than fatal (a typo in a debug setting must not keep a
+/// flight service from starting): the filter is then the default and the second value is the
+/// warning to log once the subscriber is up.
 pub fn filter_from(rust_log: Option<&str>) -> (EnvFilter, Option<String>) {
     let builder = EnvFilter::builder().with_default_directive(LevelFilter::INFO.into());
     match rust_log.map(str::trim).filter(|s| !s.is_empty()) {
-        None => (builder.parse_lossy(""), None),
+        // iceoryx2 warns at every start that it has no config file (every limit is set in
+        // code): expected, so its own log is shown from errors up unless RUST_LOG says more.
+        None => (builder.parse_lossy(DEFAULT_DIRECTIVES), None),
         Some(s) => match builder.parse(s) {
             Ok(f) => (f, None),
-            Err(e) => (builder.parse_lossy(""), Some(format!("RUST_LOG={s:?} ignored ({e}); logging at info"))),
+            Err(e) => (builder.parse_lossy(DEFAULT_DIRECTIVES), Some(format!("RUST_LOG={s:?} ignored ({e}); logging at {DEFAULT_DIRECTIVES}"))),
         },
     }
 }

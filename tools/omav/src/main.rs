@@ -93,6 +93,14 @@ enum Cmd {
         #[arg(long, requires = "namespace")]
         adopt_if_running: bool,
     },
+    /// Print a set's logs (every service's, merged by time; or one service's), from its run
+    /// directory: a running set's or a finished one's.
+    Logs {
+        /// The set's namespace (`omav up` prints it).
+        namespace: String,
+        #[arg(long)]
+        service: Option<String>,
+    },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
     /// Run the simulated Rokubi EtherCAT SubDevice on a network interface (a raw socket; needs
@@ -285,7 +293,11 @@ fn experiment(scenario: &Path, seed: u64, json: bool, log: Option<&Path>) -> Res
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    omav_runtime::quiet_logs();
+    // The services and the supervisor log through omav-telemetry, which routes iceoryx2's log
+    // too (installed before any iceoryx2 node); every other command keeps iceoryx2 to errors.
+    if !matches!(cli.cmd, Cmd::Service { .. } | Cmd::Up { .. }) {
+        omav_runtime::quiet_logs();
+    }
     let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
@@ -293,6 +305,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
+        Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);

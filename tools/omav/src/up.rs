@@ -201,8 +201,10 @@ pub fn up(o: &UpOptions) -> Result<()> {
     if adoption.is_none() && !supervisor::find_services(Some(&namespace)).unwrap_or_default().is_empty() {
         bail!("a set `{namespace}` is running already: `omav up --adopt {namespace}` takes it over");
     }
-    let run_dir = adoption.as_ref().map(|a| a.run_dir.clone()).unwrap_or_else(|| std::env::temp_dir().join(format!("omav-{namespace}")));
+    let run_dir = adoption.as_ref().map(|a| a.run_dir.clone()).unwrap_or_else(|| run_dir_of(&namespace));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    let log = omav_telemetry::LogOptions { service: "supervisor".into(), namespace: namespace.clone(), pid: std::process::id(), restart: 0, format: omav_telemetry::Format::Auto, file: Some(run_dir.join("supervisor.log")) };
+    let _log = omav_telemetry::init(&log)?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
     let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source, ethercat_interface: None };
@@ -480,13 +482,24 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
 
 /// `omav service NAME`: one service in this process (what the supervisor execs).
 pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) -> Result<()> {
-    for line in omav_runtime::apply_rt(knobs) {
-        eprintln!("{name}: {line}");
-    }
     let service = Service::from_name(name)?;
+    let log = omav_telemetry::LogOptions { service: name.to_string(), namespace: args.namespace.clone(), pid: std::process::id(), restart: args.restart, format: omav_telemetry::Format::Auto, file: Some(args.run_dir.join(format!("{name}.log"))) };
+    let _log = omav_telemetry::init(&log)?;
+    tracing::info!(lockstep = args.lockstep, source = args.source.name(), "service starting");
+    for line in omav_runtime::apply_rt(knobs) {
+        tracing::warn!("{line}");
+    }
     let res = omav_experiment::resolve(&args.scenario).with_context(|| format!("service {name}"))?;
-    run_service(service, &res, args).with_context(|| format!("service {name}"))?;
-    Ok(())
+    match run_service(service, &res, args) {
+        Ok(end) => {
+            tracing::info!(end = ?end, "service ended");
+            Ok(())
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "service failed");
+            Err(e).with_context(|| format!("service {name}"))
+        }
+    }
 }
 
 /// Runs one service until its work is done or a signal stops it. Every service of the
@@ -503,6 +516,23 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
         Service::ActuatorBridge => omav_svc_actuator_bridge::run(res, args),
         Service::Recorder => omav_svc_recorder::run(res, args),
     }
+}
+
+/// The run directory of a namespace's set.
+fn run_dir_of(namespace: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("omav-{namespace}"))
+}
+
+/// `omav logs NAMESPACE [--service S]`: the set's logs, merged by time.
+pub fn logs(namespace: &str, service: Option<&str>) -> Result<()> {
+    if let Some(s) = service {
+        anyhow::ensure!(s == "supervisor" || Service::from_name(s).is_ok(), "no service `{s}` (there are: supervisor, {})", Service::names());
+    }
+    let dir = run_dir_of(namespace);
+    anyhow::ensure!(dir.is_dir(), "no run directory {} for the set `{namespace}`", dir.display());
+    let mut out = std::io::stdout().lock();
+    omav_telemetry::read_logs(&dir, service, &mut out)?;
+    Ok(())
 }
 
 /// `omav fault kill|term|stop|cont|delay SERVICE`: a signal to one service of a running set
