@@ -14,7 +14,6 @@ pub mod counters;
 pub mod driver;
 pub mod error;
 pub mod files;
-pub mod histogram;
 pub mod manifest;
 pub mod ports;
 pub mod registry;

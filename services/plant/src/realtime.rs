@@ -61,7 +61,7 @@ impl Wire {
     }
 
     /// Answers the requests and frames that arrived; applies the actuator frames.
-    fn serve(&mut self, links: &WireLinks, plant: &mut Plant, hist: &mut omav_kit::histogram::Histogram) -> Result<(), RuntimeError> {
+    fn serve(&mut self, links: &WireLinks, plant: &mut Plant, hist: &mut omav_runtime::Histogram) -> Result<(), RuntimeError> {
         self.natnet.serve()?;
         if let Some(l) = &links.ecat_udp {
             self.ecat.serve(l)?;
@@ -104,7 +104,7 @@ impl Wire {
 
 /// Applies an actuator frame; armed frames the flight controller flies are timed (before the
 /// estimator runs there is no sample behind them, and a failsafe frame answers no sample).
-fn fly(plant: &mut Plant, h: &HwActuators, hist: &mut omav_kit::histogram::Histogram) {
+fn fly(plant: &mut Plant, h: &HwActuators, hist: &mut omav_runtime::Histogram) {
     if h.armed == 1 && h.fc_mode == fc::OFFBOARD {
         hist.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
     }
@@ -134,7 +134,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let schedule = res.scenario.virtual_disturbance.clone();
     let all_ready = [ServiceId::FtDriver, ServiceId::ImuDriver, ServiceId::MocapDriver, ServiceId::Ekf, ServiceId::Trajectory, ServiceId::Controller, ServiceId::Bridge, ServiceId::Recorder, ServiceId::Collector].iter().fold(0, |a, s| a | s.bit());
     let mut ready = 0u32;
-    let mut hist = omav_kit::histogram::Histogram::new();
+    let mut hist = omav_runtime::Histogram::new();
     let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);
     let mut arm_rejections = 0u64;
     let mut sp_last: Option<ReferenceSetpoint> = None;

@@ -85,7 +85,7 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
 pub struct RtFigures {
     /// Per hop (µs): ekf = its estimate after the tick's clock; controller = its wrench after
     /// the estimate; bridge = its command after the wrench.
-    pub hops: [(&'static str, omav_kit::histogram::Histogram); 3],
+    pub hops: [(&'static str, omav_runtime::Histogram); 3],
     /// Per topic: gaps between two samples longer than the manifest's deadline.
     pub deadline_misses: Vec<(String, u64)>,
 }

@@ -4,7 +4,7 @@
 //! (tick clock → estimate → wrench → command, matched by stamp), and the gaps over each
 //! watched topic's deadline. It publishes nothing; it is woken like any consumer.
 
-use omav_kit::histogram::Histogram;
+use omav_runtime::Histogram;
 use omav_kit::{drain, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_runtime::{monotonic_ns, run_loop, Ports};

@@ -14,11 +14,16 @@ pub struct LatencyOptions {
     pub nice: i8,
 }
 
-fn histogram_line(label: &str, color: &'static str, h: &omav_kit::histogram::Histogram) -> svg::Line {
-    // Density per 10 µs bin, as a fraction of the samples, so the hops compare.
-    let b = h.buckets();
+fn histogram_line(label: &str, color: &'static str, h: &omav_runtime::Histogram) -> svg::Line {
+    // Density per 10 µs bin, as a fraction of the samples, so the hops compare (up to the
+    // largest sample: the histogram is exact to 0.1 % at any size).
     let n = h.n().max(1) as f64;
-    let points = b.chunks(10).enumerate().map(|(i, c)| ((i * 10) as f64 + 5.0, c.iter().map(|x| *x as f64).sum::<f64>() / n)).collect();
+    let bins = (h.max_us() / 10 + 1).min(100_000) as usize;
+    let mut counts = vec![0u64; bins];
+    for (v, c) in h.iter_recorded() {
+        counts[((v / 10) as usize).min(bins - 1)] += c;
+    }
+    let points = counts.iter().enumerate().map(|(i, c)| ((i * 10) as f64 + 5.0, *c as f64 / n)).collect();
     svg::Line { label: label.to_string(), color, dash: None, width: 1.6, points }
 }
 
