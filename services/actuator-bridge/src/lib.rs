@@ -7,9 +7,9 @@
 //! - `lockstep`: one frame per wrench, ending at the scenario's last control tick.
 //! - `realtime`: the watchdog around `step_guarded` and `timeout`.
 
-pub mod shell;
 mod lockstep;
 mod realtime;
+pub mod shell;
 
 use omav_flight::Resolved;
 use omav_kit::{ServiceArgs, ServiceError};

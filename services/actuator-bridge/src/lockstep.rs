@@ -39,4 +39,3 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     counters::write(args, Service::ActuatorBridge, &counters::Bridge { rejections: core.rejections, mavlink: None })?;
     Ok(end)
 }
-

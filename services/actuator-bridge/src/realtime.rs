@@ -21,7 +21,12 @@ pub const WATCH_INTERVAL: core::time::Duration = core::time::Duration::from_mill
 enum Sink {
     Topic(Out<HwActuators>),
     /// The flight controller's MAVLink end, and the (armed, mode) last asked of it.
-    Mavlink { link: UdpLink, fc: SocketAddr, mav: MavEndpoint, asked: (u8, u8) },
+    Mavlink {
+        link: UdpLink,
+        fc: SocketAddr,
+        mav: MavEndpoint,
+        asked: (u8, u8),
+    },
 }
 
 impl Sink {

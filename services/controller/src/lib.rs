@@ -6,9 +6,9 @@
 //! - `lockstep`: steps each control tick once the EKF has stepped it and its setpoint is in.
 //! - `realtime`: steps on each estimate, and on its own when the estimate is lost.
 
-pub mod shell;
 mod lockstep;
 mod realtime;
+pub mod shell;
 
 use omav_flight::Resolved;
 use omav_kit::{ServiceArgs, ServiceError};

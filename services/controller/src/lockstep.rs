@@ -65,4 +65,3 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     })?;
     Ok(end)
 }
-

@@ -3,8 +3,8 @@
 //! is lost. The loop also wakes every [`WATCH_INTERVAL`] to notice a silence.
 
 use crate::shell::{Inputs, Trigger, ESTIMATE_TIMEOUT_NS, SETPOINT_TIMEOUT_NS};
-use omav_flight::{ControllerCore, Freshness};
 use omav_flight::Resolved;
+use omav_flight::{ControllerCore, Freshness};
 use omav_kit::{drain, open, Acks, Out, Ready, Service, ServiceArgs, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{lost, EstimateState, ReferenceSetpoint, SimTruth};

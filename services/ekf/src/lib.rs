@@ -7,13 +7,13 @@
 //! - `lockstep`: the tick-by-tick driver whose order equals `omav experiment`'s.
 //! - `realtime`: steps on each control clock once its FT sample is in.
 
-pub mod shell;
 mod lockstep;
 mod realtime;
+pub mod shell;
 
 use omav_flight::EkfCore;
 use omav_flight::Resolved;
-use omav_kit::{counters, ServiceArgs, ServiceError, Service};
+use omav_kit::{counters, Service, ServiceArgs, ServiceError};
 use omav_runtime::LoopEnd;
 
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {

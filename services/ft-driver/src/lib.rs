@@ -4,8 +4,8 @@
 //! accounts for.
 
 pub mod master;
-pub mod shell;
 mod rokubi;
+pub mod shell;
 
 use omav_flight::Resolved;
 use omav_kit::{driver, ServiceArgs, ServiceError};

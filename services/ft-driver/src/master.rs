@@ -49,10 +49,11 @@ pub enum Cycle {
     Op { vendor: u32, product: u32, serial: u32, rate_hz: i16, tare: [f32; 6] },
     /// A cycle's TxPDO with its working counter.
     Data { reading: Reading, wkc: u16 },
-    /// A cycle that failed (timeout: a lost frame; or another ethercrab error).
-    Lost,
-    /// Bring-up failed; the reason is in the string's code (see the driver's counters).
-    Failed(&'static str),
+    /// A cycle that failed: ethercrab's error (a timeout is a lost frame), or none when the
+    /// process image came back the wrong size.
+    Lost(Option<ethercrab::error::Error>),
+    /// Bring-up failed at this stage, with ethercrab's error where it gave one.
+    Failed { stage: &'static str, error: Option<ethercrab::error::Error> },
 }
 
 /// Where the MainDevice's frames go.
@@ -81,15 +82,16 @@ pub fn start(transport: Transport) -> std::io::Result<Receiver<Cycle>> {
 
 fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
     let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
-        let _ = out.send(Cycle::Failed("the PDU storage was split twice"));
+        let _ = out.send(Cycle::Failed { stage: "the PDU storage was split twice", error: None });
         return;
     };
     let md = MainDevice::new(pdu_loop, Timeouts::default(), MainDeviceConfig { dc_static_sync_iterations: 0, ..MainDeviceConfig::default() });
     if let Transport::Interface(iface) = &transport {
         let task = match ethercrab::std::tx_rx_task(iface, tx, rx) {
             Ok(t) => t,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("cannot open the EtherCAT interface (raw socket: CAP_NET_RAW?)"));
+            Err(e) => {
+                tracing::error!(interface = %iface, error = %e, "cannot open the EtherCAT interface");
+                let _ = out.send(Cycle::Failed { stage: "cannot open the EtherCAT interface (raw socket: CAP_NET_RAW?)", error: None });
                 return;
             }
         };
@@ -99,7 +101,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
         return;
     }
     let Some(Ok(sock)) = sock.map(async_io::Async::new) else {
-        let _ = out.send(Cycle::Failed("the UDP socket could not be made async"));
+        let _ = out.send(Cycle::Failed { stage: "the UDP socket could not be made async", error: None });
         return;
     };
     let send = futures_lite::future::poll_fn(|cx| {
@@ -131,14 +133,15 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
         // tried again every half second, for INIT_ATTEMPTS.
         let mut attempt = 0;
         let group = loop {
-            match md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await {
+            let r = md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await;
+            match r {
                 Ok(g) if g.len() > 0 => break g,
                 _ if attempt + 1 < INIT_ATTEMPTS => {
                     attempt += 1;
                     async_io::Timer::after(std::time::Duration::from_millis(500)).await;
                 }
-                _ => {
-                    let _ = out.send(Cycle::Failed("discovery and PRE-OP failed"));
+                r => {
+                    let _ = out.send(Cycle::Failed { stage: "discovery and PRE-OP failed", error: r.err() });
                     return;
                 }
             }
@@ -156,21 +159,21 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                 };
                 match cfg.await {
                     Ok(rate) => ((i.vendor_id, i.product_id, i.serial), rate),
-                    Err(_) => {
-                        let _ = out.send(Cycle::Failed("the filter SDOs were refused"));
+                    Err(e) => {
+                        let _ = out.send(Cycle::Failed { stage: "the filter SDOs were refused", error: Some(e) });
                         return;
                     }
                 }
             }
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("no SubDevice found"));
+            Err(e) => {
+                let _ = out.send(Cycle::Failed { stage: "no SubDevice found", error: Some(e) });
                 return;
             }
         };
         let group = match group.into_op(&md).await {
             Ok(g) => g,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("SAFE-OP or OP refused"));
+            Err(e) => {
+                let _ = out.send(Cycle::Failed { stage: "SAFE-OP or OP refused", error: Some(e) });
                 return;
             }
         };
@@ -198,30 +201,30 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
         let tare: [f32; 6] = core::array::from_fn(|k| -(sum[k] / n as f64) as f32);
         let group = match group.into_safe_op(&md).await {
             Ok(g) => g,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("OP to SAFE-OP for the tare refused"));
+            Err(e) => {
+                let _ = out.send(Cycle::Failed { stage: "OP to SAFE-OP for the tare refused", error: Some(e) });
                 return;
             }
         };
         let group = match group.into_pre_op(&md).await {
             Ok(g) => g,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("SAFE-OP to PRE-OP for the tare refused"));
+            Err(e) => {
+                let _ = out.send(Cycle::Failed { stage: "SAFE-OP to PRE-OP for the tare refused", error: Some(e) });
                 return;
             }
         };
         if let Ok(sd) = group.subdevice(&md, 0) {
             for (k, v) in tare.iter().enumerate() {
-                if sd.sdo_write(0x8000, k as u8 + 1, *v).await.is_err() {
-                    let _ = out.send(Cycle::Failed("the tare SDOs were refused"));
+                if let Err(e) = sd.sdo_write(0x8000, k as u8 + 1, *v).await {
+                    let _ = out.send(Cycle::Failed { stage: "the tare SDOs were refused", error: Some(e) });
                     return;
                 }
             }
         }
         let group = match group.into_op(&md).await {
             Ok(g) => g,
-            Err(_) => {
-                let _ = out.send(Cycle::Failed("back to OP after the tare refused"));
+            Err(e) => {
+                let _ = out.send(Cycle::Failed { stage: "back to OP after the tare refused", error: Some(e) });
                 return;
             }
         };
@@ -237,12 +240,12 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                         if i.len() == TXPDO_BYTES {
                             Cycle::Data { reading: Reading::decode(i.try_into().expect("77 bytes")), wkc: r.working_counter }
                         } else {
-                            Cycle::Lost
+                            Cycle::Lost(None)
                         }
                     }
-                    Err(_) => Cycle::Lost,
+                    Err(e) => Cycle::Lost(Some(e)),
                 },
-                Err(_) => Cycle::Lost,
+                Err(e) => Cycle::Lost(Some(e)),
             };
             // A full queue drops this cycle (the driver's loop is behind); a closed one ends it.
             if let Err(std::sync::mpsc::TrySendError::Disconnected(_)) = out.try_send(c) {

@@ -6,7 +6,7 @@
 use crate::master::{self, Transport};
 use crate::shell::CycleBook;
 use omav_kit::wire::{wait_addr, ETHERCAT};
-use omav_kit::{counters, driver, drain, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{link, Header, HwFt};
 use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
@@ -25,7 +25,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     };
     let cycles = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
-    let (mut book, mut now, mut rejections) = (CycleBook::default(), 0u64, 0u64);
+    let (mut book, mut now, mut rejections) = (CycleBook::default(), 0u64, driver::Rejections::new(Service::FtDriver));
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_clock, |c| {
@@ -40,11 +40,17 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         if let Some(r) = book.take_for_tick(now) {
             let d = |v: &[f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
             let origin = monotonic_ns();
-            let hw = HwFt { header: Header { seq: 0, stamp_ns: now, origin_ns: origin, publish_ns: origin }, force_s_n: d(&r.force_n), torque_s_nm: d(&r.torque_nm), status: r.warnings_errors_fatals, saturated: (r.force_torque_saturated != 0) as u8 };
+            let hw = HwFt {
+                header: Header { seq: 0, stamp_ns: now, origin_ns: origin, publish_ns: origin },
+                force_s_n: d(&r.force_n),
+                torque_s_nm: d(&r.torque_nm),
+                status: r.warnings_errors_fatals,
+                saturated: (r.force_torque_saturated != 0) as u8,
+            };
             driver::feed(&mut core, &mut out, &hw, now, Some(origin), &mut rejections)?;
         }
         Ok(true)
     })?;
-    counters::write(args, Service::FtDriver, &counters::Driver { rejections, ethercat: Some(book.c), ..Default::default() })?;
+    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(book.c), ..Default::default() })?;
     Ok(end)
 }

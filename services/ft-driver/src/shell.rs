@@ -32,8 +32,20 @@ impl CycleBook {
                     self.newest = Some(reading);
                 }
             }
-            Cycle::Lost => self.c.lost += 1,
-            Cycle::Failed(why) => self.c.failed = Some(why.to_string()),
+            Cycle::Lost(e) => {
+                self.c.lost += 1;
+                if let Some(e) = e {
+                    self.c.last_error = Some(e.to_string());
+                }
+            }
+            Cycle::Failed { stage, error } => {
+                let why = match error {
+                    Some(e) => format!("{stage}: {e}"),
+                    None => stage.to_string(),
+                };
+                tracing::error!(service = "ft-driver", "EtherCAT: {why}");
+                self.c.failed = Some(why);
+            }
         }
     }
 
@@ -79,9 +91,10 @@ mod tests {
         assert_eq!(b.state(), link::UP);
         b.on_cycle(data(1.0, 2, 0));
         b.on_cycle(data(2.0, EXPECTED_WKC, 1)); // ADC saturated
-        b.on_cycle(Cycle::Lost);
+        b.on_cycle(Cycle::Lost(Some(ethercrab::error::Error::Timeout(ethercrab::error::TimeoutError::Pdu))));
         assert_eq!(b.take_for_tick(1_000_000), None, "no valid reading this tick");
         assert_eq!((b.c.cycles, b.c.wkc_errors, b.c.sensor_errors, b.c.lost), (2, 1, 1, 1));
+        assert!(b.c.last_error.as_deref().is_some_and(|e| !e.is_empty()), "ethercrab's error is kept: {:?}", b.c.last_error);
     }
 
     #[test]
@@ -98,8 +111,8 @@ mod tests {
     #[test]
     fn a_failed_bring_up_is_down() {
         let mut b = CycleBook::default();
-        b.on_cycle(Cycle::Failed("no SubDevice"));
+        b.on_cycle(Cycle::Failed { stage: "no SubDevice found", error: Some(ethercrab::error::Error::Timeout(ethercrab::error::TimeoutError::Pdu)) });
         assert_eq!(b.state(), link::DOWN);
-        assert_eq!(b.c.failed.as_deref(), Some("no SubDevice"));
+        assert!(b.c.failed.as_deref().is_some_and(|f| f.starts_with("no SubDevice found: ")), "{:?}", b.c.failed);
     }
 }

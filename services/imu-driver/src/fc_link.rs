@@ -3,7 +3,7 @@
 //! (every [`COMPANION_HEARTBEAT_NS`]) tells the flight controller where to send.
 
 use omav_kit::wire::{bind_local, wait_addr, MavEndpoint, COMP_IMU_DRIVER, FC_MAVLINK};
-use omav_kit::{counters, driver, drain, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{fc, link};
 use omav_runtime::{monotonic_ns, LoopEnd};
@@ -26,7 +26,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut link_out = LinkOut::new(&p, link::MAVLINK_FC, me)?;
     let hb = mav::companion_heartbeat();
     ep.send(&link, &hb, fc_addr);
-    let (mut now, mut rejections, mut hb_at, mut fc_mode) = (0u64, 0u64, monotonic_ns(), fc::OFFBOARD);
+    let (mut now, mut rejections, mut hb_at, mut fc_mode) = (0u64, driver::Rejections::new(Service::ImuDriver), monotonic_ns(), fc::OFFBOARD);
     let end = omav_runtime::run_loop_io(&wake, &[&link], IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_clock, |c| {
@@ -51,6 +51,6 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         }
         Ok(true)
     })?;
-    counters::write(args, Service::ImuDriver, &counters::Driver { rejections, mavlink: Some(ep.counters()), ..Default::default() })?;
+    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: rejections.count, mavlink: Some(ep.counters()), ..Default::default() })?;
     Ok(end)
 }

@@ -2,7 +2,7 @@
 //! when its loop ends, read back typed by the supervisor. A missing file or a missing field
 //! is an error that names the file, never a silent zero.
 
-use crate::{ServiceArgs, Service};
+use crate::{Service, ServiceArgs};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -87,7 +87,17 @@ pub struct Subdevice {
 impl Subdevice {
     pub fn of(d: &omav_wire::ethercat::SubDevice) -> Self {
         let s = d.stats;
-        Subdevice { frames: s.frames, bad_frames: s.bad_frames, logical_cycles: s.logical_cycles, sdo_requests: s.sdo_requests, sdo_aborts: s.sdo_aborts, eeprom_reads: s.eeprom_reads, al_transitions: s.al_transitions, al_errors: s.al_errors, state: d.state() }
+        Subdevice {
+            frames: s.frames,
+            bad_frames: s.bad_frames,
+            logical_cycles: s.logical_cycles,
+            sdo_requests: s.sdo_requests,
+            sdo_aborts: s.sdo_aborts,
+            eeprom_reads: s.eeprom_reads,
+            al_transitions: s.al_transitions,
+            al_errors: s.al_errors,
+            state: d.state(),
+        }
     }
 }
 
@@ -141,7 +151,10 @@ pub struct Ethercat {
     pub wkc_errors: u64,
     pub sensor_errors: u64,
     pub saturated: u64,
+    /// Why bring-up failed (the stage and ethercrab's error), if it did.
     pub failed: Option<String>,
+    /// ethercrab's error on the last lost cycle.
+    pub last_error: Option<String>,
 }
 
 /// `ft-driver`, `imu-driver`, `mocap-driver`.
@@ -175,7 +188,17 @@ mod tests {
     use super::*;
 
     fn args(dir: &Path) -> ServiceArgs {
-        ServiceArgs { scenario: PathBuf::new(), seed: 1, namespace: String::new(), lockstep: true, run_dir: dir.to_path_buf(), duration_s: None, restart: 0, source: crate::SourceKind::Sim, ethercat_interface: None }
+        ServiceArgs {
+            scenario: PathBuf::new(),
+            seed: 1,
+            namespace: String::new(),
+            lockstep: true,
+            run_dir: dir.to_path_buf(),
+            duration_s: None,
+            restart: 0,
+            source: crate::SourceKind::Sim,
+            ethercat_interface: None,
+        }
     }
 
     #[test]

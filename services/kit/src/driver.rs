@@ -52,9 +52,36 @@ impl DriverCore for MocapDriver {
     }
 }
 
+/// At most this many rejections are logged per [`REJECTION_LOG_PERIOD`] (the rest are counted
+/// and the next logged line says how many were suppressed).
+pub const REJECTION_LOG_BURST: u32 = 5;
+pub const REJECTION_LOG_PERIOD: core::time::Duration = core::time::Duration::from_secs(10);
+
+/// A driver's rejected frames: every one counted, a burst of them logged at a bounded rate so
+/// that a stream of bad frames cannot flood the log.
+#[derive(Debug)]
+pub struct Rejections {
+    pub count: u64,
+    limit: omav_telemetry::RateLimit,
+    service: &'static str,
+}
+
+impl Rejections {
+    pub fn new(service: Service) -> Self {
+        Self { count: 0, limit: omav_telemetry::RateLimit::new(REJECTION_LOG_BURST, REJECTION_LOG_PERIOD), service: service.name() }
+    }
+
+    pub fn note(&mut self, why: &Rejection) {
+        self.count += 1;
+        if let omav_telemetry::Allowed::Log { suppressed } = self.limit.allow(omav_runtime::monotonic_ns()) {
+            tracing::warn!(service = self.service, reason = ?why, total = self.count, suppressed, "frame rejected");
+        }
+    }
+}
+
 /// Steps the core on one raw frame and publishes the sample with the frame's origin (the
 /// moment the sample entered the stack), or counts the rejection.
-pub fn feed<C: DriverCore>(core: &mut C, out: &mut Out<C::Sample>, raw: &C::Raw, now_ns: u64, origin_ns: Option<u64>, rejections: &mut u64) -> Result<(), RuntimeError> {
+pub fn feed<C: DriverCore>(core: &mut C, out: &mut Out<C::Sample>, raw: &C::Raw, now_ns: u64, origin_ns: Option<u64>, rejections: &mut Rejections) -> Result<(), RuntimeError> {
     match core.step(raw, now_ns) {
         Ok(mut s) => {
             if let Some(o) = origin_ns {
@@ -62,8 +89,8 @@ pub fn feed<C: DriverCore>(core: &mut C, out: &mut Out<C::Sample>, raw: &C::Raw,
             }
             out.send(s)
         }
-        Err(_) => {
-            *rejections += 1;
+        Err(why) => {
+            rejections.note(&why);
             Ok(())
         }
     }
@@ -82,7 +109,7 @@ pub fn run_topic<C: DriverCore>(res: &omav_flight::Resolved, args: &ServiceArgs)
     let mut acks = Acks::new(&p, C::SERVICE.id(), me)?;
     let mut ready = Ready::default();
     let n = omav_flight::n_ticks(res);
-    let (mut rejections, mut last_tick, mut now) = (0u64, None, 0u64);
+    let (mut rejections, mut last_tick, mut now) = (Rejections::new(C::SERVICE), None, 0u64);
     let lockstep = args.lockstep;
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
@@ -110,6 +137,6 @@ pub fn run_topic<C: DriverCore>(res: &omav_flight::Resolved, args: &ServiceArgs)
         }
         Ok(true)
     })?;
-    counters::write(args, C::SERVICE, &counters::Driver { rejections, last_tick, ..Default::default() })?;
+    counters::write(args, C::SERVICE, &counters::Driver { rejections: rejections.count, last_tick, ..Default::default() })?;
     Ok(end)
 }

@@ -19,6 +19,9 @@ pub enum ServiceError {
     /// A file the service needs (its path) could not be read or written.
     #[error("{path}: {source}")]
     File { path: std::path::PathBuf, source: std::io::Error },
+    /// A service's process could not be started.
+    #[error("cannot start service {service}: {source}")]
+    Spawn { service: String, source: std::io::Error },
     #[error("no service named `{0}` (there are: {names})", names = Service::names())]
     UnknownService(String),
     #[error("no source `{0}` (there are: sim, sim-wire)")]

@@ -158,6 +158,14 @@ impl LinkOut {
         self.state = Some(state);
         self.at = now;
         let c = |v: u64| v.min(u32::MAX as u64) as u32;
-        self.out.send(LinkStatus { header: Header { seq: 0, stamp_ns: now, origin_ns: now, publish_ns: now }, link: self.link, state, frames, errors: c(errors), lost: c(lost), wkc_errors: c(wkc_errors) })
+        self.out.send(LinkStatus {
+            header: Header { seq: 0, stamp_ns: now, origin_ns: now, publish_ns: now },
+            link: self.link,
+            state,
+            frames,
+            errors: c(errors),
+            lost: c(lost),
+            wkc_errors: c(wkc_errors),
+        })
     }
 }

@@ -57,20 +57,35 @@ impl ServiceId {
 
 /// Every topic the recorder logs (all but the lockstep's acknowledgements).
 const RECORDED: &[&str] = &[
-    "sim/clock", "hw/ft", "hw/imu", "hw/mocap", "sim/truth", "arm/joint_state", "sensors/ft", "sensors/imu", "sensors/mocap", "estimate/state", "reference/setpoint", "arm/command",
-    "control/wrench", "actuators/command", "hw/actuators", "system/mode", "system/health", "system/link",
+    "sim/clock",
+    "hw/ft",
+    "hw/imu",
+    "hw/mocap",
+    "sim/truth",
+    "arm/joint_state",
+    "sensors/ft",
+    "sensors/imu",
+    "sensors/mocap",
+    "estimate/state",
+    "reference/setpoint",
+    "arm/command",
+    "control/wrench",
+    "actuators/command",
+    "hw/actuators",
+    "system/mode",
+    "system/health",
+    "system/link",
 ];
 
 /// Consumers that are not services: the supervisor's figures (`collector`) and
 /// `omav latency`, which may attach to a running set at any time.
-const OTHER_CONSUMERS: [(&str, &[&str]); 2] = [
-    ("collector", &["sim/clock", "sim/truth", "estimate/state", "actuators/command"]),
-    ("latency", &["sim/clock", "estimate/state", "control/wrench", "actuators/command", "hw/actuators"]),
-];
+const OTHER_CONSUMERS: [(&str, &[&str]); 2] =
+    [("collector", &["sim/clock", "sim/truth", "estimate/state", "actuators/command"]), ("latency", &["sim/clock", "estimate/state", "control/wrench", "actuators/command", "hw/actuators"])];
 
 impl Service {
     /// Every service, in the order the manifests list them.
-    pub const ALL: [Service; 9] = [Service::Plant, Service::FtDriver, Service::ImuDriver, Service::MocapDriver, Service::Ekf, Service::Trajectory, Service::Controller, Service::ActuatorBridge, Service::Recorder];
+    pub const ALL: [Service; 9] =
+        [Service::Plant, Service::FtDriver, Service::ImuDriver, Service::MocapDriver, Service::Ekf, Service::Trajectory, Service::Controller, Service::ActuatorBridge, Service::Recorder];
 
     pub const fn name(self) -> &'static str {
         match self {

@@ -103,7 +103,15 @@ impl MavEndpoint {
 
     pub fn counters(&self) -> crate::counters::Mavlink {
         let s = &self.stats;
-        crate::counters::Mavlink { frames: s.frames, crc_errors: s.crc_errors, framing_errors: s.framing_errors, unknown_messages: s.unknown_messages, payload_errors: s.payload_errors, sequence_gaps: s.sequence_gaps, frames_lost: s.frames_lost, send_errors: self.send_errors }
+        crate::counters::Mavlink {
+            frames: s.frames,
+            crc_errors: s.crc_errors,
+            framing_errors: s.framing_errors,
+            unknown_messages: s.unknown_messages,
+            payload_errors: s.payload_errors,
+            sequence_gaps: s.sequence_gaps,
+            frames_lost: s.frames_lost,
+            send_errors: self.send_errors,
+        }
     }
 }
-

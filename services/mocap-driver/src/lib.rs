@@ -2,8 +2,8 @@
 //! from the plant's `hw/mocap` topic (`omav_kit::driver::run_topic`); on the wire as a NatNet
 //! 4.1 client ([`motive`]) whose handshake is [`shell::Session`].
 
-pub mod shell;
 mod motive;
+pub mod shell;
 
 use omav_flight::Resolved;
 use omav_kit::{driver, ServiceArgs, ServiceError};

@@ -5,7 +5,7 @@
 
 use crate::shell::{Request, Session};
 use omav_kit::wire::{bind_local, wait_addr, MOCAP_BODY_NAME, NATNET};
-use omav_kit::{counters, driver, drain, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::link;
 use omav_messages::topics as t;
 use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError};
@@ -25,7 +25,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut rx = vec![0u8; nn::MAX_PACKET];
     let mut stats = nn::StreamStats::default();
     let mut link_out = LinkOut::new(&p, link::NATNET_MOCAP, me)?;
-    let (mut session, mut now, mut rejections, mut send_errors) = (Session::default(), 0u64, 0u64, 0u64);
+    let (mut session, mut now, mut rejections, mut send_errors) = (Session::default(), 0u64, driver::Rejections::new(Service::MocapDriver), 0u64);
     let io = |e: std::io::Error| RuntimeError::Io { topic: "natnet", reason: e.to_string() };
     let end = omav_runtime::run_loop_io(&wake, &[&sock], IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
@@ -70,7 +70,17 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         Ok(true)
     })?;
     let s = stats;
-    let natnet = counters::NatNetClient { connected: session.connected, body_found: session.body.is_some(), frames: s.frames, gaps: s.gaps, frames_lost: s.frames_lost, stale: s.stale, untracked: s.untracked, missing_body: s.missing_body, errors: s.errors + send_errors };
-    counters::write(args, Service::MocapDriver, &counters::Driver { rejections, natnet: Some(natnet), ..Default::default() })?;
+    let natnet = counters::NatNetClient {
+        connected: session.connected,
+        body_found: session.body.is_some(),
+        frames: s.frames,
+        gaps: s.gaps,
+        frames_lost: s.frames_lost,
+        stale: s.stale,
+        untracked: s.untracked,
+        missing_body: s.missing_body,
+        errors: s.errors + send_errors,
+    };
+    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: rejections.count, natnet: Some(natnet), ..Default::default() })?;
     Ok(end)
 }

@@ -2,7 +2,7 @@
 //! NatNet server and the Rokubi's EtherCAT SubDevice. (The flight controller's MAVLink end is
 //! `omav_kit::wire::MavEndpoint`, shared with its companion-side peers.)
 
-use omav_kit::wire::{bind_local, publish_addr, MOCAP_BODY_ID, MOCAP_BODY_NAME, NATNET, NATNET_CLOCK_HZ, ETHERCAT};
+use omav_kit::wire::{bind_local, publish_addr, ETHERCAT, MOCAP_BODY_ID, MOCAP_BODY_NAME, NATNET, NATNET_CLOCK_HZ};
 use omav_kit::ServiceError;
 use omav_runtime::UdpLink;
 use std::net::SocketAddr;

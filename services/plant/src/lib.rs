@@ -8,9 +8,9 @@
 //! - `realtime`: ticks on CLOCK_MONOTONIC and measures the end-to-end latency.
 
 pub mod devices;
-pub mod shell;
 mod lockstep;
 mod realtime;
+pub mod shell;
 
 use omav_experiment::Resolved;
 use omav_kit::{ServiceArgs, ServiceError};

@@ -48,7 +48,8 @@ impl Wire {
         publish_addr(&args.run_dir, FC_MAVLINK, fc.local_addr()?)?;
         let (ecat_udp, ecat_raw, ecat) = match &args.ethercat_interface {
             Some(iface) => {
-                let raw = RawLink::open(iface, omav_wire::ethercat::ETHERTYPE).map_err(|source| ServiceError::Wire { what: format!("EtherCAT on {iface} (a raw socket needs CAP_NET_RAW)"), source })?;
+                let raw =
+                    RawLink::open(iface, omav_wire::ethercat::ETHERTYPE).map_err(|source| ServiceError::Wire { what: format!("EtherCAT on {iface} (a raw socket needs CAP_NET_RAW)"), source })?;
                 (None, Some(raw), EthercatWire::new(4711))
             }
             None => {
@@ -132,7 +133,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let period = control_period(res);
     let n = (args.duration_s.unwrap_or(res.scenario.duration_s) * res.plant.integration.rate_hz).round() as u64;
     let schedule = res.scenario.virtual_disturbance.clone();
-    let all_ready = [ServiceId::FtDriver, ServiceId::ImuDriver, ServiceId::MocapDriver, ServiceId::Ekf, ServiceId::Trajectory, ServiceId::Controller, ServiceId::Bridge, ServiceId::Recorder, ServiceId::Collector].iter().fold(0, |a, s| a | s.bit());
+    let all_ready =
+        [ServiceId::FtDriver, ServiceId::ImuDriver, ServiceId::MocapDriver, ServiceId::Ekf, ServiceId::Trajectory, ServiceId::Controller, ServiceId::Bridge, ServiceId::Recorder, ServiceId::Collector]
+            .iter()
+            .fold(0, |a, s| a | s.bit());
     let mut ready = 0u32;
     let mut hist = omav_runtime::Histogram::new();
     let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);

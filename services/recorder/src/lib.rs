@@ -24,7 +24,16 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     }
     macro_rules! sub {
         ($c:expr, $ty:ty) => {
-            p.subscriber(&$c, if $c.name == "sim/ack" { &ACK_QOS } else if $c.name == "system/link" { &LINK_QOS } else { &TOPIC_QOS })?
+            p.subscriber(
+                &$c,
+                if $c.name == "sim/ack" {
+                    &ACK_QOS
+                } else if $c.name == "system/link" {
+                    &LINK_QOS
+                } else {
+                    &TOPIC_QOS
+                },
+            )?
         };
     }
     // One subscriber per topic the set publishes (the acks are the lockstep's, not data).

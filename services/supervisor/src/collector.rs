@@ -2,8 +2,8 @@
 //! [`omav_experiment::Metrics`] `omav experiment` fills, fed with the same messages, so a
 //! lockstep run's figures equal the in-process run's.
 
-use omav_kit::{drain, Acks, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_experiment::{control_period, n_ticks, plant_config, Metrics, Resolved};
+use omav_kit::{drain, Acks, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::*;
 use omav_runtime::{run_loop, LoopEnd, Ports};
@@ -104,10 +104,15 @@ pub struct LiveStatus {
     pub mode: u8,
 }
 
-
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
-pub fn collect_rt(res: &Resolved, args: &ServiceArgs, deadlines: &[(String, f64)], abort: &std::sync::atomic::AtomicBool, live: &std::sync::Mutex<LiveStatus>) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
+pub fn collect_rt(
+    res: &Resolved,
+    args: &ServiceArgs,
+    deadlines: &[(String, f64)],
+    abort: &std::sync::atomic::AtomicBool,
+    live: &std::sync::Mutex<LiveStatus>,
+) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
     let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
     let wake = p.wake_listener(me)?;

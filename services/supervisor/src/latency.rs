@@ -4,9 +4,9 @@
 //! (tick clock → estimate → wrench → command, matched by stamp), and the gaps over each
 //! watched topic's deadline. It publishes nothing; it is woken like any consumer.
 
-use omav_runtime::Histogram;
 use omav_kit::{drain, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
+use omav_runtime::Histogram;
 use omav_runtime::{monotonic_ns, run_loop, Ports};
 
 /// The attaching tool's WaitSet interval (its events wake it at once).
@@ -139,10 +139,5 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
         Ok(monotonic_ns() < stop)
     })?;
     let deadline_misses = meter.deadline_misses();
-    Ok(LatencyReport {
-        e2e,
-        hops: meter.hops,
-        deadline_misses,
-        duration_s: (monotonic_ns() - start) as f64 * 1e-9,
-    })
+    Ok(LatencyReport { e2e, hops: meter.hops, deadline_misses, duration_s: (monotonic_ns() - start) as f64 * 1e-9 })
 }

@@ -13,8 +13,8 @@
 use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
 use omav_kit::{Expect, Out, Service, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, mode, safety, service_state, Header, SystemHealth, SystemMode, MAX_SERVICES};
-use omav_runtime::{monotonic_ns, watch_loop, LoopEnd, Ports, Watch};
+use omav_messages::{fc, mode, safety, service_state, ActuatorsCommand, Header, LinkStatus, SensorsImu, SystemHealth, SystemMode, MAX_SERVICES};
+use omav_runtime::{monotonic_ns, watch_loop, LoopEnd, Ports, TypedSubscriber, Watch};
 use std::process::Child;
 use std::sync::mpsc;
 
@@ -396,6 +396,227 @@ struct TopicWatch {
     misses: u64,
 }
 
+/// The watch's state between wake-ups: the set's health, what is due, what happened.
+struct SetWatch<'m> {
+    m: &'m Manifest,
+    health: Health,
+    topics: Vec<TopicWatch>,
+    restart_due: Vec<Option<u64>>,
+    exits: Vec<Exit>,
+    timeline: Timeline,
+    faults: Vec<Fault>,
+    plant_idx: Option<usize>,
+    plant_done: bool,
+    /// A service died before it was ever heard from (a bad argument, a missing device): the
+    /// set cannot fly, so it is stopped rather than left waiting for that service.
+    start_failed: bool,
+    start_ns: u64,
+    tx: mpsc::Sender<Exit>,
+    /// The last (mode, reason) published, when, and the publishing sequence.
+    published: (u8, u32),
+    last_pub: u64,
+    seq: u64,
+}
+
+impl SetWatch<'_> {
+    fn n_services(&self) -> usize {
+        self.m.service.len()
+    }
+
+    /// Heartbeats (a stall is a heartbeat missing past `stall_ms`) and topics' deadlines.
+    fn on_events(&mut self, events: &[Watch], now: u64) {
+        let n = self.n_services();
+        for e in events {
+            match *e {
+                Watch::Seen(i) if i < n => self.health.heartbeat(i, now),
+                Watch::Missed(i) if i < n => {
+                    if self.health.stall(i, now) {
+                        tracing::warn!(service = %self.health.services[i].name, "service stalled (no heartbeat within its stall_ms)");
+                        self.timeline.stalls.push((i, now));
+                    }
+                }
+                Watch::Seen(i) => {
+                    let tw = &mut self.topics[i - n];
+                    tw.seen = true;
+                    tw.missing = false;
+                }
+                Watch::Missed(i) => {
+                    let tw = &mut self.topics[i - n];
+                    if tw.seen && !tw.missing && !self.plant_done {
+                        tw.missing = true;
+                        tw.missing_since = now;
+                        tw.misses += 1;
+                        if let Some(j) = tw.publisher {
+                            self.health.services[j].deadline_misses += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The scripted faults' signals due now.
+    fn inject_faults(&mut self, now: u64) {
+        let elapsed_s = now.saturating_sub(self.start_ns) as f64 * 1e-9;
+        for f in self.faults.iter_mut() {
+            let Some(pid) = self.m.service.iter().position(|s| s.name == f.service).and_then(|i| self.health.services[i].pid) else { continue };
+            if let Some(sig) = f.due(now, elapsed_s) {
+                if f.sent_ns == Some(now) {
+                    tracing::warn!(fault = %f.spec, pid, "fault injected");
+                }
+                omav_runtime::signal(pid, sig);
+            }
+        }
+    }
+
+    /// Deaths: the plant's ends the run; any other is a failure, restarted per policy.
+    fn on_exits(&mut self, rx: &mpsc::Receiver<Exit>, now: u64) {
+        while let Ok(mut e) = rx.try_recv() {
+            let Some(i) = self.m.service.iter().position(|s| s.name == e.name) else { continue };
+            let w = &mut self.health.services[i];
+            w.state = service_state::DEAD;
+            w.pid = None;
+            self.timeline.exits.push((i, e.at_ns));
+            if Some(i) == self.plant_idx {
+                // The plant's end is the run's end (an adopted one's status is unknown).
+                e.at_stop = true;
+                self.plant_done = true;
+                // The plant's topics fall silent as it finishes, before it exits: not misses.
+                for tw in self.topics.iter_mut().filter(|tw| tw.missing && tw.missing_since + END_SLACK_NS > e.at_ns) {
+                    tw.misses -= 1;
+                    if let Some(j) = tw.publisher {
+                        self.health.services[j].deadline_misses -= 1;
+                    }
+                }
+            } else if !w.ever_running && !self.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some()) {
+                tracing::error!(service = %e.name, end = %e.describe(), "service could not start: the set is stopped");
+                self.start_failed = true;
+            } else {
+                tracing::warn!(service = %e.name, end = %e.describe(), restarts = w.restarts, "service died");
+                self.restart_due[i] = restart_at(&self.m.service[i], w.restarts, now);
+                if self.restart_due[i].is_some() {
+                    w.state = service_state::RESTARTING;
+                }
+            }
+            self.exits.push(e);
+        }
+    }
+
+    /// Restarts that are due (after cleaning the dead node's ports), and a stall past
+    /// [`STALL_KILL_NS`] killed so that it is restarted.
+    fn restarts(&mut self, now: u64, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>) {
+        for i in 0..self.n_services() {
+            if self.restart_due[i].is_some_and(|d| now >= d) {
+                self.restart_due[i] = None;
+                // The dead process's ports stay in shared memory until cleaned; its successor
+                // could not open them (one publisher per topic).
+                let _ = omav_runtime::clean_dead_nodes();
+                let w = &mut self.health.services[i];
+                w.restarts += 1;
+                match spawn(&self.m.service[i], w.restarts) {
+                    Ok(child) => {
+                        w.pid = Some(watch_child(self.m.service[i].name.clone(), child, self.tx.clone()));
+                        w.state = service_state::STARTING;
+                        self.timeline.restarts.push((i, now));
+                        tracing::info!(service = %w.name, restart = w.restarts, pid = w.pid, "service restarted");
+                    }
+                    Err(e) => {
+                        tracing::error!(service = %w.name, error = %e, "service could not be restarted");
+                        w.state = service_state::DEAD
+                    }
+                }
+            }
+            let w = &self.health.services[i];
+            if let (Some(since), Some(pid)) = (w.stalled_since_ns, w.pid) {
+                if now.saturating_sub(since) > STALL_KILL_NS && self.m.service[i].restart == Restart::OnFailure {
+                    omav_runtime::signal(pid, omav_runtime::SIGKILL);
+                }
+            }
+        }
+    }
+
+    /// What the set says of itself: the bridge's safety, the wire links, the flight
+    /// controller's mode.
+    fn read_inputs(
+        &mut self,
+        s_cmd: &mut TypedSubscriber<ActuatorsCommand>,
+        s_link: &mut TypedSubscriber<LinkStatus>,
+        s_imu: &mut TypedSubscriber<SensorsImu>,
+    ) -> Result<(), omav_runtime::RuntimeError> {
+        let (tl, h) = (&mut self.timeline, &mut self.health);
+        omav_kit::drain(s_cmd, |c| {
+            if tl.safety.last().map(|(_, s)| *s) != Some(c.safety) {
+                tl.safety.push((c.header.publish_ns, c.safety));
+            }
+            h.bridge_safety = c.safety;
+        })?;
+        omav_kit::drain(s_link, |l| {
+            if let Some(slot) = h.links.get_mut(l.link as usize) {
+                *slot = Some(l);
+            }
+        })?;
+        omav_kit::drain(s_imu, |s| {
+            if tl.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
+                tl.fc_mode.push((s.header.publish_ns, s.fc_mode));
+            }
+            h.fc_mode = s.fc_mode;
+        })
+    }
+
+    /// `system/mode` at each change and with `system/health` every [`PUBLISH_PERIOD_NS`].
+    fn publish(&mut self, now: u64, o_mode: &mut Out<SystemMode>, o_health: &mut Out<SystemHealth>) -> Result<(), omav_runtime::RuntimeError> {
+        let (md, reason) = (self.health.mode(), self.health.reason());
+        if (md, reason) == self.published && now.saturating_sub(self.last_pub) < PUBLISH_PERIOD_NS {
+            return Ok(());
+        }
+        if (md, reason) != self.published {
+            self.timeline.modes.push((now, md, reason));
+            let name = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(md as usize).copied().unwrap_or("?");
+            tracing::warn!(mode = name, lost = reason, "system mode {name}");
+        }
+        self.published = (md, reason);
+        self.last_pub = now;
+        self.seq += 1;
+        o_mode.send(SystemMode { header: Header { seq: self.seq, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: md, reason })?;
+        o_health.send(self.health.message(self.seq, now))
+    }
+
+    /// Stops the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first for anything a
+    /// fault left stopped.
+    fn stop(&mut self, rx: &mpsc::Receiver<Exit>) {
+        for w in self.health.services.iter() {
+            if let Some(pid) = w.pid {
+                omav_runtime::signal(pid, omav_runtime::SIGCONT);
+                omav_runtime::signal(pid, omav_runtime::SIGTERM);
+            }
+        }
+        let deadline = monotonic_ns() + GRACE_NS;
+        let mut killed = false;
+        while self.health.services.iter().any(|w| w.pid.is_some()) {
+            match rx.recv_timeout(core::time::Duration::from_millis(50)) {
+                Ok(mut e) => {
+                    if let Some(i) = self.m.service.iter().position(|s| s.name == e.name) {
+                        self.health.services[i].pid = None;
+                    }
+                    e.at_stop = true;
+                    self.exits.push(e);
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) if monotonic_ns() > deadline && !killed => {
+                    killed = true;
+                    for w in self.health.services.iter().filter_map(|w| w.pid) {
+                        tracing::warn!(pid = w, "a service ignored SIGTERM for the grace time: SIGKILL");
+                        omav_runtime::signal(w, omav_runtime::SIGKILL);
+                    }
+                }
+                Err(mpsc::RecvTimeoutError::Timeout) if monotonic_ns() > deadline + GRACE_NS => break,
+                Err(mpsc::RecvTimeoutError::Timeout) => {}
+                // Every watcher thread has reported: nobody is left to wait for.
+                Err(mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+        }
+    }
+}
+
 /// Spawns the set and supervises it until the plant ends (or SIGINT / SIGTERM), then stops
 /// every service (SIGTERM, SIGKILL past [`GRACE_NS`]). `spawn` starts one service with a
 /// restart count; `status` runs at every housekeeping step (the live status line).
@@ -403,12 +624,16 @@ struct TopicWatch {
 /// `adopt`: a set already running (its supervisor died), by manifest order, `None` for a
 /// service not running: those are watched through pidfds and the missing ones restarted,
 /// instead of spawning the set.
-pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>, mut faults: Vec<Fault>, adopt: Option<&[Option<u32>]>, status: &mut dyn FnMut(&Health)) -> Result<Supervised, ServiceError> {
-    // A dead supervisor (or service) left its ports in shared memory: its successor's
-    // publishers of system/mode and system/health could not be created otherwise.
+pub fn supervise(
+    m: &Manifest,
+    namespace: &str,
+    spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>,
+    faults: Vec<Fault>,
+    adopt: Option<&[Option<u32>]>,
+    status: &mut dyn FnMut(&Health),
+) -> Result<Supervised, ServiceError> {
     let _ = omav_runtime::clean_dead_nodes();
     let p = Ports::new("omav-supervisor", namespace)?;
-    let mut health = Health::new(m);
     let (tx, rx) = mpsc::channel::<Exit>();
     // The watch: every service's heartbeat with its stall deadline, then every topic that
     // has a rate with its deadline (the supervisor's own topics aside).
@@ -424,209 +649,79 @@ pub fn supervise(m: &Manifest, namespace: &str, spawn: &mut dyn FnMut(&ServiceEn
         let publisher = m.service.iter().position(|s| s.publishes.contains(&tp.name));
         topics.push(TopicWatch { name: tp.name.clone(), publisher, seen: false, missing: false, missing_since: 0, misses: 0 });
     }
-    let n_services = m.service.len();
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
     let mut s_link = p.subscriber(&t::SYSTEM_LINK, &omav_kit::LINK_QOS)?;
     let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
-
     let start_ns = monotonic_ns();
-    let mut restart_due: Vec<Option<u64>> = vec![None; n_services];
-    match adopt {
-        None => {
-            for (i, s) in m.service.iter().enumerate() {
-                let child = spawn(s, 0).map_err(ServiceError::Io)?;
-                health.services[i].pid = Some(watch_child(s.name.clone(), child, tx.clone()));
-            }
-        }
-        Some(pids) => {
-            for (i, s) in m.service.iter().enumerate() {
-                match pids.get(i).copied().flatten() {
-                    Some(pid) => {
-                        health.services[i].pid = Some(pid);
-                        health.services[i].ever_running = true;
-                        watch_adopted(s.name.clone(), pid, tx.clone());
-                    }
-                    None if s.restart == Restart::OnFailure => {
-                        // Lost while no supervisor ran: restart it now.
-                        health.services[i].state = service_state::RESTARTING;
-                        health.services[i].ever_running = true;
-                        restart_due[i] = Some(start_ns);
-                    }
-                    None => {
-                        health.services[i].state = service_state::DEAD;
-                        health.services[i].ever_running = true;
-                    }
-                }
-            }
-        }
-    }
-    let mut exits: Vec<Exit> = Vec::new();
-    let mut timeline = Timeline::default();
-    let (mut last_pub, mut seq, mut published) = (0u64, 0u64, (u8::MAX, u32::MAX));
-    let mut plant_done = false;
-    let plant_idx = m.service.iter().position(|s| s.name == "plant");
-
+    let mut w = SetWatch {
+        m,
+        health: Health::new(m),
+        topics,
+        restart_due: vec![None; m.service.len()],
+        exits: Vec::new(),
+        timeline: Timeline::default(),
+        faults,
+        plant_idx: m.service.iter().position(|s| s.name == Service::Plant.name()),
+        plant_done: false,
+        start_failed: false,
+        start_ns,
+        tx,
+        published: (u8::MAX, u32::MAX),
+        last_pub: 0,
+        seq: 0,
+    };
+    start_or_adopt(&mut w, spawn, adopt)?;
     let end = watch_loop(&listeners, SUPERVISOR_INTERVAL, |events| {
         let now = monotonic_ns();
-        for e in events {
-            match *e {
-                Watch::Seen(i) if i < n_services => health.heartbeat(i, now),
-                Watch::Missed(i) if i < n_services => {
-                    if health.stall(i, now) {
-                        tracing::warn!(service = %health.services[i].name, "service stalled (no heartbeat within its stall_ms)");
-                        timeline.stalls.push((i, now));
-                    }
-                }
-                Watch::Seen(i) => {
-                    let tw = &mut topics[i - n_services];
-                    tw.seen = true;
-                    tw.missing = false;
-                }
-                Watch::Missed(i) => {
-                    let tw = &mut topics[i - n_services];
-                    if tw.seen && !tw.missing && !plant_done {
-                        tw.missing = true;
-                        tw.missing_since = now;
-                        tw.misses += 1;
-                        if let Some(j) = tw.publisher {
-                            health.services[j].deadline_misses += 1;
-                        }
-                    }
-                }
-            }
-        }
-        // Scripted faults.
-        let elapsed_s = now.saturating_sub(start_ns) as f64 * 1e-9;
-        for f in faults.iter_mut() {
-            let Some(pid) = m.service.iter().position(|s| s.name == f.service).and_then(|i| health.services[i].pid) else { continue };
-            if let Some(sig) = f.due(now, elapsed_s) {
-                if f.sent_ns == Some(now) {
-                    tracing::warn!(fault = %f.spec, pid, "fault injected");
-                }
-                omav_runtime::signal(pid, sig);
-            }
-        }
-        // Deaths: the plant's ends the run; any other is a failure, restarted per policy.
-        while let Ok(mut e) = rx.try_recv() {
-            let Some(i) = m.service.iter().position(|s| s.name == e.name) else { continue };
-            let w = &mut health.services[i];
-            w.state = service_state::DEAD;
-            w.pid = None;
-            timeline.exits.push((i, e.at_ns));
-            if Some(i) == plant_idx {
-                // The plant's end is the run's end (an adopted one's status is unknown).
-                e.at_stop = true;
-                plant_done = true;
-                // The plant's topics fall silent as it finishes, before it exits: not misses.
-                for tw in topics.iter_mut().filter(|tw| tw.missing && tw.missing_since + END_SLACK_NS > e.at_ns) {
-                    tw.misses -= 1;
-                    if let Some(j) = tw.publisher {
-                        health.services[j].deadline_misses -= 1;
-                    }
-                }
-            } else {
-                tracing::warn!(service = %e.name, end = %e.describe(), restarts = w.restarts, "service died");
-                restart_due[i] = restart_at(&m.service[i], w.restarts, now);
-                if restart_due[i].is_some() {
-                    w.state = service_state::RESTARTING;
-                }
-            }
-            exits.push(e);
-        }
-        if plant_done {
+        w.on_events(events, now);
+        w.inject_faults(now);
+        w.on_exits(&rx, now);
+        if w.plant_done || w.start_failed {
             return Ok(false);
         }
-        for i in 0..n_services {
-            if restart_due[i].is_some_and(|d| now >= d) {
-                restart_due[i] = None;
-                // The dead process's ports stay in shared memory until cleaned; its successor
-                // could not open them (one publisher per topic).
-                let _ = omav_runtime::clean_dead_nodes();
-                let w = &mut health.services[i];
-                w.restarts += 1;
-                match spawn(&m.service[i], w.restarts) {
-                    Ok(child) => {
-                        w.pid = Some(watch_child(m.service[i].name.clone(), child, tx.clone()));
-                        w.state = service_state::STARTING;
-                        timeline.restarts.push((i, now));
-                        tracing::info!(service = %w.name, restart = w.restarts, pid = w.pid, "service restarted");
-                    }
-                    Err(e) => {
-                        tracing::error!(service = %w.name, error = %e, "service could not be restarted");
-                        w.state = service_state::DEAD
-                    }
-                }
-            }
-            let w = &health.services[i];
-            if let (Some(since), Some(pid)) = (w.stalled_since_ns, w.pid) {
-                if now.saturating_sub(since) > STALL_KILL_NS && m.service[i].restart == Restart::OnFailure {
-                    omav_runtime::signal(pid, omav_runtime::SIGKILL);
-                }
-            }
-        }
-        omav_kit::drain(&mut s_cmd, |c| {
-            if timeline.safety.last().map(|(_, s)| *s) != Some(c.safety) {
-                timeline.safety.push((c.header.publish_ns, c.safety));
-            }
-            health.bridge_safety = c.safety;
-        })?;
-        omav_kit::drain(&mut s_link, |l| health.links[l.link as usize] = Some(l))?;
-        omav_kit::drain(&mut s_imu, |s| {
-            if timeline.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
-                timeline.fc_mode.push((s.header.publish_ns, s.fc_mode));
-            }
-            health.fc_mode = s.fc_mode;
-        })?;
-        let (md, reason) = (health.mode(), health.reason());
-        if (md, reason) != published || now.saturating_sub(last_pub) >= PUBLISH_PERIOD_NS {
-            if (md, reason) != published {
-                timeline.modes.push((now, md, reason));
-                let name = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(md as usize).copied().unwrap_or("?");
-                tracing::warn!(mode = name, lost = reason, "system mode {name}");
-            }
-            published = (md, reason);
-            last_pub = now;
-            seq += 1;
-            o_mode.send(SystemMode { header: Header { seq, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: md, reason })?;
-            o_health.send(health.message(seq, now))?;
-        }
-        status(&health);
+        w.restarts(now, spawn);
+        w.read_inputs(&mut s_cmd, &mut s_link, &mut s_imu)?;
+        w.publish(now, &mut o_mode, &mut o_health)?;
+        status(&w.health);
         Ok(true)
     })?;
+    w.stop(&rx);
+    let topic_misses = w.topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
+    Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, faults: w.faults })
+}
 
-    // Stop the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first for anything a
-    // fault left stopped.
-    for w in health.services.iter() {
-        if let Some(pid) = w.pid {
-            omav_runtime::signal(pid, omav_runtime::SIGCONT);
-            omav_runtime::signal(pid, omav_runtime::SIGTERM);
+/// Spawns every service, or (adopting a set whose supervisor died) watches the running ones
+/// through pidfds and schedules the missing ones' restart.
+fn start_or_adopt(w: &mut SetWatch, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>, adopt: Option<&[Option<u32>]>) -> Result<(), ServiceError> {
+    for (i, s) in w.m.service.iter().enumerate() {
+        let h = &mut w.health.services[i];
+        match adopt {
+            None => {
+                let child = spawn(s, 0).map_err(|source| ServiceError::Spawn { service: s.name.clone(), source })?;
+                h.pid = Some(watch_child(s.name.clone(), child, w.tx.clone()));
+            }
+            Some(pids) => match pids.get(i).copied().flatten() {
+                Some(pid) => {
+                    h.pid = Some(pid);
+                    h.ever_running = true;
+                    watch_adopted(s.name.clone(), pid, w.tx.clone());
+                }
+                None if s.restart == Restart::OnFailure => {
+                    // Lost while no supervisor ran: restart it now.
+                    h.state = service_state::RESTARTING;
+                    h.ever_running = true;
+                    w.restart_due[i] = Some(w.start_ns);
+                }
+                None => {
+                    h.state = service_state::DEAD;
+                    h.ever_running = true;
+                }
+            },
         }
     }
-    let deadline = monotonic_ns() + GRACE_NS;
-    let mut killed = false;
-    while health.services.iter().any(|w| w.pid.is_some()) {
-        match rx.recv_timeout(core::time::Duration::from_millis(50)) {
-            Ok(mut e) => {
-                if let Some(i) = m.service.iter().position(|s| s.name == e.name) {
-                    health.services[i].pid = None;
-                }
-                e.at_stop = true;
-                exits.push(e);
-            }
-            Err(_) if monotonic_ns() > deadline && !killed => {
-                killed = true;
-                for w in health.services.iter().filter_map(|w| w.pid) {
-                    omav_runtime::signal(w, omav_runtime::SIGKILL);
-                }
-            }
-            Err(_) if monotonic_ns() > deadline + GRACE_NS => break,
-            Err(_) => {}
-        }
-    }
-    let topic_misses = topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
-    Ok(Supervised { end, exits, timeline, health, topic_misses, faults })
+    Ok(())
 }
 
 #[cfg(test)]

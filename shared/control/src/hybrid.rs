@@ -231,11 +231,7 @@ impl HybridController {
         // The on-threshold never drops below contact_off_n: while the reference ramps up from
         // zero, a scaled threshold would fall under the FT noise and declare a contact in free
         // air, handing the force axis to a loop with nothing to push on.
-        let (on, off) = if reference > 1e-6 {
-            ((0.8 * reference).clamp(g.contact_off_n, g.contact_on_n), g.contact_off_n.min(0.3 * reference))
-        } else {
-            (g.contact_on_n, g.contact_off_n)
-        };
+        let (on, off) = if reference > 1e-6 { ((0.8 * reference).clamp(g.contact_off_n, g.contact_on_n), g.contact_off_n.min(0.3 * reference)) } else { (g.contact_on_n, g.contact_off_n) };
         if push > on {
             self.above_s += dt;
         } else {
@@ -284,10 +280,10 @@ impl HybridController {
         let mut p_ref = self.push_ref;
         if active {
             let mut z = dominant_axis(&p_ref); // eq. 31
-            // At a corner the reference turns from one surface's normal to the other's. ζ
-            // follows it only once the tool is felt on the new surface (|p̂ · ζ_new| above the
-            // contact threshold); until then it stays on the surface being pressed, else the
-            // loop lets go of one surface before the tool reaches the other. Our extension.
+                                               // At a corner the reference turns from one surface's normal to the other's. ζ
+                                               // follows it only once the tool is felt on the new surface (|p̂ · ζ_new| above the
+                                               // contact threshold); until then it stays on the surface being pressed, else the
+                                               // loop lets go of one surface before the tool reaches the other. Our extension.
             if let Some(prev) = self.zeta_prev.filter(|p| *p != z) {
                 if push_hat.dot(&unit(z)).abs() < self.gains.contact_on_n.min(0.8 * p_ref.norm()) {
                     // Keep pressing the old surface with the whole push until then.
@@ -309,9 +305,9 @@ impl HybridController {
                 p_ref = zu * (p_new.dot(&zu) / cos_t);
             }
             let e = p_ref - push_hat; // eq. 26
-            // The integral acts along ζ only: off ζ the error is a push the loop does not own
-            // (a second surface, friction), and an integral of it carried into the next ζ at a
-            // corner lifted the tool off the new surface.
+                                      // The integral acts along ζ only: off ζ the error is a push the loop does not own
+                                      // (a second surface, friction), and an integral of it carried into the next ζ at a
+                                      // corner lifted the tool off the new surface.
             let zu = unit(z);
             let lim = self.gains.i_max_n / self.gains.k_i.max(1e-9);
             self.integ = zu * (self.integ.dot(&zu) + e.dot(&zu) * dt).clamp(-lim, lim);
@@ -363,7 +359,8 @@ impl HybridController {
         let mut w = Wrench::new(f_sel.x, f_sel.y, f_sel.z, t_sel.x, t_sel.y, t_sel.z) + mo.gravity_b; // eq. 29
         if self.gains.reject_disturbance {
             let fd = rt * est.f_d_w;
-            w -= Wrench::new(fd.x, fd.y, fd.z, est.tau_d_b.x, est.tau_d_b.y, est.tau_d_b.z); // eq. 37
+            w -= Wrench::new(fd.x, fd.y, fd.z, est.tau_d_b.x, est.tau_d_b.y, est.tau_d_b.z);
+            // eq. 37
         }
         let wanted = target.norm() > 1e-6;
         self.phase = match (wanted, self.contact) {

@@ -8,7 +8,7 @@
 //!   mismatch (thrust constant ±10 %, COG ±1 cm) while no disturbance estimate is fed back;
 //!   they are clamped (anti-windup), and the caller can freeze them (`integrate = false`).
 
-use omav_models::math::{vee, Quat, M3, V3, g_w};
+use omav_models::math::{g_w, vee, Quat, M3, V3};
 use omav_models::params::{positive, within, Check, KeyError};
 use omav_models::Wrench;
 use serde::Deserialize;
@@ -143,9 +143,7 @@ impl MotionController {
         let f = rm.transpose() * a_des * m.mass_kg;
         // eq. 23: the thrust acts at the body origin; the COG term cancels its lever.
         let wb = x.omega_b;
-        let tau = m.inertia * (-e_att * g.k_att - e_w * g.k_omega - self.int_att * g.k_atti)
-            + wb.cross(&(m.inertia * wb))
-            + m.cog_b.cross(&f);
+        let tau = m.inertia * (-e_att * g.k_att - e_w * g.k_omega - self.int_att * g.k_atti) + wb.cross(&(m.inertia * wb)) + m.cog_b.cross(&f);
         let fg = rm.transpose() * (-g_w()) * m.mass_kg;
         let tg = m.cog_b.cross(&fg);
         MotionOutput { wrench_b: Wrench::new(f.x, f.y, f.z, tau.x, tau.y, tau.z), gravity_b: Wrench::new(fg.x, fg.y, fg.z, tg.x, tg.y, tg.z), e_r, e_att }

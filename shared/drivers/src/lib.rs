@@ -3,7 +3,7 @@
 //! driver services and `omav experiment` run these same step functions; nothing here does IO.
 
 use omav_messages::{Header, HwFt, HwImu, HwMocap, Invalid, SensorsFt, SensorsImu, SensorsMocap, Validate};
-use omav_models::math::{quat_from_wxyz, quat_to_wxyz, v3, arr3, V3};
+use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 
 /// Why a frame was not passed on.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -177,13 +177,8 @@ mod tests {
         let mut v = V3::zeros();
         for k in 0..100u64 {
             let t = k * 10_000_000;
-            let hw = HwMocap {
-                header: Header { seq: k + 1, stamp_ns: t, origin_ns: 0, publish_ns: t },
-                frame_number: k,
-                position_w_m: [0.5 * t as f64 * 1e-9, 0.0, 1.0],
-                q_wm: Q_IDENTITY,
-                tracked: 1,
-            };
+            let hw =
+                HwMocap { header: Header { seq: k + 1, stamp_ns: t, origin_ns: 0, publish_ns: t }, frame_number: k, position_w_m: [0.5 * t as f64 * 1e-9, 0.0, 1.0], q_wm: Q_IDENTITY, tracked: 1 };
             v = v3(&d.step(&hw, t).unwrap().velocity_w_mps);
         }
         assert!((v.x - 0.5).abs() < 1e-9, "{v:?}");

@@ -15,13 +15,7 @@ fn noise() -> EkfNoise {
 }
 
 fn bench(c: &mut Criterion) {
-    let model = EkfModel {
-        mass_kg: 4.34,
-        inertia: M3::from_diagonal(&V3::new(0.08, 0.09, 0.16)),
-        cog_b: V3::new(0.014, 0.0, 0.0),
-        tip_b: V3::new(0.555, 0.0, 0.0),
-        ft_pos_b: V3::new(0.16, 0.0, 0.0),
-    };
+    let model = EkfModel { mass_kg: 4.34, inertia: M3::from_diagonal(&V3::new(0.08, 0.09, 0.16)), cog_b: V3::new(0.014, 0.0, 0.0), tip_b: V3::new(0.555, 0.0, 0.0), ft_pos_b: V3::new(0.16, 0.0, 0.0) };
     let mut ekf = Ekf::new(0, V3::new(0.0, 0.0, 1.0), Quat::identity(), V3::zeros(), model, noise());
     let u = Wrench::new(0.5, 0.0, 42.6, 0.0, 0.02, 0.0);
     let q = Quat::from_axis_angle(&V3::z_axis(), 0.01);

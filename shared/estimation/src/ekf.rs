@@ -70,15 +70,7 @@ impl State {
     /// x ⊞ δx.
     pub fn plus(&self, d: &ErrVec) -> State {
         let b = |i: usize| V3::new(d[i], d[i + 1], d[i + 2]);
-        State {
-            r: self.r + b(IR),
-            q: self.q * exp_q(&b(ITH)),
-            v: self.v + b(IV),
-            w: self.w + b(IW),
-            f_i: self.f_i + b(IFI),
-            f_d: self.f_d + b(IFD),
-            tau_d: self.tau_d + b(ITD),
-        }
+        State { r: self.r + b(IR), q: self.q * exp_q(&b(ITH)), v: self.v + b(IV), w: self.w + b(IW), f_i: self.f_i + b(IFI), f_d: self.f_d + b(IFD), tau_d: self.tau_d + b(ITD) }
     }
 
     /// x ⊟ y: the error δx with y ⊞ δx = x.
@@ -225,15 +217,7 @@ impl Ekf {
         let x = State { r, q, v: V3::zeros(), w, f_i: V3::zeros(), f_d: V3::zeros(), tau_d: V3::zeros() };
         let mut d = ErrVec::zeros();
         let n = &noise;
-        for (i, s) in [
-            (IR, n.init_pos_m),
-            (ITH, n.init_att_rad),
-            (IV, n.init_vel_mps),
-            (IW, n.init_rate_radps),
-            (IFI, n.init_force_n),
-            (IFD, n.init_force_n),
-            (ITD, n.init_torque_nm),
-        ] {
+        for (i, s) in [(IR, n.init_pos_m), (ITH, n.init_att_rad), (IV, n.init_vel_mps), (IW, n.init_rate_radps), (IFI, n.init_force_n), (IFD, n.init_force_n), (ITD, n.init_torque_nm)] {
             for k in 0..3 {
                 d[i + k] = s * s;
             }
@@ -282,13 +266,7 @@ impl Ekf {
     /// body origin).
     pub fn propagate(&self, x: &State, u: &Wrench, dt: f64) -> State {
         let (a, alpha) = self.accel(x, u);
-        State {
-            r: x.r + x.v * dt,
-            q: x.q * exp_q(&(x.w * dt)),
-            v: x.v + a * dt,
-            w: x.w + alpha * dt,
-            ..*x
-        }
+        State { r: x.r + x.v * dt, q: x.q * exp_q(&(x.w * dt)), v: x.v + a * dt, w: x.w + alpha * dt, ..*x }
     }
 
     /// The transition F = I + Σ blocks: each (row, column, 3×3 block) of F − I. Nine blocks
@@ -383,7 +361,15 @@ impl Ekf {
 
     /// The update for H made of 3-column blocks: H = Σ [0 … B_j (at column c_j) … 0].
     #[allow(clippy::too_many_arguments)]
-    fn update_blocks<const M: usize>(&mut self, y: &SVector<f64, M>, blocks: &[(usize, SMatrix<f64, M, 3>)], r: &SMatrix<f64, M, M>, gate: f64, extra_nis: f64, extra_dof: usize) -> Result<f64, UpdateRejection> {
+    fn update_blocks<const M: usize>(
+        &mut self,
+        y: &SVector<f64, M>,
+        blocks: &[(usize, SMatrix<f64, M, 3>)],
+        r: &SMatrix<f64, M, M>,
+        gate: f64,
+        extra_nis: f64,
+        extra_dof: usize,
+    ) -> Result<f64, UpdateRejection> {
         if !y.iter().all(|v| v.is_finite()) || !extra_nis.is_finite() {
             self.stats.non_finite += 1;
             return Err(UpdateRejection::NonFinite);
@@ -683,8 +669,12 @@ mod tests {
         let h = e.ft_jacobian();
         let n = &e.noise;
         let r = SMatrix::<f64, 6, 6>::from_diagonal(&SVector::<f64, 6>::from_column_slice(&[
-            n.ft_force_n.powi(2), n.ft_force_n.powi(2), n.ft_force_n.powi(2),
-            n.ft_torque_nm.powi(2), n.ft_torque_nm.powi(2), n.ft_torque_nm.powi(2),
+            n.ft_force_n.powi(2),
+            n.ft_force_n.powi(2),
+            n.ft_force_n.powi(2),
+            n.ft_torque_nm.powi(2),
+            n.ft_torque_nm.powi(2),
+            n.ft_torque_nm.powi(2),
         ]));
         let s = h * p0 * h.transpose() + r;
         let k = p0 * h.transpose() * s.try_inverse().unwrap();

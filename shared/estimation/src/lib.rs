@@ -3,14 +3,14 @@
 //! observer of eq. 77 beside it on the same inputs. Pure step functions, allocation-free after
 //! construction; docs/estimation.md maps every equation to code.
 
-pub mod service;
 pub mod ekf;
 pub mod ft_comp;
 pub mod momentum;
+pub mod service;
 
-pub use service::{Estimator, Meas};
 pub use ekf::{Ekf, EkfModel, EkfNoise, State};
 pub use momentum::MomentumObserver;
+pub use service::{Estimator, Meas};
 
 use omav_models::params::{positive, within, Check, KeyError};
 use serde::Deserialize;

@@ -6,9 +6,9 @@
 use crate::eval::{self, Step};
 use crate::flight;
 use crate::scenario::Resolved;
+use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_estimation::ekf::State as EkfState;
 use omav_estimation::{EkfModel, Meas};
-use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
 use omav_messages::*;

@@ -2,11 +2,11 @@
 //! mass properties that follow, and the messages' header.
 
 use crate::scenario::Resolved;
+use omav_messages::ArmJointState;
 use omav_messages::Header;
 use omav_models::math::M3;
 use omav_models::vehicle::airframe_inertia;
 use omav_models::{mass_properties, Arm, ArmConfig, ArmKind, VehicleParams};
-use omav_messages::ArmJointState;
 
 pub(crate) fn hdr(seq: u64, stamp_ns: u64, origin_ns: u64) -> Header {
     Header { seq, stamp_ns, origin_ns, publish_ns: stamp_ns }

@@ -133,7 +133,8 @@ impl BridgeCore {
             safety: s,
             lost: lost_now,
         };
-        let hw = HwActuators { header: hdr(seq, now_ns, cw.header.origin_ns), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed: cw.armed, fc_mode, hold_offset_w_m: cw.retreat_w_m };
+        let hw =
+            HwActuators { header: hdr(seq, now_ns, cw.header.origin_ns), rotor_speed_radps: al.rotor_speed_radps, tilt_rad: al.tilt_rad, armed: cw.armed, fc_mode, hold_offset_w_m: cw.retreat_w_m };
         let hw = if hw.validate().is_ok() {
             Some(hw)
         } else {

@@ -179,9 +179,11 @@ impl ControllerCore {
         };
         let r = MotionReference { position_w: v3(&sp.position_w_m), q_wr: quat_from_wxyz(&sp.q_wb), velocity_w: v3(&sp.velocity_w_mps), omega_r: v3(&sp.omega_r_radps), accel_w: v3(&sp.accel_w_mps2) };
         let fr = ForceReference { q_wp: quat_from_wxyz(&sp.workpiece_q_wp), force_p: v3(&sp.force_ref_p_n) };
-        let west = estimate
-            .map(|e| WrenchEstimate { f_i_b: v3(&e.force_i_b_n), f_d_w: v3(&e.force_d_w_n), tau_d_b: v3(&e.torque_d_b_nm) })
-            .unwrap_or(WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() });
+        let west = estimate.map(|e| WrenchEstimate { f_i_b: v3(&e.force_i_b_n), f_d_w: v3(&e.force_d_w_n), tau_d_b: v3(&e.torque_d_b_nm) }).unwrap_or(WrenchEstimate {
+            f_i_b: V3::zeros(),
+            f_d_w: V3::zeros(),
+            tau_d_b: V3::zeros(),
+        });
         let out = x.as_ref().map(|x| self.ctrl.step(self.dt_s, x, &r, &fr, &west, &self.model, &self.arm.cfg.tip_b, self.motion_integral));
         let w = out.map(|o| o.w_act).unwrap_or_else(Wrench::zeros);
         let thrust_scale = estimate.map(|e| e.thrust_scale).unwrap_or(1.0);
@@ -331,7 +333,13 @@ mod tests {
             let mut c = ControllerCore::new(&res);
             let t0 = fly(&mut c, &e, &sp, 1_000_000_000, 10);
             let lost_at = |now| if supervisor { Freshness { supervisor_lost: lost::ESTIMATE, ..at(now) } } else { Freshness { estimate_stale: true, ..at(now) } };
-            for (dt, want) in [(0, safety::HOLD), (HOLD_ON_LAST_ESTIMATE_NS / 2, safety::HOLD), (HOLD_ON_LAST_ESTIMATE_NS, safety::HOLD), (HOLD_ON_LAST_ESTIMATE_NS + 1, safety::FC_HOLD), (10 * HOLD_ON_LAST_ESTIMATE_NS, safety::FC_HOLD)] {
+            for (dt, want) in [
+                (0, safety::HOLD),
+                (HOLD_ON_LAST_ESTIMATE_NS / 2, safety::HOLD),
+                (HOLD_ON_LAST_ESTIMATE_NS, safety::HOLD),
+                (HOLD_ON_LAST_ESTIMATE_NS + 1, safety::FC_HOLD),
+                (10 * HOLD_ON_LAST_ESTIMATE_NS, safety::FC_HOLD),
+            ] {
                 let (cw, _) = c.step_guarded(t0 + dt, Some(&e), None, &sp, &lost_at(t0 + dt));
                 assert_eq!(cw.safety, want, "supervisor {supervisor}, {dt} ns into the hold");
                 assert_eq!(cw.lost, lost::ESTIMATE);

@@ -3,13 +3,13 @@
 //! run starts; any error names the file and the key.
 
 use omav_control::MotionGains;
-use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyError, ParamError};
 use omav_models::arm::{Arm, ArmKind};
 use omav_models::math::{quat_from_wxyz, Quat, V3};
+use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyError, ParamError};
 use omav_models::{mass_properties, Airframe, ArmParams, SensorParams, VehicleParams, Wrench};
 use omav_plant::contact::Surface;
-use omav_trajectory::task::TaskReference;
 use omav_plant::params::{PlantParams, WindParams, WorkpieceSpec};
+use omav_trajectory::task::TaskReference;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -173,10 +173,7 @@ impl Check for Scenario {
             all_within("torque_b_nm", &v.torque_b_nm, -5.0, 5.0).map_err(k)?;
         }
         if self.estimator.momentum_sweep_per_s.len() + 1 > omav_estimation::service::MAX_OBSERVERS {
-            return Err(KeyError {
-                key: "estimator.momentum_sweep_per_s".into(),
-                msg: format!("at most {} gains", omav_estimation::service::MAX_OBSERVERS - 1),
-            });
+            return Err(KeyError { key: "estimator.momentum_sweep_per_s".into(), msg: format!("at most {} gains", omav_estimation::service::MAX_OBSERVERS - 1) });
         }
         for (i, g) in self.estimator.momentum_sweep_per_s.iter().enumerate() {
             within(&format!("momentum_sweep_per_s[{i}]"), *g, 0.01, 1000.0).map_err(|e| e.within("estimator"))?;
@@ -239,11 +236,7 @@ fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut 
 
 /// Reads a scenario and every parameter file it names.
 pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ParamError {
-        file: path.to_path_buf(),
-        key: String::new(),
-        kind: omav_models::params::ParamErrorKind::Io(e.to_string()),
-    })?;
+    let text = std::fs::read_to_string(path).map_err(|e| ParamError { file: path.to_path_buf(), key: String::new(), kind: omav_models::params::ParamErrorKind::Io(e.to_string()) })?;
     let scenario: Scenario = parse_toml(&text, path)?;
     let dir = path.parent().unwrap_or(Path::new(".")).join(&scenario.params_dir);
     let mut files = Vec::new();
@@ -258,17 +251,10 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
         return Err(ParamError {
             file: path.to_path_buf(),
             key: "control_rate_hz".into(),
-            kind: omav_models::params::ParamErrorKind::OutOfRange(format!(
-                "must divide the plant rate ({} Hz)",
-                plant.integration.rate_hz
-            )),
+            kind: omav_models::params::ParamErrorKind::OutOfRange(format!("must divide the plant rate ({} Hz)", plant.integration.rate_hz)),
         });
     }
-    let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| ParamError {
-        file: path.to_path_buf(),
-        key: e.key,
-        kind: omav_models::params::ParamErrorKind::OutOfRange(e.msg),
-    })?;
+    let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| ParamError { file: path.to_path_buf(), key: e.key, kind: omav_models::params::ParamErrorKind::OutOfRange(e.msg) })?;
     Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files, reference })
 }
 
@@ -302,10 +288,7 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
             if let Err(e) = arm.joints_for_tip(&sp.tool_b) {
                 let i = (sp.segment + 1).min(sc.waypoint.len() - 1);
                 let tb = sp.tool_b;
-                return Err(KeyError {
-                    key: format!("waypoint[{i}].tool_b_m"),
-                    msg: format!("at t = {t:.2} s the tool target [{:.3}, {:.3}, {:.3}] m is out of reach: {e}", tb.x, tb.y, tb.z),
-                });
+                return Err(KeyError { key: format!("waypoint[{i}].tool_b_m"), msg: format!("at t = {t:.2} s the tool target [{:.3}, {:.3}, {:.3}] m is out of reach: {e}", tb.x, tb.y, tb.z) });
             }
         }
     }

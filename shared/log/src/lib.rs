@@ -59,10 +59,7 @@ pub struct McapLog<W: Write + Seek> {
 impl<W: Write + Seek> McapLog<W> {
     /// Opens the log and registers every topic's schema and channel.
     pub fn new(w: W) -> Result<Self, LogError> {
-        let opts = WriteOptions::new()
-            .profile("ros2")
-            .compression(Some(Compression::Zstd))
-            .chunk_size(Some(CHUNK_SIZE_BYTES));
+        let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).chunk_size(Some(CHUNK_SIZE_BYTES));
         let writer = Writer::with_options(w, opts)?;
         let mut log = Self { writer, channels: [("", 0, 0); MAX_CHANNELS], n_channels: 0, buf: Vec::with_capacity(4096), finished: false };
         macro_rules! reg {
@@ -93,10 +90,7 @@ impl<W: Write + Seek> McapLog<W> {
 
     /// Logs one message; its log time is its header's `publish_ns`.
     pub fn log<M: Message>(&mut self, topic: &Topic<M>, msg: &M) -> Result<(), LogError> {
-        let i = self.channels[..self.n_channels]
-            .iter()
-            .position(|c| c.0 == topic.name)
-            .ok_or(LogError::UnknownTopic(topic.name))?;
+        let i = self.channels[..self.n_channels].iter().position(|c| c.0 == topic.name).ok_or(LogError::UnknownTopic(topic.name))?;
         msg.encode_cdr(&mut self.buf);
         let h = msg.header();
         let (_, id, seq) = &mut self.channels[i];

@@ -4,12 +4,7 @@ use crate::*;
 /// Fills every f64 of a message with distinct values by round-tripping through CDR with a
 /// patterned byte buffer is awkward; instead build a few messages by hand.
 fn sample_ft() -> SensorsFt {
-    SensorsFt {
-        header: Header { seq: 7, stamp_ns: 1_000, origin_ns: 900, publish_ns: 1_100 },
-        force_b_n: [1.0, -2.0, 3.5],
-        torque_b_nm: [0.1, 0.2, -0.3],
-        saturated: 0,
-    }
+    SensorsFt { header: Header { seq: 7, stamp_ns: 1_000, origin_ns: 900, publish_ns: 1_100 }, force_b_n: [1.0, -2.0, 3.5], torque_b_nm: [0.1, 0.2, -0.3], saturated: 0 }
 }
 
 #[test]

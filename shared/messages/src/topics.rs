@@ -24,11 +24,7 @@ impl<T: Message> Topic<T> {
         Self { name, _payload: PhantomData }
     }
     pub fn info(&self) -> TopicInfo {
-        TopicInfo {
-            name: self.name,
-            type_name: T::SHORT_NAME,
-            size_bytes: core::mem::size_of::<T>(),
-        }
+        TopicInfo { name: self.name, type_name: T::SHORT_NAME, size_bytes: core::mem::size_of::<T>() }
     }
 }
 

@@ -318,11 +318,7 @@ mod tests {
         // Symmetric: on the axis. Height: mass-weighted mean of the bodies' heights.
         let zb = p.base_position_b_m[2];
         let ze = zb - p.upper_arm_m * 0.3f64.sin();
-        let z = (zb * p.static_mass_kg
-            + e.z * p.effector_mass_kg
-            + 3.0 * p.upper_link_mass_kg * (zb + ze) / 2.0
-            + 3.0 * p.lower_link_mass_kg * (ze + e.z) / 2.0)
-            / d.mass_kg();
+        let z = (zb * p.static_mass_kg + e.z * p.effector_mass_kg + 3.0 * p.upper_link_mass_kg * (zb + ze) / 2.0 + 3.0 * p.lower_link_mass_kg * (ze + e.z) / 2.0) / d.mass_kg();
         assert!(c.x.abs() < 1e-12 && c.y.abs() < 1e-12);
         assert!((c.z - z).abs() < 1e-12);
         assert!((d.moving_mass_kg() - 0.28).abs() < 1e-12);

@@ -92,34 +92,18 @@ pub fn all_within(key: &str, v: &[f64], lo: f64, hi: f64) -> Result<(), KeyError
 
 /// Parses TOML text into `T` (reporting the dotted path of a bad key), then runs its checks.
 pub fn parse_toml<T: DeserializeOwned + Check>(text: &str, file: &Path) -> Result<T, ParamError> {
-    let de = toml::Deserializer::parse(text).map_err(|e| ParamError {
-        file: file.to_path_buf(),
-        key: String::new(),
-        kind: ParamErrorKind::Parse(e.to_string().trim().to_string()),
-    })?;
+    let de = toml::Deserializer::parse(text).map_err(|e| ParamError { file: file.to_path_buf(), key: String::new(), kind: ParamErrorKind::Parse(e.to_string().trim().to_string()) })?;
     let v: T = serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
-        ParamError {
-            file: file.to_path_buf(),
-            key: if path == "." { String::new() } else { path },
-            kind: ParamErrorKind::Parse(e.into_inner().message().trim().to_string()),
-        }
+        ParamError { file: file.to_path_buf(), key: if path == "." { String::new() } else { path }, kind: ParamErrorKind::Parse(e.into_inner().message().trim().to_string()) }
     })?;
-    v.check().map_err(|k| ParamError {
-        file: file.to_path_buf(),
-        key: k.key,
-        kind: ParamErrorKind::OutOfRange(k.msg),
-    })?;
+    v.check().map_err(|k| ParamError { file: file.to_path_buf(), key: k.key, kind: ParamErrorKind::OutOfRange(k.msg) })?;
     Ok(v)
 }
 
 /// Reads and parses a TOML file.
 pub fn load_toml<T: DeserializeOwned + Check>(file: &Path) -> Result<T, ParamError> {
-    let text = std::fs::read_to_string(file).map_err(|e| ParamError {
-        file: file.to_path_buf(),
-        key: String::new(),
-        kind: ParamErrorKind::Io(e.to_string()),
-    })?;
+    let text = std::fs::read_to_string(file).map_err(|e| ParamError { file: file.to_path_buf(), key: String::new(), kind: ParamErrorKind::Io(e.to_string()) })?;
     parse_toml(&text, file)
 }
 
@@ -196,21 +180,8 @@ pub struct GeometryParams {
 impl Default for VehicleParams {
     fn default() -> Self {
         Self {
-            body: BodyParams {
-                core_mass_kg: 2.30,
-                tilt_unit_mass_kg: 0.277,
-                rotor_mass_kg: 0.0065,
-                inertia_kg_m2: [0.0784, 0.0818, 0.1534],
-            },
-            rotor: RotorParams {
-                k_f: 7.2e-6,
-                drag_upper_m: 0.015,
-                drag_lower_m: 0.005,
-                max_speed_radps: 1700.0,
-                min_speed_radps: 100.0,
-                tau_up_s: 0.0125,
-                tau_down_s: 0.025,
-            },
+            body: BodyParams { core_mass_kg: 2.30, tilt_unit_mass_kg: 0.277, rotor_mass_kg: 0.0065, inertia_kg_m2: [0.0784, 0.0818, 0.1534] },
+            rotor: RotorParams { k_f: 7.2e-6, drag_upper_m: 0.015, drag_lower_m: 0.005, max_speed_radps: 1700.0, min_speed_radps: 100.0, tau_up_s: 0.0125, tau_down_s: 0.025 },
             tilt: TiltParams { tau_s: 0.02, max_rate_radps: 8.0, limit_rad: 3.1 },
             geometry: GeometryParams {
                 arm_length_m: 0.30,
@@ -218,12 +189,7 @@ impl Default for VehicleParams {
                 rotor_offset_m: 0.06,
                 rotor_radius_m: 0.0635,
                 body_radius_m: 0.10,
-                leg_feet_b_m: [
-                    [0.15, 0.15, -0.20],
-                    [-0.15, 0.15, -0.20],
-                    [-0.15, -0.15, -0.20],
-                    [0.15, -0.15, -0.20],
-                ],
+                leg_feet_b_m: [[0.15, 0.15, -0.20], [-0.15, 0.15, -0.20], [-0.15, -0.15, -0.20], [0.15, -0.15, -0.20]],
             },
         }
     }
@@ -371,12 +337,7 @@ impl Check for ArmParams {
         within("ft_mass_kg", self.mount.ft_mass_kg, 0.0, 5.0).map_err(m)?;
         all_within("ft_position_b_m", &self.mount.ft_position_b_m, -2.0, 2.0).map_err(m)?;
         match (&self.stick, &self.delta) {
-            (Some(_), Some(_)) | (None, None) => {
-                return Err(KeyError {
-                    key: String::new(),
-                    msg: "exactly one of the tables [stick] and [delta] must be given".into(),
-                })
-            }
+            (Some(_), Some(_)) | (None, None) => return Err(KeyError { key: String::new(), msg: "exactly one of the tables [stick] and [delta] must be given".into() }),
             (Some(s), None) => {
                 let t = |e: KeyError| e.within("stick");
                 positive("mass_kg", s.mass_kg).map_err(t)?;
@@ -387,10 +348,7 @@ impl Check for ArmParams {
                 let p = &self.mount.ft_position_b_m;
                 let along: f64 = (0..3).map(|i| p[i] * s.direction_b[i]).sum();
                 if along >= s.tip_distance_m {
-                    return Err(KeyError {
-                        key: "stick.tip_distance_m".into(),
-                        msg: format!("must lie beyond the FT sensor ({along} m along the stick)"),
-                    });
+                    return Err(KeyError { key: "stick.tip_distance_m".into(), msg: format!("must lie beyond the FT sensor ({along} m along the stick)") });
                 }
             }
             (None, Some(d)) => {
@@ -410,10 +368,7 @@ impl Check for ArmParams {
                 positive("servo_tau_s", d.servo_tau_s).map_err(t)?;
                 positive("servo_max_rate_radps", d.servo_max_rate_radps).map_err(t)?;
                 if d.lower_arm_m <= d.upper_arm_m {
-                    return Err(KeyError {
-                        key: "delta.lower_arm_m".into(),
-                        msg: "must be longer than upper_arm_m for a reachable workspace".into(),
-                    });
+                    return Err(KeyError { key: "delta.lower_arm_m".into(), msg: "must be longer than upper_arm_m for a reachable workspace".into() });
                 }
             }
         }
@@ -472,15 +427,7 @@ impl Default for SensorParams {
         Self {
             mocap: MocapParams { rate_hz: 100.0, position_sigma_m: 0.0005, attitude_sigma_deg: 0.1, latency_s: 0.005 },
             imu: ImuParams { rate_hz: 500.0, gyro_sigma_radps: 0.005, accel_sigma_mps2: 0.05, gyro_bias_sigma_radps: 0.0 },
-            ft: FtParams {
-                rate_hz: 1000.0,
-                force_sigma_n: 0.1,
-                torque_sigma_nm: 0.005,
-                force_bias_max_n: 2.0,
-                torque_bias_max_nm: 0.1,
-                force_range_n: 200.0,
-                torque_range_nm: 8.0,
-            },
+            ft: FtParams { rate_hz: 1000.0, force_sigma_n: 0.1, torque_sigma_nm: 0.005, force_bias_max_n: 2.0, torque_bias_max_nm: 0.1, force_range_n: 200.0, torque_range_nm: 8.0 },
         }
     }
 }

@@ -12,7 +12,7 @@
 //! thrust equally. The allocation is f = A⁺ w (A⁺ = Aᵀ(AAᵀ)⁻¹, computed once), then
 //! α_i = atan2(f_t,i, f_z,i), T_i = |F_i|, ω = sqrt(T_i / (2 k_f)) for both rotors.
 
-use crate::math::{V3, M3};
+use crate::math::{M3, V3};
 use crate::params::VehicleParams;
 use nalgebra::{SMatrix, SVector};
 

@@ -14,8 +14,8 @@
 //! seed around the nominal parameters the flight services use. Deterministic for a seed.
 
 pub mod contact;
-pub mod params;
 pub mod fc;
+pub mod params;
 pub mod rng;
 pub mod wind;
 
@@ -562,10 +562,7 @@ impl Plant {
         let (r, q, v, w) = self.body_state();
         let rot = q;
         let c = self.mass.cog_b;
-        let mut out = Outputs {
-            clock: SimClock { header: self.header(self.tick, now_ns), tick: self.tick, dt_ns: self.dt_ns },
-            ..Default::default()
-        };
+        let mut out = Outputs { clock: SimClock { header: self.header(self.tick, now_ns), tick: self.tick, dt_ns: self.dt_ns }, ..Default::default() };
 
         if self.tick % self.ft_period == 0 {
             let p = &self.sensors.ft;
@@ -579,13 +576,7 @@ impl Plant {
             let noise = Wrench::new(fs * n.gauss(), fs * n.gauss(), fs * n.gauss(), ts * n.gauss(), ts * n.gauss(), ts * n.gauss());
             let (m, sat) = omav_models::ft::ft_measure(&ideal, &self.ft_bias, &noise, p);
             self.seq_ft += 1;
-            out.ft = Some(HwFt {
-                header: self.header(self.seq_ft, now_ns),
-                force_s_n: [m[0], m[1], m[2]],
-                torque_s_nm: [m[3], m[4], m[5]],
-                status: 0,
-                saturated: sat as u8,
-            });
+            out.ft = Some(HwFt { header: self.header(self.seq_ft, now_ns), force_s_n: [m[0], m[1], m[2]], torque_s_nm: [m[3], m[4], m[5]], status: 0, saturated: sat as u8 });
         }
 
         if self.tick % self.imu_period == 0 {
@@ -606,13 +597,7 @@ impl Plant {
             let s = p.attitude_sigma_deg.to_radians();
             let dq = Quat::from_scaled_axis(V3::new(n.gauss(), n.gauss(), n.gauss()) * s);
             let frame = self.tick / self.mocap_period;
-            let msg = HwMocap {
-                header: Header { seq: 0, stamp_ns: now_ns, origin_ns: 0, publish_ns: 0 },
-                frame_number: frame,
-                position_w_m: arr3(&pos),
-                q_wm: quat_to_wxyz(&(q * dq)),
-                tracked: 1,
-            };
+            let msg = HwMocap { header: Header { seq: 0, stamp_ns: now_ns, origin_ns: 0, publish_ns: 0 }, frame_number: frame, position_w_m: arr3(&pos), q_wm: quat_to_wxyz(&(q * dq)), tracked: 1 };
             let due = self.tick + self.mocap_latency_ticks;
             if let Some(slot) = self.mocap_queue.iter_mut().find(|s| s.is_none()) {
                 *slot = Some((due, msg));

@@ -52,20 +52,8 @@ impl Default for PlantParams {
     fn default() -> Self {
         Self {
             integration: IntegrationParams { rate_hz: 1000.0, substeps: 1 },
-            contact: ContactParams {
-                stiffness_n_per_m: 3000.0,
-                damping_ns_per_m: 30.0,
-                friction_mu: 0.3,
-                friction_reg_mps: 0.01,
-                detect_depth_m: 0.05,
-            },
-            ground: ContactParams {
-                stiffness_n_per_m: 20000.0,
-                damping_ns_per_m: 400.0,
-                friction_mu: 0.8,
-                friction_reg_mps: 0.01,
-                detect_depth_m: 0.2,
-            },
+            contact: ContactParams { stiffness_n_per_m: 3000.0, damping_ns_per_m: 30.0, friction_mu: 0.3, friction_reg_mps: 0.01, detect_depth_m: 0.05 },
+            ground: ContactParams { stiffness_n_per_m: 20000.0, damping_ns_per_m: 400.0, friction_mu: 0.8, friction_reg_mps: 0.01, detect_depth_m: 0.2 },
             mismatch: MismatchParams { mass_frac: 0.05, k_f_frac: 0.10, inertia_frac: 0.10, cog_offset_max_m: 0.01 },
         }
     }
@@ -89,10 +77,7 @@ impl Check for PlantParams {
             return Err(KeyError { key: "integration.substeps".into(), msg: "must be within [1, 100]".into() });
         }
         if (1e9 / self.integration.rate_hz).fract() != 0.0 {
-            return Err(KeyError {
-                key: "integration.rate_hz".into(),
-                msg: "must give a whole number of nanoseconds per tick".into(),
-            });
+            return Err(KeyError { key: "integration.rate_hz".into(), msg: "must give a whole number of nanoseconds per tick".into() });
         }
         self.contact.check().map_err(|e| e.within("contact"))?;
         self.ground.check().map_err(|e| e.within("ground"))?;

@@ -96,7 +96,7 @@ fn wall_cfg(push_n: f64, side_n: f64) -> PlantConfig {
     let mut c = cfg();
     c.initial_position_w_m = [0.0, 0.0, 0.2]; // resting on the legs
     c.plant.ground.friction_mu = 0.0; // legs slide freely: the wall takes all the push
-    // A vertical wall facing −x, 2 mm beyond the tool tip (at x = 0.555).
+                                      // A vertical wall facing −x, 2 mm beyond the tool tip (at x = 0.555).
     let q = Quat::from_axis_angle(&V3::y_axis(), -std::f64::consts::FRAC_PI_2);
     c.workpieces = vec![WorkpieceSpec { position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0] }];
     c.wind.mean_force_w_n = [push_n, side_n, 0.0];
@@ -203,4 +203,3 @@ fn bad_sensor_rate_is_an_error() {
     c.sensors.imu.rate_hz = 300.0;
     assert_eq!(Plant::new(&c).err(), Some(PlantError::RateNotDivisor("imu.rate_hz", 300.0)));
 }
-

@@ -72,11 +72,7 @@ impl Wind {
             if u < 0.0 || u > g.duration_s {
                 continue;
             }
-            let env = if g.rise_s <= 0.0 {
-                1.0
-            } else {
-                (u / g.rise_s).min(1.0).min((g.duration_s - u) / g.rise_s)
-            };
+            let env = if g.rise_s <= 0.0 { 1.0 } else { (u / g.rise_s).min(1.0).min((g.duration_s - u) / g.rise_s) };
             f += omav_models::math::v3(&g.force_w_n) * env;
             tq += omav_models::math::v3(&g.torque_b_nm) * env;
         }

@@ -162,7 +162,6 @@ pub fn watch_loop<F: FnMut(&[Watch]) -> Result<bool, RuntimeError>>(listeners: &
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -152,7 +152,11 @@ mod tests {
         for i in 0..10_000u64 {
             // A spread from 1 µs to ~2 s, odd and even to different histograms.
             let ns = (i * i * 20_011) % 2_000_000_000 + 1_000;
-            if i % 2 == 0 { a.add_ns(ns) } else { b.add_ns(ns) }
+            if i % 2 == 0 {
+                a.add_ns(ns)
+            } else {
+                b.add_ns(ns)
+            }
             both.add_ns(ns);
         }
         a.merge(&b);

@@ -85,25 +85,19 @@ impl RawLink {
         let protocol = core::num::NonZeroU32::new(u32::from(proto)).map(Protocol::from_raw).ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, "EtherType 0 receives nothing"))?;
         let fd = rustix::net::socket(AddressFamily::PACKET, SocketType::RAW, Some(protocol))?;
         let view = FileDescriptor::non_owning_new(fd.as_raw_fd()).ok_or_else(|| std::io::Error::other("the socket's descriptor is not valid"))?;
-        let sa = libc::sockaddr_ll {
-            sll_family: libc::AF_PACKET as u16,
-            sll_protocol: proto,
-            sll_ifindex: ifindex as i32,
-            sll_hatype: 0,
-            sll_pkttype: 0,
-            sll_halen: 0,
-            sll_addr: [0; 8],
-        };
+        let sa = libc::sockaddr_ll { sll_family: libc::AF_PACKET as u16, sll_protocol: proto, sll_ifindex: ifindex as i32, sll_hatype: 0, sll_pkttype: 0, sll_halen: 0, sll_addr: [0; 8] };
         rustix::net::bind(&fd, &PacketAddr(sa))?;
         let one: libc::c_int = 1;
         // SAFETY: an int option read from `one`, which lives for the call, with its exact size;
         // `fd` is our open socket.
-        let r = unsafe { libc::setsockopt(fd.as_raw_fd(), libc::SOL_PACKET, libc::PACKET_IGNORE_OUTGOING, (&one as *const libc::c_int).cast(), core::mem::size_of::<libc::c_int>() as libc::socklen_t) };
+        let r =
+            unsafe { libc::setsockopt(fd.as_raw_fd(), libc::SOL_PACKET, libc::PACKET_IGNORE_OUTGOING, (&one as *const libc::c_int).cast(), core::mem::size_of::<libc::c_int>() as libc::socklen_t) };
         if r != 0 {
             let e = std::io::Error::last_os_error();
             return Err(std::io::Error::new(e.kind(), format!("PACKET_IGNORE_OUTGOING (Linux 4.20+): {e}")));
         }
-        rustix::net::sockopt::set_socket_timeout(&fd, rustix::net::sockopt::Timeout::Recv, Some(RAW_RECV_TIMEOUT)).map_err(|e| std::io::Error::new(std::io::Error::from(e).kind(), format!("SO_RCVTIMEO: {e}")))?;
+        rustix::net::sockopt::set_socket_timeout(&fd, rustix::net::sockopt::Timeout::Recv, Some(RAW_RECV_TIMEOUT))
+            .map_err(|e| std::io::Error::new(std::io::Error::from(e).kind(), format!("SO_RCVTIMEO: {e}")))?;
         Ok(Self { view, fd, ifindex })
     }
 

@@ -110,14 +110,7 @@ impl Ports {
     fn event_service(&self, kind: &'static str, what: &str, q: &WakeQos) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
         let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{kind}/{what}") } else { format!("{SERVICE_PREFIX}/{}/{kind}/{what}", self.namespace) };
         let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: kind, source: ServiceOpenError::Name(e) })?;
-        self.node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(q.max_notifiers)
-            .max_listeners(q.max_listeners)
-            .max_nodes(q.max_nodes)
-            .open_or_create()
-            .map_err(RuntimeError::service(kind))
+        self.node.service_builder(&name).event().max_notifiers(q.max_notifiers).max_listeners(q.max_listeners).max_nodes(q.max_nodes).open_or_create().map_err(RuntimeError::service(kind))
     }
 
     fn wake_service(&self, process: &str) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
@@ -166,11 +159,7 @@ impl Ports {
 
     pub fn subscriber<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedSubscriber<M>, RuntimeError> {
         let s = self.service(topic, q)?;
-        let p = s
-            .subscriber_builder()
-            .buffer_size(q.subscriber_buffer)
-            .create()
-            .map_err(RuntimeError::port(topic.name))?;
+        let p = s.subscriber_builder().buffer_size(q.subscriber_buffer).create().map_err(RuntimeError::port(topic.name))?;
         Ok(TypedSubscriber { inner: p, topic: topic.name, rejected: 0, received: 0 })
     }
 }
@@ -257,7 +246,6 @@ impl<M: Message> TypedSubscriber<M> {
         }
     }
 }
-
 
 #[cfg(test)]
 mod tests {

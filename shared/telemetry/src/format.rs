@@ -319,7 +319,17 @@ mod tests {
         assert_eq!(parse_timestamp("2026-12-16T09:45:04.123456789123Z"), Some(base + 123_456_789));
         assert_eq!(parse_timestamp("2026-12-16T10:45:04+01:00"), Some(base));
         assert_eq!(parse_timestamp("2026-12-16T08:15:04-01:30"), Some(base));
-        for bad in ["", "2026-12-16", "2026-13-16T09:45:04Z", "2026-12-16T09:45:04", "2026-12-16T09:45:04.Z", "2026-12-16T09:45:04+0100", "2026-12-16T09:45:0xZ", "2026-12-16T09:45:04Zjunk", "２026-12-16T09:45:04Z"] {
+        for bad in [
+            "",
+            "2026-12-16",
+            "2026-13-16T09:45:04Z",
+            "2026-12-16T09:45:04",
+            "2026-12-16T09:45:04.Z",
+            "2026-12-16T09:45:04+0100",
+            "2026-12-16T09:45:0xZ",
+            "2026-12-16T09:45:04Zjunk",
+            "２026-12-16T09:45:04Z",
+        ] {
             assert_eq!(parse_timestamp(bad), None, "{bad}");
         }
     }
@@ -327,7 +337,17 @@ mod tests {
     #[test]
     fn human_line_is_one_line_and_unambiguous() {
         let (a, b, c, span) = (Value::from(3), Value::from("two words"), Value::from("eth0"), serde_json::json!({"link": "eth0"}));
-        let l = Line { timestamp: "T", level: "WARN", service: "control", pid: Some(42), restart: 2, spans: vec![("bringup", &span)], target: "omav::link", message: "link down\nagain", fields: vec![("n", &a), ("why", &b), ("dev", &c)] };
+        let l = Line {
+            timestamp: "T",
+            level: "WARN",
+            service: "control",
+            pid: Some(42),
+            restart: 2,
+            spans: vec![("bringup", &span)],
+            target: "omav::link",
+            message: "link down\nagain",
+            fields: vec![("n", &a), ("why", &b), ("dev", &c)],
+        };
         let mut s = String::new();
         render_human(&mut s, &l).unwrap();
         assert_eq!(s, "T  WARN control[42]#2 bringup{link=eth0}:omav::link: link down\\nagain n=3 why=\"two words\" dev=eth0");

@@ -214,7 +214,8 @@ pub fn init(opts: &LogOptions) -> Result<LogGuard, TelemetryError> {
     let ident = Arc::new(format::Ident::new(&opts.service, &opts.namespace, opts.pid, opts.restart));
     // ANSI off everywhere: the human line is read in terminals, but also copied into issues.
     let stderr_layer = tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json, ident: ident.clone() }).with_writer(std::io::stderr);
-    let file_layer = file.map(|f| tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json: true, ident: ident.clone() }).with_writer(Arc::new(f)));
+    let file_layer =
+        file.map(|f| tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json: true, ident: ident.clone() }).with_writer(Arc::new(f)));
     // One global filter for both layers: the file holds what stderr shows.
     let subscriber = tracing_subscriber::registry().with(filter).with(stderr_layer).with(file_layer);
     subscriber.try_init().map_err(|e| TelemetryError::AlreadyInitialized(e.to_string()))?;

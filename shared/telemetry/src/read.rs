@@ -188,10 +188,20 @@ pub(crate) mod tests {
     #[test]
     fn merges_files_by_time_and_counts_bad_lines() {
         let d = TempDir::new("merge");
-        let control = [rec("2026-12-16T09:00:00.000001Z", "control", 10, 0, "c1"), rec("2026-12-16T09:00:00.000003Z", "control", 10, 0, "c2"), "not json".into(), rec("2026-12-16T09:00:00.000005Z", "control", 11, 1, "c3 after restart")];
+        let control = [
+            rec("2026-12-16T09:00:00.000001Z", "control", 10, 0, "c1"),
+            rec("2026-12-16T09:00:00.000003Z", "control", 10, 0, "c2"),
+            "not json".into(),
+            rec("2026-12-16T09:00:00.000005Z", "control", 11, 1, "c3 after restart"),
+        ];
         std::fs::write(d.path().join("control.log"), control.join("\n") + "\n").unwrap();
         // A torn last line (killed mid-write) and a record without a timestamp.
-        let est = [rec("2026-12-16T09:00:00.000002Z", "estimator", 20, 0, "e1"), r#"{"level":"INFO"}"#.into(), rec("2026-12-16T10:00:00.000004+01:00", "estimator", 20, 0, "e2"), r#"{"timestamp":"2026-12-16T09:00:00.000006Z","lev"#.into()];
+        let est = [
+            rec("2026-12-16T09:00:00.000002Z", "estimator", 20, 0, "e1"),
+            r#"{"level":"INFO"}"#.into(),
+            rec("2026-12-16T10:00:00.000004+01:00", "estimator", 20, 0, "e2"),
+            r#"{"timestamp":"2026-12-16T09:00:00.000006Z","lev"#.into(),
+        ];
         std::fs::write(d.path().join("estimator.log"), est.join("\n")).unwrap();
         std::fs::write(d.path().join("notes.txt"), "ignored").unwrap();
 

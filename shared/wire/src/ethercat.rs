@@ -316,7 +316,21 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         // Bota's shipped defaults (rokubimini_sensor.yaml).
-        Self { offsets: [0.0; 6], sinc: 512, fir_disable: 1, fast: 0, chop: 0, accel_range: 3, gyro_range: 3, accel_filter: 1, gyro_filter: 3, sensor: [1, 0, 1, 0, 0, 0], rate_hz: 1000, command: 0, saves: 0 }
+        Self {
+            offsets: [0.0; 6],
+            sinc: 512,
+            fir_disable: 1,
+            fast: 0,
+            chop: 0,
+            accel_range: 3,
+            gyro_range: 3,
+            accel_filter: 1,
+            gyro_filter: 3,
+            sensor: [1, 0, 1, 0, 0, 0],
+            rate_hz: 1000,
+            command: 0,
+            saves: 0,
+        }
     }
 }
 
@@ -334,7 +348,7 @@ const TXPDO_MAP: [(u8, u8, u8); 22] = [
     (10, 0x08, 32), // accel x
     (11, 0x08, 32),
     (12, 0x08, 32),
-    (13, 0x05, 8), // accel saturated
+    (13, 0x05, 8),  // accel saturated
     (14, 0x08, 32), // gyro x
     (15, 0x08, 32),
     (16, 0x08, 32),
@@ -725,7 +739,11 @@ impl SubDevice {
             2 => self.sdo_upload(index, sub, &mut resp),
             1 => {
                 let n = if cmd & 0x02 != 0 {
-                    if cmd & 0x01 != 0 { 4 - ((cmd >> 2) & 0x03) as usize } else { 4 }
+                    if cmd & 0x01 != 0 {
+                        4 - ((cmd >> 2) & 0x03) as usize
+                    } else {
+                        4
+                    }
                 } else {
                     u32::from_le_bytes(data) as usize
                 };
@@ -1166,7 +1184,18 @@ mod tests {
     #[test]
     fn the_txpdo_is_77_bytes_and_round_trips() {
         assert_eq!(TXPDO_MAP.iter().map(|(_, _, b)| *b as usize).sum::<usize>(), 8 * TXPDO_BYTES);
-        let r = Reading { status: 1, warnings_errors_fatals: 0x10, force_n: [1.5, 2.5, 3.5], torque_nm: [-0.5, 0.25, 0.125], force_torque_saturated: 1, accel_g: [0.0, 0.0, 1.0], gyro_dps: [3.0, 2.0, 1.0], temperature_c: 25.0, orientation_xyzw: [0.0, 0.0, 0.0, 1.0], ..Default::default() };
+        let r = Reading {
+            status: 1,
+            warnings_errors_fatals: 0x10,
+            force_n: [1.5, 2.5, 3.5],
+            torque_nm: [-0.5, 0.25, 0.125],
+            force_torque_saturated: 1,
+            accel_g: [0.0, 0.0, 1.0],
+            gyro_dps: [3.0, 2.0, 1.0],
+            temperature_c: 25.0,
+            orientation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            ..Default::default()
+        };
         let mut b = [0u8; TXPDO_BYTES];
         r.encode(&mut b);
         assert_eq!(Reading::decode(&b), r);

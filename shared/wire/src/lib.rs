@@ -11,6 +11,6 @@
 //!   rigid-body model description and the frames; frame-number gaps, stale frames and
 //!   untracked bodies are counted.
 
+pub mod ethercat;
 pub mod mavlink;
 pub mod natnet;
-pub mod ethercat;

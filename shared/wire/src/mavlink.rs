@@ -368,7 +368,13 @@ mod tests {
 
     #[test]
     fn actuator_setpoint_round_trips() {
-        let mut a = HwActuators { header: Header { seq: 1, stamp_ns: 5_000_000_000, origin_ns: 4_999_700_000, publish_ns: 0 }, armed: 1, fc_mode: fc::HOLD, hold_offset_w_m: [0.0, 0.0, 0.05], ..Default::default() };
+        let mut a = HwActuators {
+            header: Header { seq: 1, stamp_ns: 5_000_000_000, origin_ns: 4_999_700_000, publish_ns: 0 },
+            armed: 1,
+            fc_mode: fc::HOLD,
+            hold_offset_w_m: [0.0, 0.0, 0.05],
+            ..Default::default()
+        };
         for i in 0..N_ROTORS {
             a.rotor_speed_radps[i] = 500.0 + i as f64;
         }

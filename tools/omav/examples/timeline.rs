@@ -18,7 +18,15 @@ fn main() -> anyhow::Result<()> {
     for m in mcap::MessageStream::new(&bytes)? {
         let Ok(m) = m else { break };
         let topic = m.channel.topic.trim_start_matches('/');
-        let pose = |t: &Option<SimTruth>| t.map(|t| format!("p [{:+.3} {:+.3} {:+.3}] q [{:+.3} {:+.3} {:+.3} {:+.3}] coll {}", t.position_w_m[0], t.position_w_m[1], t.position_w_m[2], t.q_wb[0], t.q_wb[1], t.q_wb[2], t.q_wb[3], t.collisions)).unwrap_or_default();
+        let pose = |t: &Option<SimTruth>| {
+            t.map(|t| {
+                format!(
+                    "p [{:+.3} {:+.3} {:+.3}] q [{:+.3} {:+.3} {:+.3} {:+.3}] coll {}",
+                    t.position_w_m[0], t.position_w_m[1], t.position_w_m[2], t.q_wb[0], t.q_wb[1], t.q_wb[2], t.q_wb[3], t.collisions
+                )
+            })
+            .unwrap_or_default()
+        };
         if topic == topics::SIM_TRUTH.name {
             let t = SimTruth::decode_cdr(&m.data)?;
             let s = t.header.stamp_ns as f64 * 1e-9;
@@ -31,7 +39,17 @@ fn main() -> anyhow::Result<()> {
             let c = ControlWrench::decode_cdr(&m.data)?;
             if c.safety != cw_s {
                 cw_s = c.safety;
-                println!("{:8.3}  control/wrench safety {} lost {:#x} armed {} f [{:+.1} {:+.1} {:+.1}]  {}", c.header.stamp_ns as f64 * 1e-9, c.safety, c.lost, c.armed, c.force_b_n[0], c.force_b_n[1], c.force_b_n[2], pose(&last_truth));
+                println!(
+                    "{:8.3}  control/wrench safety {} lost {:#x} armed {} f [{:+.1} {:+.1} {:+.1}]  {}",
+                    c.header.stamp_ns as f64 * 1e-9,
+                    c.safety,
+                    c.lost,
+                    c.armed,
+                    c.force_b_n[0],
+                    c.force_b_n[1],
+                    c.force_b_n[2],
+                    pose(&last_truth)
+                );
             }
         } else if topic == topics::ACTUATORS_COMMAND.name {
             let c = ActuatorsCommand::decode_cdr(&m.data)?;

@@ -67,7 +67,10 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
         println!("{v}");
     } else {
         let e = &v["latency_e2e_us"];
-        println!("{ns}, {:.1} s: end to end p50 {} us, p90 {} us, p99 {} us, p99.9 {} us, max {} us ({} frames); deadline misses {misses}", r.duration_s, e["p50"], e["p90"], e["p99"], e["p999"], e["max"], e["samples"]);
+        println!(
+            "{ns}, {:.1} s: end to end p50 {} us, p90 {} us, p99 {} us, p99.9 {} us, max {} us ({} frames); deadline misses {misses}",
+            r.duration_s, e["p50"], e["p90"], e["p99"], e["p999"], e["max"], e["samples"]
+        );
         for (n, h) in &r.hops {
             println!("  {n:<16} p50 {:>5} us  p99 {:>5} us  max {:>6} us", h.quantile_us(0.5), h.quantile_us(0.99), h.max_us());
         }
@@ -86,7 +89,11 @@ fn write_report(dir: &Path, v: &serde_json::Value, r: &omav_supervisor::latency:
             svg::Panel { y_title: "end to end (fraction per 10 µs)".into(), lines: vec![histogram_line("sensor → actuator frame", "#1f77b4", &r.e2e)] },
             svg::Panel {
                 y_title: "per hop (fraction per 10 µs)".into(),
-                lines: vec![histogram_line("clock → estimate", "#d62728", &r.hops[0].1), histogram_line("estimate → wrench", "#2ca02c", &r.hops[1].1), histogram_line("wrench → command", "#9467bd", &r.hops[2].1)],
+                lines: vec![
+                    histogram_line("clock → estimate", "#d62728", &r.hops[0].1),
+                    histogram_line("estimate → wrench", "#2ca02c", &r.hops[1].1),
+                    histogram_line("wrench → command", "#9467bd", &r.hops[2].1),
+                ],
             },
         ],
         bands: vec![],

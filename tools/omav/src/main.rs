@@ -8,9 +8,9 @@ use clap::{Parser, Subcommand};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+mod latency;
 mod plot;
 mod svg;
-mod latency;
 mod up;
 
 #[derive(Parser)]
@@ -318,7 +318,23 @@ fn main() -> std::process::ExitCode {
         }
         Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice } => up::service(
             &name,
-            &omav_kit::ServiceArgs { scenario, seed, namespace, lockstep, run_dir, duration_s: duration, restart, source: match omav_kit::SourceKind::parse(&source) { Ok(s) => s, Err(e) => { eprintln!("error: {e}"); return std::process::ExitCode::from(2) } }, ethercat_interface },
+            &omav_kit::ServiceArgs {
+                scenario,
+                seed,
+                namespace,
+                lockstep,
+                run_dir,
+                duration_s: duration,
+                restart,
+                source: match omav_kit::SourceKind::parse(&source) {
+                    Ok(s) => s,
+                    Err(e) => {
+                        eprintln!("error: {e}");
+                        return std::process::ExitCode::from(2);
+                    }
+                },
+                ethercat_interface,
+            },
             &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
         ),
     };

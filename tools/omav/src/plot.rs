@@ -41,11 +41,7 @@ struct Log {
 pub fn run(log: &Path, out: &Path) -> Result<()> {
     let data = read_log(log)?;
     // Each list is sorted by stamp: the earliest plotted message is one of the three firsts.
-    let t0 = [data.setpoint.first().map(|m| m.0), data.estimate.first().map(|m| m.0), data.truth.first().map(|m| m.0)]
-        .into_iter()
-        .flatten()
-        .min()
-        .unwrap_or(0);
+    let t0 = [data.setpoint.first().map(|m| m.0), data.estimate.first().map(|m| m.0), data.truth.first().map(|m| m.0)].into_iter().flatten().min().unwrap_or(0);
     let file = log.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_else(|| log.display().to_string());
     let subtitle = match &data.run {
         Some(r) => format!("{file} ({r})"),
@@ -120,11 +116,7 @@ fn read_log(path: &Path) -> Result<Log> {
     log.setpoint.sort_by_key(|m| m.0);
     log.estimate.sort_by_key(|m| m.0);
     log.truth.sort_by_key(|m| m.0);
-    for (name, empty) in [
-        (topics::REFERENCE_SETPOINT.name, log.setpoint.is_empty()),
-        (topics::ESTIMATE_STATE.name, log.estimate.is_empty()),
-        (topics::SIM_TRUTH.name, log.truth.is_empty()),
-    ] {
+    for (name, empty) in [(topics::REFERENCE_SETPOINT.name, log.setpoint.is_empty()), (topics::ESTIMATE_STATE.name, log.estimate.is_empty()), (topics::SIM_TRUTH.name, log.truth.is_empty())] {
         if empty {
             eprintln!("warning: {}: no /{name} messages; the lines drawn from it say \"no data\"", path.display());
         }
@@ -177,14 +169,7 @@ fn line(label: &str, color: &'static str, dash: Option<&'static str>, points: Ve
 }
 
 fn figure(panels: Vec<Panel>, bands: &[(f64, f64)]) -> Figure {
-    Figure {
-        title: String::new(),
-        subtitle: String::new(),
-        x_title: "time (s)".into(),
-        panels,
-        bands: bands.to_vec(),
-        band_label: "virtual disturbance on".into(),
-    }
+    Figure { title: String::new(), subtitle: String::new(), x_title: "time (s)".into(), panels, bands: bands.to_vec(), band_label: "virtual disturbance on".into() }
 }
 
 /// Intervals (s) where `sim/truth` reports a non-zero virtual disturbance force. A torque-only
@@ -220,11 +205,16 @@ fn force_figure(d: &Log, t0: u64, bands: &[(f64, f64)]) -> Figure {
         lines: vec![
             Line { width: 3.0, ..line("true |f_i| (contact)", C_TRUTH, None, series(&d.truth, t0, |m| norm(&m.contact_force_b_n))) },
             line("EKF |f̂_i|", C_EKF, None, series(&d.estimate, t0, |m| norm(&m.force_i_b_n))),
-            line("push reference |f_ref|", C_REF, DASH_REF, series(&d.setpoint, t0, |m| {
-                // The magnitude: at a corner the push turns between two surfaces' normals.
-                let f = m.force_ref_p_n;
-                (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
-            })),
+            line(
+                "push reference |f_ref|",
+                C_REF,
+                DASH_REF,
+                series(&d.setpoint, t0, |m| {
+                    // The magnitude: at a corner the push turns between two surfaces' normals.
+                    let f = m.force_ref_p_n;
+                    (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt()
+                }),
+            ),
         ],
     };
     figure(vec![panel], bands)
@@ -299,10 +289,7 @@ fn pose_figure(d: &Log, t0: u64) -> Figure {
             let k = 360.0 * ((b.1 - a.1) / 360.0).round();
             t.iter_mut().for_each(|p| p.1 -= k);
         }
-        panels.push(Panel {
-            y_title: format!("{name} (deg)"),
-            lines: vec![line(&format!("reference {name}"), C_REF, DASH_REF, r), line(&format!("true {name}"), C_TRUTH, None, t)],
-        });
+        panels.push(Panel { y_title: format!("{name} (deg)"), lines: vec![line(&format!("reference {name}"), C_REF, DASH_REF, r), line(&format!("true {name}"), C_TRUTH, None, t)] });
     }
     figure(panels, &[])
 }

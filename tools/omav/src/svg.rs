@@ -190,10 +190,7 @@ pub fn render(fig: &Figure) -> String {
     let n = panels.len().max(1) as f64;
     let height = TOP + n * PANEL_H + (n - 1.0) * PANEL_GAP + BOTTOM;
     let mut s = String::new();
-    let _ = writeln!(
-        s,
-        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" viewBox="0 0 {WIDTH} {height}" font-family="Helvetica, Arial, sans-serif" font-size="12">"#
-    );
+    let _ = writeln!(s, r#"<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{height}" viewBox="0 0 {WIDTH} {height}" font-family="Helvetica, Arial, sans-serif" font-size="12">"#);
     let _ = writeln!(s, "<title>{}</title>", esc(&fig.title));
     // An opaque background: dark-themed viewers would otherwise show black axes on black.
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
@@ -226,24 +223,12 @@ pub fn render(fig: &Figure) -> String {
             let _ = writeln!(s, r##"<line x1="{:.1}" y1="{y:.2}" x2="{LEFT}" y2="{y:.2}" stroke="#333"/>"##, LEFT - 4.0);
             let _ = writeln!(s, r#"<text class="ytick" x="{:.1}" y="{y:.2}" text-anchor="end" dominant-baseline="central">{}</text>"#, LEFT - 7.0, fmt_tick(v, y_step));
         }
-        let _ = writeln!(
-            s,
-            r#"<text x="22" y="{:.1}" text-anchor="middle" transform="rotate(-90 22 {:.1})">{}</text>"#,
-            top + PANEL_H / 2.0,
-            top + PANEL_H / 2.0,
-            esc(&panel.y_title)
-        );
+        let _ = writeln!(s, r#"<text x="22" y="{:.1}" text-anchor="middle" transform="rotate(-90 22 {:.1})">{}</text>"#, top + PANEL_H / 2.0, top + PANEL_H / 2.0, esc(&panel.y_title));
         // Data, clipped to the plot area.
         let _ = writeln!(s, r#"<g clip-path="url(#clip{pi})">"#);
         for l in lines.iter().filter(|l| !l.points.is_empty()) {
             let dash = l.dash.map(|d| format!(r#" stroke-dasharray="{d}""#)).unwrap_or_default();
-            let _ = write!(
-                s,
-                r#"<polyline data-label="{}" fill="none" stroke="{}" stroke-width="{}" stroke-linejoin="round"{dash} points=""#,
-                esc(&l.label),
-                l.color,
-                l.width
-            );
+            let _ = write!(s, r#"<polyline data-label="{}" fill="none" stroke="{}" stroke-width="{}" stroke-linejoin="round"{dash} points=""#, esc(&l.label), l.color, l.width);
             for (i, &(t, v)) in l.points.iter().enumerate() {
                 let _ = write!(s, "{}{:.1},{:.1}", if i == 0 { "" } else { " " }, xpix(t), ypix(v));
             }
@@ -251,12 +236,7 @@ pub fn render(fig: &Figure) -> String {
         }
         let _ = writeln!(s, "</g>");
         if lines.iter().all(|l| l.points.is_empty()) {
-            let _ = writeln!(
-                s,
-                r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="16" fill="#999">no data</text>"##,
-                LEFT + PLOT_W / 2.0,
-                top + PANEL_H / 2.0
-            );
+            let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="middle" font-size="16" fill="#999">no data</text>"##, LEFT + PLOT_W / 2.0, top + PANEL_H / 2.0);
         }
         let _ = writeln!(s, r##"<rect x="{LEFT}" y="{top}" width="{PLOT_W}" height="{PANEL_H}" fill="none" stroke="#333"/>"##);
         // Legend, beside the plot so it never hides data.

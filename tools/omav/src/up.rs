@@ -203,7 +203,14 @@ pub fn up(o: &UpOptions) -> Result<()> {
     }
     let run_dir = adoption.as_ref().map(|a| a.run_dir.clone()).unwrap_or_else(|| run_dir_of(&namespace));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
-    let log = omav_telemetry::LogOptions { service: "supervisor".into(), namespace: namespace.clone(), pid: std::process::id(), restart: 0, format: omav_telemetry::Format::Auto, file: Some(run_dir.join("supervisor.log")) };
+    let log = omav_telemetry::LogOptions {
+        service: "supervisor".into(),
+        namespace: namespace.clone(),
+        pid: std::process::id(),
+        restart: 0,
+        format: omav_telemetry::Format::Auto,
+        file: Some(run_dir.join("supervisor.log")),
+    };
     let _log = omav_telemetry::init(&log)?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
@@ -326,7 +333,16 @@ pub fn up(o: &UpOptions) -> Result<()> {
 /// gathers the figures beside it. Reports the latencies, the deadline misses, each service's
 /// health and each fault's figures beside the experiment's.
 #[allow(clippy::too_many_arguments)]
-fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experiment::Resolved, args: &ServiceArgs, spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>, start: Instant, faults: Vec<supervisor::Fault>, adopt: Option<&[Option<u32>]>) -> Result<()> {
+fn up_realtime(
+    o: &UpOptions,
+    m: &manifest::LoadedManifest,
+    res: &omav_experiment::Resolved,
+    args: &ServiceArgs,
+    spawn: &mut dyn FnMut(&manifest::ServiceEntry, u32) -> std::io::Result<Child>,
+    start: Instant,
+    faults: Vec<supervisor::Fault>,
+    adopt: Option<&[Option<u32>]>,
+) -> Result<()> {
     let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_supervisor::collector::LiveStatus::default()));
@@ -405,19 +421,10 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
     let expected_end = |e: &Exit| e.success() || sup.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some_and(|t| e.at_ns >= t));
     v["failures"] = sup.exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "by_fault": expected_end(e)})).collect::<Vec<_>>().into();
     let start_ns = omav_runtime::monotonic_ns().saturating_sub(start.elapsed().as_nanos() as u64);
-    v["exits"] = sup
-        .exits
-        .iter()
-        .map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at_ns.saturating_sub(start_ns) as f64 * 1e-9, "at_stop": e.at_stop}))
-        .collect::<Vec<_>>()
-        .into();
-    v["health"] = sup
-        .health
-        .services
-        .iter()
-        .map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses}))
-        .collect::<Vec<_>>()
-        .into();
+    v["exits"] =
+        sup.exits.iter().map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at_ns.saturating_sub(start_ns) as f64 * 1e-9, "at_stop": e.at_stop})).collect::<Vec<_>>().into();
+    v["health"] =
+        sup.health.services.iter().map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses})).collect::<Vec<_>>().into();
     // The wire links as the supervisor last published them on system/health.
     v["links"] = sup
         .health
@@ -432,10 +439,16 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
         })
         .collect::<Vec<_>>()
         .into();
-    v["mode_changes"] = sup.timeline.modes.iter().map(|(t, md, r)| {
-        let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
-        serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
-    }).collect::<Vec<_>>().into();
+    v["mode_changes"] = sup
+        .timeline
+        .modes
+        .iter()
+        .map(|(t, md, r)| {
+            let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
+            serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
+        })
+        .collect::<Vec<_>>()
+        .into();
     // Each fault: fault → the supervisor knows (a death or a stall), → the policy's failsafe in
     // effect at the bridge (or the flight controller), → NOMINAL again.
     v["faults"] = sup
@@ -483,7 +496,14 @@ fn up_realtime(o: &UpOptions, m: &manifest::LoadedManifest, res: &omav_experimen
 /// `omav service NAME`: one service in this process (what the supervisor execs).
 pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) -> Result<()> {
     let service = Service::from_name(name)?;
-    let log = omav_telemetry::LogOptions { service: name.to_string(), namespace: args.namespace.clone(), pid: std::process::id(), restart: args.restart, format: omav_telemetry::Format::Auto, file: Some(args.run_dir.join(format!("{name}.log"))) };
+    let log = omav_telemetry::LogOptions {
+        service: name.to_string(),
+        namespace: args.namespace.clone(),
+        pid: std::process::id(),
+        restart: args.restart,
+        format: omav_telemetry::Format::Auto,
+        file: Some(args.run_dir.join(format!("{name}.log"))),
+    };
     let _log = omav_telemetry::init(&log)?;
     tracing::info!(lockstep = args.lockstep, source = args.source.name(), "service starting");
     for line in omav_runtime::apply_rt(knobs) {

@@ -197,14 +197,8 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
     // A real-time run of 30 s, interrupted once it flies (every service up, the recorder's
     // log past 2 s of simulated time) as a terminal's Ctrl-C would: SIGINT to the whole
     // process group.
-    let mut child = Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--duration", "30", "--json"])
-        .current_dir(root())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .process_group(0)
-        .spawn()
-        .unwrap();
+    let mut child =
+        Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "30", "--json"]).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).process_group(0).spawn().unwrap();
     let ns = format!("up{}", child.id());
     wait_until("every service running as its own process", Duration::from_secs(60), || set_running(&ns));
     wait_for_log(&ns, "2 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 2.0);
@@ -234,7 +228,6 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
     assert!(check_log(&log) > 1000);
     std::fs::remove_dir_all(log.parent().unwrap()).ok();
 }
-
 
 #[test]
 fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {

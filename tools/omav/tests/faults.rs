@@ -177,7 +177,12 @@ fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_ado
     let first_hold = cmds.iter().position(|c| c.1 >= omav_messages::safety::FC_HOLD && c.2 & omav_messages::lost::CONTROL != 0).expect("the bridge failed safe on its own");
     let (t_hold, _, _) = cmds[first_hold];
     let t_last = cmds[..first_hold].iter().rev().find(|c| c.1 < omav_messages::safety::FC_HOLD).map(|c| c.0).expect("controller commands before the hold");
-    eprintln!("supervisor killed at ≥ {:.3} s (contact since {:.3} s), last controller command at {t_last:.3} s, bridge FC_HOLD at {t_hold:.3} s ({:.1} ms later)", at_kill.sim_time_s, at_kill.contact_since_s.unwrap(), (t_hold - t_last) * 1e3);
+    eprintln!(
+        "supervisor killed at ≥ {:.3} s (contact since {:.3} s), last controller command at {t_last:.3} s, bridge FC_HOLD at {t_hold:.3} s ({:.1} ms later)",
+        at_kill.sim_time_s,
+        at_kill.contact_since_s.unwrap(),
+        (t_hold - t_last) * 1e3
+    );
     assert!(t_hold > at_kill.sim_time_s && t_hold > t_last, "FC_HOLD at {t_hold:.3} s: before the supervisor's death ({:.3} s) or the last command ({t_last:.3} s)", at_kill.sim_time_s);
     assert!(cmds.iter().any(|c| c.0 > t_hold && c.1 == omav_messages::safety::NOMINAL), "back to NOMINAL after the adoption");
     assert_nothing_left(&ns);
@@ -233,7 +238,15 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    for f in ["usr/local/bin/omav", "etc/omav/nuc.toml", "etc/omav/sim.toml", "etc/omav/params/vehicle.toml", "etc/omav/scenarios/hover.toml", "etc/systemd/system/omav-supervisor.service", "usr/local/share/doc/omav/deploy.md"] {
+    for f in [
+        "usr/local/bin/omav",
+        "etc/omav/nuc.toml",
+        "etc/omav/sim.toml",
+        "etc/omav/params/vehicle.toml",
+        "etc/omav/scenarios/hover.toml",
+        "etc/systemd/system/omav-supervisor.service",
+        "usr/local/share/doc/omav/deploy.md",
+    ] {
         assert!(tmp.0.join(f).exists(), "{f} not installed");
     }
     // The staged manifest validates where the unit runs it from.

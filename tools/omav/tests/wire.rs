@@ -153,7 +153,12 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
         return;
     }
     // The namespace's loopback carries the MAVLink and NatNet links: up first.
-    for args in [vec!["-n", &ns.0, "link", "set", "lo", "up"], vec!["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"], vec!["-n", &ns.0, "link", "set", "veth0", "up"], vec!["-n", &ns.0, "link", "set", "veth1", "up"]] {
+    for args in [
+        vec!["-n", &ns.0, "link", "set", "lo", "up"],
+        vec!["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"],
+        vec!["-n", &ns.0, "link", "set", "veth0", "up"],
+        vec!["-n", &ns.0, "link", "set", "veth1", "up"],
+    ] {
         assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
     }
     let child = std::process::Command::new("ip")
