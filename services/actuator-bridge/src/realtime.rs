@@ -17,7 +17,8 @@ use std::net::SocketAddr;
 /// of the failsafe's 20 ms bound.
 pub const WATCH_INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
 
-/// Where the frames go.
+/// Where the frames go. One per process, built once: boxing the endpoint would buy nothing.
+#[allow(clippy::large_enum_variant)]
 enum Sink {
     Topic(Out<HwActuators>),
     /// The flight controller's MAVLink end, and the (armed, mode) last asked of it.

@@ -127,7 +127,6 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
 
 /// Bring-up, tare and the cycle, on whichever transport.
 async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
-    let md = md;
     {
         // The SubDevice may not be up yet (power-up, or the plant starting): discovery is
         // tried again every half second, for INIT_ATTEMPTS.
@@ -135,7 +134,7 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
         let group = loop {
             let r = md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await;
             match r {
-                Ok(g) if g.len() > 0 => break g,
+                Ok(g) if !g.is_empty() => break g,
                 _ if attempt + 1 < INIT_ATTEMPTS => {
                     attempt += 1;
                     async_io::Timer::after(std::time::Duration::from_millis(500)).await;
@@ -146,7 +145,7 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                 }
             }
         };
-        let (id, rate_hz) = match group.subdevice(&md, 0) {
+        let (id, rate_hz) = match group.subdevice(md, 0) {
             Ok(sd) => {
                 let i = sd.identity();
                 // PRE-OP: the filter, sinc size last (its valid range depends on the others).
@@ -170,7 +169,7 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                 return;
             }
         };
-        let group = match group.into_op(&md).await {
+        let group = match group.into_op(md).await {
             Ok(g) => g,
             Err(e) => {
                 let _ = out.send(Cycle::Failed { stage: "SAFE-OP or OP refused", error: Some(e) });
@@ -183,7 +182,7 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
         let mut n = 0usize;
         while n < TARE_CYCLES {
             async_io::Timer::after(std::time::Duration::from_micros(CYCLE_US)).await;
-            if let (Ok(r), Ok(sd)) = (group.tx_rx(&md).await, group.subdevice(&md, 0)) {
+            if let (Ok(r), Ok(sd)) = (group.tx_rx(md).await, group.subdevice(md, 0)) {
                 let io = sd.io_raw();
                 if r.working_counter == EXPECTED_WKC && io.inputs().len() == TXPDO_BYTES {
                     let rd = Reading::decode(io.inputs().try_into().expect("77 bytes"));
@@ -199,21 +198,21 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
             }
         }
         let tare: [f32; 6] = core::array::from_fn(|k| -(sum[k] / n as f64) as f32);
-        let group = match group.into_safe_op(&md).await {
+        let group = match group.into_safe_op(md).await {
             Ok(g) => g,
             Err(e) => {
                 let _ = out.send(Cycle::Failed { stage: "OP to SAFE-OP for the tare refused", error: Some(e) });
                 return;
             }
         };
-        let group = match group.into_pre_op(&md).await {
+        let group = match group.into_pre_op(md).await {
             Ok(g) => g,
             Err(e) => {
                 let _ = out.send(Cycle::Failed { stage: "SAFE-OP to PRE-OP for the tare refused", error: Some(e) });
                 return;
             }
         };
-        if let Ok(sd) = group.subdevice(&md, 0) {
+        if let Ok(sd) = group.subdevice(md, 0) {
             for (k, v) in tare.iter().enumerate() {
                 if let Err(e) = sd.sdo_write(0x8000, k as u8 + 1, *v).await {
                     let _ = out.send(Cycle::Failed { stage: "the tare SDOs were refused", error: Some(e) });
@@ -221,7 +220,7 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                 }
             }
         }
-        let group = match group.into_op(&md).await {
+        let group = match group.into_op(md).await {
             Ok(g) => g,
             Err(e) => {
                 let _ = out.send(Cycle::Failed { stage: "back to OP after the tare refused", error: Some(e) });
@@ -232,8 +231,8 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
         let mut tick = async_io::Timer::interval(std::time::Duration::from_micros(CYCLE_US));
         loop {
             futures_lite::StreamExt::next(&mut tick).await;
-            let c = match group.tx_rx(&md).await {
-                Ok(r) => match group.subdevice(&md, 0) {
+            let c = match group.tx_rx(md).await {
+                Ok(r) => match group.subdevice(md, 0) {
                     Ok(sd) => {
                         let io = sd.io_raw();
                         let i = io.inputs();

@@ -196,7 +196,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             let mut tr = out.truth;
             tr.header = with_origin(tr.header);
             o_truth.send(tr)?;
-            if k % period == 0 {
+            if k.is_multiple_of(period) {
                 let mut js = joint_state(&plant, k / period + 1, stamp);
                 js.header = with_origin(js.header);
                 o_js.send(js)?;

@@ -2,6 +2,8 @@
 //! interaction force at the tool tip from the disturbance wrench, and the momentum-based
 //! observer of eq. 77 beside it on the same inputs. Pure step functions, allocation-free after
 //! construction; docs/estimation.md maps every equation to code.
+// A NaN must fail a gate: `!(x <= gate)` is true for NaN where `x > gate` is not.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod ekf;
 pub mod ft_comp;

@@ -36,6 +36,8 @@ impl MomentumObserver {
 
     /// One step of `dt`: velocity (world), body rate, attitude, the actuation wrench (body,
     /// about the origin) and the FT interaction wrench (force body, torque about the COG).
+    // Eq. 77 takes these eight quantities; a struct of them would only rename the equation.
+    #[allow(clippy::too_many_arguments)]
     pub fn step(&mut self, dt: f64, v_w: &V3, w_b: &V3, q: &Quat, u: &Wrench, f_i_b: &V3, tau_i_b: &V3) {
         let k = self.gain_per_s;
         let pm = v_w * self.mass_kg;

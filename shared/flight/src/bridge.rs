@@ -182,6 +182,7 @@ mod tests {
     #[test]
     fn step_guarded_raises_the_controllers_safety_with_the_supervisors_lost_bits() {
         let res = l_slide();
+        #[allow(clippy::type_complexity)]
         let cases: [(&str, u8, u32, u32, (u8, u32, u8, u8)); 9] = [
             ("nominal", safety::NOMINAL, 0, 0, (safety::NOMINAL, 0, fc::OFFBOARD, 1)),
             ("supervisor: ft", safety::NOMINAL, 0, lost::FT, (safety::DEGRADED, lost::FT, fc::OFFBOARD, 1)),

@@ -14,11 +14,7 @@ fn cdr_round_trip_is_exact() {
     m.encode_cdr(&mut buf);
     assert_eq!(SensorsFt::decode_cdr(&buf).unwrap(), m);
 
-    let mut t = SimTruth::default();
-    t.q_wb = Q_IDENTITY;
-    t.penetration_m = 1e-3;
-    t.collisions = 3;
-    t.contact_surface = 255;
+    let t = SimTruth { q_wb: Q_IDENTITY, penetration_m: 1e-3, collisions: 3, contact_surface: 255, ..Default::default() };
     t.encode_cdr(&mut buf);
     assert_eq!(SimTruth::decode_cdr(&buf).unwrap(), t);
 

@@ -4,6 +4,8 @@
 //!
 //! Everything here is pure and allocation-free after construction, so it can run in a
 //! real-time loop and in the same form in-process and in the process set.
+// Index loops over the three joints read as the kinematics equations do.
+#![allow(clippy::needless_range_loop)]
 
 pub mod arm;
 pub mod ft;

@@ -12,6 +12,8 @@
 //!
 //! Model mismatch: the plant draws its own mass, inertia, thrust constant and COG offset per
 //! seed around the nominal parameters the flight services use. Deterministic for a seed.
+// Index loops over the three joints read as the kinematics equations do.
+#![allow(clippy::needless_range_loop)]
 
 pub mod contact;
 pub mod fc;
@@ -564,7 +566,7 @@ impl Plant {
         let c = self.mass.cog_b;
         let mut out = Outputs { clock: SimClock { header: self.header(self.tick, now_ns), tick: self.tick, dt_ns: self.dt_ns }, ..Default::default() };
 
-        if self.tick % self.ft_period == 0 {
+        if self.tick.is_multiple_of(self.ft_period) {
             let p = &self.sensors.ft;
             let d = self.arm_cfg.cog_b - c;
             let a_arm_w = self.acc_cog_w + rot * (self.alpha_b.cross(&d) + w.cross(&w.cross(&d)));
@@ -579,7 +581,7 @@ impl Plant {
             out.ft = Some(HwFt { header: self.header(self.seq_ft, now_ns), force_s_n: [m[0], m[1], m[2]], torque_s_nm: [m[3], m[4], m[5]], status: 0, saturated: sat as u8 });
         }
 
-        if self.tick % self.imu_period == 0 {
+        if self.tick.is_multiple_of(self.imu_period) {
             let p = &self.sensors.imu;
             let a_o = self.acc_cog_w + rot * (self.alpha_b.cross(&(-c)) + w.cross(&w.cross(&(-c))));
             let spec = rot.inverse() * (a_o - g_w());
@@ -590,7 +592,7 @@ impl Plant {
             out.imu = Some(HwImu { header: self.header(self.seq_imu, now_ns), gyro_i_radps: arr3(&gyro), accel_i_mps2: arr3(&acc), fc_mode: self.fc.mode });
         }
 
-        if self.tick % self.mocap_period == 0 {
+        if self.tick.is_multiple_of(self.mocap_period) {
             let p = &self.sensors.mocap;
             let n = &mut self.n_mocap;
             let pos = r + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.position_sigma_m;

@@ -6,6 +6,9 @@
 //!
 //! Segment times come from the task file; [`heuristic_times`] gives a documented default
 //! where it has none (the rest-to-rest time of a trapezoidal profile at the given limits).
+// A NaN must fail a check: `!(d > 0.0)` is true for NaN where `d <= 0.0` is not. Index loops
+// over the polynomial coefficients read as the equations do.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
 
 pub mod task;
 

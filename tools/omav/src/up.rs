@@ -308,7 +308,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
     v["dead_nodes_cleaned"] = cleaned.into();
     v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe()})).collect::<Vec<_>>().into();
     v["end"] = format!("{end:?}").into();
-    v["counters_error"] = counters_error.clone().into();
+    if let Some(e) = &counters_error {
+        v["counters_error"] = e.clone().into();
+    }
     if o.json {
         println!("{v}");
     } else {
@@ -405,7 +407,9 @@ fn up_realtime(
         });
     }
     v["fc_offboard_losses"] = plant.fc_offboard_losses.into();
-    v["counters_error"] = counters_error.clone().into();
+    if let Some(e) = &counters_error {
+        v["counters_error"] = e.clone().into();
+    }
     let mut hops = serde_json::Map::new();
     for (n, h) in &rt.hops {
         hops.insert(n.to_string(), h.json());

@@ -78,7 +78,7 @@ fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
 /// message decodes, no sequence gap per channel (MCAP's nor the header's), the run metadata.
 /// Returns the message count.
 fn check_log(log: &Path) -> u64 {
-    let bytes = std::fs::read(&log).unwrap();
+    let bytes = std::fs::read(log).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().expect("summary section");
     let stats = summary.stats.as_ref().expect("a Statistics record");
     for ch in summary.channels.values() {
