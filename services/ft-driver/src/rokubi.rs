@@ -51,6 +51,6 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         }
         Ok(true)
     })?;
-    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(book.c), ..Default::default() })?;
+    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(book.finish()), ..Default::default() })?;
     Ok(end)
 }

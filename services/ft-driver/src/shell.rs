@@ -13,6 +13,9 @@ pub struct CycleBook {
     newest: Option<Reading>,
     /// The stamp of the last tick a sample went out for.
     last_sent: u64,
+    /// Lost cycles since the last one that answered: if the run ends with them, the
+    /// SubDevice went away at the end (the plant ended first), not during the flight.
+    trailing_lost: u64,
 }
 
 impl CycleBook {
@@ -24,6 +27,7 @@ impl CycleBook {
             }
             Cycle::Data { reading, wkc } => {
                 self.c.cycles += 1;
+                self.trailing_lost = 0;
                 if wkc != EXPECTED_WKC {
                     self.c.wkc_errors += 1;
                 } else if reading.warnings_errors_fatals & VOID != 0 {
@@ -34,6 +38,7 @@ impl CycleBook {
             }
             Cycle::Lost(e) => {
                 self.c.lost += 1;
+                self.trailing_lost += 1;
                 if let Some(e) = e {
                     self.c.last_error = Some(e.to_string());
                 }
@@ -47,6 +52,14 @@ impl CycleBook {
                 self.c.failed = Some(why);
             }
         }
+    }
+
+    /// The counters at the end of the run: cycles lost after the last answered one are the
+    /// SubDevice's end (`lost_at_end`), the rest were lost in flight (`lost`).
+    pub fn finish(mut self) -> counters::Ethercat {
+        self.c.lost -= self.trailing_lost;
+        self.c.lost_at_end = self.trailing_lost;
+        self.c
     }
 
     /// The link's state for `system/link`.
@@ -94,7 +107,12 @@ mod tests {
         b.on_cycle(Cycle::Lost(Some(ethercrab::error::Error::Timeout(ethercrab::error::TimeoutError::Pdu))));
         assert_eq!(b.take_for_tick(1_000_000), None, "no valid reading this tick");
         assert_eq!((b.c.cycles, b.c.wkc_errors, b.c.sensor_errors, b.c.lost), (2, 1, 1, 1));
+        b.on_cycle(data(3.0, EXPECTED_WKC, 0));
+        b.on_cycle(Cycle::Lost(None));
+        b.on_cycle(Cycle::Lost(None));
         assert!(b.c.last_error.as_deref().is_some_and(|e| !e.is_empty()), "ethercrab's error is kept: {:?}", b.c.last_error);
+        let c = b.finish();
+        assert_eq!((c.lost, c.lost_at_end), (1, 2), "the two after the last answer are the SubDevice's end");
     }
 
     #[test]

@@ -147,7 +147,10 @@ pub struct Ethercat {
     pub product: u32,
     pub serial: u32,
     pub cycles: u64,
+    /// Cycles lost while the SubDevice was answering (in flight).
     pub lost: u64,
+    /// Cycles lost after its last answer: the SubDevice (the plant) ended first.
+    pub lost_at_end: u64,
     pub wkc_errors: u64,
     pub sensor_errors: u64,
     pub saturated: u64,
