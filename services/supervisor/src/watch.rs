@@ -581,12 +581,18 @@ impl SetWatch<'_> {
         o_health.send(self.health.message(self.seq, now))
     }
 
-    /// Stops the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first for anything a
-    /// fault left stopped.
+    /// Stops the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first only for what a
+    /// fault left stopped. (A SIGCONT sent to a running service with its SIGTERM is delivered
+    /// after it, both pending, lowest number first: iceoryx2 keeps the last signal, so the
+    /// service saw a "continue", not the termination, and ran on until the SIGKILL.)
     fn stop(&mut self, rx: &mpsc::Receiver<Exit>) {
+        for f in self.faults.iter().filter(|f| f.paused) {
+            if let Some(pid) = self.m.service.iter().position(|s| s.name == f.service).and_then(|i| self.health.services[i].pid) {
+                omav_runtime::signal(pid, omav_runtime::SIGCONT);
+            }
+        }
         for w in self.health.services.iter() {
             if let Some(pid) = w.pid {
-                omav_runtime::signal(pid, omav_runtime::SIGCONT);
                 omav_runtime::signal(pid, omav_runtime::SIGTERM);
             }
         }
