@@ -6,7 +6,7 @@
 use crate::shell::Watchdog;
 use omav_flight::BridgeCore;
 use omav_flight::Resolved;
-use omav_kit::wire::{bind_local, wait_addr, MavEndpoint, COMP_BRIDGE, FC_MAVLINK};
+use omav_kit::wire::{bind_local, publish_addr, wait_addr, MavEndpoint, BRIDGE_MAVLINK, COMP_BRIDGE, FC_MAVLINK};
 use omav_kit::{counters, drain, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::HwActuators;
@@ -55,7 +55,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut sink = if args.source.wired() {
-        Sink::Mavlink { link: bind_local()?, fc: wait_addr(&args.run_dir, FC_MAVLINK)?, mav: MavEndpoint::new(COMP_BRIDGE), asked: (u8::MAX, u8::MAX) }
+        let link = bind_local()?;
+        // The flight controller takes setpoints from this socket only.
+        publish_addr(&args.run_dir, BRIDGE_MAVLINK, link.local_addr()?)?;
+        Sink::Mavlink { link, fc: wait_addr(&args.run_dir, FC_MAVLINK)?, mav: MavEndpoint::new(COMP_BRIDGE), asked: (u8::MAX, u8::MAX) }
     } else {
         Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?)
     };

@@ -13,7 +13,9 @@
 use ethercrab::{MainDevice, MainDeviceConfig, PduStorage, Timeouts};
 use omav_wire::ethercat::{Reading, TXPDO_BYTES};
 use std::net::{SocketAddr, UdpSocket};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, SyncSender};
+use std::sync::Arc;
 
 /// EtherCAT frames in flight at once, and the largest PDU payload.
 const MAX_FRAMES: usize = 16;
@@ -65,22 +67,32 @@ pub enum Transport {
     Interface(String),
 }
 
-/// Starts the MainDevice thread; the driver reads its cycles from the receiver.
-pub fn start(transport: Transport) -> std::io::Result<Receiver<Cycle>> {
-    let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
-    let sock = match &transport {
-        Transport::Udp(plant) => {
-            let s = UdpSocket::bind("127.0.0.1:0")?;
-            s.connect(plant)?;
-            Some(s)
-        }
-        Transport::Interface(_) => None,
-    };
-    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out))?;
-    Ok(rx_out)
+/// The running MainDevice, as its driver's loop sees it.
+pub struct Started {
+    /// Each cycle's result.
+    pub cycles: Receiver<Cycle>,
+    /// The UDP wire's own address (the SubDevice's end pins it), if on the UDP wire.
+    pub local: Option<SocketAddr>,
+    /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
+    pub foreign: Arc<AtomicU64>,
 }
 
-fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
+/// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`].
+pub fn start(transport: Transport) -> std::io::Result<Started> {
+    let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
+    let foreign = Arc::new(AtomicU64::new(0));
+    let sock = match &transport {
+        // Not connect()ed: the kernel would drop a stranger's datagrams uncounted.
+        Transport::Udp(_) => Some(UdpSocket::bind("127.0.0.1:0")?),
+        Transport::Interface(_) => None,
+    };
+    let local = sock.as_ref().map(|s| s.local_addr()).transpose()?;
+    let f = foreign.clone();
+    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f))?;
+    Ok(Started { cycles: rx_out, local, foreign })
+}
+
+fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, foreign: Arc<AtomicU64>) {
     let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
         let _ = out.send(Cycle::Failed { stage: "the PDU storage was split twice", error: None });
         return;
@@ -100,6 +112,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
         }));
         return;
     }
+    let Transport::Udp(peer) = transport else { return };
     let Some(Ok(sock)) = sock.map(async_io::Async::new) else {
         let _ = out.send(Cycle::Failed { stage: "the UDP socket could not be made async", error: None });
         return;
@@ -108,7 +121,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
         tx.replace_waker(cx.waker());
         while let Some(frame) = tx.next_sendable_frame() {
             let _ = frame.send_blocking(|bytes| {
-                let _ = sock.get_ref().send(bytes);
+                let _ = sock.get_ref().send_to(bytes, peer);
                 Ok(bytes.len())
             });
         }
@@ -117,8 +130,14 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>) {
     let recv = async {
         let mut buf = [0u8; 1600];
         loop {
-            if let Ok(n) = sock.recv(&mut buf).await {
-                let _ = rx.receive_frame(&buf[..n]);
+            match sock.recv_from(&mut buf).await {
+                Ok((n, from)) if from == peer => {
+                    let _ = rx.receive_frame(&buf[..n]);
+                }
+                Ok(_) => {
+                    foreign.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(_) => {}
             }
         }
     };

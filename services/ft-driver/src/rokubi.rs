@@ -5,7 +5,7 @@
 
 use crate::master::{self, Transport};
 use crate::shell::CycleBook;
-use omav_kit::wire::{wait_addr, ETHERCAT};
+use omav_kit::wire::{publish_addr, wait_addr, ETHERCAT, FT_ETHERCAT};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{link, Header, HwFt};
@@ -23,7 +23,12 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         Some(i) => Transport::Interface(i.clone()),
         None => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
     };
-    let cycles = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
+    let started = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
+    if let Some(a) = started.local {
+        // The SubDevice's end answers this socket only.
+        publish_addr(&args.run_dir, FT_ETHERCAT, a)?;
+    }
+    let cycles = &started.cycles;
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
     let (mut book, mut now, mut rejections) = (CycleBook::default(), 0u64, driver::Rejections::new(Service::FtDriver));
     let end = run_loop(&wake, IDLE_INTERVAL, || {
@@ -51,6 +56,6 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         }
         Ok(true)
     })?;
-    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(book.finish()), ..Default::default() })?;
+    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(counters::Ethercat { foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed), ..book.finish() }), ..Default::default() })?;
     Ok(end)
 }

@@ -16,7 +16,14 @@ pub struct CycleBook {
     /// Lost cycles since the last one that answered: if the run ends with them, the
     /// SubDevice went away at the end (the plant ended first), not during the flight.
     trailing_lost: u64,
+    /// Cycles in a row that brought no valid process data (lost, a wrong working counter,
+    /// or the SubDevice out of OP): past [`BAD_CYCLES_DOWN`] the link is down, whatever
+    /// bring-up once reached.
+    bad_run: u32,
 }
+
+/// Bad cycles in a row that make the link down (10 ms at 1 kHz: one lost frame is not).
+pub const BAD_CYCLES_DOWN: u32 = 10;
 
 impl CycleBook {
     pub fn on_cycle(&mut self, cycle: Cycle) {
@@ -28,6 +35,7 @@ impl CycleBook {
             Cycle::Data { reading, wkc } => {
                 self.c.cycles += 1;
                 self.trailing_lost = 0;
+                self.bad_run = if wkc == EXPECTED_WKC { 0 } else { self.bad_run.saturating_add(1) };
                 if wkc != EXPECTED_WKC {
                     self.c.wkc_errors += 1;
                 } else if reading.warnings_errors_fatals & VOID != 0 {
@@ -39,6 +47,7 @@ impl CycleBook {
             Cycle::Lost(e) => {
                 self.c.lost += 1;
                 self.trailing_lost += 1;
+                self.bad_run = self.bad_run.saturating_add(1);
                 if let Some(e) = e {
                     self.c.last_error = Some(e.to_string());
                 }
@@ -64,7 +73,9 @@ impl CycleBook {
 
     /// The link's state for `system/link`.
     pub fn state(&self) -> u8 {
-        if self.c.op {
+        if self.c.op && self.bad_run >= BAD_CYCLES_DOWN {
+            link::DOWN
+        } else if self.c.op {
             link::UP
         } else if self.c.failed.is_some() {
             link::DOWN
@@ -113,6 +124,20 @@ mod tests {
         assert!(b.c.last_error.as_deref().is_some_and(|e| !e.is_empty()), "ethercrab's error is kept: {:?}", b.c.last_error);
         let c = b.finish();
         assert_eq!((c.lost, c.lost_at_end), (1, 2), "the two after the last answer are the SubDevice's end");
+    }
+
+    #[test]
+    fn the_link_is_down_while_cycles_fail_and_up_again_when_they_answer() {
+        let mut b = CycleBook::default();
+        b.on_cycle(Cycle::Op { vendor: 0xB07A, product: 1, serial: 4711, rate_hz: 1000, tare: [0.0; 6] });
+        for _ in 0..BAD_CYCLES_DOWN - 1 {
+            b.on_cycle(data(1.0, 0, 0)); // the SubDevice out of OP: no process data
+        }
+        assert_eq!(b.state(), link::UP, "a few bad cycles are not a link fault");
+        b.on_cycle(Cycle::Lost(None));
+        assert_eq!(b.state(), link::DOWN);
+        b.on_cycle(data(1.0, EXPECTED_WKC, 0));
+        assert_eq!(b.state(), link::UP);
     }
 
     #[test]

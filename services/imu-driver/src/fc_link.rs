@@ -2,7 +2,7 @@
 //! MAVLink endpoint, through the same driver core as the topic's frames. Its own heartbeat
 //! (every [`COMPANION_HEARTBEAT_NS`]) tells the flight controller where to send.
 
-use omav_kit::wire::{bind_local, wait_addr, MavEndpoint, COMP_IMU_DRIVER, FC_MAVLINK};
+use omav_kit::wire::{bind_local, publish_addr, wait_addr, MavEndpoint, Peer, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{fc, link};
@@ -22,6 +22,9 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut ready = Ready::default();
     let link = bind_local()?;
     let fc_addr = wait_addr(&args.run_dir, FC_MAVLINK)?;
+    // The flight controller takes frames from this socket only.
+    publish_addr(&args.run_dir, IMU_DRIVER_MAVLINK, link.local_addr()?)?;
+    let fc_peer = [Peer::flight_controller(fc_addr)];
     let mut ep = MavEndpoint::new(COMP_IMU_DRIVER);
     let mut link_out = LinkOut::new(&p, link::MAVLINK_FC, me)?;
     let hb = mav::companion_heartbeat();
@@ -40,7 +43,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         }
         let st = ep.stats;
         link_out.report(if st.frames > 0 { link::UP } else { link::CONNECTING }, st.frames, st.errors(), st.frames_lost, 0)?;
-        while let Some((_, m, _)) = ep.recv(&link)? {
+        while let Some((_, m, _)) = ep.recv(&link, &fc_peer)? {
             if let Some(mode) = mav::fc_mode_of(&m) {
                 fc_mode = mode;
             } else if let Some(mut hw) = mav::imu_from_mavlink(&m, fc_mode) {

@@ -60,6 +60,8 @@ pub struct Mavlink {
     pub sequence_gaps: u64,
     pub frames_lost: u64,
     pub send_errors: u64,
+    /// Datagrams from a socket that is not the pinned peer, or with another's MAVLink ids.
+    pub foreign: u64,
 }
 
 /// The plant's NatNet server.
@@ -67,6 +69,10 @@ pub struct Mavlink {
 pub struct NatNetServer {
     pub frames_sent: u64,
     pub request_errors: u64,
+    /// Clients it streams to at the end.
+    pub clients: u64,
+    /// Connects refused: the server was serving its most clients.
+    pub refused: u64,
 }
 
 /// The plant's simulated Rokubi SubDevice.
@@ -82,10 +88,12 @@ pub struct Subdevice {
     pub al_errors: u64,
     /// Its AL state at the end (1 INIT, 2 PRE-OP, 4 SAFE-OP, 8 OP).
     pub state: u8,
+    /// Frames from a socket that is not the MainDevice's (the UDP wire): never processed.
+    pub foreign: u64,
 }
 
 impl Subdevice {
-    pub fn of(d: &omav_wire::ethercat::SubDevice) -> Self {
+    pub fn of(d: &omav_wire::ethercat::SubDevice, foreign: u64) -> Self {
         let s = d.stats;
         Subdevice {
             frames: s.frames,
@@ -97,6 +105,7 @@ impl Subdevice {
             al_transitions: s.al_transitions,
             al_errors: s.al_errors,
             state: d.state(),
+            foreign,
         }
     }
 }
@@ -135,6 +144,12 @@ pub struct NatNetClient {
     pub untracked: u64,
     pub missing_body: u64,
     pub errors: u64,
+    /// Datagrams from anyone but the configured server's command socket and data port.
+    pub foreign: u64,
+    /// Poses that jumped from the last good one (refused), and poses held back while the
+    /// stream was being acquired.
+    pub jumps: u64,
+    pub acquiring: u64,
 }
 
 /// The EtherCAT MainDevice (the FT driver on the wire).
@@ -158,6 +173,8 @@ pub struct Ethercat {
     pub failed: Option<String>,
     /// ethercrab's error on the last lost cycle.
     pub last_error: Option<String>,
+    /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
+    pub foreign: u64,
 }
 
 /// `ft-driver`, `imu-driver`, `mocap-driver`.

@@ -16,6 +16,7 @@ pub mod error;
 pub mod files;
 pub mod manifest;
 pub mod ports;
+pub mod procs;
 pub mod registry;
 pub mod wire;
 

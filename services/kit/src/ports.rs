@@ -34,7 +34,47 @@ pub const LINK_REPORT_PERIOD_NS: u64 = 100_000_000;
 pub fn open(args: &ServiceArgs, me: &str) -> Result<(Ports, Wake), ServiceError> {
     let p = Ports::new(&format!("omav-{me}"), &args.namespace)?;
     let wake = p.wake_listener(me)?;
+    // The plant ends the run itself; every other service ends with it even when nobody is
+    // left to stop it.
+    if me != crate::Service::Plant.name() {
+        wake.end_when(ORPHAN_POLL, orphan_rule(args.namespace.clone(), me));
+    }
     Ok((p, wake))
+}
+
+/// How long a service whose supervisor died goes on once its set's plant is gone (the end of
+/// the run, or the plant's death): the bridge's failsafe frames have gone out by then.
+pub const ORPHAN_GRACE_NS: u64 = 1_000_000_000;
+/// How often the orphan rule looks: its parent on every look, /proc only once orphaned.
+pub const ORPHAN_POLL: core::time::Duration = core::time::Duration::from_millis(100);
+
+/// A service ends by itself when its supervisor (its parent at start) has died and its
+/// set's plant has been gone for [`ORPHAN_GRACE_NS`]: with the supervisor alive, stopping is
+/// the supervisor's; with the plant alive, the set flies on (a new supervisor may adopt it).
+fn orphan_rule(namespace: String, me: &str) -> impl FnMut() -> bool + 'static {
+    let parent = omav_runtime::parent_pid();
+    let me = me.to_string();
+    let mut plant_gone_since: Option<u64> = None;
+    let mut told = false;
+    move || {
+        if omav_runtime::parent_pid() == parent {
+            return false;
+        }
+        if !told {
+            told = true;
+            tracing::warn!(service = %me, supervisor = parent, "the supervisor is gone: this service ends when its set's plant does");
+        }
+        if crate::procs::plant_alive(&namespace) {
+            plant_gone_since = None;
+            return false;
+        }
+        let now = omav_runtime::monotonic_ns();
+        let ended = now.saturating_sub(*plant_gone_since.get_or_insert(now)) >= ORPHAN_GRACE_NS;
+        if ended {
+            tracing::warn!(service = %me, "the supervisor and the plant are gone: ending");
+        }
+        ended
+    }
 }
 
 /// A publisher and the wakers of its topic's consumers.
@@ -130,25 +170,50 @@ pub fn drain<M: omav_messages::Message, F: FnMut(M)>(sub: &mut TypedSubscriber<M
     Ok(())
 }
 
+/// What a link is, from what its driver says and how long ago its last frame came.
+fn fresh_state(said: u8, silent_ns: u64) -> u8 {
+    if said == omav_messages::link::UP && silent_ns > LINK_STALE_NS {
+        omav_messages::link::DOWN
+    } else {
+        said
+    }
+}
+
 /// A wire driver's `system/link` publisher, at most every [`LINK_REPORT_PERIOD_NS`].
+/// It is up only on fresh traffic: a link its driver calls up whose frame count has not moved
+/// for [`LINK_STALE_NS`] is reported down (a server that stopped streaming, a SubDevice that
+/// no longer answers), whatever its handshake said once.
 pub struct LinkOut {
     out: Out<LinkStatus>,
     link: u8,
     at: u64,
     state: Option<u8>,
     me: &'static str,
+    frames_seen: u64,
+    fresh_at: u64,
 }
+
+/// A link with no new frame for this long is down (ns): ten frames of the slowest stream
+/// (the motion capture's, 100 Hz), so a loaded machine's jitter does not flap it.
+pub const LINK_STALE_NS: u64 = 100_000_000;
 
 impl LinkOut {
     pub fn new(p: &Ports, link: u8, me: &'static str) -> Result<Self, ServiceError> {
-        Ok(Self { out: Out::new(p, &t::SYSTEM_LINK, &LINK_QOS, false, me)?, link, at: 0, state: None, me })
+        Ok(Self { out: Out::new(p, &t::SYSTEM_LINK, &LINK_QOS, false, me)?, link, at: 0, state: None, me, frames_seen: 0, fresh_at: 0 })
     }
 
+    /// Reports the link (at most every [`LINK_REPORT_PERIOD_NS`]): `state` as its driver sees
+    /// it, `frames` the good frames so far (their count's movement is the freshness).
     pub fn report(&mut self, state: u8, frames: u64, errors: u64, lost: u64, wkc_errors: u64) -> Result<(), RuntimeError> {
         let now = omav_runtime::monotonic_ns();
+        if frames != self.frames_seen {
+            self.frames_seen = frames;
+            self.fresh_at = now;
+        }
         if now.saturating_sub(self.at) < LINK_REPORT_PERIOD_NS {
             return Ok(());
         }
+        let state = fresh_state(state, now.saturating_sub(self.fresh_at));
         if self.state != Some(state) {
             // A transition: logged. A flapping link logs at most once per report period,
             // since a state is only taken when it is reported.
@@ -167,5 +232,19 @@ impl LinkOut {
             lost: c(lost),
             wkc_errors: c(wkc_errors),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use omav_messages::link;
+
+    #[test]
+    fn a_link_is_up_only_on_fresh_traffic() {
+        assert_eq!(fresh_state(link::UP, 0), link::UP);
+        assert_eq!(fresh_state(link::UP, LINK_STALE_NS), link::UP);
+        assert_eq!(fresh_state(link::UP, LINK_STALE_NS + 1), link::DOWN, "its handshake once succeeded, its frames stopped");
+        assert_eq!(fresh_state(link::CONNECTING, 10 * LINK_STALE_NS), link::CONNECTING);
     }
 }

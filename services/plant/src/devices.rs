@@ -2,18 +2,25 @@
 //! NatNet server and the Rokubi's EtherCAT SubDevice. (The flight controller's MAVLink end is
 //! `omav_kit::wire::MavEndpoint`, shared with its companion-side peers.)
 
-use omav_kit::wire::{bind_local, publish_addr, ETHERCAT, MOCAP_BODY_ID, MOCAP_BODY_NAME, NATNET, NATNET_CLOCK_HZ};
+use omav_kit::wire::{bind_local, publish_addr, try_addr, ETHERCAT, FT_ETHERCAT, MOCAP_BODY_ID, MOCAP_BODY_NAME, NATNET, NATNET_CLOCK_HZ};
 use omav_kit::ServiceError;
 use omav_runtime::UdpLink;
 use std::net::SocketAddr;
 use std::path::Path;
 
+/// How many NatNet clients the server streams to at once (Motive serves every client that
+/// connects; a connect past this many is refused and counted, never served in another's place).
+pub const MAX_NATNET_CLIENTS: usize = 4;
+
 /// The plant's NatNet server: a command socket (handshake, model description) and a data
-/// socket the frames leave from, unicast to the client that connected.
+/// socket the frames leave from, unicast to every client that connected (as Motive does in
+/// unicast mode: a second client gets its own stream and never takes the first one's).
 pub struct NatNetServer {
     pub cmd: UdpLink,
     pub data: UdpLink,
-    client: Option<SocketAddr>,
+    clients: Vec<SocketAddr>,
+    /// Connects refused because [`MAX_NATNET_CLIENTS`] were being served.
+    pub refused: u64,
     buf: Vec<u8>,
     rx: [u8; 2048],
     frame: i32,
@@ -25,9 +32,14 @@ pub struct NatNetServer {
 impl NatNetServer {
     /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
     pub fn start(run_dir: &Path) -> Result<Self, ServiceError> {
-        let s = Self { cmd: bind_local()?, data: bind_local()?, client: None, buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET), rx: [0; 2048], frame: 0, errors: 0, frames_sent: 0 };
+        let s = Self { cmd: bind_local()?, data: bind_local()?, clients: Vec::with_capacity(MAX_NATNET_CLIENTS), refused: 0, buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET), rx: [0; 2048], frame: 0, errors: 0, frames_sent: 0 };
         publish_addr(run_dir, NATNET, s.cmd.local_addr()?)?;
         Ok(s)
+    }
+
+    /// The clients it streams to.
+    pub fn clients(&self) -> usize {
+        self.clients.len()
     }
 
     /// Answers what arrived on the command socket.
@@ -37,7 +49,13 @@ impl NatNetServer {
         while let Some((n, from)) = self.cmd.try_recv(&mut self.rx).map_err(io)? {
             match nn::split(&self.rx[..n]) {
                 Ok((nn::NAT_CONNECT, _)) => {
-                    self.client = Some(from);
+                    if !self.clients.contains(&from) {
+                        if self.clients.len() == MAX_NATNET_CLIENTS {
+                            self.refused += 1;
+                            continue;
+                        }
+                        self.clients.push(from);
+                    }
                     let port = self.data.local_addr().map_err(io)?.port();
                     nn::encode_serverinfo(&mut self.buf, "omav-plant", NATNET_CLOCK_HZ, port);
                     let _ = self.cmd.send_to(&self.buf, from);
@@ -53,9 +71,11 @@ impl NatNetServer {
         Ok(())
     }
 
-    /// Streams one mocap frame to the connected client (none yet: nothing is sent).
+    /// Streams one mocap frame to every connected client (none yet: nothing is sent).
     pub fn send(&mut self, m: &omav_messages::HwMocap, now_ns: u64) {
-        let Some(to) = self.client else { return };
+        if self.clients.is_empty() {
+            return;
+        }
         self.frame = (m.frame_number as i64).clamp(0, i32::MAX as i64) as i32;
         let q = m.q_wm;
         let body = omav_wire::natnet::RigidBody {
@@ -66,17 +86,28 @@ impl NatNetServer {
             tracking_valid: m.tracked == 1,
         };
         omav_wire::natnet::encode_frame(&mut self.buf, self.frame, &[body], m.header.stamp_ns as f64 * 1e-9, now_ns);
-        if self.data.send_to(&self.buf, to).is_ok() {
-            self.frames_sent += 1;
+        for to in &self.clients {
+            if self.data.send_to(&self.buf, *to).is_ok() {
+                self.frames_sent += 1;
+            }
         }
     }
 }
 
 /// The plant's Rokubi: the simulated SubDevice on its end of the virtual wire. Every frame
-/// that arrives is answered in place and sent back, as an ESC passes a frame on.
+/// that arrives from the MainDevice is answered in place and sent back, as an ESC passes a
+/// frame on. On the UDP wire the MainDevice is the FT driver's socket, pinned from its
+/// address file: a frame from any other socket is counted and never processed (a stranger's
+/// broadcast write to the AL control register cannot take the sensor out of OP).
 pub struct EthercatWire {
     pub device: omav_wire::ethercat::SubDevice,
     buf: [u8; 1600],
+    /// The MainDevice's socket (the UDP wire), once its address file is there.
+    main_device: Option<SocketAddr>,
+    /// On a raw socket the wire itself is the pin (a NIC or a veth with one peer).
+    raw: bool,
+    /// Frames from a socket that is not the MainDevice's.
+    pub foreign: u64,
 }
 
 impl EthercatWire {
@@ -85,12 +116,25 @@ impl EthercatWire {
     pub fn start(run_dir: &Path, serial: u32) -> Result<(UdpLink, Self), ServiceError> {
         let link = bind_local()?;
         publish_addr(run_dir, ETHERCAT, link.local_addr()?)?;
-        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600] }))
+        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: false, foreign: 0 }))
     }
 
     /// On a raw socket instead (a NIC or a veth): no address file.
     pub fn new(serial: u32) -> Self {
-        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600] }
+        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: true, foreign: 0 }
+    }
+
+    /// Whether the MainDevice is known (always, on a raw socket).
+    pub fn pinned(&self) -> bool {
+        self.raw || self.main_device.is_some()
+    }
+
+    /// Pins the MainDevice from its address file once it has appeared.
+    pub fn pin(&mut self, run_dir: &Path) -> Result<(), ServiceError> {
+        if !self.pinned() {
+            self.main_device = try_addr(run_dir, FT_ETHERCAT)?;
+        }
+        Ok(())
     }
 
     /// Answers the frames waiting on a raw socket (its own answers, marked in the source MAC,
@@ -108,6 +152,10 @@ impl EthercatWire {
     pub fn serve(&mut self, link: &UdpLink) -> Result<(), omav_runtime::RuntimeError> {
         let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
         while let Some((n, from)) = link.try_recv(&mut self.buf).map_err(io)? {
+            if Some(from) != self.main_device {
+                self.foreign += 1;
+                continue;
+            }
             if self.device.process(&mut self.buf[..n]).is_ok() {
                 let _ = link.send_to(&self.buf[..n], from);
             }

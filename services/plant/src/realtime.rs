@@ -6,7 +6,7 @@
 use crate::devices::{EthercatWire, NatNetServer};
 use crate::shell::TickClock;
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
-use omav_kit::wire::{bind_local, publish_addr, MavEndpoint, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK};
+use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{fc, Header, HwActuators, ReferenceSetpoint, Validate};
@@ -30,9 +30,11 @@ struct WireLinks {
 
 /// The plant's devices on the wire (`run.source = "sim-wire"`).
 struct Wire {
-    /// The flight controller's MAVLink codec, and where its companion (the IMU driver) said
-    /// to send (its heartbeat's source).
+    /// The flight controller's MAVLink codec; its companions (the IMU driver, the bridge),
+    /// pinned from their address files as they appear (nothing else is taken); and whether
+    /// the IMU driver's heartbeat has asked for the telemetry yet.
     mav: MavEndpoint,
+    peers: Vec<Peer>,
     imu_peer: Option<std::net::SocketAddr>,
     hb_at: u64,
     hb_mode: u8,
@@ -58,7 +60,20 @@ impl Wire {
             }
         };
         let natnet = NatNetServer::start(&args.run_dir)?;
-        Ok((WireLinks { fc, ecat_udp, ecat_raw }, Self { mav: MavEndpoint::new(COMP_FC), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 }))
+        Ok((WireLinks { fc, ecat_udp, ecat_raw }, Self { mav: MavEndpoint::new(COMP_FC), peers: Vec::with_capacity(2), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 }))
+    }
+
+    /// Pins the companions whose address files have appeared since the last call.
+    fn pin_peers(&mut self, run_dir: &std::path::Path) -> Result<(), ServiceError> {
+        for (file, component_id) in [(IMU_DRIVER_MAVLINK, COMP_IMU_DRIVER), (BRIDGE_MAVLINK, COMP_BRIDGE)] {
+            if self.peers.iter().any(|p| p.component_id == component_id) {
+                continue;
+            }
+            if let Some(addr) = try_addr(run_dir, file)? {
+                self.peers.push(Peer { addr, system_id: SYSTEM_ID, component_id });
+            }
+        }
+        Ok(())
     }
 
     /// Answers the requests and frames that arrived; applies the actuator frames.
@@ -70,7 +85,7 @@ impl Wire {
         if let Some(r) = &links.ecat_raw {
             self.ecat.serve_raw(r)?;
         }
-        while let Some((h, m, from)) = self.mav.recv(&links.fc)? {
+        while let Some((h, m, i)) = self.mav.recv(&links.fc, &self.peers)? {
             if let Some(a) = mav::actuators_from_mavlink(&m) {
                 // The same checks the topic's subscriber makes: a NaN never reaches the rotors.
                 if a.validate().is_err() {
@@ -83,7 +98,7 @@ impl Wire {
             } else if matches!(m, mav::MavMessage::OMAV_FC_COMMAND(_)) {
                 self.arm_commands += 1; // arming travels in the setpoint's `armed`; counted
             } else if h.component_id == COMP_IMU_DRIVER {
-                self.imu_peer = Some(from); // its heartbeat: where the telemetry goes
+                self.imu_peer = Some(self.peers[i].addr); // its heartbeat: the telemetry may go
             }
         }
         Ok(())
@@ -148,6 +163,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
     let end = omav_runtime::run_loop_io_raw(&wake, &links, raw, PLANT_INTERVAL, || {
         if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
+            if w.peers.len() < 2 || !w.ecat.pinned() {
+                w.pin_peers(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })?;
+                w.ecat.pin(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "ethercat", reason: e.to_string() })?;
+            }
             w.serve(l, &mut plant, &mut hist)?;
         }
         drain(&mut s_ack, |a| {
@@ -232,8 +251,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             mavlink: w.map(|w| w.mav.counters()),
             wire_rejections: w.map_or(0, |w| w.rejections),
             fc_arm_commands: w.map_or(0, |w| w.arm_commands),
-            natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors }),
-            ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device)),
+            natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
+            ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
         },
     )?;
     Ok(end)

@@ -1,13 +1,18 @@
 //! `recorder`: every topic the set publishes to MCAP, with the encoding `omav experiment
 //! --log` uses (ROS 2 schemas, CDR, zstd chunks). Its one decision: a tick is acknowledged
 //! once its clock is logged, and the clock is drained last (everything of its tick was sent
-//! before it). A restarted recorder starts a new file, so the first one stays whole.
+//! before it). A restarted recorder starts a new file, so the first one stays whole. The
+//! open chunk is closed and written out every [`FLUSH_PERIOD_NS`]: a recorder killed mid-run
+//! loses at most that much (`omav log recover` makes the rest an indexed file again).
 
 use omav_experiment::Resolved;
 use omav_kit::{drain, open, Acks, Ready, Service, ServiceArgs, ServiceError, ACK_QOS, IDLE_INTERVAL, LINK_QOS, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_runtime::{run_loop, LoopEnd};
 use std::os::unix::fs::OpenOptionsExt;
+
+/// How often the open chunk is closed and written out (ns of monotonic time).
+pub const FLUSH_PERIOD_NS: u64 = 500_000_000;
 
 /// `recorder`: every topic to MCAP, with the encoding `omav experiment --log` uses.
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
@@ -59,6 +64,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut ready = Ready::default();
     let mut first_err = None;
     let mut pending_ack: Option<u64> = None;
+    let mut flushed_at = omav_runtime::monotonic_ns();
     let mut body = |mcap: &mut omav_log::McapLog<_>| -> Result<bool, omav_runtime::RuntimeError> {
         ready.poke(&mut acks)?;
         macro_rules! rec {
@@ -97,6 +103,13 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         if let Some(k) = pending_ack.take() {
             ready.seen = true;
             acks.ack(k)?;
+        }
+        let now = omav_runtime::monotonic_ns();
+        if now.saturating_sub(flushed_at) >= FLUSH_PERIOD_NS {
+            flushed_at = now;
+            if let Err(e) = mcap.flush() {
+                first_err.get_or_insert(e);
+            }
         }
         Ok(true)
     };

@@ -91,31 +91,7 @@ pub fn watch_adopted(name: String, pid: u32, tx: mpsc::Sender<Exit>) {
     });
 }
 
-/// A running `omav service` process, found in /proc.
-#[derive(Debug, Clone)]
-pub struct Found {
-    pub pid: u32,
-    pub service: String,
-    pub namespace: String,
-    /// Its command line after `service NAME`.
-    pub args: Vec<String>,
-}
-
-/// Every running `omav service NAME ... --namespace NS` process (of namespace `ns`, if given).
-pub fn find_services(ns: Option<&str>) -> std::io::Result<Vec<Found>> {
-    let mut found = Vec::new();
-    for e in std::fs::read_dir("/proc")?.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(c) = std::fs::read(e.path().join("cmdline")) else { continue };
-        let args: Vec<String> = c.split(|b| *b == 0).filter(|a| !a.is_empty()).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
-        let Some(k) = args.windows(2).position(|w| w[0] == "service" && Service::from_name(&w[1]).is_ok()) else { continue };
-        let namespace = args.windows(2).find(|w| w[0] == "--namespace").map(|w| w[1].clone()).unwrap_or_default();
-        if ns.is_none_or(|n| n == namespace) {
-            found.push(Found { pid, service: args[k + 1].clone(), namespace, args: args[k + 2..].to_vec() });
-        }
-    }
-    Ok(found)
-}
+pub use omav_kit::procs::{find_services, Found};
 
 /// A scripted fault.
 #[derive(Debug, Clone, PartialEq)]
@@ -272,9 +248,12 @@ impl Health {
         w.state != service_state::RUNNING && (w.ever_running || w.restarts > 0)
     }
 
-    /// What is lost ([`lost`] bits): every service not running that ran before.
+    /// What is lost ([`lost`] bits): every service not running that ran before, and the
+    /// sensor behind every wire link reported and not up (connecting, or down: a link is up
+    /// only on fresh traffic, `omav_kit::LinkOut`).
     pub fn reason(&self) -> u32 {
-        self.services.iter().filter(|w| self.lost(w)).fold(0, |r, w| r | w.bit)
+        let links = self.links.iter().enumerate().filter(|(_, l)| l.is_some_and(|l| l.state != omav_messages::link::UP)).fold(0, |r, (i, _)| r | link_loses(i as u8));
+        self.services.iter().filter(|w| self.lost(w)).fold(links, |r, w| r | w.bit)
     }
 
     /// NOMINAL, DEGRADED or FAILSAFE, by docs/safety.md.
@@ -330,6 +309,17 @@ impl Health {
             }
         }
         h
+    }
+}
+
+/// The sensor a wire link carries ([`lost`] bits).
+fn link_loses(link: u8) -> u32 {
+    use omav_messages::{link, lost};
+    match link {
+        link::ETHERCAT_FT => lost::FT,
+        link::MAVLINK_FC => lost::IMU,
+        link::NATNET_MOCAP => lost::MOCAP,
+        _ => 0,
     }
 }
 
@@ -763,6 +753,23 @@ mod tests {
         assert_eq!(h.mode(), mode::DEGRADED, "the bridge still holds: not NOMINAL yet");
         h.fc_mode = fc::HOLD;
         assert_eq!(h.mode(), mode::FAILSAFE);
+    }
+
+    #[test]
+    fn a_link_not_up_is_not_nominal() {
+        use omav_messages::{link, LinkStatus};
+        let m = manifest();
+        let mut h = Health::new(&m);
+        for i in 0..h.services.len() {
+            h.heartbeat(i, 1);
+        }
+        assert_eq!(h.mode(), mode::NOMINAL);
+        h.links[link::NATNET_MOCAP as usize] = Some(LinkStatus { link: link::NATNET_MOCAP, state: link::CONNECTING, ..Default::default() });
+        assert_eq!((h.mode(), h.reason()), (mode::DEGRADED, lost::MOCAP), "connecting is not NOMINAL");
+        h.links[link::NATNET_MOCAP as usize] = Some(LinkStatus { link: link::NATNET_MOCAP, state: link::UP, ..Default::default() });
+        assert_eq!(h.mode(), mode::NOMINAL);
+        h.links[link::ETHERCAT_FT as usize] = Some(LinkStatus { link: link::ETHERCAT_FT, state: link::DOWN, ..Default::default() });
+        assert_eq!((h.mode(), h.reason()), (mode::DEGRADED, lost::FT));
     }
 
     #[test]

@@ -150,9 +150,9 @@ impl Check for Scenario {
             all_within("position_w_m", &w.position_w_m, -1e3, 1e3).map_err(k)?;
             all_within("rpy_deg", &w.rpy_deg, -360.0, 360.0).map_err(k)?;
             within("force_n", w.force_n, 0.0, 1000.0).map_err(k)?;
-            if let Some(i) = w.workpiece {
-                if i >= self.workpiece.len() {
-                    return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: format!("no workpiece {i} (there are {})", self.workpiece.len()) });
+            if let Some(j) = w.workpiece {
+                if j >= self.workpiece.len() {
+                    return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: format!("no workpiece {j} (there are {})", self.workpiece.len()) });
                 }
             } else if w.force_n > 0.0 {
                 return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: "a force needs the workpiece it pushes on".into() });
@@ -258,13 +258,17 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
     Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files, reference })
 }
 
+/// How far below the ground (z = 0) a foot may be at the start or at a waypoint (m): the
+/// landing waypoints put the feet at 0 within the scenario files' rounding.
+const GROUND_TOLERANCE_M: f64 = 0.01;
+
 /// How finely the arm's path is checked against its workspace (s).
 const TOOL_CHECK_STEP_S: f64 = 0.01;
 
 /// Plans the task and refuses what the vehicle cannot do: a tool target the arm cannot reach
 /// (anywhere along the way, not only at the waypoints), a tool target for the stick, a push the
-/// rotors cannot make at the waypoint's attitude, and a waypoint that puts the body or a rotor
-/// inside a workpiece.
+/// rotors cannot make at the waypoint's attitude, a waypoint that puts the body or a rotor
+/// inside a workpiece, and a start or a waypoint with a foot of the legs below the ground.
 fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: &PlantParams) -> Result<TaskReference, KeyError> {
     let arm = Arm::new(arm_p);
     let home = arm.home();
@@ -296,9 +300,21 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
     let mp = mass_properties(vehicle, &omav_models::vehicle::airframe_inertia(vehicle), &arm, &home);
     let g = vehicle.geometry.clone();
     let surfaces: Vec<Surface> = sc.workpiece.iter().map(|w| Surface::from_spec(w, &plant.contact)).collect();
+    // The lowest foot's height at a pose: below the ground (z = 0) by more than
+    // GROUND_TOLERANCE_M is refused (the vehicle would start, or be sent, into the floor).
+    let lowest_foot = |p: &V3, q: &Quat| g.leg_feet_b_m.iter().map(|f| (p + q * V3::from(*f)).z).fold(f64::INFINITY, f64::min);
+    let q0 = Quat::from_euler_angles(0.0, 0.0, sc.initial.yaw_deg.to_radians());
+    let z0 = lowest_foot(&V3::from(sc.initial.position_w_m), &q0);
+    if z0 < -GROUND_TOLERANCE_M {
+        return Err(KeyError { key: "initial.position_w_m".into(), msg: format!("puts the legs' feet {:.3} m below the ground (resting on them: z = {:.3} m)", -z0, sc.initial.position_w_m[2] - z0) });
+    }
     for (i, w) in sc.waypoint.iter().enumerate() {
         let q = Quat::from_euler_angles(w.rpy_deg[0].to_radians(), w.rpy_deg[1].to_radians(), w.rpy_deg[2].to_radians());
         let p = V3::from(w.position_w_m);
+        let z = lowest_foot(&p, &q);
+        if z < -GROUND_TOLERANCE_M {
+            return Err(KeyError { key: format!("waypoint[{i}].position_w_m"), msg: format!("puts a foot of the legs {:.3} m below the ground", -z) });
+        }
         for (j, s) in surfaces.iter().enumerate() {
             let mut part = s.sphere_touches(&p, g.body_radius_m).then_some("body".to_string());
             for a in 0..6 {

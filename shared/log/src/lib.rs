@@ -6,6 +6,8 @@
 //! `omav experiment --log` and the recorder service write through the same [`McapLog`], so
 //! the two produce the same payloads.
 
+pub mod recover;
+
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
 use omav_messages::topics::Topic;
@@ -97,6 +99,13 @@ impl<W: Write + Seek> McapLog<W> {
         *seq = seq.wrapping_add(1);
         let header = MessageHeader { channel_id: *id, sequence: *seq, log_time: h.publish_ns, publish_time: h.publish_ns };
         self.writer.write_to_known_channel(&header, &self.buf)?;
+        Ok(())
+    }
+
+    /// Closes the current chunk and flushes it to the file: a writer killed after this loses
+    /// nothing logged before it (the recorder flushes once a second).
+    pub fn flush(&mut self) -> Result<(), LogError> {
+        self.writer.flush()?;
         Ok(())
     }
 

@@ -20,6 +20,9 @@ pub enum LoopEnd {
     Terminate,
     /// The step asked to stop (its work is done).
     Done,
+    /// The condition of [`Wake::end_when`] held: nobody is left to stop this process (its
+    /// supervisor died and its set ended).
+    Orphaned,
 }
 
 /// Whether a WaitSet's result ends the loop. `Interrupt` is any EINTR of its wait, and a
@@ -101,6 +104,9 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
         }
         if let Some(end) = loop_end(r) {
             return Ok(end);
+        }
+        if wake.should_end() {
+            return Ok(LoopEnd::Orphaned);
         }
     }
 }

@@ -17,6 +17,17 @@ pub const SIGSTOP: i32 = Signal::STOP.as_raw();
 pub const SIGCONT: i32 = Signal::CONT.as_raw();
 
 /// CLOCK_MONOTONIC in nanoseconds: the stack's wall clock for `publish_ns` and latency.
+/// This process's parent's pid (0 if it has none): a supervised service's parent is its
+/// supervisor until that dies, then init or a subreaper.
+pub fn parent_pid() -> u32 {
+    rustix::process::getppid().map_or(0, |p| p.as_raw_nonzero().get() as u32)
+}
+
+/// This process's effective user id.
+pub fn effective_uid() -> u32 {
+    rustix::process::geteuid().as_raw()
+}
+
 pub fn monotonic_ns() -> u64 {
     // CLOCK_MONOTONIC cannot fail (rustix's clock_gettime returns the value, not a Result),
     // and never goes below zero: the casts are exact.

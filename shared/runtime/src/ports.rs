@@ -122,7 +122,7 @@ impl Ports {
     pub fn wake_listener(&self, process: &str) -> Result<Wake, RuntimeError> {
         let listener = self.wake_service(process)?.listener_builder().create().map_err(RuntimeError::port("wake"))?;
         let heartbeat = self.health_notifier("alive", process)?;
-        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0) })
+        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0), end_check: core::cell::RefCell::new(None) })
     }
 
     fn health_notifier(&self, kind: &'static str, what: &str) -> Result<Notifier<ipc::Service>, RuntimeError> {
@@ -175,14 +175,41 @@ impl Waker {
     }
 }
 
-/// A process's wake-up event and its heartbeat.
+/// A condition a service loop polls to end on its own (see [`Wake::end_when`]).
+struct EndCheck {
+    f: Box<dyn FnMut() -> bool>,
+    every_ns: u64,
+    next_ns: u64,
+}
+
+/// A process's wake-up event, its heartbeat, and the condition on which its loop ends by
+/// itself.
 pub struct Wake {
     pub listener: Listener<ipc::Service>,
     heartbeat: Notifier<ipc::Service>,
     last_beat_ns: core::cell::Cell<u64>,
+    end_check: core::cell::RefCell<Option<EndCheck>>,
 }
 
 impl Wake {
+    /// The loop ends ([`crate::LoopEnd::Orphaned`]) once `f` says so; `f` runs at most every
+    /// `every` (it may read /proc: never on every wake-up of a 1 kHz loop).
+    pub fn end_when(&self, every: core::time::Duration, f: impl FnMut() -> bool + 'static) {
+        *self.end_check.borrow_mut() = Some(EndCheck { f: Box::new(f), every_ns: every.as_nanos() as u64, next_ns: 0 });
+    }
+
+    /// Whether the end condition holds now (polled by the loop after each wake-up).
+    pub(crate) fn should_end(&self) -> bool {
+        let mut c = self.end_check.borrow_mut();
+        let Some(c) = c.as_mut() else { return false };
+        let now = monotonic_ns();
+        if now < c.next_ns {
+            return false;
+        }
+        c.next_ns = now + c.every_ns;
+        (c.f)()
+    }
+
     /// Notifies the heartbeat if [`HEARTBEAT_PERIOD_NS`] has passed since the last.
     pub fn beat(&self) -> Result<(), RuntimeError> {
         let now = monotonic_ns();

@@ -280,8 +280,19 @@ pub fn encode_serverinfo(out: &mut Vec<u8>, app: &str, clock_hz: u64, data_port:
     finish(out);
 }
 
-/// The server's NatNet version and clock rate from a NAT_SERVERINFO.
-pub fn decode_serverinfo(datagram: &[u8]) -> Result<([u8; 4], u64), NatNetError> {
+/// What a NAT_SERVERINFO says of the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServerInfo {
+    pub natnet_version: [u8; 4],
+    /// Its high-resolution clock (ticks per second).
+    pub clock_hz: u64,
+    /// The port its frames leave from (unicast) or arrive on (multicast).
+    pub data_port: u16,
+    pub multicast: bool,
+}
+
+/// The server's NatNet version, clock rate and data port from a NAT_SERVERINFO.
+pub fn decode_serverinfo(datagram: &[u8]) -> Result<ServerInfo, NatNetError> {
     let (id, p) = split(datagram)?;
     if id != NAT_SERVERINFO {
         return Err(NatNetError::Unexpected(id));
@@ -289,8 +300,12 @@ pub fn decode_serverinfo(datagram: &[u8]) -> Result<([u8; 4], u64), NatNetError>
     if p.len() < SERVERINFO_BYTES {
         return Err(NatNetError::Truncated { at: p.len() });
     }
-    let v = [p[260], p[261], p[262], p[263]];
-    Ok((v, u64::from_le_bytes(p[264..272].try_into().unwrap())))
+    Ok(ServerInfo {
+        natnet_version: [p[260], p[261], p[262], p[263]],
+        clock_hz: u64::from_le_bytes(p[264..272].try_into().expect("8 bytes")),
+        data_port: u16::from_le_bytes([p[272], p[273]]),
+        multicast: p[274] != 0,
+    })
 }
 
 /// A NAT_MODELDEF with one rigid-body description per (name, id) (4.1: each dataset's type,
@@ -469,7 +484,7 @@ mod tests {
         assert_eq!(split(&buf).unwrap().0, NAT_CONNECT);
         encode_serverinfo(&mut buf, "omav-plant", 1_000_000_000, 1511);
         assert_eq!(buf.len(), 4 + SERVERINFO_BYTES);
-        assert_eq!(decode_serverinfo(&buf).unwrap(), (VERSION, 1_000_000_000));
+        assert_eq!(decode_serverinfo(&buf).unwrap(), ServerInfo { natnet_version: VERSION, clock_hz: 1_000_000_000, data_port: 1511, multicast: false });
         encode_modeldef(&mut buf, &[("omav", 1), ("table", 2)]);
         assert_eq!(decode_modeldef(&buf).unwrap(), vec![(1, "omav".to_string()), (2, "table".to_string())]);
     }

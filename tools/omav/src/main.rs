@@ -63,7 +63,7 @@ enum Cmd {
         #[arg(long)]
         scenario: Option<PathBuf>,
         /// Real time: stop after this many seconds.
-        #[arg(long)]
+        #[arg(long, value_parser = seconds)]
         duration: Option<f64>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -103,6 +103,11 @@ enum Cmd {
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
+    /// Work on a recorded log.
+    Log {
+        #[command(subcommand)]
+        cmd: LogCmd,
+    },
     /// Run the simulated Rokubi EtherCAT SubDevice on a network interface (a raw socket; needs
     /// CAP_NET_RAW): for a master's bench test (pysoem/SOEM, ethercrab, TwinCAT) on a veth or
     /// a NIC. Its force reads 5 N along z with a 1 Hz, 0.5 N wave.
@@ -112,7 +117,7 @@ enum Cmd {
         #[arg(long, default_value_t = 4711)]
         serial: u32,
         /// Stop after this many seconds (default: run until killed).
-        #[arg(long)]
+        #[arg(long, value_parser = seconds)]
         duration: Option<f64>,
     },
     /// Inject a fault into a running set: kill (SIGKILL), term (SIGTERM), stop (SIGSTOP),
@@ -124,10 +129,10 @@ enum Cmd {
         #[arg(long)]
         namespace: Option<String>,
         /// delay: each pause (ms).
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(long, default_value_t = 5.0, value_parser = seconds)]
         ms: f64,
         /// delay: for how long (s).
-        #[arg(long = "for-s", default_value_t = 1.0)]
+        #[arg(long = "for-s", default_value_t = 1.0, value_parser = seconds)]
         for_s: f64,
     },
     /// Attach to a running process set (real time) and report its latencies and deadline
@@ -136,7 +141,7 @@ enum Cmd {
         /// The set's namespace (`omav up` prints it; default: the only one running).
         #[arg(long)]
         namespace: Option<String>,
-        #[arg(long, default_value_t = 10.0)]
+        #[arg(long, default_value_t = 10.0, value_parser = seconds)]
         duration: f64,
         /// The manifest whose deadlines apply.
         #[arg(long, default_value = "deploy/sim.toml")]
@@ -166,7 +171,7 @@ enum Cmd {
         /// Where end-of-run counters and the recorder's MCAP go.
         #[arg(long, default_value = ".")]
         run_dir: PathBuf,
-        #[arg(long)]
+        #[arg(long, value_parser = seconds)]
         duration: Option<f64>,
         /// The supervisor's restart count (0: first start).
         #[arg(long, default_value_t = 0)]
@@ -190,7 +195,53 @@ enum Cmd {
         /// Nice value (-20..19).
         #[arg(long, allow_hyphen_values = true)]
         nice: Option<i8>,
+        /// The actuator bridge's output link on the vehicle (e.g. mavlink:/dev/ttyACM0:921600):
+        /// the hardware sinks are not written yet; `omav up` refuses a hardware manifest.
+        #[arg(long)]
+        sink: Option<String>,
     },
+}
+
+#[derive(Subcommand)]
+enum LogCmd {
+    /// Rewrite a log whose writer died (no summary, a torn last chunk) as an indexed MCAP:
+    /// every whole chunk, in order, with its channels, schemas and metadata.
+    Recover {
+        log: PathBuf,
+        /// Where the recovered log goes (default: LOG with `.recovered.mcap`); never
+        /// overwritten.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+/// `omav log recover LOG [--out OUT]`.
+fn log_recover(log: &Path, out: Option<&Path>) -> anyhow::Result<()> {
+    use std::os::unix::fs::OpenOptionsExt;
+    let out = out.map(Path::to_path_buf).unwrap_or_else(|| log.with_extension("recovered.mcap"));
+    let bytes = std::fs::read(log).with_context(|| format!("cannot read {}", log.display()))?;
+    let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&out).with_context(|| format!("cannot create {} (it must not exist)", out.display()))?;
+    let r = omav_log::recover::recover(&bytes, std::io::BufWriter::new(f)).with_context(|| format!("{}", log.display()))?;
+    let span = match (r.first_log_ns, r.last_log_ns) {
+        (Some(a), Some(b)) => format!(", {:.3} s of log time", b.saturating_sub(a) as f64 * 1e-9),
+        _ => String::new(),
+    };
+    println!("{}: {} messages and {} metadata records recovered{span} into {}", log.display(), r.messages, r.metadata, out.display());
+    if let Some(why) = r.stopped_at {
+        println!("  the rest does not read: {why}");
+    }
+    Ok(())
+}
+
+/// Whether a manifest's `args` for service `name` are arguments `omav service` takes: the
+/// error is clap's, for the caller to name the manifest key with.
+pub(crate) fn check_service_args(name: &str, args: &[String]) -> Result<(), String> {
+    let mut argv: Vec<&str> = vec!["omav", "service", name, "--scenario", "-"];
+    argv.extend(args.iter().map(String::as_str));
+    match Cli::try_parse_from(argv) {
+        Ok(_) => Ok(()),
+        Err(e) => Err(e.render().to_string().lines().next().unwrap_or("").trim_start_matches("error: ").to_string()),
+    }
 }
 
 /// Every numeric leaf of a JSON value, by dotted path (arrays by index).
@@ -306,6 +357,7 @@ fn main() -> std::process::ExitCode {
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
+        Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
@@ -316,7 +368,7 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice } => up::service(
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, sink: _ } => up::service(
             &name,
             &omav_kit::ServiceArgs {
                 scenario,
@@ -348,6 +400,15 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// A duration on the command line: a finite number of seconds (or ms) above zero.
+fn seconds(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if !v.is_finite() || v <= 0.0 {
+        return Err(format!("`{s}`: must be finite and above zero"));
+    }
+    Ok(v)
+}
+
 /// `omav ethercat-sim`: the plant's Rokubi alone on an interface.
 fn ethercat_sim(interface: &str, serial: u32, duration: Option<f64>) -> anyhow::Result<()> {
     use anyhow::Context;
@@ -369,6 +430,6 @@ fn ethercat_sim(interface: &str, serial: u32, duration: Option<f64>) -> anyhow::
             link.send(&buf[..n]).context("raw socket send")?;
         }
     }
-    println!("{}", serde_json::to_string(&omav_kit::counters::Subdevice::of(&dev)).expect("counters serialise"));
+    println!("{}", serde_json::to_string(&omav_kit::counters::Subdevice::of(&dev, 0)).expect("counters serialise"));
     Ok(())
 }

@@ -182,6 +182,11 @@ pub fn up(o: &UpOptions) -> Result<()> {
     };
     let scenario = adoption.as_ref().map(|a| a.scenario.clone()).or_else(|| o.scenario.clone()).unwrap_or_else(|| m.scenario.clone());
     let res = omav_experiment::resolve(&scenario)?;
+    check_on_this_machine(&m)?;
+    let run_s = o.duration_s.unwrap_or(res.scenario.duration_s);
+    for f in &faults {
+        anyhow::ensure!(f.at_s < run_s, "--fault {}: at {} s, past the run's end ({run_s} s): it would never fire", f.spec, f.at_s);
+    }
     if o.check {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
         return Ok(());
@@ -202,7 +207,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         bail!("a set `{namespace}` is running already: `omav up --adopt {namespace}` takes it over");
     }
     let run_dir = adoption.as_ref().map(|a| a.run_dir.clone()).unwrap_or_else(|| run_dir_of(&namespace));
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    if adoption.is_none() {
+        create_run_dir(&run_dir, &namespace)?;
+    }
     let log = omav_telemetry::LogOptions {
         service: "supervisor".into(),
         namespace: namespace.clone(),
@@ -298,16 +305,20 @@ pub fn up(o: &UpOptions) -> Result<()> {
     }
 
     let (counts, counters_error) = read_counters(&run_dir);
+    mark_ended(&run_dir);
     let report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let mut v = report.to_json();
     v["mode"] = if o.lockstep { "lockstep" } else { "real time" }.into();
     v["namespace"] = namespace.clone().into();
     v["processes"] = statuses.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>().into();
     v["mcap"] = run_dir.join("run.mcap").display().to_string().into();
+    v["mcap_files"] = mcap_files(&run_dir).into();
     v["leftover_services"] = leftover.clone().into();
     v["dead_nodes_cleaned"] = cleaned.into();
     v["failures"] = exits.iter().filter(|e| !e.success()).map(|e| serde_json::json!({"service": e.name, "end": e.describe()})).collect::<Vec<_>>().into();
-    v["end"] = format!("{end:?}").into();
+    let verdict = verdict(&failed, &leftover, counters_error.as_deref());
+    v["end"] = verdict.as_ref().map_or_else(|| format!("{end:?}"), |_| "Failed".to_string()).into();
+    v["exit_code"] = if verdict.is_some() { 2 } else { 0 }.into();
     if let Some(e) = &counters_error {
         v["counters_error"] = e.clone().into();
     }
@@ -318,16 +329,38 @@ pub fn up(o: &UpOptions) -> Result<()> {
         println!("  position error rms {:.4} m, attitude error max {:.2} deg, collisions {}", report.position_error_rms_m, report.attitude_error_max_deg, report.collisions);
         println!("  log: {}", run_dir.join("run.mcap").display());
     }
+    match verdict {
+        Some(why) => bail!("{why}"),
+        None => Ok(()),
+    }
+}
+
+/// Every MCAP file of a run, in the order they were started (`run.mcap`, then each restarted
+/// recorder's `run.N.mcap`).
+fn mcap_files(dir: &Path) -> Vec<String> {
+    let mut files: Vec<(u32, PathBuf)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().into_string().ok()?;
+            let n = if name == "run.mcap" { 0 } else { name.strip_prefix("run.")?.strip_suffix(".mcap")?.parse().ok()? };
+            Some((n, e.path()))
+        })
+        .collect();
+    files.sort();
+    files.into_iter().map(|(_, p)| p.display().to_string()).collect()
+}
+
+/// Why a run fails, if it does: what the exit code says and the JSON's `end` repeats.
+fn verdict(failed: &[String], leftover: &[String], counters_error: Option<&str>) -> Option<String> {
     if !failed.is_empty() {
-        bail!("services failed: {}", failed.join(", "));
+        Some(format!("services failed: {}", failed.join(", ")))
+    } else if !leftover.is_empty() {
+        Some(format!("iceoryx2 services left behind: {}", leftover.join(", ")))
+    } else {
+        counters_error.map(str::to_string)
     }
-    if !leftover.is_empty() {
-        bail!("iceoryx2 services left behind: {}", leftover.join(", "));
-    }
-    if let Some(e) = counters_error {
-        bail!("{e}");
-    }
-    Ok(())
 }
 
 /// Real time: the supervisor's watch (`omav_services::supervisor`) runs the set until the
@@ -380,6 +413,7 @@ fn up_realtime(
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
     let (counts, counters_error) = read_counters(dir);
+    mark_ended(dir);
     let mut report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let plant = counts.as_ref().map(|c| c.plant.clone()).unwrap_or_default();
     report.duration_s = plant.ticks as f64 / res.plant.integration.rate_hz;
@@ -420,6 +454,7 @@ fn up_realtime(
     v["deadline_misses_by_topic"] = sup.topic_misses.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
     v["processes"] = m.manifest.service.iter().map(|s| s.name.clone()).collect::<Vec<_>>().into();
     v["mcap"] = dir.join("run.mcap").display().to_string().into();
+    v["mcap_files"] = mcap_files(dir).into();
     v["leftover_services"] = leftover.clone().into();
     v["dead_nodes_cleaned"] = cleaned.into();
     let expected_end = |e: &Exit| e.success() || sup.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some_and(|t| e.at_ns >= t));
@@ -472,7 +507,10 @@ fn up_realtime(
         })
         .collect::<Vec<_>>()
         .into();
-    v["end"] = format!("{:?}", sup.end).into();
+    let unexpected: Vec<String> = sup.exits.iter().filter(|e| !expected_end(e)).map(|e| e.describe()).collect();
+    let verdict = verdict(&unexpected, &leftover, counters_error.as_deref());
+    v["end"] = verdict.as_ref().map_or_else(|| format!("{:?}", sup.end), |_| "Failed".to_string()).into();
+    v["exit_code"] = if verdict.is_some() { 2 } else { 0 }.into();
     if o.json {
         println!("{v}");
     } else {
@@ -484,17 +522,10 @@ fn up_realtime(
         }
         println!("  log: {}", dir.join("run.mcap").display());
     }
-    let unexpected: Vec<String> = sup.exits.iter().filter(|e| !expected_end(e)).map(|e| e.describe()).collect();
-    if !unexpected.is_empty() {
-        bail!("services failed: {}", unexpected.join(", "));
+    match verdict {
+        Some(why) => bail!("{why}"),
+        None => Ok(()),
     }
-    if !leftover.is_empty() {
-        bail!("iceoryx2 services left behind: {}", leftover.join(", "));
-    }
-    if let Some(e) = counters_error {
-        bail!("{e}");
-    }
-    Ok(())
 }
 
 /// `omav service NAME`: one service in this process (what the supervisor execs).
@@ -517,6 +548,13 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     match run_service(service, &res, args) {
         Ok(end) => {
             tracing::info!(end = ?end, "service ended");
+            if end == omav_runtime::LoopEnd::Orphaned {
+                // Nobody is left to clean after the dead supervisor: whoever ends last does.
+                match omav_runtime::clean_dead_nodes() {
+                    Ok(n) => tracing::info!(cleaned = n, "dead iceoryx2 nodes cleaned"),
+                    Err(e) => tracing::warn!(error = %e, "cannot clean the dead iceoryx2 nodes"),
+                }
+            }
             Ok(())
         }
         Err(e) => {
@@ -542,9 +580,70 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
     }
 }
 
+/// What `--check` can only know on the machine that runs the set: every `cpu` is one of its
+/// CPUs, every service's `args` are arguments `omav service` takes.
+fn check_on_this_machine(m: &manifest::LoadedManifest) -> Result<()> {
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    for (i, s) in m.manifest.service.iter().enumerate() {
+        if let Some(c) = s.cpu {
+            anyhow::ensure!(c < cpus, "{}: key `service[{i}].cpu` ({}): CPU {c} does not exist here (this machine has CPUs 0-{})", m.path.display(), s.name, cpus - 1);
+        }
+        if let Err(e) = crate::check_service_args(&s.name, &s.args) {
+            bail!("{}: key `service[{i}].args` ({}): {e}", m.path.display(), s.name);
+        }
+    }
+    Ok(())
+}
+
+/// Where run directories go: `$OMAV_RUN_ROOT` (`/run/omav` under systemd), else the
+/// system's temporary directory.
+pub const RUN_ROOT_ENV: &str = "OMAV_RUN_ROOT";
+
 /// The run directory of a namespace's set.
-fn run_dir_of(namespace: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("omav-{namespace}"))
+pub fn run_dir_of(namespace: &str) -> PathBuf {
+    std::env::var_os(RUN_ROOT_ENV).map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(format!("omav-{namespace}"))
+}
+
+/// The file a supervisor writes into its run directory when the run has ended (its figures
+/// reported): the only sign by which a later run moves that directory aside.
+pub const ENDED_MARK: &str = "ended";
+
+/// Creates a set's run directory, fresh and private: mode 0700, and refused if anything is
+/// at its path already (a file or a symlink planted there, another user's directory, or a
+/// run that did not end), so that nothing in it (the peers' address files, the counters)
+/// comes from anyone but this set. `mkdir` does not follow a symlink at the last component
+/// and fails if anything exists there. The one exception: this user's own 0700 directory of
+/// a run that ended ([`ENDED_MARK`]) is moved aside to `omav-NS.ended-UNIXTIME` first (the
+/// vehicle runs one namespace flight after flight), never reused.
+fn create_run_dir(dir: &Path, namespace: &str) -> Result<()> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    if let Some(root) = dir.parent() {
+        std::fs::create_dir_all(root).with_context(|| format!("cannot create the run root {}", root.display()))?;
+    }
+    if let Ok(md) = std::fs::symlink_metadata(dir) {
+        let ours = md.is_dir() && md.uid() == omav_runtime::effective_uid() && md.mode() & 0o777 == 0o700;
+        if ours && std::fs::symlink_metadata(dir.join(ENDED_MARK)).is_ok_and(|m| m.is_file()) {
+            let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
+            let aside = dir.with_file_name(format!("omav-{namespace}.ended-{secs}"));
+            std::fs::rename(dir, &aside).with_context(|| format!("cannot move the ended run {} aside", dir.display()))?;
+            eprintln!("omav up: the ended run's directory moved to {}", aside.display());
+        }
+    }
+    match std::fs::DirBuilder::new().mode(0o700).create(dir) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => bail!(
+            "{} exists and is not an ended run of this user's: a run directory is created fresh for each run, never reused (a run that did not end, or something planted there: inspect it, `omav logs {namespace}` reads a run's logs; move or remove it, or run under another `--namespace`)",
+            dir.display()
+        ),
+        Err(e) => Err(e).with_context(|| format!("cannot create the run directory {}", dir.display())),
+    }
+}
+
+/// Marks the run directory as an ended run's (see [`create_run_dir`]).
+fn mark_ended(dir: &Path) {
+    if let Err(e) = omav_kit::files::write_private(&dir.join(ENDED_MARK), b"") {
+        tracing::warn!(error = %e, "cannot mark the run directory as ended");
+    }
 }
 
 /// `omav logs NAMESPACE [--service S]`: the set's logs, merged by time.

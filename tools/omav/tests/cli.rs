@@ -62,6 +62,55 @@ fn a_bad_scenario_is_an_error_naming_file_and_key() {
     let o = omav(&["experiment", "deploy/scenarios/does_not_exist.toml"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("does_not_exist.toml"), "{}", o.stderr);
+
+    // Geometry below the ground: the start, and a waypoint.
+    let p = write_tmp(&tmp, "underground.toml", &hover.replacen("position_w_m = [0.0, 0.0, 0.2]", "position_w_m = [0.0, 0.0, -0.3]", 1));
+    let o = omav(&["experiment", p.to_str().unwrap()]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("initial.position_w_m") && o.stderr.contains("below the ground"), "{}", o.stderr);
+    // A wrong workpiece index is reported at the waypoint that names it (the fourth).
+    let push = std::fs::read_to_string(root().join("deploy/scenarios/static_push.toml")).unwrap();
+    let p = write_tmp(&tmp, "bad_workpiece.toml", &push.replacen("workpiece = 0", "workpiece = 7", 1));
+    let o = omav(&["experiment", p.to_str().unwrap()]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("waypoint[3].workpiece") && o.stderr.contains("no workpiece 7"), "{}", o.stderr);
+}
+
+#[test]
+fn command_line_numbers_are_checked_before_anything_starts() {
+    for d in ["-1", "0", "nan", "inf", "ten"] {
+        let o = omav(&["up", "--duration", d]);
+        assert_eq!(o.code, 2, "--duration {d}: {}", o.stderr);
+        assert!(o.stderr.contains("--duration") && o.stderr.contains(d), "--duration {d}: {}", o.stderr);
+    }
+    // A fault past the run's end would never fire: refused.
+    let o = omav(&["up", "--duration", "5", "--fault", "kill:ekf@8s"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("past the run's end"), "{}", o.stderr);
+}
+
+#[test]
+fn a_service_that_cannot_start_fails_the_set_naming_its_error() {
+    let tmp = TmpDir::new("nostart");
+    let text = std::fs::read_to_string(root().join("deploy/sim.toml")).unwrap();
+    let scenario = format!("scenario = {:?}", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
+    // The controller's source is not one there is: clap takes the string, the service refuses it.
+    let bad = text.replacen("scenario = \"scenarios/hover.toml\"", &scenario, 1);
+    let bad = bad.replacen("name = \"controller\"", "name = \"controller\"\nargs = [\"--source\", \"bogus\"]", 1);
+    assert!(bad.contains("bogus"));
+    let p = tmp.0.join("nostart.toml");
+    std::fs::write(&p, bad).unwrap();
+    let ns = format!("nostart{}", std::process::id());
+    let o = omav(&["up", "--manifest", p.to_str().unwrap(), "--namespace", &ns, "--duration", "30", "--json"]);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("controller") && o.stderr.contains("bogus"), "the service and its error are named: {}", o.stderr);
+    let v: serde_json::Value = serde_json::from_str(o.stdout.lines().last().unwrap_or("{}")).unwrap_or_default();
+    if v.is_object() {
+        assert_eq!(v["end"], "Failed", "the JSON's end agrees with the exit code: {v}");
+        assert!(v["duration_s"].as_f64().unwrap_or(0.0) < 30.0, "the set did not fly on to --duration: {v}");
+    }
+    assert_nothing_left(&ns);
+    std::fs::remove_dir_all(run_dir(&ns)).ok();
 }
 
 #[test]
@@ -146,6 +195,8 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         ("wrong size", text.replacen("size_bytes = 88", "size_bytes = 87", 1), "size_bytes"),
         ("wrong type", text.replacen("type = \"SimClock\"", "type = \"SimTruth\"", 1), "type"),
         ("unknown service", text.replacen("name = \"ekf\"", "name = \"ekff\"", 1), "ekff"),
+        ("a flag omav service does not take", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\nargs = [\"--bogus\"]", 1), "service[0].args"),
+        ("a CPU this machine does not have", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\ncpu = 999", 1), "service[0].cpu"),
     ];
     // In a temp dir (never the source tree), its scenario pointing at the shipped one.
     let tmp = TmpDir::new("manifest");
@@ -158,6 +209,41 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         assert_eq!(o.code, 2, "{what}: {}", o.stderr);
         assert!(o.stderr.contains(".test_manifest_") && o.stderr.contains(key), "{what}: {}", o.stderr);
         assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
+    }
+}
+
+#[test]
+fn the_run_directory_is_fresh_and_private_and_nothing_planted_is_trusted() {
+    use std::os::unix::fs::PermissionsExt;
+    let ns = format!("planted{}", std::process::id());
+    let dir = run_dir(&ns);
+    let run = || omav(&["up", "--lockstep", "--namespace", &ns, "--duration", "1", "--json"]);
+    // A directory planted at the path, with an address file that points elsewhere.
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("natnet.addr"), "127.0.0.1:9").unwrap();
+    let o = run();
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("exists") && o.stderr.contains(dir.to_str().unwrap()), "{}", o.stderr);
+    std::fs::remove_dir_all(&dir).unwrap();
+    // A symlink planted at the path (to a directory the attacker reads).
+    let elsewhere = TmpDir::new("planted-target");
+    std::os::unix::fs::symlink(&elsewhere.0, &dir).unwrap();
+    let o = run();
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("exists"), "{}", o.stderr);
+    assert_eq!(std::fs::read_dir(&elsewhere.0).unwrap().count(), 0, "nothing was written through the link");
+    std::fs::remove_file(&dir).unwrap();
+    // A run creates it 0700; the next run of the namespace moves the ended one aside.
+    let v = json(&run());
+    assert_eq!(std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777, 0o700);
+    assert_eq!(v["mcap_files"].as_array().unwrap().len(), 1, "{v}");
+    let v2 = json(&run());
+    assert_eq!(v2["end"], "Done");
+    let aside: Vec<_> = std::fs::read_dir(dir.parent().unwrap()).unwrap().flatten().filter(|e| e.file_name().to_string_lossy().starts_with(&format!("omav-{ns}.ended-"))).map(|e| e.path()).collect();
+    assert_eq!(aside.len(), 1, "the first run's directory, moved aside whole: {aside:?}");
+    assert!(aside[0].join("run.mcap").is_file());
+    for d in aside.iter().chain([&dir]) {
+        std::fs::remove_dir_all(d).ok();
     }
 }
 

@@ -124,6 +124,98 @@ fn commands(log: &std::path::Path) -> Vec<(f64, u8, u32)> {
 }
 
 #[test]
+fn with_the_supervisor_killed_the_set_flies_to_its_end_then_ends_by_itself_leaving_nothing() {
+    use std::os::unix::process::CommandExt;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = format!("orphan{}", std::process::id());
+    let mut up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--namespace", &ns, "--duration", "8"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    assert!(omav_runtime::signal(up.id(), omav_runtime::SIGKILL));
+    up.wait().unwrap();
+    assert_eq!(service_processes(&ns).len(), 9, "the set flies on without its supervisor");
+    // The plant ends the run at 8 s; with nobody to stop them, the others end on their own.
+    let plant_gone = std::time::Instant::now();
+    wait_until("the plant's end", Duration::from_secs(60), || !service_processes(&ns).iter().any(|c| c.contains(" service plant ")));
+    wait_until("every service's end", Duration::from_secs(60), || service_processes(&ns).is_empty());
+    eprintln!("orphaned set: every service ended {:.2} s after the plant", plant_gone.elapsed().as_secs_f64());
+    assert_nothing_left(&ns);
+    // The recorder finished its log (summary and footer written): the whole run is there.
+    let log = run_dir(&ns).join("run.mcap");
+    let bytes = std::fs::read(&log).unwrap();
+    assert!(matches!(mcap::Summary::read(&bytes), Ok(Some(_))), "the recorder ended cleanly: its log has a summary");
+    assert!(progress(&log).sim_time_s > 7.0, "{:?}", progress(&log));
+    std::fs::remove_dir_all(run_dir(&ns)).ok();
+}
+
+/// The sim/truth stamps (s) of a log, first and last.
+fn truth_span(log: &std::path::Path) -> Option<(f64, f64)> {
+    use omav_messages::RosType;
+    let bytes = std::fs::read(log).ok()?;
+    let mut span: Option<(f64, f64)> = None;
+    for m in mcap::MessageStream::new(&bytes).ok()? {
+        let Ok(m) = m else { break };
+        if m.channel.topic.trim_start_matches('/') == omav_messages::topics::SIM_TRUTH.name {
+            let t = omav_messages::SimTruth::decode_cdr(&m.data).ok()?.header.stamp_ns as f64 * 1e-9;
+            span = Some(span.map_or((t, t), |(a, _)| (a, t)));
+        }
+    }
+    span
+}
+
+/// Reads a log with the independent Python reader's indexed mode (`mcap.reader.make_reader`,
+/// the summary's chunk indexes), if that package is here: its message count.
+fn python_indexed_count(log: &std::path::Path) -> Option<u64> {
+    let code = "import sys\nfrom mcap.reader import make_reader\nr = make_reader(open(sys.argv[1], 'rb'))\nprint(sum(1 for _ in r.iter_messages()))";
+    let o = std::process::Command::new("python3").args(["-c", code]).arg(log).output().ok()?;
+    if !o.status.success() {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains("No module named 'mcap'"), "the Python reader refused {}: {err}", log.display());
+        return None;
+    }
+    String::from_utf8_lossy(&o.stdout).trim().parse().ok()
+}
+
+#[test]
+fn a_recorder_killed_mid_run_loses_under_a_second_and_every_file_opens_indexed() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let v = json(&omav(&["up", "--duration", "14", "--fault", "kill:recorder@8s", "--json"]));
+    let files: Vec<std::path::PathBuf> = v["mcap_files"].as_array().unwrap().iter().map(|f| f.as_str().unwrap().into()).collect();
+    assert_eq!(files.len(), 2, "the killed recorder's file and its restart's: {v}");
+    // The killed one has no summary: indexed readers see nothing until it is recovered.
+    let killed = std::fs::read(&files[0]).unwrap();
+    assert!(!matches!(mcap::Summary::read(&killed), Ok(Some(_))), "a SIGKILLed writer cannot have written its summary");
+    let recovered = files[0].with_extension("recovered.mcap");
+    let o = omav(&["log", "recover", files[0].to_str().unwrap()]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    eprintln!("{}", o.stdout.trim());
+    for f in [&recovered, &files[1]] {
+        let bytes = std::fs::read(f).unwrap();
+        let s = mcap::Summary::read(&bytes).unwrap().unwrap_or_else(|| panic!("{} has no summary", f.display()));
+        let n = s.stats.as_ref().unwrap().message_count;
+        assert!(n > 1000, "{}: {n} messages", f.display());
+        if let Some(py) = python_indexed_count(f) {
+            assert_eq!(py, n, "{}: the Python reader's indexed count", f.display());
+        } else {
+            eprintln!("python mcap not installed: the independent indexed read skipped");
+        }
+    }
+    // What is lost: the log time between the last whole chunk before the kill and the
+    // restarted recorder's first message (the flush period plus the restart).
+    let (_, end0) = truth_span(&recovered).unwrap();
+    let (start1, _) = truth_span(&files[1]).unwrap();
+    eprintln!("recorder killed: {:.3} s of sim/truth missing between {end0:.3} s and {start1:.3} s", start1 - end0);
+    assert!(start1 > end0 && start1 - end0 <= 1.0, "lost {:.3} s ({end0:.3} → {start1:.3})", start1 - end0);
+    std::fs::remove_dir_all(files[0].parent().unwrap()).ok();
+}
+
+#[test]
 fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_adopts_the_set() {
     use std::os::unix::process::CommandExt;
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());

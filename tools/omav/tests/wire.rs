@@ -6,6 +6,7 @@
 
 mod common;
 use common::*;
+use std::time::Duration;
 
 #[test]
 fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
@@ -58,6 +59,98 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 1000, "{v}");
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
+/// A hostile process on the vehicle's computer, from its own sockets, for the whole run:
+/// forged HIGHRES_IMU and a LAND heartbeat (with the flight controller's ids) at the IMU
+/// driver, forged zero-thrust setpoints (with the bridge's ids) at the flight controller,
+/// ten frames of a false pose at the NatNet client before the real stream begins, a second
+/// NatNet client asking the server for the stream, and an EtherCAT broadcast write of INIT to
+/// the Rokubi's AL control register. Every forged datagram is counted as foreign, none is
+/// taken, and the set flies as without the attack.
+#[test]
+fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
+    use omav_wire::{ethercat as ec, mavlink as mav, natnet as nn};
+    use std::net::{SocketAddr, UdpSocket};
+    let ns = format!("intruder{}", std::process::id());
+    let dir = run_dir(&ns);
+    let up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--manifest", "deploy/sim-wire.toml", "--namespace", &ns, "--duration", "8", "--json"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let addr = |name: &str| -> SocketAddr {
+        let p = dir.join(format!("{name}.addr"));
+        wait_until(&format!("{}", p.display()), Duration::from_secs(60), || std::fs::read_to_string(&p).is_ok_and(|t| t.trim().parse::<SocketAddr>().is_ok()));
+        std::fs::read_to_string(&p).unwrap().trim().parse().unwrap()
+    };
+    let me = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // Before the stream: the NatNet client's socket as soon as it exists.
+    let client = addr("mocap-driver-natnet");
+    let mut buf = Vec::new();
+    let false_pose = nn::RigidBody { id: 1, position_m: [3.0, -2.0, 1.5], q_xyzw: [0.0, 0.0, 1.0, 0.0], mean_error_m: 0.0, tracking_valid: true };
+    for k in 0..10 {
+        nn::encode_frame(&mut buf, 1_000_000 + k, &[false_pose], 0.0, 0);
+        me.send_to(&buf, client).unwrap();
+    }
+    let sent_natnet = 10u64;
+    // A second client takes its own stream, never the set's.
+    let server = addr("natnet");
+    let other = UdpSocket::bind("127.0.0.1:0").unwrap();
+    nn::encode_connect(&mut buf);
+    other.send_to(&buf, server).unwrap();
+    let (imu_driver, fc, subdevice) = (addr("imu-driver-mavlink"), addr("fc-mavlink"), addr("ethercat"));
+    let mut fc_ids = mav::Sender::new(1, 1);
+    let mut bridge_ids = mav::Sender::new(1, 192);
+    let mut frame = [0u8; mav::MAX_FRAME];
+    let imu = omav_messages::HwImu { accel_i_mps2: [0.0, 0.0, -30.0], gyro_i_radps: [3.0, 0.0, 0.0], ..Default::default() };
+    let zero = omav_messages::HwActuators { armed: 1, fc_mode: omav_messages::fc::OFFBOARD, ..Default::default() };
+    let mut al = ec::FrameBuilder::new();
+    al.push(ec::Command::Bwr, 0, ec::node(0, ec::reg::AL_CONTROL), &[1, 0]);
+    let (mut sent_imu, mut sent_fc, mut sent_ecat) = (0u64, 0u64, 0u64);
+    // Through the run (the set flies 8 s; the attack stops once the run is over).
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < Duration::from_secs(6) {
+        let n = fc_ids.frame(&mav::imu_to_mavlink(&imu), &mut frame);
+        me.send_to(&frame[..n], imu_driver).unwrap();
+        let n = fc_ids.frame(&mav::heartbeat(omav_messages::fc::LAND, true), &mut frame);
+        me.send_to(&frame[..n], imu_driver).unwrap();
+        sent_imu += 2;
+        let n = bridge_ids.frame(&mav::actuators_to_mavlink(&zero), &mut frame);
+        me.send_to(&frame[..n], fc).unwrap();
+        sent_fc += 1;
+        me.send_to(&al.bytes, subdevice).unwrap();
+        sent_ecat += 1;
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let v = json(&finish(up, "omav up (attacked)"));
+    let w = &v["wire"];
+    eprintln!("attacked: {w}");
+    assert_eq!(w["mavlink_imu_driver"]["foreign"], sent_imu, "{w}");
+    assert_eq!(w["mavlink_fc"]["foreign"], sent_fc, "{w}");
+    assert_eq!(w["natnet_client"]["foreign"], sent_natnet, "{w}");
+    assert_eq!(w["ethercat_subdevice"]["foreign"], sent_ecat, "{w}");
+    assert_eq!(w["natnet_server"]["clients"], 2, "the second client was served its own stream: {w}");
+    // Nothing of it was taken: the links as clean as without the attack, the Rokubi in OP.
+    for link in ["mavlink_fc", "mavlink_imu_driver"] {
+        for k in ["crc_errors", "framing_errors", "unknown_messages", "payload_errors", "sequence_gaps"] {
+            assert_eq!(w[link][k], 0, "{link}.{k}: {w}");
+        }
+    }
+    assert_eq!(w["ethercat_subdevice"]["state"], 8, "the SubDevice ends in OP: {w}");
+    for k in ["lost", "wkc_errors", "sensor_errors"] {
+        assert_eq!(w["ethercat_ft"][k], 0, "ethercat.{k}: {w}");
+    }
+    assert!(w["natnet_client"]["frames"].as_u64().unwrap() > 600, "the set's stream went on: {w}");
+    assert_eq!(w["natnet_client"]["gaps"], 0, "{w}");
+    // The flight as without the attack.
+    assert_eq!(v["collisions"], 0, "{v}");
+    assert!(v["position_error_rms_m"].as_f64().unwrap() < 0.01, "{v}");
+    assert!(!v["mode_changes"].as_array().unwrap().iter().any(|m| m["mode"] == "FAILSAFE"), "{}", v["mode_changes"]);
+    assert_nothing_left(&ns);
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// The last `system/health` in a recorded run.

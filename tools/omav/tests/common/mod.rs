@@ -128,7 +128,7 @@ pub fn set_running(namespace: &str) -> bool {
 
 /// The run directory `omav up` uses for a namespace (the same temp dir as the test's).
 pub fn run_dir(namespace: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("omav-{namespace}"))
+    std::env::var_os("OMAV_RUN_ROOT").map(PathBuf::from).unwrap_or_else(std::env::temp_dir).join(format!("omav-{namespace}"))
 }
 
 /// What a (possibly still growing) MCAP of a running set shows so far: the messages read,
