@@ -56,6 +56,14 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         }
         Ok(true)
     })?;
-    counters::write(args, Service::FtDriver, &counters::Driver { rejections: rejections.count, ethercat: Some(counters::Ethercat { foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed), ..book.finish() }), ..Default::default() })?;
+    counters::write(
+        args,
+        Service::FtDriver,
+        &counters::Driver {
+            rejections: rejections.count,
+            ethercat: Some(counters::Ethercat { foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed), ..book.finish() }),
+            ..Default::default()
+        },
+    )?;
     Ok(end)
 }

@@ -32,7 +32,17 @@ pub struct NatNetServer {
 impl NatNetServer {
     /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
     pub fn start(run_dir: &Path) -> Result<Self, ServiceError> {
-        let s = Self { cmd: bind_local()?, data: bind_local()?, clients: Vec::with_capacity(MAX_NATNET_CLIENTS), refused: 0, buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET), rx: [0; 2048], frame: 0, errors: 0, frames_sent: 0 };
+        let s = Self {
+            cmd: bind_local()?,
+            data: bind_local()?,
+            clients: Vec::with_capacity(MAX_NATNET_CLIENTS),
+            refused: 0,
+            buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET),
+            rx: [0; 2048],
+            frame: 0,
+            errors: 0,
+            frames_sent: 0,
+        };
         publish_addr(run_dir, NATNET, s.cmd.local_addr()?)?;
         Ok(s)
     }

@@ -60,7 +60,10 @@ impl Wire {
             }
         };
         let natnet = NatNetServer::start(&args.run_dir)?;
-        Ok((WireLinks { fc, ecat_udp, ecat_raw }, Self { mav: MavEndpoint::new(COMP_FC), peers: Vec::with_capacity(2), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 }))
+        Ok((
+            WireLinks { fc, ecat_udp, ecat_raw },
+            Self { mav: MavEndpoint::new(COMP_FC), peers: Vec::with_capacity(2), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 },
+        ))
     }
 
     /// Pins the companions whose address files have appeared since the last call.
@@ -153,6 +156,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             .iter()
             .fold(0, |a, s| a | s.bit());
     let mut ready = 0u32;
+    let supervisor = omav_runtime::parent_pid();
     let mut hist = omav_runtime::Histogram::new();
     let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);
     let mut arm_rejections = 0u64;
@@ -175,6 +179,13 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             }
         })?;
         if ready & all_ready != all_ready {
+            // The supervisor (its collector is one of the acks) died before the run began:
+            // nobody will start it, and the set would wait for ever. The plant ends; the
+            // others follow it (omav_kit's orphan rule).
+            if omav_runtime::parent_pid() != supervisor {
+                tracing::error!(service = me, "the supervisor died before the run began: ending");
+                return Ok(false);
+            }
             return Ok(true);
         }
         // What arrived: the latest actuator frame is applied at the next tick.

@@ -23,6 +23,12 @@ pub const MAX_CHANNELS: usize = 32;
 /// crash loses little.
 pub const CHUNK_SIZE_BYTES: u64 = 1 << 20;
 
+/// zstd worker threads: none. The default (one per physical CPU) compresses in large jobs on
+/// threads of their own, so closing a chunk waits for a whole job (the recorder stalled past
+/// its 200 ms heartbeat at every flush, on two cores beside the flight chain); single-threaded
+/// zstd compresses as the messages come, in the writer's thread, and closes a chunk at once.
+pub const COMPRESSION_THREADS: u32 = 0;
+
 /// Why logging failed.
 #[derive(Debug)]
 pub enum LogError {
@@ -61,7 +67,7 @@ pub struct McapLog<W: Write + Seek> {
 impl<W: Write + Seek> McapLog<W> {
     /// Opens the log and registers every topic's schema and channel.
     pub fn new(w: W) -> Result<Self, LogError> {
-        let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).chunk_size(Some(CHUNK_SIZE_BYTES));
+        let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).compression_threads(COMPRESSION_THREADS).chunk_size(Some(CHUNK_SIZE_BYTES));
         let writer = Writer::with_options(w, opts)?;
         let mut log = Self { writer, channels: [("", 0, 0); MAX_CHANNELS], n_channels: 0, buf: Vec::with_capacity(4096), finished: false };
         macro_rules! reg {

@@ -48,7 +48,7 @@ pub fn recover<W: Write + Seek>(bytes: &[u8], out: W) -> Result<Recovered, Recov
     if !bytes.starts_with(mcap::MAGIC) {
         return Err(RecoverError::NotMcap);
     }
-    let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).chunk_size(Some(crate::CHUNK_SIZE_BYTES));
+    let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).compression_threads(crate::COMPRESSION_THREADS).chunk_size(Some(crate::CHUNK_SIZE_BYTES));
     let mut w = Writer::with_options(out, opts).map_err(RecoverError::Write)?;
     let mut r = Recovered::default();
     // Metadata records sit between the chunks; a torn record ends the scan.

@@ -220,7 +220,13 @@ fn log_recover(log: &Path, out: Option<&Path>) -> anyhow::Result<()> {
     use std::os::unix::fs::OpenOptionsExt;
     let out = out.map(Path::to_path_buf).unwrap_or_else(|| log.with_extension("recovered.mcap"));
     let bytes = std::fs::read(log).with_context(|| format!("cannot read {}", log.display()))?;
-    let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&out).with_context(|| format!("cannot create {} (it must not exist)", out.display()))?;
+    let f = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .mode(0o600)
+        .custom_flags(libc::O_NOFOLLOW)
+        .open(&out)
+        .with_context(|| format!("cannot create {} (it must not exist)", out.display()))?;
     let r = omav_log::recover::recover(&bytes, std::io::BufWriter::new(f)).with_context(|| format!("{}", log.display()))?;
     let span = match (r.first_log_ns, r.last_log_ns) {
         (Some(a), Some(b)) => format!(", {:.3} s of log time", b.saturating_sub(a) as f64 * 1e-9),

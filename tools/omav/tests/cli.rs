@@ -7,6 +7,19 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+/// The real-time tests fly in real time: they run alone (write), everything else that
+/// spawns a set or a lockstep run beside the others (read), so that no real-time run shares
+/// the two cores with a lockstep run going as fast as it can.
+static MACHINE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+fn alone() -> std::sync::RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(|e| e.into_inner())
+}
+
+fn shared() -> std::sync::RwLockReadGuard<'static, ()> {
+    MACHINE.read().unwrap_or_else(|e| e.into_inner())
+}
+
 fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     let m = v.as_object_mut().unwrap();
     m.remove("wall_time_s");
@@ -16,6 +29,7 @@ fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
 
 #[test]
 fn hover_json_has_the_fields_and_the_same_seed_gives_the_same_figures() {
+    let _g = shared();
     let a = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", "1"]));
     for k in ["duration_s", "realtime_factor", "position_error_rms_m", "attitude_error_max_deg", "collisions"] {
         assert!(a.get(k).is_some(), "missing {k}");
@@ -41,6 +55,7 @@ fn write_tmp(dir: &TmpDir, name: &str, text: &str) -> PathBuf {
 
 #[test]
 fn a_bad_scenario_is_an_error_naming_file_and_key() {
+    let _g = shared();
     let tmp = TmpDir::new("scenario");
     let hover = std::fs::read_to_string(root().join("deploy/scenarios/hover.toml")).unwrap();
     let p = write_tmp(&tmp, "unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"));
@@ -79,7 +94,7 @@ fn a_bad_scenario_is_an_error_naming_file_and_key() {
 #[test]
 fn command_line_numbers_are_checked_before_anything_starts() {
     for d in ["-1", "0", "nan", "inf", "ten"] {
-        let o = omav(&["up", "--duration", d]);
+        let o = omav(&["up", &format!("--duration={d}")]);
         assert_eq!(o.code, 2, "--duration {d}: {}", o.stderr);
         assert!(o.stderr.contains("--duration") && o.stderr.contains(d), "--duration {d}: {}", o.stderr);
     }
@@ -91,6 +106,7 @@ fn command_line_numbers_are_checked_before_anything_starts() {
 
 #[test]
 fn a_service_that_cannot_start_fails_the_set_naming_its_error() {
+    let _g = alone();
     let tmp = TmpDir::new("nostart");
     let text = std::fs::read_to_string(root().join("deploy/sim.toml")).unwrap();
     let scenario = format!("scenario = {:?}", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
@@ -115,6 +131,7 @@ fn a_service_that_cannot_start_fails_the_set_naming_its_error() {
 
 #[test]
 fn the_log_reads_back_with_schemas_statistics_and_no_gaps() {
+    let _g = shared();
     let tmp = TmpDir::new("log");
     let log = tmp.0.join("hover_log.mcap");
     let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "3", "--log", log.to_str().unwrap()]);
@@ -165,6 +182,7 @@ fn check_log(log: &Path) -> u64 {
 
 #[test]
 fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behind() {
+    let _g = shared();
     for seed in ["1", "2"] {
         let a = json(&omav(&["experiment", "deploy/scenarios/hover.toml", "--json", "--seed", seed]));
         let o = omav(&["up", "--lockstep", "--scenario", "deploy/scenarios/hover.toml", "--json", "--seed", seed]);
@@ -179,7 +197,7 @@ fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behi
         assert!(check_log(&log) > 100_000);
         std::fs::remove_dir_all(log.parent().unwrap()).ok();
         let m = b.as_object_mut().unwrap();
-        for k in ["mode", "namespace", "processes", "mcap", "leftover_services", "dead_nodes_cleaned", "failures", "end"] {
+        for k in ["mode", "namespace", "processes", "mcap", "mcap_files", "leftover_services", "dead_nodes_cleaned", "failures", "end", "exit_code"] {
             m.remove(k);
         }
         assert_eq!(without_timing(a), without_timing(b), "seed {seed}");
@@ -188,6 +206,7 @@ fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behi
 
 #[test]
 fn a_bad_manifest_is_an_error_naming_file_and_key() {
+    let _g = shared();
     let text = std::fs::read_to_string(root().join("deploy/sim.toml")).unwrap();
     let cases = [
         ("unknown key", text.replacen("rate_hz = 1000.0", "rate_hz = 1000.0\nrat_hz = 3", 1), "rat_hz"),
@@ -214,6 +233,7 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
 
 #[test]
 fn the_run_directory_is_fresh_and_private_and_nothing_planted_is_trusted() {
+    let _g = shared();
     use std::os::unix::fs::PermissionsExt;
     let ns = format!("planted{}", std::process::id());
     let dir = run_dir(&ns);
@@ -260,6 +280,7 @@ fn payloads(log: &Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
 
 #[test]
 fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
+    let _g = shared();
     let tmp = TmpDir::new("lockstep");
     let a_log = tmp.0.join("lockstep_ref.mcap");
     let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "4", "--log", a_log.to_str().unwrap()]);
@@ -279,6 +300,7 @@ fn the_lockstep_recorder_writes_the_same_payloads_as_the_in_process_log() {
 
 #[test]
 fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() {
+    let _g = alone();
     use std::os::unix::process::CommandExt;
     // A real-time run of 30 s, interrupted once it flies (every service up, the recorder's
     // log past 2 s of simulated time) as a terminal's Ctrl-C would: SIGINT to the whole
@@ -329,6 +351,7 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
 
 #[test]
 fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
+    let _g = alone();
     let up = Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "12", "--json"]).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
     let ns = format!("up{}", up.id());
     // Attach once the set is up and flying (its recorder has logged a second of it).

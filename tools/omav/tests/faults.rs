@@ -137,12 +137,14 @@ fn with_the_supervisor_killed_the_set_flies_to_its_end_then_ends_by_itself_leavi
         .spawn()
         .unwrap();
     wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    // In flight (the recorder has logged 2 s), the supervisor dies.
+    wait_for_log(&ns, "2 s of flight", Duration::from_secs(60), |p| p.sim_time_s >= 2.0);
     assert!(omav_runtime::signal(up.id(), omav_runtime::SIGKILL));
     up.wait().unwrap();
     assert_eq!(service_processes(&ns).len(), 9, "the set flies on without its supervisor");
     // The plant ends the run at 8 s; with nobody to stop them, the others end on their own.
-    let plant_gone = std::time::Instant::now();
     wait_until("the plant's end", Duration::from_secs(60), || !service_processes(&ns).iter().any(|c| c.contains(" service plant ")));
+    let plant_gone = std::time::Instant::now();
     wait_until("every service's end", Duration::from_secs(60), || service_processes(&ns).is_empty());
     eprintln!("orphaned set: every service ended {:.2} s after the plant", plant_gone.elapsed().as_secs_f64());
     assert_nothing_left(&ns);
@@ -266,7 +268,9 @@ fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_ado
     // time (the plant's count covers the whole flight).
     let log = std::path::PathBuf::from(v["mcap"].as_str().unwrap());
     let cmds = commands(&log);
-    let first_hold = cmds.iter().position(|c| c.1 >= omav_messages::safety::FC_HOLD && c.2 & omav_messages::lost::CONTROL != 0).expect("the bridge failed safe on its own");
+    // (The first hold after the supervisor's death: a controller silent past the bridge's
+    // timeout on a loaded machine before it, issue 16's spurious failsafe, is not this one.)
+    let first_hold = cmds.iter().position(|c| c.0 > at_kill.sim_time_s && c.1 >= omav_messages::safety::FC_HOLD && c.2 & omav_messages::lost::CONTROL != 0).expect("the bridge failed safe on its own");
     let (t_hold, _, _) = cmds[first_hold];
     let t_last = cmds[..first_hold].iter().rev().find(|c| c.1 < omav_messages::safety::FC_HOLD).map(|c| c.0).expect("controller commands before the hold");
     eprintln!(

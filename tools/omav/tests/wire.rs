@@ -8,8 +8,16 @@ mod common;
 use common::*;
 use std::time::Duration;
 
+/// Each test flies a real-time set: one at a time on the two cores.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn alone() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
+    let _g = alone();
     let v = json(&omav(&["up", "--manifest", "deploy/sim-wire.toml", "--duration", "8", "--json"]));
     eprintln!("wire: {}", v["wire"]);
     assert_eq!(v["collisions"], 0, "{v}");
@@ -70,6 +78,7 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
 /// taken, and the set flies as without the attack.
 #[test]
 fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
+    let _g = alone();
     use omav_wire::{ethercat as ec, mavlink as mav, natnet as nn};
     use std::net::{SocketAddr, UdpSocket};
     let ns = format!("intruder{}", std::process::id());
@@ -148,7 +157,9 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     // The flight as without the attack.
     assert_eq!(v["collisions"], 0, "{v}");
     assert!(v["position_error_rms_m"].as_f64().unwrap() < 0.01, "{v}");
-    assert!(!v["mode_changes"].as_array().unwrap().iter().any(|m| m["mode"] == "FAILSAFE"), "{}", v["mode_changes"]);
+    // (The plant's own end, lost::PLANT, is the run's end, not the attack's doing.)
+    let plant = omav_messages::lost::PLANT as u64;
+    assert!(!v["mode_changes"].as_array().unwrap().iter().any(|m| m["mode"] == "FAILSAFE" && m["reason"].as_u64().unwrap() & plant == 0), "{}", v["mode_changes"]);
     assert_nothing_left(&ns);
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -186,6 +197,7 @@ fn root_tests_required() -> bool {
 
 #[test]
 fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
+    let _g = alone();
     // As root only (a netns and a raw socket); CI sets OMAV_REQUIRE_ROOT_TESTS so that a
     // skip there is a failure.
     let is_root = running_as_root();
@@ -235,6 +247,7 @@ fn pysoem_discovers_and_runs_the_simulated_rokubi_across_a_veth_pair() {
 
 #[test]
 fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
+    let _g = alone();
     // The whole set inside a network namespace with a veth pair: the plant's simulated Rokubi
     // on veth1, the FT driver's ethercrab MainDevice on veth0, raw sockets (root).
     let is_root = running_as_root();
