@@ -123,6 +123,45 @@ impl<W: Write + Seek> McapLog<W> {
     }
 }
 
+/// The largest uncompressed chunk a reader of these logs accepts (bytes): the recorder writes
+/// [`CHUNK_SIZE_BYTES`]; a header claiming more is corrupt (the `mcap` crate would allocate
+/// what it claims and abort the process on a bit-flipped size).
+pub const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 64 * CHUNK_SIZE_BYTES;
+
+/// How much of an MCAP file can be handed to a reader safely: the length of its prefix of
+/// whole top-level records whose chunks claim a sane uncompressed size, and why it stops short
+/// of the end (a torn record, or a corrupt chunk header) if it does.
+pub fn readable_prefix(bytes: &[u8]) -> (usize, Option<String>) {
+    const CHUNK: u8 = 0x06;
+    let magic = mcap::MAGIC.len();
+    if !bytes.starts_with(mcap::MAGIC) {
+        return (0, Some("no MCAP magic at its start".into()));
+    }
+    let mut at = magic;
+    while at < bytes.len() {
+        if bytes.len() - at == magic && bytes[at..].starts_with(mcap::MAGIC) {
+            return (bytes.len(), None);
+        }
+        if bytes.len() - at < 9 {
+            return (at, Some(format!("a torn record at byte {at}")));
+        }
+        let op = bytes[at];
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().expect("8 bytes"));
+        let body = at + 9;
+        if len > (bytes.len() - body) as u64 {
+            return (at, Some(format!("the record at byte {at} claims {len} bytes, {} are left", bytes.len() - body)));
+        }
+        if op == CHUNK && len >= 24 {
+            let claimed = u64::from_le_bytes(bytes[body + 16..body + 24].try_into().expect("8 bytes"));
+            if claimed > MAX_UNCOMPRESSED_CHUNK_BYTES {
+                return (at, Some(format!("the chunk at byte {at} claims {claimed} bytes uncompressed: its header is corrupt")));
+            }
+        }
+        at = body + len as usize;
+    }
+    (at, None)
+}
+
 /// Decodes a payload by its schema name, for checkers and tests: Ok when it is a complete,
 /// valid CDR message of that type.
 pub fn decode_by_schema(schema_name: &str, data: &[u8]) -> Result<(), String> {
@@ -143,6 +182,36 @@ mod tests {
     use omav_messages::topics;
     use omav_messages::*;
     use std::io::Cursor;
+
+    #[test]
+    fn a_corrupt_chunk_size_stops_the_readable_prefix_before_it() {
+        let mut cur = std::io::Cursor::new(Vec::new());
+        let mut log = McapLog::new(&mut cur).unwrap();
+        for k in 0..3000u64 {
+            let c = omav_messages::SimClock { header: omav_messages::Header { seq: k, stamp_ns: k, origin_ns: 0, publish_ns: k }, tick: k, dt_ns: 1 };
+            log.log(&omav_messages::topics::SIM_CLOCK, &c).unwrap();
+            if k == 999 {
+                log.flush().unwrap();
+            }
+        }
+        log.finish().unwrap();
+        let mut bytes = cur.into_inner();
+        assert_eq!(readable_prefix(&bytes), (bytes.len(), None));
+        // The second chunk's uncompressed size, bit-flipped far past any real chunk.
+        let mut chunks = Vec::new();
+        let mut at = 8;
+        while at + 9 <= bytes.len() - 8 {
+            if bytes[at] == 0x06 {
+                chunks.push(at);
+            }
+            at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        }
+        assert!(chunks.len() >= 2, "{chunks:?}");
+        bytes[chunks[1] + 9 + 16 + 6] ^= 0x40;
+        let (n, why) = readable_prefix(&bytes);
+        assert_eq!(n, chunks[1]);
+        assert!(why.unwrap().contains("corrupt"));
+    }
 
     #[test]
     fn log_reads_back_with_schemas_statistics_and_decodable_messages() {

@@ -51,6 +51,9 @@ pub fn recover<W: Write + Seek>(bytes: &[u8], out: W) -> Result<Recovered, Recov
     let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).compression_threads(crate::COMPRESSION_THREADS).chunk_size(Some(crate::CHUNK_SIZE_BYTES));
     let mut w = Writer::with_options(out, opts).map_err(RecoverError::Write)?;
     let mut r = Recovered::default();
+    // Whole records with sane chunk headers only (see `readable_prefix`).
+    let (n, torn) = crate::readable_prefix(bytes);
+    let bytes = &bytes[..n];
     // Metadata records sit between the chunks; a torn record ends the scan.
     if let Ok(records) = LinearReader::new_with_options(bytes, Options::IgnoreEndMagic.into()) {
         for rec in records {
@@ -82,6 +85,9 @@ pub fn recover<W: Write + Seek>(bytes: &[u8], out: W) -> Result<Recovered, Recov
             }
         }
         Err(e) => r.stopped_at = Some(e.to_string()),
+    }
+    if r.stopped_at.is_none() {
+        r.stopped_at = torn;
     }
     w.finish().map_err(RecoverError::Write)?;
     Ok(r)

@@ -89,7 +89,14 @@ fn read_log(path: &Path) -> Result<Log> {
         bail!("{} is not an MCAP file (no MCAP magic at its start)", path.display());
     }
     let mut log = Log::default();
-    let stream = mcap::MessageStream::new(&bytes).with_context(|| format!("cannot read {} as MCAP", path.display()))?;
+    // Only whole records with sane chunk headers go to the reader (it would allocate what a
+    // bit-flipped header claims, and abort).
+    let (n, torn) = omav_log::readable_prefix(&bytes);
+    if let Some(why) = &torn {
+        eprintln!("warning: {}: readable up to byte {n} of {} ({why}); `omav log recover` rewrites the readable part as an indexed file", path.display(), bytes.len());
+    }
+    let stream = mcap::MessageStream::new_with_options(&bytes[..n], mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs)
+        .with_context(|| format!("cannot read {} as MCAP", path.display()))?;
     // n: the messages read before this one.
     for (n, m) in stream.enumerate() {
         let m = match m {
@@ -121,7 +128,7 @@ fn read_log(path: &Path) -> Result<Log> {
             eprintln!("warning: {}: no /{name} messages; the lines drawn from it say \"no data\"", path.display());
         }
     }
-    log.run = run_label(&bytes);
+    log.run = if torn.is_none() { run_label(&bytes) } else { None };
     Ok(log)
 }
 

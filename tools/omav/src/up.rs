@@ -548,8 +548,9 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     match run_service(service, &res, args) {
         Ok(end) => {
             tracing::info!(end = ?end, "service ended");
-            if end == omav_runtime::LoopEnd::Orphaned {
-                // Nobody is left to clean after the dead supervisor: whoever ends last does.
+            // Nobody is left to clean after the dead supervisor: the first orphan to end does
+            // (one cleaner: two at once trip over each other's half-removed resources).
+            if end == omav_runtime::LoopEnd::Orphaned && omav_kit::files::write_private_new(&args.run_dir.join("orphan-cleanup")).is_ok() {
                 match omav_runtime::clean_dead_nodes() {
                     Ok(n) => tracing::info!(cleaned = n, "dead iceoryx2 nodes cleaned"),
                     Err(e) => tracing::warn!(error = %e, "cannot clean the dead iceoryx2 nodes"),

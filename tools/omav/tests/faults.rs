@@ -148,6 +148,7 @@ fn with_the_supervisor_killed_the_set_flies_to_its_end_then_ends_by_itself_leavi
     wait_until("every service's end", Duration::from_secs(60), || service_processes(&ns).is_empty());
     eprintln!("orphaned set: every service ended {:.2} s after the plant", plant_gone.elapsed().as_secs_f64());
     assert_nothing_left(&ns);
+    assert_eq!(omav_runtime::clean_dead_nodes().unwrap(), 0, "the dead supervisor's iceoryx2 node was cleaned by its set");
     // The recorder finished its log (summary and footer written): the whole run is there.
     let log = run_dir(&ns).join("run.mcap");
     let bytes = std::fs::read(&log).unwrap();

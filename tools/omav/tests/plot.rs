@@ -114,3 +114,44 @@ fn a_missing_log_is_an_error_naming_the_file() {
     assert_eq!(o.code, 2, "stderr: {}", o.stderr);
     assert!(o.stderr.contains("not_a_log.mcap") && o.stderr.contains("not an MCAP"), "{}", o.stderr);
 }
+
+/// Bit flips and truncations of a real log (seeded, so every run tries the same 40): `omav
+/// plot` plots what reads or fails in one line naming the file, and never panics or aborts
+/// (a flipped chunk size once made the reader allocate what it claimed and abort).
+#[test]
+fn a_corrupt_log_is_plotted_as_far_as_it_reads_or_refused_in_one_line() {
+    let tmp = TmpDir::new("corrupt");
+    let log = tmp.0.join("run.mcap");
+    let o = omav(&["experiment", "deploy/scenarios/hover.toml", "--seed", "2", "--log", log.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let good = std::fs::read(&log).unwrap();
+    let mut x: u64 = 0x9E37_79B9_7F4A_7C15;
+    let mut next = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        x
+    };
+    for case in 0..40 {
+        let mut bad = good.clone();
+        for _ in 0..1 + next() % 8 {
+            let i = (next() % bad.len() as u64) as usize;
+            bad[i] ^= 1 << (next() % 8);
+        }
+        if case % 4 == 0 {
+            bad.truncate((next() % bad.len() as u64) as usize);
+        }
+        let f = tmp.0.join(format!("bad{case}.mcap"));
+        std::fs::write(&f, &bad).unwrap();
+        let out = tmp.0.join(format!("out{case}"));
+        let o = omav(&["plot", f.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        assert!(o.code == 0 || o.code == 2, "case {case}: exit {} {}", o.code, o.stderr);
+        assert!(!o.stderr.contains("panicked") && !o.stderr.contains("memory allocation"), "case {case}: {}", o.stderr);
+        if o.code == 2 {
+            let errors: Vec<&str> = o.stderr.lines().filter(|l| l.starts_with("error")).collect();
+            assert_eq!(errors.len(), 1, "case {case}: one line: {}", o.stderr);
+            assert!(errors[0].contains(&format!("bad{case}.mcap")), "case {case}: names the file: {}", o.stderr);
+        }
+        std::fs::remove_file(&f).ok();
+    }
+}
