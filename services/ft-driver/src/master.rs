@@ -38,6 +38,9 @@ pub const SINC: u16 = 64;
 pub const VOID: u32 = 0b101_1001;
 /// Discovery attempts, half a second apart, before the link is given up.
 pub const INIT_ATTEMPTS: u32 = 20;
+/// Cycles in a row with the SubDevice out of OP before it is brought up again (5 ms at 1 kHz:
+/// its state as the state check read it, not one lost answer).
+pub const LEFT_OP_CYCLES: u32 = 5;
 /// Cycles averaged for the tare at start (on the legs, at rest), then written as offsets.
 pub const TARE_CYCLES: usize = 200;
 
@@ -51,6 +54,11 @@ pub enum Cycle {
     Op { vendor: u32, product: u32, serial: u32, rate_hz: i16, tare: [f32; 6] },
     /// A cycle's TxPDO with its working counter.
     Data { reading: Reading, wkc: u16 },
+    /// A cycle that found the SubDevice out of OP (its AL state): no valid process data.
+    NotOp { al_state: u8 },
+    /// The SubDevice stayed out of OP for [`LEFT_OP_CYCLES`]: it is being brought up again
+    /// (the next [`Cycle::Op`] says it is back).
+    LeftOp { al_state: u8 },
     /// A cycle that failed: ethercrab's error (a timeout is a lost frame), or none when the
     /// process image came back the wrong size.
     Lost(Option<ethercrab::error::Error>),
@@ -99,17 +107,43 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
     };
     let md = MainDevice::new(pdu_loop, Timeouts::default(), MainDeviceConfig { dc_static_sync_iterations: 0, ..MainDeviceConfig::default() });
     if let Transport::Interface(iface) = &transport {
-        let task = match ethercrab::std::tx_rx_task(iface, tx, rx) {
-            Ok(t) => t,
+        // Our own TX/RX on the raw socket rather than ethercrab's `tx_rx_task`: that task ends
+        // at the first frame it cannot match (a stray master's, a hostile host's), and the
+        // MainDevice with it, silently. Here such a frame is counted and the cycle goes on.
+        let link = match omav_runtime::RawLink::open(iface, omav_wire::ethercat::ETHERTYPE) {
+            Ok(l) => l,
             Err(e) => {
                 tracing::error!(interface = %iface, error = %e, "cannot open the EtherCAT interface");
                 let _ = out.send(Cycle::Failed { stage: "cannot open the EtherCAT interface (raw socket: CAP_NET_RAW?)", error: None });
                 return;
             }
         };
-        futures_lite::future::block_on(futures_lite::future::or(master(&md, &out), async {
-            let _ = task.await;
-        }));
+        let Ok(sock) = async_io::Async::new(link) else {
+            let _ = out.send(Cycle::Failed { stage: "the raw socket could not be made async", error: None });
+            return;
+        };
+        let send = futures_lite::future::poll_fn(|cx| {
+            tx.replace_waker(cx.waker());
+            while let Some(frame) = tx.next_sendable_frame() {
+                let _ = frame.send_blocking(|bytes| {
+                    let _ = sock.get_ref().send(bytes);
+                    Ok(bytes.len())
+                });
+            }
+            std::task::Poll::<()>::Pending
+        });
+        let recv = async {
+            let mut buf = [0u8; 1600];
+            loop {
+                let got = sock.read_with(|l| l.try_recv(&mut buf)?.ok_or_else(|| std::io::ErrorKind::WouldBlock.into())).await;
+                if let Ok(n) = got {
+                    if rx.receive_frame(&buf[..n]).is_err() {
+                        foreign.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            }
+        };
+        futures_lite::future::block_on(futures_lite::future::or(master(&md, &out), futures_lite::future::or(send, recv)));
         return;
     }
     let Transport::Udp(peer) = transport else { return };
@@ -132,7 +166,9 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
         loop {
             match sock.recv_from(&mut buf).await {
                 Ok((n, from)) if from == peer => {
-                    let _ = rx.receive_frame(&buf[..n]);
+                    if rx.receive_frame(&buf[..n]).is_err() {
+                        foreign.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
                 Ok(_) => {
                     foreign.fetch_add(1, Ordering::Relaxed);
@@ -144,114 +180,110 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
     futures_lite::future::block_on(futures_lite::future::or(master(&md, &out), futures_lite::future::or(send, recv)));
 }
 
-/// Bring-up, tare and the cycle, on whichever transport.
+/// Bring-up, tare and the cycle, on whichever transport; and again, with the tare kept,
+/// whenever the SubDevice leaves OP.
 async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
-    {
-        // The SubDevice may not be up yet (power-up, or the plant starting): discovery is
-        // tried again every half second, for INIT_ATTEMPTS.
-        let mut attempt = 0;
-        let group = loop {
-            let r = md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await;
-            match r {
-                Ok(g) if !g.is_empty() => break g,
-                _ if attempt + 1 < INIT_ATTEMPTS => {
-                    attempt += 1;
-                    async_io::Timer::after(std::time::Duration::from_millis(500)).await;
-                }
-                r => {
-                    let _ = out.send(Cycle::Failed { stage: "discovery and PRE-OP failed", error: r.err() });
-                    return;
-                }
+    let mut tare: Option<[f32; 6]> = None;
+    // The SubDevice left OP (a broadcast write of its AL control, a power glitch, a
+    // watchdog): it is brought up again with the tare taken at rest at the start (the tool
+    // may be in contact now: no new tare in flight).
+    while let Session::LeftOp { tare: t } = session(md, out, tare).await {
+        tare = Some(t);
+    }
+}
+
+/// How one bring-up ended.
+enum Session {
+    /// The SubDevice left OP; the tare that was written.
+    LeftOp { tare: [f32; 6] },
+    /// Bring-up failed (reported), or the driver's loop is gone.
+    Ended,
+}
+
+/// Discovery, PRE-OP configuration, OP, the tare (measured at rest the first time, written
+/// again as it was afterwards), then the cycle until the SubDevice leaves OP.
+async fn session(md: &MainDevice<'_>, out: &SyncSender<Cycle>, known_tare: Option<[f32; 6]>) -> Session {
+    // The SubDevice may not be up yet (power-up, or the plant starting): discovery is tried
+    // again every half second, for INIT_ATTEMPTS.
+    let mut attempt = 0;
+    let group = loop {
+        let r = md.init_single_group::<MAX_SUBDEVICES, PDI_LEN>(ethercrab::std::ethercat_now).await;
+        match r {
+            Ok(g) if !g.is_empty() => break g,
+            _ if attempt + 1 < INIT_ATTEMPTS => {
+                attempt += 1;
+                async_io::Timer::after(std::time::Duration::from_millis(500)).await;
             }
-        };
-        let (id, rate_hz) = match group.subdevice(md, 0) {
-            Ok(sd) => {
-                let i = sd.identity();
-                // PRE-OP: the filter, sinc size last (its valid range depends on the others).
-                let cfg = async {
-                    sd.sdo_write(0x8006, 4, 0u8).await?;
-                    sd.sdo_write(0x8006, 3, 0u8).await?;
-                    sd.sdo_write(0x8006, 2, 1u8).await?;
-                    sd.sdo_write(0x8006, 1, SINC).await?;
-                    sd.sdo_read::<i16>(0x8011, 0).await
-                };
-                match cfg.await {
-                    Ok(rate) => ((i.vendor_id, i.product_id, i.serial), rate),
-                    Err(e) => {
-                        let _ = out.send(Cycle::Failed { stage: "the filter SDOs were refused", error: Some(e) });
-                        return;
+            r => {
+                let _ = out.send(Cycle::Failed { stage: "discovery and PRE-OP failed", error: r.err() });
+                return Session::Ended;
+            }
+        }
+    };
+    let (id, rate_hz) = match group.subdevice(md, 0) {
+        Ok(sd) => {
+            let i = sd.identity();
+            // PRE-OP: the filter, sinc size last (its valid range depends on the others);
+            // after a drop out of OP, the tare offsets as they were.
+            let cfg = async {
+                sd.sdo_write(0x8006, 4, 0u8).await?;
+                sd.sdo_write(0x8006, 3, 0u8).await?;
+                sd.sdo_write(0x8006, 2, 1u8).await?;
+                sd.sdo_write(0x8006, 1, SINC).await?;
+                if let Some(t) = known_tare {
+                    for (k, v) in t.iter().enumerate() {
+                        sd.sdo_write(0x8000, k as u8 + 1, *v).await?;
                     }
                 }
-            }
-            Err(e) => {
-                let _ = out.send(Cycle::Failed { stage: "no SubDevice found", error: Some(e) });
-                return;
-            }
-        };
-        let group = match group.into_op(md).await {
-            Ok(g) => g,
-            Err(e) => {
-                let _ = out.send(Cycle::Failed { stage: "SAFE-OP or OP refused", error: Some(e) });
-                return;
-            }
-        };
-        // The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode),
-        // write the offsets (0x8000:01–06, the negated means), back to OP.
-        let mut sum = [0f64; 6];
-        let mut n = 0usize;
-        while n < TARE_CYCLES {
-            async_io::Timer::after(std::time::Duration::from_micros(CYCLE_US)).await;
-            if let (Ok(r), Ok(sd)) = (group.tx_rx(md).await, group.subdevice(md, 0)) {
-                let io = sd.io_raw();
-                if r.working_counter == EXPECTED_WKC && io.inputs().len() == TXPDO_BYTES {
-                    let rd = Reading::decode(io.inputs().try_into().expect("77 bytes"));
-                    if rd.warnings_errors_fatals & VOID != 0 {
-                        continue; // no valid measurement yet (or a sensor fault): not for the tare
-                    }
-                    for k in 0..3 {
-                        sum[k] += rd.force_n[k] as f64;
-                        sum[3 + k] += rd.torque_nm[k] as f64;
-                    }
-                    n += 1;
+                sd.sdo_read::<i16>(0x8011, 0).await
+            };
+            match cfg.await {
+                Ok(rate) => ((i.vendor_id, i.product_id, i.serial), rate),
+                Err(e) => {
+                    let _ = out.send(Cycle::Failed { stage: "the filter SDOs were refused", error: Some(e) });
+                    return Session::Ended;
                 }
             }
         }
-        let tare: [f32; 6] = core::array::from_fn(|k| -(sum[k] / n as f64) as f32);
-        let group = match group.into_safe_op(md).await {
-            Ok(g) => g,
-            Err(e) => {
-                let _ = out.send(Cycle::Failed { stage: "OP to SAFE-OP for the tare refused", error: Some(e) });
-                return;
-            }
-        };
-        let group = match group.into_pre_op(md).await {
-            Ok(g) => g,
-            Err(e) => {
-                let _ = out.send(Cycle::Failed { stage: "SAFE-OP to PRE-OP for the tare refused", error: Some(e) });
-                return;
-            }
-        };
-        if let Ok(sd) = group.subdevice(md, 0) {
-            for (k, v) in tare.iter().enumerate() {
-                if let Err(e) = sd.sdo_write(0x8000, k as u8 + 1, *v).await {
-                    let _ = out.send(Cycle::Failed { stage: "the tare SDOs were refused", error: Some(e) });
-                    return;
-                }
-            }
+        Err(e) => {
+            let _ = out.send(Cycle::Failed { stage: "no SubDevice found", error: Some(e) });
+            return Session::Ended;
         }
-        let group = match group.into_op(md).await {
-            Ok(g) => g,
-            Err(e) => {
-                let _ = out.send(Cycle::Failed { stage: "back to OP after the tare refused", error: Some(e) });
-                return;
+    };
+    let group = match group.into_op(md).await {
+        Ok(g) => g,
+        Err(e) => {
+            let _ = out.send(Cycle::Failed { stage: "SAFE-OP or OP refused", error: Some(e) });
+            return Session::Ended;
+        }
+    };
+    let (group, tare) = match known_tare {
+        Some(t) => (group, t),
+        None => match tare_at_rest(md, group, out).await {
+            Some(gt) => gt,
+            None => return Session::Ended,
+        },
+    };
+    let _ = out.try_send(Cycle::Op { vendor: id.0, product: id.1, serial: id.2, rate_hz, tare });
+    let mut tick = async_io::Timer::interval(std::time::Duration::from_micros(CYCLE_US));
+    let mut not_op = 0u32;
+    loop {
+        futures_lite::StreamExt::next(&mut tick).await;
+        let c = match group.tx_rx(md).await {
+            // Every cycle also reads the SubDevice's AL status (ethercrab's state check in the
+            // same frame): out of OP for LEFT_OP_CYCLES in a row is a link fault.
+            Ok(r) if !r.all_op() => {
+                not_op += 1;
+                let al_state = r.subdevice_states.first().map_or(0, |s| al_code(*s));
+                if not_op >= LEFT_OP_CYCLES {
+                    let _ = out.try_send(Cycle::LeftOp { al_state });
+                    return Session::LeftOp { tare };
+                }
+                Cycle::NotOp { al_state }
             }
-        };
-        let _ = out.try_send(Cycle::Op { vendor: id.0, product: id.1, serial: id.2, rate_hz, tare });
-        let mut tick = async_io::Timer::interval(std::time::Duration::from_micros(CYCLE_US));
-        loop {
-            futures_lite::StreamExt::next(&mut tick).await;
-            let c = match group.tx_rx(md).await {
-                Ok(r) => match group.subdevice(md, 0) {
+            Ok(r) => {
+                not_op = 0;
+                match group.subdevice(md, 0) {
                     Ok(sd) => {
                         let io = sd.io_raw();
                         let i = io.inputs();
@@ -262,13 +294,88 @@ async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
                         }
                     }
                     Err(e) => Cycle::Lost(Some(e)),
-                },
-                Err(e) => Cycle::Lost(Some(e)),
-            };
-            // A full queue drops this cycle (the driver's loop is behind); a closed one ends it.
-            if let Err(std::sync::mpsc::TrySendError::Disconnected(_)) = out.try_send(c) {
-                return;
+                }
+            }
+            Err(e) => Cycle::Lost(Some(e)),
+        };
+        // A full queue drops this cycle (the driver's loop is behind); a closed one ends it.
+        if let Err(std::sync::mpsc::TrySendError::Disconnected(_)) = out.try_send(c) {
+            return Session::Ended;
+        }
+    }
+}
+
+/// A SubDevice group in OP.
+type OpGroup<const N: usize, const P: usize> = ethercrab::SubDeviceGroup<N, P, ethercrab::DefaultLock, ethercrab::subdevice_group::Op>;
+
+/// The AL state code (1 INIT, 2 PRE-OP, 4 SAFE-OP, 8 OP) of a SubDevice's status.
+fn al_code(s: ethercrab::SubDeviceState) -> u8 {
+    use ethercrab::SubDeviceState as S;
+    match s {
+        S::None => 0,
+        S::Init => 1,
+        S::PreOp => 2,
+        S::Bootstrap => 3,
+        S::SafeOp => 4,
+        S::Op => 8,
+        S::Other(c) => c,
+    }
+}
+
+/// The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode), write
+/// the offsets (0x8000:01-06, the negated means), back to OP. Returns the group in OP and the
+/// offsets written.
+async fn tare_at_rest<const N: usize, const P: usize>(md: &MainDevice<'_>, group: OpGroup<N, P>, out: &SyncSender<Cycle>) -> Option<(OpGroup<N, P>, [f32; 6])> {
+    // The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode),
+    // write the offsets (0x8000:01–06, the negated means), back to OP.
+    let mut sum = [0f64; 6];
+    let mut n = 0usize;
+    while n < TARE_CYCLES {
+        async_io::Timer::after(std::time::Duration::from_micros(CYCLE_US)).await;
+        if let (Ok(r), Ok(sd)) = (group.tx_rx(md).await, group.subdevice(md, 0)) {
+            let io = sd.io_raw();
+            if r.working_counter == EXPECTED_WKC && io.inputs().len() == TXPDO_BYTES {
+                let rd = Reading::decode(io.inputs().try_into().expect("77 bytes"));
+                if rd.warnings_errors_fatals & VOID != 0 {
+                    continue; // no valid measurement yet (or a sensor fault): not for the tare
+                }
+                for k in 0..3 {
+                    sum[k] += rd.force_n[k] as f64;
+                    sum[3 + k] += rd.torque_nm[k] as f64;
+                }
+                n += 1;
             }
         }
     }
+    let tare: [f32; 6] = core::array::from_fn(|k| -(sum[k] / n as f64) as f32);
+    let group = match group.into_safe_op(md).await {
+        Ok(g) => g,
+        Err(e) => {
+            let _ = out.send(Cycle::Failed { stage: "OP to SAFE-OP for the tare refused", error: Some(e) });
+            return None;
+        }
+    };
+    let group = match group.into_pre_op(md).await {
+        Ok(g) => g,
+        Err(e) => {
+            let _ = out.send(Cycle::Failed { stage: "SAFE-OP to PRE-OP for the tare refused", error: Some(e) });
+            return None;
+        }
+    };
+    if let Ok(sd) = group.subdevice(md, 0) {
+        for (k, v) in tare.iter().enumerate() {
+            if let Err(e) = sd.sdo_write(0x8000, k as u8 + 1, *v).await {
+                let _ = out.send(Cycle::Failed { stage: "the tare SDOs were refused", error: Some(e) });
+                return None;
+            }
+        }
+    }
+    let group = match group.into_op(md).await {
+        Ok(g) => g,
+        Err(e) => {
+            let _ = out.send(Cycle::Failed { stage: "back to OP after the tare refused", error: Some(e) });
+            return None;
+        }
+    };
+    Some((group, tare))
 }

@@ -29,7 +29,12 @@ impl CycleBook {
     pub fn on_cycle(&mut self, cycle: Cycle) {
         match cycle {
             Cycle::Op { vendor, product, serial, rate_hz, tare } => {
+                if self.c.left_op > 0 {
+                    self.c.recovered += 1;
+                    tracing::info!(service = "ft-driver", "EtherCAT: the SubDevice is back in OP");
+                }
                 self.c.op = true;
+                self.bad_run = 0;
                 (self.c.vendor, self.c.product, self.c.serial, self.c.rate_hz, self.c.tare) = (vendor, product, serial, rate_hz, tare);
             }
             Cycle::Data { reading, wkc } => {
@@ -43,6 +48,18 @@ impl CycleBook {
                 } else {
                     self.newest = Some(reading);
                 }
+            }
+            Cycle::NotOp { al_state } => {
+                self.c.not_op_cycles += 1;
+                self.c.last_al_state = al_state;
+                self.bad_run = self.bad_run.saturating_add(1);
+            }
+            Cycle::LeftOp { al_state } => {
+                // Down until the MainDevice has it in OP again.
+                self.c.op = false;
+                self.c.left_op += 1;
+                self.c.last_al_state = al_state;
+                tracing::warn!(service = "ft-driver", al_state, "EtherCAT: the SubDevice left OP; bringing it up again (tare kept)");
             }
             Cycle::Lost(e) => {
                 self.c.lost += 1;
@@ -138,6 +155,20 @@ mod tests {
         assert_eq!(b.state(), link::DOWN);
         b.on_cycle(data(1.0, EXPECTED_WKC, 0));
         assert_eq!(b.state(), link::UP);
+    }
+
+    #[test]
+    fn a_subdevice_out_of_op_is_down_until_it_is_back() {
+        let mut b = CycleBook::default();
+        let op = Cycle::Op { vendor: 0xB07A, product: 1, serial: 4711, rate_hz: 1000, tare: [0.0; 6] };
+        b.on_cycle(op);
+        b.on_cycle(Cycle::NotOp { al_state: 1 });
+        b.on_cycle(Cycle::LeftOp { al_state: 1 });
+        assert_eq!(b.state(), link::CONNECTING, "being brought up again: not up");
+        assert_eq!((b.c.left_op, b.c.recovered, b.c.not_op_cycles, b.c.last_al_state), (1, 0, 1, 1));
+        b.on_cycle(op);
+        assert_eq!(b.state(), link::UP);
+        assert_eq!(b.c.recovered, 1);
     }
 
     #[test]

@@ -173,8 +173,16 @@ pub struct Ethercat {
     pub failed: Option<String>,
     /// ethercrab's error on the last lost cycle.
     pub last_error: Option<String>,
-    /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
+    /// Datagrams on the UDP wire from a socket that is not the SubDevice's, and frames on
+    /// either wire the MainDevice could not match to one it sent (a stray master's, the
+    /// answer to someone else's): dropped, the cycle goes on.
     pub foreign: u64,
+    /// Cycles that found the SubDevice out of OP; times it stayed out (and was brought up
+    /// again), times it came back; its last AL state seen out of OP.
+    pub not_op_cycles: u64,
+    pub left_op: u64,
+    pub recovered: u64,
+    pub last_al_state: u8,
 }
 
 /// `ft-driver`, `imu-driver`, `mocap-driver`.

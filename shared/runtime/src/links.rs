@@ -73,6 +73,12 @@ unsafe impl rustix::net::addr::SocketAddrArg for PacketAddr {
     }
 }
 
+impl std::os::fd::AsFd for RawLink {
+    fn as_fd(&self) -> std::os::fd::BorrowedFd<'_> {
+        self.fd.as_fd()
+    }
+}
+
 /// How long [`RawLink::recv`] blocks: a caller's loop looks at its clock this often.
 const RAW_RECV_TIMEOUT: core::time::Duration = core::time::Duration::from_millis(100);
 

@@ -164,6 +164,64 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// On the vehicle the EtherCAT segment has no addresses to pin: a frame on the wire that
+/// writes INIT to the Rokubi's AL control (a broadcast write, as a stray master or a hostile
+/// host on the segment would send) takes it out of OP. The MainDevice sees it in the state
+/// check of its next cycles, reports the link down, brings the SubDevice back to OP with the
+/// tare it took at rest, and the set flies on.
+#[test]
+fn a_subdevice_knocked_out_of_op_on_the_wire_is_brought_back_with_its_tare() {
+    let _g = alone();
+    let is_root = running_as_root();
+    let netns = Netns(format!("omavop{}", std::process::id()));
+    let made = is_root && std::process::Command::new("ip").args(["netns", "add", &netns.0]).status().map(|s| s.success()).unwrap_or(false);
+    if !made {
+        assert!(!root_tests_required(), "root {is_root}: a network namespace could not be made");
+        eprintln!("skipped: needs root and network namespaces");
+        return;
+    }
+    for args in [
+        vec!["-n", &netns.0, "link", "set", "lo", "up"],
+        vec!["-n", &netns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"],
+        vec!["-n", &netns.0, "link", "set", "veth0", "up"],
+        vec!["-n", &netns.0, "link", "set", "veth1", "up"],
+    ] {
+        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+    }
+    let ns = format!("alop{}", std::process::id());
+    let child = std::process::Command::new("ip")
+        .args(["netns", "exec", &netns.0, env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/sim-wire-veth.toml", "--namespace", &ns, "--duration", "9", "--json"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // In flight (3 s logged), one broadcast write of INIT to AL control, from the wire.
+    wait_for_log(&ns, "3 s of flight", Duration::from_secs(90), |p| p.sim_time_s >= 3.0);
+    let mut f = omav_wire::ethercat::FrameBuilder::new();
+    f.push(omav_wire::ethercat::Command::Bwr, 0x55, omav_wire::ethercat::node(0, omav_wire::ethercat::reg::AL_CONTROL), &[1, 0]);
+    let hex: String = f.bytes.iter().map(|b| format!("{b:02x}")).collect();
+    let send = "import socket, sys\ns = socket.socket(socket.AF_PACKET, socket.SOCK_RAW)\ns.bind(('veth0', 0))\ns.send(bytes.fromhex(sys.argv[1]))";
+    let st = std::process::Command::new("ip").args(["netns", "exec", &netns.0, "python3", "-c", send, &hex]).status().unwrap();
+    assert!(st.success(), "the raw frame was not sent");
+    let v = json(&finish(child, "omav up in the namespace"));
+    let e = &v["wire"]["ethercat_ft"];
+    eprintln!("knocked out of OP: {e}");
+    assert!(e["left_op"].as_u64().unwrap() >= 1, "the MainDevice saw the SubDevice leave OP: {e}");
+    assert_eq!(e["left_op"], e["recovered"], "and brought it back each time: {e}");
+    assert_eq!(e["last_al_state"], 1, "it was in INIT: {e}");
+    assert_eq!(e["op"], true, "in OP at the end: {e}");
+    assert_eq!(v["wire"]["ethercat_subdevice"]["state"], 8, "{v}");
+    assert!(e["cycles"].as_u64().unwrap() > 4000, "the cycle went on: {e}");
+    assert_eq!(v["collisions"], 0, "{v}");
+    // The tare was written again as taken at rest, not re-measured (in flight it may be in
+    // contact): the driver reports the same offsets it wrote at the start.
+    let tare = e["tare"].as_array().unwrap();
+    assert!(tare.iter().any(|t| t.as_f64().unwrap() != 0.0), "{e}");
+    assert_nothing_left(v["namespace"].as_str().unwrap());
+    std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
 /// The last `system/health` in a recorded run.
 fn last_health(log: &std::path::Path) -> Option<omav_messages::SystemHealth> {
     use omav_messages::RosType;
