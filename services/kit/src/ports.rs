@@ -38,6 +38,11 @@ pub fn open(args: &ServiceArgs, me: &str) -> Result<(Ports, Wake), ServiceError>
     // left to stop it.
     if me != crate::Service::Plant.name() {
         wake.end_when(ORPHAN_POLL, orphan_rule(args.namespace.clone(), me));
+    } else if args.lockstep {
+        // In lockstep the plant waits for the collector's acknowledgement of every tick, and
+        // the collector is the supervisor's: with the supervisor gone the run cannot go on.
+        let parent = omav_runtime::parent_pid();
+        wake.end_when(ORPHAN_POLL, move || omav_runtime::parent_pid() != parent);
     }
     Ok((p, wake))
 }

@@ -323,6 +323,10 @@ fn link_loses(link: u8) -> u32 {
     }
 }
 
+/// After a service failed to start, the longest the others get to finish starting before the
+/// set is stopped anyway (ns).
+pub const START_FAIL_GRACE_NS: u64 = 3_000_000_000;
+
 /// What happened, when (monotonic ns), for the faults' figures.
 #[derive(Debug, Clone, Default)]
 pub struct Timeline {
@@ -397,9 +401,10 @@ struct SetWatch<'m> {
     faults: Vec<Fault>,
     plant_idx: Option<usize>,
     plant_done: bool,
-    /// A service died before it was ever heard from (a bad argument, a missing device): the
-    /// set cannot fly, so it is stopped rather than left waiting for that service.
-    start_failed: bool,
+    /// When a service died before it was ever heard from (a bad argument, a missing device):
+    /// the set cannot fly, so it is stopped rather than left waiting for that service, once
+    /// the others have finished starting ([`START_FAIL_GRACE_NS`]).
+    start_failed_at: Option<u64>,
     start_ns: u64,
     tx: mpsc::Sender<Exit>,
     /// The last (mode, reason) published, when, and the publishing sequence.
@@ -459,6 +464,13 @@ impl SetWatch<'_> {
         }
     }
 
+    /// Whether every service has either been heard from (its loop runs: a SIGTERM now ends it
+    /// cleanly) or ended: a process stopped while it still creates its iceoryx2 node would
+    /// leave a half-made node that nobody can clean.
+    fn starts_settled(&self) -> bool {
+        self.health.services.iter().all(|s| s.ever_running || s.state == service_state::DEAD)
+    }
+
     /// Deaths: the plant's ends the run; any other is a failure, restarted per policy.
     fn on_exits(&mut self, rx: &mpsc::Receiver<Exit>, now: u64) {
         while let Ok(mut e) = rx.try_recv() {
@@ -480,7 +492,7 @@ impl SetWatch<'_> {
                 }
             } else if !w.ever_running && !self.faults.iter().any(|f| f.service == e.name && f.sent_ns.is_some()) {
                 tracing::error!(service = %e.name, end = %e.describe(), "service could not start: the set is stopped");
-                self.start_failed = true;
+                self.start_failed_at.get_or_insert(now);
             } else {
                 tracing::warn!(service = %e.name, end = %e.describe(), restarts = w.restarts, "service died");
                 self.restart_due[i] = restart_at(&self.m.service[i], w.restarts, now);
@@ -661,7 +673,7 @@ pub fn supervise(
         faults,
         plant_idx: m.service.iter().position(|s| s.name == Service::Plant.name()),
         plant_done: false,
-        start_failed: false,
+        start_failed_at: None,
         start_ns,
         tx,
         published: (u8::MAX, u32::MAX),
@@ -674,7 +686,7 @@ pub fn supervise(
         w.on_events(events, now);
         w.inject_faults(now);
         w.on_exits(&rx, now);
-        if w.plant_done || w.start_failed {
+        if w.plant_done || w.start_failed_at.is_some_and(|t| w.starts_settled() || now.saturating_sub(t) > START_FAIL_GRACE_NS) {
             return Ok(false);
         }
         w.restarts(now, spawn);

@@ -126,6 +126,8 @@ fn a_service_that_cannot_start_fails_the_set_naming_its_error() {
         assert!(v["duration_s"].as_f64().unwrap_or(0.0) < 30.0, "the set did not fly on to --duration: {v}");
     }
     assert_nothing_left(&ns);
+    // The others were stopped only once they had started: no half-made iceoryx2 node is left.
+    assert_eq!(omav_runtime::clean_dead_nodes().unwrap(), 0, "dead iceoryx2 nodes left");
     std::fs::remove_dir_all(run_dir(&ns)).ok();
 }
 
