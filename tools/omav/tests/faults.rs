@@ -123,19 +123,18 @@ fn commands(log: &std::path::Path) -> Vec<(f64, u8, u32)> {
     out
 }
 
+/// `omav ARGS` in a process group of its own, output discarded: a supervisor the test will
+/// SIGKILL (its set must not share the test's group).
+fn spawn_own_group(args: &[&str]) -> std::process::Child {
+    use std::os::unix::process::CommandExt;
+    std::process::Command::new(env!("CARGO_BIN_EXE_omav")).args(args).current_dir(root()).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).process_group(0).spawn().unwrap()
+}
+
 #[test]
 fn with_the_supervisor_killed_the_set_flies_to_its_end_then_ends_by_itself_leaving_nothing() {
-    use std::os::unix::process::CommandExt;
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let ns = format!("orphan{}", std::process::id());
-    let mut up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--namespace", &ns, "--duration", "8"])
-        .current_dir(root())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .process_group(0)
-        .spawn()
-        .unwrap();
+    let mut up = spawn_own_group(&["up", "--namespace", &ns, "--duration", "8"]);
     wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
     // In flight (the recorder has logged 2 s), the supervisor dies.
     wait_for_log(&ns, "2 s of flight", Duration::from_secs(60), |p| p.sim_time_s >= 2.0);
@@ -220,17 +219,9 @@ fn a_recorder_killed_mid_run_loses_under_a_second_and_every_file_opens_indexed()
 
 #[test]
 fn with_the_supervisor_dead_the_bridge_fails_safe_alone_and_a_new_supervisor_adopts_the_set() {
-    use std::os::unix::process::CommandExt;
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let ns = format!("adopt{}", std::process::id());
-    let mut up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--namespace", &ns, "--scenario", "deploy/scenarios/l_slide.toml", "--duration", "24", "--json"])
-        .current_dir(root())
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .process_group(0)
-        .spawn()
-        .unwrap();
+    let mut up = spawn_own_group(&["up", "--namespace", &ns, "--scenario", "deploy/scenarios/l_slide.toml", "--duration", "24", "--json"]);
     // Mid-contact (the recorder has logged the tool on the table for half a second), the
     // supervisor dies (SIGKILL: no chance to stop its set), then the controller.
     wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));

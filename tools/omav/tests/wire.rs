@@ -172,22 +172,7 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
 #[test]
 fn a_subdevice_knocked_out_of_op_on_the_wire_is_brought_back_with_its_tare() {
     let _g = alone();
-    let is_root = running_as_root();
-    let netns = Netns(format!("omavop{}", std::process::id()));
-    let made = is_root && std::process::Command::new("ip").args(["netns", "add", &netns.0]).status().map(|s| s.success()).unwrap_or(false);
-    if !made {
-        assert!(!root_tests_required(), "root {is_root}: a network namespace could not be made");
-        eprintln!("skipped: needs root and network namespaces");
-        return;
-    }
-    for args in [
-        vec!["-n", &netns.0, "link", "set", "lo", "up"],
-        vec!["-n", &netns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"],
-        vec!["-n", &netns.0, "link", "set", "veth0", "up"],
-        vec!["-n", &netns.0, "link", "set", "veth1", "up"],
-    ] {
-        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
-    }
+    let Some(netns) = veth_namespace("omavop") else { return };
     let ns = format!("alop{}", std::process::id());
     let child = std::process::Command::new("ip")
         .args(["netns", "exec", &netns.0, env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/sim-wire-veth.toml", "--namespace", &ns, "--duration", "9", "--json"])
@@ -234,6 +219,29 @@ fn last_health(log: &std::path::Path) -> Option<omav_messages::SystemHealth> {
         }
     }
     last
+}
+
+/// A network namespace of the test's own with its loopback up (it carries the MAVLink and
+/// NatNet links) and a veth pair veth0–veth1, or None (the test skips) where there is no root
+/// or no namespaces, unless the root tests are required.
+fn veth_namespace(tag: &str) -> Option<Netns> {
+    let is_root = running_as_root();
+    let ns = Netns(format!("{tag}{}", std::process::id()));
+    let made = is_root && std::process::Command::new("ip").args(["netns", "add", &ns.0]).status().map(|s| s.success()).unwrap_or(false);
+    if !made {
+        assert!(!root_tests_required(), "root {is_root}: a network namespace could not be made");
+        eprintln!("skipped: needs root and network namespaces");
+        return None;
+    }
+    for args in [
+        vec!["-n", &ns.0, "link", "set", "lo", "up"],
+        vec!["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"],
+        vec!["-n", &ns.0, "link", "set", "veth0", "up"],
+        vec!["-n", &ns.0, "link", "set", "veth1", "up"],
+    ] {
+        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+    }
+    Some(ns)
 }
 
 /// Deletes the test's network namespace, also when the test fails.
@@ -308,23 +316,7 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
     let _g = alone();
     // The whole set inside a network namespace with a veth pair: the plant's simulated Rokubi
     // on veth1, the FT driver's ethercrab MainDevice on veth0, raw sockets (root).
-    let is_root = running_as_root();
-    let ns = Netns(format!("omavset{}", std::process::id()));
-    let made = is_root && std::process::Command::new("ip").args(["netns", "add", &ns.0]).status().map(|s| s.success()).unwrap_or(false);
-    if !made {
-        assert!(!root_tests_required(), "root {is_root}: a network namespace could not be made");
-        eprintln!("skipped: needs root and network namespaces");
-        return;
-    }
-    // The namespace's loopback carries the MAVLink and NatNet links: up first.
-    for args in [
-        vec!["-n", &ns.0, "link", "set", "lo", "up"],
-        vec!["-n", &ns.0, "link", "add", "veth0", "type", "veth", "peer", "name", "veth1"],
-        vec!["-n", &ns.0, "link", "set", "veth0", "up"],
-        vec!["-n", &ns.0, "link", "set", "veth1", "up"],
-    ] {
-        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
-    }
+    let Some(ns) = veth_namespace("omavset") else { return };
     let child = std::process::Command::new("ip")
         .args(["netns", "exec", &ns.0, env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/sim-wire-veth.toml", "--duration", "6", "--json"])
         .current_dir(root())
