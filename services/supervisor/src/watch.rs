@@ -341,6 +341,10 @@ pub struct Timeline {
     pub fc_mode: Vec<(u64, u8)>,
     /// (time, mode, reason) at each change of the published mode.
     pub modes: Vec<(u64, u8, u32)>,
+    /// The plant's sim time less the monotonic clock (ns), from the newest IMU sample's stamp
+    /// and publish time: in real time the two advance together, so this maps the
+    /// supervisor's monotonic times (a fault's signal, a restart) onto the log's stamps.
+    pub sim_minus_monotonic_ns: Option<i64>,
 }
 
 impl Timeline {
@@ -367,6 +371,16 @@ impl Timeline {
         let modes: Vec<(u64, u8)> = self.modes.iter().map(|(t, m, _)| (*t, *m)).collect();
         let recovered = after.and_then(|a| modes.iter().find(|(t, m)| *t > a && *m == mode::NOMINAL).map(|(t, _)| *t));
         (detected.map(ms), failsafe.map(ms), recovered.map(ms))
+    }
+
+    /// When service `i` was first restarted after `sent` (ms after it).
+    pub fn restarted_ms(&self, i: usize, sent: u64) -> Option<f64> {
+        self.restarts.iter().filter(|(j, t)| *j == i && *t >= sent).map(|(_, t)| t.saturating_sub(sent) as f64 * 1e-6).reduce(f64::min)
+    }
+
+    /// The log's time (s) at monotonic `t_ns`, once an IMU sample has been seen.
+    pub fn sim_s(&self, t_ns: u64) -> Option<f64> {
+        self.sim_minus_monotonic_ns.map(|d| (t_ns as i64 + d) as f64 * 1e-9)
     }
 }
 
@@ -558,6 +572,7 @@ impl SetWatch<'_> {
             }
         })?;
         omav_kit::drain(s_imu, |s| {
+            tl.sim_minus_monotonic_ns = Some(s.header.stamp_ns as i64 - s.header.publish_ns as i64);
             if tl.fc_mode.last().map(|(_, v)| *v) != Some(s.fc_mode) {
                 tl.fc_mode.push((s.header.publish_ns, s.fc_mode));
             }

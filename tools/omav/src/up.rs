@@ -502,6 +502,8 @@ fn up_realtime(
                 "detected_ms": d,
                 "failsafe_ms": fs,
                 "recovered_ms": r,
+                "restarted_ms": f.sent_ns.and_then(|t| sup.timeline.restarted_ms(i, t)),
+                "sent_sim_s": f.sent_ns.and_then(|t| sup.timeline.sim_s(t)),
                 "policy": supervisor::policy(&f.service).map(|p| format!("{p:?}")),
             })
         })
