@@ -58,7 +58,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         let link = bind_local()?;
         // The flight controller takes setpoints from this socket only.
         publish_addr(&args.run_dir, BRIDGE_MAVLINK, link.local_addr()?)?;
-        Sink::Mavlink { link, fc: wait_addr(&args.run_dir, FC_MAVLINK)?, mav: MavEndpoint::new(COMP_BRIDGE), asked: (u8::MAX, u8::MAX) }
+        Sink::Mavlink { link, fc: wait_addr(&args.run_dir, FC_MAVLINK)?, mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX) }
     } else {
         Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?)
     };

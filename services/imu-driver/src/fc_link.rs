@@ -25,7 +25,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     // The flight controller takes frames from this socket only.
     publish_addr(&args.run_dir, IMU_DRIVER_MAVLINK, link.local_addr()?)?;
     let fc_peer = [Peer::flight_controller(fc_addr)];
-    let mut ep = MavEndpoint::new(COMP_IMU_DRIVER);
+    let mut ep = MavEndpoint::new(COMP_IMU_DRIVER, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_IMU_DRIVER)?);
     let mut link_out = LinkOut::new(&p, link::MAVLINK_FC, me)?;
     let hb = mav::companion_heartbeat();
     ep.send(&link, &hb, fc_addr);

@@ -54,6 +54,13 @@ pub struct ServiceArgs {
     /// SubDevice on one end of a veth pair, the FT driver's MainDevice on the other) instead
     /// of the UDP virtual wire. Needs CAP_NET_RAW.
     pub ethercat_interface: Option<String>,
+    /// The nice value the service's loop takes once its ports are up (the manifest's `nice`
+    /// when it yields, > 0): start-up runs at the set's priority (see
+    /// `omav_runtime::Wake::nice_once_running`).
+    pub nice: Option<i8>,
+    /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`): every MAVLink
+    /// endpoint signs what it sends and takes only frames signed with it.
+    pub mavlink_key: Option<PathBuf>,
 }
 
 /// Simulated time of a plant tick, computed as the plant computes it (1 / rate per tick).

@@ -57,6 +57,12 @@ pub struct Mavlink {
     pub framing_errors: u64,
     pub unknown_messages: u64,
     pub payload_errors: u64,
+    /// Whether the link signs and takes only signed frames (`run.mavlink_key`).
+    pub signed: bool,
+    /// On a signed link: frames without a signature, and with a wrong one or a replayed
+    /// timestamp.
+    pub unsigned: u64,
+    pub bad_signatures: u64,
     pub sequence_gaps: u64,
     pub frames_lost: u64,
     pub send_errors: u64,
@@ -223,6 +229,8 @@ mod tests {
             lockstep: true,
             run_dir: dir.to_path_buf(),
             duration_s: None,
+            nice: None,
+            mavlink_key: None,
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,

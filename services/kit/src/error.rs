@@ -35,6 +35,9 @@ pub enum ServiceError {
     /// The EtherCAT MainDevice could not start.
     #[error("EtherCAT: {0}")]
     Ethercat(String),
+    /// The MAVLink signing key file cannot be used.
+    #[error(transparent)]
+    Key(#[from] crate::wire::KeyFileError),
     /// End-of-run counters could not be written or read back.
     #[error(transparent)]
     Counters(#[from] crate::counters::CounterError),

@@ -30,6 +30,11 @@ pub struct RunSection {
     /// The vehicle's hardware sources (documentation of intent until the drivers exist):
     /// "sim" reads the plant's `hw/*` topics.
     pub source: String,
+    /// MAVLink 2 message signing: a key file (64 hex digits, mode 0600; relative to the
+    /// manifest) with which every MAVLink endpoint signs what it sends and without which
+    /// nothing it receives is taken. None: unsigned (a link that never leaves the machine).
+    #[serde(default)]
+    pub mavlink_key: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -150,6 +155,8 @@ pub struct LoadedManifest {
     pub path: PathBuf,
     pub manifest: Manifest,
     pub scenario: PathBuf,
+    /// `run.mavlink_key`, relative to the manifest, read and checked.
+    pub mavlink_key: Option<PathBuf>,
 }
 
 pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
@@ -158,5 +165,9 @@ pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
     if !scenario.exists() {
         return Err(ParamError { file: path.to_path_buf(), key: "run.scenario".into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", scenario.display())) });
     }
-    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario })
+    let mavlink_key = manifest.run.mavlink_key.as_ref().map(|k| path.parent().unwrap_or(Path::new(".")).join(k));
+    if let Some(k) = &mavlink_key {
+        crate::wire::read_signing_key(k).map_err(|e| ParamError { file: path.to_path_buf(), key: "run.mavlink_key".into(), kind: ParamErrorKind::OutOfRange(e.to_string()) })?;
+    }
+    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key })
 }

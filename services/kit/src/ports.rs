@@ -18,14 +18,27 @@ pub const IDLE_INTERVAL: core::time::Duration = core::time::Duration::from_milli
 /// Topic queue sizes of the process set. A lockstep tick puts at most two messages of a topic
 /// in flight. In real time at 1 kHz, a consumer may fall 256 ms behind before the oldest sample
 /// is overwritten (and then shows as a sequence gap): the recorder runs at nice 10 and under a
-/// loaded machine lost samples with 32. Eight processes read `sim/clock`.
-pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 1, max_subscribers: 10, max_nodes: 14, safe_overflow: true };
+/// loaded machine lost samples with 32. Seven services, the collector, the watch and the
+/// latency tool may read `sim/clock`; a restarted recorder opens its ports beside its dead
+/// predecessor's (the supervisor does not wait for the cleaning): twelve.
+pub const TOPIC_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 1, max_subscribers: 12, max_nodes: 16, safe_overflow: true };
 
 /// `system/link` has a publisher in each wire driver (three) and a spare.
 pub const LINK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 64, max_publishers: 4, max_subscribers: 4, max_nodes: 8, safe_overflow: true };
 
 /// `sim/ack` has a publisher in every service.
 pub const ACK_QOS: Qos = Qos { history_size: 0, subscriber_buffer: 256, max_publishers: 14, max_subscribers: 4, max_nodes: 16, safe_overflow: true };
+
+/// The limits a topic's iceoryx2 service is opened with, by its name.
+pub fn qos_of(topic: &str) -> &'static Qos {
+    if topic == t::SIM_ACK.name {
+        &ACK_QOS
+    } else if topic == t::SYSTEM_LINK.name {
+        &LINK_QOS
+    } else {
+        &TOPIC_QOS
+    }
+}
 
 /// How often a wire driver reports its link on `system/link` (ns).
 pub const LINK_REPORT_PERIOD_NS: u64 = 100_000_000;
@@ -34,6 +47,9 @@ pub const LINK_REPORT_PERIOD_NS: u64 = 100_000_000;
 pub fn open(args: &ServiceArgs, me: &str) -> Result<(Ports, Wake), ServiceError> {
     let p = Ports::new(&format!("omav-{me}"), &args.namespace)?;
     let wake = p.wake_listener(me)?;
+    if let Some(n) = args.nice {
+        wake.nice_once_running(n);
+    }
     // The plant ends the run itself; every other service ends with it even when nobody is
     // left to stop it.
     if me != crate::Service::Plant.name() {

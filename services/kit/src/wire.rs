@@ -8,7 +8,7 @@
 
 use crate::ServiceError;
 use omav_runtime::UdpLink;
-use omav_wire::mavlink::{LinkStats, MavHeader, MavMessage, Sender, MAX_FRAME};
+use omav_wire::mavlink::{LinkStats, MavHeader, MavMessage, Sender, Signing, MAX_FRAME};
 use std::net::SocketAddr;
 use std::path::Path;
 
@@ -43,6 +43,76 @@ pub const IMU_DRIVER_MAVLINK: &str = "imu-driver-mavlink";
 pub const BRIDGE_MAVLINK: &str = "bridge-mavlink";
 pub const MOCAP_NATNET: &str = "mocap-driver-natnet";
 pub const FT_ETHERCAT: &str = "ft-driver-ethercat";
+
+/// MAVLink 2 signing link ids, one per sending endpoint (a stream is its link id, system
+/// and component: each keeps its own timestamps).
+pub const LINK_ID_FC: u8 = 0;
+pub const LINK_ID_IMU_DRIVER: u8 = 1;
+pub const LINK_ID_BRIDGE: u8 = 2;
+
+/// Why a MAVLink signing key file cannot be used (each names the file).
+#[derive(Debug, thiserror::Error)]
+pub enum KeyFileError {
+    /// It cannot be read (missing, a directory, no permission).
+    #[error("MAVLink signing key {path}: {source}")]
+    Io { path: std::path::PathBuf, source: std::io::Error },
+    /// Others than its owner may read or write it: a key the whole machine can read signs
+    /// nothing.
+    #[error("MAVLink signing key {path}: mode {mode:o}, others than its owner may read it (chmod 600)")]
+    Mode { path: std::path::PathBuf, mode: u32 },
+    /// It does not hold 64 hex digits (32 bytes), with an optional newline.
+    #[error("MAVLink signing key {path}: {what} (64 hex digits, 32 bytes, expected; `omav mavlink-key FILE` writes one)")]
+    Format { path: std::path::PathBuf, what: String },
+}
+
+/// Reads a MAVLink 2 signing key: 64 hex digits in a file only its owner may read (opened
+/// without following a symlink).
+pub fn read_signing_key(path: &Path) -> Result<[u8; 32], KeyFileError> {
+    use std::io::Read;
+    use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
+    let io = |source| KeyFileError::Io { path: path.to_path_buf(), source };
+    let mut f = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW).open(path).map_err(io)?;
+    let mode = f.metadata().map_err(io)?.mode() & 0o777;
+    if mode & 0o077 != 0 {
+        return Err(KeyFileError::Mode { path: path.to_path_buf(), mode });
+    }
+    let mut text = String::with_capacity(66);
+    // At most one byte past a key and its newline: a longer file is refused, not truncated.
+    f.by_ref().take(66).read_to_string(&mut text).map_err(io)?;
+    let hex = text.strip_suffix('\n').unwrap_or(&text);
+    let format = |what: String| KeyFileError::Format { path: path.to_path_buf(), what };
+    if hex.len() != 64 {
+        return Err(format(format!("{} characters", hex.len())));
+    }
+    let mut key = [0u8; 32];
+    for (i, b) in key.iter_mut().enumerate() {
+        *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| format(format!("not hex at character {}", 2 * i + 1)))?;
+    }
+    Ok(key)
+}
+
+/// Writes a new random signing key (from the kernel's random source) to a new file, mode
+/// 0600; an existing file is never overwritten.
+pub fn write_signing_key(path: &Path) -> Result<(), KeyFileError> {
+    use std::io::{Read, Write};
+    use std::os::unix::fs::OpenOptionsExt;
+    let io = |source| KeyFileError::Io { path: path.to_path_buf(), source };
+    let mut key = [0u8; 32];
+    std::fs::File::open("/dev/urandom").and_then(|mut r| r.read_exact(&mut key)).map_err(io)?;
+    let mut hex = String::with_capacity(65);
+    for b in key {
+        hex.push_str(&format!("{b:02x}"));
+    }
+    hex.push('\n');
+    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(path).map_err(io)?;
+    f.write_all(hex.as_bytes()).and_then(|()| f.sync_all()).map_err(io)
+}
+
+/// The signing of a MAVLink endpoint: its link id with the run's key, if the manifest names
+/// one (`run.mavlink_key`).
+pub fn signing(args: &crate::ServiceArgs, link_id: u8) -> Result<Option<Signing>, KeyFileError> {
+    args.mavlink_key.as_deref().map(|p| read_signing_key(p).map(|k| Signing::new(&k, link_id))).transpose()
+}
 
 /// The one peer a MAVLink endpoint takes frames from: its socket address and its MAVLink
 /// system and component ids. Anything else is foreign: counted, never decoded further.
@@ -104,6 +174,8 @@ pub fn wait_addr(run_dir: &Path, name: &str) -> Result<SocketAddr, ServiceError>
 pub struct MavEndpoint {
     pub stats: LinkStats,
     sender: Sender,
+    /// Signs what it sends and takes only signed frames, when the run has a key.
+    signing: Option<Signing>,
     buf: [u8; MAX_FRAME],
     rx: [u8; 2048],
     /// Datagrams the socket refused to send (a peer not yet listening).
@@ -114,12 +186,12 @@ pub struct MavEndpoint {
 }
 
 impl MavEndpoint {
-    pub fn new(component_id: u8) -> Self {
-        Self { stats: LinkStats::default(), sender: Sender::new(SYSTEM_ID, component_id), buf: [0; MAX_FRAME], rx: [0; 2048], send_errors: 0, foreign: 0 }
+    pub fn new(component_id: u8, signing: Option<Signing>) -> Self {
+        Self { stats: LinkStats::default(), sender: Sender::new(SYSTEM_ID, component_id), signing, buf: [0; MAX_FRAME], rx: [0; 2048], send_errors: 0, foreign: 0 }
     }
 
     pub fn send(&mut self, link: &UdpLink, msg: &MavMessage, to: SocketAddr) {
-        let n = self.sender.frame(msg, &mut self.buf);
+        let n = self.sender.frame(msg, &mut self.buf, self.signing.as_ref());
         if link.send_to(&self.buf[..n], to).is_err() {
             self.send_errors += 1;
         }
@@ -139,7 +211,7 @@ impl MavEndpoint {
                         self.foreign += 1;
                         continue;
                     };
-                    if let Ok((h, m)) = self.stats.receive(&self.rx[..n]) {
+                    if let Ok((h, m)) = self.stats.receive(&self.rx[..n], self.signing.as_ref()) {
                         if h.system_id != peers[i].system_id || h.component_id != peers[i].component_id {
                             self.foreign += 1;
                             continue;
@@ -159,10 +231,50 @@ impl MavEndpoint {
             framing_errors: s.framing_errors,
             unknown_messages: s.unknown_messages,
             payload_errors: s.payload_errors,
+            signed: self.signing.is_some(),
+            unsigned: s.unsigned,
+            bad_signatures: s.bad_signatures,
             sequence_gaps: s.sequence_gaps,
             frames_lost: s.frames_lost,
             send_errors: self.send_errors,
             foreign: self.foreign,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    #[test]
+    fn a_signing_key_is_64_hex_digits_only_its_owner_reads() {
+        let dir = std::env::temp_dir().join(format!("omav-key-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let key = dir.join("mavlink.key");
+        write_signing_key(&key).unwrap();
+        assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
+        let k = read_signing_key(&key).unwrap();
+        assert_ne!(k, [0u8; 32]);
+        assert!(matches!(write_signing_key(&key), Err(KeyFileError::Io { .. })), "an existing key is never overwritten");
+        assert_eq!(read_signing_key(&key).unwrap(), k);
+        // Readable by others; too short; not hex; a symlink; missing.
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o640)).unwrap();
+        let e = read_signing_key(&key).unwrap_err();
+        assert!(matches!(e, KeyFileError::Mode { mode: 0o640, .. }) && e.to_string().contains("mavlink.key"), "{e}");
+        let bad = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
+            read_signing_key(&p).unwrap_err()
+        };
+        assert!(matches!(bad("short", "abcd\n"), KeyFileError::Format { .. }));
+        assert!(matches!(bad("long", &"a".repeat(70)), KeyFileError::Format { .. }));
+        assert!(matches!(bad("nothex", &format!("{}zz\n", "a".repeat(62))), KeyFileError::Format { .. }));
+        let link = dir.join("link");
+        std::os::unix::fs::symlink(&key, &link).unwrap();
+        assert!(matches!(read_signing_key(&link), Err(KeyFileError::Io { .. })), "a symlink is not followed");
+        assert!(matches!(read_signing_key(&dir.join("missing")), Err(KeyFileError::Io { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

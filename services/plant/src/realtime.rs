@@ -62,7 +62,17 @@ impl Wire {
         let natnet = NatNetServer::start(&args.run_dir)?;
         Ok((
             WireLinks { fc, ecat_udp, ecat_raw },
-            Self { mav: MavEndpoint::new(COMP_FC), peers: Vec::with_capacity(2), imu_peer: None, hb_at: 0, hb_mode: u8::MAX, ecat, natnet, rejections: 0, arm_commands: 0 },
+            Self {
+                mav: MavEndpoint::new(COMP_FC, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_FC)?),
+                peers: Vec::with_capacity(2),
+                imu_peer: None,
+                hb_at: 0,
+                hb_mode: u8::MAX,
+                ecat,
+                natnet,
+                rejections: 0,
+                arm_commands: 0,
+            },
         ))
     }
 

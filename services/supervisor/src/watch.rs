@@ -278,6 +278,22 @@ impl Health {
         }
     }
 
+    /// A death. Whatever stall it had was the dead process's: kept, its successor would be
+    /// killed for it as soon as it started (and each one after it, to the restart limit).
+    pub fn died(&mut self, i: usize) {
+        let w = &mut self.services[i];
+        w.state = service_state::DEAD;
+        w.pid = None;
+        w.stalled_since_ns = None;
+    }
+
+    /// The process to kill (so that it is restarted) because it has been stalled for longer
+    /// than [`STALL_KILL_NS`].
+    pub fn stalled_too_long(&self, i: usize, now_ns: u64) -> Option<u32> {
+        let w = &self.services[i];
+        w.stalled_since_ns.filter(|since| now_ns.saturating_sub(*since) > STALL_KILL_NS).and(w.pid)
+    }
+
     /// A heartbeat deadline passed; true when this is a new stall.
     pub fn stall(&mut self, i: usize, now_ns: u64) -> bool {
         let w = &mut self.services[i];
@@ -410,6 +426,9 @@ struct SetWatch<'m> {
     health: Health,
     topics: Vec<TopicWatch>,
     restart_due: Vec<Option<u64>>,
+    /// The cleaning each pending restart waits for (asked at its predecessor's death).
+    restart_clean: Vec<u64>,
+    cleaner: Cleaner,
     exits: Vec<Exit>,
     timeline: Timeline,
     faults: Vec<Fault>,
@@ -489,9 +508,8 @@ impl SetWatch<'_> {
     fn on_exits(&mut self, rx: &mpsc::Receiver<Exit>, now: u64) {
         while let Ok(mut e) = rx.try_recv() {
             let Some(i) = self.m.service.iter().position(|s| s.name == e.name) else { continue };
+            self.health.died(i);
             let w = &mut self.health.services[i];
-            w.state = service_state::DEAD;
-            w.pid = None;
             self.timeline.exits.push((i, e.at_ns));
             if Some(i) == self.plant_idx {
                 // The plant's end is the run's end (an adopted one's status is unknown).
@@ -512,28 +530,28 @@ impl SetWatch<'_> {
                 self.restart_due[i] = restart_at(&self.m.service[i], w.restarts, now);
                 if self.restart_due[i].is_some() {
                     w.state = service_state::RESTARTING;
+                    let asked = self.cleaner.ask();
+                    self.restart_clean[i] = if waits_for_cleaning(&self.m.service[i]) { asked } else { 0 };
                 }
             }
             self.exits.push(e);
         }
     }
 
-    /// Restarts that are due (after cleaning the dead node's ports), and a stall past
-    /// [`STALL_KILL_NS`] killed so that it is restarted.
+    /// Restarts that are due (their backoff passed and the dead node's ports cleaned: its
+    /// successor could not open them while they remain, one publisher per topic), and a
+    /// stall past [`STALL_KILL_NS`] killed so that it is restarted.
     fn restarts(&mut self, now: u64, spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>) {
         for i in 0..self.n_services() {
-            if self.restart_due[i].is_some_and(|d| now >= d) {
+            if self.restart_due[i].is_some_and(|d| now >= d) && self.cleaner.has_done(self.restart_clean[i]) {
                 self.restart_due[i] = None;
-                // The dead process's ports stay in shared memory until cleaned; its successor
-                // could not open them (one publisher per topic).
-                let _ = omav_runtime::clean_dead_nodes();
                 let w = &mut self.health.services[i];
                 w.restarts += 1;
                 match spawn(&self.m.service[i], w.restarts) {
                     Ok(child) => {
                         w.pid = Some(watch_child(self.m.service[i].name.clone(), child, self.tx.clone()));
                         w.state = service_state::STARTING;
-                        self.timeline.restarts.push((i, now));
+                        self.timeline.restarts.push((i, monotonic_ns()));
                         tracing::info!(service = %w.name, restart = w.restarts, pid = w.pid, "service restarted");
                     }
                     Err(e) => {
@@ -542,11 +560,8 @@ impl SetWatch<'_> {
                     }
                 }
             }
-            let w = &self.health.services[i];
-            if let (Some(since), Some(pid)) = (w.stalled_since_ns, w.pid) {
-                if now.saturating_sub(since) > STALL_KILL_NS && self.m.service[i].restart == Restart::OnFailure {
-                    omav_runtime::signal(pid, omav_runtime::SIGKILL);
-                }
+            if let Some(pid) = self.health.stalled_too_long(i, now).filter(|_| self.m.service[i].restart == Restart::OnFailure) {
+                omav_runtime::signal(pid, omav_runtime::SIGKILL);
             }
         }
     }
@@ -683,6 +698,8 @@ pub fn supervise(
         health: Health::new(m),
         topics,
         restart_due: vec![None; m.service.len()],
+        restart_clean: vec![0; m.service.len()],
+        cleaner: Cleaner::start(),
         exits: Vec::new(),
         timeline: Timeline::default(),
         faults,
@@ -713,6 +730,65 @@ pub fn supervise(
     w.stop(&rx);
     let topic_misses = w.topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
     Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, faults: w.faults })
+}
+
+/// Whether a successor must wait for its dead predecessor's ports to be cleaned: it must when
+/// it publishes a topic that takes one publisher. One that only reads (the recorder: its one
+/// publication, `sim/ack`, takes one per service) starts at once beside the dead ports, since
+/// every one-publisher topic has subscriber slots to spare; what it misses meanwhile is lost.
+pub fn waits_for_cleaning(s: &ServiceEntry) -> bool {
+    s.publishes.iter().any(|topic| omav_kit::qos_of(topic).max_publishers <= 1)
+}
+
+/// Cleans what dead nodes left in shared memory, on its own thread: under load one cleaning
+/// took 3 s (the dead recorder's twenty ports, each in a service that 1 kHz loops are using),
+/// and the watch loop must not stop watching meanwhile. Each ask has a number; a restart
+/// waits until the cleaning of its number (or a later one) is done.
+struct Cleaner {
+    tx: Option<mpsc::Sender<u64>>,
+    asked: u64,
+    done: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl Cleaner {
+    fn start() -> Self {
+        let (tx, rx) = mpsc::channel::<u64>();
+        let done = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+        let d = done.clone();
+        let worker = std::thread::Builder::new().name("iox2-cleaner".into()).spawn(move || {
+            while let Ok(mut asked) = rx.recv() {
+                // One cleaning answers every ask made before it started.
+                while let Ok(later) = rx.try_recv() {
+                    asked = later;
+                }
+                let t0 = monotonic_ns();
+                let r = omav_runtime::clean_dead_nodes();
+                let ms = monotonic_ns().saturating_sub(t0) as f64 * 1e-6;
+                match r {
+                    Ok(n) => tracing::info!(cleaned = n, ms, "dead iceoryx2 nodes cleaned"),
+                    Err(e) => tracing::warn!(error = %e, ms, "dead iceoryx2 nodes not all cleaned"),
+                }
+                d.store(asked, std::sync::atomic::Ordering::Release);
+            }
+        });
+        // Without its thread (none could be made) the loop cleans itself, as before.
+        Self { tx: worker.ok().map(|_| tx), asked: 0, done }
+    }
+
+    /// Asks for a cleaning; its number.
+    fn ask(&mut self) -> u64 {
+        self.asked += 1;
+        if self.tx.as_ref().is_none_or(|tx| tx.send(self.asked).is_err()) {
+            self.tx = None;
+            let _ = omav_runtime::clean_dead_nodes();
+            self.done.store(self.asked, std::sync::atomic::Ordering::Release);
+        }
+        self.asked
+    }
+
+    fn has_done(&self, asked: u64) -> bool {
+        self.done.load(std::sync::atomic::Ordering::Acquire) >= asked
+    }
 }
 
 /// Spawns every service, or (adopting a set whose supervisor died) watches the running ones
@@ -859,6 +935,41 @@ mod tests {
         assert_eq!(f.due(6, 1.0), None);
         assert_eq!(parse_fault("term:ekf@1s").unwrap().due(1, 1.0), Some(omav_runtime::SIGTERM));
         assert!(parse_fault("kill:nobody@1s").is_err());
+    }
+
+    #[test]
+    fn a_restarted_service_is_not_killed_for_its_dead_predecessors_stall() {
+        // Found under load: a SIGKILLed recorder at nice 10 went silent (a stall) 0.6 s before
+        // its death was seen; each restart was then killed for that stall, five in a row.
+        let m = manifest();
+        let mut h = Health::new(&m);
+        let i = 0;
+        h.services[i].pid = Some(100);
+        h.heartbeat(i, 1_000);
+        assert!(h.stall(i, 2_000));
+        assert_eq!(h.stalled_too_long(i, 2_000 + STALL_KILL_NS + 1), Some(100), "a process stalled too long is killed");
+        h.died(i);
+        h.services[i].pid = Some(101);
+        h.services[i].state = service_state::STARTING;
+        assert_eq!(h.stalled_too_long(i, 2_000 + STALL_KILL_NS + 1), None, "the successor starts with no stall");
+        assert_eq!(h.stalled_too_long(i, 10 * STALL_KILL_NS), None);
+    }
+
+    #[test]
+    fn only_a_service_that_publishes_a_one_publisher_topic_waits_for_the_cleaning() {
+        let m = manifest();
+        let by = |n: &str| m.service.iter().find(|s| s.name == n).unwrap();
+        assert!(!waits_for_cleaning(by("recorder")), "the recorder publishes only sim/ack");
+        for s in m.service.iter().filter(|s| s.name != "recorder") {
+            assert!(waits_for_cleaning(s), "{} publishes its own topics", s.name);
+        }
+        // Its successor opens its subscribers beside the dead one's: each topic it reads
+        // has a slot for it, after the set's, the watch's, the collector's and the latency
+        // tool's (one each at most).
+        for topic in &by("recorder").subscribes {
+            let readers = m.service.iter().filter(|s| s.subscribes.contains(topic)).count() + 3;
+            assert!(readers < omav_kit::qos_of(topic).max_subscribers, "{topic}: {readers} readers and a dead recorder's port fill its slots");
+        }
     }
 
     #[test]

@@ -68,6 +68,7 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
         None => None,
     };
     let _tick = ws.attach_interval(interval).map_err(WaitSetError::attach("interval"))?;
+    wake.take_nice()?;
     let mut failure = None;
     let mut done = false;
     loop {

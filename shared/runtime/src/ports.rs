@@ -122,7 +122,7 @@ impl Ports {
     pub fn wake_listener(&self, process: &str) -> Result<Wake, RuntimeError> {
         let listener = self.wake_service(process)?.listener_builder().create().map_err(RuntimeError::port("wake"))?;
         let heartbeat = self.health_notifier("alive", process)?;
-        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0), end_check: core::cell::RefCell::new(None) })
+        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0), end_check: core::cell::RefCell::new(None), nice_once_running: core::cell::Cell::new(None) })
     }
 
     fn health_notifier(&self, kind: &'static str, what: &str) -> Result<Notifier<ipc::Service>, RuntimeError> {
@@ -189,6 +189,7 @@ pub struct Wake {
     heartbeat: Notifier<ipc::Service>,
     last_beat_ns: core::cell::Cell<u64>,
     end_check: core::cell::RefCell<Option<EndCheck>>,
+    nice_once_running: core::cell::Cell<Option<i8>>,
 }
 
 impl Wake {
@@ -196,6 +197,22 @@ impl Wake {
     /// `every` (it may read /proc: never on every wake-up of a 1 kHz loop).
     pub fn end_when(&self, every: core::time::Duration, f: impl FnMut() -> bool + 'static) {
         *self.end_check.borrow_mut() = Some(EndCheck { f: Box::new(f), every_ns: every.as_nanos() as u64, next_ns: 0 });
+    }
+
+    /// The loop takes nice value `n` as it starts, not before: a process that yields to the
+    /// flight chain (the recorder) starts up at the set's priority, so that a restart is not
+    /// starved by the very loops it yields to (under load a restarted recorder at nice 10
+    /// took 2.7 s to open its ports; what it missed meanwhile is lost from the log).
+    pub fn nice_once_running(&self, n: i8) {
+        self.nice_once_running.set(Some(n));
+    }
+
+    /// Applies the nice value of [`Wake::nice_once_running`], once.
+    pub(crate) fn take_nice(&self) -> Result<(), RuntimeError> {
+        match self.nice_once_running.take() {
+            Some(n) => rustix::process::setpriority_process(None, n as i32).map_err(|e| RuntimeError::Io { topic: "nice", reason: format!("nice {n}: {e}") }),
+            None => Ok(()),
+        }
     }
 
     /// Whether the end condition holds now (polled by the loop after each wake-up).

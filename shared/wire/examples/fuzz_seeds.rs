@@ -20,7 +20,7 @@ fn main() -> std::io::Result<()> {
     let msgs =
         [mavlink::imu_to_mavlink(&imu), mavlink::heartbeat(fc::HOLD, true), mavlink::actuators_to_mavlink(&act), mavlink::fc_command(5, true, fc::LAND, &[0.0; 3]), mavlink::companion_heartbeat()];
     for (i, msg) in msgs.iter().enumerate() {
-        let len = s.frame(msg, &mut buf);
+        let len = s.frame(msg, &mut buf, None);
         std::fs::write(m.join(format!("seed{i}")), &buf[..len])?;
     }
     let mut v = Vec::new();

@@ -13,6 +13,12 @@
 //! [`decode`] checks what mavlink-core's stream reader would skip silently (a bad checksum
 //! is dropped there and the next frame read): here every bad frame is an error with its
 //! reason, which [`LinkStats`] counts, and sequence gaps are counted per link.
+//!
+//! Signing: a link with a [`Signing`] key signs every frame it sends and takes only frames
+//! signed with that key, in timestamp order per stream (MAVLink 2 message signing, the
+//! standard's own, as mavlink-core implements it: SHA-256 over the key, the frame and its
+//! link id and timestamp, the first 48 bits). Unsigned frames, wrong signatures and replays
+//! are refused and counted.
 
 include!(concat!(env!("OUT_DIR"), "/mod.rs"));
 
@@ -21,8 +27,13 @@ pub use omav::MavMessage;
 use omav::{HEARTBEAT_DATA, HIGHRES_IMU_DATA, OMAV_ACTUATOR_SETPOINT_DATA, OMAV_FC_COMMAND_DATA};
 use omav_messages::{fc, Header, HwActuators, HwImu, N_ROTORS, N_TILTS};
 
-/// Header (10 bytes) + the largest payload (255) + checksum (2): an unsigned MAVLink 2 frame.
-pub const MAX_FRAME: usize = 10 + 255 + 2;
+/// A signature's bytes after the checksum: link id (1), timestamp (6), signature (6).
+pub const SIGNATURE_LEN: usize = 13;
+/// Header (10 bytes) + the largest payload (255) + checksum (2) + signature: the longest
+/// MAVLink 2 frame this stack sends or takes.
+pub const MAX_FRAME: usize = 10 + 255 + 2 + SIGNATURE_LEN;
+/// The incompatibility flag of a signed frame.
+pub const IFLAG_SIGNED: u8 = 0x01;
 /// Start of a MAVLink 2 frame.
 pub const STX_V2: u8 = 0xFD;
 /// HEARTBEAT.type: MAV_TYPE_GENERIC_MULTIROTOR (flight controller) and MAV_TYPE_ONBOARD_CONTROLLER
@@ -45,8 +56,14 @@ pub enum FrameError {
     Trailing { len: usize, frame: usize },
     /// Not a MAVLink 2 start byte (MAVLink 1, or noise).
     NotV2(u8),
-    /// Signed, or with incompatibility flags this link does not use.
+    /// Incompatibility flags this link does not use (a signed frame on a link without a
+    /// key, a 32-bit system id).
     IncompatFlags(u8),
+    /// Unsigned, on a link that takes signed frames only.
+    Unsigned { id: u32 },
+    /// Signed, but not with this link's key, or replayed (its timestamp not newer than the
+    /// last of its stream, or a new stream's more than a minute old).
+    BadSignature { id: u32 },
     /// A message id the dialect does not define.
     UnknownMessage(u32),
     /// The checksum does not match.
@@ -61,7 +78,9 @@ impl std::fmt::Display for FrameError {
             FrameError::Truncated { len } => write!(f, "truncated frame ({len} bytes)"),
             FrameError::Trailing { len, frame } => write!(f, "{len} bytes for a {frame}-byte frame"),
             FrameError::NotV2(b) => write!(f, "start byte {b:#04x}, not MAVLink 2's 0xfd"),
-            FrameError::IncompatFlags(b) => write!(f, "incompatibility flags {b:#04x} (signing is not used on this link)"),
+            FrameError::IncompatFlags(b) => write!(f, "incompatibility flags {b:#04x} (not used on this link)"),
+            FrameError::Unsigned { id } => write!(f, "unsigned frame (message {id}) on a signed link"),
+            FrameError::BadSignature { id } => write!(f, "bad signature or replayed timestamp (message {id})"),
             FrameError::UnknownMessage(id) => write!(f, "message id {id} is not in the OMAV dialect"),
             FrameError::Crc { id } => write!(f, "checksum mismatch (message {id})"),
             FrameError::Payload { id } => write!(f, "payload of message {id} does not decode"),
@@ -71,17 +90,44 @@ impl std::fmt::Display for FrameError {
 
 impl std::error::Error for FrameError {}
 
-/// Encodes one frame into `out`; returns its length.
-pub fn encode(header: MavHeader, msg: &MavMessage, out: &mut [u8; MAX_FRAME]) -> usize {
+/// A link's MAVLink 2 signing: its 32-byte secret key and link id, and the timestamps seen
+/// per stream (mavlink-core's `SigningData`). Every frame sent is signed; only frames signed
+/// with the key are taken.
+pub struct Signing {
+    data: mavlink_core::SigningData,
+}
+
+impl Signing {
+    pub fn new(key: &[u8; 32], link_id: u8) -> Self {
+        Self { data: mavlink_core::SigningData::from_config(mavlink_core::SigningConfig::new(*key, link_id, true, false)) }
+    }
+}
+
+impl std::fmt::Debug for Signing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Never the key.
+        f.write_str("Signing { .. }")
+    }
+}
+
+/// Encodes one frame into `out` (signed when `signing` is given); returns its length.
+pub fn encode(header: MavHeader, msg: &MavMessage, out: &mut [u8; MAX_FRAME], signing: Option<&Signing>) -> usize {
     let mut raw = mavlink_core::MAVLinkV2MessageRaw::new();
-    raw.serialize_message(header, msg);
+    match signing {
+        Some(s) => {
+            raw.serialize_message_for_signing(header, msg);
+            s.data.sign_message(&mut raw);
+        }
+        None => raw.serialize_message(header, msg),
+    }
     let b = raw.raw_bytes();
     out[..b.len()].copy_from_slice(b);
     b.len()
 }
 
-/// Decodes one datagram holding one frame.
-pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
+/// Decodes one datagram holding one frame; with `signing`, only a frame signed with its key
+/// (checked after the checksum, so that noise is counted as noise).
+pub fn decode(bytes: &[u8], signing: Option<&Signing>) -> Result<(MavHeader, MavMessage), FrameError> {
     use mavlink_core::{Message, MessageData};
     let len = bytes.len();
     if len < 12 {
@@ -90,10 +136,12 @@ pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
     if bytes[0] != STX_V2 {
         return Err(FrameError::NotV2(bytes[0]));
     }
-    if bytes[2] != 0 {
-        return Err(FrameError::IncompatFlags(bytes[2]));
-    }
-    let frame = 10 + bytes[1] as usize + 2;
+    let signed = match (bytes[2], signing) {
+        (0, _) => false,
+        (IFLAG_SIGNED, Some(_)) => true,
+        (flags, _) => return Err(FrameError::IncompatFlags(flags)),
+    };
+    let frame = 10 + bytes[1] as usize + 2 + if signed { SIGNATURE_LEN } else { 0 };
     if len < frame {
         return Err(FrameError::Truncated { len });
     }
@@ -109,6 +157,14 @@ pub fn decode(bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
     let raw = mavlink_core::MAVLinkV2MessageRaw::from_bytes_unparsed(buf);
     if !raw.has_valid_crc::<MavMessage>() {
         return Err(FrameError::Crc { id });
+    }
+    if let Some(s) = signing {
+        if !signed {
+            return Err(FrameError::Unsigned { id });
+        }
+        if !s.data.verify_signature(&raw) {
+            return Err(FrameError::BadSignature { id });
+        }
     }
     let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
     let msg = MavMessage::parse(mavlink_core::MavlinkVersion::V2, id, raw.payload()).map_err(|_| FrameError::Payload { id })?;
@@ -128,8 +184,12 @@ pub fn frame_crc(header_and_payload: &[u8], id: u32) -> u16 {
 pub struct LinkStats {
     pub frames: u64,
     pub crc_errors: u64,
-    /// Truncated, trailing bytes, not MAVLink 2, signed.
+    /// Truncated, trailing bytes, not MAVLink 2, unused incompatibility flags.
     pub framing_errors: u64,
+    /// On a signed link: frames without a signature, and frames with a wrong signature or a
+    /// replayed timestamp.
+    pub unsigned: u64,
+    pub bad_signatures: u64,
     pub unknown_messages: u64,
     pub payload_errors: u64,
     /// Times a frame's sequence number was not the previous one + 1, and the frames that
@@ -142,14 +202,14 @@ pub struct LinkStats {
 
 impl Default for LinkStats {
     fn default() -> Self {
-        Self { frames: 0, crc_errors: 0, framing_errors: 0, unknown_messages: 0, payload_errors: 0, sequence_gaps: 0, frames_lost: 0, last_seq: [None; 256] }
+        Self { frames: 0, crc_errors: 0, framing_errors: 0, unsigned: 0, bad_signatures: 0, unknown_messages: 0, payload_errors: 0, sequence_gaps: 0, frames_lost: 0, last_seq: [None; 256] }
     }
 }
 
 impl LinkStats {
-    /// Decodes a datagram and counts what it was.
-    pub fn receive(&mut self, bytes: &[u8]) -> Result<(MavHeader, MavMessage), FrameError> {
-        match decode(bytes) {
+    /// Decodes a datagram (signed with `signing`'s key when given) and counts what it was.
+    pub fn receive(&mut self, bytes: &[u8], signing: Option<&Signing>) -> Result<(MavHeader, MavMessage), FrameError> {
+        match decode(bytes, signing) {
             Ok((h, m)) => {
                 self.frames += 1;
                 let last = &mut self.last_seq[h.component_id as usize];
@@ -168,6 +228,8 @@ impl LinkStats {
                     FrameError::Crc { .. } => self.crc_errors += 1,
                     FrameError::UnknownMessage(_) => self.unknown_messages += 1,
                     FrameError::Payload { .. } => self.payload_errors += 1,
+                    FrameError::Unsigned { .. } => self.unsigned += 1,
+                    FrameError::BadSignature { .. } => self.bad_signatures += 1,
                     _ => self.framing_errors += 1,
                 }
                 Err(e)
@@ -176,7 +238,7 @@ impl LinkStats {
     }
 
     pub fn errors(&self) -> u64 {
-        self.crc_errors + self.framing_errors + self.unknown_messages + self.payload_errors
+        self.crc_errors + self.framing_errors + self.unknown_messages + self.payload_errors + self.unsigned + self.bad_signatures
     }
 }
 
@@ -193,11 +255,11 @@ impl Sender {
         Self { system_id, component_id, seq: 0 }
     }
 
-    /// Encodes `msg` with the next sequence number.
-    pub fn frame(&mut self, msg: &MavMessage, out: &mut [u8; MAX_FRAME]) -> usize {
+    /// Encodes `msg` with the next sequence number (signed when `signing` is given).
+    pub fn frame(&mut self, msg: &MavMessage, out: &mut [u8; MAX_FRAME], signing: Option<&Signing>) -> usize {
         let h = MavHeader { system_id: self.system_id, component_id: self.component_id, sequence: self.seq };
         self.seq = self.seq.wrapping_add(1);
-        encode(h, msg, out)
+        encode(h, msg, out, signing)
     }
 }
 
@@ -343,8 +405,8 @@ mod tests {
     fn highres_imu_round_trips_through_frd_and_back() {
         let mut s = Sender::new(1, 1);
         let mut buf = [0u8; MAX_FRAME];
-        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf);
-        let (h, m) = decode(&buf[..n]).unwrap();
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, None);
+        let (h, m) = decode(&buf[..n], None).unwrap();
         assert_eq!((h.system_id, h.component_id, h.sequence), (1, 1, 0));
         let back = imu_from_mavlink(&m, fc::HOLD).unwrap();
         assert_eq!(back.header.stamp_ns, 1_234_567_000);
@@ -380,14 +442,14 @@ mod tests {
         }
         a.tilt_rad[2] = -0.7;
         let mut buf = [0u8; MAX_FRAME];
-        let n = Sender::new(2, 191).frame(&actuators_to_mavlink(&a), &mut buf);
-        let (_, m) = decode(&buf[..n]).unwrap();
+        let n = Sender::new(2, 191).frame(&actuators_to_mavlink(&a), &mut buf, None);
+        let (_, m) = decode(&buf[..n], None).unwrap();
         let b = actuators_from_mavlink(&m).unwrap();
         assert_eq!((b.armed, b.fc_mode, b.header.stamp_ns, b.header.origin_ns), (1, fc::HOLD, 5_000_000_000, 4_999_700_000));
         assert_eq!(b.rotor_speed_radps[11], 511.0);
         assert!((b.tilt_rad[2] + 0.7).abs() < 1e-6 && (b.hold_offset_w_m[2] - 0.05).abs() < 1e-7);
-        let n = Sender::new(2, 191).frame(&fc_command(1, true, fc::LAND, &[0.0; 3]), &mut buf);
-        let (_, c) = decode(&buf[..n]).unwrap();
+        let n = Sender::new(2, 191).frame(&fc_command(1, true, fc::LAND, &[0.0; 3]), &mut buf, None);
+        let (_, c) = decode(&buf[..n], None).unwrap();
         assert!(matches!(c, MavMessage::OMAV_FC_COMMAND(d) if d.command == omav::OmavFcCommandId::OMAV_FC_COMMAND_LAND));
         assert_eq!(fc_mode_of(&heartbeat(fc::LAND, true)), Some(fc::LAND));
     }
@@ -396,38 +458,76 @@ mod tests {
     fn every_corruption_is_an_error_with_its_reason_and_counted() {
         let mut s = Sender::new(1, 1);
         let mut buf = [0u8; MAX_FRAME];
-        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf);
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, None);
         let good = buf[..n].to_vec();
         let mut stats = LinkStats::default();
         let mut flip = good.clone();
         flip[20] ^= 0x40;
-        assert_eq!(stats.receive(&flip).unwrap_err(), FrameError::Crc { id: 105 });
-        assert!(matches!(stats.receive(&good[..n - 3]).unwrap_err(), FrameError::Truncated { .. }));
+        assert_eq!(stats.receive(&flip, None).unwrap_err(), FrameError::Crc { id: 105 });
+        assert!(matches!(stats.receive(&good[..n - 3], None).unwrap_err(), FrameError::Truncated { .. }));
         let mut long = good.clone();
         long.push(0);
-        assert!(matches!(stats.receive(&long).unwrap_err(), FrameError::Trailing { .. }));
+        assert!(matches!(stats.receive(&long, None).unwrap_err(), FrameError::Trailing { .. }));
         let mut v1 = good.clone();
         v1[0] = 0xFE;
-        assert_eq!(stats.receive(&v1).unwrap_err(), FrameError::NotV2(0xFE));
+        assert_eq!(stats.receive(&v1, None).unwrap_err(), FrameError::NotV2(0xFE));
         let mut signed = good.clone();
         signed[2] = 1;
-        assert_eq!(stats.receive(&signed).unwrap_err(), FrameError::IncompatFlags(1));
+        assert_eq!(stats.receive(&signed, None).unwrap_err(), FrameError::IncompatFlags(1));
         let mut unknown = good.clone();
         unknown[7] = 0x22;
         unknown[8] = 0x22;
-        assert!(matches!(stats.receive(&unknown).unwrap_err(), FrameError::UnknownMessage(_)));
+        assert!(matches!(stats.receive(&unknown, None).unwrap_err(), FrameError::UnknownMessage(_)));
         assert_eq!((stats.crc_errors, stats.framing_errors, stats.unknown_messages, stats.frames), (1, 4, 1, 0));
         // Sequence: 0 (good), then 1, then 4: one gap, two frames lost.
-        stats.receive(&good).unwrap();
+        stats.receive(&good, None).unwrap();
         for seq in [1u8, 4] {
-            let n = Sender { system_id: 1, component_id: 1, seq }.frame(&imu_to_mavlink(&imu()), &mut buf);
-            stats.receive(&buf[..n]).unwrap();
+            let n = Sender { system_id: 1, component_id: 1, seq }.frame(&imu_to_mavlink(&imu()), &mut buf, None);
+            stats.receive(&buf[..n], None).unwrap();
         }
         assert_eq!((stats.frames, stats.sequence_gaps, stats.frames_lost), (3, 1, 2));
         assert_eq!(stats.errors(), 6);
         // Another component keeps its own sequence: no gap.
-        let n = Sender::new(1, 192).frame(&imu_to_mavlink(&imu()), &mut buf);
-        stats.receive(&buf[..n]).unwrap();
+        let n = Sender::new(1, 192).frame(&imu_to_mavlink(&imu()), &mut buf, None);
+        stats.receive(&buf[..n], None).unwrap();
         assert_eq!(stats.sequence_gaps, 1);
+    }
+
+    #[test]
+    fn a_signed_link_takes_only_its_keys_frames_in_order() {
+        let key = [7u8; 32];
+        let tx = Signing::new(&key, 3);
+        let rx = Signing::new(&key, 0);
+        let mut s = Sender::new(1, 1);
+        let mut buf = [0u8; MAX_FRAME];
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, Some(&tx));
+        assert_eq!(buf[2], IFLAG_SIGNED);
+        assert_eq!(buf[10 + buf[1] as usize + 2], 3, "the link id follows the checksum");
+        let good = buf[..n].to_vec();
+        let mut stats = LinkStats::default();
+        stats.receive(&good, Some(&rx)).unwrap();
+        // The same frame again: a replay (its timestamp is not newer than its stream's last).
+        assert_eq!(stats.receive(&good, Some(&rx)).unwrap_err(), FrameError::BadSignature { id: 105 });
+        // Another key's frame, and one whose signature was altered.
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, Some(&Signing::new(&[8u8; 32], 3)));
+        assert_eq!(stats.receive(&buf[..n], Some(&rx)).unwrap_err(), FrameError::BadSignature { id: 105 });
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, Some(&tx));
+        buf[n - 1] ^= 1;
+        assert_eq!(stats.receive(&buf[..n], Some(&rx)).unwrap_err(), FrameError::BadSignature { id: 105 });
+        // Unsigned on a signed link; signed on a link without a key.
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, None);
+        assert_eq!(stats.receive(&buf[..n], Some(&rx)).unwrap_err(), FrameError::Unsigned { id: 105 });
+        assert_eq!(stats.receive(&good, None).unwrap_err(), FrameError::IncompatFlags(IFLAG_SIGNED));
+        // A payload byte changed with its checksum made good again: the signature catches it.
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, Some(&tx));
+        let plen = buf[1] as usize;
+        buf[10] ^= 0x40;
+        let crc = frame_crc(&buf[1..10 + plen], 105);
+        buf[10 + plen..12 + plen].copy_from_slice(&crc.to_le_bytes());
+        assert_eq!(stats.receive(&buf[..n], Some(&rx)).unwrap_err(), FrameError::BadSignature { id: 105 });
+        // And the next genuine frame is taken.
+        let n = s.frame(&imu_to_mavlink(&imu()), &mut buf, Some(&tx));
+        stats.receive(&buf[..n], Some(&rx)).unwrap();
+        assert_eq!((stats.frames, stats.unsigned, stats.bad_signatures, stats.framing_errors), (2, 1, 4, 1));
     }
 }

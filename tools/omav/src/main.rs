@@ -103,6 +103,9 @@ enum Cmd {
     },
     /// List every topic with its payload type and size (what a manifest must declare).
     Topics,
+    /// Write a new random MAVLink 2 signing key (64 hex digits, mode 0600) for a manifest's
+    /// `run.mavlink_key`; an existing file is never overwritten.
+    MavlinkKey { file: PathBuf },
     /// Work on a recorded log.
     Log {
         #[command(subcommand)]
@@ -192,7 +195,10 @@ enum Cmd {
         /// Lock the process's memory (mlockall).
         #[arg(long)]
         mlockall: bool,
-        /// Nice value (-20..19).
+        /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`).
+        #[arg(long)]
+        mavlink_key: Option<PathBuf>,
+        /// Nice value (-20..19); a positive one (yielding) is taken once the ports are up.
         #[arg(long, allow_hyphen_values = true)]
         nice: Option<i8>,
         /// The actuator bridge's output link on the vehicle (e.g. mavlink:/dev/ttyACM0:921600):
@@ -364,6 +370,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
+        Cmd::MavlinkKey { file } => omav_kit::wire::write_signing_key(&file).map_err(anyhow::Error::from).map(|()| println!("{}: a new MAVLink signing key (mode 0600)", file.display())),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
@@ -374,27 +381,37 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, sink: _ } => up::service(
-            &name,
-            &omav_kit::ServiceArgs {
-                scenario,
-                seed,
-                namespace,
-                lockstep,
-                run_dir,
-                duration_s: duration,
-                restart,
-                source: match omav_kit::SourceKind::parse(&source) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        eprintln!("error: {e}");
-                        return std::process::ExitCode::from(2);
-                    }
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, mavlink_key, sink: _ } => {
+            // A nice value that yields (> 0) is taken by the service's loop once its ports are
+            // up; one that raises the priority (needs the privilege: reported if refused) at once.
+            let (at_start, once_running) = match nice {
+                Some(n) if n > 0 => (None, Some(n)),
+                n => (n, None),
+            };
+            up::service(
+                &name,
+                &omav_kit::ServiceArgs {
+                    scenario,
+                    seed,
+                    namespace,
+                    lockstep,
+                    run_dir,
+                    duration_s: duration,
+                    restart,
+                    source: match omav_kit::SourceKind::parse(&source) {
+                        Ok(s) => s,
+                        Err(e) => {
+                            eprintln!("error: {e}");
+                            return std::process::ExitCode::from(2);
+                        }
+                    },
+                    ethercat_interface,
+                    nice: once_running,
+                    mavlink_key,
                 },
-                ethercat_interface,
-            },
-            &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice },
-        ),
+                &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },
+            )
+        }
     };
     match r {
         Ok(()) => std::process::ExitCode::SUCCESS,

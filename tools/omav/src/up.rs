@@ -221,7 +221,19 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let _log = omav_telemetry::init(&log)?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
-    let args = ServiceArgs { scenario: scenario.clone(), seed, namespace: namespace.clone(), lockstep: o.lockstep, run_dir: run_dir.clone(), duration_s, restart: 0, source, ethercat_interface: None };
+    let args = ServiceArgs {
+        scenario: scenario.clone(),
+        seed,
+        namespace: namespace.clone(),
+        lockstep: o.lockstep,
+        run_dir: run_dir.clone(),
+        duration_s,
+        restart: 0,
+        source,
+        ethercat_interface: None,
+        nice: None,
+        mavlink_key: m.mavlink_key.clone(),
+    };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
     let start = Instant::now();
@@ -239,6 +251,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if source != SourceKind::Sim {
             cmd.arg("--source").arg(source.name());
+        }
+        if let Some(k) = &m.mavlink_key {
+            cmd.arg("--mavlink-key").arg(k);
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());

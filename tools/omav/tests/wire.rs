@@ -16,6 +16,45 @@ fn alone() -> std::sync::MutexGuard<'static, ()> {
 }
 
 #[test]
+fn a_set_with_a_signing_key_signs_every_mavlink_frame_and_a_key_others_can_read_is_refused() {
+    let _g = alone();
+    let tmp = TmpDir::new("signed");
+    let key = tmp.0.join("mavlink.key");
+    let o = omav(&["mavlink-key", key.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    assert_eq!(omav(&["mavlink-key", key.to_str().unwrap()]).code, 2, "an existing key is never overwritten");
+    // deploy/sim-wire.toml with the key (its scenario made absolute: the copy is elsewhere).
+    let text = std::fs::read_to_string(root().join("deploy/sim-wire.toml")).unwrap();
+    let scenario = root().join("deploy/scenarios/hover.toml");
+    let text = text.replacen("scenario = \"scenarios/hover.toml\"", &format!("scenario = \"{}\"\nmavlink_key = \"mavlink.key\"", scenario.display()), 1);
+    assert!(text.contains("mavlink_key"));
+    let manifest = tmp.0.join("signed.toml");
+    std::fs::write(&manifest, text).unwrap();
+    let m = manifest.to_str().unwrap();
+    assert_eq!(omav(&["up", "--manifest", m, "--check"]).code, 0);
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o644)).unwrap();
+    let o = omav(&["up", "--manifest", m, "--check"]);
+    assert_eq!(o.code, 2);
+    assert!(o.stderr.contains("run.mavlink_key") && o.stderr.contains("chmod 600"), "{}", o.stderr);
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+    // Signed, the set flies as unsigned: every frame verified, none refused.
+    let v = json(&omav(&["up", "--manifest", m, "--duration", "8", "--json"]));
+    let w = &v["wire"];
+    eprintln!("signed: fc {} imu driver {}", w["mavlink_fc"], w["mavlink_imu_driver"]);
+    assert_eq!(v["collisions"], 0, "{v}");
+    assert!(v["position_error_rms_m"].as_f64().unwrap() < 0.01, "{v}");
+    assert!(w["mavlink_fc"]["frames"].as_u64().unwrap() > 1000, "{w}");
+    assert!(w["mavlink_imu_driver"]["frames"].as_u64().unwrap() > 3000, "{w}");
+    for link in ["mavlink_fc", "mavlink_imu_driver"] {
+        assert_eq!(w[link]["signed"], true, "{link}: {w}");
+        for k in ["unsigned", "bad_signatures", "crc_errors", "framing_errors", "sequence_gaps"] {
+            assert_eq!(w[link][k], 0, "{link}.{k}: {w}");
+        }
+    }
+}
+
+#[test]
 fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     let _g = alone();
     let v = json(&omav(&["up", "--manifest", "deploy/sim-wire.toml", "--duration", "8", "--json"]));
@@ -31,6 +70,7 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     assert!(w["natnet_client"]["frames"].as_u64().unwrap() > 600, "{w}");
     assert_eq!(w["natnet_client"]["body_found"], true);
     for link in ["mavlink_fc", "mavlink_imu_driver"] {
+        assert_eq!(w[link]["signed"], false, "{link}: no key, no signing: {w}");
         for k in ["crc_errors", "framing_errors", "unknown_messages", "payload_errors", "sequence_gaps"] {
             assert_eq!(w[link][k], 0, "{link}.{k}: {w}");
         }
@@ -122,12 +162,12 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     // Through the run (the set flies 8 s; the attack stops once the run is over).
     let t0 = std::time::Instant::now();
     while t0.elapsed() < Duration::from_secs(6) {
-        let n = fc_ids.frame(&mav::imu_to_mavlink(&imu), &mut frame);
+        let n = fc_ids.frame(&mav::imu_to_mavlink(&imu), &mut frame, None);
         me.send_to(&frame[..n], imu_driver).unwrap();
-        let n = fc_ids.frame(&mav::heartbeat(omav_messages::fc::LAND, true), &mut frame);
+        let n = fc_ids.frame(&mav::heartbeat(omav_messages::fc::LAND, true), &mut frame, None);
         me.send_to(&frame[..n], imu_driver).unwrap();
         sent_imu += 2;
-        let n = bridge_ids.frame(&mav::actuators_to_mavlink(&zero), &mut frame);
+        let n = bridge_ids.frame(&mav::actuators_to_mavlink(&zero), &mut frame, None);
         me.send_to(&frame[..n], fc).unwrap();
         sent_fc += 1;
         me.send_to(&al.bytes, subdevice).unwrap();

@@ -7,14 +7,14 @@ use libfuzzer_sys::fuzz_target;
 use omav_wire::mavlink;
 
 fn check(stats: &mut mavlink::LinkStats, frame: &[u8]) {
-    if let Ok((h, m)) = stats.receive(frame) {
+    if let Ok((h, m)) = stats.receive(frame, None) {
         let mut out = [0u8; mavlink::MAX_FRAME];
-        let n = mavlink::encode(h, &m, &mut out);
-        let (h2, m2) = mavlink::decode(&out[..n]).expect("a re-encoded frame decodes");
+        let n = mavlink::encode(h, &m, &mut out, None);
+        let (h2, m2) = mavlink::decode(&out[..n], None).expect("a re-encoded frame decodes");
         assert_eq!(h, h2);
         // Compared as bytes: a NaN payload field is not equal to itself.
         let mut again = [0u8; mavlink::MAX_FRAME];
-        let n2 = mavlink::encode(h2, &m2, &mut again);
+        let n2 = mavlink::encode(h2, &m2, &mut again, None);
         assert_eq!(&out[..n], &again[..n2]);
         let _ = mavlink::imu_from_mavlink(&m, 0);
         let _ = mavlink::actuators_from_mavlink(&m);
