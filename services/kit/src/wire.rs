@@ -60,7 +60,10 @@ pub enum KeyFileError {
     /// nothing.
     #[error("MAVLink signing key {path}: mode {mode:o}, others than its owner may read it (chmod 600)")]
     Mode { path: std::path::PathBuf, mode: u32 },
-    /// It does not hold 64 hex digits (32 bytes), with an optional newline.
+    /// Owned by another user than this process's (or root): someone else can change it.
+    #[error("MAVLink signing key {path}: owned by uid {owner}, not by this user or root")]
+    Owner { path: std::path::PathBuf, owner: u32 },
+    /// It is not a regular file, or does not hold 64 hex digits (32 bytes), with an optional newline.
     #[error("MAVLink signing key {path}: {what} (64 hex digits, 32 bytes, expected; `omav mavlink-key FILE` writes one)")]
     Format { path: std::path::PathBuf, what: String },
 }
@@ -71,18 +74,30 @@ pub fn read_signing_key(path: &Path) -> Result<[u8; 32], KeyFileError> {
     use std::io::Read;
     use std::os::unix::fs::{MetadataExt, OpenOptionsExt};
     let io = |source| KeyFileError::Io { path: path.to_path_buf(), source };
-    let mut f = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW).open(path).map_err(io)?;
-    let mode = f.metadata().map_err(io)?.mode() & 0o777;
+    // Non-blocking: a FIFO planted at the path must not hang `omav up --check`.
+    let mut f = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(path).map_err(io)?;
+    let meta = f.metadata().map_err(io)?;
+    let format = |what: String| KeyFileError::Format { path: path.to_path_buf(), what };
+    if !meta.file_type().is_file() {
+        return Err(format("not a regular file".into()));
+    }
+    let mode = meta.mode() & 0o777;
     if mode & 0o077 != 0 {
         return Err(KeyFileError::Mode { path: path.to_path_buf(), mode });
+    }
+    let me = omav_runtime::effective_uid();
+    if meta.uid() != me && meta.uid() != 0 {
+        return Err(KeyFileError::Owner { path: path.to_path_buf(), owner: meta.uid() });
     }
     let mut text = String::with_capacity(66);
     // At most one byte past a key and its newline: a longer file is refused, not truncated.
     f.by_ref().take(66).read_to_string(&mut text).map_err(io)?;
     let hex = text.strip_suffix('\n').unwrap_or(&text);
-    let format = |what: String| KeyFileError::Format { path: path.to_path_buf(), what };
     if hex.len() != 64 {
-        return Err(format(format!("{} characters", hex.len())));
+        return Err(format(format!("{} bytes", hex.len())));
+    }
+    if let Some(i) = hex.bytes().position(|b| !b.is_ascii_hexdigit()) {
+        return Err(format(format!("not hex at character {}", i + 1)));
     }
     let mut key = [0u8; 32];
     for (i, b) in key.iter_mut().enumerate() {
@@ -271,6 +286,11 @@ mod tests {
         assert!(matches!(bad("short", "abcd\n"), KeyFileError::Format { .. }));
         assert!(matches!(bad("long", &"a".repeat(70)), KeyFileError::Format { .. }));
         assert!(matches!(bad("nothex", &format!("{}zz\n", "a".repeat(62))), KeyFileError::Format { .. }));
+        assert!(matches!(bad("plus", &format!("+f{}\n", "a".repeat(62))), KeyFileError::Format { .. }), "from_str_radix would take a sign");
+        assert!(matches!(bad("utf8", &format!("é{}\n", "a".repeat(62))), KeyFileError::Format { .. }), "a multibyte character, no panic");
+        let fifo = dir.join("fifo");
+        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
+        assert!(matches!(read_signing_key(&fifo), Err(KeyFileError::Format { .. })), "a FIFO neither hangs nor is taken");
         let link = dir.join("link");
         std::os::unix::fs::symlink(&key, &link).unwrap();
         assert!(matches!(read_signing_key(&link), Err(KeyFileError::Io { .. })), "a symlink is not followed");

@@ -6,7 +6,7 @@
 //! loses at most that much (`omav log recover` makes the rest an indexed file again).
 
 use omav_experiment::Resolved;
-use omav_kit::{drain, open, Acks, Ready, Service, ServiceArgs, ServiceError, ACK_QOS, IDLE_INTERVAL, LINK_QOS, TOPIC_QOS};
+use omav_kit::{drain, open, Acks, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL};
 use omav_messages::topics as t;
 use omav_runtime::{run_loop, LoopEnd};
 use std::os::unix::fs::OpenOptionsExt;
@@ -29,16 +29,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     }
     macro_rules! sub {
         ($c:expr, $ty:ty) => {
-            p.subscriber(
-                &$c,
-                if $c.name == "sim/ack" {
-                    &ACK_QOS
-                } else if $c.name == "system/link" {
-                    &LINK_QOS
-                } else {
-                    &TOPIC_QOS
-                },
-            )?
+            p.subscriber(&$c, omav_kit::qos_of($c.name))?
         };
     }
     // One subscriber per topic the set publishes (the acks are the lockstep's, not data).

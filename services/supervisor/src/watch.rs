@@ -25,6 +25,11 @@ pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from
 pub const PUBLISH_PERIOD_NS: u64 = 100_000_000;
 /// A service stalled this long (ns) is killed, then restarted per its policy.
 pub const STALL_KILL_NS: u64 = 2_000_000_000;
+/// A restarted service that has not sent its first heartbeat this long after its spawn is
+/// stuck in its start-up (waiting on a port, a device, a peer's file): killed, so that it is
+/// restarted again (after the dead nodes' cleaning). Longer than any start-up seen (an EKF
+/// restart with its calibration, under load: ≈ 1 s).
+pub const RESTART_START_NS: u64 = 10_000_000_000;
 /// How long a service may take to exit after SIGTERM before SIGKILL.
 pub const GRACE_NS: u64 = 10_000_000_000;
 /// Topics silent for less than this before the plant's exit were stopped by its end (ns).
@@ -110,8 +115,10 @@ pub struct Fault {
     pub action: FaultAction,
     pub service: String,
     pub at_s: f64,
-    /// When the signal went (monotonic ns).
+    /// When the signal went (monotonic ns), and then on the log's clock (s), from the newest
+    /// IMU sample's offset at that moment.
     pub sent_ns: Option<u64>,
+    pub sent_sim_s: Option<f64>,
     /// Stop and delay: when the service next gets SIGCONT / SIGSTOP, and when it ends.
     next_ns: Option<u64>,
     paused: bool,
@@ -142,7 +149,7 @@ pub fn parse_fault(spec: &str) -> Result<Fault, String> {
     if Service::from_name(service).is_err() {
         return Err(format!("--fault `{spec}`: no service named `{service}` (there are: {})", Service::names()));
     }
-    Ok(Fault { spec: spec.to_string(), action, service: service.to_string(), at_s, sent_ns: None, next_ns: None, paused: false, ends_ns: 0 })
+    Ok(Fault { spec: spec.to_string(), action, service: service.to_string(), at_s, sent_ns: None, sent_sim_s: None, next_ns: None, paused: false, ends_ns: 0 })
 }
 
 impl Fault {
@@ -209,6 +216,8 @@ pub struct Watched {
     pub ever_running: bool,
     pub stalled_since_ns: Option<u64>,
     pub pid: Option<u32>,
+    /// When it was last restarted (monotonic ns), if it was.
+    pub restarted_ns: Option<u64>,
 }
 
 /// The set's health and the mode it implies; pure.
@@ -239,6 +248,7 @@ impl Health {
                 ever_running: false,
                 stalled_since_ns: None,
                 pid: None,
+                restarted_ns: None,
             })
             .collect();
         Self { services, bridge_safety: safety::NOMINAL, fc_mode: fc::OFFBOARD, links: [None; omav_messages::MAX_LINKS] }
@@ -292,6 +302,13 @@ impl Health {
     pub fn stalled_too_long(&self, i: usize, now_ns: u64) -> Option<u32> {
         let w = &self.services[i];
         w.stalled_since_ns.filter(|since| now_ns.saturating_sub(*since) > STALL_KILL_NS).and(w.pid)
+    }
+
+    /// The restarted process to kill because it is still starting [`RESTART_START_NS`] after
+    /// its spawn (the first start has its own rule: the set is stopped).
+    pub fn stuck_starting(&self, i: usize, now_ns: u64) -> Option<u32> {
+        let w = &self.services[i];
+        (w.state == service_state::STARTING && w.restarted_ns.is_some_and(|t| now_ns.saturating_sub(t) > RESTART_START_NS)).then_some(w.pid).flatten()
     }
 
     /// A heartbeat deadline passed; true when this is a new stall.
@@ -490,6 +507,7 @@ impl SetWatch<'_> {
             let Some(pid) = self.m.service.iter().position(|s| s.name == f.service).and_then(|i| self.health.services[i].pid) else { continue };
             if let Some(sig) = f.due(now, elapsed_s) {
                 if f.sent_ns == Some(now) {
+                    f.sent_sim_s = self.timeline.sim_s(now);
                     tracing::warn!(fault = %f.spec, pid, "fault injected");
                 }
                 omav_runtime::signal(pid, sig);
@@ -508,6 +526,9 @@ impl SetWatch<'_> {
     fn on_exits(&mut self, rx: &mpsc::Receiver<Exit>, now: u64) {
         while let Ok(mut e) = rx.try_recv() {
             let Some(i) = self.m.service.iter().position(|s| s.name == e.name) else { continue };
+            // Died before its first heartbeat since it was (re)started: perhaps for want of
+            // the slots its predecessors' dead ports hold, so its successor waits for them.
+            let never_ran = self.health.services[i].state == service_state::STARTING;
             self.health.died(i);
             let w = &mut self.health.services[i];
             self.timeline.exits.push((i, e.at_ns));
@@ -531,7 +552,7 @@ impl SetWatch<'_> {
                 if self.restart_due[i].is_some() {
                     w.state = service_state::RESTARTING;
                     let asked = self.cleaner.ask();
-                    self.restart_clean[i] = if waits_for_cleaning(&self.m.service[i]) { asked } else { 0 };
+                    self.restart_clean[i] = if never_ran || waits_for_cleaning(&self.m.service[i]) { asked } else { 0 };
                 }
             }
             self.exits.push(e);
@@ -551,7 +572,9 @@ impl SetWatch<'_> {
                     Ok(child) => {
                         w.pid = Some(watch_child(self.m.service[i].name.clone(), child, self.tx.clone()));
                         w.state = service_state::STARTING;
-                        self.timeline.restarts.push((i, monotonic_ns()));
+                        let t = monotonic_ns();
+                        w.restarted_ns = Some(t);
+                        self.timeline.restarts.push((i, t));
                         tracing::info!(service = %w.name, restart = w.restarts, pid = w.pid, "service restarted");
                     }
                     Err(e) => {
@@ -561,6 +584,10 @@ impl SetWatch<'_> {
                 }
             }
             if let Some(pid) = self.health.stalled_too_long(i, now).filter(|_| self.m.service[i].restart == Restart::OnFailure) {
+                omav_runtime::signal(pid, omav_runtime::SIGKILL);
+            }
+            if let Some(pid) = self.health.stuck_starting(i, now) {
+                tracing::warn!(service = %self.health.services[i].name, pid, "restarted service still starting: killed");
                 omav_runtime::signal(pid, omav_runtime::SIGKILL);
             }
         }
@@ -728,6 +755,7 @@ pub fn supervise(
         Ok(true)
     })?;
     w.stop(&rx);
+    w.cleaner.finish();
     let topic_misses = w.topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
     Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, faults: w.faults })
 }
@@ -746,6 +774,7 @@ pub fn waits_for_cleaning(s: &ServiceEntry) -> bool {
 /// waits until the cleaning of its number (or a later one) is done.
 struct Cleaner {
     tx: Option<mpsc::Sender<u64>>,
+    worker: Option<std::thread::JoinHandle<()>>,
     asked: u64,
     done: std::sync::Arc<std::sync::atomic::AtomicU64>,
 }
@@ -762,17 +791,21 @@ impl Cleaner {
                     asked = later;
                 }
                 let t0 = monotonic_ns();
-                let r = omav_runtime::clean_dead_nodes();
+                // Done is stored whatever happens (a node iceoryx2 cannot clean, a panic in
+                // it): a restart waits for the cleaning, never for ever.
+                let r = std::panic::catch_unwind(omav_runtime::clean_dead_nodes);
                 let ms = monotonic_ns().saturating_sub(t0) as f64 * 1e-6;
                 match r {
-                    Ok(n) => tracing::info!(cleaned = n, ms, "dead iceoryx2 nodes cleaned"),
-                    Err(e) => tracing::warn!(error = %e, ms, "dead iceoryx2 nodes not all cleaned"),
+                    Ok(Ok(n)) => tracing::info!(cleaned = n, ms, "dead iceoryx2 nodes cleaned"),
+                    Ok(Err(e)) => tracing::warn!(error = %e, ms, "dead iceoryx2 nodes not all cleaned"),
+                    Err(_) => tracing::error!(ms, "the dead-node cleaning panicked"),
                 }
                 d.store(asked, std::sync::atomic::Ordering::Release);
             }
         });
         // Without its thread (none could be made) the loop cleans itself, as before.
-        Self { tx: worker.ok().map(|_| tx), asked: 0, done }
+        let worker = worker.ok();
+        Self { tx: worker.is_some().then_some(tx), worker, asked: 0, done }
     }
 
     /// Asks for a cleaning; its number.
@@ -784,6 +817,15 @@ impl Cleaner {
             self.done.store(self.asked, std::sync::atomic::Ordering::Release);
         }
         self.asked
+    }
+
+    /// Waits for the cleaning under way, if any: the caller cleans after the set has ended
+    /// and checks what is left, and must not race it.
+    fn finish(&mut self) {
+        self.tx = None;
+        if let Some(w) = self.worker.take() {
+            let _ = w.join();
+        }
     }
 
     fn has_done(&self, asked: u64) -> bool {
@@ -953,6 +995,15 @@ mod tests {
         h.services[i].state = service_state::STARTING;
         assert_eq!(h.stalled_too_long(i, 2_000 + STALL_KILL_NS + 1), None, "the successor starts with no stall");
         assert_eq!(h.stalled_too_long(i, 10 * STALL_KILL_NS), None);
+        // A successor that never sends its first heartbeat is killed once, long after.
+        h.services[i].restarted_ns = Some(5_000);
+        assert_eq!(h.stuck_starting(i, 5_000 + RESTART_START_NS), None);
+        assert_eq!(h.stuck_starting(i, 5_001 + RESTART_START_NS), Some(101));
+        h.heartbeat(i, 6_000 + RESTART_START_NS);
+        assert_eq!(h.stuck_starting(i, 10 * RESTART_START_NS), None, "running: not starting");
+        let mut first = Health::new(&m);
+        first.services[i].pid = Some(7);
+        assert_eq!(first.stuck_starting(i, 10 * RESTART_START_NS), None, "the first start has its own rule");
     }
 
     #[test]

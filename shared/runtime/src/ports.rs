@@ -73,6 +73,20 @@ pub fn live_services(namespace: &str) -> Result<Vec<String>, RuntimeError> {
 }
 
 /// One process's iceoryx2 node, the factory of its ports.
+/// iceoryx2's configuration for the stack's nodes: its defaults, except that a new node does
+/// not clean every dead node it finds. Left on, a restarted service cleaned its dead
+/// predecessor's ports itself, in its start-up, at its own priority, racing the supervisor's
+/// cleaner (seconds under load, while what it should have recorded went by). The supervisor
+/// cleans at its start and at each death, and the orphans' last one at the end.
+fn node_config() -> &'static iceoryx2::config::Config {
+    static CONFIG: std::sync::OnceLock<iceoryx2::config::Config> = std::sync::OnceLock::new();
+    CONFIG.get_or_init(|| {
+        let mut c = iceoryx2::config::Config::global_config().clone();
+        c.global.node.cleanup_dead_nodes_on_creation = false;
+        c
+    })
+}
+
 pub struct Ports {
     node: Node<ipc::Service>,
     /// Prepended to service names (after [`SERVICE_PREFIX`]): tests use a unique one so that
@@ -83,7 +97,7 @@ pub struct Ports {
 impl Ports {
     pub fn new(node_name: &str, namespace: &str) -> Result<Self, RuntimeError> {
         let name = NodeName::new(node_name).map_err(NodeError::Name)?;
-        let node = NodeBuilder::new().name(&name).create::<ipc::Service>().map_err(NodeError::from)?;
+        let node = NodeBuilder::new().name(&name).config(node_config()).create::<ipc::Service>().map_err(NodeError::from)?;
         Ok(Self { node, namespace: namespace.to_string() })
     }
 
@@ -202,7 +216,8 @@ impl Wake {
     /// The loop takes nice value `n` as it starts, not before: a process that yields to the
     /// flight chain (the recorder) starts up at the set's priority, so that a restart is not
     /// starved by the very loops it yields to (under load a restarted recorder at nice 10
-    /// took 2.7 s to open its ports; what it missed meanwhile is lost from the log).
+    /// took 2.7 s to open its ports; what it missed meanwhile is lost from the log). On Linux
+    /// a nice value is a thread's: threads started before the loop keep the start-up one.
     pub fn nice_once_running(&self, n: i8) {
         self.nice_once_running.set(Some(n));
     }
@@ -210,6 +225,9 @@ impl Wake {
     /// Applies the nice value of [`Wake::nice_once_running`], once.
     pub(crate) fn take_nice(&self) -> Result<(), RuntimeError> {
         match self.nice_once_running.take() {
+            // Already at least as nice (a set started under `nice`): nothing to yield, and
+            // lowering it would need a privilege the process may not have.
+            Some(n) if rustix::process::getpriority_process(None).is_ok_and(|now| now >= n as i32) => Ok(()),
             Some(n) => rustix::process::setpriority_process(None, n as i32).map_err(|e| RuntimeError::Io { topic: "nice", reason: format!("nice {n}: {e}") }),
             None => Ok(()),
         }

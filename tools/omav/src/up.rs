@@ -37,6 +37,8 @@ struct Adoption {
     seed: u64,
     run_dir: PathBuf,
     duration_s: Option<f64>,
+    /// The MAVLink signing key the set runs with (its `--mavlink-key`).
+    mavlink_key: Option<PathBuf>,
     pids: Vec<Option<u32>>,
 }
 
@@ -49,8 +51,9 @@ fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
     let seed = arg("--seed").and_then(|s| s.parse().ok()).unwrap_or(1);
     let run_dir = PathBuf::from(arg("--run-dir").context("--adopt: the set's command line has no --run-dir")?);
     let duration_s = arg("--duration").and_then(|s| s.parse().ok());
+    let mavlink_key = arg("--mavlink-key").map(PathBuf::from);
     let pids = m.service.iter().map(|s| found.iter().find(|f| f.service == s.name).map(|f| f.pid)).collect();
-    Ok(Adoption { scenario, seed, run_dir, duration_s, pids })
+    Ok(Adoption { scenario, seed, run_dir, duration_s, mavlink_key, pids })
 }
 
 /// systemd's notify protocol (`Type=notify`, `WatchdogSec`): READY=1 once the set is up,
@@ -220,6 +223,22 @@ pub fn up(o: &UpOptions) -> Result<()> {
     };
     let _log = omav_telemetry::init(&log)?;
     let seed = adoption.as_ref().map(|a| a.seed).unwrap_or(o.seed);
+    // A restarted endpoint must sign as its running peers do: the adopter's manifest names
+    // the set's key, or none if the set has none.
+    let mavlink_key = match &adoption {
+        Some(a) => {
+            let same = |x: &Option<PathBuf>| x.as_ref().map(|p| p.canonicalize().unwrap_or_else(|_| p.clone()));
+            anyhow::ensure!(
+                same(&a.mavlink_key) == same(&m.mavlink_key),
+                "--adopt {namespace}: the set runs with MAVLink signing key {:?}, {} names {:?} (`run.mavlink_key`): a restarted endpoint would not speak to its peers",
+                a.mavlink_key,
+                o.manifest.display(),
+                m.mavlink_key
+            );
+            a.mavlink_key.clone()
+        }
+        None => m.mavlink_key.clone(),
+    };
     let duration_s = adoption.as_ref().map(|a| a.duration_s).unwrap_or(o.duration_s);
     let args = ServiceArgs {
         scenario: scenario.clone(),
@@ -232,7 +251,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         source,
         ethercat_interface: None,
         nice: None,
-        mavlink_key: m.mavlink_key.clone(),
+        mavlink_key: mavlink_key.clone(),
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
@@ -252,7 +271,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         if source != SourceKind::Sim {
             cmd.arg("--source").arg(source.name());
         }
-        if let Some(k) = &m.mavlink_key {
+        if let Some(k) = &mavlink_key {
             cmd.arg("--mavlink-key").arg(k);
         }
         if let Some(c) = s.cpu {
@@ -518,7 +537,7 @@ fn up_realtime(
                 "failsafe_ms": fs,
                 "recovered_ms": r,
                 "restarted_ms": f.sent_ns.and_then(|t| sup.timeline.restarted_ms(i, t)),
-                "sent_sim_s": f.sent_ns.and_then(|t| sup.timeline.sim_s(t)),
+                "sent_sim_s": f.sent_sim_s,
                 "policy": supervisor::policy(&f.service).map(|p| format!("{p:?}")),
             })
         })

@@ -209,8 +209,7 @@ fn a_recorder_killed_mid_run_loses_only_its_open_chunk_and_its_down_time_and_eve
         }
     }
     // What is lost, in two parts. Before the kill: what the recorder had taken but not yet
-    // written, at most its flush period plus how far it may lag the set (its stall limit:
-    // silent longer, the supervisor would have called it stalled). After: the time it was
+    // written, at most its flush period plus how far it may lag the set. After: the time it was
     // down, the supervisor's restart and the new process's start-up, which the machine sets
     // (reported, not asserted).
     let (_, end0) = truth_span(&recovered).unwrap();
@@ -218,8 +217,11 @@ fn a_recorder_killed_mid_run_loses_only_its_open_chunk_and_its_down_time_and_eve
     let fault = &v["faults"][0];
     let killed_at = fault["sent_sim_s"].as_f64().unwrap_or_else(|| panic!("the kill's time on the log's clock: {v}"));
     let m = omav_kit::manifest::load(&root().join("deploy/sim.toml")).unwrap();
-    let stall_s = m.manifest.service.iter().find(|s| s.name == "recorder").unwrap().stall_ms * 1e-3;
-    let unflushed_s = omav_svc_recorder::FLUSH_PERIOD_NS as f64 * 1e-9 + stall_s;
+    let rec = v["health"].as_array().unwrap().iter().find(|h| h["service"] == "recorder").unwrap();
+    // A recorder never stalled lagged the set by less than its stall limit; one that did
+    // (at nice 10 on a loaded machine) by less than the supervisor's stall kill.
+    let lag_s = if rec["stalls"] == 0 { m.manifest.service.iter().find(|s| s.name == "recorder").unwrap().stall_ms * 1e-3 } else { omav_supervisor::watch::STALL_KILL_NS as f64 * 1e-9 };
+    let unflushed_s = omav_svc_recorder::FLUSH_PERIOD_NS as f64 * 1e-9 + lag_s;
     eprintln!(
         "recorder killed at {killed_at:.3} s: {:.3} s unwritten before it (bound {unflushed_s:.3} s), down {:.3} s after it (restarted {} ms after the kill); {:.3} s of sim/truth missing ({end0:.3} → {start1:.3})",
         killed_at - end0,
@@ -227,7 +229,7 @@ fn a_recorder_killed_mid_run_loses_only_its_open_chunk_and_its_down_time_and_eve
         fault["restarted_ms"],
         start1 - end0
     );
-    assert_eq!(v["health"].as_array().unwrap().iter().find(|h| h["service"] == "recorder").unwrap()["restarts"], 1, "{v}");
+    assert_eq!(rec["restarts"], 1, "{v}");
     assert!(killed_at - end0 <= unflushed_s, "the killed recorder's file ends {:.3} s before the kill: more than its flush period and stall limit ({unflushed_s:.3} s)", killed_at - end0);
     assert!(end0 < start1 && killed_at < start1, "the restarted recorder's log starts after the kill and the killed one's end ({end0:.3}, {killed_at:.3} → {start1:.3})");
     std::fs::remove_dir_all(files[0].parent().unwrap()).ok();
