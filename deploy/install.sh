@@ -37,10 +37,18 @@ run install -m 0644 deploy/nuc.toml deploy/sim.toml "$prefix/etc/omav/"
 run install -m 0644 deploy/systemd/omav-supervisor.service "$prefix/etc/systemd/system/"
 run install -m 0644 docs/deploy.md docs/safety.md docs/runtime.md "$prefix/usr/local/share/doc/omav/"
 
+if [ -z "$prefix" ] && ! id omav >/dev/null 2>&1; then
+  run useradd --system --no-create-home --shell /usr/sbin/nologin omav
+fi
+# The MAVLink signing key (a manifest's run.mavlink_key): made here once, never replaced (the
+# flight controller is given the same key); readable by the service user alone.
+key="$prefix/etc/omav/mavlink.key"
+if [ ! -e "$key" ]; then
+  run "$prefix/usr/local/bin/omav" mavlink-key "$key"
+  [ -z "$prefix" ] && run chown omav:omav "$key"
+fi
+
 if [ -z "$prefix" ]; then
-  if ! id omav >/dev/null 2>&1; then
-    run useradd --system --no-create-home --shell /usr/sbin/nologin omav
-  fi
   # The flight chain's timing wants the cores at full speed (docs/deploy.md: isolcpus).
   for g in /sys/devices/system/cpu/cpu*/cpufreq/scaling_governor; do
     [ -w "$g" ] && run sh -c "echo performance > $g"

@@ -355,6 +355,14 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
     ] {
         assert!(tmp.0.join(f).exists(), "{f} not installed");
     }
+    // The signing key, made once, owner-only, and kept by a second install.
+    use std::os::unix::fs::PermissionsExt;
+    let key = tmp.0.join("etc/omav/mavlink.key");
+    assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
+    let before = std::fs::read(&key).unwrap();
+    let o = std::process::Command::new("bash").arg(root().join("deploy/install.sh")).args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"]).env("OMAV_BIN", env!("CARGO_BIN_EXE_omav")).current_dir(root()).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(std::fs::read(&key).unwrap(), before, "a second install keeps the key");
     // The staged manifest validates where the unit runs it from.
     let o = std::process::Command::new(tmp.0.join("usr/local/bin/omav")).args(["up", "--check", "--manifest", "nuc.toml"]).current_dir(tmp.0.join("etc/omav")).output().unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
