@@ -3,7 +3,11 @@
 //! once its clock is logged, and the clock is drained last (everything of its tick was sent
 //! before it). A restarted recorder starts a new file, so the first one stays whole. The
 //! open chunk is closed and written out every [`FLUSH_PERIOD_NS`]: a recorder killed mid-run
-//! loses at most that much (`omav log recover` makes the rest an indexed file again).
+//! loses at most that much (`omav log recover` makes the rest an indexed file again). A file
+//! holds at most [`SEGMENT_PERIOD_NS`] of the run, then the next one starts: an MCAP
+//! writer keeps its summary's chunk index in memory until the file is finished (≈ 1 kB per
+//! chunk, 2 chunks a second: 8 MB an hour, a recorder's RSS growing by a third), and a
+//! finished file is safe from whatever happens next.
 
 use omav_experiment::Resolved;
 use omav_kit::{drain, open, Acks, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL};
@@ -14,19 +18,56 @@ use std::os::unix::fs::OpenOptionsExt;
 /// How often the open chunk is closed and written out (ns of monotonic time).
 pub const FLUSH_PERIOD_NS: u64 = 500_000_000;
 
-/// `recorder`: every topic to MCAP, with the encoding `omav experiment --log` uses.
-pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
-    let me = Service::Recorder.name();
-    let (p, wake) = open(args, me)?;
-    // A restarted recorder starts a new file: the first one stays whole.
-    let path = if args.restart == 0 { args.run_dir.join("run.mcap") } else { args.run_dir.join(format!("run.{}.mcap", args.restart)) };
-    // A new file only, never through a symlink: a planted file or link at the path is refused.
+/// How much of the run one file holds (ns of monotonic time), then the next one starts.
+pub const SEGMENT_PERIOD_NS: u64 = 300_000_000_000;
+
+/// A log file's name: `run.mcap`, a restarted recorder's `run.R.mcap`, and a later segment
+/// of either `run[.R].segK.mcap`.
+pub fn log_file_name(restart: u32, segment: u32) -> String {
+    match (restart, segment) {
+        (0, 0) => "run.mcap".into(),
+        (r, 0) => format!("run.{r}.mcap"),
+        (0, k) => format!("run.seg{k}.mcap"),
+        (r, k) => format!("run.{r}.seg{k}.mcap"),
+    }
+}
+
+/// The (restart, segment) of a log file's name, if it is one ([`log_file_name`]); the
+/// order of a run's files is theirs.
+pub fn parse_log_file_name(name: &str) -> Option<(u32, u32)> {
+    let rest = name.strip_prefix("run")?.strip_suffix(".mcap")?;
+    let (rest, segment) = match rest.rsplit_once(".seg") {
+        Some((r, k)) => (r, k.parse().ok().filter(|k| *k > 0)?),
+        None => (rest, 0),
+    };
+    let restart = match rest {
+        "" => 0,
+        r => r.strip_prefix('.')?.parse().ok().filter(|r| *r > 0)?,
+    };
+    Some((restart, segment))
+}
+
+/// A new log file with the run's metadata. A new file only, never through a symlink: a
+/// planted file or link at the path is refused.
+fn open_log(res: &Resolved, args: &ServiceArgs, segment: u32) -> Result<omav_log::McapLog<std::io::BufWriter<std::fs::File>>, ServiceError> {
+    let path = args.run_dir.join(log_file_name(args.restart, segment));
     let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&path).map_err(|source| ServiceError::File { path: path.clone(), source })?;
     let log_err = |e: omav_log::LogError| ServiceError::core(Service::Recorder, e);
     let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f)).map_err(log_err)?;
     for (name, pairs) in omav_experiment::run_metadata(res, args.seed, "process set") {
         mcap.metadata(&name, pairs).map_err(log_err)?;
     }
+    Ok(mcap)
+}
+
+/// `recorder`: every topic to MCAP, with the encoding `omav experiment --log` uses.
+pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+    let me = Service::Recorder.name();
+    let (p, wake) = open(args, me)?;
+    // A restarted recorder starts a new file: the first one stays whole.
+    let log_err = |e: omav_log::LogError| ServiceError::core(Service::Recorder, e);
+    let mut mcap = open_log(res, args, 0)?;
+    let (mut segment, mut segment_at) = (0u32, omav_runtime::monotonic_ns());
     macro_rules! sub {
         ($c:expr, $ty:ty) => {
             p.subscriber(&$c, omav_kit::qos_of($c.name))?
@@ -102,6 +143,21 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                 first_err.get_or_insert(e);
             }
         }
+        if now.saturating_sub(segment_at) >= SEGMENT_PERIOD_NS {
+            segment_at = now;
+            // The next file first: if it cannot be made, this one goes on (nothing lost;
+            // tried again a period later).
+            match open_log(res, args, segment + 1) {
+                Ok(next) => {
+                    segment += 1;
+                    tracing::info!(segment, "log segment started");
+                    if let Err(e) = std::mem::replace(mcap, next).finish() {
+                        first_err.get_or_insert(e);
+                    }
+                }
+                Err(e) => tracing::error!(error = %e, "cannot start the next log segment: the current file goes on"),
+            }
+        }
         Ok(true)
     };
     let end = run_loop(&wake, IDLE_INTERVAL, || body(&mut mcap))?;
@@ -112,4 +168,24 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     }
     mcap.finish().map_err(log_err)?;
     Ok(end)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_file_names_round_trip_and_strangers_are_not_logs() {
+        for r in 0..3 {
+            for k in 0..3 {
+                assert_eq!(parse_log_file_name(&log_file_name(r, k)), Some((r, k)), "{}", log_file_name(r, k));
+            }
+        }
+        for bad in ["run.0.mcap", "run.seg0.mcap", "run.x.mcap", "run.recovered.mcap", "run.mcap.tmp", "walk.mcap", "run..mcap", "run.1.seg.mcap"] {
+            assert_eq!(parse_log_file_name(bad), None, "{bad}");
+        }
+        let mut names: Vec<_> = [(1, 0), (0, 2), (0, 0), (1, 1), (0, 1)].iter().map(|(r, k)| log_file_name(*r, *k)).collect();
+        names.sort_by_key(|n| parse_log_file_name(n));
+        assert_eq!(names, ["run.mcap", "run.seg1.mcap", "run.seg2.mcap", "run.1.mcap", "run.1.seg1.mcap"]);
+    }
 }

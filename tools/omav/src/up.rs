@@ -369,17 +369,16 @@ pub fn up(o: &UpOptions) -> Result<()> {
     }
 }
 
-/// Every MCAP file of a run, in the order they were started (`run.mcap`, then each restarted
-/// recorder's `run.N.mcap`).
+/// Every MCAP file of a run, in the order they were started (`run.mcap` and its later
+/// segments `run.segK.mcap`, then each restarted recorder's `run.N.mcap` and its segments).
 fn mcap_files(dir: &Path) -> Vec<String> {
-    let mut files: Vec<(u32, PathBuf)> = std::fs::read_dir(dir)
+    let mut files: Vec<((u32, u32), PathBuf)> = std::fs::read_dir(dir)
         .into_iter()
         .flatten()
         .flatten()
         .filter_map(|e| {
             let name = e.file_name().into_string().ok()?;
-            let n = if name == "run.mcap" { 0 } else { name.strip_prefix("run.")?.strip_suffix(".mcap")?.parse().ok()? };
-            Some((n, e.path()))
+            Some((omav_svc_recorder::parse_log_file_name(&name)?, e.path()))
         })
         .collect();
     files.sort();

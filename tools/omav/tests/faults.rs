@@ -360,7 +360,13 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
     let key = tmp.0.join("etc/omav/mavlink.key");
     assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
     let before = std::fs::read(&key).unwrap();
-    let o = std::process::Command::new("bash").arg(root().join("deploy/install.sh")).args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"]).env("OMAV_BIN", env!("CARGO_BIN_EXE_omav")).current_dir(root()).output().unwrap();
+    let o = std::process::Command::new("bash")
+        .arg(root().join("deploy/install.sh"))
+        .args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"])
+        .env("OMAV_BIN", env!("CARGO_BIN_EXE_omav"))
+        .current_dir(root())
+        .output()
+        .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(std::fs::read(&key).unwrap(), before, "a second install keeps the key");
     // The staged manifest validates where the unit runs it from.
