@@ -18,6 +18,24 @@ use std::os::unix::fs::OpenOptionsExt;
 /// How often the open chunk is closed and written out (ns of monotonic time).
 pub const FLUSH_PERIOD_NS: u64 = 500_000_000;
 
+/// Large blocks (each file's zstd context, ≈ 1.6 MB, and its chunk buffers) always from
+/// their own mappings, returned to the kernel when freed. With glibc's default sliding
+/// threshold, the first freed context moved the threshold above its size, the next ones came
+/// from the heap, and each file's left a hole its successor's small allocations fragmented:
+/// in the soak the recorder's RSS grew by one context (1.6 MB) at each new file.
+fn fixed_mmap_threshold() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const THRESHOLD_BYTES: i32 = 256 * 1024;
+        // SAFETY: mallopt only sets the allocator's tuning and is thread-safe (glibc takes
+        // the arenas' locks); called before this process's loop allocates anything large.
+        let ok = unsafe { libc::mallopt(libc::M_MMAP_THRESHOLD, THRESHOLD_BYTES) };
+        if ok != 1 {
+            tracing::warn!("mallopt(M_MMAP_THRESHOLD) refused: the allocator's default threshold stays");
+        }
+    }
+}
+
 /// How much of the run one file holds (ns of monotonic time), then the next one starts.
 pub const SEGMENT_PERIOD_NS: u64 = 300_000_000_000;
 
@@ -63,6 +81,7 @@ fn open_log(res: &Resolved, args: &ServiceArgs, segment: u32) -> Result<omav_log
 /// `recorder`: every topic to MCAP, with the encoding `omav experiment --log` uses.
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::Recorder.name();
+    fixed_mmap_threshold();
     let (p, wake) = open(args, me)?;
     // A restarted recorder starts a new file: the first one stays whole.
     let log_err = |e: omav_log::LogError| ServiceError::core(Service::Recorder, e);
