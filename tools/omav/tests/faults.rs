@@ -336,14 +336,17 @@ fn the_supervisor_speaks_systemds_notify_protocol() {
 #[test]
 fn the_install_script_stages_the_set_and_the_unit_verifies() {
     let tmp = TmpDir::new("install");
-    let o = std::process::Command::new("bash")
-        .arg(root().join("deploy/install.sh"))
-        .args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"])
-        .env("OMAV_BIN", env!("CARGO_BIN_EXE_omav"))
-        .current_dir(root())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let install = || {
+        let o = std::process::Command::new("bash")
+            .arg(root().join("deploy/install.sh"))
+            .args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"])
+            .env("OMAV_BIN", env!("CARGO_BIN_EXE_omav"))
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    install();
     for f in [
         "usr/local/bin/omav",
         "etc/omav/nuc.toml",
@@ -360,14 +363,7 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
     let key = tmp.0.join("etc/omav/mavlink.key");
     assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
     let before = std::fs::read(&key).unwrap();
-    let o = std::process::Command::new("bash")
-        .arg(root().join("deploy/install.sh"))
-        .args(["--prefix", tmp.0.to_str().unwrap(), "--no-systemd"])
-        .env("OMAV_BIN", env!("CARGO_BIN_EXE_omav"))
-        .current_dir(root())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    install();
     assert_eq!(std::fs::read(&key).unwrap(), before, "a second install keeps the key");
     // The staged manifest validates where the unit runs it from.
     let o = std::process::Command::new(tmp.0.join("usr/local/bin/omav")).args(["up", "--check", "--manifest", "nuc.toml"]).current_dir(tmp.0.join("etc/omav")).output().unwrap();
