@@ -28,13 +28,15 @@ fn static_push_holds_5_n_on_the_wall_with_the_documented_sign() {
 }
 
 #[test]
-fn force_range_holds_1_to_10_n_without_contact_loss_within_10_percent() {
+fn force_range_holds_half_a_newton_to_10_n_without_contact_loss_within_10_percent() {
+    // 0.5 N is 0.17 mm into a 3 kN/m wall: it bounced (10 losses) until the approach was
+    // guarded and a bounce held (issue 19).
     let res = scenario("force_range.toml");
     for seed in 1..=2 {
         let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
         assert_eq!(r.collisions, 0, "seed {seed}");
-        let levels: Vec<_> = r.force_levels.iter().filter(|l| l.level_n >= 1.0 && l.level_n <= 10.0).collect();
-        assert_eq!(levels.len(), 4, "seed {seed}: {:?}", r.force_levels);
+        let levels: Vec<_> = r.force_levels.iter().filter(|l| l.level_n >= 0.5 && l.level_n <= 10.0).collect();
+        assert_eq!(levels.len(), 5, "seed {seed}: {:?}", r.force_levels);
         for l in levels {
             assert_eq!(l.contact_losses, 0, "seed {seed}: {l:?}");
             assert!(l.mean_relative_error <= 0.10, "seed {seed}: {l:?}");
@@ -71,6 +73,49 @@ fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_distu
             assert_eq!(r.arm_rejections, 0, "{name} seed {seed}");
         }
     }
+}
+
+#[test]
+fn l_slide_slides_without_ringing_and_the_estimate_books_no_force_before_the_touch() {
+    // Issue 19: the true normal force's spread over the steady slide ≤ 0.10 N (the old PI
+    // rang at 5 Hz, 0.3 N), RMSE ≤ 0.25 N, and |f̂_i| ≤ 0.5 N from t = 0 until the tool first
+    // touches (it read 25 N at t = 0, then ≈ 1 N from the legs' friction chatter).
+    let res = scenario("l_slide.toml");
+    for seed in 1..=3 {
+        let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+        assert!(r.force_ripple_std_n <= 0.10, "seed {seed}: ripple {} N", r.force_ripple_std_n);
+        assert!(r.force_rmse_n <= 0.25, "seed {seed}: rmse {} N", r.force_rmse_n);
+        assert!(r.fi_at_rest_max_n <= 0.5, "seed {seed}: f_i at rest {} N", r.fi_at_rest_max_n);
+        assert_eq!(r.contact_losses, 0, "seed {seed}");
+    }
+}
+
+#[test]
+fn a_stiffer_workpiece_is_scored_on_its_own_stiffness() {
+    // The workpiece's own material (stiffness_n_per_m) reaches the plant: on a 10 kN/m table
+    // the tool sinks a third as far for the same push.
+    let soft = scenario("static_push.toml");
+    let mut hard = soft.clone();
+    for w in &mut hard.scenario.workpiece {
+        w.stiffness_n_per_m = Some(10_000.0);
+    }
+    let depth = |res: &omav_experiment::Resolved| {
+        let w = &res.scenario.workpiece[0];
+        let q_wp = omav_models::math::quat_from_wxyz(&w.q_wp);
+        let origin = omav_models::math::V3::from(w.position_w_m);
+        let mut d = Vec::new();
+        omav_experiment::run_observed(res, 1, &mut NoSink, |v| {
+            if v.time_s > 10.0 && v.time_s < 16.0 && v.truth.in_contact == 1 {
+                // Below the face along its normal.
+                d.push(-(q_wp.inverse() * (omav_models::math::v3(&v.truth.tip_w_m) - origin)).z);
+            }
+        })
+        .unwrap();
+        d.iter().sum::<f64>() / d.len().max(1) as f64
+    };
+    let (ds, dh) = (depth(&soft), depth(&hard));
+    assert!(ds > 0.0 && dh > 0.0, "{ds} {dh}");
+    assert!((dh / ds - 0.3).abs() < 0.05, "depth {dh} m on 10 kN/m against {ds} m on 3 kN/m");
 }
 
 /// Writes a variant of a shipped scenario to a temp dir (never the source tree), its

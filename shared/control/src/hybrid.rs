@@ -23,8 +23,15 @@
 //!   gravity compensation, kept whatever the selection (else a vertical force axis would drop
 //!   the vehicle), and ŵ_d = [R_WBᵀ f̂_d; τ̂_d] when disturbance rejection is on.
 //! - Contact: detected from |p̂| with hysteresis (on above `contact_on_n` for `contact_on_s`,
-//!   off below `contact_off_n` for `contact_off_s`; both scaled down for small references). On contact loss the force loop is released
-//!   (its integrator reset) and motion control takes every axis again.
+//!   off below `contact_off_n` for `contact_off_s`; both scaled down for small references). A
+//!   loss under a commanded force is first held as a bounce (`reacquire_s`, `reacquire_m`:
+//!   the loop keeps its axis, its integral frozen); then the force loop is released (its
+//!   integrator reset) and motion control takes every axis again.
+//! - Approach (our extension): while a force is commanded and there is no contact, the motion
+//!   reference along the push is capped to `approach_speed_mps`, a guarded approach.
+//! - The force loop's gains are a design for the rotors' lag and the contact's resonance
+//!   (docs/control.md "The force loop", `crate::design`): the feed-forward and the EKF's
+//!   disturbance estimate make the force; eq. 25's k_p is 0 and k_i small.
 
 use crate::motion::{MotionController, MotionReference, NominalModel, RigidState};
 use omav_models::math::{skew, Quat, M3, V3};
@@ -47,6 +54,20 @@ pub struct ForceGains {
     pub contact_on_s: f64,
     pub contact_off_n: f64,
     pub contact_off_s: f64,
+    /// A contact lost while the force is still commanded is first taken for a bounce: the
+    /// force loop keeps its axis (the push feed-forward and the integral as it was) for up to
+    /// this long (s), so the tool comes back at p/m instead of the position loop driving it
+    /// back at the reference behind the surface (a 4 Hz bounce at 0.5 N on a wall). 0: off.
+    pub reacquire_s: f64,
+    /// ... and only while the body has moved less than this (m) along ζ since the loss: a
+    /// surface that has ended (an edge) is left to the motion loop at once.
+    pub reacquire_m: f64,
+    /// A guarded approach: while a force is commanded and the tool is not (or no longer) on
+    /// the surface, the body moves toward it at most this fast (m/s), whatever the position
+    /// reference says (it lies behind the surface, and the position loop would drive the tool
+    /// into it at centimetres per second: at 3 kN/m and 5 kg, 1.3 N of impact per cm/s, and a
+    /// bounce where a 0.5 N push is to be held). 0: off.
+    pub approach_speed_mps: f64,
     /// Feed the disturbance estimate back (eq. 37).
     pub reject_disturbance: bool,
     /// Reference adaptation (eq. 34–36).
@@ -54,10 +75,10 @@ pub struct ForceGains {
     /// Safety: when the attitude strays this far from its reference (deg) while the force loop
     /// owns a torque axis, the loop is released as on a contact loss.
     pub max_attitude_error_deg: f64,
-    /// Velocity damping kept on the force-controlled axis (1/s, times the mass): −d m v·ζ.
-    /// Our extension: eq. 29 hands that axis wholly to the force PI, which leaves the vehicle on
-    /// the contact spring with only the surface's own damping, and the rotor lag then turns the
-    /// PI into a limit cycle (≈ 5 Hz, ±3 N with the delta on a table).
+    /// Velocity damping on the force-controlled axis (1/s, times the mass): −d m v_n, v_n the
+    /// tool tip's velocity into the surface. Our extension, off by design (docs/control.md
+    /// "The force loop"): the estimate's velocity carries ≈ 15 mm/s of noise, which this term
+    /// feeds to the rotors (8 /s doubled the force ripple of a slide).
     pub damping_per_s: f64,
     /// The same for a force made through torque (σ_r): −d J ω about the selected axis (1/s).
     pub rate_damping_per_s: f64,
@@ -70,18 +91,21 @@ pub struct ForceGains {
 impl Default for ForceGains {
     fn default() -> Self {
         Self {
-            k_p: 0.5,
-            k_i: 4.0,
+            k_p: 0.0,
+            k_i: 0.5,
             i_max_n: 5.0,
             ref_rate_n_per_s: 20.0,
             contact_on_n: 1.0,
             contact_on_s: 0.02,
             contact_off_n: 0.3,
             contact_off_s: 0.05,
+            reacquire_s: 1.0,
+            reacquire_m: 0.01,
+            approach_speed_mps: 0.01,
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
-            damping_per_s: 8.0,
+            damping_per_s: 0.0,
             rate_damping_per_s: 10.0,
             interaction_feedforward: true,
         }
@@ -98,6 +122,9 @@ impl Check for ForceGains {
         within("contact_off_n", self.contact_off_n, 0.0, self.contact_on_n)?;
         within("contact_on_s", self.contact_on_s, 0.0, 1.0)?;
         within("contact_off_s", self.contact_off_s, 0.0, 1.0)?;
+        within("reacquire_s", self.reacquire_s, 0.0, 5.0)?;
+        within("reacquire_m", self.reacquire_m, 0.0, 0.1)?;
+        within("approach_speed_mps", self.approach_speed_mps, 0.0, 1.0)?;
         within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
         within("damping_per_s", self.damping_per_s, 0.0, 100.0)?;
         within("rate_damping_per_s", self.rate_damping_per_s, 0.0, 100.0)?;
@@ -164,6 +191,8 @@ pub struct HybridOutput {
     /// The (adapted) push reference, body frame.
     pub push_ref_b: V3,
     pub in_contact: bool,
+    /// The contact was lost and the loop holds its axis through what may be a bounce.
+    pub holding: bool,
     pub phase: Phase,
 }
 
@@ -179,6 +208,9 @@ pub struct HybridController {
     phase: Phase,
     /// ζ of the previous step while the loop was active.
     zeta_prev: Option<Axis>,
+    /// Since a contact was lost under a commanded force: for how long (s) and where the
+    /// body was (world). The loop holds its axis through the bounce ([`ForceGains::reacquire_s`]).
+    bounce: Option<(f64, V3)>,
 }
 
 /// The body axis of a unit vector's largest component.
@@ -210,9 +242,31 @@ fn frame_with_z(chi: &V3) -> M3 {
     M3::from_columns(&[x, y, z])
 }
 
+/// The motion reference of a guarded approach along the push direction `n_w` (unit, world):
+/// the reference velocity along it capped at `speed`, and the position error along it capped
+/// at `speed` × `k_v / k_r`, where the position loop's pull balances its damping at `speed`.
+/// Across the push direction the reference is left as it is.
+fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, kv_over_kr: f64) -> MotionReference {
+    let mut g = *r;
+    let e_n = (r.position_w - x.position_w).dot(n_w);
+    let e_max = speed * kv_over_kr;
+    if e_n > e_max {
+        g.position_w -= n_w * (e_n - e_max);
+    }
+    let v_n = r.velocity_w.dot(n_w);
+    if v_n > speed {
+        g.velocity_w -= n_w * (v_n - speed);
+    }
+    let a_n = r.accel_w.dot(n_w);
+    if a_n > 0.0 && (e_n > e_max || v_n > speed) {
+        g.accel_w -= n_w * a_n;
+    }
+    g
+}
+
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None }
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None }
     }
 
     /// Forgets what was integrated (both loops) and ramps the force reference up from zero
@@ -247,8 +301,31 @@ impl HybridController {
         }
         if self.contact && self.below_s >= g.contact_off_s {
             self.contact = false;
-            self.integ = V3::zeros(); // release the force loop on contact loss
+            // The loop is released at once, or after the bounce hold (`hold_bounce`).
+            self.bounce = Some((0.0, V3::zeros()));
         }
+        if self.contact {
+            self.bounce = None;
+        }
+    }
+
+    /// Through a bounce the loop keeps its axis; it lets go (its integral reset) when the hold
+    /// is off, has lasted `reacquire_s`, or the body has moved `reacquire_m` along ζ (world
+    /// `zeta_w`) since the loss. True while holding.
+    fn hold_bounce(&mut self, dt: f64, position_w: &V3, zeta_w: Option<V3>, commanded: bool) -> bool {
+        let g = &self.gains;
+        let Some((held_s, from)) = self.bounce.as_mut() else { return false };
+        if *held_s == 0.0 {
+            *from = *position_w;
+        }
+        *held_s += dt;
+        let moved = zeta_w.map_or(f64::INFINITY, |z| (position_w - *from).dot(&z).abs());
+        if !commanded || g.reacquire_s <= 0.0 || *held_s > g.reacquire_s || moved > g.reacquire_m {
+            self.bounce = None;
+            self.integ = V3::zeros(); // release the force loop on contact loss
+            return false;
+        }
+        true
     }
 
     /// One control step. `tip_b` is the tool tip r_E (body), from the arm's configuration.
@@ -268,8 +345,11 @@ impl HybridController {
             self.contact = false;
             self.above_s = 0.0;
             self.integ = V3::zeros();
+            self.bounce = None;
         }
-        let active = commanded && self.contact;
+        let zeta_w = self.zeta_prev.map(|z| x.q_wb * unit(z));
+        let holding = !self.contact && self.hold_bounce(dt, &x.position_w, zeta_w, commanded);
+        let active = commanded && (self.contact || holding);
 
         let chi = tip_b.normalize();
         let chi_axis = dominant_axis(&chi);
@@ -310,7 +390,10 @@ impl HybridController {
                                       // corner lifted the tool off the new surface.
             let zu = unit(z);
             let lim = self.gains.i_max_n / self.gains.k_i.max(1e-9);
-            self.integ = zu * (self.integ.dot(&zu) + e.dot(&zu) * dt).clamp(-lim, lim);
+            // Through a bounce the error is the missing contact, not a force to make: the
+            // integral is held and the proportional part left out.
+            let (e, de) = if holding { (V3::zeros(), 0.0) } else { (e, e.dot(&zu) * dt) };
+            self.integ = zu * (self.integ.dot(&zu) + de).clamp(-lim, lim);
             let cmd = p_ref + e * self.gains.k_p + self.integ * self.gains.k_i; // eq. 25
             let t = skew(tip_b) * cmd; // eq. 24: J_iᵀ = [I; [r_E]×]
             w_f = Wrench::new(cmd.x, cmd.y, cmd.z, t.x, t.y, t.z);
@@ -340,13 +423,25 @@ impl HybridController {
         // The motion integrators must not wind against an axis the force loop owns, nor
         // while a commanded force is being approached (the position reference then lies
         // beyond the surface, and an integrator would ram the tool into it).
+        let guarded;
+        let r = if commanded && !active && self.gains.approach_speed_mps > 0.0 {
+            guarded = guarded_approach(r, x, &(x.q_wb * self.push_ref.normalize()), self.gains.approach_speed_mps, self.motion.gains.k_v / self.motion.gains.k_r.max(1e-9));
+            &guarded
+        } else {
+            r
+        };
         let mo = self.motion.step(dt, x, r, m, integrate_motion && !commanded);
         let w_m = mo.wrench_b;
         let fb = w_m - mo.gravity_b;
         let fbf = V3::new(fb[0], fb[1], fb[2]);
         let fbt = V3::new(fb[3], fb[4], fb[5]);
         let (spm, srm) = s_f;
-        let damp_f = -(rt * x.velocity_w) * (self.gains.damping_per_s * m.mass_kg);
+        // Damping of the tool's motion into the surface only: the tip's velocity along the
+        // push. The body's velocity along ζ also carries the slide (through any tilt) and the
+        // wobble of the attitude, which this term then fed back as force ripple.
+        let n_b = rt * (fr.q_wp * V3::z()); // the surface's normal
+        let tip_v_b = rt * x.velocity_w + x.omega_b.cross(tip_b);
+        let damp_f = -n_b * (tip_v_b.dot(&n_b) * self.gains.damping_per_s * m.mass_kg);
         let damp_t = -(m.inertia * x.omega_b) * self.gains.rate_damping_per_s;
         let mut f_sel = (M3::identity() - spm) * fbf + spm * (V3::new(w_f[0], w_f[1], w_f[2]) + damp_f);
         if sr && self.gains.interaction_feedforward {
@@ -363,14 +458,14 @@ impl HybridController {
             // eq. 37
         }
         let wanted = target.norm() > 1e-6;
-        self.phase = match (wanted, self.contact) {
+        self.phase = match (wanted, self.contact || holding) {
             (true, false) => Phase::Approach,
             (true, true) if r.velocity_w.norm() > SLIDE_SPEED_MPS => Phase::Slide,
             (true, true) => Phase::Contact,
             (false, _) if matches!(self.phase, Phase::Contact | Phase::Slide | Phase::Retract) && (self.contact || commanded) => Phase::Retract,
             (false, _) => Phase::Free,
         };
-        HybridOutput { w_act: w, w_m, w_f, zeta, sigma_p: sp, sigma_r: sr, push_ref_b: p_ref, in_contact: self.contact, phase: self.phase }
+        HybridOutput { w_act: w, w_m, w_f, zeta, sigma_p: sp, sigma_r: sr, push_ref_b: p_ref, in_contact: self.contact, holding, phase: self.phase }
     }
 }
 
@@ -395,6 +490,7 @@ mod tests {
     #[test]
     fn pushing_along_the_tool_axis_commands_force_along_it() {
         let (mut c, x, r, m) = setup();
+        c.gains.k_i = 4.0; // a strong integral, to see it act within the test's half second
         let tip = V3::new(0.555, 0.0, 0.0);
         // In contact: the wall pushes back on the vehicle along −x.
         let est = WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
@@ -457,7 +553,8 @@ mod tests {
             c.step(0.005, &x, &r, &wall(), &touching, &m, &tip, true);
         }
         assert!(c.contact);
-        // A brief dip does not drop contact; a sustained one does, and releases the loop.
+        // A brief dip does not drop contact; a sustained one does. The loop then holds its
+        // axis through what may be a bounce, and releases it after `reacquire_s`.
         c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
         assert!(c.contact);
         for _ in 0..12 {
@@ -465,8 +562,77 @@ mod tests {
         }
         assert!(!c.contact);
         let o = c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        assert!(o.holding && o.zeta == Some(Axis::X) && !o.in_contact, "{o:?}");
+        assert_eq!(o.phase, Phase::Contact);
+        let steps = (c.gains.reacquire_s / 0.005).ceil() as usize;
+        for _ in 0..steps {
+            c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        }
+        let o = c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        assert!(!o.holding);
         assert_eq!(o.zeta, None);
         assert!(o.w_f.norm() == 0.0);
+        assert_eq!(o.phase, Phase::Approach);
+    }
+
+    #[test]
+    fn a_bounce_is_held_with_the_integral_kept_and_a_surface_that_ended_is_let_go() {
+        let (mut c, x, r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        let weak = WrenchEstimate { f_i_b: V3::new(-3.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let apart = WrenchEstimate { f_i_b: V3::zeros(), ..weak };
+        for _ in 0..400 {
+            c.step(0.005, &x, &r, &wall(), &weak, &m, &tip, true);
+        }
+        assert!(c.integ.x > 0.0, "the integral gathered the missing push: {:?}", c.integ);
+        // Off the wall: lost after `contact_off_s`, then held, the integral as it was.
+        let off_steps = (c.gains.contact_off_s / 0.005).ceil() as usize + 1;
+        for _ in 0..off_steps {
+            c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+        }
+        assert!(!c.contact && c.bounce.is_some());
+        let pushing = c.integ;
+        for _ in 0..30 {
+            let o = c.step(0.005, &x, &r, &wall(), &apart, &m, &tip, true);
+            assert!(o.holding && o.zeta.is_some(), "{o:?}");
+        }
+        assert_eq!(c.integ, pushing);
+        // Back on the wall: the hold ends, the loop goes on from where it was.
+        for _ in 0..10 {
+            c.step(0.005, &x, &r, &wall(), &weak, &m, &tip, true);
+        }
+        assert!(c.contact && c.bounce.is_none());
+        // Off again, and the body moves on along ζ past `reacquire_m`: released at once.
+        let mut moved = x;
+        for k in 0..40 {
+            moved.position_w.x = x.position_w.x + 0.001 * k as f64;
+            c.step(0.005, &moved, &r, &wall(), &apart, &m, &tip, true);
+        }
+        let o = c.step(0.005, &moved, &r, &wall(), &apart, &m, &tip, true);
+        assert!(!o.holding && o.zeta.is_none(), "{o:?}");
+        assert_eq!(c.integ, V3::zeros());
+    }
+
+    #[test]
+    fn the_approach_to_a_surface_is_capped_at_the_approach_speed() {
+        let (mut c, x, mut r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        // The reference lies 5 cm behind the wall and runs at 0.2 m/s toward it.
+        r.position_w.x += 0.05;
+        r.velocity_w.x = 0.2;
+        let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
+        assert_eq!(o.phase, Phase::Approach);
+        // The position loop's pull along the push is what the capped error and speed give:
+        // k_r e_max + k_v v_max = 2 k_v v_max, times the mass.
+        let g = &c.motion.gains;
+        let v = c.gains.approach_speed_mps;
+        let expect = m.mass_kg * (g.k_r * v * g.k_v / g.k_r + g.k_v * v);
+        assert!((o.w_m[0] - expect).abs() < 1e-9, "{} vs {expect}", o.w_m[0]);
+        // Without the guard the whole error pulls.
+        c.gains.approach_speed_mps = 0.0;
+        let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
+        assert!(o.w_m[0] > 5.0 * expect, "{}", o.w_m[0]);
     }
 
     #[test]

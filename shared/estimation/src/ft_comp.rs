@@ -5,7 +5,10 @@
 //!   this is exactly w_a of eq. 14; in motion it also removes the arm's inertial reaction;
 //! - the bias, tared as the mean of the gravity-compensated readings over the first
 //!   `tare_samples` samples, while the vehicle is free of contact and disturbance (the
-//!   paper's initialisation assumption: the vehicle rests on its legs before take-off).
+//!   paper's initialisation assumption: the vehicle rests on its legs before take-off). Until
+//!   the tare is done the mean so far stands in for it, so the filter sees the FT from the
+//!   first sample: a zero reading (the first one exactly) that pins f_i at rest, where
+//!   leaving it out let the legs' ground reaction be booked as 25 N of f_i.
 
 use omav_models::math::V3;
 use omav_models::Wrench;
@@ -39,18 +42,20 @@ impl FtCompensator {
         ft - Wrench::new(fa.x, fa.y, fa.z, ta.x, ta.y, ta.z)
     }
 
-    /// Feeds one reading; returns the fully compensated wrench once the tare is done.
-    pub fn compensate(&mut self, ft: &Wrench, spec_b: &V3, w_b: &V3) -> Option<Wrench> {
+    /// Feeds one reading; returns it fully compensated, and whether it went into the tare.
+    /// During the tare the bias is the mean of the readings so far, this one included.
+    pub fn compensate(&mut self, ft: &Wrench, spec_b: &V3, w_b: &V3) -> (Wrench, bool) {
         let z = self.without_arm(ft, spec_b, w_b);
         match self.bias {
-            Some(b) => Some(z - b),
+            Some(b) => (z - b, false),
             None => {
                 self.sum += z;
                 self.n += 1;
+                let mean = self.sum / self.n as f64;
                 if self.n >= self.tare_samples {
-                    self.bias = Some(self.sum / self.n as f64);
+                    self.bias = Some(mean);
                 }
-                None
+                (z - mean, true)
             }
         }
     }
@@ -72,16 +77,25 @@ mod tests {
         let mut comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, 10);
         let q0 = Quat::identity();
         let g_b = q0.inverse() * g_w();
-        for _ in 0..10 {
-            let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &V3::zeros()) + bias;
-            assert!(comp.compensate(&m, &(-g_b), &V3::zeros()).is_none());
+        for k in 0..10 {
+            // A reading that differs from the others shows as its difference from the mean
+            // so far; the first is zero whatever it is.
+            let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &V3::zeros()) + bias + Wrench::repeat(0.01 * k as f64);
+            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros());
+            assert!(taring);
+            let expect = 0.01 * k as f64 - 0.01 * (k as f64) / 2.0;
+            assert!((z - Wrench::repeat(expect)).norm() < 1e-12, "{k}: {z:?}");
         }
+        let b = comp.bias.expect("tared after 10 samples");
+        assert!((b - bias - Wrench::repeat(0.045)).norm() < 1e-12, "{b:?}");
+        let bias = b;
         for (ax, a) in [(V3::x_axis(), 0.5), (V3::y_axis(), -0.8)] {
             let q = Quat::from_axis_angle(&ax, a);
             let g_b = q.inverse() * g_w();
             let f = V3::new(0.0, 0.0, 3.0);
             let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &f) + bias;
-            let z = comp.compensate(&m, &(-g_b), &V3::zeros()).unwrap();
+            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros());
+            assert!(!taring);
             let expect = ft_ideal(&arm, &c, &V3::zeros(), &V3::zeros(), &f);
             assert!((z - expect).norm() < 1e-12, "{z:?}");
         }

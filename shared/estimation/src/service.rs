@@ -304,15 +304,12 @@ impl Estimator {
                     return; // compensation needs the specific force: wait for the IMU
                 }
                 let raw = Wrench::new(x.force_b_n[0], x.force_b_n[1], x.force_b_n[2], x.torque_b_nm[0], x.torque_b_nm[1], x.torque_b_nm[2]);
-                match self.comp.compensate(&raw, &self.spec_b, &self.gyro_b) {
-                    None => self.stats.tare_samples += 1,
-                    Some(z) => {
-                        self.last_ft_compensated = Some(z);
-                        if x.saturated == 0 {
-                            if let Some(e) = &mut self.ekf {
-                                let _: Result<f64, UpdateRejection> = e.update_ft(x.header.stamp_ns, &z, &u);
-                            }
-                        }
+                let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b);
+                self.stats.tare_samples += taring as u64;
+                self.last_ft_compensated = Some(z);
+                if x.saturated == 0 {
+                    if let Some(e) = &mut self.ekf {
+                        let _: Result<f64, UpdateRejection> = e.update_ft(x.header.stamp_ns, &z, &u);
                     }
                 }
             }
@@ -347,7 +344,14 @@ impl Estimator {
                 _ => None,
             });
             if let Some(m) = init {
-                let e = Ekf::new(m.header.stamp_ns, v3(&m.position_w_m), quat_from_wxyz(&m.q_wb), self.gyro_b, self.model, self.noise.clone());
+                let mut e = Ekf::new(m.header.stamp_ns, v3(&m.position_w_m), quat_from_wxyz(&m.q_wb), self.gyro_b, self.model, self.noise.clone());
+                // f_i starts from the compensated FT, not from zero (a restart in contact).
+                // f_d starts from zero: on the legs the accelerometer feels their support,
+                // which is a reaction to the command, not a disturbance; started there, its
+                // rejection (eq. 37) took the thrust away and pinned the vehicle to the ground.
+                if let Some(z) = self.last_ft_compensated {
+                    e.x.f_i = V3::new(z[0], z[1], z[2]);
+                }
                 self.ekf = Some(e);
                 self.cal.z0 = Some(m.position_w_m[2]);
             }

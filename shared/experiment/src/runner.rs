@@ -9,6 +9,7 @@ use crate::scenario::Resolved;
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_estimation::ekf::State as EkfState;
 use omav_estimation::{EkfModel, Meas};
+use omav_flight::SLIDE_SPEED_MPS;
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
 use omav_messages::*;
@@ -80,6 +81,14 @@ pub struct Report {
     pub ee_position_rmse_m: f64,
     pub force_error_max_n: f64,
     pub contact_losses: u32,
+    /// Standard deviation (N) of the true normal push over the steady slides: control steps in
+    /// contact while the reference slides along the surface (faster than the controller's
+    /// `SLIDE_SPEED_MPS`) at a constant force level. The spread about its own mean: a limit
+    /// cycle shows here, an offset does not. NaN (absent from the JSON) when nothing slides.
+    pub force_ripple_std_n: f64,
+    /// Largest |f̂_i| (N) the estimator reported before the tool first touched anything: what
+    /// it books as interaction force while there is none. NaN when no estimate came first.
+    pub fi_at_rest_max_n: f64,
     /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
     /// second half, the mean true push, its mean relative error and the contact losses.
     pub force_levels: Vec<ForceLevel>,
@@ -163,6 +172,9 @@ impl Report {
             "thrust_scale": self.thrust_scale,
             "ekf_nees_mean": self.ekf_nees_mean,
         });
+        if self.fi_at_rest_max_n.is_finite() {
+            v["fi_at_rest_max_n"] = self.fi_at_rest_max_n.into();
+        }
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
         }
@@ -170,6 +182,9 @@ impl Report {
             v["force_rmse_n"] = self.force_rmse_n.into();
             v["force_error_max_n"] = self.force_error_max_n.into();
             v["contact_losses"] = self.contact_losses.into();
+            if self.force_ripple_std_n.is_finite() {
+                v["force_ripple_std_n"] = self.force_ripple_std_n.into();
+            }
             let levels: Vec<serde_json::Value> = self
                 .force_levels
                 .iter()
@@ -364,6 +379,10 @@ pub struct Metrics {
     f_n: u64,
     touched: bool,
     was_in: bool,
+    /// The tool has touched a workpiece at least once (ends the f̂_i-at-rest watch).
+    ever_touched: bool,
+    /// Steady-slide samples of the push error: count, sum, sum of squares.
+    ripple: (u64, f64, f64),
     ee_sum2: f64,
     ee_n: u64,
     collisions: u32,
@@ -373,7 +392,14 @@ impl Metrics {
     /// `plant` gives the drawn mismatch, for the record.
     pub fn new(res: &Resolved, seed: u64, plant: &Plant) -> Self {
         let sc = &res.scenario;
-        let mut rep = Report { scenario: sc.name.clone(), seed, duration_s: n_ticks(res) as f64 / res.plant.integration.rate_hz, min_altitude_m: f64::INFINITY, ..Default::default() };
+        let mut rep = Report {
+            scenario: sc.name.clone(),
+            seed,
+            duration_s: n_ticks(res) as f64 / res.plant.integration.rate_hz,
+            min_altitude_m: f64::INFINITY,
+            fi_at_rest_max_n: f64::NAN,
+            ..Default::default()
+        };
         rep.true_mass_kg = plant.mass_properties().mass_kg;
         rep.true_k_f_ratio = plant.true_model().k_f / res.vehicle.rotor.k_f;
         rep.thrust_scale = 1.0;
@@ -395,6 +421,8 @@ impl Metrics {
             f_n: 0,
             touched: false,
             was_in: false,
+            ever_touched: false,
+            ripple: (0, 0.0, 0.0),
             ee_sum2: 0.0,
             ee_n: 0,
             collisions: 0,
@@ -419,6 +447,11 @@ impl Metrics {
             rep.thrust_scale = e.thrust_scale;
         }
         let (push_n, wp) = (sp.push_n, sp.workpiece);
+        self.ever_touched |= truth.in_contact == 1;
+        if let (false, Some(e)) = (self.ever_touched, estimate) {
+            let fi = v3(&e.force_i_b_n).norm();
+            rep.fi_at_rest_max_n = if rep.fi_at_rest_max_n.is_nan() { fi } else { rep.fi_at_rest_max_n.max(fi) };
+        }
         // Force tracking is scored from the first touch while a force is commanded, except
         // on the ramp down to a motion-only waypoint: leaving the surface there is the plan.
         let ramp_out = self.waypoints.get(sp.segment + 1).is_some_and(|w| w.force_n == 0.0) && time < self.waypoints[self.waypoints.len() - 1].time_s;
@@ -439,6 +472,13 @@ impl Metrics {
                     self.f_sum2 += e * e;
                     self.f_n += 1;
                     rep.force_error_max_n = rep.force_error_max_n.max(e.abs());
+                    let seg = &self.waypoints[sp.segment];
+                    let steady_level = self.waypoints.get(sp.segment + 1).is_some_and(|w| w.force_n == seg.force_n && w.workpiece == seg.workpiece);
+                    if in_c && steady_level && sp.velocity_w.norm() > SLIDE_SPEED_MPS {
+                        self.ripple.0 += 1;
+                        self.ripple.1 += e;
+                        self.ripple.2 += e * e;
+                    }
                     for l in rep.force_levels.iter_mut().filter(|l| time >= l.window_s[0] && time < l.window_s[1]) {
                         l.mean_push_n += push;
                         l.samples += 1;
@@ -481,6 +521,8 @@ impl Metrics {
         rep.position_error_rms_m = (self.sum_e2 / self.n_err.max(1) as f64).sqrt();
         rep.attitude_error_rms_deg = (self.sum_a2 / self.n_err.max(1) as f64).sqrt();
         rep.force_rmse_n = if self.f_n > 0 { (self.f_sum2 / self.f_n as f64).sqrt() } else { f64::NAN };
+        let (n, sum, sum2) = self.ripple;
+        rep.force_ripple_std_n = if n > 1 { ((sum2 - sum * sum / n as f64) / (n - 1) as f64).max(0.0).sqrt() } else { f64::NAN };
         rep.ee_position_rmse_m = if self.ee_n > 0 { (self.ee_sum2 / self.ee_n as f64).sqrt() } else { f64::NAN };
         for l in &mut rep.force_levels {
             l.mean_push_n /= l.samples.max(1) as f64;

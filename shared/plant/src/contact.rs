@@ -33,7 +33,7 @@ impl Surface {
     }
 
     pub fn from_spec(s: &WorkpieceSpec, params: &ContactParams) -> Self {
-        Self::new(V3::new(s.position_w_m[0], s.position_w_m[1], s.position_w_m[2]), quat_from_wxyz(&s.q_wp), s.half_size_m, params)
+        Self::new(V3::new(s.position_w_m[0], s.position_w_m[1], s.position_w_m[2]), quat_from_wxyz(&s.q_wp), s.half_size_m, &s.contact(params))
     }
 
     /// The ground: a large horizontal rectangle at z = 0.

@@ -42,6 +42,11 @@ pub const FOOT_RADIUS_M: f64 = 0.01;
 /// skip it.
 pub const VEHICLE_RADIUS_M: f64 = 0.6;
 
+/// A start whose lowest foot is within this of the ground (m, above or below) stands on its
+/// legs: the plant puts it at rest on them ([`Plant::new`]). The scenarios' "resting on the
+/// legs" heights are rounded to the centimetre.
+pub const SETTLE_BAND_M: f64 = 0.01;
+
 /// Everything the plant needs to start.
 #[derive(Debug, Clone)]
 pub struct PlantConfig {
@@ -293,8 +298,36 @@ impl Plant {
         plant.update_mass();
         let r0 = omav_models::math::v3(&cfg.initial_position_w_m);
         plant.rb.p = r0 + q0 * plant.mass.cog_b;
-        plant.refresh_accelerations();
+        plant.settle_on_ground(cfg.plant.ground.stiffness_n_per_m);
+        plant.refresh_accelerations(None);
         Ok(plant)
+    }
+
+    /// A start with a foot within [`SETTLE_BAND_M`] of the ground is a start standing on the
+    /// legs, at rest: the body is moved vertically until the ground's springs carry its weight
+    /// (the rotors are still). From the nominal height the run began with a drop and a bounce
+    /// on the legs that a vehicle standing on them never makes, and the FT read the arm's
+    /// reaction to it as most of a newton at t = 0.
+    fn settle_on_ground(&mut self, k_n_per_m: f64) {
+        let r = *Quat::from_quaternion(self.rb.q).to_rotation_matrix().matrix();
+        let feet: Vec<f64> = self.truth_model.vehicle.geometry.leg_feet_b_m.iter().map(|f| (self.rb.p + r * (omav_models::math::v3(f) - self.mass.cog_b)).z).collect();
+        let lowest = feet.iter().cloned().fold(f64::INFINITY, f64::min);
+        if feet.is_empty() || lowest.abs() > SETTLE_BAND_M || k_n_per_m <= 0.0 {
+            return;
+        }
+        // Σ k max(0, δ − z_i) = m g, piecewise linear and increasing in the sinking δ: bisect.
+        let weight = self.mass.mass_kg * omav_models::math::GRAVITY_MPS2;
+        let load = |d: f64| feet.iter().map(|z| k_n_per_m * (d - z).max(0.0)).sum::<f64>();
+        let (mut lo, mut hi) = (lowest, lowest + weight / k_n_per_m);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if load(mid) < weight {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        self.rb.p.z -= 0.5 * (lo + hi);
     }
 
     /// The parameters this plant really has.
@@ -432,11 +465,12 @@ impl Plant {
         self.wind_t_b = wt;
 
         let h = dt / self.substeps as f64;
+        let before = (self.rb.v, self.rb.w);
         for _ in 0..self.substeps {
             self.rk4(h);
         }
         self.tick += 1;
-        self.refresh_accelerations();
+        self.refresh_accelerations(Some((before, dt)));
         self.check_collisions();
     }
 
@@ -506,10 +540,25 @@ impl Plant {
         (Deriv { dp: s.v, dv: f_w / m, dq, dw }, info)
     }
 
-    fn refresh_accelerations(&mut self) {
+    /// The accelerations the sensors read and the contact state. After a tick (`over` = the
+    /// velocities before it and its length) they are the tick's mean, Δv/Δt and Δω/Δt, as a
+    /// sampled accelerometer reports them (its anti-aliasing filter averages over the sample):
+    /// the instantaneous derivative at the tick's end is not, and where a stiff term (the
+    /// legs' regularised friction on the ground, a time constant near one tick) makes it
+    /// alternate from tick to tick it read 60 rad/s² of angular acceleration, and so several
+    /// newtons of arm reaction on the FT, for a vehicle standing still.
+    fn refresh_accelerations(&mut self, over: Option<((V3, V3), f64)>) {
         let (d, info) = self.deriv(&self.rb);
-        self.acc_cog_w = d.dv;
-        self.alpha_b = d.dw;
+        match over {
+            Some(((v0, w0), dt)) => {
+                self.acc_cog_w = (self.rb.v - v0) / dt;
+                self.alpha_b = (self.rb.w - w0) / dt;
+            }
+            None => {
+                self.acc_cog_w = d.dv;
+                self.alpha_b = d.dw;
+            }
+        }
         self.last = info;
     }
 
@@ -664,7 +713,7 @@ impl Plant {
     /// Sets the rigid-body state directly (tests of the dynamics against closed forms).
     pub fn set_state(&mut self, cog_w: V3, v_w: V3, q: Quat, w_b: V3) {
         self.rb = Rb { p: cog_w, v: v_w, q: *q.quaternion(), w: w_b };
-        self.refresh_accelerations();
+        self.refresh_accelerations(None);
     }
 
     pub fn cog_state(&self) -> (V3, V3) {

@@ -99,6 +99,32 @@ pub struct WorkpieceSpec {
     /// Orientation q_WP, w first.
     pub q_wp: [f64; 4],
     pub half_size_m: [f64; 2],
+    /// The workpiece's own contact stiffness (N/m), for one harder or softer than the
+    /// `[contact]` default of plant.toml (a rubber tip on wood or aluminium: tens of kN/m).
+    #[serde(default)]
+    pub stiffness_n_per_m: Option<f64>,
+    /// Its own contact damping (N s/m); the `[contact]` default when absent.
+    #[serde(default)]
+    pub damping_ns_per_m: Option<f64>,
+}
+
+/// The stiffest contact the plant integrates (N/m): at 1 kHz with one RK4 step, the lightest
+/// tool-tip mass (≈ 0.3 kg, a sideways push through the body's inertia) rings at ω h ≈ 0.6
+/// here, inside RK4's accurate range; stiffer needs `integration.substeps`.
+pub const MAX_CONTACT_STIFFNESS_N_PER_M: f64 = 2.0e5;
+
+impl WorkpieceSpec {
+    /// The contact parameters of this workpiece: the defaults with its own values put in.
+    pub fn contact(&self, defaults: &ContactParams) -> ContactParams {
+        let mut c = defaults.clone();
+        if let Some(k) = self.stiffness_n_per_m {
+            c.stiffness_n_per_m = k;
+        }
+        if let Some(d) = self.damping_ns_per_m {
+            c.damping_ns_per_m = d;
+        }
+        c
+    }
 }
 
 impl Check for WorkpieceSpec {
@@ -106,7 +132,14 @@ impl Check for WorkpieceSpec {
         all_within("position_w_m", &self.position_w_m, -1e3, 1e3)?;
         let n = self.q_wp.iter().map(|v| v * v).sum::<f64>().sqrt();
         within("q_wp (norm)", n, 1.0 - 1e-6, 1.0 + 1e-6)?;
-        all_within("half_size_m", &self.half_size_m, 1e-3, 100.0)
+        all_within("half_size_m", &self.half_size_m, 1e-3, 100.0)?;
+        if let Some(k) = self.stiffness_n_per_m {
+            within("stiffness_n_per_m", k, 1.0, MAX_CONTACT_STIFFNESS_N_PER_M)?;
+        }
+        if let Some(d) = self.damping_ns_per_m {
+            within("damping_ns_per_m", d, 0.0, 1e4)?;
+        }
+        Ok(())
     }
 }
 

@@ -98,7 +98,7 @@ fn wall_cfg(push_n: f64, side_n: f64) -> PlantConfig {
     c.plant.ground.friction_mu = 0.0; // legs slide freely: the wall takes all the push
                                       // A vertical wall facing −x, 2 mm beyond the tool tip (at x = 0.555).
     let q = Quat::from_axis_angle(&V3::y_axis(), -std::f64::consts::FRAC_PI_2);
-    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0] }];
+    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
     c.wind.mean_force_w_n = [push_n, side_n, 0.0];
     c
 }
@@ -153,7 +153,7 @@ fn a_rotor_touching_a_surface_is_a_collision() {
     let mut c = cfg();
     c.initial_position_w_m = [0.0, 0.0, 0.2];
     // A table 0.3 m above the rotors, then the vehicle is thrown up into it.
-    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.0, 0.0, 0.6], q_wp: [0.0, 1.0, 0.0, 0.0], half_size_m: [1.0, 1.0] }];
+    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.0, 0.0, 0.6], q_wp: [0.0, 1.0, 0.0, 0.0], half_size_m: [1.0, 1.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
     let mut p = Plant::new(&c).unwrap();
     let (x, _) = p.cog_state();
     p.set_state(x, V3::new(0.0, 0.0, 4.0), Quat::identity(), V3::zeros());
@@ -202,4 +202,39 @@ fn bad_sensor_rate_is_an_error() {
     let mut c = cfg();
     c.sensors.imu.rate_hz = 300.0;
     assert_eq!(Plant::new(&c).err(), Some(PlantError::RateNotDivisor("imu.rate_hz", 300.0)));
+}
+
+#[test]
+fn standing_on_its_legs_from_the_start_it_stays_put_and_the_sensors_read_only_its_weight() {
+    // Feet exactly on the ground (the scenarios' "resting on the legs"), rotors still. The
+    // plant settles the legs under the weight at t = 0 (no drop), and the sensors read the
+    // tick's mean acceleration: the legs' stiff regularised friction made the instantaneous
+    // one alternate from tick to tick, and the FT read it as newtons of arm reaction.
+    let mut c = cfg();
+    let lowest = c.vehicle.geometry.leg_feet_b_m.iter().map(|f| f[2]).fold(f64::INFINITY, f64::min);
+    c.initial_position_w_m = [0.0, 0.0, -lowest];
+    let mut p = Plant::new(&c).unwrap();
+    let z0 = p.outputs().truth.position_w_m[2];
+    let arm = omav_models::Arm::new(&c.arm);
+    let at_rest = arm.gravity_wrench(&arm.home(), &omav_models::math::g_w(), &arm.ft_pos_b) + p.ft_bias();
+    let (mut worst_ft, mut worst_acc, mut worst_dz, mut n_ft) = (0.0_f64, 0.0_f64, 0.0_f64, 0);
+    for _ in 0..500 {
+        p.advance();
+        let o = p.outputs();
+        if let Some(ft) = o.ft {
+            let f = v3(&ft.force_s_n) - V3::new(at_rest[0], at_rest[1], at_rest[2]);
+            worst_ft = worst_ft.max(f.norm());
+            n_ft += 1;
+        }
+        if let Some(imu) = o.imu {
+            worst_acc = worst_acc.max((v3(&imu.accel_i_mps2).norm() - 9.81).abs());
+        }
+        worst_dz = worst_dz.max((o.truth.position_w_m[2] - z0).abs());
+    }
+    assert!(n_ft > 400);
+    // The legs' compression under the weight is ≈ 0.6 mm: a start that drops shows it.
+    assert!(worst_dz < 1e-4, "it moved by {worst_dz} m");
+    // FT noise 0.1 N per axis, accelerometer 0.05 m/s²: 5 σ of the 3-axis norm.
+    assert!(worst_ft < 5.0 * 0.1 * 3f64.sqrt(), "FT off its at-rest reading by {worst_ft} N");
+    assert!(worst_acc < 5.0 * 0.05 * 3f64.sqrt(), "accelerometer off g by {worst_acc} m/s²");
 }

@@ -44,6 +44,10 @@ enum Cmd {
         /// Print one JSON object instead of a table.
         #[arg(long)]
         json: bool,
+        /// Sweep: run the seeds once per contact stiffness (N/m, comma-separated), set on
+        /// every workpiece, e.g. 3000,10000,30000,100000.
+        #[arg(long, value_delimiter = ',', value_parser = stiffness)]
+        contact_stiffness: Vec<f64>,
     },
     /// Draw a logged run's figures (force tracking, disturbance, pose, observers) as SVG files
     /// and an index.html.
@@ -275,45 +279,103 @@ fn numeric_leaves(v: &serde_json::Value, prefix: &str, out: &mut Vec<(String, f6
     }
 }
 
-/// Runs seeds 1..=n and reports, per figure, mean, standard deviation, min and max.
-fn montecarlo(scenario: &Path, seeds: u64, json: bool) -> Result<()> {
+/// Runs seeds 1..=n and reports, per figure, mean, standard deviation, min and max; with
+/// `stiffness`, once per contact stiffness (every workpiece's), as a sweep. The seeds run on
+/// every core (each run is deterministic in its seed, so the figures do not depend on it).
+fn montecarlo(scenario: &Path, seeds: u64, json: bool, stiffness: &[f64]) -> Result<()> {
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
     let res = omav_experiment::resolve(scenario)?;
-    let mut rows: Vec<Vec<(String, f64)>> = Vec::new();
-    for seed in 1..=seeds {
-        // With the consistency figures (NEES): an evaluation tool can afford them.
-        let r = omav_experiment::run_observed(&res, seed, &mut omav_experiment::NoSink, |_| {})?;
-        let mut leaves = Vec::new();
-        numeric_leaves(&r.to_json(), "", &mut leaves);
-        rows.push(leaves);
-    }
-    let mut out = serde_json::Map::new();
-    out.insert("scenario".into(), res.scenario.name.clone().into());
-    out.insert("seeds".into(), seeds.into());
-    let mut table = Vec::new();
-    for (i, (name, _)) in rows[0].iter().enumerate() {
-        if name == "seed" {
-            continue;
+    anyhow::ensure!(stiffness.is_empty() || !res.scenario.workpiece.is_empty(), "{}: --contact-stiffness needs a workpiece, and the scenario has none", scenario.display());
+    let variants: Vec<Option<f64>> = if stiffness.is_empty() { vec![None] } else { stiffness.iter().map(|k| Some(*k)).collect() };
+    let mut sweep = Vec::new();
+    for k in &variants {
+        let mut r = res.clone();
+        if let Some(k) = k {
+            for w in &mut r.scenario.workpiece {
+                w.stiffness_n_per_m = Some(*k);
+            }
         }
-        let xs: Vec<f64> = rows.iter().filter_map(|r| r.get(i).map(|x| x.1)).collect();
-        let n = xs.len() as f64;
-        let mean = xs.iter().sum::<f64>() / n;
-        let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
-        let min = xs.iter().cloned().fold(f64::INFINITY, f64::min);
-        let max = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-        out.insert(name.clone(), serde_json::json!({"mean": mean, "std": sd, "min": min, "max": max}));
-        table.push((name.clone(), mean, sd, min, max));
+        let figures = seed_figures(&r, seeds)?;
+        if !json {
+            match k {
+                None => println!("{} over seeds 1..={seeds}", res.scenario.name),
+                Some(k) => println!("{} over seeds 1..={seeds}, contact stiffness {k} N/m", res.scenario.name),
+            }
+            println!("{:<48} {:>12} {:>12} {:>12} {:>12}", "figure", "mean", "std", "min", "max");
+            for (n, [m, s, lo, hi]) in &figures {
+                println!("{n:<48} {m:>12.5} {s:>12.5} {lo:>12.5} {hi:>12.5}");
+            }
+        }
+        let mut out = serde_json::Map::new();
+        if let Some(k) = k {
+            out.insert("contact_stiffness_n_per_m".into(), (*k).into());
+        }
+        for (n, [m, s, lo, hi]) in figures {
+            out.insert(n, serde_json::json!({"mean": m, "std": s, "min": lo, "max": hi}));
+        }
+        sweep.push(serde_json::Value::Object(out));
     }
     if json {
-        println!("{}", serde_json::Value::Object(out));
-    } else {
-        println!("{} over seeds 1..={seeds}", res.scenario.name);
-        println!("{:<48} {:>12} {:>12} {:>12} {:>12}", "figure", "mean", "std", "min", "max");
-        for (n, m, s, lo, hi) in table {
-            println!("{n:<48} {m:>12.5} {s:>12.5} {lo:>12.5} {hi:>12.5}");
+        let mut out = serde_json::Map::new();
+        out.insert("scenario".into(), res.scenario.name.clone().into());
+        out.insert("seeds".into(), seeds.into());
+        if stiffness.is_empty() {
+            if let Some(serde_json::Value::Object(m)) = sweep.pop() {
+                out.extend(m);
+            }
+        } else {
+            out.insert("sweep".into(), sweep.into());
         }
+        println!("{}", serde_json::Value::Object(out));
     }
     Ok(())
+}
+
+/// Every numeric figure of seeds 1..=n: (name, [mean, std, min, max]), by name (a figure
+/// that some seeds lack, such as a ripple with no slide, is taken over the seeds that have it).
+fn seed_figures(res: &omav_experiment::Resolved, seeds: u64) -> Result<Vec<(String, [f64; 4])>> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(seeds as usize);
+    let next = std::sync::atomic::AtomicU64::new(1);
+    let runs: Vec<Result<Vec<(u64, serde_json::Value)>>> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..threads)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut done = Vec::new();
+                    loop {
+                        let seed = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if seed > seeds {
+                            return Ok(done);
+                        }
+                        // With the consistency figures (NEES): an evaluation tool can afford them.
+                        let r = omav_experiment::run_observed(res, seed, &mut omav_experiment::NoSink, |_| {})?;
+                        done.push((seed, r.to_json()));
+                    }
+                })
+            })
+            .collect();
+        workers.into_iter().map(|w| w.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a run panicked")))).collect()
+    });
+    let mut by_name: std::collections::BTreeMap<String, Vec<f64>> = std::collections::BTreeMap::new();
+    for run in runs {
+        for (_, v) in run? {
+            let mut leaves = Vec::new();
+            numeric_leaves(&v, "", &mut leaves);
+            for (name, x) in leaves.into_iter().filter(|(n, _)| n != "seed") {
+                by_name.entry(name).or_default().push(x);
+            }
+        }
+    }
+    Ok(by_name
+        .into_iter()
+        .map(|(name, xs)| {
+            let n = xs.len() as f64;
+            let mean = xs.iter().sum::<f64>() / n;
+            let sd = (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0)).sqrt();
+            let min = xs.iter().cloned().fold(f64::INFINITY, f64::min);
+            let max = xs.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            (name, [mean, sd, min, max])
+        })
+        .collect())
 }
 
 fn git_revision() -> String {
@@ -363,7 +425,7 @@ fn main() -> std::process::ExitCode {
     }
     let r = match cli.cmd {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
-        Cmd::Montecarlo { scenario, seeds, json } => montecarlo(&scenario, seeds, json),
+        Cmd::Montecarlo { scenario, seeds, json, contact_stiffness } => montecarlo(&scenario, seeds, json, &contact_stiffness),
         Cmd::Plot { log, out } => plot::run(&log, &out),
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
@@ -428,6 +490,15 @@ fn seconds(s: &str) -> Result<f64, String> {
     let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
     if !v.is_finite() || v <= 0.0 {
         return Err(format!("`{s}`: must be finite and above zero"));
+    }
+    Ok(v)
+}
+
+fn stiffness(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    let max = omav_experiment::MAX_CONTACT_STIFFNESS_N_PER_M;
+    if !v.is_finite() || !(1.0..=max).contains(&v) {
+        return Err(format!("`{s}`: a contact stiffness must be within [1, {max}] N/m"));
     }
     Ok(v)
 }
