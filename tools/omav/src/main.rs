@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+mod force_loop;
 mod latency;
 mod plot;
 mod svg;
@@ -48,6 +49,25 @@ enum Cmd {
         /// every workpiece, e.g. 3000,10000,30000,100000.
         #[arg(long, value_delimiter = ',', value_parser = stiffness)]
         contact_stiffness: Vec<f64>,
+    },
+    /// The force loop's stability margins (and with --out, its Bode plot) from its linear
+    /// model: the scenario's vehicle, rotors, control rate and gains, over contact stiffness.
+    ForceLoop {
+        scenario: PathBuf,
+        #[arg(long, value_delimiter = ',', value_parser = stiffness, default_value = "3000,10000,30000,100000")]
+        contact_stiffness: Vec<f64>,
+        /// Replace the scenario's gains (to compare designs).
+        #[arg(long)]
+        k_p: Option<f64>,
+        #[arg(long)]
+        k_i: Option<f64>,
+        #[arg(long)]
+        damping: Option<f64>,
+        /// Write force_loop_bode.svg into this directory.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        json: bool,
     },
     /// Draw a logged run's figures (force tracking, disturbance, pose, observers) as SVG files
     /// and an index.html.
@@ -427,6 +447,9 @@ fn main() -> std::process::ExitCode {
         Cmd::Experiment { scenario, seed, json, log } => experiment(&scenario, seed, json, log.as_deref()),
         Cmd::Montecarlo { scenario, seeds, json, contact_stiffness } => montecarlo(&scenario, seeds, json, &contact_stiffness),
         Cmd::Plot { log, out } => plot::run(&log, &out),
+        Cmd::ForceLoop { scenario, contact_stiffness, k_p, k_i, damping, out, json } => {
+            force_loop::run(&scenario, &contact_stiffness, force_loop::Overrides { k_p, k_i, damping_per_s: damping }, out.as_deref(), json)
+        }
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),

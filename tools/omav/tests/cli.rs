@@ -42,6 +42,33 @@ fn hover_json_has_the_fields_and_the_same_seed_gives_the_same_figures() {
     assert_ne!(without_timing(a)["position_error_rms_m"], without_timing(c)["position_error_rms_m"]);
 }
 
+#[test]
+fn force_loop_reports_the_margins_and_the_montecarlo_sweep_runs_each_stiffness() {
+    let _g = shared();
+    // The shipped design keeps both margins on every contact; the gains before issue 19
+    // (k_p 0.5, k_i 4, damping 8) lose them from 10 kN/m on, as the simulator showed.
+    let v = json(&omav(&["force-loop", "deploy/scenarios/l_slide.toml", "--json"]));
+    let loops = v["loops"].as_array().unwrap();
+    assert_eq!(loops.len(), 8, "{v}");
+    assert!(loops.iter().all(|l| l["stable"] == true), "{v}");
+    let old = json(&omav(&["force-loop", "deploy/scenarios/l_slide.toml", "--json", "--k-p", "0.5", "--k-i", "4", "--damping", "8"]));
+    let unstable: Vec<f64> = old["loops"].as_array().unwrap().iter().filter(|l| l["stable"] == false).map(|l| l["contact_stiffness_n_per_m"].as_f64().unwrap()).collect();
+    assert!(!unstable.is_empty() && unstable.iter().all(|k| *k >= 10_000.0), "{old}");
+    let dir = TmpDir::new("force_loop");
+    omav(&["force-loop", "deploy/scenarios/l_slide.toml", "--out", dir.0.to_str().unwrap()]);
+    let svg = std::fs::read_to_string(dir.0.join("force_loop_bode.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.contains("100 kN/m"));
+    // A sweep: one block of figures per stiffness, each with its own stiffness.
+    let s = json(&omav(&["montecarlo", "deploy/scenarios/static_push.toml", "--seeds", "1", "--json", "--contact-stiffness", "3000,10000"]));
+    let sweep = s["sweep"].as_array().unwrap();
+    assert_eq!(sweep.len(), 2, "{s}");
+    assert_eq!(sweep[1]["contact_stiffness_n_per_m"], 10000.0);
+    assert!(sweep.iter().all(|x| x["force_rmse_n"]["mean"].as_f64().is_some_and(|r| r > 0.0)), "{s}");
+    // A stiffness out of range is refused before anything runs.
+    let out = Command::new(env!("CARGO_BIN_EXE_omav")).args(["montecarlo", "deploy/scenarios/static_push.toml", "--contact-stiffness", "-5"]).current_dir(root()).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+}
+
 /// A variant of a shipped scenario in `dir` (a temp dir: never the source tree), its
 /// `params_dir` pointing at the shipped parameters.
 fn write_tmp(dir: &TmpDir, name: &str, text: &str) -> PathBuf {
