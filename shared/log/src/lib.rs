@@ -129,8 +129,11 @@ impl<W: Write + Seek> McapLog<W> {
 pub const MAX_UNCOMPRESSED_CHUNK_BYTES: u64 = 64 * CHUNK_SIZE_BYTES;
 
 /// How much of an MCAP file can be handed to a reader safely: the length of its prefix of
-/// whole top-level records whose chunks claim a sane uncompressed size, and why it stops short
-/// of the end (a torn record, or a corrupt chunk header) if it does.
+/// whole top-level records whose chunks claim a sane uncompressed size and pass their CRC, and
+/// why it stops short of the end (a torn record, a corrupt chunk header, a chunk whose content
+/// is corrupt) if it does. The CRC matters because `mcap`'s message stream reads a chunk's
+/// inner records as it decompresses, before it can check the CRC, and allocates whatever a
+/// corrupt inner length claims (a bit flip in a chunk's compressed bytes aborted `omav plot`).
 pub fn readable_prefix(bytes: &[u8]) -> (usize, Option<String>) {
     const CHUNK: u8 = 0x06;
     let magic = mcap::MAGIC.len();
@@ -156,10 +159,36 @@ pub fn readable_prefix(bytes: &[u8]) -> (usize, Option<String>) {
             if claimed > MAX_UNCOMPRESSED_CHUNK_BYTES {
                 return (at, Some(format!("the chunk at byte {at} claims {claimed} bytes uncompressed: its header is corrupt")));
             }
+            if let Err(e) = chunk_is_sound(&bytes[at..body + len as usize]) {
+                return (at, Some(format!("the chunk at byte {at} is corrupt ({e})")));
+            }
         }
         at = body + len as usize;
     }
     (at, None)
+}
+
+/// One chunk record (opcode, length and body), decompressed whole within
+/// [`MAX_UNCOMPRESSED_CHUNK_BYTES`] and checked against its CRC before any record in it is read.
+fn chunk_is_sound(record: &[u8]) -> Result<(), McapError> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    let options = LinearReaderOptions::default()
+        .with_skip_start_magic(true)
+        .with_skip_end_magic(true)
+        .with_validate_chunk_crcs(true)
+        .with_prevalidate_chunk_crcs(true)
+        .with_record_length_limit(MAX_UNCOMPRESSED_CHUNK_BYTES as usize);
+    let mut reader = LinearReader::new_with_options(options);
+    let mut fed = 0;
+    while let Some(event) = reader.next_event() {
+        if let LinearReadEvent::ReadRequest(want) = event? {
+            let n = want.min(record.len() - fed);
+            reader.insert(n).copy_from_slice(&record[fed..fed + n]);
+            reader.notify_read(n);
+            fed += n;
+        }
+    }
+    Ok(())
 }
 
 /// Decodes a payload by its schema name, for checkers and tests: Ok when it is a complete,
@@ -207,10 +236,25 @@ mod tests {
             at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
         }
         assert!(chunks.len() >= 2, "{chunks:?}");
+        let good = bytes.clone();
         bytes[chunks[1] + 9 + 16 + 6] ^= 0x40;
         let (n, why) = readable_prefix(&bytes);
         assert_eq!(n, chunks[1]);
         assert!(why.unwrap().contains("corrupt"));
+        // A flip inside the second chunk's compressed records (its header intact): the prefix
+        // stops before it too, and what it gives reads to the end without an error. The
+        // message stream would otherwise read the garbage's inner lengths before the CRC.
+        for (bit, off) in [(0x01u8, 40usize), (0x80, 200), (0x10, 600)] {
+            let mut bytes = good.clone();
+            let len = u64::from_le_bytes(bytes[chunks[1] + 1..chunks[1] + 9].try_into().unwrap()) as usize;
+            assert!(off < len, "{off} within the chunk's {len} bytes");
+            bytes[chunks[1] + 9 + off] ^= bit;
+            let (n, why) = readable_prefix(&bytes);
+            assert_eq!(n, chunks[1], "flip at {off}: {why:?}");
+            assert!(why.unwrap().contains("corrupt"));
+            let read: Result<Vec<_>, _> = mcap::MessageStream::new_with_options(&bytes[..n], mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs).unwrap().collect();
+            assert_eq!(read.unwrap().len(), 1000, "every message of the good chunk reads");
+        }
     }
 
     #[test]
