@@ -172,10 +172,8 @@ mod tests {
     fn the_design_keeps_both_margins_from_3_to_100_kn_per_m_and_either_mass() {
         for k in [3000.0, 10_000.0, 30_000.0, 100_000.0] {
             for mass in [5.0, 0.35] {
-                for d in [0.0, 2.0] {
-                    let m = ForceLoop { mass_kg: mass, ..delta_on(k, 0.0, 0.5, d) }.margins();
-                    assert!(m.phase_deg > 60.0 && m.gain_db > 6.0, "k = {k}, m = {mass}, d = {d}: {m:?}");
-                }
+                let m = ForceLoop { mass_kg: mass, ..delta_on(k, 0.0, 0.5, 0.0) }.margins();
+                assert!(m.phase_deg > 60.0 && m.gain_db > 6.0, "k = {k}, m = {mass}: {m:?}");
             }
         }
     }

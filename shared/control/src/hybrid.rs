@@ -76,10 +76,9 @@ pub struct ForceGains {
     /// owns a torque axis, the loop is released as on a contact loss.
     pub max_attitude_error_deg: f64,
     /// Velocity damping on the force-controlled axis (1/s, times the mass): −d m v_n, v_n the
-    /// tool tip's velocity into the surface. Our extension, kept small by design (docs/control.md
-    /// "The force loop"): it damps the contact's ring after a disturbance step, and it feeds the
-    /// velocity estimate's noise (≈ 7 mm/s) to the rotors (8 /s, with 14 mm/s, tripled the
-    /// force ripple of a slide).
+    /// tool tip's velocity into the surface. Our extension, off by design (docs/control.md
+    /// "The force loop"): the estimate's velocity carries ≈ 15 mm/s of noise, which this term
+    /// feeds to the rotors (8 /s doubled the force ripple of a slide).
     pub damping_per_s: f64,
     /// The same for a force made through torque (σ_r): −d J ω about the selected axis (1/s).
     pub rate_damping_per_s: f64,
@@ -106,7 +105,7 @@ impl Default for ForceGains {
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
-            damping_per_s: 2.0,
+            damping_per_s: 0.0,
             rate_damping_per_s: 10.0,
             interaction_feedforward: true,
         }
