@@ -83,24 +83,29 @@ pub struct Started {
     pub local: Option<SocketAddr>,
     /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
     pub foreign: Arc<AtomicU64>,
+    /// Frames the MainDevice could not match to one in flight: from the SubDevice's socket on
+    /// the UDP wire (a late answer to a cycle already booked lost), or anyone's frame of our
+    /// EtherType on an interface (a stray master's, an answer to someone else's): dropped.
+    pub unmatched: Arc<AtomicU64>,
 }
 
 /// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`].
 pub fn start(transport: Transport) -> std::io::Result<Started> {
     let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
     let foreign = Arc::new(AtomicU64::new(0));
+    let unmatched = Arc::new(AtomicU64::new(0));
     let sock = match &transport {
         // Not connect()ed: the kernel would drop a stranger's datagrams uncounted.
         Transport::Udp(_) => Some(UdpSocket::bind("127.0.0.1:0")?),
         Transport::Interface(_) => None,
     };
     let local = sock.as_ref().map(|s| s.local_addr()).transpose()?;
-    let f = foreign.clone();
-    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f))?;
-    Ok(Started { cycles: rx_out, local, foreign })
+    let (f, u) = (foreign.clone(), unmatched.clone());
+    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f, u))?;
+    Ok(Started { cycles: rx_out, local, foreign, unmatched })
 }
 
-fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, foreign: Arc<AtomicU64>) {
+fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, foreign: Arc<AtomicU64>, unmatched: Arc<AtomicU64>) {
     let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
         let _ = out.send(Cycle::Failed { stage: "the PDU storage was split twice", error: None });
         return;
@@ -138,7 +143,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
                 let got = sock.read_with(|l| l.try_recv(&mut buf)?.ok_or_else(|| std::io::ErrorKind::WouldBlock.into())).await;
                 if let Ok(n) = got {
                     if rx.receive_frame(&buf[..n]).is_err() {
-                        foreign.fetch_add(1, Ordering::Relaxed);
+                        unmatched.fetch_add(1, Ordering::Relaxed);
                     }
                 }
             }
@@ -167,7 +172,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
             match sock.recv_from(&mut buf).await {
                 Ok((n, from)) if from == peer => {
                     if rx.receive_frame(&buf[..n]).is_err() {
-                        foreign.fetch_add(1, Ordering::Relaxed);
+                        unmatched.fetch_add(1, Ordering::Relaxed);
                     }
                 }
                 Ok(_) => {

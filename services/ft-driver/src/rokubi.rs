@@ -61,7 +61,11 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         Service::FtDriver,
         &counters::Driver {
             rejections: rejections.count,
-            ethercat: Some(counters::Ethercat { foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed), ..book.finish() }),
+            ethercat: Some(counters::Ethercat {
+                foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed),
+                unmatched: started.unmatched.load(std::sync::atomic::Ordering::Relaxed),
+                ..book.finish()
+            }),
             ..Default::default()
         },
     )?;

@@ -179,10 +179,13 @@ pub struct Ethercat {
     pub failed: Option<String>,
     /// ethercrab's error on the last lost cycle.
     pub last_error: Option<String>,
-    /// Datagrams on the UDP wire from a socket that is not the SubDevice's, and frames on
-    /// either wire the MainDevice could not match to one it sent (a stray master's, the
-    /// answer to someone else's): dropped, the cycle goes on.
+    /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped, the
+    /// cycle goes on.
     pub foreign: u64,
+    /// Frames the MainDevice could not match to one in flight: on the UDP wire, the
+    /// SubDevice's late answers to cycles already booked in `lost` (a stall of either end);
+    /// on an interface, also anyone's frame of our EtherType (a stray master's). Dropped.
+    pub unmatched: u64,
     /// Cycles that found the SubDevice out of OP; times it stayed out (and was brought up
     /// again), times it came back; its last AL state seen out of OP.
     pub not_op_cycles: u64,

@@ -189,9 +189,14 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
         }
     }
     assert_eq!(w["ethercat_subdevice"]["state"], 8, "the SubDevice ends in OP: {w}");
-    for k in ["lost", "wkc_errors", "sensor_errors"] {
+    for k in ["foreign", "wkc_errors", "sensor_errors"] {
         assert_eq!(w["ethercat_ft"][k], 0, "ethercat.{k}: {w}");
     }
+    // A cycle may be lost to a stall of this machine (CI saw two: the SubDevice's answers came
+    // after ethercrab's PDU timeout). Such a loss is the machine's, not the attack's: each one's
+    // late answer came from the SubDevice's own socket and was dropped as unmatched.
+    assert_eq!(w["ethercat_ft"]["lost"], w["ethercat_ft"]["unmatched"], "every lost cycle's answer came late from the SubDevice: {w}");
+    assert_eq!(w["ethercat_ft"]["left_op"], 0, "the broadcast INIT never reached the SubDevice: {w}");
     assert!(w["natnet_client"]["frames"].as_u64().unwrap() > 600, "the set's stream went on: {w}");
     assert_eq!(w["natnet_client"]["gaps"], 0, "{w}");
     // The flight as without the attack.
