@@ -9,7 +9,7 @@ use omav_experiment::{control_period, flight, joint_state, plant_config, plant_c
 use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, Header, HwActuators, ReferenceSetpoint, Validate};
+use omav_messages::{Header, HwActuators, ReferenceSetpoint, Validate};
 use omav_plant::Plant;
 use omav_runtime::{monotonic_ns, LoopEnd, RawLink, RuntimeError, UdpLink};
 use omav_wire::mavlink as mav;
@@ -131,11 +131,12 @@ impl Wire {
     }
 }
 
-/// Applies an actuator frame; armed frames the flight controller flies are timed (before the
-/// estimator runs there is no sample behind them, and a failsafe frame answers no sample).
+/// Applies an actuator frame; frames the flight controller flies with a new sample behind
+/// them are timed ([`HwActuators::timed_origin_ns`]: before the estimator runs, on a held
+/// estimate, or in a failsafe there is no sample a frame answers).
 fn fly(plant: &mut Plant, h: &HwActuators, hist: &mut omav_runtime::Histogram) {
-    if h.armed == 1 && h.fc_mode == fc::OFFBOARD {
-        hist.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
+    if let Some(origin) = h.timed_origin_ns() {
+        hist.add_ns(monotonic_ns().saturating_sub(origin));
     }
     plant.set_actuators(h);
 }

@@ -115,9 +115,10 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
     run_loop(&wake, INTERVAL, || {
         drain(&mut s_hw, |h| {
             meter.gap("hw/actuators", h.header.publish_ns);
-            // As the plant counts: frames the flight controller flies, not failsafe frames.
-            if h.armed == 1 && h.fc_mode == omav_messages::fc::OFFBOARD {
-                e2e.add_ns(monotonic_ns().saturating_sub(h.header.origin_ns));
+            // As the plant counts: frames the flight controller flies with a new sample
+            // behind them.
+            if let Some(origin) = h.timed_origin_ns() {
+                e2e.add_ns(monotonic_ns().saturating_sub(origin));
             }
         })?;
         drain(&mut s_clock, |c| {

@@ -335,7 +335,9 @@ impl Estimator {
             }
         }
         // The estimate's origin: the newest sample it includes (end-to-end latency is measured
-        // from there to the actuator frame the estimate leads to).
+        // from there to the actuator frame the estimate leads to); 0 on a tick that only
+        // predicted (no sample came: nothing to time, and the tick's simulated stamp is no
+        // monotonic origin).
         let mut origin = 0u64;
         if self.ekf.is_none() {
             // Initialise from the newest mocap frame and the gyro, at the frame's stamp.
@@ -395,7 +397,7 @@ impl Estimator {
         }
         let (mf, mt) = self.observers[0].as_ref().map(|o| (o.force_w, o.torque_b)).unwrap_or((V3::zeros(), V3::zeros()));
         Some(EstimateState {
-            header: Header { seq: self.seq, stamp_ns: t_ns, origin_ns: if origin == 0 { t_ns } else { origin }, publish_ns: t_ns },
+            header: Header { seq: self.seq, stamp_ns: t_ns, origin_ns: origin, publish_ns: t_ns },
             position_w_m: arr3(&x.r),
             q_wb: quat_to_wxyz(&x.q),
             velocity_w_mps: arr3(&x.v),

@@ -72,6 +72,9 @@ pub struct ControllerCore {
     hold: Option<Hold>,
     /// A blend back to the plan after a hold: since when, and from where.
     resume: Option<(u64, Hold)>,
+    /// The last estimate origin passed on: a step on the same estimate again (holding on the
+    /// last one, a setpoint or timer step) answers no new sample, and its wrench carries none.
+    answered_origin_ns: u64,
 }
 
 impl ControllerCore {
@@ -90,6 +93,7 @@ impl ControllerCore {
             seq: 0,
             hold: None,
             resume: None,
+            answered_origin_ns: 0,
         }
     }
 
@@ -187,8 +191,14 @@ impl ControllerCore {
         let out = x.as_ref().map(|x| self.ctrl.step(self.dt_s, x, &r, &fr, &west, &self.model, &self.arm.cfg.tip_b, self.motion_integral));
         let w = out.map(|o| o.w_act).unwrap_or_else(Wrench::zeros);
         let thrust_scale = estimate.map(|e| e.thrust_scale).unwrap_or(1.0);
+        // The origin of a new sample behind this step, else 0 (see `Header::origin_ns`).
+        let origin = estimate.map_or(0, |e| e.header.origin_ns);
+        let origin = if origin == self.answered_origin_ns { 0 } else { origin };
+        if origin != 0 {
+            self.answered_origin_ns = origin;
+        }
         let msg = ControlWrench {
-            header: hdr(self.seq, now_ns, estimate.map(|e| e.header.origin_ns).unwrap_or(now_ns)),
+            header: hdr(self.seq, now_ns, origin),
             force_b_n: [w[0], w[1], w[2]],
             torque_b_nm: [w[3], w[4], w[5]],
             motion_force_b_n: out.map(|o| [o.w_m[0], o.w_m[1], o.w_m[2]]).unwrap_or_default(),
@@ -276,6 +286,29 @@ mod tests {
             assert_eq!((cw.safety, cw.lost), (safety::NOMINAL, 0));
         }
         t0 + n * DT_NS
+    }
+
+    /// End-to-end latency is timed only from a new sample: a wrench stepped on an estimate
+    /// already answered (held on while it is lost, a timer step), or on none, carries no origin.
+    #[test]
+    fn only_a_new_estimate_passes_its_origin_on() {
+        let res = l_slide();
+        let (sp, _, mut e) = pressing(&res);
+        let mut c = ControllerCore::new(&res);
+        let (cw, _) = c.step_guarded(0, None, None, &sp, &at(0));
+        assert_eq!(cw.header.origin_ns, 0, "no estimate, no sample behind the wrench");
+        e.header.origin_ns = 7_000;
+        let (cw, _) = c.step_guarded(DT_NS, Some(&e), None, &sp, &at(DT_NS));
+        assert_eq!(cw.header.origin_ns, 7_000);
+        let stale = Freshness { estimate_stale: true, ..at(2 * DT_NS) };
+        let (cw, _) = c.step_guarded(2 * DT_NS, Some(&e), None, &sp, &stale);
+        assert_eq!(cw.header.origin_ns, 0, "the same estimate again: already answered");
+        e.header.origin_ns = 0;
+        let (cw, _) = c.step_guarded(3 * DT_NS, Some(&e), None, &sp, &at(3 * DT_NS));
+        assert_eq!(cw.header.origin_ns, 0, "an estimate with no new sample behind it");
+        e.header.origin_ns = 12_000;
+        let (cw, _) = c.step_guarded(4 * DT_NS, Some(&e), None, &sp, &at(4 * DT_NS));
+        assert_eq!(cw.header.origin_ns, 12_000);
     }
 
     #[test]

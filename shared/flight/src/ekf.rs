@@ -54,3 +54,30 @@ impl EkfCore {
         self.est.set_input(&(w / s));
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    /// An estimate carries the origin of the newest sample it took in, and none (0) on a tick
+    /// that only predicted: such a tick's simulated stamp is no monotonic origin to time from.
+    #[test]
+    fn a_tick_without_a_sample_carries_no_origin() {
+        let res = crate::scenario::resolve(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/scenarios/hover.toml"))).unwrap_or_else(|e| panic!("{e}"));
+        let mut core = EkfCore::new(&res);
+        let mocap = |stamp_ns: u64, origin_ns: u64| SensorsMocap {
+            header: Header { seq: 1, stamp_ns, origin_ns, publish_ns: origin_ns },
+            position_w_m: [0.0, 0.0, 0.3],
+            q_wb: [1.0, 0.0, 0.0, 0.0],
+            velocity_w_mps: [0.0; 3],
+        };
+        core.push(Meas::Mocap(mocap(10_000_000, 5_000)));
+        let e = core.step(10_000_000).expect("initialised from the mocap frame");
+        assert_eq!(e.header.origin_ns, 5_000);
+        let e = core.step(15_000_000).expect("predicted on");
+        assert_eq!(e.header.origin_ns, 0, "nothing new came");
+        core.push(Meas::Mocap(mocap(20_000_000, 9_000)));
+        assert_eq!(core.step(20_000_000).map(|e| e.header.origin_ns), Some(9_000));
+    }
+}

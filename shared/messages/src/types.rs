@@ -103,8 +103,10 @@ ros_struct! {
         pub seq: u64,
         /// Time of the quantity the message carries (ns, the stack's clock).
         pub stamp_ns: u64,
-        /// Monotonic time at which the oldest raw sample behind this message was received by
+        /// Monotonic time at which the newest raw sample behind this message was received by
         /// its driver (ns); end-to-end latency is `publish_ns - origin_ns` of the last hop.
+        /// 0: no new sample is behind it (an estimator tick that only predicted, a controller
+        /// step on an estimate it has already answered): it is never timed.
         pub origin_ns: u64,
         /// Monotonic wall clock when published (ns), for per-hop latency.
         pub publish_ns: u64,
@@ -201,6 +203,16 @@ impl RangeCheck for HwActuators {
             return Err(Invalid::OutOfRange("fc_mode"));
         }
         Ok(())
+    }
+}
+
+impl HwActuators {
+    /// The origin this frame's end-to-end latency is timed from, if it is timed at all: an
+    /// armed frame the flight controller flies (OFFBOARD; in HOLD and LAND it flies on its own)
+    /// with a new sample behind it (`origin_ns` not 0). The plant and `omav latency` both
+    /// count by this rule.
+    pub fn timed_origin_ns(&self) -> Option<u64> {
+        (self.armed == 1 && self.fc_mode == fc::OFFBOARD && self.header.origin_ns != 0).then_some(self.header.origin_ns)
     }
 }
 
