@@ -14,37 +14,11 @@
 
 use omav_kit::{drain, TOPIC_QOS};
 use omav_messages::{topics as t, ControlWrench, EstimateState};
+use omav_runtime::alloc_count::{allocations, CountingAllocator};
 use omav_runtime::{run_loop, LoopEnd, Ports};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-/// Counts this thread's allocations (the loop runs on the test's thread).
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
 
 #[global_allocator]
-static COUNTING: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(|a| a.get())
-}
+static COUNTING: CountingAllocator = CountingAllocator;
 
 /// Iterations before counting (iceoryx2 and the WaitSet settle) and counted.
 const WARM_UP: u64 = 1_000;

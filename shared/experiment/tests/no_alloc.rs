@@ -5,37 +5,11 @@
 //! Allocation in a 1 kHz loop is a latency spike waiting for a fragmented heap; everything is
 //! sized at start-up instead.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+use omav_runtime::alloc_count::{allocations, CountingAllocator};
 use std::path::Path;
 
-/// Counts this thread's allocations (the test harness's own threads are not the loop's).
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|a| a.set(a.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static COUNTING: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(|a| a.get())
-}
+static COUNTING: CountingAllocator = CountingAllocator;
 
 /// Allocations counted from `from_s` of simulated time to the end, and the control steps
 /// they span.

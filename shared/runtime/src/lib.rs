@@ -3,9 +3,12 @@
 //! typed publishers, subscribers and wake-up events on an iceoryx2 node (shared memory, one
 //! service per topic of `omav_messages::topics`); `links` are the network sockets a WaitSet
 //! can wait on; `event_loop` runs a service's step on every wake-up; `histogram` records
-//! latencies; `error` types what can fail. Every name is re-exported here, so callers write
-//! `omav_runtime::X`. Nothing here allocates after the ports are built.
+//! latencies; `error` types what can fail; `alloc_count` is the counting allocator of the
+//! no-allocation tests. Every name is re-exported here, so callers write `omav_runtime::X`.
+//! Nothing of ours allocates after the ports are built; iceoryx2 0.10 does, a little, on each
+//! publish and wake (services/kit/tests/no_alloc.rs says what and holds it to that).
 
+pub mod alloc_count;
 pub mod error;
 pub mod event_loop;
 pub mod histogram;
