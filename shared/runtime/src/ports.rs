@@ -106,11 +106,19 @@ impl Ports {
     }
 
     fn service<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, M, ()>, RuntimeError> {
-        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{}", topic.name) } else { format!("{SERVICE_PREFIX}/{}/{}", self.namespace, topic.name) };
-        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: topic.name, source: ServiceOpenError::Name(e) })?;
+        self.service_named::<M>(topic.name, q)
+    }
+
+    fn service_named<P: core::fmt::Debug + ZeroCopySend + 'static>(
+        &self,
+        topic: &'static str,
+        q: &Qos,
+    ) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, P, ()>, RuntimeError> {
+        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{topic}") } else { format!("{SERVICE_PREFIX}/{}/{topic}", self.namespace) };
+        let name: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic, source: ServiceOpenError::Name(e) })?;
         self.node
             .service_builder(&name)
-            .publish_subscribe::<M>()
+            .publish_subscribe::<P>()
             .history_size(q.history_size)
             .subscriber_max_buffer_size(q.subscriber_buffer)
             .max_publishers(q.max_publishers)
@@ -118,7 +126,7 @@ impl Ports {
             .max_nodes(q.max_nodes)
             .enable_safe_overflow(q.safe_overflow)
             .open_or_create()
-            .map_err(RuntimeError::service(topic.name))
+            .map_err(RuntimeError::service(topic))
     }
 
     fn event_service(&self, kind: &'static str, what: &str, q: &WakeQos) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, RuntimeError> {
@@ -169,6 +177,18 @@ impl Ports {
         let s = self.service(topic, q)?;
         let p = s.publisher_builder().create().map_err(RuntimeError::port(topic.name))?;
         Ok(TypedPublisher { inner: p, topic: topic.name, seq: 0 })
+    }
+
+    /// A bare publisher on `topic`: a plain payload (no header, no validation, no stamping),
+    /// with the same node, namespace and limits as a typed one. For `omav bench chain`, whose
+    /// bare chain is the floor the typed ports are measured against.
+    pub fn bare_publisher<P: core::fmt::Debug + Copy + ZeroCopySend + 'static>(&self, topic: &'static str, q: &Qos) -> Result<Publisher<ipc::Service, P, ()>, RuntimeError> {
+        self.service_named::<P>(topic, q)?.publisher_builder().create().map_err(RuntimeError::port(topic))
+    }
+
+    /// A bare subscriber on `topic` (see [`Ports::bare_publisher`]).
+    pub fn bare_subscriber<P: core::fmt::Debug + Copy + ZeroCopySend + 'static>(&self, topic: &'static str, q: &Qos) -> Result<Subscriber<ipc::Service, P, ()>, RuntimeError> {
+        self.service_named::<P>(topic, q)?.subscriber_builder().buffer_size(q.subscriber_buffer).create().map_err(RuntimeError::port(topic))
     }
 
     pub fn subscriber<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedSubscriber<M>, RuntimeError> {

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
+mod bench;
 mod force_loop;
 mod latency;
 mod plot;
@@ -135,6 +136,11 @@ enum Cmd {
         #[command(subcommand)]
         cmd: LogCmd,
     },
+    /// Benchmarks of the process set against its floor.
+    Bench {
+        #[command(subcommand)]
+        cmd: BenchCmd,
+    },
     /// Run the simulated Rokubi EtherCAT SubDevice on a network interface (a raw socket; needs
     /// CAP_NET_RAW): for a master's bench test (pysoem/SOEM, ethercrab, TwinCAT) on a veth or
     /// a NIC. Its force reads 5 N along z with a 1 Hz, 0.5 N wave.
@@ -229,6 +235,42 @@ enum Cmd {
         /// the hardware sinks are not written yet; `omav up` refuses a hardware manifest.
         #[arg(long)]
         sink: Option<String>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// A bare iceoryx2 chain of --hops processes (the set's message sizes, topic limits and
+    /// wait loop, no work), then the set itself (`omav up`) for as long: both end-to-end
+    /// distributions and their ratio.
+    Chain {
+        #[arg(long, default_value_t = 5)]
+        hops: usize,
+        /// Seconds each of the two is timed.
+        #[arg(long, default_value_t = 10.0, value_parser = seconds)]
+        duration: f64,
+        /// The set to run, and the knobs (cpu, priority, nice) the bare chain's processes take
+        /// from its chain's services.
+        #[arg(long, default_value = "deploy/sim.toml")]
+        manifest: PathBuf,
+        /// One JSON object: `bare`, `set`, `ratio` (each p50, p90, p99, p999, max).
+        #[arg(long)]
+        json: bool,
+    },
+    /// One relay of a bare chain (what `omav bench chain` spawns).
+    #[command(hide = true)]
+    Hop {
+        #[arg(long)]
+        namespace: String,
+        #[arg(long)]
+        index: usize,
+        #[arg(long)]
+        hops: usize,
+        #[arg(long)]
+        manifest: PathBuf,
+        /// Give up after this many seconds without the end frame.
+        #[arg(long, value_parser = seconds)]
+        limit_s: f64,
     },
 }
 
@@ -455,6 +497,8 @@ fn main() -> std::process::ExitCode {
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
+        Cmd::Bench { cmd: BenchCmd::Chain { hops, duration, manifest, json } } => bench::chain(&bench::ChainOptions { hops, duration_s: duration, manifest: &manifest, json }),
+        Cmd::Bench { cmd: BenchCmd::Hop { namespace, index, hops, manifest, limit_s } } => bench::hop(&namespace, index, hops, &manifest, limit_s),
         Cmd::MavlinkKey { file } => omav_kit::wire::write_signing_key(&file).map_err(anyhow::Error::from).map(|()| println!("{}: a new MAVLink signing key (mode 0600)", file.display())),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {

@@ -430,3 +430,31 @@ fn bad_faults_and_a_missing_set_are_clear_errors() {
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("no service of that set is running"), "{}", o.stderr);
 }
+
+/// `omav bench chain` runs a bare chain and the set in one invocation and reports both
+/// distributions and their ratio (the figures themselves are the benchmark's, not asserted).
+#[test]
+fn bench_chain_reports_the_bare_chain_the_set_and_their_ratio() {
+    let _g = alone();
+    let v = json(&omav(&["bench", "chain", "--hops", "3", "--duration", "2", "--json"]));
+    for side in ["bare", "set"] {
+        for k in ["p50", "p90", "p99", "p999", "max"] {
+            assert!(v[side][k].as_u64().is_some_and(|x| x > 0), "{side}.{k}: {v}");
+        }
+        assert!(v[side]["p50"].as_u64() <= v[side]["p99"].as_u64() && v[side]["p99"].as_u64() <= v[side]["max"].as_u64(), "{v}");
+    }
+    for k in ["p50", "p90", "p99", "p999", "max"] {
+        assert!(v["ratio"][k].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "ratio.{k}: {v}");
+    }
+    // Two seconds at 1 kHz after the warm-up, and the end frame went round after the last:
+    // every frame sent came back.
+    assert!(v["bare"]["samples"].as_u64().unwrap() > 1000, "{v}");
+    assert_eq!(v["bare"]["lost"], 0, "{v}");
+    assert!(v["set"]["samples"].as_u64().unwrap() > 100, "{v}");
+    assert_eq!(v["set"]["leftover_services"], serde_json::json!([]), "{v}");
+    assert_nothing_left(v["bare"]["namespace"].as_str().unwrap());
+    // A chain of one process is refused before anything starts.
+    let o = omav(&["bench", "chain", "--hops", "1"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("--hops 1"), "{}", o.stderr);
+}
