@@ -24,6 +24,9 @@ pub enum ServiceError {
     Spawn { service: String, source: std::io::Error },
     #[error("no service named `{0}` (there are: {names})", names = Service::names())]
     UnknownService(String),
+    /// A topic name no message type has (`omav topics` lists them).
+    #[error("no topic named `{0}`")]
+    UnknownTopic(String),
     #[error("no source `{0}` (there are: sim, sim-wire)")]
     UnknownSource(String),
     /// A wire protocol's link could not be set up or used: what was tried, and why not.

@@ -102,9 +102,6 @@ fn orphan_rule(namespace: String, me: &str) -> impl FnMut() -> bool + 'static {
 pub struct Out<M: omav_messages::Message> {
     publ: TypedPublisher<M>,
     wakers: Vec<Waker>,
-    /// The topic's "published" event, which the supervisor watches with the topic's deadline
-    /// (none on `sim/ack`, which every service publishes).
-    published: Option<Waker>,
     /// Keep the producer's header (lockstep) or stamp seq and publish time here (real time).
     as_is: bool,
 }
@@ -116,9 +113,7 @@ impl<M: omav_messages::Message> Out<M> {
         for c in consumers(topic.name).into_iter().filter(|c| *c != me) {
             wakers.push(ports.waker(c)?);
         }
-        // A topic with several publishers (sim/ack, system/link) has no deadline of its own.
-        let published = if q.max_publishers > 1 { None } else { Some(ports.published_notifier(topic.name)?) };
-        Ok(Self { publ, wakers, published, as_is })
+        Ok(Self { publ, wakers, as_is })
     }
 
     pub fn send(&mut self, m: M) -> Result<(), RuntimeError> {
@@ -130,9 +125,6 @@ impl<M: omav_messages::Message> Out<M> {
         }
         for w in &self.wakers {
             w.wake()?;
-        }
-        if let Some(p) = &self.published {
-            p.wake()?;
         }
         Ok(())
     }

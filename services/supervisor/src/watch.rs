@@ -1,7 +1,7 @@
 //! The supervisor's watch in real time (`omav up`): it spawns the set, sees a child's death at
-//! once (a thread per child blocks in waitpid), watches every service's heartbeat and every
-//! topic's "published" event through iceoryx2 WaitSet deadlines (a stall is a heartbeat
-//! missing past the service's `stall_ms`; a deadline miss is a topic silent past its
+//! once (a thread per child blocks in waitpid), reads every service's heartbeat and every
+//! topic's samples at its tick ([`crate::poll`]: a stall is a heartbeat missing past the
+//! service's `stall_ms`; a deadline miss is a topic's gap or silence past its
 //! `deadline_ms`), restarts what fails per the manifest (with backoff, after cleaning the dead
 //! node's ports), injects scripted faults, and publishes `system/mode` and `system/health`.
 //!
@@ -10,16 +10,19 @@
 //! the flight controller's mode (on `sensors/imu`) raise it; NOMINAL returns only when every
 //! service runs again and the bridge flies nominally. [`Health`] is the pure part.
 
+use crate::poll::{Polled, Watch};
 use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
 use omav_kit::{Expect, Out, Service, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{fc, mode, safety, service_state, ActuatorsCommand, Header, LinkStatus, SensorsImu, SystemHealth, SystemMode, MAX_SERVICES};
-use omav_runtime::{monotonic_ns, watch_loop, LoopEnd, Ports, TypedSubscriber, Watch};
+use omav_runtime::{monotonic_ns, poll_loop, LoopEnd, Ports, TypedSubscriber};
 use std::process::Child;
 use std::sync::mpsc;
 
-/// The supervisor's housekeeping interval: fault schedule, exits, restarts, publishing.
-pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(1);
+/// The supervisor's tick: heartbeats and topics read, fault schedule, exits, restarts,
+/// publishing. Its only wake-up: 500 a second (a death is seen by its waitpid thread at once
+/// and acted on at the next tick).
+pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
 /// `system/mode` and `system/health` go out at least this often (ns), and `system/mode` at
 /// every change.
 pub const PUBLISH_PERIOD_NS: u64 = 100_000_000;
@@ -701,16 +704,20 @@ pub fn supervise(
     let p = Ports::new("omav-supervisor", namespace)?;
     let (tx, rx) = mpsc::channel::<Exit>();
     // The watch: every service's heartbeat with its stall deadline, then every topic that
-    // has a rate with its deadline (the supervisor's own topics aside).
-    let mut listeners = Vec::new();
+    // has a rate with its deadline (the supervisor's own topics aside), read at each tick.
+    let mut watched = Polled::new();
+    let now = monotonic_ns();
     for s in &m.service {
-        listeners.push((p.heartbeat_listener(&s.name)?, core::time::Duration::from_secs_f64(s.stall_ms * 1e-3)));
+        watched.heartbeat(&p, &s.name, (s.stall_ms * 1e6) as u64, now)?;
     }
     let mut topics = Vec::new();
     // (A topic several services publish, system/link, has no single publisher to blame.)
     let single = |name: &str| m.service.iter().filter(|s| s.publishes.iter().any(|p| p == name)).count() <= 1;
     for tp in m.topic.iter().filter(|tp| tp.rate_hz > 0.0 && !omav_kit::manifest::SUPERVISOR_PUBLISHES.contains(&tp.name.as_str()) && single(&tp.name)) {
-        listeners.push((p.published_listener(&tp.name)?, core::time::Duration::from_secs_f64(tp.deadline_ms * 1e-3)));
+        if !watched.topic(&p, &tp.name, (tp.deadline_ms * 1e6) as u64)? {
+            // The manifest's topics are checked against the code's before the set starts.
+            return Err(ServiceError::UnknownTopic(tp.name.clone()));
+        }
         let publisher = m.service.iter().position(|s| s.publishes.contains(&tp.name));
         topics.push(TopicWatch { name: tp.name.clone(), publisher, seen: false, missing: false, missing_since: 0, misses: 0 });
     }
@@ -740,9 +747,9 @@ pub fn supervise(
         seq: 0,
     };
     start_or_adopt(&mut w, spawn, adopt)?;
-    let end = watch_loop(&listeners, SUPERVISOR_INTERVAL, |events| {
+    let end = poll_loop(SUPERVISOR_INTERVAL, || {
         let now = monotonic_ns();
-        w.on_events(events, now);
+        w.on_events(watched.poll(now)?, now);
         w.inject_faults(now);
         w.on_exits(&rx, now);
         if w.plant_done || w.start_failed_at.is_some_and(|t| w.starts_settled() || now.saturating_sub(t) > START_FAIL_GRACE_NS) {

@@ -112,55 +112,19 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
     }
 }
 
-/// An event listener (a heartbeat or a topic's "published" event) for [`watch_loop`].
+/// An event listener (a service's heartbeat) that a poll reads with `try_wait`.
 pub type EventListener = Listener<ipc::Service>;
 
-/// What [`watch_loop`] saw in one wake-up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Watch {
-    /// Listener i was notified (its events were drained).
-    Seen(usize),
-    /// Listener i missed its deadline: no notification for that long.
-    Missed(usize),
-}
-
-/// The supervisor's loop: a WaitSet with each listener attached with its deadline
-/// (`attach_deadline`: iceoryx2 reports a listener silent past it) and an interval. `step`
-/// gets what happened in each wake-up (empty on the interval alone) and returns false to end.
-/// SIGINT and SIGTERM end it as in [`run_loop`].
-pub fn watch_loop<F: FnMut(&[Watch]) -> Result<bool, RuntimeError>>(listeners: &[(EventListener, core::time::Duration)], interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+/// The supervisor's loop: a WaitSet with an interval only, `step` at every tick (it returns
+/// false to end). Nothing else wakes it: what it watches (heartbeats, topics) it reads at its
+/// tick, so a set publishing thousands of samples a second costs it one wake-up per interval,
+/// not one per sample. SIGINT and SIGTERM end it as in [`run_loop`].
+pub fn poll_loop<F: FnMut() -> Result<bool, RuntimeError>>(interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(WaitSetError::from)?;
-    let mut guards = Vec::with_capacity(listeners.len());
-    for (l, d) in listeners {
-        guards.push(ws.attach_deadline(l, *d).map_err(WaitSetError::attach("deadline"))?);
-    }
     let _tick = ws.attach_interval(interval).map_err(WaitSetError::attach("interval"))?;
-    // Allocated once: at most a seen and a missed per listener per wake-up.
-    let mut seen: Vec<Watch> = Vec::with_capacity(2 * listeners.len() + 1);
-    let mut failure = None;
     loop {
-        seen.clear();
-        let r = ws
-            .wait_and_process_once(|id| {
-                for (i, g) in guards.iter().enumerate() {
-                    if id.has_event_from(g) {
-                        // Drain the events; a listener that cannot be read ends the loop.
-                        if let Err(e) = listeners[i].0.try_wait(|_| {}) {
-                            failure = Some(RuntimeError::Transfer { topic: "watch", source: e.into() });
-                            return CallbackProgression::Stop;
-                        }
-                        seen.push(Watch::Seen(i));
-                    } else if id.has_missed_deadline(g) {
-                        seen.push(Watch::Missed(i));
-                    }
-                }
-                CallbackProgression::Continue
-            })
-            .map_err(WaitSetError::from)?;
-        if let Some(e) = failure {
-            return Err(e);
-        }
-        if !step(&seen)? {
+        let r = ws.wait_and_process_once(|_| CallbackProgression::Continue).map_err(WaitSetError::from)?;
+        if !step()? {
             return Ok(LoopEnd::Done);
         }
         if let Some(end) = loop_end(r) {

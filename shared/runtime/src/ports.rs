@@ -156,17 +156,6 @@ impl Ports {
         self.event_service("alive", process, &HEALTH_QOS)?.listener_builder().create().map_err(RuntimeError::port("alive"))
     }
 
-    /// The notifier a topic's publisher signals on every sample (for deadline watching).
-    pub fn published_notifier(&self, topic: &str) -> Result<Waker, RuntimeError> {
-        Ok(Waker { inner: self.health_notifier("published", topic)? })
-    }
-
-    /// A listener on a topic's "published" event: attached to a WaitSet with the topic's
-    /// deadline, it tells a missed deadline (the supervisor's topic watch).
-    pub fn published_listener(&self, topic: &str) -> Result<Listener<ipc::Service>, RuntimeError> {
-        self.event_service("published", topic, &HEALTH_QOS)?.listener_builder().create().map_err(RuntimeError::port("published"))
-    }
-
     /// A notifier on another process's wake-up event.
     pub fn waker(&self, process: &str) -> Result<Waker, RuntimeError> {
         let n = self.wake_service(process)?.notifier_builder().create().map_err(RuntimeError::port("wake"))?;
