@@ -242,6 +242,26 @@ fn frame_with_z(chi: &V3) -> M3 {
     M3::from_columns(&[x, y, z])
 }
 
+/// The reference adaptation of eq. 34–36: the push to make along ζ (unit `zeta`, body) so
+/// that the push along the reference's own direction is `p_ref`'s magnitude, whatever the
+/// contact makes off ζ. The push measured off ζ (eq. 34: ζ̄ ∘ p̂, what the loop does not
+/// control: friction, the surface's reaction to a tilted push) is taken from the reference
+/// (eq. 35), and what remains along the reference's direction n̂ is what ζ must make, seen
+/// through the angle θ between ζ and n̂ (eq. 36, θ at most π/4 by eq. 31's choice of ζ):
+/// |f_ζ| = n̂ · (p_ref − p̂_ζ̄) / cos θ. On a frictionless surface tilted by θ the loop then
+/// settles with the normal push equal to |p_ref| (the measured part along ζ is N cos θ and the
+/// part off it N sin θ, so N cos θ = (|p_ref| − N sin² θ) / cos θ gives N = |p_ref|); on one
+/// whose friction holds the tool (the push all along ζ), with f_ζ = |p_ref| / cos θ and so
+/// again N = |p_ref|, where tracking p_ref's own ζ component alone gives |p_ref| cos² θ.
+pub fn adapt_reference(p_ref: &V3, push_hat: &V3, zeta: &V3) -> V3 {
+    let Some(n) = p_ref.try_normalize(1e-9) else { return V3::zeros() };
+    let off = push_hat - zeta * push_hat.dot(zeta); // eq. 34
+    let p_new = p_ref - off; // eq. 35
+    let c = n.dot(zeta);
+    let cos_t = c.abs().max(core::f64::consts::FRAC_1_SQRT_2);
+    zeta * (c.signum() * p_new.dot(&n) / cos_t) // eq. 36
+}
+
 /// The motion reference of a guarded approach along the push direction `n_w` (unit, world):
 /// the reference velocity along it capped at `speed`, and the position error along it capped
 /// at `speed` × `k_v / k_r`, where the position loop's pull balances its damping at `speed`.
@@ -377,12 +397,7 @@ impl HybridController {
             sp = z == chi_axis; // eq. 32–33
             sr = !sp;
             if self.gains.adapt_reference {
-                // eq. 34–36: remove the push measured off ζ, project the rest on ζ.
-                let zu = unit(z);
-                let off = push_hat - zu * push_hat.dot(&zu);
-                let p_new = p_ref - off;
-                let cos_t = (p_ref.normalize().dot(&zu)).abs().max(core::f64::consts::FRAC_1_SQRT_2);
-                p_ref = zu * (p_new.dot(&zu) / cos_t);
+                p_ref = adapt_reference(&p_ref, &push_hat, &unit(z));
             }
             let e = p_ref - push_hat; // eq. 26
                                       // The integral acts along ζ only: off ζ the error is a push the loop does not own
@@ -473,6 +488,65 @@ impl HybridController {
 mod tests {
     use super::*;
     use crate::motion::MotionGains;
+
+    /// The push the surface feels along its normal n̂ at the loop's fixed point: the push
+    /// measured along ζ equals the adapted reference's. `tangential` is the push's part
+    /// across n̂ (0 on a frictionless surface, whatever the friction holds otherwise).
+    fn settled_normal(p_ref: &V3, zeta: &V3, adapt: bool, friction_holds: bool) -> f64 {
+        let n = p_ref.normalize();
+        // Iteration on the normal push N: the contact's push for a given N is N n̂
+        // (frictionless) or all along ζ with N its normal part (friction holds the tool).
+        let mut normal = 1.0;
+        for _ in 0..200 {
+            let push = if friction_holds { zeta * (normal / n.dot(zeta)) } else { n * normal };
+            let target = if adapt { adapt_reference(p_ref, &push, zeta) } else { *p_ref };
+            // The loop drives the measured ζ push to the target's ζ part.
+            let along = target.dot(zeta);
+            let measured_per_normal = push.dot(zeta) / normal;
+            // Half a step at a time, as an integrator approaches it (the adapted loop's gain
+            // along ζ is 1 + tan² θ, twice at π/4: a full step would oscillate there).
+            normal += 0.5 * (along / measured_per_normal - normal);
+        }
+        normal
+    }
+
+    #[test]
+    fn the_adaptation_makes_the_normal_push_the_reference_on_tilted_surfaces() {
+        for deg in [0.0f64, 15.0, 30.0, 45.0] {
+            let th = deg.to_radians();
+            // The reference 3 N along a normal tilted by θ from ζ = x_B.
+            let p_ref = V3::new(th.cos(), th.sin(), 0.0) * 3.0;
+            let zeta = V3::x();
+            for friction_holds in [false, true] {
+                let n = settled_normal(&p_ref, &zeta, true, friction_holds);
+                assert!((n - 3.0).abs() < 1e-6, "{deg} deg, friction {friction_holds}: normal {n}");
+            }
+            // Without it, a surface whose friction holds the tool gets |p| cos² θ.
+            let bare = settled_normal(&p_ref, &zeta, false, true);
+            assert!((bare - 3.0 * th.cos().powi(2)).abs() < 1e-6, "{deg} deg: {bare}");
+        }
+    }
+
+    #[test]
+    fn the_adaptation_takes_the_push_measured_off_zeta_from_the_reference() {
+        let zeta = V3::z();
+        let p_ref = V3::new(0.0, 0.0, 4.0);
+        // Along ζ already: the measured push off ζ (2 N of friction along x) does not change
+        // what ζ must make when the reference has no x part (n̂ · off = 0) ...
+        assert!((adapt_reference(&p_ref, &V3::new(2.0, 0.0, 4.0), &zeta) - p_ref).norm() < 1e-12);
+        // ... but it does when the reference leans into it: n̂ · off enters (eq. 35).
+        let p_ref = V3::new(1.0, 0.0, 3.0);
+        let a = adapt_reference(&p_ref, &V3::new(2.0, 0.0, 3.0), &zeta);
+        let n = p_ref.normalize();
+        let want = (p_ref - V3::new(2.0, 0.0, 0.0)).dot(&n) / n.z;
+        assert!((a - V3::z() * want).norm() < 1e-12, "{a:?} against {want}");
+        // Pushing along −ζ keeps the sign; a zero reference stays zero.
+        assert!(adapt_reference(&V3::new(0.0, 0.0, -3.0), &V3::new(0.0, 0.0, -3.0), &zeta).z < 0.0);
+        assert_eq!(adapt_reference(&V3::zeros(), &V3::new(1.0, 0.0, 0.0), &zeta), V3::zeros());
+        // θ is capped at π/4 (eq. 36): a reference further off ζ is not amplified past √2.
+        let far = adapt_reference(&V3::new(3.0, 0.0, 1.0), &V3::zeros(), &zeta);
+        assert!(far.z <= V3::new(3.0, 0.0, 1.0).norm() * core::f64::consts::SQRT_2 + 1e-12);
+    }
 
     fn setup() -> (HybridController, RigidState, MotionReference, NominalModel) {
         let c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
