@@ -181,3 +181,32 @@ fn consecutive_workpieces_meets_the_acceptance_over_seeds() {
         assert_eq!(r.collisions, 0, "seed {seed}");
     }
 }
+
+/// Eq. 34–36 on walls tilted 15°, 30° and 45° from the tool axis, with the plant's Coulomb
+/// friction (μ = 0.3: it holds the tip at 15°, not at 30° and 45°): the true normal push
+/// within 5 % of the 5 N reference over its steady window. Without the adaptation the loop
+/// tracks the reference's part along ζ only and the 45° wall gets more than 5 % off.
+#[test]
+fn the_reference_adaptation_holds_the_normal_force_on_tilted_walls() {
+    for deg in [15, 30, 45] {
+        let res = scenario(&format!("tilted_{deg}.toml"));
+        assert!(res.controller.force.adapt_reference);
+        let mut bare = res.clone();
+        bare.controller.force.adapt_reference = false;
+        let (mut with, mut without) = (0.0f64, 0.0f64);
+        for seed in 1..=2 {
+            let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
+            assert_eq!((r.collisions, r.contact_losses), (0, 0), "{deg} deg, seed {seed}");
+            let l = &r.force_levels[0];
+            assert!(l.mean_relative_error <= 0.05, "{deg} deg, seed {seed}: {l:?}");
+            with = with.max(l.mean_relative_error);
+            let b = omav_experiment::run(&bare, seed, &mut NoSink).unwrap();
+            without = without.max(b.force_levels[0].mean_relative_error);
+        }
+        eprintln!("{deg} deg: largest normal-force error {:.2} % with the adaptation, {:.2} % without", with * 100.0, without * 100.0);
+        assert!(without > with, "{deg} deg: the adaptation is what holds it ({with} vs {without})");
+        if deg == 45 {
+            assert!(without > 0.05, "45 deg without the adaptation: {without}");
+        }
+    }
+}

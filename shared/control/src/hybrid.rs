@@ -211,7 +211,17 @@ pub struct HybridController {
     /// Since a contact was lost under a commanded force: for how long (s) and where the
     /// body was (world). The loop holds its axis through the bounce ([`ForceGains::reacquire_s`]).
     bounce: Option<(f64, V3)>,
+    /// The guarded approach's allowed position error along the push (m): it grows while the
+    /// body moves toward the surface slower than the approach speed (a blocked tool), so that
+    /// the motion loop's push reaches the contact threshold ([`APPROACH_PUSH_FACTOR`]).
+    approach_e_m: f64,
 }
+
+/// A guarded approach blocked by a surface pushes at most this many times
+/// [`ForceGains::contact_on_n`] (through the motion loop's position error): enough for the
+/// contact to be declared on a slow touch that brings no impact with it (a tilted surface, a
+/// soft one), and no more while it is not.
+pub const APPROACH_PUSH_FACTOR: f64 = 2.0;
 
 /// The body axis of a unit vector's largest component.
 fn dominant_axis(v: &V3) -> Axis {
@@ -264,12 +274,12 @@ pub fn adapt_reference(p_ref: &V3, push_hat: &V3, zeta: &V3) -> V3 {
 
 /// The motion reference of a guarded approach along the push direction `n_w` (unit, world):
 /// the reference velocity along it capped at `speed`, and the position error along it capped
-/// at `speed` × `k_v / k_r`, where the position loop's pull balances its damping at `speed`.
-/// Across the push direction the reference is left as it is.
-fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, kv_over_kr: f64) -> MotionReference {
+/// at `e_max` (from `speed` × `k_v / k_r`, where the position loop's pull balances its
+/// damping at `speed`, up while the tool is blocked). Across the push direction the reference
+/// is left as it is.
+fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, e_max: f64) -> MotionReference {
     let mut g = *r;
     let e_n = (r.position_w - x.position_w).dot(n_w);
-    let e_max = speed * kv_over_kr;
     if e_n > e_max {
         g.position_w -= n_w * (e_n - e_max);
     }
@@ -286,7 +296,7 @@ fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, k
 
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None }
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None, approach_e_m: 0.0 }
     }
 
     /// Forgets what was integrated (both loops) and ramps the force reference up from zero
@@ -440,9 +450,20 @@ impl HybridController {
         // beyond the surface, and an integrator would ram the tool into it).
         let guarded;
         let r = if commanded && !active && self.gains.approach_speed_mps > 0.0 {
-            guarded = guarded_approach(r, x, &(x.q_wb * self.push_ref.normalize()), self.gains.approach_speed_mps, self.motion.gains.k_v / self.motion.gains.k_r.max(1e-9));
+            let n_w = x.q_wb * self.push_ref.normalize();
+            let (v, k) = (self.gains.approach_speed_mps, &self.motion.gains);
+            // The error that balances the damping at the approach speed, and the most the
+            // approach may push with when blocked; between them, the error grows by what the
+            // body falls short of the approach speed (a reference that keeps advancing at
+            // that speed into a surface the tool cannot pass).
+            let e_min = v * k.k_v / k.k_r.max(1e-9);
+            let e_cap = (APPROACH_PUSH_FACTOR * self.gains.contact_on_n / (m.mass_kg * k.k_r.max(1e-9))).max(e_min);
+            let v_n = x.velocity_w.dot(&n_w).max(0.0);
+            self.approach_e_m = (self.approach_e_m.max(e_min) + (v - v_n) * dt).clamp(e_min, e_cap);
+            guarded = guarded_approach(r, x, &n_w, v, self.approach_e_m);
             &guarded
         } else {
+            self.approach_e_m = 0.0;
             r
         };
         let mo = self.motion.step(dt, x, r, m, integrate_motion && !commanded);
@@ -695,14 +716,34 @@ mod tests {
         // The reference lies 5 cm behind the wall and runs at 0.2 m/s toward it.
         r.position_w.x += 0.05;
         r.velocity_w.x = 0.2;
-        let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
+        let dt = 0.005;
+        let o = c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
         assert_eq!(o.phase, Phase::Approach);
         // The position loop's pull along the push is what the capped error and speed give:
-        // k_r e_max + k_v v_max = 2 k_v v_max, times the mass.
-        let g = &c.motion.gains;
+        // k_r e_max + k_v v_max, times the mass, with e_max = v_max k_v / k_r and what one
+        // step of a body standing still (blocked) added to it (v_max dt).
+        let g = c.motion.gains.clone();
         let v = c.gains.approach_speed_mps;
-        let expect = m.mass_kg * (g.k_r * v * g.k_v / g.k_r + g.k_v * v);
+        let expect = m.mass_kg * (g.k_r * (v * g.k_v / g.k_r + v * dt) + g.k_v * v);
         assert!((o.w_m[0] - expect).abs() < 1e-9, "{} vs {expect}", o.w_m[0]);
+        // Blocked (the body does not move), the pull grows until it is twice the contact
+        // threshold, and no further: a touch that brings no impact is still declared.
+        let mut last = o.w_m[0];
+        for _ in 0..2000 {
+            let o = c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
+            assert!(o.w_m[0] >= last - 1e-12);
+            last = o.w_m[0];
+        }
+        let most = APPROACH_PUSH_FACTOR * c.gains.contact_on_n + m.mass_kg * g.k_v * v;
+        assert!((last - most).abs() < 1e-9, "{last} vs {most}");
+        // Moving at the approach speed, the error does not grow.
+        let (mut c2, mut x2, _, _) = setup();
+        x2.velocity_w.x = v;
+        let a = c2.step(dt, &x2, &r, &wall(), &free, &m, &tip, false).w_m[0];
+        let b = c2.step(dt, &x2, &r, &wall(), &free, &m, &tip, false).w_m[0];
+        assert!((a - b).abs() < 1e-9, "{a} {b}");
+        let expect = m.mass_kg * g.k_v * v; // k_r e_min + k_v (v_max − v), e_min = v k_v / k_r
+        assert!((a - expect).abs() < 1e-9, "{a} vs {expect}");
         // Without the guard the whole error pulls.
         c.gains.approach_speed_mps = 0.0;
         let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
