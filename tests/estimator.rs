@@ -94,17 +94,35 @@ fn a_constant_contact_force_is_estimated_and_barely_moves_the_disturbance() {
     }
 }
 
+/// The figures of eval.rs (settle = stays within 10 % of the step; noise = spread of the
+/// error; leak over the whole first-contact window and the contact steps), on the harder
+/// definitions, with margins over what 10 seeds gave (settle 0.025–0.032 s, rise
+/// 0.052–0.057 s, noise 0.085–0.099 N, leak 0.052–0.064; docs/estimation.md).
 #[test]
 fn estimator_bench_meets_the_settle_and_noise_figures_over_seeds() {
     let res = scenario("estimator_steps.toml");
     for seed in 1..=3 {
         let r = run(&res, seed, &mut NoSink).unwrap();
         let e = r.estimation.unwrap();
-        assert!(e.ekf.settle_s <= 0.15, "seed {seed}: {:?}", e.ekf);
+        assert!(e.ekf.settle_s <= 0.06 && e.ekf.rise_s <= 0.08, "seed {seed}: {:?}", e.ekf);
+        assert!(e.ekf.noise_std <= 0.12, "seed {seed}: {:?}", e.ekf);
+        assert!(e.ekf.leak_ratio <= 0.08, "seed {seed}: {:?}", e.ekf);
         assert_eq!(r.collisions, 0);
-        // The momentum observer at the default gain is slower or noisier than the EKF.
-        let m = e.momentum[0].1;
-        assert!(m.noise_std > e.ekf.noise_std, "seed {seed}: {m:?} vs {:?}", e.ekf);
+        // The momentum observer at the published gain, on the EKF's own velocity (its best
+        // input), is slower to rise and noisier than the EKF.
+        let (o, m) = e.momentum[0];
+        assert_eq!(o.velocity, omav_estimation::VelocitySource::Ekf);
+        assert!(m.noise_std > 3.0 * e.ekf.noise_std && m.rise_s > e.ekf.rise_s, "seed {seed}: {m:?} vs {:?}", e.ekf);
+        // The same gain on the differentiated mocap velocity (the paper's input) is noisier:
+        // the better input is what the comparison gives it.
+        let (om, mm) = *e.momentum.last().unwrap();
+        assert_eq!((om.velocity, om.gain_per_s), (omav_estimation::VelocitySource::Mocap, o.gain_per_s));
+        assert!(mm.noise_std > 1.2 * m.noise_std, "seed {seed}: mocap-fed {mm:?} vs EKF-fed {m:?}");
+        // The EKF on the paper's measurement set, on the same data: as fast to rise as the
+        // published observer, several times noisier than the default filter.
+        let (file, p, _) = e.compare_ekf.as_ref().expect("compare_ekf");
+        assert_eq!(file, "ekf_paper.toml");
+        assert!(p.noise_std > 3.0 * e.ekf.noise_std && p.rise_s < 0.2, "seed {seed}: {p:?}");
     }
 }
 
@@ -132,9 +150,13 @@ fn on_the_consecutive_workpieces_path_the_ekf_beats_both_observer_tunings() {
     let res = omav_tests::scenario("observer_comparison.toml");
     let r = omav_experiment::run(&res, 1, &mut omav_experiment::NoSink).unwrap();
     let e = r.estimation.as_ref().expect("evaluation figures");
+    // Both observers read the EKF's velocity (their best input). Neither settles inside the
+    // 10 % band within the window (the published one for its noise, the slow one for its
+    // lag), so the speed is compared on the rise time.
     let (fast, slow) = (&e.momentum[0].1, &e.momentum[1].1);
-    assert!(e.ekf.settle_s < 0.5 * fast.settle_s, "{} vs {}", e.ekf.settle_s, fast.settle_s);
+    assert!(e.ekf.settle_s < 0.1 && fast.settle_s > 1.0 && slow.settle_s > 1.0, "{:?} {fast:?} {slow:?}", e.ekf);
+    assert!(e.ekf.rise_s < 0.5 * fast.rise_s, "{} vs {}", e.ekf.rise_s, fast.rise_s);
     assert!(e.ekf.noise_std < 0.3 * fast.noise_std, "{} vs {}", e.ekf.noise_std, fast.noise_std);
-    assert!(e.ekf.settle_s < 0.1 * slow.settle_s, "{} vs {}", e.ekf.settle_s, slow.settle_s);
-    assert!(e.ekf.noise_std < 1.5 * slow.noise_std, "{} vs {}", e.ekf.noise_std, slow.noise_std);
+    assert!(e.ekf.rise_s < 0.05 * slow.rise_s, "{} vs {}", e.ekf.rise_s, slow.rise_s);
+    assert!(e.ekf.noise_std < 1.6 * slow.noise_std, "{} vs {}", e.ekf.noise_std, slow.noise_std);
 }

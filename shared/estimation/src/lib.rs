@@ -12,7 +12,7 @@ pub mod service;
 
 pub use ekf::{Ekf, EkfModel, EkfNoise, State};
 pub use momentum::MomentumObserver;
-pub use service::{Estimator, Meas};
+pub use service::{Estimator, Meas, ObserverSpec};
 
 use omav_models::params::{positive, within, Check, KeyError};
 use serde::Deserialize;
@@ -48,6 +48,31 @@ pub struct FtCompParams {
 pub struct MomentumParams {
     /// The published observer's gain K_I (1/s), the same on all six axes.
     pub gain_per_s: f64,
+    /// The velocity and body rate the observer's momentum is taken from.
+    pub velocity: VelocitySource,
+}
+
+/// Where a momentum observer reads the vehicle's velocity and body rate from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum VelocitySource {
+    /// The EKF's own velocity and body rate: the best the vehicle has (the filter fuses
+    /// mocap, gyro and accelerometer), so a comparison of the two estimators is not one of
+    /// their inputs.
+    Ekf,
+    /// The mocap driver's differentiated velocity and the raw gyro: what the paper fed its
+    /// observer (§5.5).
+    Mocap,
+}
+
+impl VelocitySource {
+    /// The name the parameter files and the JSON use.
+    pub fn name(self) -> &'static str {
+        match self {
+            VelocitySource::Ekf => "ekf",
+            VelocitySource::Mocap => "mocap",
+        }
+    }
 }
 
 impl Check for EstimationParams {

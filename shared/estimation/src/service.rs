@@ -6,6 +6,7 @@
 use crate::ekf::{Ekf, EkfModel, EkfNoise, UpdateRejection, N};
 use crate::ft_comp::FtCompensator;
 use crate::momentum::MomentumObserver;
+use crate::VelocitySource;
 use omav_messages::{EstimateState, Header, SensorsFt, SensorsImu, SensorsMocap, Validate};
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 use omav_models::Wrench;
@@ -16,6 +17,15 @@ use omav_models::Wrench;
 pub const PENDING: usize = 64;
 /// Momentum observers run side by side (the default gain and a sweep).
 pub const MAX_OBSERVERS: usize = 8;
+
+/// One momentum observer run beside the EKF: its gain and where it reads the velocity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObserverSpec {
+    /// K_I (1/s), the same on all six axes.
+    pub gain_per_s: f64,
+    pub velocity: VelocitySource,
+}
+
 /// Thrust calibration runs only while |f̂_i| (N), |v̂| (m/s) and |ω̂| (rad/s) stay below these.
 pub const CAL_MAX_FORCE_N: f64 = 0.5;
 pub const CAL_MAX_SPEED_MPS: f64 = 0.1;
@@ -94,6 +104,8 @@ pub struct Estimator {
     noise: EkfNoise,
     pub comp: FtCompensator,
     pub observers: [Option<MomentumObserver>; MAX_OBSERVERS],
+    /// Where each observer reads its velocity from.
+    observer_velocity: [VelocitySource; MAX_OBSERVERS],
     pending: [Option<Meas>; PENDING],
     /// The input the models use (the command through the nominal lag) and the command.
     u: Wrench,
@@ -120,12 +132,15 @@ pub struct Estimator {
 }
 
 impl Estimator {
-    /// `gains` are the momentum observers' gains (1/s): the first is the one published.
+    /// `observers` are the momentum observers run beside the EKF (at most
+    /// [`MAX_OBSERVERS`]): the first is the one published.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, thrust_calibration_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, gains: &[f64]) -> Self {
+    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, thrust_calibration_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, observers_spec: &[ObserverSpec]) -> Self {
         let mut observers: [Option<MomentumObserver>; MAX_OBSERVERS] = Default::default();
-        for (o, g) in observers.iter_mut().zip(gains.iter()) {
-            *o = Some(MomentumObserver::new(*g, model.mass_kg, model.inertia, model.cog_b));
+        let mut observer_velocity = [VelocitySource::Ekf; MAX_OBSERVERS];
+        for ((o, v), spec) in observers.iter_mut().zip(observer_velocity.iter_mut()).zip(observers_spec.iter()) {
+            *o = Some(MomentumObserver::new(spec.gain_per_s, model.mass_kg, model.inertia, model.cog_b));
+            *v = spec.velocity;
         }
         Self {
             ekf: None,
@@ -133,6 +148,7 @@ impl Estimator {
             model,
             noise,
             observers,
+            observer_velocity,
             pending: [None; PENDING],
             u: Wrench::zeros(),
             u_cmd: Wrench::zeros(),
@@ -382,9 +398,13 @@ impl Estimator {
             // The FT torque is about the sensor: move it to the COG.
             let tau_i = V3::new(z[3], z[4], z[5]) + (self.model.ft_pos_b - self.model.cog_b).cross(&f_i);
             let q = quat_from_wxyz(&mc.q_wb);
-            let v = v3(&mc.velocity_w_mps);
-            for o in self.observers.iter_mut().flatten() {
-                o.step(dt, &v, &self.gyro_b, &q, &u, &f_i, &tau_i);
+            let mocap = (v3(&mc.velocity_w_mps), self.gyro_b, q);
+            // Before the filter is initialised, an observer on its velocity waits (its
+            // momentum's start is taken at its first step).
+            let filtered = self.ekf.as_ref().map(|e| (e.x.v, e.x.w, e.x.q));
+            for (o, src) in self.observers.iter_mut().zip(self.observer_velocity.iter()) {
+                let (Some(o), Some((v, w, q))) = (o, if *src == VelocitySource::Mocap { Some(mocap) } else { filtered }) else { continue };
+                o.step(dt, &v, &w, &q, &u, &f_i, &tau_i);
             }
         }
 

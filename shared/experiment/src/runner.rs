@@ -8,7 +8,7 @@ use crate::flight;
 use crate::scenario::Resolved;
 use omav_drivers::{FtDriver, ImuDriver, MocapDriver};
 use omav_estimation::ekf::State as EkfState;
-use omav_estimation::{EkfModel, Meas};
+use omav_estimation::{EkfModel, Meas, ObserverSpec};
 use omav_flight::SLIDE_SPEED_MPS;
 use omav_log::{LogError, McapLog};
 use omav_messages::topics as t;
@@ -122,28 +122,31 @@ impl ForceLevel {
 pub struct EstimationReport {
     pub ekf: eval::Figures,
     pub ekf_torque_settle_s: f64,
-    /// Noise (same definition) of the model-equivalent true f_d: what any estimator of the
-    /// model's f_d must follow, the floor for `ekf.noise_std`.
+    /// The spread of the model-equivalent true f_d itself over the quiet window (the noise
+    /// figure's definition against zero): how much real variation an estimate must follow
+    /// there, which the error's noise does not count.
     pub truth_equivalent_noise_std_n: f64,
-    /// The leak measured on the estimation error against the model-equivalent truth: the
-    /// part of the response that the filter gets wrong, without the thrust-mismatch share a
-    /// contact step really adds to the unmodelled force.
-    pub contact_leak_ratio_vs_model_truth: f64,
     /// Mean NEES of the 21-dimensional error state (consistent: ≈ 21), after the warm-up.
     pub nees_mean: f64,
     /// Mean normalised innovation squared per degree of freedom (consistent: ≈ 1).
     pub nis_mean: f64,
     pub ekf_rejected: u64,
-    /// The published observer (default gain) first, then the sweep, each (gain, figures).
-    pub momentum: Vec<(f64, eval::Figures)>,
+    /// The published observer (default gain) first, then the sweep, then those on the mocap
+    /// velocity, each (its gain and input, figures).
+    pub momentum: Vec<(ObserverSpec, eval::Figures)>,
     pub momentum_torque_settle_s: f64,
+    /// `[estimator] compare_ekf`: the second filter's parameter file, its figures and its
+    /// torque settle time, on the same data, out of the loop.
+    pub compare_ekf: Option<(String, eval::Figures, f64)>,
 }
 
 fn figures_json(f: &eval::Figures) -> serde_json::Value {
     serde_json::json!({
         "disturbance_settle_s": f.settle_s,
+        "disturbance_rise_s": f.rise_s,
         "disturbance_noise_std_n": f.noise_std,
         "contact_leak_ratio": f.leak_ratio,
+        "contact_leak_ratio_physical": f.leak_ratio_physical,
     })
 }
 
@@ -207,24 +210,28 @@ impl Report {
             ekf["nis_mean"] = e.nis_mean.into();
             ekf["rejected"] = e.ekf_rejected.into();
             ekf["truth_equivalent_noise_std_n"] = e.truth_equivalent_noise_std_n.into();
-            ekf["contact_leak_ratio_vs_model_truth"] = e.contact_leak_ratio_vs_model_truth.into();
+            // The key from before every figure was taken against the model-equivalent truth:
+            // now the same as `contact_leak_ratio`.
+            ekf["contact_leak_ratio_vs_model_truth"] = e.ekf.leak_ratio.into();
             v["ekf"] = ekf;
-            if let Some((g, f)) = e.momentum.first() {
+            if let Some((file, f, ts)) = &e.compare_ekf {
+                let mut c = figures_json(f);
+                c["params"] = file.as_str().into();
+                c["disturbance_torque_settle_s"] = (*ts).into();
+                v["compare_ekf"] = c;
+            }
+            let observer = |(o, f): &(ObserverSpec, eval::Figures)| {
                 let mut m = figures_json(f);
-                m["gain_per_s"] = (*g).into();
+                m["gain_per_s"] = o.gain_per_s.into();
+                m["velocity"] = o.velocity.name().into();
+                m
+            };
+            if let Some(first) = e.momentum.first() {
+                let mut m = observer(first);
                 m["disturbance_torque_settle_s"] = e.momentum_torque_settle_s.into();
                 v["momentum"] = m;
             }
-            let sweep: Vec<serde_json::Value> = e
-                .momentum
-                .iter()
-                .skip(1)
-                .map(|(g, f)| {
-                    let mut m = figures_json(f);
-                    m["gain_per_s"] = (*g).into();
-                    m
-                })
-                .collect();
+            let sweep: Vec<serde_json::Value> = e.momentum.iter().skip(1).map(observer).collect();
             v["momentum_sweep"] = sweep.into();
         }
         v
@@ -297,9 +304,13 @@ struct Series {
     obs_f: Vec<Vec<V3>>,
     obs_t: Vec<Vec<V3>>,
     contact_w: Vec<V3>,
-    /// The model-equivalent true f_d (see [`equivalent_truth`]), and the physical one.
+    /// The model-equivalent true f_d and τ_d (see [`equivalent_truth`]), and the physical f_d.
     eq_fd: Vec<V3>,
+    eq_td: Vec<V3>,
     phys_fd: Vec<V3>,
+    /// The filter run beside (`[estimator] compare_ekf`): f_d, τ_d.
+    cmp_f: Vec<V3>,
+    cmp_t: Vec<V3>,
 }
 
 /// The model-equivalent truth of the EKF's state: f_d and τ_d are, by the filter's model,
@@ -325,7 +336,8 @@ pub struct StepView<'a> {
     pub time_s: f64,
     pub truth: &'a SimTruth,
     pub ekf: Option<&'a omav_estimation::Ekf>,
-    /// The model-equivalent truth of the EKF's state (after [`NEES_WARMUP_S`]).
+    /// The model-equivalent truth of the EKF's state (after [`NEES_WARMUP_S`], and from the
+    /// filter's start in a run with an `[evaluation]`).
     pub equivalent_truth: Option<EkfState>,
 }
 
@@ -567,6 +579,9 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let arm = Arm::new(&res.arm);
     let mut traj = flight::TrajectoryCore::new(res);
     let mut ekf = flight::EkfCore::new(res);
+    // The filter compared with the flying one (§5.5): the same measurements, arm states and
+    // commands, out of the loop.
+    let mut cmp_ekf = res.compare_estimation.as_ref().map(|p| flight::EkfCore::with_params(res, p));
     let mut ctrl = flight::ControllerCore::new(res);
     let mut bridge = flight::BridgeCore::new(res);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());
@@ -578,7 +593,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let period = control_period(res);
     let n_ticks = n_ticks(res);
     let n_ctrl = (n_ticks / period + 1) as usize;
-    let gains: Vec<f64> = std::iter::once(res.estimation.momentum.gain_per_s).chain(sc.estimator.momentum_sweep_per_s.iter().copied()).collect();
+    let observers = flight::observers(res);
 
     let evaluate = sc.evaluation.is_some();
     let cap = if evaluate { n_ctrl } else { 0 };
@@ -586,11 +601,14 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         t: Vec::with_capacity(cap),
         ekf_f: Vec::with_capacity(cap),
         ekf_t: Vec::with_capacity(cap),
-        obs_f: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
-        obs_t: gains.iter().map(|_| Vec::with_capacity(cap)).collect(),
+        obs_f: observers.iter().map(|_| Vec::with_capacity(cap)).collect(),
+        obs_t: observers.iter().map(|_| Vec::with_capacity(cap)).collect(),
         contact_w: Vec::with_capacity(cap),
         eq_fd: Vec::with_capacity(cap),
+        eq_td: Vec::with_capacity(cap),
         phys_fd: Vec::with_capacity(cap),
+        cmp_f: Vec::with_capacity(if cmp_ekf.is_some() { cap } else { 0 }),
+        cmp_t: Vec::with_capacity(if cmp_ekf.is_some() { cap } else { 0 }),
     };
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
     let mut mode_sent = false;
@@ -610,6 +628,9 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                         Ok(s) => {
                             sink.put(&$s_topic, &s)?;
                             ekf.push($wrap(s));
+                            if let Some(c) = &mut cmp_ekf {
+                                c.push($wrap(s));
+                            }
                         }
                         Err(_) => driver_rejections += 1,
                     }
@@ -638,6 +659,10 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 last_estimate = Some(*e);
             }
             ekf.on_joint_state(&js);
+            if let Some(c) = &mut cmp_ekf {
+                c.step(now);
+                c.on_joint_state(&js);
+            }
             let (spm, _) = traj.step(time, now);
             sink.put(&t::REFERENCE_SETPOINT, &spm)?;
             if !matches!(arm.kind, omav_models::ArmKind::Stick(_)) {
@@ -648,21 +673,27 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
 
             // NEES against the model-equivalent truth, for the input of the period just
             // predicted, before the new command replaces it.
+            // Also always in an evaluated run: the estimator figures are taken against it.
             let mut eq_now = None;
-            if let (Some(e), true) = (&ekf.est.ekf, consistency && time >= NEES_WARMUP_S) {
+            if let (Some(e), true) = (&ekf.est.ekf, evaluate || (consistency && time >= NEES_WARMUP_S)) {
                 let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &ekf.est.input(), &ekf.model);
                 eq_now = Some(tr);
-                let err = tr.minus(&e.x);
-                if let Some(ch) = e.p.cholesky() {
-                    let nees = err.dot(&ch.solve(&err));
-                    if nees.is_finite() {
-                        nees_sum += nees;
-                        nees_n += 1;
+                if consistency && time >= NEES_WARMUP_S {
+                    let err = tr.minus(&e.x);
+                    if let Some(ch) = e.p.cholesky() {
+                        let nees = err.dot(&ch.solve(&err));
+                        if nees.is_finite() {
+                            nees_sum += nees;
+                            nees_n += 1;
+                        }
                     }
                 }
             }
             observe(&StepView { time_s: time, truth: &truth, ekf: ekf.est.ekf.as_ref(), equivalent_truth: eq_now });
             ekf.on_wrench(&cw);
+            if let Some(c) = &mut cmp_ekf {
+                c.on_wrench(&cw);
+            }
             sink.put(&t::CONTROL_WRENCH, &cw)?;
 
             let b = bridge.step(time, now, &cw);
@@ -686,7 +717,13 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                 }
                 series.contact_w.push(quat_from_wxyz(&truth.q_wb) * v3(&truth.contact_force_b_n));
                 series.eq_fd.push(eq_now.map(|e| e.f_d).unwrap_or_default());
+                series.eq_td.push(eq_now.map(|e| e.tau_d).unwrap_or_default());
                 series.phys_fd.push(v3(&truth.disturbance_force_w_n));
+                if let Some(c) = &cmp_ekf {
+                    let (f, t) = c.est.ekf.as_ref().map(|e| (e.x.f_d, e.x.tau_d)).unwrap_or_default();
+                    series.cmp_f.push(f);
+                    series.cmp_t.push(t);
+                }
             }
         }
         plant.advance();
@@ -700,23 +737,23 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     if let Some(ev) = &sc.evaluation {
         let (fsteps, tsteps) = virtual_steps(res);
         let stats = ekf.est.ekf.as_ref().map(|e| e.stats).unwrap_or_default();
+        let (tt, c) = (&series.t, &series.contact_w);
         let mut er = EstimationReport {
-            ekf: eval::figures(&series.t, &series.ekf_f, &series.contact_w, &fsteps, ev),
-            ekf_torque_settle_s: eval::settle(&series.t, &series.ekf_t, &tsteps, ev),
+            ekf: eval::figures(tt, &series.ekf_f, &series.eq_fd, &series.phys_fd, c, &fsteps, ev),
+            ekf_torque_settle_s: eval::settle(tt, &series.ekf_t, &series.eq_td, &tsteps, ev),
             nees_mean: if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN },
             nis_mean: if stats.updates > 0 { stats.nis_per_dof_sum / stats.updates as f64 } else { f64::NAN },
             ekf_rejected: stats.rejected(),
-            truth_equivalent_noise_std_n: eval::noise_std(&series.t, &series.eq_fd, ev),
-            contact_leak_ratio_vs_model_truth: {
-                let err: Vec<V3> = series.ekf_f.iter().zip(&series.eq_fd).map(|(a, b)| a - b).collect();
-                eval::leak_ratio(&series.t, &err, &series.contact_w, ev)
-            },
+            truth_equivalent_noise_std_n: eval::noise_std(tt, &series.eq_fd, &vec![V3::zeros(); tt.len()], ev),
             ..Default::default()
         };
-        for (i, g) in gains.iter().enumerate() {
-            er.momentum.push((*g, eval::figures(&series.t, &series.obs_f[i], &series.contact_w, &fsteps, ev)));
+        for (i, o) in observers.iter().enumerate() {
+            er.momentum.push((*o, eval::figures(tt, &series.obs_f[i], &series.eq_fd, &series.phys_fd, c, &fsteps, ev)));
         }
-        er.momentum_torque_settle_s = eval::settle(&series.t, &series.obs_t[0], &tsteps, ev);
+        er.momentum_torque_settle_s = eval::settle(tt, &series.obs_t[0], &series.eq_td, &tsteps, ev);
+        if let (Some(file), false) = (&sc.estimator.compare_ekf, series.cmp_f.is_empty()) {
+            er.compare_ekf = Some((file.clone(), eval::figures(tt, &series.cmp_f, &series.eq_fd, &series.phys_fd, c, &fsteps, ev), eval::settle(tt, &series.cmp_t, &series.eq_td, &tsteps, ev)));
+        }
         rep.estimation = Some(er);
     }
     Ok(rep)

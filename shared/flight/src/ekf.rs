@@ -2,7 +2,7 @@
 
 use crate::arm::{start_joints, ArmModel};
 use crate::scenario::Resolved;
-use omav_estimation::{EkfModel, Estimator, Meas};
+use omav_estimation::{EkfModel, EstimationParams, Estimator, Meas, ObserverSpec, VelocitySource};
 use omav_messages::*;
 use omav_models::Wrench;
 
@@ -14,15 +14,28 @@ pub struct EkfCore {
     pub model: EkfModel,
 }
 
+/// The momentum observers a scenario runs: the published one first, then the sweep on the
+/// same velocity, then those on the mocap velocity.
+pub fn observers(res: &Resolved) -> Vec<ObserverSpec> {
+    let m = &res.estimation.momentum;
+    let o = &res.scenario.estimator;
+    let same = std::iter::once(m.gain_per_s).chain(o.momentum_sweep_per_s.iter().copied()).map(|g| ObserverSpec { gain_per_s: g, velocity: m.velocity });
+    same.chain(o.momentum_mocap_per_s.iter().map(|&g| ObserverSpec { gain_per_s: g, velocity: VelocitySource::Mocap })).collect()
+}
+
 impl EkfCore {
     pub fn new(res: &Resolved) -> Self {
+        Self::with_params(res, &res.estimation)
+    }
+
+    /// The core with other estimation parameters than the scenario's (a filter run beside
+    /// the flying one, `[estimator] compare_ekf`), on the same vehicle and observers.
+    pub fn with_params(res: &Resolved, p: &EstimationParams) -> Self {
         let arm = ArmModel::new(res, &start_joints(res));
         let mp = arm.mass();
         let model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm.cfg.tip_b, ft_pos_b: arm.arm.ft_pos_b };
-        let mut gains = vec![res.estimation.momentum.gain_per_s];
-        gains.extend_from_slice(&res.scenario.estimator.momentum_sweep_per_s);
-        let tare = (res.estimation.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-        let est = Estimator::new(model, res.estimation.ekf.clone(), res.estimation.input.lag_s, res.estimation.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, &gains);
+        let tare = (p.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
+        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, &observers(res));
         Self { est, arm, model }
     }
 

@@ -101,9 +101,18 @@ pub const MAX_VIRTUAL: usize = 16;
 #[derive(Debug, Clone, PartialEq, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct EstimatorOptions {
-    /// Extra momentum-observer gains (1/s) run on the same data, for the sweep.
+    /// Extra momentum-observer gains (1/s) run on the same data, for the sweep, on the
+    /// velocity the parameter file's `[momentum] velocity` names.
     #[serde(default)]
     pub momentum_sweep_per_s: Vec<f64>,
+    /// Momentum observers (1/s) on the mocap-differentiated velocity and the raw gyro, the
+    /// paper's input, run beside the others for the comparison of inputs.
+    #[serde(default)]
+    pub momentum_mocap_per_s: Vec<f64>,
+    /// A second EKF parameter file (in the params directory) run on the same data beside
+    /// the flying filter, out of the loop, for the comparison of measurement sets (§5.5).
+    #[serde(default)]
+    pub compare_ekf: Option<String>,
 }
 
 /// Where the estimator figures are measured.
@@ -172,11 +181,15 @@ impl Check for Scenario {
             all_within("force_w_n", &v.force_w_n, -50.0, 50.0).map_err(k)?;
             all_within("torque_b_nm", &v.torque_b_nm, -5.0, 5.0).map_err(k)?;
         }
-        if self.estimator.momentum_sweep_per_s.len() + 1 > omav_estimation::service::MAX_OBSERVERS {
-            return Err(KeyError { key: "estimator.momentum_sweep_per_s".into(), msg: format!("at most {} gains", omav_estimation::service::MAX_OBSERVERS - 1) });
+        let n_obs = self.estimator.momentum_sweep_per_s.len() + self.estimator.momentum_mocap_per_s.len();
+        if n_obs + 1 > omav_estimation::service::MAX_OBSERVERS {
+            return Err(KeyError { key: "estimator.momentum_sweep_per_s".into(), msg: format!("at most {} gains with momentum_mocap_per_s", omav_estimation::service::MAX_OBSERVERS - 1) });
         }
         for (i, g) in self.estimator.momentum_sweep_per_s.iter().enumerate() {
             within(&format!("momentum_sweep_per_s[{i}]"), *g, 0.01, 1000.0).map_err(|e| e.within("estimator"))?;
+        }
+        for (i, g) in self.estimator.momentum_mocap_per_s.iter().enumerate() {
+            within(&format!("momentum_mocap_per_s[{i}]"), *g, 0.01, 1000.0).map_err(|e| e.within("estimator"))?;
         }
         if let Some(ev) = &self.evaluation {
             let k = |e: KeyError| e.within("evaluation");
@@ -221,6 +234,8 @@ pub struct Resolved {
     pub plant: PlantParams,
     pub controller: ControllerParams,
     pub estimation: omav_estimation::EstimationParams,
+    /// `[estimator] compare_ekf`: the second filter's parameters, when the scenario names one.
+    pub compare_estimation: Option<omav_estimation::EstimationParams>,
     /// (file name, text) of every parameter file used, for the log's metadata.
     pub param_files: Vec<(String, String)>,
     /// The task's reference, planned and checked for feasibility.
@@ -246,6 +261,10 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
     let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
     let controller = load_with_text(&dir.join("controller.toml"), &mut files)?;
     let estimation = load_with_text(&dir.join(&scenario.ekf), &mut files)?;
+    let compare_estimation = match &scenario.estimator.compare_ekf {
+        Some(f) => Some(load_with_text(&dir.join(f), &mut files)?),
+        None => None,
+    };
     let ratio = plant.integration.rate_hz / scenario.control_rate_hz;
     if (ratio - ratio.round()).abs() > 1e-9 {
         return Err(ParamError {
@@ -255,7 +274,7 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
         });
     }
     let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| ParamError { file: path.to_path_buf(), key: e.key, kind: omav_models::params::ParamErrorKind::OutOfRange(e.msg) })?;
-    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, param_files: files, reference })
+    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, compare_estimation, param_files: files, reference })
 }
 
 /// How far below the ground (z = 0) a foot may be at the start or at a waypoint (m): the
