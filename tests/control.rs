@@ -1,7 +1,7 @@
 //! The hybrid controller in closed loop: the static push that pins the sign convention.
 
 use omav_experiment::{run_observed, NoSink};
-use omav_models::math::{quat_from_wxyz, v3};
+use omav_models::math::{quat_from_wxyz, v3, V3};
 use omav_tests::scenario;
 
 #[test]
@@ -62,7 +62,8 @@ fn table_push_makes_a_sideways_force_through_pitch() {
 fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_disturbance() {
     // Issue 4's acceptance: force RMSE ≤ 0.5 N (≤ 0.7 N disturbed), no contact loss, no
     // collision; on hardware the paper reports 0.54 and 0.79 N.
-    for (name, limit) in [("l_slide.toml", 0.5), ("l_slide_disturbed.toml", 0.7)] {
+    // l_slide_flowing (issue 15): the corner flown through, at issue 15's bar.
+    for (name, limit) in [("l_slide.toml", 0.5), ("l_slide_disturbed.toml", 0.7), ("l_slide_flowing.toml", 0.35)] {
         let res = scenario(name);
         for seed in 1..=3 {
             let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();
@@ -72,6 +73,20 @@ fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_distu
             assert_eq!(r.collisions, 0, "{name} seed {seed}");
             assert_eq!(r.arm_rejections, 0, "{name} seed {seed}");
         }
+    }
+}
+
+#[test]
+fn the_flowing_l_passes_its_corner_without_stopping_and_rests_at_its_stops() {
+    let res = scenario("l_slide_flowing.toml");
+    let i = res.scenario.waypoint.iter().position(|w| w.pass_through).expect("a pass-through corner");
+    let t = res.reference.times_s()[i];
+    let c = res.reference.sample(t);
+    assert!((c.position_w - V3::from(res.scenario.waypoint[i].position_w_m)).norm() < 1e-9);
+    assert!(c.velocity_w.norm() > 0.05, "{:?}", c.velocity_w);
+    for j in [i - 1, i + 1] {
+        let s = res.reference.sample(res.reference.times_s()[j]);
+        assert!(s.velocity_w.norm() < 1e-9, "waypoint {j} is a stop: {:?}", s.velocity_w);
     }
 }
 
@@ -150,6 +165,9 @@ fn impossible_tasks_are_refused_with_the_key_and_the_reason() {
     // A delta tool target out of reach, even if only on the way.
     let e = variant("l_slide.toml", "reach", |t| t.replace("tool_b_m = [0.0, 0.0, -0.45]", "tool_b_m = [0.0, 0.0, -0.75]")).unwrap_err();
     assert!(e.contains("tool_b_m") && e.contains("out of reach"), "{e}");
+    // A climb the rotors cannot accelerate for (0.96 m in 0.2 s, rest to rest).
+    let e = variant("l_slide.toml", "fast", |t| t.replacen("time_s = 4.0\n", "time_s = 0.7\n", 1)).unwrap_err();
+    assert!(e.contains("waypoint[1].time_s") && e.contains("more than the rotors give"), "{e}");
     // The shipped files themselves pass.
     assert!(variant("l_slide.toml", "ok", |t| t).is_ok());
 }

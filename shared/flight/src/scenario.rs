@@ -9,7 +9,7 @@ use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyE
 use omav_models::{mass_properties, Airframe, ArmParams, SensorParams, VehicleParams, Wrench};
 use omav_plant::contact::Surface;
 use omav_plant::params::{PlantParams, WindParams, WorkpieceSpec};
-use omav_trajectory::task::TaskReference;
+use omav_trajectory::task::{SegmentTimes, TaskReference};
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -52,6 +52,10 @@ pub struct Scenario {
     pub disturbance_rejection: bool,
     pub initial: Initial,
     pub waypoint: Vec<Waypoint>,
+    /// How the pass-through waypoints' times are chosen: "file" (as given) or "optimised"
+    /// (least snap, each stretch's stops keeping their times; omav_trajectory::optimise_times).
+    #[serde(default)]
+    pub segment_times: SegmentTimes,
     #[serde(default)]
     pub wind: WindParams,
     #[serde(default)]
@@ -292,7 +296,7 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
     let arm = Arm::new(arm_p);
     let home = arm.home();
     let normals: Vec<V3> = sc.workpiece.iter().map(|w| quat_from_wxyz(&w.q_wp) * V3::z()).collect();
-    let reference = TaskReference::new(&sc.waypoint, home.tip_b, &normals).map_err(|e| KeyError { key: "waypoint".into(), msg: e.to_string() })?;
+    let reference = TaskReference::new(&sc.waypoint, home.tip_b, &normals, sc.segment_times).map_err(|e| KeyError { key: "waypoint".into(), msg: e.to_string() })?;
     let is_stick = matches!(arm.kind, ArmKind::Stick(_));
     for (i, w) in sc.waypoint.iter().enumerate() {
         if is_stick && w.tool_b_m.is_some() {
@@ -363,8 +367,34 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
             }
         }
     }
+    // The whole reference within what the rotors give: at every sample the force for the
+    // reference's acceleration against gravity and the surface's push back, with the push's
+    // torque about the COG, at the reference attitude (the angular acceleration is left out:
+    // the attitude profiles are slow next to the rotors' torque).
+    let (t0, t1) = reference.span_s();
+    let n = ((t1 - t0) / LIMIT_CHECK_STEP_S).ceil() as usize;
+    for k in 0..=n {
+        let t = (t0 + k as f64 * LIMIT_CHECK_STEP_S).min(t1);
+        let sp = reference.sample(t);
+        let q_inv = sp.q_wr.inverse();
+        let f_contact_b = q_inv * (-sp.push_w);
+        let f = q_inv * ((sp.accel_w - V3::new(0.0, 0.0, -omav_models::math::GRAVITY_MPS2)) * mp.mass_kg) - f_contact_b;
+        let tau = -(sp.tool_b - mp.cog_b).cross(&f_contact_b);
+        let al = airframe.allocate(&Wrench::new(f.x, f.y, f.z, tau.x, tau.y, tau.z), &[0.0; 6]);
+        if al.saturated_mask != 0 {
+            let i = (sp.segment + 1).min(sc.waypoint.len() - 1);
+            let a = sp.accel_w.norm();
+            return Err(KeyError {
+                key: format!("waypoint[{i}].time_s"),
+                msg: format!("at t = {t:.2} s the reference needs {a:.2} m/s² with a {:.1} N push, more than the rotors give (arms clipped: mask {:#08b})", sp.push_w.norm(), al.saturated_mask),
+            });
+        }
+    }
     Ok(reference)
 }
+
+/// How finely the reference is checked against the rotors' limits (s).
+const LIMIT_CHECK_STEP_S: f64 = 0.02;
 
 /// Plant ticks per control step.
 pub fn control_period(res: &Resolved) -> u64 {

@@ -4,8 +4,10 @@
 //! through snap at every interior waypoint. Solved once, at planning time, as the equality-
 //! constrained quadratic program's KKT system; sampling afterwards allocates nothing.
 //!
-//! Segment times come from the task file; [`heuristic_times`] gives a documented default
-//! where it has none (the rest-to-rest time of a trapezoidal profile at the given limits).
+//! Segment times come from the task file, or [`optimise_times`] re-allocates them inside a
+//! stretch of pass-through waypoints (Richter, Bry and Roy §3.4: the total time kept, the
+//! durations moved down the gradient of the snap cost); [`heuristic_times`] gives a documented
+//! default where a task has none (the rest-to-rest time of a trapezoidal profile).
 // A NaN must fail a check: `!(d > 0.0)` is true for NaN where `d <= 0.0` is not. Index loops
 // over the polynomial coefficients read as the equations do.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::needless_range_loop)]
@@ -146,10 +148,105 @@ impl Poly1D {
         (0..N_COEFF).map(|i| self.coeffs[k][i] * dpow(i, d, tl)).sum()
     }
 
+    /// The cost the plan minimises: Σ over the segments of ∫ snap² dt.
+    pub fn snap_cost(&self) -> f64 {
+        let mut j = 0.0;
+        for (c, &t) in self.coeffs.iter().zip(&self.durations) {
+            for i in 4..N_COEFF {
+                for k in 4..N_COEFF {
+                    let p = (i + k - 7) as i32;
+                    j += c[i] * c[k] * dpow(i, 4, 1.0) * dpow(k, 4, 1.0) * t.powi(p) / p as f64;
+                }
+            }
+        }
+        j
+    }
+
     /// One segment's d-th derivative at its local time (for continuity checks).
     pub fn eval_segment(&self, k: usize, tl: f64, d: usize) -> f64 {
         (0..N_COEFF).map(|i| self.coeffs[k][i] * dpow(i, d, tl)).sum()
     }
+}
+
+/// The shortest share of a stretch's time that [`optimise_times`] leaves a segment.
+pub const MIN_SEGMENT_SHARE: f64 = 0.05;
+/// Gradient steps [`optimise_times`] takes at most.
+pub const TIME_OPT_MAX_ITER: usize = 200;
+/// [`optimise_times`] stops when a step lowers the cost by less than this share of it.
+pub const TIME_OPT_TOL: f64 = 1e-9;
+
+/// The summed snap cost of the axes planned through `times`.
+fn total_cost(times: &[f64], axes: &[&[f64]]) -> Result<f64, PlanError> {
+    let mut j = 0.0;
+    for a in axes {
+        j += Poly1D::plan(times, a)?.snap_cost();
+    }
+    Ok(j)
+}
+
+/// Segment-time allocation by optimisation (Richter, Bry and Roy 2016, §3.4): the interior
+/// waypoints' times that minimise the summed snap cost of `axes` (each the positions of one
+/// axis at the waypoints), with the first and last times kept, so the stretch takes the time
+/// the task gives it. Projected gradient descent with a backtracking line search, the gradient
+/// by central differences; no segment shorter than [`MIN_SEGMENT_SHARE`] of the stretch.
+/// Returns the new times (the given ones for fewer than three waypoints).
+pub fn optimise_times(times: &[f64], axes: &[&[f64]]) -> Result<Vec<f64>, PlanError> {
+    let n = times.len();
+    let mut t = times.to_vec();
+    if n < 3 {
+        return Ok(t);
+    }
+    let span = times[n - 1] - times[0];
+    let min_seg = MIN_SEGMENT_SHARE * span;
+    // Keeps every segment at least min_seg long (interior times only move).
+    let project = |t: &mut Vec<f64>| {
+        for i in 1..n - 1 {
+            let lo = t[i - 1] + min_seg;
+            let hi = times[n - 1] - (n - 1 - i) as f64 * min_seg;
+            t[i] = t[i].clamp(lo, hi);
+        }
+    };
+    project(&mut t);
+    let mut j = total_cost(&t, axes)?;
+    let h = 1e-4 * span;
+    let mut step = 0.1 * span;
+    for _ in 0..TIME_OPT_MAX_ITER {
+        let mut g = vec![0.0; n];
+        for i in 1..n - 1 {
+            let (mut a, mut b) = (t.clone(), t.clone());
+            a[i] -= h;
+            b[i] += h;
+            g[i] = (total_cost(&b, axes)? - total_cost(&a, axes)?) / (2.0 * h);
+        }
+        let gn = g.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if !(gn > 0.0) {
+            break;
+        }
+        // Backtracking: the step along −g/|g| halves until the cost falls.
+        let mut improved = None;
+        while step > 1e-9 * span {
+            let mut c = t.clone();
+            for i in 1..n - 1 {
+                c[i] -= step * g[i] / gn;
+            }
+            project(&mut c);
+            let jc = total_cost(&c, axes)?;
+            if jc < j {
+                improved = Some((c, jc));
+                break;
+            }
+            step *= 0.5;
+        }
+        let Some((c, jc)) = improved else { break };
+        let gain = (j - jc) / j.max(f64::MIN_POSITIVE);
+        t = c;
+        j = jc;
+        step *= 2.0;
+        if gain < TIME_OPT_TOL {
+            break;
+        }
+    }
+    Ok(t)
 }
 
 /// A default duration for a rest-to-rest move of `dist` at speed and acceleration limits:
@@ -208,6 +305,47 @@ mod tests {
         for d in 1..=N_CONT {
             assert!(p.eval(0.0, d).abs() < 1e-9 && p.eval(7.0, d).abs() < 1e-7);
         }
+    }
+
+    #[test]
+    fn the_snap_cost_is_the_integral_of_snap_squared() {
+        let p = Poly1D::plan(&[0.0, 1.5, 4.0], &[0.0, 1.0, -0.5]).unwrap();
+        let (mut num, dt) = (0.0, 1e-4);
+        for k in 0..40000 {
+            let s = p.eval((k as f64 + 0.5) * dt, 4);
+            num += s * s * dt;
+        }
+        assert!((p.snap_cost() - num).abs() < 1e-6 * num, "{} vs {num}", p.snap_cost());
+    }
+
+    #[test]
+    fn optimised_times_find_the_least_snap_allocation_and_keep_the_span() {
+        // An L: 1 m along x, then 0.25 m along y, 10 s in all. A fixed half-and-half split is
+        // far from the best; a fine search over the corner's time is the reference.
+        let times = [0.0, 5.0, 10.0];
+        let (x, y) = ([0.0, 1.0, 1.0], [0.0, 0.0, 0.25]);
+        let axes: [&[f64]; 2] = [&x, &y];
+        let opt = optimise_times(&times, &axes).unwrap();
+        assert_eq!((opt[0], opt[2]), (0.0, 10.0));
+        let j_opt = total_cost(&opt, &axes).unwrap();
+        let (mut best_t, mut best_j) = (0.0, f64::INFINITY);
+        for k in 50..=950 {
+            let tc = k as f64 * 0.01;
+            let j = total_cost(&[0.0, tc, 10.0], &axes).unwrap();
+            if j < best_j {
+                (best_t, best_j) = (tc, j);
+            }
+        }
+        assert!((opt[1] - best_t).abs() < 0.02, "{} vs grid {best_t}", opt[1]);
+        assert!(j_opt <= best_j * (1.0 + 1e-6), "{j_opt} vs {best_j}");
+        assert!(j_opt < 0.9 * total_cost(&times, &axes).unwrap());
+        // The longer leg gets the longer time.
+        assert!(opt[1] > 5.0, "{opt:?}");
+        // Symmetric legs keep the symmetric split.
+        let sym = optimise_times(&times, &[&[0.0, 1.0, 1.0], &[0.0, 0.0, 1.0]]).unwrap();
+        assert!((sym[1] - 5.0).abs() < 1e-3, "{sym:?}");
+        // Two waypoints: nothing to move.
+        assert_eq!(optimise_times(&[0.0, 3.0], &[&[0.0, 1.0]]).unwrap(), vec![0.0, 3.0]);
     }
 
     #[test]

@@ -7,11 +7,13 @@
 //! hold is two stops at the same place, so a stretch never overshoots into a workpiece.
 //! Attitude: on SO(3), about the fixed axis between consecutive waypoints, on the degree-9
 //! rest-to-rest profile (so it is smooth to snap as well, and rests at every waypoint). Force
-//! and tool target ramp on the same profile. Times come from the file (the time allocation is
-//! the task author's; [`crate::heuristic_times`] is the documented default a planner front end
-//! may use). Built once before the loop; sampling allocates nothing.
+//! and tool target ramp on the same profile. Times come from the file, or, with
+//! [`SegmentTimes::Optimised`], the pass-through waypoints of a stretch are re-timed by
+//! [`crate::optimise_times`] (the stretch's stops keep the file's times; the pass-through
+//! waypoints' `time_s` are where the search starts). Built once before the loop; sampling
+//! allocates nothing.
 
-use crate::{PlanError, Poly1D};
+use crate::{optimise_times, PlanError, Poly1D};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Deserialize;
 
@@ -20,6 +22,18 @@ type Quat = UnitQuaternion<f64>;
 
 /// Waypoints a task may list (the reference's arrays are sized once from this).
 pub const MAX_WAYPOINTS: usize = 64;
+
+/// How the times of a stretch's pass-through waypoints are chosen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SegmentTimes {
+    /// As the task file gives them.
+    #[default]
+    File,
+    /// Re-allocated for the least snap with the stretch's total time kept
+    /// ([`crate::optimise_times`]).
+    Optimised,
+}
 
 /// A waypoint as the task file gives it.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -109,7 +123,7 @@ impl TaskReference {
     /// Plans the reference. `wps` must have 1..=[`MAX_WAYPOINTS`] waypoints with increasing
     /// times (the scenario checks this and names the key); `home_tool_b` is the arm's home tip;
     /// `normals_w` the workpieces' outward normals z_P (world), by index.
-    pub fn new(wps: &[Waypoint], home_tool_b: V3, normals_w: &[V3]) -> Result<Self, PlanError> {
+    pub fn new(wps: &[Waypoint], home_tool_b: V3, normals_w: &[V3], times: SegmentTimes) -> Result<Self, PlanError> {
         let n = wps.len();
         if n == 0 || n > MAX_WAYPOINTS {
             return Err(PlanError::BadWaypoints(format!("{n} waypoints (1 to {MAX_WAYPOINTS})")));
@@ -145,8 +159,13 @@ impl TaskReference {
         for i in 1..n {
             let stop = i == n - 1 || !wps[i].pass_through;
             if stop {
+                let pos: [Vec<f64>; 3] = core::array::from_fn(|a| s.p[start..=i].iter().map(|p| p[a]).collect());
+                if times == SegmentTimes::Optimised && i - start >= 2 {
+                    let t = optimise_times(&s.t[start..=i], &[&pos[0], &pos[1], &pos[2]])?;
+                    s.t[start..=i].copy_from_slice(&t);
+                }
                 let times: Vec<f64> = s.t[start..=i].to_vec();
-                let axis = |a: usize| Poly1D::plan(&times, &s.p[start..=i].iter().map(|p| p[a]).collect::<Vec<_>>());
+                let axis = |a: usize| Poly1D::plan(&times, &pos[a]);
                 s.stretches.push(Stretch { t0: s.t[start], t1: s.t[i], axes: [axis(0)?, axis(1)?, axis(2)?] });
                 start = i;
             }
@@ -200,6 +219,11 @@ impl TaskReference {
         }
     }
 
+    /// The waypoints' times as planned (the file's, or the optimised ones).
+    pub fn times_s(&self) -> &[f64] {
+        &self.t[..self.n]
+    }
+
     /// The waypoints' times (for checks that sample every segment).
     pub fn span_s(&self) -> (f64, f64) {
         (self.t[0], self.t[self.n - 1])
@@ -233,7 +257,7 @@ mod tests {
 
     #[test]
     fn stops_rest_and_the_samples_are_consistent() {
-        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 0.2], 0.0), wp(4.0, [1.0, 0.0, 1.0], 90.0), wp(10.0, [1.0, 0.0, 1.0], 90.0)], V3::zeros(), &[]).unwrap();
+        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 0.2], 0.0), wp(4.0, [1.0, 0.0, 1.0], 90.0), wp(10.0, [1.0, 0.0, 1.0], 90.0)], V3::zeros(), &[], SegmentTimes::File).unwrap();
         let a = r.sample(4.0);
         assert!((a.position_w - V3::new(1.0, 0.0, 1.0)).norm() < 1e-9);
         assert!(a.velocity_w.norm() < 1e-9);
@@ -259,7 +283,7 @@ mod tests {
         w1.force_n = 4.0;
         w1.workpiece = Some(0);
         w1.tool_b_m = Some([0.0, 0.0, -0.5]);
-        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 1.0], 0.0), w1, wp(4.0, [2.0, 0.0, 1.0], 0.0)], V3::new(0.0, 0.0, -0.3), &[V3::z()]).unwrap();
+        let r = TaskReference::new(&[wp(0.0, [0.0, 0.0, 1.0], 0.0), w1, wp(4.0, [2.0, 0.0, 1.0], 0.0)], V3::new(0.0, 0.0, -0.3), &[V3::z()], SegmentTimes::File).unwrap();
         // It does not stop at the interior waypoint, and passes through it.
         let m = r.sample(2.0);
         assert!((m.position_w - V3::new(1.0, 1.0, 1.0)).norm() < 1e-9);
@@ -277,5 +301,31 @@ mod tests {
         assert!((r.sample(1.0).tool_b.z + 0.4).abs() < 1e-12);
         // The tool target is inherited where a waypoint gives none.
         assert!((r.sample(4.0).tool_b.z + 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn an_optimised_stretch_keeps_its_stops_and_flows_through_the_retimed_corner() {
+        // An L with a long and a short leg, through its corner: the file's half-and-half
+        // corner time moves toward the long leg; the stops keep their times.
+        let mut corner = wp(5.0, [1.0, 0.0, 1.0], 0.0);
+        corner.pass_through = true;
+        let wps = [wp(0.0, [0.0, 0.0, 1.0], 0.0), corner, wp(10.0, [1.0, 0.25, 1.0], 0.0)];
+        let file = TaskReference::new(&wps, V3::zeros(), &[], SegmentTimes::File).unwrap();
+        let opt = TaskReference::new(&wps, V3::zeros(), &[], SegmentTimes::Optimised).unwrap();
+        assert_eq!(file.times_s(), &[0.0, 5.0, 10.0]);
+        let t = opt.times_s();
+        assert!(t[0] == 0.0 && t[2] == 10.0 && t[1] > 5.5 && t[1] < 9.5, "{t:?}");
+        let c = opt.sample(t[1]);
+        assert!((c.position_w - V3::new(1.0, 0.0, 1.0)).norm() < 1e-9);
+        assert!(c.velocity_w.norm() > 0.01, "it flows through: {:?}", c.velocity_w);
+        let cost = |r: &TaskReference| r.stretches[0].axes.iter().map(|a| a.snap_cost()).sum::<f64>();
+        assert!(cost(&opt) < cost(&file));
+        // Continuous to snap across the corner.
+        for d in 1..=4 {
+            for a in &opt.stretches[0].axes {
+                let (l, r) = (a.eval_segment(0, a.durations[0], d), a.eval_segment(1, 0.0, d));
+                assert!((l - r).abs() < 1e-6 * (1.0 + l.abs()), "derivative {d}: {l} vs {r}");
+            }
+        }
     }
 }
