@@ -60,10 +60,10 @@ fn table_push_makes_a_sideways_force_through_pitch() {
 
 #[test]
 fn l_slide_meets_the_paper_figures_over_seeds_with_and_without_the_virtual_disturbance() {
-    // Issue 4's acceptance: force RMSE ≤ 0.5 N (≤ 0.7 N disturbed), no contact loss, no
-    // collision; on hardware the paper reports 0.54 and 0.79 N.
-    // l_slide_flowing (issue 15): the corner flown through, at issue 15's bar.
-    for (name, limit) in [("l_slide.toml", 0.5), ("l_slide_disturbed.toml", 0.7), ("l_slide_flowing.toml", 0.35)] {
+    // Issue 15's bars: force RMSE ≤ 0.35 N (≤ 0.45 N disturbed; 10 seeds gave 0.18–0.25 and
+    // 0.33–0.38), no contact loss, no collision; on hardware the paper reports 0.54 and
+    // 0.79 N. l_slide_flowing: the corner flown through.
+    for (name, limit) in [("l_slide.toml", 0.35), ("l_slide_disturbed.toml", 0.45), ("l_slide_flowing.toml", 0.35)] {
         let res = scenario(name);
         for seed in 1..=3 {
             let r = omav_experiment::run(&res, seed, &mut NoSink).unwrap();

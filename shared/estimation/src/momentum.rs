@@ -77,4 +77,53 @@ mod tests {
         assert!((o.force_w.x - f).abs() < 1e-6);
         assert!(o.force_w.y.abs() < 1e-12 && o.force_w.z.abs() < 1e-9);
     }
+
+    #[test]
+    fn a_force_the_ft_measures_is_not_booked_as_disturbance() {
+        // The body is pushed by 3 N along y, all of it through the tool and measured by the
+        // FT (body frame, the body turned 90° about z: the FT reads it along −x_B). The
+        // observer subtracts it: nothing is left for the disturbance.
+        let (m, k, dt) = (4.0, 10.0, 0.001);
+        let q = Quat::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let mut o = MomentumObserver::new(k, m, M3::identity() * 0.1, V3::zeros());
+        let hover = Wrench::new(0.0, 0.0, m * 9.81, 0.0, 0.0, 0.0);
+        let f_w = V3::new(0.0, 3.0, 0.0);
+        let f_b = q.inverse() * f_w;
+        assert!((f_b - V3::new(3.0, 0.0, 0.0)).norm() < 1e-12);
+        for i in 0..=2000 {
+            let v = f_w * (i as f64 * dt) / m;
+            o.step(dt, &v, &V3::zeros(), &q, &hover, &f_b, &V3::zeros());
+        }
+        assert!(o.force_w.norm() < 1e-6, "{:?}", o.force_w);
+        // Without the FT reading the same motion is all disturbance.
+        let mut blind = MomentumObserver::new(k, m, M3::identity() * 0.1, V3::zeros());
+        for i in 0..=2000 {
+            let v = f_w * (i as f64 * dt) / m;
+            blind.step(dt, &v, &V3::zeros(), &q, &hover, &V3::zeros(), &V3::zeros());
+        }
+        assert!((blind.force_w - f_w).norm() < 1e-3, "{:?}", blind.force_w);
+    }
+
+    #[test]
+    fn a_torque_step_is_followed_first_order_about_the_cog() {
+        // An unknown 0.4 N m about z_B spins the body up: I ω̇ = τ. The rotational part
+        // follows K/(s + K), and the FT torque, when the push is measured, is subtracted.
+        let (k, dt) = (10.0, 0.001);
+        let inertia = M3::from_diagonal(&V3::new(0.1, 0.12, 0.2));
+        let tau = V3::new(0.0, 0.0, 0.4);
+        let mut o = MomentumObserver::new(k, 4.0, inertia, V3::zeros());
+        let mut ft = MomentumObserver::new(k, 4.0, inertia, V3::zeros());
+        let hover = Wrench::new(0.0, 0.0, 4.0 * 9.81, 0.0, 0.0, 0.0);
+        for i in 0..=2000 {
+            let t = i as f64 * dt;
+            // About z the gyroscopic term ω × I ω vanishes (ω along a principal axis).
+            let w = V3::new(0.0, 0.0, tau.z * t / inertia[(2, 2)]);
+            o.step(dt, &V3::zeros(), &w, &Quat::identity(), &hover, &V3::zeros(), &V3::zeros());
+            ft.step(dt, &V3::zeros(), &w, &Quat::identity(), &hover, &V3::zeros(), &tau);
+            let expect = tau.z * (1.0 - (-k * t).exp());
+            assert!((o.torque_b.z - expect).abs() < 0.005 * tau.z, "t {t}: {} vs {expect}", o.torque_b.z);
+        }
+        assert!(ft.torque_b.norm() < 1e-6, "{:?}", ft.torque_b);
+        assert!(o.torque_b.x.abs() < 1e-12 && o.torque_b.y.abs() < 1e-12);
+    }
 }
