@@ -58,6 +58,8 @@ pub struct ServiceArgs {
     /// when it yields, > 0): start-up runs at the set's priority (see
     /// `omav_runtime::Wake::nice_once_running`).
     pub nice: Option<i8>,
+    /// How the service's loop waits (the manifest's `wait`).
+    pub wait: omav_runtime::WaitStrategy,
     /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`): every MAVLink
     /// endpoint signs what it sends and takes only frames signed with it.
     pub mavlink_key: Option<PathBuf>,

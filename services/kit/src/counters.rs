@@ -233,6 +233,7 @@ mod tests {
             run_dir: dir.to_path_buf(),
             duration_s: None,
             nice: None,
+            wait: omav_runtime::WaitStrategy::Event,
             mavlink_key: None,
             restart: 0,
             source: crate::SourceKind::Sim,

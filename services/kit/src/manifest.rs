@@ -55,6 +55,10 @@ pub enum Restart {
     OnFailure,
 }
 
+fn event_wait() -> String {
+    "event".into()
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServiceEntry {
@@ -81,6 +85,11 @@ pub struct ServiceEntry {
     /// the flight chain with a positive one.
     #[serde(default)]
     pub nice: i8,
+    /// How its loop waits between inputs: "event" (the default: it sleeps until woken),
+    /// "spin" (never sleeps: for a loop alone on an isolated core) or "spin-then-event:US"
+    /// (spins that long after each wake-up). docs/runtime.md "Wait strategies".
+    #[serde(default = "event_wait")]
+    pub wait: String,
     pub publishes: Vec<String>,
     pub subscribes: Vec<String>,
 }
@@ -114,6 +123,7 @@ impl Check for Manifest {
             within(&k("rate_hz"), s.rate_hz, 0.1, 10_000.0)?;
             within(&k("restart_backoff_ms"), s.restart_backoff_ms, 0.0, MAX_BACKOFF_MS)?;
             within(&k("stall_ms"), s.stall_ms, 20.0, 10_000.0)?;
+            omav_runtime::WaitStrategy::parse(&s.wait).map_err(|msg| KeyError { key: k("wait"), msg })?;
             if !(-20..=19).contains(&s.nice) {
                 return Err(KeyError { key: k("nice"), msg: format!("nice values are -20..19 (got {})", s.nice) });
             }

@@ -50,6 +50,7 @@ pub fn open(args: &ServiceArgs, me: &str) -> Result<(Ports, Wake), ServiceError>
     if let Some(n) = args.nice {
         wake.nice_once_running(n);
     }
+    wake.set_wait(args.wait);
     // The plant ends the run itself; every other service ends with it even when nobody is
     // left to stop it.
     if me != crate::Service::Plant.name() {
@@ -147,16 +148,26 @@ impl Acks {
 }
 
 /// Readiness: until its first clock (or first input), a service says "my ports are up" at
-/// every wake-up; the plant starts only when every service has, so nothing of tick 0 is lost.
+/// every wake-up, at most every [`READY_POKE_NS`] (a spinning loop wakes continuously); the
+/// plant starts only when every service has, so nothing of tick 0 is lost.
 #[derive(Debug, Default)]
 pub struct Ready {
     pub seen: bool,
+    /// When it last said so (monotonic ns; 0: never).
+    poked_ns: u64,
 }
+
+/// The shortest time between two readiness acknowledgements of one service (ns).
+pub const READY_POKE_NS: u64 = 1_000_000;
 
 impl Ready {
     pub fn poke(&mut self, acks: &mut Acks) -> Result<(), RuntimeError> {
         if !self.seen {
-            acks.ack(READY_TICK)?;
+            let now = omav_runtime::monotonic_ns();
+            if self.poked_ns == 0 || now.saturating_sub(self.poked_ns) >= READY_POKE_NS {
+                self.poked_ns = now;
+                acks.ack(READY_TICK)?;
+            }
         }
         Ok(())
     }

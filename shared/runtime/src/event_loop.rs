@@ -6,6 +6,7 @@
 
 use crate::error::{RuntimeError, WaitSetError};
 use crate::links::{RawLink, UdpLink};
+use crate::os::monotonic_ns;
 use crate::ports::Wake;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
@@ -69,6 +70,10 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
     };
     let _tick = ws.attach_interval(interval).map_err(WaitSetError::attach("interval"))?;
     wake.take_nice()?;
+    if wake.wait_strategy() == WaitStrategy::Spin {
+        // Never waits: the WaitSet (and its interval) only hold the attachments.
+        return Ok(spin(wake, &mut step)?.unwrap_or(LoopEnd::Done));
+    }
     let mut failure = None;
     let mut done = false;
     loop {
@@ -109,6 +114,98 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
         if wake.should_end() {
             return Ok(LoopEnd::Orphaned);
         }
+        if let Some(end) = spin(wake, &mut step)? {
+            return Ok(end);
+        }
+    }
+}
+
+/// The spin phase of a [`WaitStrategy`] after a wake-up: `step` again and again, busy, for
+/// the strategy's time (for ever with [`WaitStrategy::Spin`]), so a sample that arrives in it
+/// is taken without the wake-up's scheduler latency. The wake event is drained at every turn
+/// (its notifications would otherwise fill the listener's queue), the heartbeat beats, and a
+/// SIGINT or SIGTERM ends the loop as in the WaitSet. `Some` ends the loop.
+fn spin<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, step: &mut F) -> Result<Option<LoopEnd>, RuntimeError> {
+    use iceoryx2_bb_posix::signal::{NonFatalFetchableSignal, SignalHandler};
+    let until = match wake.wait_strategy() {
+        WaitStrategy::Event => return Ok(None),
+        WaitStrategy::Spin => u64::MAX,
+        WaitStrategy::SpinThenEvent { spin_ns } => monotonic_ns().saturating_add(spin_ns),
+    };
+    let mut drained_ns = 0u64;
+    loop {
+        match SignalHandler::last_signal() {
+            Some(NonFatalFetchableSignal::Interrupt) => return Ok(Some(LoopEnd::Interrupt)),
+            Some(NonFatalFetchableSignal::Terminate) => return Ok(Some(LoopEnd::Terminate)),
+            _ => {}
+        }
+        // A read of the listener is a system call: not on every turn.
+        let now = monotonic_ns();
+        if now.saturating_sub(drained_ns) >= SPIN_DRAIN_NS {
+            drained_ns = now;
+            wake.listener.try_wait(|_| {}).map_err(|e| RuntimeError::Transfer { topic: "wake", source: e.into() })?;
+        }
+        wake.beat()?;
+        if !step()? {
+            return Ok(Some(LoopEnd::Done));
+        }
+        if wake.should_end() {
+            return Ok(Some(LoopEnd::Orphaned));
+        }
+        if monotonic_ns() >= until {
+            return Ok(None);
+        }
+        core::hint::spin_loop();
+    }
+}
+
+/// How a service's loop waits for its next input (the manifest's `wait`, per service).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum WaitStrategy {
+    /// Sleep in the WaitSet until an event, a datagram or the interval wakes it: no CPU
+    /// while idle, a scheduler wake-up (tens of µs on a loaded core) per sample.
+    #[default]
+    Event,
+    /// Never sleep: step continuously. The lowest latency, a whole core: only for a loop
+    /// pinned alone on an isolated core.
+    Spin,
+    /// After each wake-up, spin this long (ns) before sleeping again: a sample that follows
+    /// within it (the next hop's answer, a burst) is taken without a wake-up.
+    SpinThenEvent { spin_ns: u64 },
+}
+
+/// How often a spinning loop empties its wake event's queue (ns): the notifications of a
+/// 1 kHz publisher in a millisecond fit it many times over.
+pub const SPIN_DRAIN_NS: u64 = 1_000_000;
+
+/// The longest spin of [`WaitStrategy::SpinThenEvent`] (µs): past a control period it is a
+/// spin that never sleeps.
+pub const MAX_SPIN_US: u64 = 10_000;
+
+impl WaitStrategy {
+    /// "event", "spin" or "spin-then-event:US" (1 ≤ US ≤ [`MAX_SPIN_US`]).
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "event" => Ok(Self::Event),
+            "spin" => Ok(Self::Spin),
+            _ => {
+                let us = s.strip_prefix("spin-then-event:").ok_or_else(|| format!("`{s}`: the wait is \"event\", \"spin\" or \"spin-then-event:US\""))?;
+                let us: u64 = us.parse().map_err(|_| format!("`{s}`: the spin time is a whole number of µs"))?;
+                if !(1..=MAX_SPIN_US).contains(&us) {
+                    return Err(format!("`{s}`: the spin time is 1..={MAX_SPIN_US} µs"));
+                }
+                Ok(Self::SpinThenEvent { spin_ns: us * 1000 })
+            }
+        }
+    }
+
+    /// The text [`Self::parse`] reads.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Event => "event".into(),
+            Self::Spin => "spin".into(),
+            Self::SpinThenEvent { spin_ns } => format!("spin-then-event:{}", spin_ns / 1000),
+        }
     }
 }
 
@@ -141,6 +238,66 @@ mod tests {
 
     fn unique() -> String {
         format!("test{}x{}", std::process::id(), monotonic_ns() % 1_000_000_007)
+    }
+
+    #[test]
+    fn wait_strategies_parse_and_name_themselves() {
+        for (t, w) in [("event", WaitStrategy::Event), ("spin", WaitStrategy::Spin), ("spin-then-event:50", WaitStrategy::SpinThenEvent { spin_ns: 50_000 })] {
+            assert_eq!(WaitStrategy::parse(t).unwrap(), w);
+            assert_eq!(w.name(), t);
+        }
+        for bad in ["", "poll", "spin-then-event:", "spin-then-event:0", "spin-then-event:-5", "spin-then-event:20000", "spin-then-event:1.5"] {
+            assert!(WaitStrategy::parse(bad).is_err(), "{bad}");
+        }
+    }
+
+    /// A datagram sent from another thread `after`; the loop's step counts its calls and the
+    /// times between them, and ends once `frames` datagrams came.
+    fn step_stats(strategy: WaitStrategy, frames: usize, after: std::time::Duration) -> (u64, std::time::Duration, std::time::Duration) {
+        let ns = unique();
+        let ports = Ports::new("omav-runtime-test-spin", &ns).unwrap();
+        let wake = ports.wake_listener("spin-test").unwrap();
+        wake.set_wait(strategy);
+        let link = UdpLink::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let to = link.local_addr().unwrap();
+        let sender = std::thread::spawn(move || {
+            let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            for _ in 0..frames {
+                std::thread::sleep(after);
+                s.send_to(b"frame", to).unwrap();
+            }
+        });
+        let (mut calls, mut got, mut buf) = (0u64, 0usize, [0u8; 64]);
+        let (mut last, mut max_gap) = (std::time::Instant::now(), std::time::Duration::ZERO);
+        let t0 = std::time::Instant::now();
+        // A 10 s interval: only a datagram (or the spin) steps the loop within the test.
+        run_loop_io(&wake, &[&link], core::time::Duration::from_secs(10), || {
+            calls += 1;
+            max_gap = max_gap.max(last.elapsed());
+            last = std::time::Instant::now();
+            while link.try_recv(&mut buf).map_err(|e| RuntimeError::Io { topic: "udp", reason: e.to_string() })?.is_some() {
+                got += 1;
+            }
+            Ok(got < frames)
+        })
+        .unwrap();
+        sender.join().unwrap();
+        (calls, max_gap, t0.elapsed())
+    }
+
+    #[test]
+    fn a_spinning_loop_steps_without_waiting_and_a_spin_then_event_loop_sleeps_after_its_spin() {
+        // Spin: stepped continuously while nothing comes (thousands of calls in 100 ms, never
+        // a gap of a scheduler's sleep), and the datagram is taken.
+        let (calls, gap, took) = step_stats(WaitStrategy::Spin, 1, std::time::Duration::from_millis(100));
+        assert!(calls > 1000 && gap < std::time::Duration::from_millis(50) && took < std::time::Duration::from_secs(5), "{calls} {gap:?} {took:?}");
+        // Event: one step per datagram (and none between).
+        let (calls, _, took) = step_stats(WaitStrategy::Event, 2, std::time::Duration::from_millis(100));
+        assert!(calls <= 4 && took < std::time::Duration::from_secs(5), "{calls} {took:?}");
+        // Spin then event, 20 ms: it spins after each datagram, then sleeps until the next
+        // (a gap of about the 300 ms between them).
+        let (calls, gap, took) = step_stats(WaitStrategy::SpinThenEvent { spin_ns: 20_000_000 }, 2, std::time::Duration::from_millis(300));
+        assert!(calls > 100 && gap > std::time::Duration::from_millis(150) && took < std::time::Duration::from_secs(5), "{calls} {gap:?} {took:?}");
     }
 
     #[test]

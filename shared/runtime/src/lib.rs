@@ -18,7 +18,7 @@ pub mod ports;
 pub mod qos;
 
 pub use error::{NodeError, PortError, RuntimeError, ServiceOpenError, TransferError, WaitSetError};
-pub use event_loop::{poll_loop, run_loop, run_loop_io, run_loop_io_raw, EventListener, LoopEnd};
+pub use event_loop::{poll_loop, run_loop, run_loop_io, run_loop_io_raw, EventListener, LoopEnd, WaitStrategy, MAX_SPIN_US};
 pub use histogram::Histogram;
 pub use links::{RawLink, UdpLink};
 pub use os::{apply_rt, effective_uid, monotonic_ns, parent_pid, signal, signal_group, try_signal, try_signal_group, wait_exit, RtKnobs, SIGCONT, SIGINT, SIGKILL, SIGSTOP, SIGTERM};

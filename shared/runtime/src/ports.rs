@@ -144,7 +144,14 @@ impl Ports {
     pub fn wake_listener(&self, process: &str) -> Result<Wake, RuntimeError> {
         let listener = self.wake_service(process)?.listener_builder().create().map_err(RuntimeError::port("wake"))?;
         let heartbeat = self.health_notifier("alive", process)?;
-        Ok(Wake { listener, heartbeat, last_beat_ns: core::cell::Cell::new(0), end_check: core::cell::RefCell::new(None), nice_once_running: core::cell::Cell::new(None) })
+        Ok(Wake {
+            listener,
+            heartbeat,
+            last_beat_ns: core::cell::Cell::new(0),
+            end_check: core::cell::RefCell::new(None),
+            nice_once_running: core::cell::Cell::new(None),
+            wait: core::cell::Cell::new(crate::event_loop::WaitStrategy::Event),
+        })
     }
 
     fn health_notifier(&self, kind: &'static str, what: &str) -> Result<Notifier<ipc::Service>, RuntimeError> {
@@ -213,6 +220,7 @@ pub struct Wake {
     last_beat_ns: core::cell::Cell<u64>,
     end_check: core::cell::RefCell<Option<EndCheck>>,
     nice_once_running: core::cell::Cell<Option<i8>>,
+    wait: core::cell::Cell<crate::event_loop::WaitStrategy>,
 }
 
 impl Wake {
@@ -229,6 +237,15 @@ impl Wake {
     /// a nice value is a thread's: threads started before the loop keep the start-up one.
     pub fn nice_once_running(&self, n: i8) {
         self.nice_once_running.set(Some(n));
+    }
+
+    /// How the loop waits between steps (default [`crate::WaitStrategy::Event`]).
+    pub fn set_wait(&self, w: crate::event_loop::WaitStrategy) {
+        self.wait.set(w);
+    }
+
+    pub fn wait_strategy(&self) -> crate::event_loop::WaitStrategy {
+        self.wait.get()
     }
 
     /// Applies the nice value of [`Wake::nice_once_running`], once.

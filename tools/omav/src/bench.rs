@@ -14,7 +14,7 @@
 use anyhow::{bail, Context, Result};
 use omav_kit::TOPIC_QOS;
 use omav_messages::{ControlWrench, EstimateState, HwActuators, HwFt, SensorsFt};
-use omav_runtime::{monotonic_ns, run_loop, Histogram, LoopEnd, Ports, RtKnobs};
+use omav_runtime::{monotonic_ns, run_loop, Histogram, LoopEnd, Ports, RtKnobs, WaitStrategy};
 use std::path::Path;
 use std::time::Duration;
 
@@ -53,14 +53,29 @@ pub struct ChainOptions<'a> {
     pub duration_s: f64,
     pub manifest: &'a Path,
     pub json: bool,
+    /// The bare chain's wait strategy, instead of the manifest's per place.
+    pub wait: Option<WaitStrategy>,
+    /// The bare chain's CPUs per place (cycling), instead of the manifest's.
+    pub pin: Vec<usize>,
 }
 
-/// The manifest's knobs for the service at place `k` of the chain.
-fn knobs(manifest: &Path, k: usize) -> Result<RtKnobs> {
+impl ChainOptions<'_> {
+    fn pin_of(&self, k: usize) -> Option<usize> {
+        (!self.pin.is_empty()).then(|| self.pin[k % self.pin.len()])
+    }
+}
+
+/// The manifest's knobs and wait strategy for the service at place `k` of the chain (the
+/// strategy `wait` instead, when given).
+fn knobs(manifest: &Path, k: usize, wait: Option<WaitStrategy>, cpu: Option<usize>) -> Result<(RtKnobs, WaitStrategy)> {
     let m = omav_kit::manifest::load(manifest).map_err(anyhow::Error::from)?;
     let name = CHAIN[k % CHAIN.len()];
     let s = m.manifest.service.iter().find(|s| s.name == name).with_context(|| format!("{}: no service {name}", manifest.display()))?;
-    Ok(RtKnobs { cpu: s.cpu, fifo_priority: (s.priority > 0).then_some(s.priority), mlockall: false, nice: (s.nice != 0).then_some(s.nice) })
+    let w = match wait {
+        Some(w) => w,
+        None => WaitStrategy::parse(&s.wait).map_err(anyhow::Error::msg)?,
+    };
+    Ok((RtKnobs { cpu: cpu.or(s.cpu), fifo_priority: (s.priority > 0).then_some(s.priority), mlockall: false, nice: (s.nice != 0).then_some(s.nice) }, w))
 }
 
 /// `omav bench chain`.
@@ -83,7 +98,11 @@ pub fn chain(o: &ChainOptions) -> Result<()> {
     let keys = ["p50", "p90", "p99", "p999", "max"];
     let ratio_json: serde_json::Map<String, serde_json::Value> = keys.iter().map(|k| (k.to_string(), serde_json::json!(ratio(k)))).collect();
     if o.json {
-        println!("{}", serde_json::json!({"hops": o.hops, "duration_s": o.duration_s, "manifest": o.manifest.display().to_string(), "bare": bare, "set": set, "ratio": ratio_json}));
+        let wait = o.wait.map(|w| w.name()).unwrap_or_else(|| "manifest".into());
+        println!(
+            "{}",
+            serde_json::json!({"hops": o.hops, "duration_s": o.duration_s, "manifest": o.manifest.display().to_string(), "bare_wait": wait, "bare_pin": o.pin, "bare": bare, "set": set, "ratio": ratio_json})
+        );
     } else {
         println!("{} hops, {} s each, knobs from {} (µs)", o.hops, o.duration_s, o.manifest.display());
         println!("{:<6} {:>8} {:>8} {:>8} {:>8} {:>8} {:>8}", "", "p50", "p90", "p99", "p99.9", "max", "samples");
@@ -104,6 +123,8 @@ fn bare_chain(exe: &Path, o: &ChainOptions) -> Result<serde_json::Value> {
             .args(["bench", "hop", "--namespace", &ns, "--index", &k.to_string(), "--hops", &o.hops.to_string(), "--manifest"])
             .arg(o.manifest)
             .args(["--limit-s", &(o.duration_s + RELAY_LIMIT_MARGIN_S).to_string()])
+            .args(o.wait.iter().flat_map(|w| ["--wait".to_string(), w.name()]))
+            .args(o.pin_of(k).iter().flat_map(|c| ["--cpu".to_string(), c.to_string()]))
             .stdin(std::process::Stdio::null())
             .spawn()
             .context("cannot start a relay of the bare chain")?;
@@ -122,9 +143,11 @@ fn bare_chain(exe: &Path, o: &ChainOptions) -> Result<serde_json::Value> {
 
 /// Process 0: sends a frame each millisecond, times the returned ones.
 fn source(ns: &str, o: &ChainOptions) -> Result<serde_json::Value> {
-    let applied = omav_runtime::apply_rt(&knobs(o.manifest, 0)?);
+    let (k, wait) = knobs(o.manifest, 0, o.wait, o.pin_of(0))?;
+    let applied = omav_runtime::apply_rt(&k);
     let p = Ports::new("omav-bench0", ns)?;
     let wake = p.wake_listener(HOP_NAMES[0])?;
+    wake.set_wait(wait);
     let next = p.waker(HOP_NAMES[1])?;
     let last = (o.hops - 1) % CHAIN.len();
     macro_rules! with_ports {
@@ -157,6 +180,7 @@ where
     F: FnMut(&mut [u64; W_HW_FT]) -> Result<()>,
     R: FnMut() -> Result<Option<u64>>,
 {
+    let notify = notifier(wake);
     let mut hist = Histogram::new();
     let (mut returned, mut sent_timed, mut next_send) = (0u64, 0u64, 0u64);
     let mut timing_from: Option<u64> = None;
@@ -192,7 +216,7 @@ where
             if timing_from.is_some_and(|t| now.saturating_sub(t) >= limit_ns) {
                 frame[0] = END;
                 send(&mut frame)?;
-                next.wake()?;
+                notify(next)?;
                 ending = true;
                 return Ok(true);
             }
@@ -200,7 +224,7 @@ where
                 next_send = now + SEND_PERIOD_NS;
                 frame[0] = now;
                 send(&mut frame)?;
-                next.wake()?;
+                notify(next)?;
                 if timing_from.is_some() {
                     sent_timed += 1;
                 }
@@ -227,17 +251,28 @@ where
     Ok(v)
 }
 
+/// How a process of the bare chain tells the next that a frame is there: its wake event, or
+/// nothing when the chain spins (its processes never sleep; a notification would only add
+/// the sender's system call to every hop).
+fn notifier(wake: &omav_runtime::Wake) -> impl Fn(&omav_runtime::Waker) -> Result<(), omav_runtime::RuntimeError> {
+    let spinning = wake.wait_strategy() == WaitStrategy::Spin;
+    move |next| if spinning { Ok(()) } else { next.wake() }
+}
+
 /// `omav bench hop`: relay `index` of a bare chain (spawned by `omav bench chain`).
-pub fn hop(ns: &str, index: usize, hops: usize, manifest: &Path, limit_s: f64) -> Result<()> {
+pub fn hop(ns: &str, index: usize, hops: usize, manifest: &Path, limit_s: f64, wait: Option<WaitStrategy>, cpu: Option<usize>) -> Result<()> {
     if !(1..hops).contains(&index) || hops > MAX_HOPS {
         bail!("--index {index} of --hops {hops}: a relay is 1..hops-1, hops at most {MAX_HOPS}");
     }
     // What was not permitted is said (the source's own report is in the JSON).
-    for line in omav_runtime::apply_rt(&knobs(manifest, index)?).iter().filter(|l| !l.ends_with("applied")) {
+    let (k, wait) = knobs(manifest, index, wait, cpu)?;
+    for line in omav_runtime::apply_rt(&k).iter().filter(|l| !l.ends_with("applied")) {
         eprintln!("bench hop {index}: {line}");
     }
     let p = Ports::new(&format!("omav-{}", HOP_NAMES[index]), ns)?;
     let wake = p.wake_listener(HOP_NAMES[index])?;
+    wake.set_wait(wait);
+    let notify = notifier(&wake);
     let next = p.waker(HOP_NAMES[(index + 1) % hops])?;
     let limit_ns = (limit_s * 1e9) as u64;
     let started = monotonic_ns();
@@ -256,7 +291,7 @@ pub fn hop(ns: &str, index: usize, hops: usize, manifest: &Path, limit_s: f64) -
                                 failure = Some(format!("{e:?}"));
                                 return Ok(false);
                             }
-                            next.wake()?;
+                            notify(&next)?;
                             if out[0] == END {
                                 return Ok(false);
                             }

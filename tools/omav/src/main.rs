@@ -231,6 +231,9 @@ enum Cmd {
         /// Nice value (-20..19); a positive one (yielding) is taken once the ports are up.
         #[arg(long, allow_hyphen_values = true)]
         nice: Option<i8>,
+        /// How the loop waits: event, spin or spin-then-event:US (the manifest's `wait`).
+        #[arg(long, default_value = "event", value_parser = omav_runtime::WaitStrategy::parse)]
+        wait: omav_runtime::WaitStrategy,
         /// The actuator bridge's output link on the vehicle (e.g. mavlink:/dev/ttyACM0:921600):
         /// the hardware sinks are not written yet; `omav up` refuses a hardware manifest.
         #[arg(long)]
@@ -256,6 +259,14 @@ enum BenchCmd {
         /// One JSON object: `bare`, `set`, `ratio` (each p50, p90, p99, p999, max).
         #[arg(long)]
         json: bool,
+        /// The bare chain's processes wait this way instead of their service's manifest
+        /// `wait` (event, spin, spin-then-event:US).
+        #[arg(long, value_parser = omav_runtime::WaitStrategy::parse)]
+        wait: Option<omav_runtime::WaitStrategy>,
+        /// Pin the bare chain's process at place k to the k-th of these CPUs (cycling; e.g.
+        /// `0,1`), instead of its service's manifest `cpu`.
+        #[arg(long, value_delimiter = ',')]
+        pin: Vec<usize>,
     },
     /// One relay of a bare chain (what `omav bench chain` spawns).
     #[command(hide = true)]
@@ -271,6 +282,12 @@ enum BenchCmd {
         /// Give up after this many seconds without the end frame.
         #[arg(long, value_parser = seconds)]
         limit_s: f64,
+        /// Overrides the manifest's `wait` of the service at this place.
+        #[arg(long, value_parser = omav_runtime::WaitStrategy::parse)]
+        wait: Option<omav_runtime::WaitStrategy>,
+        /// Overrides the manifest's `cpu` of the service at this place.
+        #[arg(long)]
+        cpu: Option<usize>,
     },
 }
 
@@ -497,8 +514,8 @@ fn main() -> std::process::ExitCode {
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
-        Cmd::Bench { cmd: BenchCmd::Chain { hops, duration, manifest, json } } => bench::chain(&bench::ChainOptions { hops, duration_s: duration, manifest: &manifest, json }),
-        Cmd::Bench { cmd: BenchCmd::Hop { namespace, index, hops, manifest, limit_s } } => bench::hop(&namespace, index, hops, &manifest, limit_s),
+        Cmd::Bench { cmd: BenchCmd::Chain { hops, duration, manifest, json, wait, pin } } => bench::chain(&bench::ChainOptions { hops, duration_s: duration, manifest: &manifest, json, wait, pin }),
+        Cmd::Bench { cmd: BenchCmd::Hop { namespace, index, hops, manifest, limit_s, wait, cpu } } => bench::hop(&namespace, index, hops, &manifest, limit_s, wait, cpu),
         Cmd::MavlinkKey { file } => omav_kit::wire::write_signing_key(&file).map_err(anyhow::Error::from).map(|()| println!("{}: a new MAVLink signing key (mode 0600)", file.display())),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
@@ -510,7 +527,7 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, mavlink_key, sink: _ } => {
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, sink: _ } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
             let (at_start, once_running) = match nice {
@@ -536,6 +553,7 @@ fn main() -> std::process::ExitCode {
                     },
                     ethercat_interface,
                     nice: once_running,
+                    wait,
                     mavlink_key,
                 },
                 &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },

@@ -251,6 +251,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         source,
         ethercat_interface: None,
         nice: None,
+        wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
@@ -282,6 +283,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if s.nice != 0 {
             cmd.arg("--nice").arg(s.nice.to_string());
+        }
+        if s.wait != "event" {
+            cmd.arg("--wait").arg(&s.wait);
         }
         cmd.args(&s.args);
         cmd.spawn()

@@ -245,6 +245,7 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         ("unknown service", text.replacen("name = \"ekf\"", "name = \"ekff\"", 1), "ekff"),
         ("a flag omav service does not take", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\nargs = [\"--bogus\"]", 1), "service[0].args"),
         ("a CPU this machine does not have", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\ncpu = 999", 1), "service[0].cpu"),
+        ("an unknown wait", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\nwait = \"poll\"", 1), "service[0].wait"),
     ];
     // In a temp dir (never the source tree), its scenario pointing at the shipped one.
     let tmp = TmpDir::new("manifest");
@@ -457,4 +458,13 @@ fn bench_chain_reports_the_bare_chain_the_set_and_their_ratio() {
     let o = omav(&["bench", "chain", "--hops", "1"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("--hops 1"), "{}", o.stderr);
+    // The spinning chain, one process per CPU: every frame comes back, nothing is left.
+    let v = json(&omav(&["bench", "chain", "--hops", "2", "--duration", "1", "--wait", "spin", "--pin", "0,1", "--json"]));
+    assert_eq!((v["bare_wait"].as_str(), v["bare_pin"].clone()), (Some("spin"), serde_json::json!([0, 1])), "{v}");
+    assert!(v["bare"]["samples"].as_u64().unwrap() > 500, "{v}");
+    assert_eq!(v["bare"]["lost"], 0, "{v}");
+    assert_nothing_left(v["bare"]["namespace"].as_str().unwrap());
+    let o = omav(&["bench", "chain", "--wait", "spin-then-event:0"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("spin time"), "{}", o.stderr);
 }
