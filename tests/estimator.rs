@@ -126,21 +126,23 @@ fn estimator_bench_meets_the_settle_and_noise_figures_over_seeds() {
     }
 }
 
-/// The NEES check over 20 seeds, in the setting where the filter's model matches the truth's
-/// statistics: `nees_hover.toml` (turbulence, no gusts) with `ekf_consistency.toml` (random
-/// walks set to that turbulence). The step-tuned default (`ekf.toml`) is conservative there
-/// (mean NEES ≈ 15); docs/estimation.md gives both.
-#[test]
-fn nees_is_consistent_over_20_seeds() {
-    let res = scenario("nees_hover.toml");
-    let n = 20;
-    let per_seed: Vec<f64> = (1..=n).map(|s| run_observed(&res, s, &mut NoSink, |_| {}).unwrap().ekf_nees_mean).collect();
+/// Asserts the mean NEES over seeds 1..=n inside the two-sided 95 % interval of χ²(21 n)/n
+/// (the Wilson–Hilferty approximation).
+fn assert_mean_nees_consistent(res: &omav_experiment::Resolved, n: u64) {
+    let per_seed: Vec<f64> = (1..=n).map(|s| run_observed(res, s, &mut NoSink, |_| {}).unwrap().ekf_nees_mean).collect();
     let m = per_seed.iter().sum::<f64>() / n as f64;
-    // Two-sided 95 % interval of χ²(21 n)/n by the Wilson–Hilferty approximation.
     let k = 21.0 * n as f64;
     let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3) / n as f64;
     let (lo, hi) = (q(-1.96), q(1.96));
     assert!(m > lo && m < hi, "mean NEES {m:.2} outside [{lo:.2}, {hi:.2}]: {per_seed:.1?}");
+}
+
+/// The NEES check over 20 seeds, in the setting where the filter's model matches the truth's
+/// statistics: `nees_hover.toml` (turbulence, no gusts) with `ekf_consistency.toml` (random
+/// walks set to that turbulence), without eq. 37's feedback.
+#[test]
+fn nees_is_consistent_over_20_seeds() {
+    assert_mean_nees_consistent(&scenario("nees_hover.toml"), 20);
 }
 
 /// Issue 15 point 6: the default tuning (`ekf.toml`), in hover with the disturbance estimate
@@ -149,13 +151,7 @@ fn nees_is_consistent_over_20_seeds() {
 fn the_default_tuning_is_consistent_in_hover_with_the_disturbance_fed_back() {
     let res = scenario("hover.toml");
     assert!(res.scenario.disturbance_rejection && res.controller.force.reject_disturbance, "eq. 37 is on in hover");
-    let n = 20;
-    let per_seed: Vec<f64> = (1..=n).map(|s| run_observed(&res, s, &mut NoSink, |_| {}).unwrap().ekf_nees_mean).collect();
-    let m = per_seed.iter().sum::<f64>() / n as f64;
-    let k = 21.0 * n as f64;
-    let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3) / n as f64;
-    let (lo, hi) = (q(-1.96), q(1.96));
-    assert!(m > lo && m < hi, "mean NEES {m:.2} outside [{lo:.2}, {hi:.2}]: {per_seed:.1?}");
+    assert_mean_nees_consistent(&res, 20);
 }
 
 #[test]
