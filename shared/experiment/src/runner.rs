@@ -568,8 +568,13 @@ pub fn plant_control_inputs(plant: &mut Plant, arm: &Arm, sp: &ReferenceSetpoint
 }
 
 /// The arm's joint encoders at a control tick.
+/// The arm's encoders as the plant reads them (each joint rounded to a count) and the tip
+/// they put the tool at.
 pub fn joint_state(plant: &Plant, seq: u64, now: u64) -> ArmJointState {
-    ArmJointState { header: hdr(seq, now, now), joint_rad: plant.arm_config().joints_rad, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&plant.arm_config().tip_b) }
+    let q = plant.joint_encoders_rad();
+    // The stick has no joints: its tip is the mount's.
+    let tip = plant.arm().config(&q).map(|c| c.tip_b).unwrap_or(plant.arm_config().tip_b);
+    ArmJointState { header: hdr(seq, now, now), joint_rad: q, joint_rate_radps: [0.0; 3], tip_b_m: arr3(&tip) }
 }
 
 fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut S, consistency: bool, mut observe: F) -> Result<Report, RunError> {

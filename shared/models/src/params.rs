@@ -387,6 +387,23 @@ pub struct SensorParams {
     pub mocap: MocapParams,
     pub imu: ImuParams,
     pub ft: FtParams,
+    pub arm: ArmEncoderParams,
+}
+
+/// The arm's joint encoders (file `sensors.toml`, `[arm]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArmEncoderParams {
+    /// Counts per revolution of each joint's encoder: the reading is the joint angle rounded
+    /// to a count (4096: a 12-bit servo encoder, 0.088°).
+    pub encoder_counts_per_rev: u32,
+}
+
+impl ArmEncoderParams {
+    /// One count (rad).
+    pub fn resolution_rad(&self) -> f64 {
+        std::f64::consts::TAU / self.encoder_counts_per_rev as f64
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -428,6 +445,7 @@ impl Default for SensorParams {
             mocap: MocapParams { rate_hz: 100.0, position_sigma_m: 0.0005, attitude_sigma_deg: 0.1, latency_s: 0.005 },
             imu: ImuParams { rate_hz: 500.0, gyro_sigma_radps: 0.005, accel_sigma_mps2: 0.05, gyro_bias_sigma_radps: 0.0 },
             ft: FtParams { rate_hz: 1000.0, force_sigma_n: 0.1, torque_sigma_nm: 0.005, force_bias_max_n: 2.0, torque_bias_max_nm: 0.1, force_range_n: 200.0, torque_range_nm: 8.0 },
+            arm: ArmEncoderParams { encoder_counts_per_rev: 4096 },
         }
     }
 }
@@ -452,6 +470,9 @@ impl Check for SensorParams {
         within("torque_bias_max_nm", self.ft.torque_bias_max_nm, 0.0, 10.0).map_err(f)?;
         positive("force_range_n", self.ft.force_range_n).map_err(f)?;
         positive("torque_range_nm", self.ft.torque_range_nm).map_err(f)?;
+        if !(16..=1 << 24).contains(&self.arm.encoder_counts_per_rev) {
+            return Err(KeyError { key: "arm.encoder_counts_per_rev".into(), msg: format!("16..=2^24 counts (got {})", self.arm.encoder_counts_per_rev) });
+        }
         Ok(())
     }
 }

@@ -94,14 +94,20 @@ impl Airframe {
     /// with the given thrust constant (the plant passes its perturbed one). Rotors sit at
     /// p_i ± h n_i; each adds T n at its position and a drag torque ∓s c T n about its axis.
     pub fn forward(&self, rotor_speed_radps: &[f64; 12], tilt_rad: &[f64; 6], k_f: f64) -> Wrench {
+        self.forward_each(rotor_speed_radps, tilt_rad, &[k_f; 12])
+    }
+
+    /// [`Self::forward`] with each rotor's own thrust constant (upper, lower per arm, as the
+    /// speeds are ordered).
+    pub fn forward_each(&self, rotor_speed_radps: &[f64; 12], tilt_rad: &[f64; 6], k_f: &[f64; 12]) -> Wrench {
         let r = &self.params.rotor;
         let h = self.params.geometry.rotor_offset_m;
         let mut f = V3::zeros();
         let mut t = V3::zeros();
         for i in 0..6 {
             let n = self.thrust_axis(i, tilt_rad[i]);
-            let tu = k_f * rotor_speed_radps[2 * i].powi(2);
-            let tl = k_f * rotor_speed_radps[2 * i + 1].powi(2);
+            let tu = k_f[2 * i] * rotor_speed_radps[2 * i].powi(2);
+            let tl = k_f[2 * i + 1] * rotor_speed_radps[2 * i + 1].powi(2);
             let pu = self.arm_pos_b[i] + n * h;
             let pl = self.arm_pos_b[i] - n * h;
             f += n * (tu + tl);

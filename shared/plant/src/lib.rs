@@ -97,6 +97,8 @@ impl std::error::Error for PlantError {}
 pub struct TrueModel {
     pub vehicle: VehicleParams,
     pub k_f: f64,
+    /// Each rotor's thrust constant: `k_f` times its own spread factor.
+    pub rotor_k_f: [f64; 12],
     pub cog_offset_b: V3,
 }
 
@@ -360,6 +362,13 @@ impl Plant {
         &self.arm_cfg
     }
 
+    /// What the arm's joint encoders read: each joint angle rounded to a count
+    /// (`sensors.arm.encoder_counts_per_rev`).
+    pub fn joint_encoders_rad(&self) -> [f64; 3] {
+        let res = self.sensors.arm.resolution_rad();
+        self.arm_cfg.joints_rad.map(|j| (j / res).round() * res)
+    }
+
     fn update_mass(&mut self) {
         let mut mp = mass_properties(&self.truth_model.vehicle, &self.airframe_inertia, &self.arm, &self.arm_cfg);
         mp.cog_b += self.truth_model.cog_offset_b;
@@ -457,7 +466,7 @@ impl Plant {
                 self.update_mass();
             }
         }
-        self.act = self.airframe.forward(&self.rotor, &self.tilt, self.truth_model.k_f);
+        self.act = self.airframe.forward_each(&self.rotor, &self.tilt, &self.truth_model.rotor_k_f);
         self.wind.step(dt);
         let t_mid = self.time_s() + dt / 2.0;
         let (wf, wt) = self.wind.wrench(t_mid);
@@ -762,7 +771,16 @@ fn draw_mismatch(cfg: &PlantConfig) -> TrueModel {
         }
     }
     v.rotor.k_f = k_f;
-    TrueModel { vehicle: v, k_f, cog_offset_b: cog }
+    // Drawn after the others, from their own stream, so that a seed's mass, thrust constant,
+    // inertia and COG are what they were before the spread was modelled.
+    let mut rotor_k_f = [k_f; 12];
+    if cfg.mismatch {
+        let mut n = Noise::new(cfg.seed, Stream::RotorSpread);
+        for k in rotor_k_f.iter_mut() {
+            *k *= 1.0 + n.symmetric(cfg.plant.mismatch.rotor_k_f_spread_frac);
+        }
+    }
+    TrueModel { vehicle: v, k_f, rotor_k_f, cog_offset_b: cog }
 }
 
 #[cfg(test)]

@@ -46,6 +46,9 @@ pub struct MismatchParams {
     pub inertia_frac: f64,
     /// The COG moves by a vector drawn uniformly in a ball of this radius (m).
     pub cog_offset_max_m: f64,
+    /// Each of the 12 rotors' thrust constant differs from the vehicle's (`k_f_frac`) by a
+    /// factor drawn uniformly within ±this (the spread of props and motors of one batch).
+    pub rotor_k_f_spread_frac: f64,
 }
 
 impl Default for PlantParams {
@@ -54,7 +57,7 @@ impl Default for PlantParams {
             integration: IntegrationParams { rate_hz: 1000.0, substeps: 1 },
             contact: ContactParams { stiffness_n_per_m: 3000.0, damping_ns_per_m: 30.0, friction_mu: 0.3, friction_reg_mps: 0.01, detect_depth_m: 0.05 },
             ground: ContactParams { stiffness_n_per_m: 20000.0, damping_ns_per_m: 400.0, friction_mu: 0.8, friction_reg_mps: 0.01, detect_depth_m: 0.2 },
-            mismatch: MismatchParams { mass_frac: 0.05, k_f_frac: 0.10, inertia_frac: 0.10, cog_offset_max_m: 0.01 },
+            mismatch: MismatchParams { mass_frac: 0.05, k_f_frac: 0.10, inertia_frac: 0.10, cog_offset_max_m: 0.01, rotor_k_f_spread_frac: 0.05 },
         }
     }
 }
@@ -86,6 +89,7 @@ impl Check for PlantParams {
         within("k_f_frac", self.mismatch.k_f_frac, 0.0, 0.5).map_err(m)?;
         within("inertia_frac", self.mismatch.inertia_frac, 0.0, 0.5).map_err(m)?;
         within("cog_offset_max_m", self.mismatch.cog_offset_max_m, 0.0, 0.1).map_err(m)?;
+        within("rotor_k_f_spread_frac", self.mismatch.rotor_k_f_spread_frac, 0.0, 0.3).map_err(m)?;
         Ok(())
     }
 }

@@ -14,6 +14,9 @@ pub enum Stream {
     Ft = 4,
     Wind = 5,
     Bias = 6,
+    /// The rotors' thrust-constant spread (its own stream, so that adding it left every other
+    /// draw of a seed as it was).
+    RotorSpread = 7,
 }
 
 /// A seeded source of uniform and Gaussian samples.

@@ -195,6 +195,40 @@ fn same_seed_same_run_and_mismatch_differs_by_seed() {
     let n = VehicleParams::default();
     assert!((a.k_f / n.rotor.k_f - 1.0).abs() <= 0.10);
     assert!(a.cog_offset_b.norm() <= 0.01);
+    // Each rotor its own thrust constant, within the spread of the vehicle's, all different.
+    let spread = c.plant.mismatch.rotor_k_f_spread_frac;
+    for k in a.rotor_k_f {
+        assert!((k / a.k_f - 1.0).abs() <= spread, "{k} vs {}", a.k_f);
+    }
+    let mut ks = a.rotor_k_f.to_vec();
+    ks.sort_by(f64::total_cmp);
+    ks.dedup();
+    assert_eq!(ks.len(), 12);
+    // The spread is its own draw: without it, the seed's other parameters are the same.
+    c.seed = 1;
+    c.plant.mismatch.rotor_k_f_spread_frac = 0.0;
+    let e = Plant::new(&c).unwrap().true_model().clone();
+    assert_eq!((e.k_f, e.cog_offset_b, e.vehicle.body.core_mass_kg), (a.k_f, a.cog_offset_b, a.vehicle.body.core_mass_kg));
+    assert_eq!(e.rotor_k_f, [a.k_f; 12]);
+    // Without mismatch, every rotor is nominal.
+    c.mismatch = false;
+    assert_eq!(Plant::new(&c).unwrap().true_model().rotor_k_f, [n.rotor.k_f; 12]);
+}
+
+#[test]
+fn the_joint_encoders_read_the_joints_to_a_count() {
+    let mut c = cfg();
+    c.arm = ArmParams::default_delta();
+    c.initial_joints_rad = Some([0.1234567, -0.3456789, 0.7654321]);
+    let p = Plant::new(&c).unwrap();
+    let res = c.sensors.arm.resolution_rad();
+    assert!((res - std::f64::consts::TAU / 4096.0).abs() < 1e-15);
+    let q = p.joint_encoders_rad();
+    for (r, t) in q.iter().zip(p.arm_config().joints_rad) {
+        assert!((r - t).abs() <= 0.5 * res + 1e-15, "{r} vs {t}");
+        assert!(((r / res) - (r / res).round()).abs() < 1e-9, "{r} is not a whole count");
+    }
+    assert_ne!(q, p.arm_config().joints_rad, "the encoders are not the truth");
 }
 
 #[test]
