@@ -100,4 +100,37 @@ mod tests {
             assert!((z - expect).norm() < 1e-12, "{z:?}");
         }
     }
+
+    #[test]
+    fn in_motion_the_arms_inertial_reaction_is_removed_too() {
+        // Eq. 15–17 while the vehicle accelerates and turns: the arm's COG accelerates with
+        // the body origin plus ω × (ω × c_a) (and α × c_a, which the compensation leaves out).
+        let arm = Arm::new(&ArmParams::default_delta());
+        let c = arm.home();
+        let bias = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
+        let mut comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, 1);
+        let g0 = g_w();
+        comp.compensate(&(ft_ideal(&arm, &c, &g0, &V3::zeros(), &V3::zeros()) + bias), &(-g0), &V3::zeros());
+        let q = Quat::from_euler_angles(0.2, -0.3, 1.1);
+        let g_b = q.inverse() * g_w();
+        let a_o = V3::new(2.0, -1.0, 0.5); // the body origin's acceleration (body frame)
+        let w = V3::new(0.3, -0.5, 1.0);
+        let spec_b = a_o - g_b; // what the accelerometer at the origin reads
+        for f in [V3::zeros(), V3::new(0.0, 1.0, -4.0)] {
+            let accel_cog = a_o + w.cross(&w.cross(&c.cog_b));
+            let m = ft_ideal(&arm, &c, &g_b, &accel_cog, &f) + bias;
+            let (z, _) = comp.compensate(&m, &spec_b, &w);
+            let expect = ft_ideal(&arm, &c, &V3::zeros(), &V3::zeros(), &f);
+            assert!((z - expect).norm() < 1e-9, "{z:?} vs {expect:?}");
+            // Without the compensation the arm's reaction to the motion would be in it.
+            let raw = m - bias - expect;
+            assert!(raw.fixed_rows::<3>(0).norm() > 0.5 * arm.mass_kg() * a_o.norm(), "{raw:?}");
+        }
+        // An angular acceleration is what it leaves out: the residual force is m_a α × c_a.
+        let alpha = V3::new(0.0, 0.0, 3.0);
+        let accel_cog = a_o + alpha.cross(&c.cog_b) + w.cross(&w.cross(&c.cog_b));
+        let (z, _) = comp.compensate(&(ft_ideal(&arm, &c, &g_b, &accel_cog, &V3::zeros()) + bias), &spec_b, &w);
+        let left = -alpha.cross(&c.cog_b) * arm.mass_kg();
+        assert!((z.fixed_rows::<3>(0) - left).norm() < 1e-9, "{z:?} vs {left:?}");
+    }
 }
