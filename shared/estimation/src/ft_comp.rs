@@ -69,12 +69,17 @@ mod tests {
     use omav_models::math::{g_w, Quat};
     use omav_models::params::ArmParams;
 
-    #[test]
-    fn at_rest_in_any_attitude_the_arm_and_bias_vanish() {
+    /// The delta arm at home, a sensor bias, and a compensator that tares over `tare` samples.
+    fn fixture(tare: u32) -> (Arm, omav_models::arm::ArmConfig, Wrench, FtCompensator) {
         let arm = Arm::new(&ArmParams::default_delta());
         let c = arm.home();
-        let bias = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
-        let mut comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, 10);
+        let comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, tare);
+        (arm, c, Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03), comp)
+    }
+
+    #[test]
+    fn at_rest_in_any_attitude_the_arm_and_bias_vanish() {
+        let (arm, c, bias, mut comp) = fixture(10);
         let q0 = Quat::identity();
         let g_b = q0.inverse() * g_w();
         for k in 0..10 {
@@ -105,10 +110,7 @@ mod tests {
     fn in_motion_the_arms_inertial_reaction_is_removed_too() {
         // Eq. 15–17 while the vehicle accelerates and turns: the arm's COG accelerates with
         // the body origin plus ω × (ω × c_a) (and α × c_a, which the compensation leaves out).
-        let arm = Arm::new(&ArmParams::default_delta());
-        let c = arm.home();
-        let bias = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
-        let mut comp = FtCompensator::new(arm.mass_kg(), c.cog_b, arm.ft_pos_b, 1);
+        let (arm, c, bias, mut comp) = fixture(1);
         let g0 = g_w();
         comp.compensate(&(ft_ideal(&arm, &c, &g0, &V3::zeros(), &V3::zeros()) + bias), &(-g0), &V3::zeros());
         let q = Quat::from_euler_angles(0.2, -0.3, 1.1);
