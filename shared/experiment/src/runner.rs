@@ -585,8 +585,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let mut traj = flight::TrajectoryCore::new(res);
     let mut ekf = flight::EkfCore::new(res);
     // The filter compared with the flying one (§5.5): the same measurements, arm states and
-    // commands, out of the loop.
-    let mut cmp_ekf = res.compare_estimation.as_ref().map(|p| flight::EkfCore::with_params(res, p));
+    // commands, out of the loop; the observers run once, beside the flying filter.
+    let mut cmp_ekf = res.compare_estimation.as_ref().map(|p| flight::EkfCore::with_params(res, p, &[]));
     let mut ctrl = flight::ControllerCore::new(res);
     let mut bridge = flight::BridgeCore::new(res);
     let (mut ft_drv, mut imu_drv, mut mocap_drv) = (FtDriver::default(), ImuDriver::default(), MocapDriver::default());

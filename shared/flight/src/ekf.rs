@@ -25,17 +25,18 @@ pub fn observers(res: &Resolved) -> Vec<ObserverSpec> {
 
 impl EkfCore {
     pub fn new(res: &Resolved) -> Self {
-        Self::with_params(res, &res.estimation)
+        Self::with_params(res, &res.estimation, &observers(res))
     }
 
     /// The core with other estimation parameters than the scenario's (a filter run beside
-    /// the flying one, `[estimator] compare_ekf`), on the same vehicle and observers.
-    pub fn with_params(res: &Resolved, p: &EstimationParams) -> Self {
+    /// the flying one, `[estimator] compare_ekf`, which needs no observers of its own), on the
+    /// same vehicle, with these momentum observers.
+    pub fn with_params(res: &Resolved, p: &EstimationParams, observer_specs: &[ObserverSpec]) -> Self {
         let arm = ArmModel::new(res, &start_joints(res));
         let mp = arm.mass();
         let model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm.cfg.tip_b, ft_pos_b: arm.arm.ft_pos_b };
         let tare = (p.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, &observers(res));
+        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, observer_specs);
         Self { est, arm, model }
     }
 
