@@ -1,16 +1,19 @@
 //! Real time: each wrench is allocated at once (`step_guarded` raises its safety with the
 //! supervisor's view); [`Watchdog`] says when the controller's silence calls for a failsafe
 //! frame (`timeout`). Frames go on `hw/actuators`, or on the wire as MAVLink to the flight
-//! controller, with an arming or failsafe command at each change of what is asked.
+//! controller (UDP, or a serial line this process writes and nothing else reads from it),
+//! with an arming or failsafe command at each change of what is asked.
 
 use crate::shell::Watchdog;
 use omav_flight::BridgeCore;
 use omav_flight::Resolved;
+use omav_kit::device::DeviceSpec;
+use omav_kit::line::{run_on_line, MavLine};
 use omav_kit::wire::{bind_local, publish_addr, wait_addr, MavEndpoint, BRIDGE_MAVLINK, COMP_BRIDGE, FC_MAVLINK};
 use omav_kit::{counters, drain, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::HwActuators;
-use omav_runtime::{monotonic_ns, run_loop, LoopEnd, RuntimeError, UdpLink};
+use omav_runtime::{monotonic_ns, run_loop, LineAccess, LoopEnd, RuntimeError, SerialLink, UdpLink};
 use std::net::SocketAddr;
 
 /// How often the bridge wakes without an event to check the controller's silence: a fifth
@@ -21,17 +24,31 @@ pub const WATCH_INTERVAL: core::time::Duration = core::time::Duration::from_mill
 #[allow(clippy::large_enum_variant)]
 enum Sink {
     Topic(Out<HwActuators>),
-    /// The flight controller's MAVLink end, and the (armed, mode) last asked of it.
+    /// The flight controller's MAVLink end over UDP, and the (armed, mode) last asked of it.
     Mavlink {
         link: UdpLink,
         fc: SocketAddr,
         mav: MavEndpoint,
         asked: (u8, u8),
     },
+    /// The flight controller on a serial line this process writes (`omav_kit::line`): the
+    /// line's end is lent to each step by the loop. Also the companion's heartbeat, every
+    /// [`COMPANION_HEARTBEAT_NS`] (the IMU driver only reads the line).
+    Serial {
+        mav: MavEndpoint,
+        asked: (u8, u8),
+        hb_at: u64,
+    },
 }
 
+/// The companion's heartbeat period on a serial line (ns).
+pub const COMPANION_HEARTBEAT_NS: u64 = 1_000_000_000;
+
+/// A serial line's end for one step: the line if it is open, and its state.
+type LineIo<'a> = Option<(Option<&'a SerialLink>, &'a mut MavLine)>;
+
 impl Sink {
-    fn send(&mut self, hw: HwActuators) -> Result<(), RuntimeError> {
+    fn send(&mut self, hw: HwActuators, io: &mut LineIo<'_>) -> Result<(), RuntimeError> {
         match self {
             Sink::Topic(o) => o.send(hw),
             Sink::Mavlink { link, fc, mav, asked } => {
@@ -44,6 +61,36 @@ impl Sink {
                 mav.send(link, &omav_wire::mavlink::actuators_to_mavlink(&h), *fc);
                 Ok(())
             }
+            Sink::Serial { mav, asked, .. } => {
+                let Some((Some(l), line)) = io else {
+                    // The line is down: the frame is lost, counted.
+                    mav.send_errors += 1;
+                    return Ok(());
+                };
+                if (hw.armed, hw.fc_mode) != *asked {
+                    *asked = (hw.armed, hw.fc_mode);
+                    line.send(l, mav, &omav_wire::mavlink::fc_command(hw.header.stamp_ns, hw.armed == 1, hw.fc_mode, &hw.hold_offset_w_m));
+                }
+                let mut h = hw;
+                h.header.publish_ns = monotonic_ns();
+                line.send(l, mav, &omav_wire::mavlink::actuators_to_mavlink(&h));
+                Ok(())
+            }
+        }
+    }
+
+    /// What a serial sink sends on its own: the companion's heartbeat; and after the line
+    /// reopened, the (armed, mode) is asked again (the flight controller may have rebooted).
+    fn housekeeping(&mut self, io: &mut LineIo<'_>, now: u64) {
+        if let (Sink::Serial { mav, asked, hb_at }, Some((l, line))) = (self, io) {
+            match l {
+                Some(l) if now.saturating_sub(*hb_at) >= COMPANION_HEARTBEAT_NS => {
+                    *hb_at = now;
+                    line.send(l, mav, &omav_wire::mavlink::companion_heartbeat());
+                }
+                Some(_) => {}
+                None => *asked = (u8::MAX, u8::MAX),
+            }
         }
     }
 }
@@ -54,13 +101,39 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut core = BridgeCore::new(res);
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
-    let mut sink = if args.source.wired() {
-        let link = bind_local()?;
-        // The flight controller takes setpoints from this socket only.
-        publish_addr(&args.run_dir, BRIDGE_MAVLINK, link.local_addr()?)?;
-        Sink::Mavlink { link, fc: wait_addr(&args.run_dir, FC_MAVLINK)?, mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX) }
-    } else {
-        Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?)
+    let mut line = None;
+    let mut sink = match (&args.device, args.source.wired()) {
+        (Some(DeviceSpec::MavlinkSerial { path, baud }), _) => {
+            omav_kit::line::wait_for_rig_line(path, &args.run_dir)?;
+            line = Some(MavLine::new(DeviceSpec::tty_path(path, &args.run_dir), *baud, LineAccess::Write));
+            Sink::Serial { mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX), hb_at: 0 }
+        }
+        (Some(DeviceSpec::MavlinkUdp { addr }), _) => {
+            let any: SocketAddr = if addr.ip().is_loopback() {
+                "127.0.0.1:0"
+            } else if addr.is_ipv4() {
+                "0.0.0.0:0"
+            } else {
+                "[::]:0"
+            }
+            .parse()
+            .expect("a literal address");
+            let link = UdpLink::bind(any).map_err(|source| ServiceError::Wire { what: format!("cannot bind a UDP socket towards {addr}"), source })?;
+            Sink::Mavlink { link, fc: *addr, mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX) }
+        }
+        (Some(other), _) => return Err(ServiceError::Peer(format!("actuator-bridge: --device {other}: the bridge writes to the flight controller over MAVLink (mavlink:serial: or mavlink:udp:)"))),
+        (None, true) => {
+            let link = bind_local()?;
+            // The flight controller takes setpoints from this socket only.
+            publish_addr(&args.run_dir, BRIDGE_MAVLINK, link.local_addr()?)?;
+            Sink::Mavlink {
+                link,
+                fc: wait_addr(&args.run_dir, FC_MAVLINK)?,
+                mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?),
+                asked: (u8::MAX, u8::MAX),
+            }
+        }
+        (None, false) => Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?),
     };
     let mut o_cmd = Out::new(&p, &t::ACTUATORS_COMMAND, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, Service::ActuatorBridge.id(), me)?;
@@ -68,10 +141,11 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
     let mut dog = Watchdog::new((1e9 / res.scenario.control_rate_hz).round() as u64);
     let mut safety = 0u8;
-    let end = run_loop(&wake, WATCH_INTERVAL, || {
+    let mut body = |mut io: LineIo<'_>| -> Result<bool, RuntimeError> {
         ready.poke(&mut acks)?;
         drain(&mut s_mode, |m| dog.on_mode(m.reason))?;
         let now = monotonic_ns();
+        sink.housekeeping(&mut io, now);
         let mut got = false;
         while let Some(cw) = s_cw.receive()? {
             ready.seen = true;
@@ -79,7 +153,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             dog.on_wrench(cw.header.stamp_ns, now);
             let b = core.step_guarded(tick_time(res, cw.header.stamp_ns / dt_ns), cw.header.stamp_ns, &cw, dog.supervisor_lost);
             if let Some(hw) = b.hw {
-                sink.send(hw)?;
+                sink.send(hw, &mut io)?;
             }
             o_cmd.send(b.command)?;
             note_safety(&mut safety, b.command.safety);
@@ -89,16 +163,21 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         if let Some(stamp) = dog.poll(now, got) {
             if let Some(b) = core.timeout(tick_time(res, stamp / dt_ns), stamp, dog.supervisor_lost) {
                 if let Some(hw) = b.hw {
-                    sink.send(hw)?;
+                    sink.send(hw, &mut io)?;
                 }
                 o_cmd.send(b.command)?;
                 note_safety(&mut safety, b.command.safety);
             }
         }
         Ok(true)
-    })?;
+    };
+    let end = match line.as_mut() {
+        Some(line) => run_on_line(&wake, line, WATCH_INTERVAL, |l, line| body(Some((l, line))))?,
+        None => run_loop(&wake, WATCH_INTERVAL, || body(None))?,
+    };
     let mavlink = match &sink {
         Sink::Mavlink { mav, .. } => Some(mav.counters()),
+        Sink::Serial { mav, .. } => Some(omav_kit::counters::Mavlink { serial: line.as_ref().map(|l| l.counters), ..mav.counters() }),
         Sink::Topic(_) => None,
     };
     counters::write(args, Service::ActuatorBridge, &counters::Bridge { rejections: core.rejections, mavlink })?;

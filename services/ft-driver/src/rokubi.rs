@@ -19,9 +19,10 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut out = Out::new(&p, &t::SENSORS_FT, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, Service::FtDriver.id(), me)?;
     let mut ready = Ready::default();
-    let transport = match &args.ethercat_interface {
-        Some(i) => Transport::Interface(i.clone()),
-        None => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
+    let transport = match (&args.device, &args.ethercat_interface) {
+        (Some(omav_kit::device::DeviceSpec::RokubiEthercat { interface }), _) | (None, Some(interface)) => Transport::Interface(interface.clone()),
+        (None, None) => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
+        (Some(other), _) => return Err(ServiceError::Peer(format!("ft-driver: --device {other}: the FT sensor is a Rokubi on EtherCAT (rokubi-ethercat:IFACE)"))),
     };
     let started = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
     if let Some(a) = started.local {

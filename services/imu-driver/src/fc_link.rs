@@ -1,59 +1,137 @@
-//! `imu-driver` on the wire: HIGHRES_IMU and the flight controller's heartbeat from its
-//! MAVLink endpoint, through the same driver core as the topic's frames. Its own heartbeat
-//! (every [`COMPANION_HEARTBEAT_NS`]) tells the flight controller where to send.
+//! `imu-driver` on the wire: HIGHRES_IMU and the flight controller's heartbeat over MAVLink 2,
+//! through the same driver core as the topic's frames. Over UDP (the simulator's flight
+//! controller on the loopback, or a flight controller's UDP port, `--device mavlink:udp:`)
+//! its own heartbeat (every [`COMPANION_HEARTBEAT_NS`]) tells the flight controller where to
+//! send. On a serial line (`--device mavlink:serial:`) it only reads: the bridge writes the
+//! line (`omav_kit::line`).
 
+use omav_kit::device::DeviceSpec;
+use omav_kit::line::{run_on_line, MavLine};
 use omav_kit::wire::{bind_local, publish_addr, wait_addr, MavEndpoint, Peer, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, link};
-use omav_runtime::{monotonic_ns, LoopEnd};
+use omav_messages::{fc, link, SensorsImu, SimClock};
+use omav_runtime::{monotonic_ns, LineAccess, LoopEnd, RuntimeError, TypedSubscriber};
 use omav_wire::mavlink as mav;
 
 /// The companion's heartbeat period (ns).
 pub const COMPANION_HEARTBEAT_NS: u64 = 1_000_000_000;
 
+/// What both transports share: the ports, the driver core and the flight controller's mode.
+struct Shell {
+    core: omav_drivers::ImuDriver,
+    s_clock: TypedSubscriber<SimClock>,
+    out: Out<SensorsImu>,
+    acks: Acks,
+    ready: Ready,
+    link_out: LinkOut,
+    rejections: driver::Rejections,
+    now: u64,
+    fc_mode: u8,
+}
+
+impl Shell {
+    /// The clock and readiness, at every wake-up.
+    fn tick(&mut self) -> Result<(), RuntimeError> {
+        self.ready.poke(&mut self.acks)?;
+        let (ready, now) = (&mut self.ready, &mut self.now);
+        drain(&mut self.s_clock, |c| {
+            ready.seen = true;
+            *now = (*now).max(c.header.stamp_ns);
+        })
+    }
+
+    /// One frame from the flight controller.
+    fn on_frame(&mut self, m: &mav::MavMessage) -> Result<(), RuntimeError> {
+        if let Some(mode) = mav::fc_mode_of(m) {
+            self.fc_mode = mode;
+        } else if let Some(mut hw) = mav::imu_from_mavlink(m, self.fc_mode) {
+            // The sample entered the stack when this driver received it.
+            hw.header.origin_ns = monotonic_ns();
+            driver::feed(&mut self.core, &mut self.out, &hw, self.now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut self.rejections)?;
+        }
+        Ok(())
+    }
+
+    fn report(&mut self, open: bool, ep: &MavEndpoint) -> Result<(), RuntimeError> {
+        let st = ep.stats;
+        let state = if open && st.frames > 0 { link::UP } else { link::CONNECTING };
+        self.link_out.report(state, st.frames, st.errors(), st.frames_lost, 0)
+    }
+}
+
 pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::ImuDriver.name();
     let (p, wake) = open(args, me)?;
-    let mut core = omav_drivers::ImuDriver::default();
-    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
-    let mut out = Out::new(&p, &t::SENSORS_IMU, &TOPIC_QOS, false, me)?;
-    let mut acks = Acks::new(&p, Service::ImuDriver.id(), me)?;
-    let mut ready = Ready::default();
-    let link = bind_local()?;
-    let fc_addr = wait_addr(&args.run_dir, FC_MAVLINK)?;
-    // The flight controller takes frames from this socket only.
-    publish_addr(&args.run_dir, IMU_DRIVER_MAVLINK, link.local_addr()?)?;
-    let fc_peer = [Peer::flight_controller(fc_addr)];
+    let mut sh = Shell {
+        core: omav_drivers::ImuDriver::default(),
+        s_clock: p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?,
+        out: Out::new(&p, &t::SENSORS_IMU, &TOPIC_QOS, false, me)?,
+        acks: Acks::new(&p, Service::ImuDriver.id(), me)?,
+        ready: Ready::default(),
+        link_out: LinkOut::new(&p, link::MAVLINK_FC, me)?,
+        rejections: driver::Rejections::new(Service::ImuDriver),
+        now: 0,
+        fc_mode: fc::OFFBOARD,
+    };
     let mut ep = MavEndpoint::new(COMP_IMU_DRIVER, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_IMU_DRIVER)?);
-    let mut link_out = LinkOut::new(&p, link::MAVLINK_FC, me)?;
+    let fc = |addr| Peer::flight_controller(addr);
+    let (end, serial) = match &args.device {
+        Some(DeviceSpec::MavlinkSerial { path, baud }) => {
+            omav_kit::line::wait_for_rig_line(path, &args.run_dir)?;
+            let mut line = MavLine::new(DeviceSpec::tty_path(path, &args.run_dir), *baud, LineAccess::Read);
+            // On a line the peer has no address: its ids are what is checked.
+            let peer = fc("0.0.0.0:0".parse().expect("a literal address"));
+            let end = run_on_line(&wake, &mut line, IDLE_INTERVAL, |l, line| {
+                sh.tick()?;
+                if let Some(l) = l {
+                    while let Some((_, m)) = line.recv(l, &mut ep, &peer)? {
+                        sh.on_frame(&m)?;
+                    }
+                }
+                sh.report(l.is_some(), &ep)?;
+                Ok(true)
+            })?;
+            (end, Some(line.counters))
+        }
+        Some(DeviceSpec::MavlinkUdp { addr }) => (udp(args, &wake, &mut sh, &mut ep, *addr, false)?, None),
+        None => (udp(args, &wake, &mut sh, &mut ep, wait_addr(&args.run_dir, FC_MAVLINK)?, true)?, None),
+        Some(other) => return Err(ServiceError::Peer(format!("imu-driver: --device {other}: the IMU comes from the flight controller over MAVLink (mavlink:serial: or mavlink:udp:)"))),
+    };
+    let mut mavlink = ep.counters();
+    mavlink.serial = serial;
+    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, mavlink: Some(mavlink), ..Default::default() })?;
+    Ok(end)
+}
+
+/// Over UDP to the flight controller at `fc_addr`; `publish`: the simulator's flight
+/// controller pins its peer to the address this socket writes in the run directory.
+fn udp(args: &ServiceArgs, wake: &omav_runtime::Wake, sh: &mut Shell, ep: &mut MavEndpoint, fc_addr: std::net::SocketAddr, publish: bool) -> Result<LoopEnd, ServiceError> {
+    let link = if fc_addr.ip().is_loopback() {
+        bind_local()?
+    } else {
+        let any: std::net::SocketAddr = if fc_addr.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }.parse().expect("a literal address");
+        omav_runtime::UdpLink::bind(any).map_err(|source| ServiceError::Wire { what: format!("cannot bind a UDP socket towards {fc_addr}"), source })?
+    };
+    if publish {
+        // The flight controller takes frames from this socket only.
+        publish_addr(&args.run_dir, IMU_DRIVER_MAVLINK, link.local_addr()?)?;
+    }
+    let fc_peer = [Peer::flight_controller(fc_addr)];
     let hb = mav::companion_heartbeat();
     ep.send(&link, &hb, fc_addr);
-    let (mut now, mut rejections, mut hb_at, mut fc_mode) = (0u64, driver::Rejections::new(Service::ImuDriver), monotonic_ns(), fc::OFFBOARD);
-    let end = omav_runtime::run_loop_io(&wake, &[&link], IDLE_INTERVAL, || {
-        ready.poke(&mut acks)?;
-        drain(&mut s_clock, |c| {
-            ready.seen = true;
-            now = now.max(c.header.stamp_ns);
-        })?;
+    let mut hb_at = monotonic_ns();
+    Ok(omav_runtime::run_loop_io(wake, &[&link], IDLE_INTERVAL, || {
+        sh.tick()?;
         let t = monotonic_ns();
         if t.saturating_sub(hb_at) >= COMPANION_HEARTBEAT_NS {
             hb_at = t;
             ep.send(&link, &hb, fc_addr);
         }
-        let st = ep.stats;
-        link_out.report(if st.frames > 0 { link::UP } else { link::CONNECTING }, st.frames, st.errors(), st.frames_lost, 0)?;
+        sh.report(true, ep)?;
         while let Some((_, m, _)) = ep.recv(&link, &fc_peer)? {
-            if let Some(mode) = mav::fc_mode_of(&m) {
-                fc_mode = mode;
-            } else if let Some(mut hw) = mav::imu_from_mavlink(&m, fc_mode) {
-                // The sample entered the stack when this driver received it.
-                hw.header.origin_ns = monotonic_ns();
-                driver::feed(&mut core, &mut out, &hw, now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut rejections)?;
-            }
+            sh.on_frame(&m)?;
         }
         Ok(true)
-    })?;
-    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: rejections.count, mavlink: Some(ep.counters()), ..Default::default() })?;
-    Ok(end)
+    })?)
 }

@@ -54,6 +54,10 @@ pub struct ServiceArgs {
     /// SubDevice on one end of a veth pair, the FT driver's MainDevice on the other) instead
     /// of the UDP virtual wire. Needs CAP_NET_RAW.
     pub ethercat_interface: Option<String>,
+    /// The device this service talks to (`--device`, the manifest's `args`): on the vehicle
+    /// always; in simulation over the wire, the plant's emulated device on a transport other
+    /// than the loopback's (a serial line).
+    pub device: Option<crate::device::DeviceSpec>,
     /// The nice value the service's loop takes once its ports are up (the manifest's `nice`
     /// when it yields, > 0): start-up runs at the set's priority (see
     /// `omav_runtime::Wake::nice_once_running`).

@@ -68,6 +68,24 @@ pub struct Mavlink {
     pub send_errors: u64,
     /// Datagrams from a socket that is not the pinned peer, or with another's MAVLink ids.
     pub foreign: u64,
+    /// On a serial line: what the line itself did.
+    pub serial: Option<SerialLine>,
+}
+
+/// A serial line's counters (`omav_kit::line`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct SerialLine {
+    /// Times the line was opened (1 for a line that never dropped), failed to open, and
+    /// hung up.
+    pub opens: u64,
+    pub open_failures: u64,
+    pub hangups: u64,
+    /// Bytes between frames given up (noise, a wrong baud rate, torn frames) and reads that
+    /// ended inside a frame (it was completed by the next).
+    pub skipped_bytes: u64,
+    pub split_frames: u64,
+    /// Writes the line's output queue cut short.
+    pub short_writes: u64,
 }
 
 /// The plant's NatNet server.
@@ -238,6 +256,7 @@ mod tests {
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,
+            device: None,
         }
     }
 

@@ -11,9 +11,11 @@
 
 pub mod args;
 pub mod counters;
+pub mod device;
 pub mod driver;
 pub mod error;
 pub mod files;
+pub mod line;
 pub mod manifest;
 pub mod ports;
 pub mod procs;

@@ -205,6 +205,23 @@ impl MavEndpoint {
         Self { stats: LinkStats::default(), sender: Sender::new(SYSTEM_ID, component_id), signing, buf: [0; MAX_FRAME], rx: [0; 2048], send_errors: 0, foreign: 0 }
     }
 
+    /// The endpoint's signing, if its link is signed.
+    pub fn signing(&self) -> Option<&Signing> {
+        self.signing.as_ref()
+    }
+
+    /// The next valid frame `deframer` finds in a line's bytes, counted in this endpoint's
+    /// link counters (and checked against its key).
+    pub fn next_in(&mut self, deframer: &mut omav_wire::mavlink::stream::StreamDeframer) -> Option<(MavHeader, MavMessage)> {
+        deframer.next(&mut self.stats, self.signing.as_ref())
+    }
+
+    /// Encodes `msg` as the endpoint's next frame (for a transport other than its socket).
+    pub fn frame(&mut self, msg: &MavMessage) -> &[u8] {
+        let n = self.sender.frame(msg, &mut self.buf, self.signing.as_ref());
+        &self.buf[..n]
+    }
+
     pub fn send(&mut self, link: &UdpLink, msg: &MavMessage, to: SocketAddr) {
         let n = self.sender.frame(msg, &mut self.buf, self.signing.as_ref());
         if link.send_to(&self.buf[..n], to).is_err() {
@@ -253,6 +270,7 @@ impl MavEndpoint {
             frames_lost: s.frames_lost,
             send_errors: self.send_errors,
             foreign: self.foreign,
+            serial: None,
         }
     }
 }

@@ -6,13 +6,15 @@
 use crate::devices::{EthercatWire, NatNetServer};
 use crate::shell::TickClock;
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
+use omav_kit::device::DeviceSpec;
 use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{Header, HwActuators, ReferenceSetpoint, Validate};
 use omav_plant::Plant;
-use omav_runtime::{monotonic_ns, LoopEnd, RawLink, RuntimeError, UdpLink};
+use omav_runtime::{monotonic_ns, LineRead, LoopEnd, RawLink, RuntimeError, SerialLink, UdpLink};
 use omav_wire::mavlink as mav;
+use omav_wire::mavlink::stream::StreamDeframer;
 
 /// The plant's wake-up interval: ticks start up to this late (an actuator frame wakes it at
 /// once, so the latency it measures is not held up by its own sleep).
@@ -21,9 +23,12 @@ const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_micros(1
 const FC_HEARTBEAT_NS: u64 = 100_000_000;
 
 /// The sockets the plant's WaitSet wakes on in wire mode: the flight controller's MAVLink
-/// endpoint, and the Rokubi's UDP virtual wire or raw socket.
+/// endpoint (a UDP socket, or the master of a pseudo-terminal pair: `--device
+/// mavlink:serial:PATH:BAUD` links its slave at PATH, the tty the IMU driver and the bridge
+/// open), and the Rokubi's UDP virtual wire or raw socket.
 struct WireLinks {
-    fc: UdpLink,
+    fc: Option<UdpLink>,
+    fc_line: Option<SerialLink>,
     ecat_udp: Option<UdpLink>,
     ecat_raw: Option<RawLink>,
 }
@@ -34,6 +39,10 @@ struct Wire {
     /// pinned from their address files as they appear (nothing else is taken); and whether
     /// the IMU driver's heartbeat has asked for the telemetry yet.
     mav: MavEndpoint,
+    /// What the pseudo-terminal's master reads, deframed.
+    deframer: StreamDeframer,
+    /// Frames the line's queue did not take whole (nobody reading the tty yet).
+    line_short_writes: u64,
     peers: Vec<Peer>,
     imu_peer: Option<std::net::SocketAddr>,
     hb_at: u64,
@@ -46,8 +55,27 @@ struct Wire {
 
 impl Wire {
     fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
-        let fc = bind_local()?;
-        publish_addr(&args.run_dir, FC_MAVLINK, fc.local_addr()?)?;
+        let (fc, fc_line) = match &args.device {
+            Some(DeviceSpec::MavlinkSerial { path, .. }) => {
+                let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: "the flight controller's pseudo-terminal".into(), source: std::io::Error::other(e) })?;
+                let at = DeviceSpec::tty_path(path, &args.run_dir);
+                // A link that is there already (a planted one, a dead run's) is refused:
+                // the set must open this run's line.
+                std::os::unix::fs::symlink(&slave, &at).map_err(|source| ServiceError::File { path: at.clone(), source })?;
+                tracing::info!(tty = %slave.display(), link = %at.display(), "flight controller on a pseudo-terminal");
+                (None, Some(master))
+            }
+            Some(other) => {
+                return Err(ServiceError::Peer(format!(
+                    "plant: --device {other}: the plant's flight controller plays on a pseudo-terminal (mavlink:serial:PATH:BAUD) or on the loopback (no --device)"
+                )))
+            }
+            None => {
+                let fc = bind_local()?;
+                publish_addr(&args.run_dir, FC_MAVLINK, fc.local_addr()?)?;
+                (Some(fc), None)
+            }
+        };
         let (ecat_udp, ecat_raw, ecat) = match &args.ethercat_interface {
             Some(iface) => {
                 let raw =
@@ -61,9 +89,11 @@ impl Wire {
         };
         let natnet = NatNetServer::start(&args.run_dir)?;
         Ok((
-            WireLinks { fc, ecat_udp, ecat_raw },
+            WireLinks { fc, fc_line, ecat_udp, ecat_raw },
             Self {
                 mav: MavEndpoint::new(COMP_FC, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_FC)?),
+                deframer: StreamDeframer::new(),
+                line_short_writes: 0,
                 peers: Vec::with_capacity(2),
                 imu_peer: None,
                 hb_at: 0,
@@ -98,7 +128,18 @@ impl Wire {
         if let Some(r) = &links.ecat_raw {
             self.ecat.serve_raw(r)?;
         }
-        while let Some((h, m, i)) = self.mav.recv(&links.fc, &self.peers)? {
+        loop {
+            let (h, m, from) = match (&links.fc, &links.fc_line) {
+                (Some(fc), _) => match self.mav.recv(fc, &self.peers)? {
+                    Some((h, m, i)) => (h, m, Some(self.peers[i].addr)),
+                    None => break,
+                },
+                (None, Some(line)) => match self.line_frame(line)? {
+                    Some((h, m)) => (h, m, None),
+                    None => break,
+                },
+                (None, None) => break,
+            };
             if let Some(a) = mav::actuators_from_mavlink(&m) {
                 // The same checks the topic's subscriber makes: a NaN never reaches the rotors.
                 if a.validate().is_err() {
@@ -111,22 +152,63 @@ impl Wire {
             } else if matches!(m, mav::MavMessage::OMAV_FC_COMMAND(_)) {
                 self.arm_commands += 1; // arming travels in the setpoint's `armed`; counted
             } else if h.component_id == COMP_IMU_DRIVER {
-                self.imu_peer = Some(self.peers[i].addr); // its heartbeat: the telemetry may go
+                self.imu_peer = from; // its heartbeat: the telemetry may go
             }
         }
         Ok(())
     }
 
+    /// The next frame from a companion on the pseudo-terminal: a line has no sender
+    /// address, so the ids are the pin (the IMU driver's and the bridge's).
+    fn line_frame(&mut self, line: &SerialLink) -> Result<Option<(mav::MavHeader, mav::MavMessage)>, RuntimeError> {
+        loop {
+            if let Some((h, m)) = self.mav.next_in(&mut self.deframer) {
+                if h.system_id != SYSTEM_ID || (h.component_id != COMP_IMU_DRIVER && h.component_id != COMP_BRIDGE) {
+                    self.mav.foreign += 1;
+                    continue;
+                }
+                return Ok(Some((h, m)));
+            }
+            match line.read(self.deframer.space()).map_err(|e| RuntimeError::Io { topic: "mavlink pty", reason: e.to_string() })? {
+                LineRead::Bytes(n) => self.deframer.filled(n),
+                // The master keeps its slave open: it never hangs up.
+                LineRead::Empty | LineRead::HungUp => return Ok(None),
+            }
+        }
+    }
+
+    /// Sends a frame of the flight controller's on its link.
+    fn send_fc(&mut self, links: &WireLinks, msg: &mav::MavMessage, to: Option<std::net::SocketAddr>) {
+        match (&links.fc, &links.fc_line, to) {
+            (Some(fc), _, Some(to)) => self.mav.send(fc, msg, to),
+            (None, Some(line), _) => {
+                let (len, wrote) = {
+                    let f = self.mav.frame(msg);
+                    (f.len(), line.write(f))
+                };
+                if !matches!(wrote, Ok(n) if n == len) {
+                    self.line_short_writes += 1;
+                    self.mav.send_errors += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+
     /// The flight controller's telemetry of this tick: HIGHRES_IMU, and its heartbeat.
     fn telemetry(&mut self, links: &WireLinks, imu: Option<&omav_messages::HwImu>, fc_mode: u8, origin: u64) {
-        let Some(to) = self.imu_peer else { return }; // no companion has said where yet
+        // On UDP, no companion has said where yet; a serial line has one place to send to.
+        let to = self.imu_peer;
+        if to.is_none() && links.fc_line.is_none() {
+            return;
+        }
         if let Some(m) = imu {
-            self.mav.send(&links.fc, &mav::imu_to_mavlink(m), to);
+            self.send_fc(links, &mav::imu_to_mavlink(m), to);
         }
         if fc_mode != self.hb_mode || origin.saturating_sub(self.hb_at) >= FC_HEARTBEAT_NS {
             self.hb_mode = fc_mode;
             self.hb_at = origin;
-            self.mav.send(&links.fc, &mav::heartbeat(fc_mode, true), to);
+            self.send_fc(links, &mav::heartbeat(fc_mode, true), to);
         }
     }
 }
@@ -174,9 +256,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut sp_last: Option<ReferenceSetpoint> = None;
     // The NatNet command socket is read at each wake-up (its requests are rare); only the
     // flight controller's link and the EtherCAT wire wake the plant.
-    let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| std::iter::once(&l.fc).chain(l.ecat_udp.iter())).collect();
+    let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| l.fc.iter().chain(l.ecat_udp.iter())).collect();
     let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
-    let end = omav_runtime::run_loop_io_raw(&wake, &links, raw, PLANT_INTERVAL, || {
+    let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
+    let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial }, PLANT_INTERVAL, || {
         if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
             if w.peers.len() < 2 || !w.ecat.pinned() {
                 w.pin_peers(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })?;
@@ -270,7 +353,16 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             latency_e2e_us: Some(counters::Latency { p50: l(0.5), p90: l(0.9), p99: l(0.99), p999: l(0.999), max: hist.max_us(), samples: hist.n() }),
             collisions: plant.outputs().truth.collisions,
             fc_offboard_losses: plant.fc.offboard_losses,
-            mavlink: w.map(|w| w.mav.counters()),
+            mavlink: w.map(|w| counters::Mavlink {
+                serial: wire_links.as_ref().and_then(|l| l.fc_line.as_ref()).map(|_| counters::SerialLine {
+                    opens: 1,
+                    skipped_bytes: w.deframer.skipped_bytes,
+                    split_frames: w.deframer.split_frames,
+                    short_writes: w.line_short_writes,
+                    ..Default::default()
+                }),
+                ..w.mav.counters()
+            }),
             wire_rejections: w.map_or(0, |w| w.rejections),
             fc_arm_commands: w.map_or(0, |w| w.arm_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),

@@ -8,6 +8,7 @@ use crate::error::{RuntimeError, WaitSetError};
 use crate::links::{RawLink, UdpLink};
 use crate::os::monotonic_ns;
 use crate::ports::Wake;
+use crate::serial::SerialLink;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -57,15 +58,32 @@ pub fn run_loop_io<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links:
 }
 
 /// [`run_loop_io`] that also wakes on a raw Ethernet socket's frames.
-pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], raw: Option<&RawLink>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
+pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], raw: Option<&RawLink>, interval: core::time::Duration, step: F) -> Result<LoopEnd, RuntimeError> {
+    run_loop_on(wake, IoSources { udp: links, raw, serial: None }, interval, step)
+}
+
+/// What a service loop wakes on besides its event and its interval.
+#[derive(Default, Clone, Copy)]
+pub struct IoSources<'a> {
+    pub udp: &'a [&'a UdpLink],
+    pub raw: Option<&'a RawLink>,
+    pub serial: Option<&'a SerialLink>,
+}
+
+/// [`run_loop`] that also wakes on every source in `io`.
+pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: IoSources<'_>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(WaitSetError::from)?;
     let _event = ws.attach_notification(&wake.listener).map_err(WaitSetError::attach("wake event"))?;
-    let mut _links = Vec::with_capacity(links.len());
-    for l in links {
+    let mut _links = Vec::with_capacity(io.udp.len());
+    for l in io.udp {
         _links.push(ws.attach_notification(*l).map_err(WaitSetError::attach("udp link"))?);
     }
-    let _raw = match raw {
+    let _raw = match io.raw {
         Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("raw link"))?),
+        None => None,
+    };
+    let _serial = match io.serial {
+        Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("serial line"))?),
         None => None,
     };
     let _tick = ws.attach_interval(interval).map_err(WaitSetError::attach("interval"))?;

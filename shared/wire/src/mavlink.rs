@@ -1,6 +1,6 @@
 //! MAVLink 2 between the companion computer and the flight controller: one frame per
-//! datagram (UDP, as PX4 and ArduPilot SITL use it; a serial link would feed the same decoder
-//! frame by frame).
+//! datagram on UDP (as PX4 and ArduPilot SITL use it), or frames found in a serial line's
+//! byte stream by [`stream::StreamDeframer`] and fed to the same decoder frame by frame.
 //!
 //! The dialect is generated from `mavlink/omav.xml` by `build.rs`. HEARTBEAT and HIGHRES_IMU
 //! are wire-identical to the standard ones (same ids, fields and CRC_EXTRA); the bridge's
@@ -21,6 +21,9 @@
 //! are refused and counted.
 
 include!(concat!(env!("OUT_DIR"), "/mod.rs"));
+
+#[path = "mavlink_stream.rs"]
+pub mod stream;
 
 pub use mavlink_core::MavHeader;
 pub use omav::MavMessage;

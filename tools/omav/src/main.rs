@@ -234,10 +234,11 @@ enum Cmd {
         /// How the loop waits: event, spin or spin-then-event:US (the manifest's `wait`).
         #[arg(long, default_value = "event", value_parser = omav_runtime::WaitStrategy::parse)]
         wait: omav_runtime::WaitStrategy,
-        /// The actuator bridge's output link on the vehicle (e.g. mavlink:/dev/ttyACM0:921600):
-        /// the hardware sinks are not written yet; `omav up` refuses a hardware manifest.
-        #[arg(long)]
-        sink: Option<String>,
+        /// The device this service talks to: mavlink:serial:PATH:BAUD or mavlink:udp:HOST:PORT
+        /// (the IMU driver reads it, the bridge writes it), rokubi-ethercat:IFACE (the FT
+        /// driver). A relative tty path is in the run directory.
+        #[arg(long, value_parser = |s: &str| omav_kit::device::DeviceSpec::parse(s).map_err(|e| e.to_string()))]
+        device: Option<omav_kit::device::DeviceSpec>,
     },
 }
 
@@ -527,7 +528,7 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, sink: _ } => {
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, device } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
             let (at_start, once_running) = match nice {
@@ -552,6 +553,7 @@ fn main() -> std::process::ExitCode {
                         }
                     },
                     ethercat_interface,
+                    device,
                     nice: once_running,
                     wait,
                     mavlink_key,

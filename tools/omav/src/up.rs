@@ -198,7 +198,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     anyhow::ensure!(!(o.lockstep && source_name != "sim"), "{}: `run.source = \"{source_name}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
     if source_name != "sim" && source_name != "sim-wire" {
         bail!(
-            "{}: key `run.source`: the hardware sources (`{}`) are not written yet (issue 7: Rokubi over EtherCAT, NatNet, MAVLink); `omav up --check --manifest {}` validates it",
+            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line and the Rokubi's EtherCAT are written (`--device`), the Motive client, the task file and operator control are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
             o.manifest.display(),
             m.manifest.run.source,
             o.manifest.display()
@@ -250,6 +250,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         restart: 0,
         source,
         ethercat_interface: None,
+        device: None,
         nice: None,
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
@@ -621,9 +622,12 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
 }
 
 /// What `--check` can only know on the machine that runs the set: every `cpu` is one of its
-/// CPUs, every service's `args` are arguments `omav service` takes.
+/// CPUs, every service's `args` are arguments `omav service` takes, and every `--device` is
+/// one that service talks to and is there (a tty that exists, an interface that is up).
+/// Every missing device is named, not only the first.
 fn check_on_this_machine(m: &manifest::LoadedManifest) -> Result<()> {
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let mut missing = Vec::new();
     for (i, s) in m.manifest.service.iter().enumerate() {
         if let Some(c) = s.cpu {
             anyhow::ensure!(c < cpus, "{}: key `service[{i}].cpu` ({}): CPU {c} does not exist here (this machine has CPUs 0-{})", m.path.display(), s.name, cpus - 1);
@@ -631,7 +635,18 @@ fn check_on_this_machine(m: &manifest::LoadedManifest) -> Result<()> {
         if let Err(e) = crate::check_service_args(&s.name, &s.args) {
             bail!("{}: key `service[{i}].args` ({}): {e}", m.path.display(), s.name);
         }
+        for spec in s.args.windows(2).filter(|w| w[0] == "--device").map(|w| &w[1]) {
+            let d = omav_kit::device::DeviceSpec::parse(spec).map_err(|e| anyhow::anyhow!("{}: key `service[{i}].args` ({}): {e}", m.path.display(), s.name))?;
+            let service = Service::from_name(&s.name).map_err(|e| anyhow::anyhow!("{}: key `service[{i}].name`: {e}", m.path.display()))?;
+            if let Err(why) = d.fits(service) {
+                bail!("{}: key `service[{i}].args` ({}): {why}", m.path.display(), s.name);
+            }
+            if let Err(e) = d.check() {
+                missing.push(format!("{}: key `service[{i}].args` ({}): {e}", m.path.display(), s.name));
+            }
+        }
     }
+    anyhow::ensure!(missing.is_empty(), "{}", missing.join("\n"));
     Ok(())
 }
 

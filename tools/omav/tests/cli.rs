@@ -369,14 +369,44 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
 
 #[test]
 fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
-    for m in ["deploy/sim.toml", "deploy/nuc.toml"] {
-        let o = omav(&["up", "--check", "--manifest", m]);
-        assert_eq!(o.code, 0, "{m}: {}", o.stderr);
-        assert!(o.stdout.contains("valid"), "{}", o.stdout);
+    let o = omav(&["up", "--check", "--manifest", "deploy/sim.toml"]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    assert!(o.stdout.contains("valid"), "{}", o.stdout);
+    // The vehicle's devices are checked on the machine: here (no flight controller, no
+    // EtherCAT NIC) each missing one is named with its manifest key, and nothing else is wrong.
+    if !std::path::Path::new("/dev/ttyACM0").exists() && !std::path::Path::new("/sys/class/net/enp2s0").exists() {
+        let o = omav(&["up", "--check", "--manifest", "deploy/nuc.toml"]);
+        assert_eq!(o.code, 2, "{}", o.stdout);
+        for (key, what) in [("service[0].args` (ft-driver)", "enp2s0"), ("service[1].args` (imu-driver)", "/dev/ttyACM0"), ("service[6].args` (actuator-bridge)", "/dev/ttyACM0")] {
+            assert!(o.stderr.lines().any(|l| l.contains("nuc.toml") && l.contains(key) && l.contains(what)), "{key}: {}", o.stderr);
+        }
+        assert_eq!(o.stderr.lines().count(), 3, "only the devices: {}", o.stderr);
     }
-    let o = omav(&["up", "--manifest", "deploy/nuc.toml"]);
+    // With devices that are here (a character device, the loopback), the same manifest is
+    // valid; and a device string that does not parse, or that its service does not talk to,
+    // is refused by name.
+    let tmp = TmpDir::new("nuc-devices");
+    let text = std::fs::read_to_string(root().join("deploy/nuc.toml")).unwrap().replace("scenarios/hover.toml", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
+    let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo");
+    let write = |name: &str, t: &str| {
+        let p = tmp.0.join(name);
+        std::fs::write(&p, t).unwrap();
+        p.to_str().unwrap().to_string()
+    };
+    let m = write("nuc-here.toml", &here);
+    let o = omav(&["up", "--check", "--manifest", &m]);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let o = omav(&["up", "--manifest", &m]);
     assert_eq!(o.code, 2);
-    assert!(o.stderr.contains("nuc.toml") && o.stderr.contains("run.source"), "{}", o.stderr);
+    assert!(o.stderr.contains("nuc-here.toml") && o.stderr.contains("run.source"), "{}", o.stderr);
+    for (bad, what) in [
+        (here.replace("mavlink:serial:/dev/null:921600", "mavlink:serial:/dev/null:fast"), "is not a number"),
+        (here.replace("rokubi-ethercat:lo", "mavlink:udp:127.0.0.1:14540"), "ft-driver talks to no such device"),
+    ] {
+        let o = omav(&["up", "--check", "--manifest", &write("nuc-bad.toml", &bad)]);
+        assert_eq!(o.code, 2);
+        assert!(o.stderr.contains("nuc-bad.toml") && o.stderr.contains("service[") && o.stderr.contains(what), "{what}: {}", o.stderr);
+    }
 }
 
 #[test]

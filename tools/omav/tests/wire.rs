@@ -109,6 +109,72 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
 
+/// The flight controller on a serial line (`deploy/sim-wire-serial.toml`: the plant plays it
+/// on a pseudo-terminal, the IMU driver reads the tty, the bridge writes it) while another
+/// process writes noise onto the same tty for the whole flight: random bytes, false start
+/// bytes, MAVLink 1 frames and setpoint frames cut short (zero thrust, the bridge's ids).
+/// The flight controller's end skips and counts all of it and takes none; the set flies as
+/// without it, and the IMU's direction of the line stays clean.
+#[test]
+fn the_set_flies_over_a_serial_line_and_noise_written_onto_it_is_skipped_and_counted() {
+    let _g = alone();
+    use omav_wire::mavlink as mav;
+    use std::io::Write;
+    let ns = format!("serial{}", std::process::id());
+    let dir = run_dir(&ns);
+    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire-serial.toml", "--namespace", &ns, "--duration", "8", "--json"]);
+    let tty = dir.join("fc.tty");
+    wait_until(&format!("{}", tty.display()), Duration::from_secs(60), || tty.exists());
+    let mut line = std::fs::OpenOptions::new().write(true).open(&tty).unwrap();
+    let mut bridge_ids = mav::Sender::new(1, 192);
+    let mut frame = [0u8; mav::MAX_FRAME];
+    let zero = omav_messages::HwActuators { armed: 1, fc_mode: omav_messages::fc::OFFBOARD, ..Default::default() };
+    let (mut x, mut written, mut torn) = (0x2545_F491_u32, 0u64, 0u64);
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < Duration::from_secs(6) {
+        let mut noise = Vec::with_capacity(96);
+        for _ in 0..32 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            noise.push((x >> 8) as u8 & 0x7F);
+        }
+        noise.extend_from_slice(&[mav::STX_V2, 20, 0, 0, 0, 0, 0, 0, 0, 0]);
+        noise.extend_from_slice(&[0xFE, 9, 0, 1, 1, 0, 0, 0]);
+        let n = bridge_ids.frame(&mav::actuators_to_mavlink(&zero), &mut frame, None);
+        noise.extend_from_slice(&frame[..n - 3]);
+        torn += 1;
+        // One write: the tty keeps it whole between the bridge's own writes.
+        line.write_all(&noise).unwrap();
+        written += noise.len() as u64;
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(line);
+    let v = json(&finish(up, "omav up (serial, noisy)"));
+    let w = &v["wire"];
+    eprintln!("serial: {written} noise bytes, {torn} torn setpoints: fc {} imu driver {} bridge {}", w["mavlink_fc"], w["mavlink_imu_driver"], w["mavlink_bridge"]);
+    let fc = &w["mavlink_fc"];
+    assert!(fc["frames"].as_u64().unwrap() > 1000, "the bridge's setpoints went on: {w}");
+    assert!(w["mavlink_imu_driver"]["frames"].as_u64().unwrap() > 3000, "{w}");
+    let skipped = fc["serial"]["skipped_bytes"].as_u64().unwrap();
+    assert!(skipped >= written, "every noise byte was skipped ({skipped} of {written}): {w}");
+    assert!(fc["crc_errors"].as_u64().unwrap() >= torn, "each torn setpoint failed its checksum: {w}");
+    // The IMU's direction of the line saw none of it.
+    let imu = &w["mavlink_imu_driver"];
+    for k in ["crc_errors", "framing_errors", "sequence_gaps", "foreign"] {
+        assert_eq!(imu[k], 0, "imu driver {k}: {w}");
+    }
+    assert_eq!(imu["serial"]["skipped_bytes"], 0, "{w}");
+    assert_eq!(imu["serial"]["opens"], 1, "{w}");
+    // The flight as without the noise: no zero-thrust frame was flown.
+    assert_eq!(v["collisions"], 0, "{v}");
+    assert!(v["position_error_rms_m"].as_f64().unwrap() < 0.01, "{v}");
+    let plant = omav_messages::lost::PLANT as u64;
+    assert!(!v["mode_changes"].as_array().unwrap().iter().any(|m| m["mode"] == "FAILSAFE" && m["reason"].as_u64().unwrap() & plant == 0), "{}", v["mode_changes"]);
+    assert_nothing_left(&ns);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// A hostile process on the vehicle's computer, from its own sockets, for the whole run:
 /// forged HIGHRES_IMU and a LAND heartbeat (with the flight controller's ids) at the IMU
 /// driver, forged zero-thrust setpoints (with the bridge's ids) at the flight controller,
@@ -123,13 +189,7 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     use std::net::{SocketAddr, UdpSocket};
     let ns = format!("intruder{}", std::process::id());
     let dir = run_dir(&ns);
-    let up = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--manifest", "deploy/sim-wire.toml", "--namespace", &ns, "--duration", "8", "--json"])
-        .current_dir(root())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire.toml", "--namespace", &ns, "--duration", "8", "--json"]);
     let addr = |name: &str| -> SocketAddr {
         let p = dir.join(format!("{name}.addr"));
         wait_until(&format!("{}", p.display()), Duration::from_secs(60), || std::fs::read_to_string(&p).is_ok_and(|t| t.trim().parse::<SocketAddr>().is_ok()));

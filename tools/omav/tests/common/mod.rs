@@ -23,8 +23,12 @@ pub struct Out {
 
 /// Runs `omav ARGS` to its end (killed and failed past [`WATCHDOG`]).
 pub fn omav(args: &[&str]) -> Out {
-    let child = Command::new(env!("CARGO_BIN_EXE_omav")).args(args).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("spawn omav");
-    finish(child, &format!("omav {args:?}"))
+    finish(spawn_omav(args), &format!("omav {args:?}"))
+}
+
+/// Starts `omav ARGS` in the repository with its output piped, for [`finish`] to wait on.
+pub fn spawn_omav(args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_omav")).args(args).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("spawn omav")
 }
 
 /// Waits for a spawned command (with piped output) to its end, under the watchdog.

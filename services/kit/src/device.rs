@@ -1,0 +1,191 @@
+//! The devices a vehicle's services talk to, as the manifest names them (`--device SPEC` in a
+//! driver's or the bridge's `args`): parsed once at start, checked against the machine by
+//! `omav up --check` (a tty that is not there, an interface that is down, an address that does
+//! not parse are errors naming the manifest's file and key).
+//!
+//! - `mavlink:serial:PATH:BAUD`: the flight controller on a serial line (raw, 8N1). A
+//!   relative PATH is in the run directory: where the hardware-in-the-loop rig and the
+//!   simulator's serial flight controller put their pseudo-terminal.
+//! - `mavlink:udp:HOST:PORT`: the flight controller's MAVLink UDP port.
+//! - `rokubi-ethercat:IFACE`: the FT sensor's EtherCAT segment on a network interface.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// The slowest and fastest serial rates taken (a flight controller's USB CDC-ACM port
+/// ignores the rate; a UART runs at 57600 to 3 M).
+pub const MIN_BAUD: u32 = 9_600;
+pub const MAX_BAUD: u32 = 12_000_000;
+
+/// A device link (see the module's text).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DeviceSpec {
+    MavlinkSerial { path: PathBuf, baud: u32 },
+    MavlinkUdp { addr: SocketAddr },
+    RokubiEthercat { interface: String },
+}
+
+impl std::fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DeviceSpec::MavlinkSerial { path, baud } => write!(f, "mavlink:serial:{}:{baud}", path.display()),
+            DeviceSpec::MavlinkUdp { addr } => write!(f, "mavlink:udp:{addr}"),
+            DeviceSpec::RokubiEthercat { interface } => write!(f, "rokubi-ethercat:{interface}"),
+        }
+    }
+}
+
+/// Why a device string is not one.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceSpecError {
+    #[error("`{0}`: no such device kind (mavlink:serial:PATH:BAUD, mavlink:udp:HOST:PORT, rokubi-ethercat:IFACE)")]
+    Kind(String),
+    #[error("`{spec}`: {why}")]
+    Malformed { spec: String, why: String },
+}
+
+/// Why a device is not usable on this machine now.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DeviceCheckError {
+    #[error("{path}: {why}")]
+    Tty { path: PathBuf, why: String },
+    #[error("network interface `{interface}`: {why}")]
+    Interface { interface: String, why: String },
+}
+
+impl DeviceSpec {
+    pub fn parse(spec: &str) -> Result<Self, DeviceSpecError> {
+        let bad = |why: &str| DeviceSpecError::Malformed { spec: spec.to_string(), why: why.to_string() };
+        if let Some(rest) = spec.strip_prefix("mavlink:serial:") {
+            let (path, baud) = rest.rsplit_once(':').ok_or_else(|| bad("PATH:BAUD expected after mavlink:serial:"))?;
+            if path.is_empty() {
+                return Err(bad("no tty path"));
+            }
+            let baud: u32 = baud.parse().map_err(|_| bad(&format!("baud `{baud}` is not a number")))?;
+            if !(MIN_BAUD..=MAX_BAUD).contains(&baud) {
+                return Err(bad(&format!("baud {baud} outside {MIN_BAUD}..={MAX_BAUD}")));
+            }
+            return Ok(DeviceSpec::MavlinkSerial { path: PathBuf::from(path), baud });
+        }
+        if let Some(rest) = spec.strip_prefix("mavlink:udp:") {
+            use std::net::ToSocketAddrs;
+            // A name resolves once, here: the link is pinned to that one address.
+            let addr = rest.to_socket_addrs().map_err(|e| bad(&format!("`{rest}` is not HOST:PORT: {e}")))?.next().ok_or_else(|| bad(&format!("`{rest}` resolves to no address")))?;
+            if addr.port() == 0 {
+                return Err(bad("port 0"));
+            }
+            return Ok(DeviceSpec::MavlinkUdp { addr });
+        }
+        if let Some(iface) = spec.strip_prefix("rokubi-ethercat:") {
+            if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', ':']) {
+                return Err(bad("not a network interface name (1-15 characters, no '/', ':' or space)"));
+            }
+            return Ok(DeviceSpec::RokubiEthercat { interface: iface.to_string() });
+        }
+        Err(DeviceSpecError::Kind(spec.to_string()))
+    }
+
+    /// Whether `service` talks to this kind of device: the IMU driver, the bridge (and the
+    /// plant, as the flight controller's end) to a MAVLink one, the FT driver to the Rokubi.
+    pub fn fits(&self, service: crate::Service) -> Result<(), String> {
+        use crate::Service as S;
+        let ok = match self {
+            DeviceSpec::MavlinkSerial { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge | S::Plant),
+            DeviceSpec::MavlinkUdp { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge),
+            DeviceSpec::RokubiEthercat { .. } => matches!(service, S::FtDriver),
+        };
+        if ok {
+            Ok(())
+        } else {
+            Err(format!("--device {self}: {} talks to no such device", service.name()))
+        }
+    }
+
+    /// A serial line's path, resolved against the run directory if relative.
+    pub fn tty_path(path: &Path, run_dir: &Path) -> PathBuf {
+        if path.is_absolute() {
+            path.to_path_buf()
+        } else {
+            run_dir.join(path)
+        }
+    }
+
+    /// Whether the device is there now: a tty that exists and is a character device, an
+    /// interface that exists and is up. A relative tty path (made by the rig at run time)
+    /// and a UDP address are not checked here.
+    pub fn check(&self) -> Result<(), DeviceCheckError> {
+        match self {
+            DeviceSpec::MavlinkSerial { path, .. } if path.is_absolute() => {
+                use std::os::unix::fs::FileTypeExt;
+                let tty = |why: String| DeviceCheckError::Tty { path: path.clone(), why };
+                let meta = std::fs::metadata(path).map_err(|e| tty(e.to_string()))?;
+                if !meta.file_type().is_char_device() {
+                    return Err(tty("not a character device (a serial port is expected)".into()));
+                }
+                Ok(())
+            }
+            DeviceSpec::RokubiEthercat { interface } => interface_up(interface),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// An interface is up when the kernel says IFF_UP in its flags (`/sys/class/net/IF/flags`).
+pub fn interface_up(interface: &str) -> Result<(), DeviceCheckError> {
+    let err = |why: String| DeviceCheckError::Interface { interface: interface.to_string(), why };
+    let flags = std::fs::read_to_string(Path::new("/sys/class/net").join(interface).join("flags")).map_err(|e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            err("no such interface".into())
+        } else {
+            err(e.to_string())
+        }
+    })?;
+    let flags = u32::from_str_radix(flags.trim().trim_start_matches("0x"), 16).map_err(|e| err(format!("flags `{}`: {e}", flags.trim())))?;
+    // IFF_UP (linux/if.h).
+    if flags & 0x1 == 0 {
+        return Err(err("down (`ip link set dev IFACE up`)".into()));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_strings_parse_or_say_what_is_wrong() {
+        assert_eq!(DeviceSpec::parse("mavlink:serial:/dev/ttyACM0:921600").unwrap(), DeviceSpec::MavlinkSerial { path: "/dev/ttyACM0".into(), baud: 921_600 });
+        assert_eq!(DeviceSpec::parse("mavlink:serial:fc.tty:57600").unwrap(), DeviceSpec::MavlinkSerial { path: "fc.tty".into(), baud: 57_600 });
+        assert_eq!(DeviceSpec::parse("mavlink:udp:127.0.0.1:14540").unwrap(), DeviceSpec::MavlinkUdp { addr: "127.0.0.1:14540".parse().unwrap() });
+        assert_eq!(DeviceSpec::parse("rokubi-ethercat:enp2s0").unwrap(), DeviceSpec::RokubiEthercat { interface: "enp2s0".into() });
+        for (s, what) in [
+            ("mavlink:/dev/ttyACM0:921600", "no such device kind"),
+            ("mavlink:serial:/dev/ttyACM0", "PATH:BAUD expected"),
+            ("mavlink:serial:/dev/ttyACM0:fast", "is not a number"),
+            ("mavlink:serial:/dev/ttyACM0:300", "outside"),
+            ("mavlink:serial::921600", "no tty path"),
+            ("mavlink:udp:127.0.0.1", "is not HOST:PORT"),
+            ("mavlink:udp:127.0.0.1:0", "port 0"),
+            ("rokubi-ethercat:", "not a network interface"),
+            ("rokubi-ethercat:a-very-long-interface-name", "not a network interface"),
+            ("natnet:192.168.1.2:1511", "no such device kind"),
+        ] {
+            let e = DeviceSpec::parse(s).unwrap_err().to_string();
+            assert!(e.contains(what) && e.contains(s), "{s}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_machine_is_checked_for_the_device() {
+        let check = |s: &str| DeviceSpec::parse(s).unwrap().check();
+        assert!(check("mavlink:serial:/dev/null:115200").is_ok(), "/dev/null is a character device");
+        let e = check("mavlink:serial:/dev/omav-no-tty:115200").unwrap_err().to_string();
+        assert!(e.contains("/dev/omav-no-tty"), "{e}");
+        let e = check("mavlink:serial:/etc/hostname:115200").unwrap_err().to_string();
+        assert!(e.contains("not a character device"), "{e}");
+        assert!(check("mavlink:serial:fc.tty:115200").is_ok(), "a run-directory tty is the rig's, made at run time");
+        assert!(check("rokubi-ethercat:lo").is_ok(), "the loopback is up");
+        let e = check("rokubi-ethercat:omavnone0").unwrap_err().to_string();
+        assert!(e.contains("no such interface"), "{e}");
+    }
+}
