@@ -19,10 +19,17 @@ fn main() -> std::io::Result<()> {
     let act = HwActuators { armed: 1, fc_mode: fc::HOLD, hold_offset_w_m: [0.0, 0.0, 0.05], ..Default::default() };
     let msgs =
         [mavlink::imu_to_mavlink(&imu), mavlink::heartbeat(fc::HOLD, true), mavlink::actuators_to_mavlink(&act), mavlink::fc_command(5, true, fc::LAND, &[0.0; 3]), mavlink::companion_heartbeat()];
+    // The serial line's stream: every message back to back, read 7 bytes at a time (the
+    // stream target's first byte is the read size less one).
+    let st = dir.join("mavlink_stream");
+    std::fs::create_dir_all(&st)?;
+    let mut stream = vec![6u8];
     for (i, msg) in msgs.iter().enumerate() {
         let len = s.frame(msg, &mut buf, None);
         std::fs::write(m.join(format!("seed{i}")), &buf[..len])?;
+        stream.extend_from_slice(&buf[..len]);
     }
+    std::fs::write(st.join("frames"), &stream)?;
     let mut v = Vec::new();
     let body = natnet::RigidBody { id: 1, position_m: [0.0, 0.0, 1.0], q_xyzw: [0.0, 0.0, 0.0, 1.0], mean_error_m: 0.001, tracking_valid: true };
     natnet::encode_frame(&mut v, 7, &[body, natnet::RigidBody { id: 2, ..body }], 1.5, 99);
