@@ -102,27 +102,17 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut line = None;
-    let mut sink = match (&args.device, args.source.wired()) {
+    let mut sink = match (args.mavlink_device(), args.source.wired()) {
         (Some(DeviceSpec::MavlinkSerial { path, baud }), _) => {
             omav_kit::line::wait_for_rig_line(path, &args.run_dir)?;
             line = Some(MavLine::new(DeviceSpec::tty_path(path, &args.run_dir), *baud, LineAccess::Write));
             Sink::Serial { mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX), hb_at: 0 }
         }
         (Some(DeviceSpec::MavlinkUdp { addr }), _) => {
-            let any: SocketAddr = if addr.ip().is_loopback() {
-                "127.0.0.1:0"
-            } else if addr.is_ipv4() {
-                "0.0.0.0:0"
-            } else {
-                "[::]:0"
-            }
-            .parse()
-            .expect("a literal address");
-            let link = UdpLink::bind(any).map_err(|source| ServiceError::Wire { what: format!("cannot bind a UDP socket towards {addr}"), source })?;
+            let link = omav_kit::wire::bind_towards(*addr)?;
             Sink::Mavlink { link, fc: *addr, mav: MavEndpoint::new(COMP_BRIDGE, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_BRIDGE)?), asked: (u8::MAX, u8::MAX) }
         }
-        (Some(other), _) => return Err(ServiceError::Peer(format!("actuator-bridge: --device {other}: the bridge writes to the flight controller over MAVLink (mavlink:serial: or mavlink:udp:)"))),
-        (None, true) => {
+        (_, true) => {
             let link = bind_local()?;
             // The flight controller takes setpoints from this socket only.
             publish_addr(&args.run_dir, BRIDGE_MAVLINK, link.local_addr()?)?;
@@ -133,7 +123,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                 asked: (u8::MAX, u8::MAX),
             }
         }
-        (None, false) => Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?),
+        (_, false) => Sink::Topic(Out::new(&p, &t::HW_ACTUATORS, &TOPIC_QOS, false, me)?),
     };
     let mut o_cmd = Out::new(&p, &t::ACTUATORS_COMMAND, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, Service::ActuatorBridge.id(), me)?;

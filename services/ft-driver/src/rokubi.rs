@@ -19,10 +19,9 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut out = Out::new(&p, &t::SENSORS_FT, &TOPIC_QOS, false, me)?;
     let mut acks = Acks::new(&p, Service::FtDriver.id(), me)?;
     let mut ready = Ready::default();
-    let transport = match (&args.device, &args.ethercat_interface) {
-        (Some(omav_kit::device::DeviceSpec::RokubiEthercat { interface }), _) | (None, Some(interface)) => Transport::Interface(interface.clone()),
-        (None, None) => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
-        (Some(other), _) => return Err(ServiceError::Peer(format!("ft-driver: --device {other}: the FT sensor is a Rokubi on EtherCAT (rokubi-ethercat:IFACE)"))),
+    let transport = match args.ethercat_device() {
+        Some(interface) => Transport::Interface(interface.to_string()),
+        None => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
     };
     let started = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
     if let Some(a) = started.local {

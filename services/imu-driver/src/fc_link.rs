@@ -7,7 +7,7 @@
 
 use omav_kit::device::DeviceSpec;
 use omav_kit::line::{run_on_line, MavLine};
-use omav_kit::wire::{bind_local, publish_addr, wait_addr, MavEndpoint, Peer, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK};
+use omav_kit::wire::{bind_towards, publish_addr, wait_addr, MavEndpoint, Peer, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{fc, link, SensorsImu, SimClock};
@@ -76,7 +76,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     };
     let mut ep = MavEndpoint::new(COMP_IMU_DRIVER, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_IMU_DRIVER)?);
     let fc = |addr| Peer::flight_controller(addr);
-    let (end, serial) = match &args.device {
+    let (end, serial) = match args.mavlink_device() {
         Some(DeviceSpec::MavlinkSerial { path, baud }) => {
             omav_kit::line::wait_for_rig_line(path, &args.run_dir)?;
             let mut line = MavLine::new(DeviceSpec::tty_path(path, &args.run_dir), *baud, LineAccess::Read);
@@ -95,8 +95,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
             (end, Some(line.counters))
         }
         Some(DeviceSpec::MavlinkUdp { addr }) => (udp(args, &wake, &mut sh, &mut ep, *addr, false)?, None),
-        None => (udp(args, &wake, &mut sh, &mut ep, wait_addr(&args.run_dir, FC_MAVLINK)?, true)?, None),
-        Some(other) => return Err(ServiceError::Peer(format!("imu-driver: --device {other}: the IMU comes from the flight controller over MAVLink (mavlink:serial: or mavlink:udp:)"))),
+        _ => (udp(args, &wake, &mut sh, &mut ep, wait_addr(&args.run_dir, FC_MAVLINK)?, true)?, None),
     };
     let mut mavlink = ep.counters();
     mavlink.serial = serial;
@@ -107,12 +106,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
 /// Over UDP to the flight controller at `fc_addr`; `publish`: the simulator's flight
 /// controller pins its peer to the address this socket writes in the run directory.
 fn udp(args: &ServiceArgs, wake: &omav_runtime::Wake, sh: &mut Shell, ep: &mut MavEndpoint, fc_addr: std::net::SocketAddr, publish: bool) -> Result<LoopEnd, ServiceError> {
-    let link = if fc_addr.ip().is_loopback() {
-        bind_local()?
-    } else {
-        let any: std::net::SocketAddr = if fc_addr.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }.parse().expect("a literal address");
-        omav_runtime::UdpLink::bind(any).map_err(|source| ServiceError::Wire { what: format!("cannot bind a UDP socket towards {fc_addr}"), source })?
-    };
+    let link = bind_towards(fc_addr)?;
     if publish {
         // The flight controller takes frames from this socket only.
         publish_addr(&args.run_dir, IMU_DRIVER_MAVLINK, link.local_addr()?)?;

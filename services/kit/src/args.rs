@@ -54,10 +54,10 @@ pub struct ServiceArgs {
     /// SubDevice on one end of a veth pair, the FT driver's MainDevice on the other) instead
     /// of the UDP virtual wire. Needs CAP_NET_RAW.
     pub ethercat_interface: Option<String>,
-    /// The device this service talks to (`--device`, the manifest's `args`): on the vehicle
-    /// always; in simulation over the wire, the plant's emulated device on a transport other
-    /// than the loopback's (a serial line).
-    pub device: Option<crate::device::DeviceSpec>,
+    /// The devices this service talks to (`--device`, the manifest's `args`): on the vehicle
+    /// always; in simulation over the wire, the plant's emulated devices on a transport other
+    /// than the loopback's unicast (a serial line, multicast).
+    pub device: Vec<crate::device::DeviceSpec>,
     /// The nice value the service's loop takes once its ports are up (the manifest's `nice`
     /// when it yields, > 0): start-up runs at the set's priority (see
     /// `omav_runtime::Wake::nice_once_running`).
@@ -67,6 +67,27 @@ pub struct ServiceArgs {
     /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`): every MAVLink
     /// endpoint signs what it sends and takes only frames signed with it.
     pub mavlink_key: Option<PathBuf>,
+}
+
+impl ServiceArgs {
+    /// The flight controller's MAVLink link, if named.
+    pub fn mavlink_device(&self) -> Option<&crate::device::DeviceSpec> {
+        use crate::device::DeviceSpec as D;
+        self.device.iter().find(|d| matches!(d, D::MavlinkSerial { .. } | D::MavlinkUdp { .. }))
+    }
+
+    /// The Rokubi's EtherCAT interface, if named (`--device rokubi-ethercat:`, or the plant's
+    /// `--ethercat-interface`).
+    pub fn ethercat_device(&self) -> Option<&str> {
+        use crate::device::DeviceSpec as D;
+        self.device.iter().find_map(|d| if let D::RokubiEthercat { interface } = d { Some(interface.as_str()) } else { None }).or(self.ethercat_interface.as_deref())
+    }
+
+    /// The motion-capture server, if named.
+    pub fn natnet_device(&self) -> Option<(std::net::SocketAddr, Option<&crate::device::Multicast>)> {
+        use crate::device::DeviceSpec as D;
+        self.device.iter().find_map(|d| if let D::NatNet { server, multicast } = d { Some((*server, multicast.as_ref())) } else { None })
+    }
 }
 
 /// Simulated time of a plant tick, computed as the plant computes it (1 / rate per tick).

@@ -174,6 +174,8 @@ pub struct NatNetClient {
     /// stream was being acquired.
     pub jumps: u64,
     pub acquiring: u64,
+    /// The frames came multicast (a group joined), not unicast.
+    pub multicast: bool,
 }
 
 /// The EtherCAT MainDevice (the FT driver on the wire).
@@ -256,7 +258,7 @@ mod tests {
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,
-            device: None,
+            device: Vec::new(),
         }
     }
 

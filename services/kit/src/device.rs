@@ -8,6 +8,12 @@
 //!   simulator's serial flight controller put their pseudo-terminal.
 //! - `mavlink:udp:HOST:PORT`: the flight controller's MAVLink UDP port.
 //! - `rokubi-ethercat:IFACE`: the FT sensor's EtherCAT segment on a network interface.
+//! - `natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE]`: the motion-capture server
+//!   (OptiTrack Motive) at its command port (1510 by default), its frames unicast to the
+//!   client, or multicast to GROUP:PORT (Motive's default 239.255.42.99:1511; port 0: the data
+//!   port the server names), joined on IFACE. Port 0 for the server is the simulator's
+//!   (its address in the run directory); for the plant (the simulator's Motive) only the
+//!   multicast part is read: it multicasts its frames there.
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -23,6 +29,16 @@ pub enum DeviceSpec {
     MavlinkSerial { path: PathBuf, baud: u32 },
     MavlinkUdp { addr: SocketAddr },
     RokubiEthercat { interface: String },
+    NatNet { server: SocketAddr, multicast: Option<Multicast> },
+}
+
+/// Where a NatNet server multicasts its frames, and the interface the client joins it on.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Multicast {
+    pub group: std::net::Ipv4Addr,
+    /// 0: the data port the server's NAT_SERVERINFO names.
+    pub port: u16,
+    pub interface: String,
 }
 
 impl std::fmt::Display for DeviceSpec {
@@ -31,6 +47,8 @@ impl std::fmt::Display for DeviceSpec {
             DeviceSpec::MavlinkSerial { path, baud } => write!(f, "mavlink:serial:{}:{baud}", path.display()),
             DeviceSpec::MavlinkUdp { addr } => write!(f, "mavlink:udp:{addr}"),
             DeviceSpec::RokubiEthercat { interface } => write!(f, "rokubi-ethercat:{interface}"),
+            DeviceSpec::NatNet { server, multicast: None } => write!(f, "natnet:{server}"),
+            DeviceSpec::NatNet { server, multicast: Some(m) } => write!(f, "natnet:{server}?multicast={}:{}&interface={}", m.group, m.port, m.interface),
         }
     }
 }
@@ -38,7 +56,7 @@ impl std::fmt::Display for DeviceSpec {
 /// Why a device string is not one.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DeviceSpecError {
-    #[error("`{0}`: no such device kind (mavlink:serial:PATH:BAUD, mavlink:udp:HOST:PORT, rokubi-ethercat:IFACE)")]
+    #[error("`{0}`: no such device kind (mavlink:serial:PATH:BAUD, mavlink:udp:HOST:PORT, rokubi-ethercat:IFACE, natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE])")]
     Kind(String),
     #[error("`{spec}`: {why}")]
     Malformed { spec: String, why: String },
@@ -77,10 +95,37 @@ impl DeviceSpec {
             return Ok(DeviceSpec::MavlinkUdp { addr });
         }
         if let Some(iface) = spec.strip_prefix("rokubi-ethercat:") {
-            if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', ':']) {
-                return Err(bad("not a network interface name (1-15 characters, no '/', ':' or space)"));
-            }
+            check_interface_name(iface).map_err(|why| bad(&why))?;
             return Ok(DeviceSpec::RokubiEthercat { interface: iface.to_string() });
+        }
+        if let Some(rest) = spec.strip_prefix("natnet:") {
+            use std::net::ToSocketAddrs;
+            let (server, options) = rest.split_once('?').unwrap_or((rest, ""));
+            let server = server.to_socket_addrs().map_err(|e| bad(&format!("server `{server}` is not HOST:PORT: {e}")))?.next().ok_or_else(|| bad(&format!("`{server}` resolves to no address")))?;
+            let (mut group, mut interface) = (None, None);
+            for kv in options.split('&').filter(|kv| !kv.is_empty()) {
+                match kv.split_once('=') {
+                    Some(("multicast", g)) => {
+                        let a: std::net::SocketAddrV4 = g.parse().map_err(|_| bad(&format!("multicast `{g}` is not GROUP:PORT")))?;
+                        if !a.ip().is_multicast() {
+                            return Err(bad(&format!("{} is not a multicast group (224.0.0.0/4)", a.ip())));
+                        }
+                        group = Some(a);
+                    }
+                    Some(("interface", i)) => {
+                        check_interface_name(i).map_err(|why| bad(&why))?;
+                        interface = Some(i.to_string());
+                    }
+                    _ => return Err(bad(&format!("option `{kv}`: multicast=GROUP:PORT and interface=IFACE are the options"))),
+                }
+            }
+            let multicast = match (group, interface) {
+                (Some(g), Some(interface)) => Some(Multicast { group: *g.ip(), port: g.port(), interface }),
+                (None, None) => None,
+                (Some(_), None) => return Err(bad("multicast needs interface=IFACE (the mocap network's NIC, where the group is joined)")),
+                (None, Some(_)) => return Err(bad("interface= without multicast=")),
+            };
+            return Ok(DeviceSpec::NatNet { server, multicast });
         }
         Err(DeviceSpecError::Kind(spec.to_string()))
     }
@@ -93,6 +138,7 @@ impl DeviceSpec {
             DeviceSpec::MavlinkSerial { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge | S::Plant),
             DeviceSpec::MavlinkUdp { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge),
             DeviceSpec::RokubiEthercat { .. } => matches!(service, S::FtDriver),
+            DeviceSpec::NatNet { .. } => matches!(service, S::MocapDriver | S::Plant),
         };
         if ok {
             Ok(())
@@ -125,9 +171,18 @@ impl DeviceSpec {
                 Ok(())
             }
             DeviceSpec::RokubiEthercat { interface } => interface_up(interface),
+            DeviceSpec::NatNet { multicast: Some(m), .. } => interface_up(&m.interface),
             _ => Ok(()),
         }
     }
+}
+
+/// What Linux takes as an interface name (IFNAMSIZ: 15 characters and the NUL).
+fn check_interface_name(iface: &str) -> Result<(), String> {
+    if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', ':', '?', '&', '=']) {
+        return Err(format!("`{iface}` is not a network interface name (1-15 characters, no '/', ':' or space)"));
+    }
+    Ok(())
 }
 
 /// An interface is up when the kernel says IFF_UP in its flags (`/sys/class/net/IF/flags`).
@@ -158,6 +213,13 @@ mod tests {
         assert_eq!(DeviceSpec::parse("mavlink:serial:fc.tty:57600").unwrap(), DeviceSpec::MavlinkSerial { path: "fc.tty".into(), baud: 57_600 });
         assert_eq!(DeviceSpec::parse("mavlink:udp:127.0.0.1:14540").unwrap(), DeviceSpec::MavlinkUdp { addr: "127.0.0.1:14540".parse().unwrap() });
         assert_eq!(DeviceSpec::parse("rokubi-ethercat:enp2s0").unwrap(), DeviceSpec::RokubiEthercat { interface: "enp2s0".into() });
+        assert_eq!(DeviceSpec::parse("natnet:192.168.1.2:1510").unwrap(), DeviceSpec::NatNet { server: "192.168.1.2:1510".parse().unwrap(), multicast: None });
+        let m = "natnet:192.168.1.2:1510?multicast=239.255.42.99:1511&interface=enp3s0";
+        assert_eq!(
+            DeviceSpec::parse(m).unwrap(),
+            DeviceSpec::NatNet { server: "192.168.1.2:1510".parse().unwrap(), multicast: Some(Multicast { group: "239.255.42.99".parse().unwrap(), port: 1511, interface: "enp3s0".into() }) }
+        );
+        assert_eq!(DeviceSpec::parse(m).unwrap().to_string(), m, "printed as written");
         for (s, what) in [
             ("mavlink:/dev/ttyACM0:921600", "no such device kind"),
             ("mavlink:serial:/dev/ttyACM0", "PATH:BAUD expected"),
@@ -168,7 +230,13 @@ mod tests {
             ("mavlink:udp:127.0.0.1:0", "port 0"),
             ("rokubi-ethercat:", "not a network interface"),
             ("rokubi-ethercat:a-very-long-interface-name", "not a network interface"),
-            ("natnet:192.168.1.2:1511", "no such device kind"),
+            ("natnet:192.168.1.2", "is not HOST:PORT"),
+            ("natnet:192.168.1.2:1510?multicast=239.255.42.99:1511", "needs interface="),
+            ("natnet:192.168.1.2:1510?multicast=192.168.1.9:1511&interface=eth0", "not a multicast group"),
+            ("natnet:192.168.1.2:1510?multicast=239.255.42.99&interface=eth0", "is not GROUP:PORT"),
+            ("natnet:192.168.1.2:1510?unicast=1", "are the options"),
+            ("natnet:192.168.1.2:1510?interface=eth0", "without multicast"),
+            ("motive:192.168.1.2:1510", "no such device kind"),
         ] {
             let e = DeviceSpec::parse(s).unwrap_err().to_string();
             assert!(e.contains(what) && e.contains(s), "{s}: {e}");

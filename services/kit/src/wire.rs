@@ -150,6 +150,16 @@ pub fn bind_local() -> Result<UdpLink, ServiceError> {
     UdpLink::bind("127.0.0.1:0".parse().expect("a literal address")).map_err(|source| ServiceError::Wire { what: "cannot bind a UDP socket on 127.0.0.1".into(), source })
 }
 
+/// Binds a UDP link for talking to `peer`: on the loopback if the peer is there, else on
+/// every address of its family (the route picks the NIC), on an ephemeral port.
+pub fn bind_towards(peer: SocketAddr) -> Result<UdpLink, ServiceError> {
+    if peer.ip().is_loopback() {
+        return bind_local();
+    }
+    let any: SocketAddr = if peer.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }.parse().expect("a literal address");
+    UdpLink::bind(any).map_err(|source| ServiceError::Wire { what: format!("cannot bind a UDP socket towards {peer}"), source })
+}
+
 /// Writes a server's address for its peers (atomically: a peer never reads half a file).
 pub fn publish_addr(run_dir: &Path, name: &str, addr: SocketAddr) -> Result<(), ServiceError> {
     let tmp = run_dir.join(format!("{name}.addr.tmp"));

@@ -1,97 +1,191 @@
-//! `mocap-driver` on the wire: a NatNet 4.1 client. It connects, asks for the model
-//! description to find the vehicle's rigid body by name ([`Session`]), then converts that
-//! body's frames through the same driver core as the topic's. Gaps, stale frames and
-//! untracked or missing bodies are counted, never passed on; datagrams from anyone but the
-//! configured server are counted as foreign; poses pass the [`PoseGate`] first.
+//! `mocap-driver` on the wire: a NatNet 4.1 client, as OptiTrack Motive serves it. It
+//! connects to the server's command port, asks for the model description to find the
+//! vehicle's rigid body by name ([`Session`]), then converts that body's frames through the
+//! same driver core as the topic's. The frames come unicast to the client's socket, or
+//! multicast to a group joined on the mocap network's interface (`--device
+//! natnet:HOST:PORT?multicast=GROUP:PORT&interface=IFACE`; Motive's default). Gaps, stale
+//! frames and untracked or missing bodies are counted, never passed on; datagrams from anyone
+//! but the configured server (its command socket, and the data port it named) are counted as
+//! foreign, on either socket; poses pass the [`PoseGate`] first.
 
 use crate::shell::{PoseGate, Request, Sender, Session};
-use omav_kit::wire::{bind_local, publish_addr, wait_addr, MOCAP_BODY_NAME, MOCAP_NATNET, NATNET};
+use omav_kit::device::Multicast;
+use omav_kit::wire::{bind_towards, publish_addr, wait_addr, MOCAP_BODY_NAME, MOCAP_NATNET, NATNET};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
-use omav_messages::link;
 use omav_messages::topics as t;
-use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError};
+use omav_messages::{link, SensorsMocap, SimClock};
+use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError, TypedSubscriber, UdpLink};
 use omav_wire::natnet as nn;
+use std::net::SocketAddr;
+
+/// The client's state: the ports, the driver core, the handshake and the stream's counters.
+struct Client {
+    core: omav_drivers::MocapDriver,
+    s_clock: TypedSubscriber<SimClock>,
+    out: Out<SensorsMocap>,
+    acks: Acks,
+    ready: Ready,
+    link_out: LinkOut,
+    session: Session,
+    stats: nn::StreamStats,
+    gate: PoseGate,
+    rejections: driver::Rejections,
+    now: u64,
+    foreign: u64,
+    send_errors: u64,
+    /// The group the server says it multicasts to (its NAT_SERVERINFO).
+    server_group: Option<std::net::Ipv4Addr>,
+    buf: Vec<u8>,
+    rx: Vec<u8>,
+}
+
+impl Client {
+    /// The clock, readiness, the link's report and a request that is due, at every wake-up.
+    fn tick(&mut self, cmd: &UdpLink) -> Result<(), RuntimeError> {
+        self.ready.poke(&mut self.acks)?;
+        let (ready, now) = (&mut self.ready, &mut self.now);
+        drain(&mut self.s_clock, |c| {
+            ready.seen = true;
+            *now = (*now).max(c.header.stamp_ns);
+        })?;
+        let st = self.stats;
+        self.link_out.report(if self.session.body.is_some() { link::UP } else { link::CONNECTING }, st.frames, st.errors + st.stale + st.untracked + st.missing_body, st.frames_lost, 0)?;
+        if let Some(req) = self.session.due(monotonic_ns()) {
+            match req {
+                Request::ModelDef => {
+                    self.buf.clear();
+                    self.buf.extend_from_slice(&nn::NAT_REQUEST_MODELDEF.to_le_bytes());
+                    self.buf.extend_from_slice(&[0, 0]);
+                }
+                Request::Connect => nn::encode_connect(&mut self.buf),
+            }
+            // A refused send is retried with the request; counted.
+            if cmd.send_to(&self.buf, self.session.server).is_err() {
+                self.send_errors += 1;
+            }
+        }
+        Ok(())
+    }
+
+    /// Everything waiting on `sock`.
+    fn drain(&mut self, sock: &UdpLink) -> Result<(), RuntimeError> {
+        let io = |e: std::io::Error| RuntimeError::Io { topic: "natnet", reason: e.to_string() };
+        while let Some((n, from)) = sock.try_recv(&mut self.rx).map_err(io)? {
+            let rx = std::mem::take(&mut self.rx);
+            let r = self.on_datagram(&rx[..n], from);
+            self.rx = rx;
+            r?;
+        }
+        Ok(())
+    }
+
+    fn on_datagram(&mut self, d: &[u8], from: SocketAddr) -> Result<(), RuntimeError> {
+        match (self.session.sender(from), nn::split(d).map(|(id, _)| id)) {
+            (Sender::Foreign, _) => self.foreign += 1,
+            (Sender::Server, Ok(nn::NAT_SERVERINFO)) => match nn::decode_serverinfo(d) {
+                Ok(info) => {
+                    self.server_group = info.multicast;
+                    self.session.on_server_info(info.data_port);
+                }
+                Err(_) => self.stats.errors += 1,
+            },
+            (Sender::Server, Ok(nn::NAT_MODELDEF)) => match nn::decode_modeldef(d) {
+                Ok(bodies) => self.session.on_model(&bodies, MOCAP_BODY_NAME),
+                Err(_) => self.stats.errors += 1,
+            },
+            (Sender::Data, Ok(nn::NAT_FRAMEOFDATA)) => {
+                let Some(id) = self.session.body else { return Ok(()) };
+                if let Some(mut hw) = self.stats.receive(d, id).filter(|hw| self.gate.admit(hw.frame_number, hw.position_w_m)) {
+                    hw.header.origin_ns = monotonic_ns();
+                    driver::feed(&mut self.core, &mut self.out, &hw, self.now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut self.rejections)?;
+                }
+            }
+            _ => self.stats.errors += 1,
+        }
+        Ok(())
+    }
+}
 
 pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::MocapDriver.name();
     let (p, wake) = open(args, me)?;
-    let mut core = omav_drivers::MocapDriver::default();
-    let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
-    let mut out = Out::new(&p, &t::SENSORS_MOCAP, &TOPIC_QOS, false, me)?;
-    let mut acks = Acks::new(&p, Service::MocapDriver.id(), me)?;
-    let mut ready = Ready::default();
-    let sock = bind_local()?;
-    let server = wait_addr(&args.run_dir, NATNET)?;
-    publish_addr(&args.run_dir, MOCAP_NATNET, sock.local_addr()?)?;
-    let mut buf = Vec::with_capacity(512);
-    let mut rx = vec![0u8; nn::MAX_PACKET];
-    let mut stats = nn::StreamStats::default();
-    let mut link_out = LinkOut::new(&p, link::NATNET_MOCAP, me)?;
-    let (mut session, mut now, mut rejections, mut send_errors) = (Session::new(server), 0u64, driver::Rejections::new(Service::MocapDriver), 0u64);
-    let (mut gate, mut foreign) = (PoseGate::default(), 0u64);
-    let io = |e: std::io::Error| RuntimeError::Io { topic: "natnet", reason: e.to_string() };
-    let end = omav_runtime::run_loop_io(&wake, &[&sock], IDLE_INTERVAL, || {
-        ready.poke(&mut acks)?;
-        drain(&mut s_clock, |c| {
-            ready.seen = true;
-            now = now.max(c.header.stamp_ns);
+    // Port 0: the simulator's server, whose address is in the run directory.
+    let (server, multicast) = match args.natnet_device() {
+        Some((server, m)) if server.port() != 0 => (server, m.cloned()),
+        Some((_, m)) => (wait_addr(&args.run_dir, NATNET)?, m.cloned()),
+        None => (wait_addr(&args.run_dir, NATNET)?, None),
+    };
+    let cmd = bind_towards(server)?;
+    publish_addr(&args.run_dir, MOCAP_NATNET, cmd.local_addr()?)?;
+    let mut c = Client {
+        core: omav_drivers::MocapDriver::default(),
+        s_clock: p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?,
+        out: Out::new(&p, &t::SENSORS_MOCAP, &TOPIC_QOS, false, me)?,
+        acks: Acks::new(&p, Service::MocapDriver.id(), me)?,
+        ready: Ready::default(),
+        link_out: LinkOut::new(&p, link::NATNET_MOCAP, me)?,
+        session: Session::new(server),
+        stats: nn::StreamStats::default(),
+        gate: PoseGate::default(),
+        rejections: driver::Rejections::new(Service::MocapDriver),
+        now: 0,
+        foreign: 0,
+        send_errors: 0,
+        server_group: None,
+        buf: Vec::with_capacity(512),
+        rx: vec![0u8; nn::MAX_PACKET],
+    };
+    // The group's socket: at once for a port the manifest names; for port 0 once the
+    // server has named its data port (the loop is then rebuilt with it).
+    let join = |m: &Multicast, port: u16| {
+        UdpLink::multicast_receiver(m.group, port, &m.interface).map_err(|source| ServiceError::Wire { what: format!("NatNet multicast {}:{port} on {}", m.group, m.interface), source })
+    };
+    let mut data = match &multicast {
+        Some(m) if m.port != 0 => Some(join(m, m.port)?),
+        _ => None,
+    };
+    let end = loop {
+        let mut join_at = None;
+        let links: Vec<&UdpLink> = std::iter::once(&cmd).chain(data.iter()).collect();
+        let end = omav_runtime::run_loop_io(&wake, &links, IDLE_INTERVAL, || {
+            c.tick(&cmd)?;
+            c.drain(&cmd)?;
+            if let Some(d) = &data {
+                c.drain(d)?;
+            }
+            if let (Some(_), None, Some(port)) = (&multicast, &data, c.session.data.map(|a| a.port())) {
+                join_at = Some(port);
+                return Ok(false);
+            }
+            Ok(true)
         })?;
-        let st = stats;
-        link_out.report(if session.body.is_some() { link::UP } else { link::CONNECTING }, st.frames, st.errors + st.stale + st.untracked + st.missing_body, st.frames_lost, 0)?;
-        if let Some(req) = session.due(monotonic_ns()) {
-            match req {
-                Request::ModelDef => {
-                    buf.clear();
-                    buf.extend_from_slice(&nn::NAT_REQUEST_MODELDEF.to_le_bytes());
-                    buf.extend_from_slice(&[0, 0]);
+        match (join_at, &multicast) {
+            (Some(port), Some(m)) => {
+                if c.server_group != Some(m.group) {
+                    tracing::warn!(server_says = ?c.server_group, manifest = %m.group, "the NatNet server names another multicast group than the manifest: joining the manifest's");
                 }
-                Request::Connect => nn::encode_connect(&mut buf),
+                tracing::info!(group = %m.group, port, interface = %m.interface, "NatNet multicast joined");
+                data = Some(join(m, port)?);
             }
-            // A refused send is retried with the request; counted.
-            if sock.send_to(&buf, server).is_err() {
-                send_errors += 1;
-            }
+            _ => break end,
         }
-        while let Some((n, from)) = sock.try_recv(&mut rx).map_err(io)? {
-            let d = &rx[..n];
-            let sender = session.sender(from);
-            match (sender, nn::split(d).map(|(id, _)| id)) {
-                (Sender::Foreign, _) => foreign += 1,
-                (Sender::Server, Ok(nn::NAT_SERVERINFO)) => match nn::decode_serverinfo(d) {
-                    Ok(info) => session.on_server_info(info.data_port),
-                    Err(_) => stats.errors += 1,
-                },
-                (Sender::Server, Ok(nn::NAT_MODELDEF)) => match nn::decode_modeldef(d) {
-                    Ok(bodies) => session.on_model(&bodies, MOCAP_BODY_NAME),
-                    Err(_) => stats.errors += 1,
-                },
-                (Sender::Data, Ok(nn::NAT_FRAMEOFDATA)) => {
-                    let Some(id) = session.body else { continue };
-                    if let Some(mut hw) = stats.receive(d, id).filter(|hw| gate.admit(hw.frame_number, hw.position_w_m)) {
-                        hw.header.origin_ns = monotonic_ns();
-                        driver::feed(&mut core, &mut out, &hw, now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut rejections)?;
-                    }
-                }
-                _ => stats.errors += 1,
-            }
-        }
-        Ok(true)
-    })?;
-    let s = stats;
+    };
+    let s = c.stats;
     let natnet = counters::NatNetClient {
-        connected: session.connected,
-        body_found: session.body.is_some(),
+        connected: c.session.connected,
+        body_found: c.session.body.is_some(),
         frames: s.frames,
         gaps: s.gaps,
         frames_lost: s.frames_lost,
         stale: s.stale,
         untracked: s.untracked,
         missing_body: s.missing_body,
-        errors: s.errors + send_errors,
-        foreign,
-        jumps: gate.jumps,
-        acquiring: gate.held,
+        errors: s.errors + c.send_errors,
+        foreign: c.foreign,
+        jumps: c.gate.jumps,
+        acquiring: c.gate.held,
+        multicast: data.is_some(),
     };
-    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: rejections.count, natnet: Some(natnet), ..Default::default() })?;
+    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, natnet: Some(natnet), ..Default::default() })?;
     Ok(end)
 }

@@ -14,10 +14,13 @@ pub const MAX_NATNET_CLIENTS: usize = 4;
 
 /// The plant's NatNet server: a command socket (handshake, model description) and a data
 /// socket the frames leave from, unicast to every client that connected (as Motive does in
-/// unicast mode: a second client gets its own stream and never takes the first one's).
+/// unicast mode: a second client gets its own stream and never takes the first one's), or
+/// multicast once to a group every client joins (Motive's default).
 pub struct NatNetServer {
     pub cmd: UdpLink,
     pub data: UdpLink,
+    /// Where the frames are multicast (None: unicast to each client).
+    group: Option<SocketAddr>,
     clients: Vec<SocketAddr>,
     /// Connects refused because [`MAX_NATNET_CLIENTS`] were being served.
     pub refused: u64,
@@ -31,10 +34,26 @@ pub struct NatNetServer {
 
 impl NatNetServer {
     /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
-    pub fn start(run_dir: &Path) -> Result<Self, ServiceError> {
+    /// With `multicast`, the frames go to its group out of its interface, at its port (0: the
+    /// data socket's own port, unique to the run).
+    pub fn start(run_dir: &Path, multicast: Option<&omav_kit::device::Multicast>) -> Result<Self, ServiceError> {
+        let wire = |what: String| move |source| ServiceError::Wire { what, source };
+        let data = match multicast {
+            Some(m) if m.port != 0 => UdpLink::bind(SocketAddr::from(([127, 0, 0, 1], m.port))).map_err(wire(format!("the NatNet data socket on port {}", m.port)))?,
+            _ => bind_local()?,
+        };
+        let group = match multicast {
+            Some(m) => {
+                data.multicast_from(&m.interface).map_err(wire(format!("multicast out of {}", m.interface)))?;
+                let port = data.local_addr()?.port();
+                Some(SocketAddr::from((m.group, port)))
+            }
+            None => None,
+        };
         let s = Self {
             cmd: bind_local()?,
-            data: bind_local()?,
+            data,
+            group,
             clients: Vec::with_capacity(MAX_NATNET_CLIENTS),
             refused: 0,
             buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET),
@@ -67,7 +86,8 @@ impl NatNetServer {
                         self.clients.push(from);
                     }
                     let port = self.data.local_addr().map_err(io)?.port();
-                    nn::encode_serverinfo(&mut self.buf, "omav-plant", NATNET_CLOCK_HZ, port);
+                    let group = self.group.and_then(|g| if let SocketAddr::V4(g) = g { Some(*g.ip()) } else { None });
+                    nn::encode_serverinfo(&mut self.buf, "omav-plant", NATNET_CLOCK_HZ, port, group);
                     let _ = self.cmd.send_to(&self.buf, from);
                 }
                 Ok((nn::NAT_REQUEST_MODELDEF, _)) => {
@@ -81,9 +101,10 @@ impl NatNetServer {
         Ok(())
     }
 
-    /// Streams one mocap frame to every connected client (none yet: nothing is sent).
+    /// Streams one mocap frame to every connected client (none yet: nothing is sent), or to
+    /// the multicast group (always, as Motive does: whoever joined gets it).
     pub fn send(&mut self, m: &omav_messages::HwMocap, now_ns: u64) {
-        if self.clients.is_empty() {
+        if self.group.is_none() && self.clients.is_empty() {
             return;
         }
         self.frame = (m.frame_number as i64).clamp(0, i32::MAX as i64) as i32;
@@ -96,6 +117,12 @@ impl NatNetServer {
             tracking_valid: m.tracked == 1,
         };
         omav_wire::natnet::encode_frame(&mut self.buf, self.frame, &[body], m.header.stamp_ns as f64 * 1e-9, now_ns);
+        if let Some(g) = self.group {
+            if self.data.send_to(&self.buf, g).is_ok() {
+                self.frames_sent += 1;
+            }
+            return;
+        }
         for to in &self.clients {
             if self.data.send_to(&self.buf, *to).is_ok() {
                 self.frames_sent += 1;

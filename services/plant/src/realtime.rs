@@ -55,7 +55,7 @@ struct Wire {
 
 impl Wire {
     fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
-        let (fc, fc_line) = match &args.device {
+        let (fc, fc_line) = match args.mavlink_device() {
             Some(DeviceSpec::MavlinkSerial { path, .. }) => {
                 let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: "the flight controller's pseudo-terminal".into(), source: std::io::Error::other(e) })?;
                 let at = DeviceSpec::tty_path(path, &args.run_dir);
@@ -87,7 +87,7 @@ impl Wire {
                 (Some(l), None, w)
             }
         };
-        let natnet = NatNetServer::start(&args.run_dir)?;
+        let natnet = NatNetServer::start(&args.run_dir, args.natnet_device().and_then(|(_, m)| m))?;
         Ok((
             WireLinks { fc, fc_line, ecat_udp, ecat_raw },
             Self {

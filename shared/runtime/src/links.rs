@@ -24,6 +24,40 @@ impl UdpLink {
         Ok(Self { sock, fd })
     }
 
+    /// A socket that receives a multicast group's datagrams to `port`, joined on one network
+    /// interface (the mocap network's NIC: a group joined on the wrong one is silent).
+    /// Bound to the group's own address with SO_REUSEADDR, as NatNet clients bind: several
+    /// clients on one machine each get every frame, and nothing sent to this machine's
+    /// unicast addresses at that port arrives here.
+    pub fn multicast_receiver(group: std::net::Ipv4Addr, port: u16, interface: &str) -> std::io::Result<Self> {
+        use rustix::net::{sockopt, AddressFamily, SocketType};
+        if !group.is_multicast() {
+            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{group} is not a multicast group")));
+        }
+        let ifindex = interface_index(interface)?;
+        let fd = rustix::net::socket(AddressFamily::INET, SocketType::DGRAM, None)?;
+        sockopt::set_socket_reuseaddr(&fd, true)?;
+        rustix::net::bind(&fd, &std::net::SocketAddrV4::new(group, port))?;
+        sockopt::set_ip_add_membership_with_ifindex(&fd, &group, &std::net::Ipv4Addr::UNSPECIFIED, ifindex)
+            .map_err(|e| std::io::Error::new(std::io::Error::from(e).kind(), format!("joining {group} on {interface}: {e}")))?;
+        let sock = std::net::UdpSocket::from(fd);
+        sock.set_nonblocking(true)?;
+        let fd = FileDescriptor::non_owning_new(sock.as_raw_fd()).ok_or_else(|| std::io::Error::other("the socket's descriptor is not valid"))?;
+        Ok(Self { sock, fd })
+    }
+
+    /// Sends this socket's multicast datagrams out of one interface, one hop (TTL 1: the
+    /// mocap network), and to this machine's own members too (a server and its clients on
+    /// one host, as in simulation).
+    pub fn multicast_from(&self, interface: &str) -> std::io::Result<()> {
+        use rustix::net::sockopt;
+        let ifindex = interface_index(interface)?;
+        sockopt::set_ip_multicast_if_with_ifindex(&self.sock, &std::net::Ipv4Addr::UNSPECIFIED, &std::net::Ipv4Addr::UNSPECIFIED, ifindex)?;
+        sockopt::set_ip_multicast_ttl(&self.sock, 1)?;
+        sockopt::set_ip_multicast_loop(&self.sock, true)?;
+        Ok(())
+    }
+
     pub fn local_addr(&self) -> std::io::Result<std::net::SocketAddr> {
         self.sock.local_addr()
     }
@@ -169,6 +203,32 @@ mod tests {
     fn a_missing_interface_is_not_found() {
         let e = RawLink::open("omav-no-such0", 0x88a4).unwrap_err();
         assert_eq!(e.kind(), std::io::ErrorKind::NotFound, "{e}");
+    }
+
+    #[test]
+    fn a_multicast_group_joined_on_the_loopback_gets_the_datagrams_sent_to_it() {
+        let group: std::net::Ipv4Addr = "239.255.42.99".parse().unwrap();
+        let tx = UdpLink::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        tx.multicast_from("lo").unwrap();
+        // The sender's own port, as the group's port: unique to this test run.
+        let port = tx.local_addr().unwrap().port();
+        let a = UdpLink::multicast_receiver(group, port, "lo").unwrap();
+        let b = UdpLink::multicast_receiver(group, port, "lo").unwrap();
+        tx.send_to(b"frame", std::net::SocketAddr::from((group, port))).unwrap();
+        let mut buf = [0u8; 16];
+        for r in [&a, &b] {
+            let t0 = std::time::Instant::now();
+            let got = loop {
+                if let Some(x) = r.try_recv(&mut buf).unwrap() {
+                    break x;
+                }
+                assert!(t0.elapsed() < std::time::Duration::from_secs(5), "no multicast datagram");
+                std::thread::yield_now();
+            };
+            assert_eq!((&buf[..got.0], got.1), (&b"frame"[..], tx.local_addr().unwrap()), "both members get it, from the sender's address");
+        }
+        assert!(UdpLink::multicast_receiver("192.168.1.1".parse().unwrap(), port, "lo").is_err(), "not a group");
+        assert_eq!(UdpLink::multicast_receiver(group, port, "omav-none0").unwrap_err().kind(), std::io::ErrorKind::NotFound);
     }
 
     #[test]

@@ -34,7 +34,7 @@ fn main() -> std::io::Result<()> {
     let body = natnet::RigidBody { id: 1, position_m: [0.0, 0.0, 1.0], q_xyzw: [0.0, 0.0, 0.0, 1.0], mean_error_m: 0.001, tracking_valid: true };
     natnet::encode_frame(&mut v, 7, &[body, natnet::RigidBody { id: 2, ..body }], 1.5, 99);
     std::fs::write(n.join("frame"), &v)?;
-    natnet::encode_serverinfo(&mut v, "omav-plant", 1_000_000_000, 1511);
+    natnet::encode_serverinfo(&mut v, "omav-plant", 1_000_000_000, 1511, Some(std::net::Ipv4Addr::new(239, 255, 42, 99)));
     std::fs::write(n.join("serverinfo"), &v)?;
     natnet::encode_modeldef(&mut v, &[("omav", 1), ("table", 2)]);
     std::fs::write(n.join("modeldef"), &v)?;

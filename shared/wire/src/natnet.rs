@@ -264,8 +264,9 @@ pub fn encode_connect(out: &mut Vec<u8>) {
     finish(out);
 }
 
-/// The server's NAT_SERVERINFO: its name, versions, clock rate and data port.
-pub fn encode_serverinfo(out: &mut Vec<u8>, app: &str, clock_hz: u64, data_port: u16) {
+/// The server's NAT_SERVERINFO: its name, versions, clock rate, data port, and the
+/// multicast group its frames go to (None: unicast to each client).
+pub fn encode_serverinfo(out: &mut Vec<u8>, app: &str, clock_hz: u64, data_port: u16, multicast: Option<std::net::Ipv4Addr>) {
     header(out, NAT_SERVERINFO);
     let mut name = [0u8; 256];
     let a = app.as_bytes();
@@ -275,8 +276,8 @@ pub fn encode_serverinfo(out: &mut Vec<u8>, app: &str, clock_hz: u64, data_port:
     out.extend_from_slice(&VERSION);
     out.extend_from_slice(&clock_hz.to_le_bytes());
     out.extend_from_slice(&data_port.to_le_bytes());
-    out.push(0); // unicast
-    out.extend_from_slice(&[0u8; 4]);
+    out.push(multicast.is_some() as u8);
+    out.extend_from_slice(&multicast.map_or([0u8; 4], |g| g.octets()));
     finish(out);
 }
 
@@ -288,7 +289,8 @@ pub struct ServerInfo {
     pub clock_hz: u64,
     /// The port its frames leave from (unicast) or arrive on (multicast).
     pub data_port: u16,
-    pub multicast: bool,
+    /// The group its frames are multicast to (None: unicast).
+    pub multicast: Option<std::net::Ipv4Addr>,
 }
 
 /// The server's NatNet version, clock rate and data port from a NAT_SERVERINFO.
@@ -304,7 +306,7 @@ pub fn decode_serverinfo(datagram: &[u8]) -> Result<ServerInfo, NatNetError> {
         natnet_version: [p[260], p[261], p[262], p[263]],
         clock_hz: u64::from_le_bytes(p[264..272].try_into().expect("8 bytes")),
         data_port: u16::from_le_bytes([p[272], p[273]]),
-        multicast: p[274] != 0,
+        multicast: (p[274] != 0).then(|| std::net::Ipv4Addr::new(p[275], p[276], p[277], p[278])),
     })
 }
 
@@ -482,9 +484,12 @@ mod tests {
         let mut buf = Vec::new();
         encode_connect(&mut buf);
         assert_eq!(split(&buf).unwrap().0, NAT_CONNECT);
-        encode_serverinfo(&mut buf, "omav-plant", 1_000_000_000, 1511);
+        encode_serverinfo(&mut buf, "omav-plant", 1_000_000_000, 1511, None);
         assert_eq!(buf.len(), 4 + SERVERINFO_BYTES);
-        assert_eq!(decode_serverinfo(&buf).unwrap(), ServerInfo { natnet_version: VERSION, clock_hz: 1_000_000_000, data_port: 1511, multicast: false });
+        assert_eq!(decode_serverinfo(&buf).unwrap(), ServerInfo { natnet_version: VERSION, clock_hz: 1_000_000_000, data_port: 1511, multicast: None });
+        let group = std::net::Ipv4Addr::new(239, 255, 42, 99);
+        encode_serverinfo(&mut buf, "omav-plant", 1_000_000_000, 1511, Some(group));
+        assert_eq!(decode_serverinfo(&buf).unwrap().multicast, Some(group));
         encode_modeldef(&mut buf, &[("omav", 1), ("table", 2)]);
         assert_eq!(decode_modeldef(&buf).unwrap(), vec![(1, "omav".to_string()), (2, "table".to_string())]);
     }

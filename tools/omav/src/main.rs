@@ -234,11 +234,12 @@ enum Cmd {
         /// How the loop waits: event, spin or spin-then-event:US (the manifest's `wait`).
         #[arg(long, default_value = "event", value_parser = omav_runtime::WaitStrategy::parse)]
         wait: omav_runtime::WaitStrategy,
-        /// The device this service talks to: mavlink:serial:PATH:BAUD or mavlink:udp:HOST:PORT
-        /// (the IMU driver reads it, the bridge writes it), rokubi-ethercat:IFACE (the FT
-        /// driver). A relative tty path is in the run directory.
+        /// A device this service talks to (repeatable): mavlink:serial:PATH:BAUD or
+        /// mavlink:udp:HOST:PORT (the IMU driver reads it, the bridge writes it),
+        /// rokubi-ethercat:IFACE (the FT driver), natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE]
+        /// (the mocap driver). A relative tty path is in the run directory.
         #[arg(long, value_parser = |s: &str| omav_kit::device::DeviceSpec::parse(s).map_err(|e| e.to_string()))]
-        device: Option<omav_kit::device::DeviceSpec>,
+        device: Vec<omav_kit::device::DeviceSpec>,
     },
 }
 
@@ -535,6 +536,13 @@ fn main() -> std::process::ExitCode {
                 Some(n) if n > 0 => (None, Some(n)),
                 n => (n, None),
             };
+            // A device the service does not talk to is refused by name before it starts.
+            if let Ok(service) = omav_kit::Service::from_name(&name) {
+                if let Some(why) = device.iter().find_map(|d| d.fits(service).err()) {
+                    eprintln!("error: {why}");
+                    return std::process::ExitCode::from(2);
+                }
+            }
             up::service(
                 &name,
                 &omav_kit::ServiceArgs {

@@ -198,7 +198,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     anyhow::ensure!(!(o.lockstep && source_name != "sim"), "{}: `run.source = \"{source_name}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
     if source_name != "sim" && source_name != "sim-wire" {
         bail!(
-            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line and the Rokubi's EtherCAT are written (`--device`), the Motive client, the task file and operator control are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
+            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line, the Rokubi's EtherCAT and Motive's multicast are written (`--device`), the task file, the set's clock without the plant and operator control are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
             o.manifest.display(),
             m.manifest.run.source,
             o.manifest.display()
@@ -250,7 +250,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         restart: 0,
         source,
         ethercat_interface: None,
-        device: None,
+        device: Vec::new(),
         nice: None,
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),

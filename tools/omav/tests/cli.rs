@@ -374,20 +374,25 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     assert!(o.stdout.contains("valid"), "{}", o.stdout);
     // The vehicle's devices are checked on the machine: here (no flight controller, no
     // EtherCAT NIC) each missing one is named with its manifest key, and nothing else is wrong.
-    if !std::path::Path::new("/dev/ttyACM0").exists() && !std::path::Path::new("/sys/class/net/enp2s0").exists() {
+    if !std::path::Path::new("/dev/ttyACM0").exists() && !std::path::Path::new("/sys/class/net/enp2s0").exists() && !std::path::Path::new("/sys/class/net/enp3s0").exists() {
         let o = omav(&["up", "--check", "--manifest", "deploy/nuc.toml"]);
         assert_eq!(o.code, 2, "{}", o.stdout);
-        for (key, what) in [("service[0].args` (ft-driver)", "enp2s0"), ("service[1].args` (imu-driver)", "/dev/ttyACM0"), ("service[6].args` (actuator-bridge)", "/dev/ttyACM0")] {
+        for (key, what) in [
+            ("service[0].args` (ft-driver)", "enp2s0"),
+            ("service[1].args` (imu-driver)", "/dev/ttyACM0"),
+            ("service[2].args` (mocap-driver)", "enp3s0"),
+            ("service[6].args` (actuator-bridge)", "/dev/ttyACM0"),
+        ] {
             assert!(o.stderr.lines().any(|l| l.contains("nuc.toml") && l.contains(key) && l.contains(what)), "{key}: {}", o.stderr);
         }
-        assert_eq!(o.stderr.lines().count(), 3, "only the devices: {}", o.stderr);
+        assert_eq!(o.stderr.lines().count(), 4, "only the devices: {}", o.stderr);
     }
     // With devices that are here (a character device, the loopback), the same manifest is
     // valid; and a device string that does not parse, or that its service does not talk to,
     // is refused by name.
     let tmp = TmpDir::new("nuc-devices");
     let text = std::fs::read_to_string(root().join("deploy/nuc.toml")).unwrap().replace("scenarios/hover.toml", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
-    let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo");
+    let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo").replace("interface=enp3s0", "interface=lo");
     let write = |name: &str, t: &str| {
         let p = tmp.0.join(name);
         std::fs::write(&p, t).unwrap();

@@ -369,7 +369,7 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
     // not the vehicle's devices, everything but them.
     let o = std::process::Command::new(tmp.0.join("usr/local/bin/omav")).args(["up", "--check", "--manifest", "nuc.toml"]).current_dir(tmp.0.join("etc/omav")).output().unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success() || err.lines().all(|l| l.contains("/dev/ttyACM0") || l.contains("enp2s0")), "{err}");
+    assert!(o.status.success() || err.lines().all(|l| l.contains("/dev/ttyACM0") || l.contains("enp2s0") || l.contains("enp3s0")), "{err}");
     let o = std::process::Command::new("bash").arg(root().join("deploy/install.sh")).arg("--bogus").current_dir(root()).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown option --bogus"));

@@ -109,20 +109,47 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
 
-/// The flight controller on a serial line (`deploy/sim-wire-serial.toml`: the plant plays it
-/// on a pseudo-terminal, the IMU driver reads the tty, the bridge writes it) while another
-/// process writes noise onto the same tty for the whole flight: random bytes, false start
-/// bytes, MAVLink 1 frames and setpoint frames cut short (zero thrust, the bridge's ids).
-/// The flight controller's end skips and counts all of it and takes none; the set flies as
-/// without it, and the IMU's direction of the line stays clean.
+/// The vehicle's transports (`deploy/sim-wire-vehicle.toml`): the flight controller on a
+/// serial line (the plant plays it on a pseudo-terminal, the IMU driver reads the tty, the
+/// bridge writes it), motion capture multicast. For the whole flight another process writes
+/// noise onto the same tty (random bytes, false start bytes, MAVLink 1 frames, setpoint
+/// frames cut short: zero thrust, the bridge's ids), and a second, unknown Motive server
+/// multicasts frames of a false pose to the same group. The flight controller's end skips and
+/// counts all the noise and takes none of it, the mocap driver counts every stranger's frame
+/// as foreign and takes none; the set flies as without them, and the IMU's direction of the
+/// line stays clean.
 #[test]
-fn the_set_flies_over_a_serial_line_and_noise_written_onto_it_is_skipped_and_counted() {
+fn the_set_flies_over_a_serial_line_and_multicast_and_noise_on_both_is_counted_and_never_taken() {
     let _g = alone();
-    use omav_wire::mavlink as mav;
+    use omav_wire::{mavlink as mav, natnet as nn};
     use std::io::Write;
-    let ns = format!("serial{}", std::process::id());
+    let ns = format!("vehicle{}", std::process::id());
     let dir = run_dir(&ns);
-    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire-serial.toml", "--namespace", &ns, "--duration", "8", "--json"]);
+    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire-vehicle.toml", "--namespace", &ns, "--duration", "8", "--json"]);
+    // The group's port, as a client learns it: the server's NAT_SERVERINFO.
+    let natnet = dir.join("natnet.addr");
+    wait_until(&format!("{}", natnet.display()), Duration::from_secs(60), || std::fs::read_to_string(&natnet).is_ok_and(|t| t.trim().parse::<std::net::SocketAddr>().is_ok()));
+    let server: std::net::SocketAddr = std::fs::read_to_string(&natnet).unwrap().trim().parse().unwrap();
+    let stranger = omav_runtime::UdpLink::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+    stranger.multicast_from("lo").unwrap();
+    let mut buf = Vec::new();
+    nn::encode_connect(&mut buf);
+    stranger.send_to(&buf, server).unwrap();
+    let mut rx = [0u8; 1024];
+    let mut got = None;
+    wait_until("the server's NAT_SERVERINFO", Duration::from_secs(10), || {
+        got = stranger.try_recv(&mut rx).unwrap();
+        got.is_some()
+    });
+    let info = nn::decode_serverinfo(&rx[..got.unwrap().0]).unwrap();
+    let group = info.multicast.expect("the server multicasts");
+    assert_eq!(group, std::net::Ipv4Addr::new(239, 255, 42, 99));
+    let false_pose = nn::RigidBody { id: 1, position_m: [3.0, -2.0, 1.5], q_xyzw: [0.0, 0.0, 1.0, 0.0], mean_error_m: 0.0, tracking_valid: true };
+    let mut sent_natnet = 0u64;
+    // From the moment the set's client is a member (a group's datagrams before that reach
+    // no one).
+    let driver_log = dir.join("mocap-driver.log");
+    wait_until("the mocap driver joined the group", Duration::from_secs(60), || std::fs::read_to_string(&driver_log).is_ok_and(|t| t.contains("NatNet multicast joined")));
     let tty = dir.join("fc.tty");
     wait_until(&format!("{}", tty.display()), Duration::from_secs(60), || tty.exists());
     let mut line = std::fs::OpenOptions::new().write(true).open(&tty).unwrap();
@@ -147,12 +174,18 @@ fn the_set_flies_over_a_serial_line_and_noise_written_onto_it_is_skipped_and_cou
         // One write: the tty keeps it whole between the bridge's own writes.
         line.write_all(&noise).unwrap();
         written += noise.len() as u64;
+        nn::encode_frame(&mut buf, 1_000_000 + sent_natnet as i32, &[false_pose], 0.0, 0);
+        stranger.send_to(&buf, std::net::SocketAddr::from((group, info.data_port))).unwrap();
+        sent_natnet += 1;
         std::thread::sleep(Duration::from_millis(20));
     }
     drop(line);
     let v = json(&finish(up, "omav up (serial, noisy)"));
     let w = &v["wire"];
-    eprintln!("serial: {written} noise bytes, {torn} torn setpoints: fc {} imu driver {} bridge {}", w["mavlink_fc"], w["mavlink_imu_driver"], w["mavlink_bridge"]);
+    eprintln!(
+        "vehicle transports: {written} noise bytes, {torn} torn setpoints, {sent_natnet} stranger's frames: fc {} imu driver {} bridge {} natnet {}",
+        w["mavlink_fc"], w["mavlink_imu_driver"], w["mavlink_bridge"], w["natnet_client"]
+    );
     let fc = &w["mavlink_fc"];
     assert!(fc["frames"].as_u64().unwrap() > 1000, "the bridge's setpoints went on: {w}");
     assert!(w["mavlink_imu_driver"]["frames"].as_u64().unwrap() > 3000, "{w}");
@@ -166,6 +199,14 @@ fn the_set_flies_over_a_serial_line_and_noise_written_onto_it_is_skipped_and_cou
     }
     assert_eq!(imu["serial"]["skipped_bytes"], 0, "{w}");
     assert_eq!(imu["serial"]["opens"], 1, "{w}");
+    // The stranger's multicast frames: every one foreign, none taken, the stream unbroken.
+    let c = &w["natnet_client"];
+    assert_eq!(c["multicast"], true, "{w}");
+    assert_eq!(c["foreign"], sent_natnet, "{w}");
+    assert!(c["frames"].as_u64().unwrap() > 600, "{w}");
+    for k in ["gaps", "jumps", "stale", "errors"] {
+        assert_eq!(c[k], 0, "natnet.{k}: {w}");
+    }
     // The flight as without the noise: no zero-thrust frame was flown.
     assert_eq!(v["collisions"], 0, "{v}");
     assert!(v["position_error_rms_m"].as_f64().unwrap() < 0.01, "{v}");
