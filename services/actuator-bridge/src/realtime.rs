@@ -41,6 +41,9 @@ enum Sink {
     },
 }
 
+/// The flight controller's MAVLink system and component: where the commands go.
+const FC_IDS: (u8, u8) = (omav_kit::wire::SYSTEM_ID as u8, omav_kit::wire::COMP_FC);
+
 /// The companion's heartbeat period on a serial line (ns).
 pub const COMPANION_HEARTBEAT_NS: u64 = 1_000_000_000;
 
@@ -52,13 +55,14 @@ impl Sink {
         match self {
             Sink::Topic(o) => o.send(hw),
             Sink::Mavlink { link, fc, mav, asked } => {
-                if (hw.armed, hw.fc_mode) != *asked {
-                    *asked = (hw.armed, hw.fc_mode);
-                    mav.send(link, &omav_wire::mavlink::fc_command(hw.header.stamp_ns, hw.armed == 1, hw.fc_mode, &hw.hold_offset_w_m), *fc);
-                }
+                // The setpoint first: it carries the hold offset a mode change engages with.
                 let mut h = hw;
                 h.header.publish_ns = monotonic_ns();
                 mav.send(link, &omav_wire::mavlink::actuators_to_mavlink(&h), *fc);
+                for c in omav_wire::mavlink::commands_for(*asked, (hw.armed, hw.fc_mode)) {
+                    mav.send(link, &omav_wire::mavlink::command_long(c, FC_IDS), *fc);
+                }
+                *asked = (hw.armed, hw.fc_mode);
                 Ok(())
             }
             Sink::Serial { mav, asked, .. } => {
@@ -67,13 +71,13 @@ impl Sink {
                     mav.send_errors += 1;
                     return Ok(());
                 };
-                if (hw.armed, hw.fc_mode) != *asked {
-                    *asked = (hw.armed, hw.fc_mode);
-                    line.send(l, mav, &omav_wire::mavlink::fc_command(hw.header.stamp_ns, hw.armed == 1, hw.fc_mode, &hw.hold_offset_w_m));
-                }
                 let mut h = hw;
                 h.header.publish_ns = monotonic_ns();
                 line.send(l, mav, &omav_wire::mavlink::actuators_to_mavlink(&h));
+                for c in omav_wire::mavlink::commands_for(*asked, (hw.armed, hw.fc_mode)) {
+                    line.send(l, mav, &omav_wire::mavlink::command_long(c, FC_IDS));
+                }
+                *asked = (hw.armed, hw.fc_mode);
                 Ok(())
             }
         }

@@ -28,6 +28,8 @@ struct Shell {
     rejections: driver::Rejections,
     now: u64,
     fc_mode: u8,
+    /// COMMAND_ACKs from the flight controller: accepted, refused.
+    fc_acks: (u64, u64),
 }
 
 impl Shell {
@@ -45,6 +47,14 @@ impl Shell {
     fn on_frame(&mut self, m: &mav::MavMessage) -> Result<(), RuntimeError> {
         if let Some(mode) = mav::fc_mode_of(m) {
             self.fc_mode = mode;
+        } else if let mav::MavMessage::COMMAND_ACK(a) = m {
+            // The flight controller's answer to the bridge's command (this end reads the line).
+            if a.result == mav::MAV_RESULT_ACCEPTED {
+                self.fc_acks.0 += 1;
+            } else {
+                self.fc_acks.1 += 1;
+                tracing::warn!(command = a.command, result = a.result, "the flight controller refused a command");
+            }
         } else if let Some(mut hw) = mav::imu_from_mavlink(m, self.fc_mode) {
             // The sample entered the stack when this driver received it.
             hw.header.origin_ns = monotonic_ns();
@@ -73,6 +83,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         rejections: driver::Rejections::new(Service::ImuDriver),
         now: 0,
         fc_mode: fc::OFFBOARD,
+        fc_acks: (0, 0),
     };
     let mut ep = MavEndpoint::new(COMP_IMU_DRIVER, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_IMU_DRIVER)?);
     let fc = |addr| Peer::flight_controller(addr);
@@ -99,6 +110,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     };
     let mut mavlink = ep.counters();
     mavlink.serial = serial;
+    (mavlink.acks_accepted, mavlink.acks_refused) = sh.fc_acks;
     counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, mavlink: Some(mavlink), ..Default::default() })?;
     Ok(end)
 }

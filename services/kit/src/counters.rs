@@ -70,6 +70,9 @@ pub struct Mavlink {
     pub foreign: u64,
     /// On a serial line: what the line itself did.
     pub serial: Option<SerialLine>,
+    /// COMMAND_ACKs this end read: accepted, and refused (denied, unsupported, failed).
+    pub acks_accepted: u64,
+    pub acks_refused: u64,
 }
 
 /// A serial line's counters (`omav_kit::line`).
@@ -152,6 +155,9 @@ pub struct Plant {
     /// sim-wire: actuator frames that failed validation.
     pub wire_rejections: u64,
     pub fc_arm_commands: u64,
+    /// COMMAND_LONG MAV_CMD_DO_SET_MODE taken, and commands answered UNSUPPORTED.
+    pub fc_mode_commands: u64,
+    pub fc_unsupported_commands: u64,
     pub natnet: Option<NatNetServer>,
     pub ethercat_subdevice: Option<Subdevice>,
 }

@@ -281,6 +281,8 @@ impl MavEndpoint {
             send_errors: self.send_errors,
             foreign: self.foreign,
             serial: None,
+            acks_accepted: 0,
+            acks_refused: 0,
         }
     }
 }

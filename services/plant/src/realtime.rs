@@ -51,6 +51,11 @@ struct Wire {
     natnet: NatNetServer,
     rejections: u64,
     arm_commands: u64,
+    /// DO_SET_MODE commands taken, and commands this flight controller does not support.
+    mode_commands: u64,
+    unsupported_commands: u64,
+    /// The hold offset of the newest setpoint: what a DO_SET_MODE to HOLD engages with.
+    hold_offset: [f64; 3],
 }
 
 impl Wire {
@@ -102,6 +107,9 @@ impl Wire {
                 natnet,
                 rejections: 0,
                 arm_commands: 0,
+                mode_commands: 0,
+                unsupported_commands: 0,
+                hold_offset: [0.0; 3],
             },
         ))
     }
@@ -146,11 +154,29 @@ impl Wire {
                     self.rejections += 1;
                     continue;
                 }
+                self.hold_offset = a.hold_offset_w_m;
                 fly(plant, &a, hist);
-            } else if let Some((mode, off)) = mav::fc_command_mode(&m) {
-                plant.fc_command(mode, &off);
-            } else if matches!(m, mav::MavMessage::OMAV_FC_COMMAND(_)) {
-                self.arm_commands += 1; // arming travels in the setpoint's `armed`; counted
+            } else if let Some(c) = mav::fc_command_of(&m) {
+                // Answered as a flight controller answers: COMMAND_ACK with the result.
+                let (id, result) = match c {
+                    // Arming travels in the setpoint's `armed` too (the flight controller
+                    // arms on the frame that asks for it); counted.
+                    Ok(mav::FcCommand::Arm(_)) => {
+                        self.arm_commands += 1;
+                        (mav::MAV_CMD_COMPONENT_ARM_DISARM, mav::MAV_RESULT_ACCEPTED)
+                    }
+                    Ok(mav::FcCommand::SetMode(mode)) => {
+                        self.mode_commands += 1;
+                        plant.fc_command(mode, &self.hold_offset);
+                        (mav::MAV_CMD_DO_SET_MODE, mav::MAV_RESULT_ACCEPTED)
+                    }
+                    Err(id) => {
+                        self.unsupported_commands += 1;
+                        (id, mav::MAV_RESULT_UNSUPPORTED)
+                    }
+                };
+                let to = self.imu_peer;
+                self.send_fc(links, &mav::command_ack(id, result), to);
             } else if h.component_id == COMP_IMU_DRIVER {
                 self.imu_peer = from; // its heartbeat: the telemetry may go
             }
@@ -365,6 +391,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             }),
             wire_rejections: w.map_or(0, |w| w.rejections),
             fc_arm_commands: w.map_or(0, |w| w.arm_commands),
+            fc_mode_commands: w.map_or(0, |w| w.mode_commands),
+            fc_unsupported_commands: w.map_or(0, |w| w.unsupported_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
             ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
         },

@@ -72,7 +72,7 @@ impl FlightController {
         }
     }
 
-    /// An explicit failsafe or hand-back command (MAVLink OMAV_FC_COMMAND): the same
+    /// An explicit failsafe or hand-back command (MAVLink COMMAND_LONG DO_SET_MODE): the same
     /// transitions a frame's mode asks for, without counting as a frame for the
     /// offboard-loss timer.
     pub fn on_command(&mut self, fc_mode: u8, offset_w: V3, position: V3, q: Quat) {

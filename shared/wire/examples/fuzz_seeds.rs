@@ -17,8 +17,14 @@ fn main() -> std::io::Result<()> {
     let mut buf = [0u8; mavlink::MAX_FRAME];
     let imu = HwImu { header: Header { stamp_ns: 1_000_000, ..Default::default() }, gyro_i_radps: [0.1, 0.2, 0.3], accel_i_mps2: [0.0, 0.0, 9.81], fc_mode: 0 };
     let act = HwActuators { armed: 1, fc_mode: fc::HOLD, hold_offset_w_m: [0.0, 0.0, 0.05], ..Default::default() };
-    let msgs =
-        [mavlink::imu_to_mavlink(&imu), mavlink::heartbeat(fc::HOLD, true), mavlink::actuators_to_mavlink(&act), mavlink::fc_command(5, true, fc::LAND, &[0.0; 3]), mavlink::companion_heartbeat()];
+    let msgs = [
+        mavlink::imu_to_mavlink(&imu),
+        mavlink::heartbeat(fc::HOLD, true),
+        mavlink::actuators_to_mavlink(&act),
+        mavlink::command_long(mavlink::FcCommand::SetMode(fc::LAND), (1, 1)),
+        mavlink::command_ack(mavlink::MAV_CMD_DO_SET_MODE, mavlink::MAV_RESULT_ACCEPTED),
+        mavlink::companion_heartbeat(),
+    ];
     // The serial line's stream: every message back to back, read 7 bytes at a time (the
     // stream target's first byte is the read size less one).
     let st = dir.join("mavlink_stream");

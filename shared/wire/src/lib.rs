@@ -5,7 +5,7 @@
 //! - [`mavlink`]: MAVLink 2 between the companion computer and the flight controller, with
 //!   the OMAV dialect generated from `mavlink/omav.xml`: HEARTBEAT and HIGHRES_IMU in, the
 //!   12 rotor speeds and 6 tilt angles out (OMAV_ACTUATOR_SETPOINT), arming and failsafe
-//!   commands (OMAV_FC_COMMAND). Every datagram is one frame: a bad CRC, a truncated frame,
+//!   commands (COMMAND_LONG, answered by COMMAND_ACK). Every datagram is one frame: a bad CRC, a truncated frame,
 //!   an unknown message or a sequence gap is counted, never passed on.
 //! - [`natnet`]: NatNet 4.1 from the motion-capture server: the connect handshake, the
 //!   rigid-body model description and the frames; frame-number gaps, stale frames and

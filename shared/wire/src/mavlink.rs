@@ -2,9 +2,11 @@
 //! datagram on UDP (as PX4 and ArduPilot SITL use it), or frames found in a serial line's
 //! byte stream by [`stream::StreamDeframer`] and fed to the same decoder frame by frame.
 //!
-//! The dialect is generated from `mavlink/omav.xml` by `build.rs`. HEARTBEAT and HIGHRES_IMU
-//! are wire-identical to the standard ones (same ids, fields and CRC_EXTRA); the bridge's
-//! OMAV_ACTUATOR_SETPOINT and OMAV_FC_COMMAND are this project's.
+//! The dialect is generated from `mavlink/omav.xml` by `build.rs`. HEARTBEAT, HIGHRES_IMU,
+//! COMMAND_LONG and COMMAND_ACK are wire-identical to the standard ones (same ids, fields and
+//! CRC_EXTRA): arming and modes are the standard commands (MAV_CMD_COMPONENT_ARM_DISARM,
+//! MAV_CMD_DO_SET_MODE with the custom mode), answered by COMMAND_ACK; the bridge's
+//! OMAV_ACTUATOR_SETPOINT is this project's.
 //!
 //! Frames: HIGHRES_IMU is in the NED body frame (FRD); the stack's body frame is FLU (x
 //! forward between arms 5 and 0, z up, docs/conventions.md), so y and z change sign at this
@@ -27,7 +29,7 @@ pub mod stream;
 
 pub use mavlink_core::MavHeader;
 pub use omav::MavMessage;
-use omav::{HEARTBEAT_DATA, HIGHRES_IMU_DATA, OMAV_ACTUATOR_SETPOINT_DATA, OMAV_FC_COMMAND_DATA};
+use omav::{COMMAND_ACK_DATA, COMMAND_LONG_DATA, HEARTBEAT_DATA, HIGHRES_IMU_DATA, OMAV_ACTUATOR_SETPOINT_DATA};
 use omav_messages::{fc, Header, HwActuators, HwImu, N_ROTORS, N_TILTS};
 
 /// A signature's bytes after the checksum: link id (1), timestamp (6), signature (6).
@@ -152,7 +154,7 @@ pub fn decode(bytes: &[u8], signing: Option<&Signing>) -> Result<(MavHeader, Mav
         return Err(FrameError::Trailing { len, frame });
     }
     let id = u32::from_le_bytes([bytes[7], bytes[8], bytes[9], 0]);
-    if ![omav::HEARTBEAT_DATA::ID, omav::HIGHRES_IMU_DATA::ID, omav::OMAV_ACTUATOR_SETPOINT_DATA::ID, omav::OMAV_FC_COMMAND_DATA::ID].contains(&id) {
+    if ![HEARTBEAT_DATA::ID, HIGHRES_IMU_DATA::ID, COMMAND_LONG_DATA::ID, COMMAND_ACK_DATA::ID, OMAV_ACTUATOR_SETPOINT_DATA::ID].contains(&id) {
         return Err(FrameError::UnknownMessage(id));
     }
     let mut buf = [0u8; mavlink_core::consts::MAX_FRAME_SIZE];
@@ -364,31 +366,71 @@ pub fn actuators_from_mavlink(msg: &MavMessage) -> Option<HwActuators> {
     Some(a)
 }
 
-/// The arming or failsafe command for a change of what the bridge asks for.
-pub fn fc_command(stamp_ns: u64, armed: bool, fc_mode: u8, hold_offset_w_m: &[f64; 3]) -> MavMessage {
-    use omav::OmavFcCommandId as C;
-    let command = match (armed, fc_mode) {
-        (false, _) => C::OMAV_FC_COMMAND_DISARM,
-        (true, fc::HOLD) => C::OMAV_FC_COMMAND_HOLD,
-        (true, fc::LAND) => C::OMAV_FC_COMMAND_LAND,
-        (true, _) => C::OMAV_FC_COMMAND_OFFBOARD,
-    };
-    MavMessage::OMAV_FC_COMMAND(OMAV_FC_COMMAND_DATA { time_usec: stamp_ns / 1000, hold_offset: [hold_offset_w_m[0] as f32, hold_offset_w_m[1] as f32, hold_offset_w_m[2] as f32], command })
+/// MAV_CMD_COMPONENT_ARM_DISARM and MAV_CMD_DO_SET_MODE (common.xml's MAV_CMD).
+pub const MAV_CMD_COMPONENT_ARM_DISARM: u16 = 400;
+pub const MAV_CMD_DO_SET_MODE: u16 = 176;
+/// MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: DO_SET_MODE's param1 when param2 is a custom mode.
+pub const MAV_MODE_FLAG_CUSTOM_MODE_ENABLED: u8 = 1;
+/// MAV_RESULT values of COMMAND_ACK.
+pub const MAV_RESULT_ACCEPTED: u8 = 0;
+pub const MAV_RESULT_DENIED: u8 = 2;
+pub const MAV_RESULT_UNSUPPORTED: u8 = 3;
+
+/// What the bridge asks of the flight controller, as the standard commands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FcCommand {
+    Arm(bool),
+    /// An OMAV_FC_MODE (OFFBOARD, HOLD, LAND); the hold offset travels in the setpoint.
+    SetMode(u8),
 }
 
-/// The flight-controller mode an OMAV_FC_COMMAND asks for: Some(mode) for HOLD, LAND and
-/// OFFBOARD (with the offset), None for ARM and DISARM (which the setpoint's `armed` carries,
-/// and which the flight controller refuses in the air) and for any other message.
-pub fn fc_command_mode(msg: &MavMessage) -> Option<(u8, [f64; 3])> {
-    use omav::OmavFcCommandId as C;
-    let MavMessage::OMAV_FC_COMMAND(d) = msg else { return None };
-    let off = [d.hold_offset[0] as f64, d.hold_offset[1] as f64, d.hold_offset[2] as f64];
-    match d.command {
-        C::OMAV_FC_COMMAND_HOLD => Some((fc::HOLD, off)),
-        C::OMAV_FC_COMMAND_LAND => Some((fc::LAND, off)),
-        C::OMAV_FC_COMMAND_OFFBOARD => Some((fc::OFFBOARD, off)),
-        _ => None,
-    }
+/// The COMMAND_LONG of a command, addressed to the flight controller (`target`: its system
+/// and component).
+pub fn command_long(c: FcCommand, target: (u8, u8)) -> MavMessage {
+    let (command, param1, param2) = match c {
+        FcCommand::Arm(on) => (MAV_CMD_COMPONENT_ARM_DISARM, if on { 1.0 } else { 0.0 }, 0.0),
+        FcCommand::SetMode(mode) => (MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED as f32, mode as f32),
+    };
+    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+        target_system: target.0,
+        target_component: target.1,
+        command,
+        confirmation: 0,
+        param1,
+        param2,
+        param3: 0.0,
+        param4: 0.0,
+        param5: 0.0,
+        param6: 0.0,
+        param7: 0.0,
+    })
+}
+
+/// The commands a change from `was` (armed, mode) to `now` asks for, in order: arming first,
+/// then the mode (at most two).
+pub fn commands_for(was: (u8, u8), now: (u8, u8)) -> impl Iterator<Item = FcCommand> {
+    let arm = (was.0 != now.0).then_some(FcCommand::Arm(now.0 == 1));
+    let mode = (was.1 != now.1).then_some(FcCommand::SetMode(now.1));
+    arm.into_iter().chain(mode)
+}
+
+/// The command a COMMAND_LONG carries, if this flight controller knows it: None for any other
+/// message; Err(command id) for a command it does not support (answered UNSUPPORTED).
+pub fn fc_command_of(msg: &MavMessage) -> Option<Result<FcCommand, u16>> {
+    let MavMessage::COMMAND_LONG(d) = msg else { return None };
+    let id = d.command;
+    Some(match id {
+        MAV_CMD_COMPONENT_ARM_DISARM => Ok(FcCommand::Arm(d.param1 >= 0.5)),
+        MAV_CMD_DO_SET_MODE if d.param1 as u8 & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED != 0 && d.param2.is_finite() && (0.0..=fc::LAND as f32).contains(&d.param2) && d.param2.fract() == 0.0 => {
+            Ok(FcCommand::SetMode(d.param2 as u8))
+        }
+        other => Err(other),
+    })
+}
+
+/// The COMMAND_ACK of a command (its MAV_RESULT).
+pub fn command_ack(command: u16, result: u8) -> MavMessage {
+    MavMessage::COMMAND_ACK(COMMAND_ACK_DATA { command, result })
 }
 
 /// The companion's heartbeat (an onboard computer, armed or not).
@@ -426,9 +468,12 @@ mod tests {
     #[test]
     fn the_standard_messages_keep_their_ids_and_crc_extra() {
         use mavlink_core::Message;
-        // CRC_EXTRA of HEARTBEAT and HIGHRES_IMU in the MAVLink standard (common.xml).
+        // CRC_EXTRA of HEARTBEAT and HIGHRES_IMU in the MAVLink standard (minimal.xml, common.xml).
         assert_eq!(MavMessage::extra_crc(0), 50);
         assert_eq!(MavMessage::extra_crc(105), 93);
+        // COMMAND_LONG and COMMAND_ACK (common.xml).
+        assert_eq!(MavMessage::extra_crc(76), 152);
+        assert_eq!(MavMessage::extra_crc(77), 143);
     }
 
     #[test]
@@ -451,10 +496,38 @@ mod tests {
         assert_eq!((b.armed, b.fc_mode, b.header.stamp_ns, b.header.origin_ns), (1, fc::HOLD, 5_000_000_000, 4_999_700_000));
         assert_eq!(b.rotor_speed_radps[11], 511.0);
         assert!((b.tilt_rad[2] + 0.7).abs() < 1e-6 && (b.hold_offset_w_m[2] - 0.05).abs() < 1e-7);
-        let n = Sender::new(2, 191).frame(&fc_command(1, true, fc::LAND, &[0.0; 3]), &mut buf, None);
-        let (_, c) = decode(&buf[..n], None).unwrap();
-        assert!(matches!(c, MavMessage::OMAV_FC_COMMAND(d) if d.command == omav::OmavFcCommandId::OMAV_FC_COMMAND_LAND));
         assert_eq!(fc_mode_of(&heartbeat(fc::LAND, true)), Some(fc::LAND));
+    }
+
+    #[test]
+    fn arming_and_modes_are_the_standard_commands_and_round_trip() {
+        let mut buf = [0u8; MAX_FRAME];
+        // Disarmed OFFBOARD → armed HOLD: arm first, then the mode.
+        let cmds: Vec<FcCommand> = commands_for((0, fc::OFFBOARD), (1, fc::HOLD)).collect();
+        assert_eq!(cmds, [FcCommand::Arm(true), FcCommand::SetMode(fc::HOLD)]);
+        assert_eq!(commands_for((1, fc::HOLD), (1, fc::HOLD)).count(), 0, "nothing changed, nothing asked");
+        for c in [FcCommand::Arm(true), FcCommand::Arm(false), FcCommand::SetMode(fc::OFFBOARD), FcCommand::SetMode(fc::HOLD), FcCommand::SetMode(fc::LAND)] {
+            let n = Sender::new(1, 192).frame(&command_long(c, (1, 1)), &mut buf, None);
+            let (_, m) = decode(&buf[..n], None).unwrap();
+            let MavMessage::COMMAND_LONG(d) = &m else { panic!("{m:?}") };
+            assert_eq!((d.target_system, d.target_component), (1, 1));
+            assert_eq!(d.command, if matches!(c, FcCommand::Arm(_)) { MAV_CMD_COMPONENT_ARM_DISARM } else { MAV_CMD_DO_SET_MODE });
+            assert_eq!(fc_command_of(&m), Some(Ok(c)));
+        }
+        // A command this flight controller does not know, a mode it does not have, a
+        // non-custom DO_SET_MODE: unsupported, with the id.
+        let mut other = command_long(FcCommand::SetMode(fc::HOLD), (1, 1));
+        if let MavMessage::COMMAND_LONG(d) = &mut other {
+            d.param2 = 7.0;
+        }
+        assert_eq!(fc_command_of(&other), Some(Err(MAV_CMD_DO_SET_MODE)));
+        if let MavMessage::COMMAND_LONG(d) = &mut other {
+            d.command = 21; // MAV_CMD_NAV_LAND
+        }
+        assert_eq!(fc_command_of(&other), Some(Err(21)));
+        assert_eq!(fc_command_of(&heartbeat(0, true)), None);
+        let n = Sender::new(1, 1).frame(&command_ack(MAV_CMD_DO_SET_MODE, MAV_RESULT_ACCEPTED), &mut buf, None);
+        assert!(matches!(decode(&buf[..n], None).unwrap().1, MavMessage::COMMAND_ACK(a) if a.command == MAV_CMD_DO_SET_MODE && a.result == MAV_RESULT_ACCEPTED));
     }
 
     #[test]

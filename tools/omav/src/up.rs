@@ -476,6 +476,8 @@ fn up_realtime(
             "ethercat_ft": c.drivers[0].ethercat,
             "ethercat_subdevice": plant.ethercat_subdevice,
             "wire_rejections": plant.wire_rejections,
+            // The flight controller's COMMAND_LONGs: arming, modes, unsupported ones.
+            "fc_commands": { "arm": plant.fc_arm_commands, "mode": plant.fc_mode_commands, "unsupported": plant.fc_unsupported_commands },
         });
     }
     v["fc_offboard_losses"] = plant.fc_offboard_losses.into();

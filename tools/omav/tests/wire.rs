@@ -199,6 +199,13 @@ fn the_set_flies_over_a_serial_line_and_multicast_and_noise_on_both_is_counted_a
     }
     assert_eq!(imu["serial"]["skipped_bytes"], 0, "{w}");
     assert_eq!(imu["serial"]["opens"], 1, "{w}");
+    // Arming and the mode went as the standard commands, each answered and the answer read
+    // back on the line.
+    let cmds = &w["fc_commands"];
+    assert!(cmds["arm"].as_u64().unwrap() >= 1 && cmds["mode"].as_u64().unwrap() >= 1, "{w}");
+    assert_eq!(cmds["unsupported"], 0, "{w}");
+    assert_eq!(imu["acks_accepted"].as_u64().unwrap(), cmds["arm"].as_u64().unwrap() + cmds["mode"].as_u64().unwrap(), "every command answered: {w}");
+    assert_eq!(imu["acks_refused"], 0, "{w}");
     // The stranger's multicast frames: every one foreign, none taken, the stream unbroken.
     let c = &w["natnet_client"];
     assert_eq!(c["multicast"], true, "{w}");
