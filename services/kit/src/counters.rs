@@ -160,6 +160,21 @@ pub struct Plant {
     pub fc_unsupported_commands: u64,
     pub natnet: Option<NatNetServer>,
     pub ethercat_subdevice: Option<Subdevice>,
+    /// The devices the rig unplugged (`--fault unplug:`) and put back, by the plant's clock
+    /// (s into the run).
+    pub unplugged: Vec<Unplugged>,
+}
+
+/// One unplug the rig did.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Unplugged {
+    pub device: String,
+    pub from_s: f64,
+    /// None: not put back before the run ended.
+    pub to_s: Option<f64>,
+    /// The same moments on CLOCK_MONOTONIC (ns): the supervisor's clock.
+    pub from_ns: u64,
+    pub to_ns: Option<u64>,
 }
 
 /// The NatNet client (the mocap driver on the wire).
@@ -265,6 +280,7 @@ mod tests {
             source: crate::SourceKind::Sim,
             ethercat_interface: None,
             device: Vec::new(),
+            unplug: Vec::new(),
         }
     }
 

@@ -177,6 +177,58 @@ impl DeviceSpec {
     }
 }
 
+/// A device the rig (the plant, playing the vehicle's devices) unplugs for a while: its link
+/// goes as when a cable is pulled, and comes back as when it is put back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unpluggable {
+    /// The flight controller's serial line: the rig's end of the pseudo-terminal is closed
+    /// (the set's ends hang up), and a new one is linked at the same path when it returns.
+    Fc,
+    /// Motive's stream: no frames while it is out (the server stays up).
+    Mocap,
+}
+
+/// `unplug:DEVICE@Ts+Dms` (`omav up --fault`): the rig unplugs DEVICE (fc, mocap) T seconds
+/// into the run, for D milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Unplug {
+    pub device: Unpluggable,
+    pub at_s: f64,
+    pub for_s: f64,
+}
+
+impl Unplug {
+    /// Parses `unplug:DEVICE@Ts+Dms`; None if `spec` is not an unplug (another fault kind).
+    pub fn parse(spec: &str) -> Option<Result<Self, String>> {
+        let rest = spec.strip_prefix("unplug:")?;
+        let bad = || format!("--fault `{spec}`: expected unplug:DEVICE@SECONDSs+MILLISECONDSms (DEVICE: fc, mocap), e.g. unplug:fc@5s+500ms");
+        Some((|| {
+            let (device, when) = rest.split_once('@').ok_or_else(bad)?;
+            let device = match device {
+                "fc" => Unpluggable::Fc,
+                "mocap" => Unpluggable::Mocap,
+                _ => return Err(bad()),
+            };
+            let (at, dur) = when.split_once('+').ok_or_else(bad)?;
+            let at_s: f64 = at.strip_suffix('s').unwrap_or(at).parse().map_err(|_| bad())?;
+            let ms: f64 = dur.strip_suffix("ms").ok_or_else(bad)?.parse().map_err(|_| bad())?;
+            if !(at_s.is_finite() && at_s >= 0.0 && ms.is_finite() && ms > 0.0 && ms <= 60_000.0) {
+                return Err(bad());
+            }
+            Ok(Unplug { device, at_s, for_s: ms * 1e-3 })
+        })())
+    }
+
+    /// As `omav service plant --unplug` takes it back: `DEVICE@AT_S+FOR_S`.
+    pub fn to_arg(&self) -> String {
+        let d = match self.device {
+            Unpluggable::Fc => "fc",
+            Unpluggable::Mocap => "mocap",
+        };
+        format!("unplug:{d}@{}s+{}ms", self.at_s, self.for_s * 1e3)
+    }
+}
+
 /// What Linux takes as an interface name (IFNAMSIZ: 15 characters and the NUL).
 fn check_interface_name(iface: &str) -> Result<(), String> {
     if iface.is_empty() || iface.len() > 15 || iface.contains(['/', ' ', ':', '?', '&', '=']) {
@@ -240,6 +292,18 @@ mod tests {
         ] {
             let e = DeviceSpec::parse(s).unwrap_err().to_string();
             assert!(e.contains(what) && e.contains(s), "{s}: {e}");
+        }
+    }
+
+    #[test]
+    fn unplug_faults_parse_or_say_what_is_expected() {
+        assert_eq!(Unplug::parse("kill:ekf@5s"), None, "another kind of fault");
+        let u = Unplug::parse("unplug:fc@5s+500ms").unwrap().unwrap();
+        assert_eq!(u, Unplug { device: Unpluggable::Fc, at_s: 5.0, for_s: 0.5 });
+        assert_eq!(Unplug::parse(&u.to_arg()).unwrap().unwrap(), u, "round trip");
+        assert_eq!(Unplug::parse("unplug:mocap@2.5s+100ms").unwrap().unwrap().device, Unpluggable::Mocap);
+        for bad in ["unplug:ft@5s+500ms", "unplug:fc@5s", "unplug:fc@-1s+5ms", "unplug:fc@5s+0ms", "unplug:fc5s+5ms"] {
+            assert!(Unplug::parse(bad).unwrap().unwrap_err().contains("DEVICE: fc, mocap"), "{bad}");
         }
     }
 

@@ -21,6 +21,8 @@ pub struct NatNetServer {
     pub data: UdpLink,
     /// Where the frames are multicast (None: unicast to each client).
     group: Option<SocketAddr>,
+    /// The rig has unplugged the stream: no frames go (the server still answers).
+    pub paused: bool,
     clients: Vec<SocketAddr>,
     /// Connects refused because [`MAX_NATNET_CLIENTS`] were being served.
     pub refused: u64,
@@ -54,6 +56,7 @@ impl NatNetServer {
             cmd: bind_local()?,
             data,
             group,
+            paused: false,
             clients: Vec::with_capacity(MAX_NATNET_CLIENTS),
             refused: 0,
             buf: Vec::with_capacity(omav_wire::natnet::MAX_PACKET),
@@ -104,7 +107,7 @@ impl NatNetServer {
     /// Streams one mocap frame to every connected client (none yet: nothing is sent), or to
     /// the multicast group (always, as Motive does: whoever joined gets it).
     pub fn send(&mut self, m: &omav_messages::HwMocap, now_ns: u64) {
-        if self.group.is_none() && self.clients.is_empty() {
+        if self.paused || (self.group.is_none() && self.clients.is_empty()) {
             return;
         }
         self.frame = (m.frame_number as i64).clamp(0, i32::MAX as i64) as i32;

@@ -6,7 +6,7 @@
 use crate::devices::{EthercatWire, NatNetServer};
 use crate::shell::TickClock;
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
-use omav_kit::device::DeviceSpec;
+use omav_kit::device::{DeviceSpec, Unplug, Unpluggable};
 use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
@@ -61,15 +61,7 @@ struct Wire {
 impl Wire {
     fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
         let (fc, fc_line) = match args.mavlink_device() {
-            Some(DeviceSpec::MavlinkSerial { path, .. }) => {
-                let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: "the flight controller's pseudo-terminal".into(), source: std::io::Error::other(e) })?;
-                let at = DeviceSpec::tty_path(path, &args.run_dir);
-                // A link that is there already (a planted one, a dead run's) is refused:
-                // the set must open this run's line.
-                std::os::unix::fs::symlink(&slave, &at).map_err(|source| ServiceError::File { path: at.clone(), source })?;
-                tracing::info!(tty = %slave.display(), link = %at.display(), "flight controller on a pseudo-terminal");
-                (None, Some(master))
-            }
+            Some(DeviceSpec::MavlinkSerial { path, .. }) => (None, Some(fc_pty(&DeviceSpec::tty_path(path, &args.run_dir))?)),
             Some(other) => {
                 return Err(ServiceError::Peer(format!(
                     "plant: --device {other}: the plant's flight controller plays on a pseudo-terminal (mavlink:serial:PATH:BAUD) or on the loopback (no --device)"
@@ -239,6 +231,17 @@ impl Wire {
     }
 }
 
+/// The flight controller's end of a new pseudo-terminal pair, its slave linked at `at` (the
+/// tty the IMU driver and the bridge open). A link that is there already (a planted one, a
+/// dead run's) is refused: the set must open this run's line. (The rig removes its own link
+/// when it unplugs the device.)
+fn fc_pty(at: &std::path::Path) -> Result<SerialLink, ServiceError> {
+    let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: "the flight controller's pseudo-terminal".into(), source: std::io::Error::other(e) })?;
+    std::os::unix::fs::symlink(&slave, at).map_err(|source| ServiceError::File { path: at.to_path_buf(), source })?;
+    tracing::info!(tty = %slave.display(), link = %at.display(), "flight controller on a pseudo-terminal");
+    Ok(master)
+}
+
 /// Applies an actuator frame; frames the flight controller flies with a new sample behind
 /// them are timed ([`HwActuators::timed_origin_ns`]: before the estimator runs, on a held
 /// estimate, or in a failsafe there is no sample a frame answers).
@@ -280,92 +283,146 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);
     let mut arm_rejections = 0u64;
     let mut sp_last: Option<ReferenceSetpoint> = None;
-    // The NatNet command socket is read at each wake-up (its requests are rare); only the
-    // flight controller's link and the EtherCAT wire wake the plant.
-    let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| l.fc.iter().chain(l.ecat_udp.iter())).collect();
-    let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
-    let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
-    let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial }, PLANT_INTERVAL, || {
-        if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
-            if w.peers.len() < 2 || !w.ecat.pinned() {
-                w.pin_peers(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })?;
-                w.ecat.pin(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "ethercat", reason: e.to_string() })?;
+    // The rig's unplugs, in order: the next one to begin, and the ones under way.
+    let mut unplugs: Vec<(Unplug, bool)> = args.unplug.iter().map(|u| (*u, false)).collect();
+    let mut unplugged: Vec<counters::Unplugged> = Vec::with_capacity(unplugs.len());
+    let fc_tty = match args.mavlink_device() {
+        Some(DeviceSpec::MavlinkSerial { path, .. }) => Some(DeviceSpec::tty_path(path, &args.run_dir)),
+        _ => None,
+    };
+    let mut wire_links = wire_links;
+    let end = loop {
+        // The flight controller's line unplugged or put back: the loop is rebuilt without or
+        // with it (its WaitSet holds the line's descriptor).
+        let mut replug: Option<bool> = None;
+        // The NatNet command socket is read at each wake-up (its requests are rare); only the
+        // flight controller's link and the EtherCAT wire wake the plant.
+        let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| l.fc.iter().chain(l.ecat_udp.iter())).collect();
+        let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
+        let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
+        let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial }, PLANT_INTERVAL, || {
+            if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
+                if w.peers.len() < 2 || !w.ecat.pinned() {
+                    w.pin_peers(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })?;
+                    w.ecat.pin(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "ethercat", reason: e.to_string() })?;
+                }
+                w.serve(l, &mut plant, &mut hist)?;
             }
-            w.serve(l, &mut plant, &mut hist)?;
-        }
-        drain(&mut s_ack, |a| {
-            if a.tick == READY_TICK {
-                ready |= 1u32.checked_shl(a.service as u32).unwrap_or(0)
+            drain(&mut s_ack, |a| {
+                if a.tick == READY_TICK {
+                    ready |= 1u32.checked_shl(a.service as u32).unwrap_or(0)
+                }
+            })?;
+            if ready & all_ready != all_ready {
+                // The supervisor (its collector is one of the acks) died before the run began:
+                // nobody will start it, and the set would wait for ever. The plant ends; the
+                // others follow it (omav_kit's orphan rule).
+                if omav_runtime::parent_pid() != supervisor {
+                    tracing::error!(service = me, "the supervisor died before the run began: ending");
+                    return Ok(false);
+                }
+                return Ok(true);
             }
+            // What arrived: the latest actuator frame is applied at the next tick.
+            drain(&mut s_hw, |h| fly(&mut plant, &h, &mut hist))?;
+            drain(&mut s_sp, |s| sp_last = Some(s))?;
+            while clock.due(monotonic_ns()) {
+                let k = clock.k;
+                let t = tick_time(res, k);
+                for (u, active) in unplugs.iter_mut() {
+                    let (begins, ends) = (!*active && t >= u.at_s && t < u.at_s + u.for_s, *active && t >= u.at_s + u.for_s);
+                    if !(begins || ends) {
+                        continue;
+                    }
+                    *active = begins;
+                    let device = match u.device {
+                        Unpluggable::Fc => "fc",
+                        Unpluggable::Mocap => "mocap",
+                    };
+                    if begins {
+                        tracing::warn!(device, at_s = t, for_s = u.for_s, "rig: device unplugged");
+                        unplugged.push(counters::Unplugged { device: device.into(), from_s: t, to_s: None, from_ns: monotonic_ns(), to_ns: None });
+                    } else {
+                        tracing::warn!(device, at_s = t, "rig: device plugged back");
+                        if let Some(x) = unplugged.iter_mut().rev().find(|x| x.device == device && x.to_s.is_none()) {
+                            x.to_s = Some(t);
+                            x.to_ns = Some(monotonic_ns());
+                        }
+                    }
+                    match (u.device, wire.as_mut()) {
+                        (Unpluggable::Fc, _) => {
+                            replug = Some(ends);
+                            return Ok(false);
+                        }
+                        (Unpluggable::Mocap, Some(w)) => w.natnet.paused = begins,
+                        (Unpluggable::Mocap, None) => {}
+                    }
+                }
+                let out = plant.outputs();
+                let stamp = out.clock.header.stamp_ns;
+                let origin = monotonic_ns();
+                let with_origin = |mut h: Header| {
+                    h.origin_ns = origin;
+                    h
+                };
+                if let Some(mut m) = out.ft {
+                    m.header = with_origin(m.header);
+                    match wire.as_mut() {
+                        Some(w) => w.ecat.set_reading(&m),
+                        None => o_ft.send(m)?,
+                    }
+                }
+                let imu = out.imu.map(|mut m| {
+                    m.header = with_origin(m.header);
+                    m
+                });
+                match (wire.as_mut(), wire_links.as_ref(), imu) {
+                    (Some(w), Some(l), imu) => w.telemetry(l, imu.as_ref(), plant.fc.mode, origin),
+                    (None, _, Some(m)) => o_imu.send(m)?,
+                    _ => {}
+                }
+                if let Some(mut m) = out.mocap {
+                    m.header = with_origin(m.header);
+                    match wire.as_mut() {
+                        Some(w) => w.natnet.send(&m, origin),
+                        None => o_mocap.send(m)?,
+                    }
+                }
+                let mut tr = out.truth;
+                tr.header = with_origin(tr.header);
+                o_truth.send(tr)?;
+                if k.is_multiple_of(period) {
+                    let mut js = joint_state(&plant, k / period + 1, stamp);
+                    js.header = with_origin(js.header);
+                    o_js.send(js)?;
+                    let (d_v, tau_v) = flight::virtual_at(&schedule, tick_time(res, k));
+                    if let Some(sp) = &sp_last {
+                        arm_rejections += plant_control_inputs(&mut plant, &arm, sp, &d_v, &tau_v) as u64;
+                    }
+                }
+                let mut c = out.clock;
+                c.header = with_origin(c.header);
+                o_clock.send(c)?;
+                plant.advance();
+                clock.advance();
+                if clock.k >= n {
+                    return Ok(false);
+                }
+            }
+            Ok(true)
         })?;
-        if ready & all_ready != all_ready {
-            // The supervisor (its collector is one of the acks) died before the run began:
-            // nobody will start it, and the set would wait for ever. The plant ends; the
-            // others follow it (omav_kit's orphan rule).
-            if omav_runtime::parent_pid() != supervisor {
-                tracing::error!(service = me, "the supervisor died before the run began: ending");
-                return Ok(false);
+        match (replug, fc_tty.as_ref(), wire_links.as_mut()) {
+            (Some(false), Some(at), Some(l)) => {
+                // Unplugged: the rig's end closes (the set's ends hang up) and the tty's name
+                // goes, as a USB device's does.
+                l.fc_line = None;
+                let _ = std::fs::remove_file(at);
             }
-            return Ok(true);
+            (Some(true), Some(at), Some(l)) => l.fc_line = Some(fc_pty(at)?),
+            (Some(_), _, _) => {} // not on a serial line: nothing to unplug
+            (None, _, _) => break end,
         }
-        // What arrived: the latest actuator frame is applied at the next tick.
-        drain(&mut s_hw, |h| fly(&mut plant, &h, &mut hist))?;
-        drain(&mut s_sp, |s| sp_last = Some(s))?;
-        while clock.due(monotonic_ns()) {
-            let k = clock.k;
-            let out = plant.outputs();
-            let stamp = out.clock.header.stamp_ns;
-            let origin = monotonic_ns();
-            let with_origin = |mut h: Header| {
-                h.origin_ns = origin;
-                h
-            };
-            if let Some(mut m) = out.ft {
-                m.header = with_origin(m.header);
-                match wire.as_mut() {
-                    Some(w) => w.ecat.set_reading(&m),
-                    None => o_ft.send(m)?,
-                }
-            }
-            let imu = out.imu.map(|mut m| {
-                m.header = with_origin(m.header);
-                m
-            });
-            match (wire.as_mut(), wire_links.as_ref(), imu) {
-                (Some(w), Some(l), imu) => w.telemetry(l, imu.as_ref(), plant.fc.mode, origin),
-                (None, _, Some(m)) => o_imu.send(m)?,
-                _ => {}
-            }
-            if let Some(mut m) = out.mocap {
-                m.header = with_origin(m.header);
-                match wire.as_mut() {
-                    Some(w) => w.natnet.send(&m, origin),
-                    None => o_mocap.send(m)?,
-                }
-            }
-            let mut tr = out.truth;
-            tr.header = with_origin(tr.header);
-            o_truth.send(tr)?;
-            if k.is_multiple_of(period) {
-                let mut js = joint_state(&plant, k / period + 1, stamp);
-                js.header = with_origin(js.header);
-                o_js.send(js)?;
-                let (d_v, tau_v) = flight::virtual_at(&schedule, tick_time(res, k));
-                if let Some(sp) = &sp_last {
-                    arm_rejections += plant_control_inputs(&mut plant, &arm, sp, &d_v, &tau_v) as u64;
-                }
-            }
-            let mut c = out.clock;
-            c.header = with_origin(c.header);
-            o_clock.send(c)?;
-            plant.advance();
-            clock.advance();
-            if clock.k >= n {
-                return Ok(false);
-            }
-        }
-        Ok(true)
-    })?;
+    };
     let l = |q| hist.quantile_us(q);
     let w = wire.as_ref();
     counters::write(
@@ -395,6 +452,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             fc_unsupported_commands: w.map_or(0, |w| w.unsupported_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
             ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
+            unplugged,
         },
     )?;
     Ok(end)

@@ -174,7 +174,9 @@ fn read_counters(dir: &Path) -> (Option<RunCounters>, Option<String>) {
 
 pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
-    let faults = o.faults.iter().map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
+    // The rig's faults (a device unplugged) go to the plant; the others are the supervisor's.
+    let unplugs = o.faults.iter().filter_map(|f| omav_kit::device::Unplug::parse(f)).collect::<std::result::Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
+    let faults = o.faults.iter().filter(|f| omav_kit::device::Unplug::parse(f).is_none()).map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(faults.is_empty() || !o.lockstep, "--fault runs in real time only (a lockstep plant would wait for the killed service)");
     let adoption = match &o.adopt {
         Some(ns) => {
@@ -189,6 +191,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let run_s = o.duration_s.unwrap_or(res.scenario.duration_s);
     for f in &faults {
         anyhow::ensure!(f.at_s < run_s, "--fault {}: at {} s, past the run's end ({run_s} s): it would never fire", f.spec, f.at_s);
+    }
+    for u in &unplugs {
+        anyhow::ensure!(u.at_s < run_s, "--fault {}: at {} s, past the run's end ({run_s} s): it would never fire", u.to_arg(), u.at_s);
     }
     if o.check {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
@@ -205,6 +210,10 @@ pub fn up(o: &UpOptions) -> Result<()> {
         );
     }
     let source = SourceKind::parse(&source_name)?;
+    anyhow::ensure!(
+        unplugs.is_empty() || (source.wired() && !o.lockstep),
+        "--fault unplug: needs the wire protocols in real time (a sim-wire manifest): on the hw/* topics there is no device to unplug"
+    );
     let namespace = o.adopt.clone().or_else(|| o.namespace.clone()).unwrap_or_else(|| format!("up{}", std::process::id()));
     if adoption.is_none() && !supervisor::find_services(Some(&namespace)).unwrap_or_default().is_empty() {
         bail!("a set `{namespace}` is running already: `omav up --adopt {namespace}` takes it over");
@@ -251,6 +260,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         source,
         ethercat_interface: None,
         device: Vec::new(),
+        unplug: Vec::new(),
         nice: None,
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
@@ -287,6 +297,11 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if s.wait != "event" {
             cmd.arg("--wait").arg(&s.wait);
+        }
+        if s.name == "plant" {
+            for u in &unplugs {
+                cmd.arg("--unplug").arg(u.to_arg());
+            }
         }
         cmd.args(&s.args);
         cmd.spawn()
@@ -525,6 +540,27 @@ fn up_realtime(
         .map(|(t, md, r)| {
             let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
             serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
+        })
+        .collect::<Vec<_>>()
+        .into();
+    // Each device the rig unplugged: unplugged → the set's mode leaves NOMINAL (detected), put
+    // back → NOMINAL again (recovered), on the supervisor's clock.
+    v["unplugged"] = plant
+        .unplugged
+        .iter()
+        .map(|u| {
+            let modes = &sup.timeline.modes;
+            let detected = modes.iter().find(|(t, md, _)| *t >= u.from_ns && *md != 0).map(|(t, md, r)| (((t - u.from_ns) as f64 * 1e-6), *md, *r));
+            let recovered = u.to_ns.and_then(|to| modes.iter().find(|(t, md, _)| *t >= to && *md == 0).map(|(t, _, _)| (t - to) as f64 * 1e-6));
+            serde_json::json!({
+                "device": u.device,
+                "from_s": u.from_s,
+                "to_s": u.to_s,
+                "detected_ms": detected.map(|d| d.0),
+                "detected_mode": detected.map(|d| ["NOMINAL", "DEGRADED", "FAILSAFE"][(d.1 as usize).min(2)]),
+                "detected_reason": detected.map(|d| d.2),
+                "recovered_ms": recovered,
+            })
         })
         .collect::<Vec<_>>()
         .into();

@@ -223,6 +223,45 @@ fn the_set_flies_over_a_serial_line_and_multicast_and_noise_on_both_is_counted_a
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// The rig unplugs the flight controller (its end of the serial line closes: the set's ends
+/// hang up, the tty's name goes) and, later, Motive's stream, each for half a second, in a
+/// hover on the vehicle's transports. Each loss is detected (the set's mode leaves NOMINAL),
+/// the flight controller holds on its own while its companion is gone, each link comes back
+/// on its own when the device returns (the tty reopened by both ends, the multicast frames
+/// taken again), the set is NOMINAL again, and nothing collides.
+#[test]
+fn devices_unplugged_on_the_vehicles_transports_are_detected_and_their_links_come_back() {
+    let _g = alone();
+    let v = json(&omav(&["up", "--manifest", "deploy/sim-wire-vehicle.toml", "--duration", "8", "--json", "--fault", "unplug:fc@3s+500ms", "--fault", "unplug:mocap@5s+500ms"]));
+    let w = &v["wire"];
+    eprintln!("unplugged: {} imu driver {} bridge {} natnet {}", v["unplugged"], w["mavlink_imu_driver"], w["mavlink_bridge"], w["natnet_client"]);
+    let u = v["unplugged"].as_array().unwrap();
+    assert_eq!(u.len(), 2, "{v}");
+    for (x, device) in u.iter().zip(["fc", "mocap"]) {
+        assert_eq!(x["device"], device, "{x}");
+        assert!(x["to_s"].is_number(), "{device} put back: {x}");
+        assert!(x["detected_ms"].is_number(), "{device}: the set's mode left NOMINAL after the unplug: {x} {}", v["mode_changes"]);
+        assert!(x["recovered_ms"].is_number(), "{device}: NOMINAL again after it came back: {x} {}", v["mode_changes"]);
+    }
+    // Both ends of the line reopened it on their own: opened twice, hung up at the unplug
+    // and at the run's end (the plant ends first).
+    for end in ["mavlink_imu_driver", "mavlink_bridge"] {
+        let s = &w[end]["serial"];
+        assert_eq!((s["opens"].as_u64(), s["hangups"].as_u64()), (Some(2), Some(2)), "{end}: {w}");
+    }
+    // The IMU came back: 8 s at 500 Hz less the half second unplugged and the start.
+    assert!(w["mavlink_imu_driver"]["frames"].as_u64().unwrap() > 3000, "{w}");
+    assert_eq!(w["mavlink_imu_driver"]["crc_errors"], 0, "a reopened line starts clean: {w}");
+    assert_eq!(v["fc_offboard_losses"], 1, "the flight controller held on its own while its companion was gone: {v}");
+    // Motive's stream: one gap, and the frames after it taken (nothing jumped).
+    let c = &w["natnet_client"];
+    assert_eq!((c["gaps"].as_u64(), c["jumps"].as_u64()), (Some(1), Some(0)), "{w}");
+    assert!(c["frames"].as_u64().unwrap() > 600, "{w}");
+    assert_eq!(v["collisions"], 0, "{v}");
+    assert_nothing_left(v["namespace"].as_str().unwrap());
+    std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
+
 /// A hostile process on the vehicle's computer, from its own sockets, for the whole run:
 /// forged HIGHRES_IMU and a LAND heartbeat (with the flight controller's ids) at the IMU
 /// driver, forged zero-thrust setpoints (with the bridge's ids) at the flight controller,
