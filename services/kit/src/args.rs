@@ -58,8 +58,9 @@ pub struct ServiceArgs {
     /// always; in simulation over the wire, the plant's emulated devices on a transport other
     /// than the loopback's unicast (a serial line, multicast).
     pub device: Vec<crate::device::DeviceSpec>,
-    /// The plant as the rig: devices it unplugs during the run (`omav up --fault unplug:`).
-    pub unplug: Vec<crate::device::Unplug>,
+    /// The plant as the rig: what it does to its devices during the run (`omav up --fault
+    /// unplug:` and `noise:`).
+    pub rig_faults: Vec<crate::device::RigFault>,
     /// The nice value the service's loop takes once its ports are up (the manifest's `nice`
     /// when it yields, > 0): start-up runs at the set's priority (see
     /// `omav_runtime::Wake::nice_once_running`).

@@ -160,14 +160,18 @@ pub struct Plant {
     pub fc_unsupported_commands: u64,
     pub natnet: Option<NatNetServer>,
     pub ethercat_subdevice: Option<Subdevice>,
-    /// The devices the rig unplugged (`--fault unplug:`) and put back, by the plant's clock
+    /// What the rig did to its devices (`--fault unplug:`, `noise:`), by the plant's clock
     /// (s into the run).
-    pub unplugged: Vec<Unplugged>,
+    pub rig_faults: Vec<RigFaultDone>,
+    /// Noise bytes the rig wrote onto the flight controller's line.
+    pub noise_bytes: u64,
 }
 
-/// One unplug the rig did.
+/// One fault the rig did.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct Unplugged {
+pub struct RigFaultDone {
+    /// As given: `unplug:fc@3s+500ms`.
+    pub fault: String,
     pub device: String,
     pub from_s: f64,
     /// None: not put back before the run ended.
@@ -280,7 +284,7 @@ mod tests {
             source: crate::SourceKind::Sim,
             ethercat_interface: None,
             device: Vec::new(),
-            unplug: Vec::new(),
+            rig_faults: Vec::new(),
         }
     }
 

@@ -177,55 +177,88 @@ impl DeviceSpec {
     }
 }
 
-/// A device the rig (the plant, playing the vehicle's devices) unplugs for a while: its link
-/// goes as when a cable is pulled, and comes back as when it is put back.
+/// A device the rig (the plant, playing the vehicle's devices) acts on for a while.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Unpluggable {
-    /// The flight controller's serial line: the rig's end of the pseudo-terminal is closed
-    /// (the set's ends hang up), and a new one is linked at the same path when it returns.
+pub enum RigDevice {
+    /// The flight controller's serial line.
     Fc,
-    /// Motive's stream: no frames while it is out (the server stays up).
+    /// Motive's stream.
     Mocap,
+    /// The Rokubi on its EtherCAT segment.
+    Ft,
 }
 
-/// `unplug:DEVICE@Ts+Dms` (`omav up --fault`): the rig unplugs DEVICE (fc, mocap) T seconds
-/// into the run, for D milliseconds.
+impl RigDevice {
+    pub const fn name(self) -> &'static str {
+        match self {
+            RigDevice::Fc => "fc",
+            RigDevice::Mocap => "mocap",
+            RigDevice::Ft => "ft",
+        }
+    }
+}
+
+/// What the rig does to the device.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RigAction {
+    /// Unplugged: the flight controller's end of the pseudo-terminal closes (the set's ends
+    /// hang up, the tty's name goes; a new one is linked at the same path when it returns);
+    /// Motive streams no frames (its server still answers); the Rokubi answers no frame (a
+    /// pulled cable).
+    Unplug,
+    /// Line noise (the flight controller only): bytes that are not frames between its frames,
+    /// as a wrong baud rate or a bad cable gives.
+    Noise,
+}
+
+/// `unplug:DEVICE@Ts+Dms` or `noise:fc@Ts+Dms` (`omav up --fault`): the rig acts on DEVICE
+/// (fc, mocap, ft) T seconds into the run (its clock), for D milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Unplug {
-    pub device: Unpluggable,
+pub struct RigFault {
+    pub action: RigAction,
+    pub device: RigDevice,
     pub at_s: f64,
     pub for_s: f64,
 }
 
-impl Unplug {
-    /// Parses `unplug:DEVICE@Ts+Dms`; None if `spec` is not an unplug (another fault kind).
+impl RigFault {
+    /// Parses `unplug:DEVICE@Ts+Dms` or `noise:fc@Ts+Dms`; None if `spec` is another kind of
+    /// fault (the supervisor's).
     pub fn parse(spec: &str) -> Option<Result<Self, String>> {
-        let rest = spec.strip_prefix("unplug:")?;
-        let bad = || format!("--fault `{spec}`: expected unplug:DEVICE@SECONDSs+MILLISECONDSms (DEVICE: fc, mocap), e.g. unplug:fc@5s+500ms");
+        let (action, rest) = match spec.split_once(':')? {
+            ("unplug", rest) => (RigAction::Unplug, rest),
+            ("noise", rest) => (RigAction::Noise, rest),
+            _ => return None,
+        };
+        let bad = || format!("--fault `{spec}`: expected unplug:DEVICE@SECONDSs+MILLISECONDSms (DEVICE: fc, mocap, ft) or noise:fc@SECONDSs+MILLISECONDSms, e.g. unplug:fc@5s+500ms");
         Some((|| {
             let (device, when) = rest.split_once('@').ok_or_else(bad)?;
             let device = match device {
-                "fc" => Unpluggable::Fc,
-                "mocap" => Unpluggable::Mocap,
+                "fc" => RigDevice::Fc,
+                "mocap" => RigDevice::Mocap,
+                "ft" => RigDevice::Ft,
                 _ => return Err(bad()),
             };
+            if action == RigAction::Noise && device != RigDevice::Fc {
+                return Err(bad());
+            }
             let (at, dur) = when.split_once('+').ok_or_else(bad)?;
             let at_s: f64 = at.strip_suffix('s').unwrap_or(at).parse().map_err(|_| bad())?;
             let ms: f64 = dur.strip_suffix("ms").ok_or_else(bad)?.parse().map_err(|_| bad())?;
             if !(at_s.is_finite() && at_s >= 0.0 && ms.is_finite() && ms > 0.0 && ms <= 60_000.0) {
                 return Err(bad());
             }
-            Ok(Unplug { device, at_s, for_s: ms * 1e-3 })
+            Ok(RigFault { action, device, at_s, for_s: ms * 1e-3 })
         })())
     }
 
-    /// As `omav service plant --unplug` takes it back: `DEVICE@AT_S+FOR_S`.
+    /// As `omav up --fault` and `omav service plant --rig-fault` take it.
     pub fn to_arg(&self) -> String {
-        let d = match self.device {
-            Unpluggable::Fc => "fc",
-            Unpluggable::Mocap => "mocap",
+        let a = match self.action {
+            RigAction::Unplug => "unplug",
+            RigAction::Noise => "noise",
         };
-        format!("unplug:{d}@{}s+{}ms", self.at_s, self.for_s * 1e3)
+        format!("{a}:{}@{}s+{}ms", self.device.name(), self.at_s, self.for_s * 1e3)
     }
 }
 
@@ -296,14 +329,17 @@ mod tests {
     }
 
     #[test]
-    fn unplug_faults_parse_or_say_what_is_expected() {
-        assert_eq!(Unplug::parse("kill:ekf@5s"), None, "another kind of fault");
-        let u = Unplug::parse("unplug:fc@5s+500ms").unwrap().unwrap();
-        assert_eq!(u, Unplug { device: Unpluggable::Fc, at_s: 5.0, for_s: 0.5 });
-        assert_eq!(Unplug::parse(&u.to_arg()).unwrap().unwrap(), u, "round trip");
-        assert_eq!(Unplug::parse("unplug:mocap@2.5s+100ms").unwrap().unwrap().device, Unpluggable::Mocap);
-        for bad in ["unplug:ft@5s+500ms", "unplug:fc@5s", "unplug:fc@-1s+5ms", "unplug:fc@5s+0ms", "unplug:fc5s+5ms"] {
-            assert!(Unplug::parse(bad).unwrap().unwrap_err().contains("DEVICE: fc, mocap"), "{bad}");
+    fn rig_faults_parse_or_say_what_is_expected() {
+        assert_eq!(RigFault::parse("kill:ekf@5s"), None, "another kind of fault");
+        let u = RigFault::parse("unplug:fc@5s+500ms").unwrap().unwrap();
+        assert_eq!(u, RigFault { action: RigAction::Unplug, device: RigDevice::Fc, at_s: 5.0, for_s: 0.5 });
+        assert_eq!(RigFault::parse(&u.to_arg()).unwrap().unwrap(), u, "round trip");
+        assert_eq!(RigFault::parse("unplug:mocap@2.5s+100ms").unwrap().unwrap().device, RigDevice::Mocap);
+        assert_eq!(RigFault::parse("unplug:ft@1s+100ms").unwrap().unwrap().device, RigDevice::Ft);
+        let n = RigFault::parse("noise:fc@1s+100ms").unwrap().unwrap();
+        assert_eq!((n.action, RigFault::parse(&n.to_arg()).unwrap().unwrap()), (RigAction::Noise, n));
+        for bad in ["unplug:gps@5s+500ms", "noise:mocap@5s+500ms", "unplug:fc@5s", "unplug:fc@-1s+5ms", "unplug:fc@5s+0ms", "unplug:fc5s+5ms"] {
+            assert!(RigFault::parse(bad).unwrap().unwrap_err().contains("DEVICE: fc, mocap, ft"), "{bad}");
         }
     }
 

@@ -148,6 +148,8 @@ pub struct EthercatWire {
     raw: bool,
     /// Frames from a socket that is not the MainDevice's.
     pub foreign: u64,
+    /// The rig has pulled the cable: frames arrive and go nowhere, nothing answers.
+    pub unplugged: bool,
 }
 
 impl EthercatWire {
@@ -156,12 +158,12 @@ impl EthercatWire {
     pub fn start(run_dir: &Path, serial: u32) -> Result<(UdpLink, Self), ServiceError> {
         let link = bind_local()?;
         publish_addr(run_dir, ETHERCAT, link.local_addr()?)?;
-        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: false, foreign: 0 }))
+        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: false, foreign: 0, unplugged: false }))
     }
 
     /// On a raw socket instead (a NIC or a veth): no address file.
     pub fn new(serial: u32) -> Self {
-        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: true, foreign: 0 }
+        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: true, foreign: 0, unplugged: false }
     }
 
     /// Whether the MainDevice is known (always, on a raw socket).
@@ -182,6 +184,9 @@ impl EthercatWire {
     pub fn serve_raw(&mut self, link: &omav_runtime::RawLink) -> Result<(), omav_runtime::RuntimeError> {
         let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
         while let Some(n) = link.try_recv(&mut self.buf).map_err(io)? {
+            if self.unplugged {
+                continue;
+            }
             if n > 6 && self.buf[6] & 0x02 == 0 && self.device.process(&mut self.buf[..n]).is_ok() {
                 link.send(&self.buf[..n]).map_err(io)?;
             }
@@ -194,6 +199,9 @@ impl EthercatWire {
         while let Some((n, from)) = link.try_recv(&mut self.buf).map_err(io)? {
             if Some(from) != self.main_device {
                 self.foreign += 1;
+                continue;
+            }
+            if self.unplugged {
                 continue;
             }
             if self.device.process(&mut self.buf[..n]).is_ok() {

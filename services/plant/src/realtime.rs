@@ -6,7 +6,7 @@
 use crate::devices::{EthercatWire, NatNetServer};
 use crate::shell::TickClock;
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
-use omav_kit::device::{DeviceSpec, Unplug, Unpluggable};
+use omav_kit::device::{DeviceSpec, RigAction, RigDevice, RigFault};
 use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
@@ -56,7 +56,15 @@ struct Wire {
     unsupported_commands: u64,
     /// The hold offset of the newest setpoint: what a DO_SET_MODE to HOLD engages with.
     hold_offset: [f64; 3],
+    /// The rig puts noise on the flight controller's line: bytes that are not frames before
+    /// each frame (a wrong baud rate, a bad cable), from a fixed-seed generator.
+    noise: bool,
+    noise_rng: u32,
+    pub noise_bytes: u64,
 }
+
+/// Noise bytes the rig writes before each frame while `noise` is on.
+const NOISE_BYTES_PER_FRAME: usize = 24;
 
 impl Wire {
     fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
@@ -102,6 +110,9 @@ impl Wire {
                 mode_commands: 0,
                 unsupported_commands: 0,
                 hold_offset: [0.0; 3],
+                noise: false,
+                noise_rng: 0x9E37_79B9,
+                noise_bytes: 0,
             },
         ))
     }
@@ -200,6 +211,20 @@ impl Wire {
         match (&links.fc, &links.fc_line, to) {
             (Some(fc), _, Some(to)) => self.mav.send(fc, msg, to),
             (None, Some(line), _) => {
+                if self.noise {
+                    let mut junk = [0u8; NOISE_BYTES_PER_FRAME];
+                    for b in junk.iter_mut() {
+                        // xorshift: what a receiver at the wrong rate reads is as good as random,
+                        // start bytes included.
+                        self.noise_rng ^= self.noise_rng << 13;
+                        self.noise_rng ^= self.noise_rng >> 17;
+                        self.noise_rng ^= self.noise_rng << 5;
+                        *b = (self.noise_rng >> 8) as u8;
+                    }
+                    if let Ok(n) = line.write(&junk) {
+                        self.noise_bytes += n as u64;
+                    }
+                }
                 let (len, wrote) = {
                     let f = self.mav.frame(msg);
                     (f.len(), line.write(f))
@@ -284,8 +309,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut arm_rejections = 0u64;
     let mut sp_last: Option<ReferenceSetpoint> = None;
     // The rig's unplugs, in order: the next one to begin, and the ones under way.
-    let mut unplugs: Vec<(Unplug, bool)> = args.unplug.iter().map(|u| (*u, false)).collect();
-    let mut unplugged: Vec<counters::Unplugged> = Vec::with_capacity(unplugs.len());
+    let mut unplugs: Vec<(RigFault, bool)> = args.rig_faults.iter().map(|u| (*u, false)).collect();
+    let mut unplugged: Vec<counters::RigFaultDone> = Vec::with_capacity(unplugs.len());
     let fc_tty = match args.mavlink_device() {
         Some(DeviceSpec::MavlinkSerial { path, .. }) => Some(DeviceSpec::tty_path(path, &args.run_dir)),
         _ => None,
@@ -335,27 +360,26 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                         continue;
                     }
                     *active = begins;
-                    let device = match u.device {
-                        Unpluggable::Fc => "fc",
-                        Unpluggable::Mocap => "mocap",
-                    };
+                    let (fault, device) = (u.to_arg(), u.device.name());
                     if begins {
-                        tracing::warn!(device, at_s = t, for_s = u.for_s, "rig: device unplugged");
-                        unplugged.push(counters::Unplugged { device: device.into(), from_s: t, to_s: None, from_ns: monotonic_ns(), to_ns: None });
+                        tracing::warn!(fault, at_s = t, "rig: fault begins");
+                        unplugged.push(counters::RigFaultDone { fault, device: device.into(), from_s: t, to_s: None, from_ns: monotonic_ns(), to_ns: None });
                     } else {
-                        tracing::warn!(device, at_s = t, "rig: device plugged back");
-                        if let Some(x) = unplugged.iter_mut().rev().find(|x| x.device == device && x.to_s.is_none()) {
+                        tracing::warn!(fault, at_s = t, "rig: fault ends");
+                        if let Some(x) = unplugged.iter_mut().rev().find(|x| x.fault == fault && x.to_s.is_none()) {
                             x.to_s = Some(t);
                             x.to_ns = Some(monotonic_ns());
                         }
                     }
-                    match (u.device, wire.as_mut()) {
-                        (Unpluggable::Fc, _) => {
+                    let Some(w) = wire.as_mut() else { continue };
+                    match (u.action, u.device) {
+                        (RigAction::Unplug, RigDevice::Fc) => {
                             replug = Some(ends);
                             return Ok(false);
                         }
-                        (Unpluggable::Mocap, Some(w)) => w.natnet.paused = begins,
-                        (Unpluggable::Mocap, None) => {}
+                        (RigAction::Unplug, RigDevice::Mocap) => w.natnet.paused = begins,
+                        (RigAction::Unplug, RigDevice::Ft) => w.ecat.unplugged = begins,
+                        (RigAction::Noise, _) => w.noise = begins,
                     }
                 }
                 let out = plant.outputs();
@@ -452,7 +476,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             fc_unsupported_commands: w.map_or(0, |w| w.unsupported_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
             ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
-            unplugged,
+            rig_faults: unplugged,
+            noise_bytes: w.map_or(0, |w| w.noise_bytes),
         },
     )?;
     Ok(end)

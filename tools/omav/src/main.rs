@@ -103,7 +103,8 @@ enum Cmd {
         check: bool,
         /// A scripted fault, ACTION:SERVICE@Ts[+Dms] (kill, term, stop, delay), e.g.
         /// kill:ekf@8s or stop:controller@12s+300ms; or a device the plant (the rig)
-        /// unplugs, unplug:DEVICE@Ts+Dms (fc, mocap; sim-wire manifests); repeatable.
+        /// acts on, unplug:DEVICE@Ts+Dms (fc, mocap, ft) or noise:fc@Ts+Dms (sim-wire
+        /// manifests); repeatable.
         #[arg(long = "fault")]
         faults: Vec<String>,
         /// The set's iceoryx2 namespace (default: up<PID>).
@@ -241,10 +242,10 @@ enum Cmd {
         /// (the mocap driver). A relative tty path is in the run directory.
         #[arg(long, value_parser = |s: &str| omav_kit::device::DeviceSpec::parse(s).map_err(|e| e.to_string()))]
         device: Vec<omav_kit::device::DeviceSpec>,
-        /// The plant as the rig: unplug a device for a while (unplug:DEVICE@Ts+Dms,
-        /// repeatable; `omav up --fault unplug:...` passes it).
-        #[arg(long, value_parser = |s: &str| omav_kit::device::Unplug::parse(s).unwrap_or_else(|| Err(format!("`{s}` is not unplug:DEVICE@Ts+Dms"))))]
-        unplug: Vec<omav_kit::device::Unplug>,
+        /// The plant as the rig: unplug a device or put noise on its line for a while
+        /// (unplug:DEVICE@Ts+Dms, noise:fc@Ts+Dms; repeatable; `omav up --fault` passes it).
+        #[arg(long, value_parser = |s: &str| omav_kit::device::RigFault::parse(s).unwrap_or_else(|| Err(format!("`{s}` is not unplug:DEVICE@Ts+Dms or noise:fc@Ts+Dms"))))]
+        rig_fault: Vec<omav_kit::device::RigFault>,
     },
 }
 
@@ -534,7 +535,7 @@ fn main() -> std::process::ExitCode {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, device, unplug } => {
+        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, device, rig_fault } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
             let (at_start, once_running) = match nice {
@@ -567,7 +568,7 @@ fn main() -> std::process::ExitCode {
                     },
                     ethercat_interface,
                     device,
-                    unplug,
+                    rig_faults: rig_fault,
                     nice: once_running,
                     wait,
                     mavlink_key,

@@ -175,8 +175,8 @@ fn read_counters(dir: &Path) -> (Option<RunCounters>, Option<String>) {
 pub fn up(o: &UpOptions) -> Result<()> {
     let m = manifest::load(&o.manifest)?;
     // The rig's faults (a device unplugged) go to the plant; the others are the supervisor's.
-    let unplugs = o.faults.iter().filter_map(|f| omav_kit::device::Unplug::parse(f)).collect::<std::result::Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
-    let faults = o.faults.iter().filter(|f| omav_kit::device::Unplug::parse(f).is_none()).map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
+    let unplugs = o.faults.iter().filter_map(|f| omav_kit::device::RigFault::parse(f)).collect::<std::result::Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
+    let faults = o.faults.iter().filter(|f| omav_kit::device::RigFault::parse(f).is_none()).map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
     anyhow::ensure!(faults.is_empty() || !o.lockstep, "--fault runs in real time only (a lockstep plant would wait for the killed service)");
     let adoption = match &o.adopt {
         Some(ns) => {
@@ -212,7 +212,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let source = SourceKind::parse(&source_name)?;
     anyhow::ensure!(
         unplugs.is_empty() || (source.wired() && !o.lockstep),
-        "--fault unplug: needs the wire protocols in real time (a sim-wire manifest): on the hw/* topics there is no device to unplug"
+        "--fault unplug: and noise: need the wire protocols in real time (a sim-wire manifest): on the hw/* topics there is no device to act on"
     );
     let namespace = o.adopt.clone().or_else(|| o.namespace.clone()).unwrap_or_else(|| format!("up{}", std::process::id()));
     if adoption.is_none() && !supervisor::find_services(Some(&namespace)).unwrap_or_default().is_empty() {
@@ -260,7 +260,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         source,
         ethercat_interface: None,
         device: Vec::new(),
-        unplug: Vec::new(),
+        rig_faults: Vec::new(),
         nice: None,
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
@@ -300,7 +300,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if s.name == "plant" {
             for u in &unplugs {
-                cmd.arg("--unplug").arg(u.to_arg());
+                cmd.arg("--rig-fault").arg(u.to_arg());
             }
         }
         cmd.args(&s.args);
@@ -544,15 +544,19 @@ fn up_realtime(
         .collect::<Vec<_>>()
         .into();
     // Each device the rig unplugged: unplugged → the set's mode leaves NOMINAL (detected), put
-    // back → NOMINAL again (recovered), on the supervisor's clock.
-    v["unplugged"] = plant
-        .unplugged
+    // back → NOMINAL again (recovered), on the supervisor's clock. Noise is not a loss: the
+    // links skip it (`rig_noise_bytes` against the drivers' `skipped_bytes`), so it has
+    // neither.
+    v["rig_noise_bytes"] = plant.noise_bytes.into();
+    v["rig_faults"] = plant
+        .rig_faults
         .iter()
         .map(|u| {
-            let modes = &sup.timeline.modes;
+            let modes: &[_] = if u.fault.starts_with("noise:") { &[] } else { &sup.timeline.modes };
             let detected = modes.iter().find(|(t, md, _)| *t >= u.from_ns && *md != 0).map(|(t, md, r)| (((t - u.from_ns) as f64 * 1e-6), *md, *r));
             let recovered = u.to_ns.and_then(|to| modes.iter().find(|(t, md, _)| *t >= to && *md == 0).map(|(t, _, _)| (t - to) as f64 * 1e-6));
             serde_json::json!({
+                "fault": u.fault,
                 "device": u.device,
                 "from_s": u.from_s,
                 "to_s": u.to_s,

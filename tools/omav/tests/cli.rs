@@ -462,10 +462,10 @@ fn bad_faults_and_a_missing_set_are_clear_errors() {
     // A device the rig unplugs: only on the wire protocols, only a device it has.
     let o = omav(&["up", "--fault", "unplug:fc@3s+200ms"]);
     assert_eq!(o.code, 2);
-    assert!(o.stderr.contains("needs the wire protocols"), "{}", o.stderr);
+    assert!(o.stderr.contains("need the wire protocols"), "{}", o.stderr);
     let o = omav(&["up", "--manifest", "deploy/sim-wire-vehicle.toml", "--fault", "unplug:gps@3s+200ms"]);
     assert_eq!(o.code, 2);
-    assert!(o.stderr.contains("DEVICE: fc, mocap"), "{}", o.stderr);
+    assert!(o.stderr.contains("DEVICE: fc, mocap, ft"), "{}", o.stderr);
     let o = omav(&["fault", "kill", "ekf", "--namespace", "no-such-set"]);
     assert_eq!(o.code, 2);
     assert!(o.stderr.contains("no running `ekf`"), "{}", o.stderr);

@@ -224,20 +224,47 @@ fn the_set_flies_over_a_serial_line_and_multicast_and_noise_on_both_is_counted_a
 }
 
 /// The rig unplugs the flight controller (its end of the serial line closes: the set's ends
-/// hang up, the tty's name goes) and, later, Motive's stream, each for half a second, in a
-/// hover on the vehicle's transports. Each loss is detected (the set's mode leaves NOMINAL),
-/// the flight controller holds on its own while its companion is gone, each link comes back
-/// on its own when the device returns (the tty reopened by both ends, the multicast frames
-/// taken again), the set is NOMINAL again, and nothing collides.
+/// hang up, the tty's name goes), then Motive's stream, then puts noise on the flight
+/// controller's line (random bytes between its frames, start bytes included, as a wrong baud
+/// rate gives), then pulls the Rokubi's cable, in a hover on the vehicle's transports. Each
+/// loss is detected (the set's mode leaves NOMINAL), the flight controller holds on its own
+/// while its companion is gone, each link comes back on its own when the device returns (the
+/// tty reopened by both ends, the multicast frames taken again, the EtherCAT cycles answered
+/// again with the SubDevice still in OP), the set is NOMINAL again; the noise is skipped, byte
+/// for byte; nothing collides.
 #[test]
 fn devices_unplugged_on_the_vehicles_transports_are_detected_and_their_links_come_back() {
     let _g = alone();
-    let v = json(&omav(&["up", "--manifest", "deploy/sim-wire-vehicle.toml", "--duration", "8", "--json", "--fault", "unplug:fc@3s+500ms", "--fault", "unplug:mocap@5s+500ms"]));
+    let v = json(&omav(&[
+        "up",
+        "--manifest",
+        "deploy/sim-wire-vehicle.toml",
+        "--duration",
+        "8",
+        "--json",
+        "--fault",
+        "unplug:fc@2.5s+500ms",
+        "--fault",
+        "unplug:mocap@4s+500ms",
+        "--fault",
+        "noise:fc@5s+500ms",
+        "--fault",
+        "unplug:ft@6.5s+300ms",
+    ]));
     let w = &v["wire"];
-    eprintln!("unplugged: {} imu driver {} bridge {} natnet {}", v["unplugged"], w["mavlink_imu_driver"], w["mavlink_bridge"], w["natnet_client"]);
-    let u = v["unplugged"].as_array().unwrap();
-    assert_eq!(u.len(), 2, "{v}");
-    for (x, device) in u.iter().zip(["fc", "mocap"]) {
+    eprintln!("rig faults: {} imu driver {} bridge {} natnet {} ethercat {}", v["rig_faults"], w["mavlink_imu_driver"], w["mavlink_bridge"], w["natnet_client"], w["ethercat_ft"]);
+    let u = v["rig_faults"].as_array().unwrap();
+    assert_eq!(u.len(), 4, "{v}");
+    let noise = &u[2];
+    assert_eq!((noise["fault"].as_str(), noise["to_s"].is_number()), (Some("noise:fc@5s+500ms"), true), "{noise}");
+    let written = v["rig_noise_bytes"].as_u64().unwrap();
+    assert!(written > 1000, "{v}");
+    // Every noise byte skipped; a false start in the noise that looks like a frame of an
+    // unknown message is skipped whole instead (counted there, with the real frame it may
+    // cover), so this is at least nine tenths and never more than what was written.
+    let skipped = w["mavlink_imu_driver"]["serial"]["skipped_bytes"].as_u64().unwrap();
+    assert!(skipped * 10 >= written * 9 && skipped <= written, "{skipped} of {written} noise bytes skipped: {w}");
+    for (x, device) in [&u[0], &u[1], &u[3]].into_iter().zip(["fc", "mocap", "ft"]) {
         assert_eq!(x["device"], device, "{x}");
         assert!(x["to_s"].is_number(), "{device} put back: {x}");
         assert!(x["detected_ms"].is_number(), "{device}: the set's mode left NOMINAL after the unplug: {x} {}", v["mode_changes"]);
@@ -251,12 +278,17 @@ fn devices_unplugged_on_the_vehicles_transports_are_detected_and_their_links_com
     }
     // The IMU came back: 8 s at 500 Hz less the half second unplugged and the start.
     assert!(w["mavlink_imu_driver"]["frames"].as_u64().unwrap() > 3000, "{w}");
-    assert_eq!(w["mavlink_imu_driver"]["crc_errors"], 0, "a reopened line starts clean: {w}");
+
     assert_eq!(v["fc_offboard_losses"], 1, "the flight controller held on its own while its companion was gone: {v}");
     // Motive's stream: one gap, and the frames after it taken (nothing jumped).
     let c = &w["natnet_client"];
     assert_eq!((c["gaps"].as_u64(), c["jumps"].as_u64()), (Some(1), Some(0)), "{w}");
     assert!(c["frames"].as_u64().unwrap() > 600, "{w}");
+    // The Rokubi's cable: cycles lost while it was out, the SubDevice still in OP, the cycles
+    // going on after.
+    let e = &w["ethercat_ft"];
+    assert!(e["lost"].as_u64().unwrap() > 0 && e["cycles"].as_u64().unwrap() > 6000, "{w}");
+    assert_eq!((e["left_op"].as_u64(), e["op"].as_bool()), (Some(0), Some(true)), "{w}");
     assert_eq!(v["collisions"], 0, "{v}");
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
