@@ -12,6 +12,7 @@ mod bench;
 mod force_loop;
 mod latency;
 mod plot;
+mod preflight;
 mod svg;
 mod up;
 
@@ -190,6 +191,22 @@ enum Cmd {
         /// timed on arrival as the plant times them (reported if not permitted).
         #[arg(long, default_value_t = -10, allow_negative_numbers = true)]
         nice: i8,
+    },
+    /// Check a running set before arming: sensor rates, wire links, the EKF converged, the
+    /// FT sensor tared, every service running. Prints each check's value and verdict; exit
+    /// code 1 when one fails.
+    Preflight {
+        /// The set's namespace (default: the only one running).
+        #[arg(long)]
+        namespace: Option<String>,
+        /// Seconds the set is watched.
+        #[arg(long, default_value_t = 2.0, value_parser = seconds)]
+        duration: f64,
+        /// The manifest whose rates apply.
+        #[arg(long, default_value = "deploy/sim.toml")]
+        manifest: PathBuf,
+        #[arg(long)]
+        json: bool,
     },
     /// Run one service of the process set (what `omav up` starts).
     Service {
@@ -517,6 +534,11 @@ fn main() -> std::process::ExitCode {
         Cmd::ForceLoop { scenario, contact_stiffness, k_p, k_i, damping, out, json } => {
             force_loop::run(&scenario, &contact_stiffness, force_loop::Overrides { k_p, k_i, damping_per_s: damping }, out.as_deref(), json)
         }
+        Cmd::Preflight { namespace, duration, manifest, json } => match preflight::preflight(&preflight::PreflightOptions { namespace, duration_s: duration, manifest, json }) {
+            Ok(true) => Ok(()),
+            Ok(false) => return std::process::ExitCode::from(1),
+            Err(e) => Err(e),
+        },
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),

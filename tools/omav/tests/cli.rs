@@ -414,6 +414,46 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     }
 }
 
+/// `omav preflight` on a set in hover: every check passes (the wire links do not apply on the
+/// hw/* topics); with the mocap driver stopped, the mocap rate and the services checks fail by
+/// name and the exit code says not ready; continued, ready again.
+#[test]
+fn omav_preflight_passes_a_healthy_set_and_names_what_fails() {
+    let _g = alone();
+    let up = Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "14", "--json"]).current_dir(root()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let ns = format!("up{}", up.id());
+    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    wait_for_log(&ns, "1 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 1.0);
+    let pf = || omav(&["preflight", "--namespace", &ns, "--duration", "1", "--json"]);
+    let verdicts =
+        |v: &serde_json::Value| -> Vec<(String, serde_json::Value)> { v["checks"].as_array().unwrap().iter().map(|c| (c["check"].as_str().unwrap().to_string(), c["pass"].clone())).collect() };
+    let mut ok = None;
+    wait_until("a preflight that passes", Duration::from_secs(30), || {
+        let o = pf();
+        let pass = o.code == 0;
+        ok = Some(o);
+        pass
+    });
+    let v = json(&ok.unwrap());
+    assert_eq!(v["ready"], true, "{v}");
+    for (c, pass) in verdicts(&v) {
+        let expect = if c.starts_with("link ") || c == "task feasible" { serde_json::Value::Null } else { serde_json::Value::Bool(true) };
+        assert_eq!(pass, expect, "{c}: {v}");
+    }
+    assert_eq!(omav(&["fault", "stop", "mocap-driver", "--namespace", &ns]).code, 0);
+    let o = pf();
+    assert_eq!(o.code, 1, "not ready: {}", o.stdout);
+    let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap();
+    let failed: Vec<String> = verdicts(&v).into_iter().filter(|(_, p)| *p == serde_json::Value::Bool(false)).map(|(c, _)| c).collect();
+    assert!(failed.contains(&"rate sensors/mocap".to_string()) && failed.contains(&"services".to_string()), "{v}");
+    assert!(v["checks"].as_array().unwrap().iter().any(|c| c["value"].as_str().unwrap().contains("mocap-driver stalled")), "{v}");
+    assert_eq!(omav(&["fault", "cont", "mocap-driver", "--namespace", &ns]).code, 0);
+    wait_until("a preflight that passes again", Duration::from_secs(30), || pf().code == 0);
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(omav(&["preflight", "--namespace", &ns]).stderr.contains("no service of set"), "a set that is gone is an error");
+}
+
 #[test]
 fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     let _g = alone();
