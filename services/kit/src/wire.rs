@@ -245,16 +245,43 @@ impl MavEndpoint {
     /// peer's socket with other ids is foreign too; invalid frames from a peer are counted in
     /// [`Self::stats`]. None of them is returned.
     pub fn recv(&mut self, link: &UdpLink, peers: &[Peer]) -> Result<Option<(MavHeader, MavMessage, usize)>, omav_runtime::RuntimeError> {
+        self.recv_with(link, |from| Ok(peers.iter().position(|p| p.addr == from).map(|i| (i, peers[i]))))
+    }
+
+    /// [`Self::recv`] for an endpoint whose peers pin themselves as they start: a datagram
+    /// from a socket not in `peers` first calls `learn` (which reads the address files that
+    /// have appeared since). A peer publishes its address before it sends, so its first
+    /// datagram always finds its file: without the second look, a datagram that arrived
+    /// between the last look and this drain would be counted as a stranger's.
+    pub fn recv_learning(
+        &mut self,
+        link: &UdpLink,
+        peers: &mut Vec<Peer>,
+        mut learn: impl FnMut(&mut Vec<Peer>) -> Result<(), omav_runtime::RuntimeError>,
+    ) -> Result<Option<(MavHeader, MavMessage, usize)>, omav_runtime::RuntimeError> {
+        self.recv_with(link, |from| {
+            if !peers.iter().any(|p| p.addr == from) {
+                learn(peers)?;
+            }
+            Ok(peers.iter().position(|p| p.addr == from).map(|i| (i, peers[i])))
+        })
+    }
+
+    fn recv_with(
+        &mut self,
+        link: &UdpLink,
+        mut find: impl FnMut(SocketAddr) -> Result<Option<(usize, Peer)>, omav_runtime::RuntimeError>,
+    ) -> Result<Option<(MavHeader, MavMessage, usize)>, omav_runtime::RuntimeError> {
         loop {
             match link.try_recv(&mut self.rx).map_err(|e| omav_runtime::RuntimeError::Io { topic: "mavlink", reason: e.to_string() })? {
                 None => return Ok(None),
                 Some((n, from)) => {
-                    let Some(i) = peers.iter().position(|p| p.addr == from) else {
+                    let Some((i, peer)) = find(from)? else {
                         self.foreign += 1;
                         continue;
                     };
                     if let Ok((h, m)) = self.stats.receive(&self.rx[..n], self.signing.as_ref()) {
-                        if h.system_id != peers[i].system_id || h.component_id != peers[i].component_id {
+                        if h.system_id != peer.system_id || h.component_id != peer.component_id {
                             self.foreign += 1;
                             continue;
                         }
@@ -325,6 +352,51 @@ mod tests {
         std::os::unix::fs::symlink(&key, &link).unwrap();
         assert!(matches!(read_signing_key(&link), Err(KeyFileError::Io { .. })), "a symlink is not followed");
         assert!(matches!(read_signing_key(&dir.join("missing")), Err(KeyFileError::Io { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// The race CI hit: the endpoint looked for its peers' files, then a peer published its
+    /// address and sent before the drain. Its datagram is the peer's, never a stranger's;
+    /// a stranger's is still foreign, and a stranger never makes the endpoint look again
+    /// once every peer is pinned.
+    #[test]
+    fn a_peer_that_published_after_the_last_look_is_pinned_by_its_first_datagram() {
+        let dir = std::env::temp_dir().join(format!("omav-pin-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let me = bind_local().unwrap();
+        let mut ep = MavEndpoint::new(COMP_FC, None);
+        let (peer, stranger) = (bind_local().unwrap(), bind_local().unwrap());
+        let mut peers = Vec::new();
+        let mut looks = 0;
+        let mut learn = |p: &mut Vec<Peer>| {
+            looks += 1;
+            if p.is_empty() {
+                if let Some(addr) = try_addr(&dir, "peer").unwrap() {
+                    p.push(Peer { addr, system_id: SYSTEM_ID, component_id: COMP_BRIDGE });
+                }
+            }
+            Ok(())
+        };
+        // The last look before the peer started: nothing there.
+        learn(&mut peers).unwrap();
+        publish_addr(&dir, "peer", peer.local_addr().unwrap()).unwrap();
+        let mut tx = MavEndpoint::new(COMP_BRIDGE, None);
+        tx.send(&peer, &omav_wire::mavlink::companion_heartbeat(), me.local_addr().unwrap());
+        let mut got = None;
+        let t0 = std::time::Instant::now();
+        while got.is_none() && t0.elapsed() < std::time::Duration::from_secs(5) {
+            got = ep.recv_learning(&me, &mut peers, &mut learn).unwrap();
+        }
+        assert_eq!(got.map(|(h, _, i)| (h.component_id, i)), Some((COMP_BRIDGE, 0)));
+        assert_eq!(ep.foreign, 0);
+        let mut forger = MavEndpoint::new(COMP_BRIDGE, None);
+        forger.send(&stranger, &omav_wire::mavlink::companion_heartbeat(), me.local_addr().unwrap());
+        let t0 = std::time::Instant::now();
+        while ep.foreign == 0 && t0.elapsed() < std::time::Duration::from_secs(5) {
+            assert!(ep.recv_learning(&me, &mut peers, &mut learn).unwrap().is_none());
+        }
+        assert_eq!(ep.foreign, 1, "the stranger's frame is foreign");
+        assert_eq!(looks, 3, "the stranger asked for one more look (the learner reads no file once pinned)");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -179,6 +179,16 @@ impl EthercatWire {
         Ok(())
     }
 
+    /// Whether `from` is the MainDevice, looking for its address file again while it is not
+    /// pinned: the MainDevice publishes its address before it sends, so its first frame
+    /// always finds the file.
+    fn is_main_device(&mut self, from: std::net::SocketAddr, run_dir: &Path) -> Result<bool, omav_runtime::RuntimeError> {
+        if self.main_device.is_none() {
+            self.pin(run_dir).map_err(|e| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() })?;
+        }
+        Ok(self.main_device == Some(from))
+    }
+
     /// Answers the frames waiting on a raw socket (its own answers, marked in the source MAC,
     /// are not answered again).
     pub fn serve_raw(&mut self, link: &omav_runtime::RawLink) -> Result<(), omav_runtime::RuntimeError> {
@@ -194,10 +204,12 @@ impl EthercatWire {
         Ok(())
     }
 
-    pub fn serve(&mut self, link: &UdpLink) -> Result<(), omav_runtime::RuntimeError> {
+    /// Answers the frames from the MainDevice (pinned by its address file in `run_dir`);
+    /// a frame from any other socket is counted in `foreign` and dropped.
+    pub fn serve(&mut self, link: &UdpLink, run_dir: &Path) -> Result<(), omav_runtime::RuntimeError> {
         let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
         while let Some((n, from)) = link.try_recv(&mut self.buf).map_err(io)? {
-            if Some(from) != self.main_device {
+            if !self.is_main_device(from, run_dir)? {
                 self.foreign += 1;
                 continue;
             }

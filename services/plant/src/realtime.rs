@@ -116,32 +116,34 @@ impl Wire {
             },
         ))
     }
+}
 
-    /// Pins the companions whose address files have appeared since the last call.
-    fn pin_peers(&mut self, run_dir: &std::path::Path) -> Result<(), ServiceError> {
-        for (file, component_id) in [(IMU_DRIVER_MAVLINK, COMP_IMU_DRIVER), (BRIDGE_MAVLINK, COMP_BRIDGE)] {
-            if self.peers.iter().any(|p| p.component_id == component_id) {
-                continue;
-            }
-            if let Some(addr) = try_addr(run_dir, file)? {
-                self.peers.push(Peer { addr, system_id: SYSTEM_ID, component_id });
-            }
+/// Pins the companions whose address files have appeared since the last call.
+fn pin_peers(peers: &mut Vec<Peer>, run_dir: &std::path::Path) -> Result<(), RuntimeError> {
+    for (file, component_id) in [(IMU_DRIVER_MAVLINK, COMP_IMU_DRIVER), (BRIDGE_MAVLINK, COMP_BRIDGE)] {
+        if peers.iter().any(|p| p.component_id == component_id) {
+            continue;
         }
-        Ok(())
+        if let Some(addr) = try_addr(run_dir, file).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })? {
+            peers.push(Peer { addr, system_id: SYSTEM_ID, component_id });
+        }
     }
+    Ok(())
+}
 
+impl Wire {
     /// Answers the requests and frames that arrived; applies the actuator frames.
-    fn serve(&mut self, links: &WireLinks, plant: &mut Plant, hist: &mut omav_runtime::Histogram) -> Result<(), RuntimeError> {
+    fn serve(&mut self, links: &WireLinks, run_dir: &std::path::Path, plant: &mut Plant, hist: &mut omav_runtime::Histogram) -> Result<(), RuntimeError> {
         self.natnet.serve()?;
         if let Some(l) = &links.ecat_udp {
-            self.ecat.serve(l)?;
+            self.ecat.serve(l, run_dir)?;
         }
         if let Some(r) = &links.ecat_raw {
             self.ecat.serve_raw(r)?;
         }
         loop {
             let (h, m, from) = match (&links.fc, &links.fc_line) {
-                (Some(fc), _) => match self.mav.recv(fc, &self.peers)? {
+                (Some(fc), _) => match self.mav.recv_learning(fc, &mut self.peers, |p| pin_peers(p, run_dir))? {
                     Some((h, m, i)) => (h, m, Some(self.peers[i].addr)),
                     None => break,
                 },
@@ -327,11 +329,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
         let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial }, PLANT_INTERVAL, || {
             if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
-                if w.peers.len() < 2 || !w.ecat.pinned() {
-                    w.pin_peers(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "mavlink", reason: e.to_string() })?;
-                    w.ecat.pin(&args.run_dir).map_err(|e| RuntimeError::Io { topic: "ethercat", reason: e.to_string() })?;
-                }
-                w.serve(l, &mut plant, &mut hist)?;
+                w.serve(l, &args.run_dir, &mut plant, &mut hist)?;
             }
             drain(&mut s_ack, |a| {
                 if a.tick == READY_TICK {
