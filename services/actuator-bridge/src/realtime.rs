@@ -103,6 +103,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let me = Service::ActuatorBridge.name();
     let (p, wake) = open(args, me)?;
     let mut core = BridgeCore::new(res);
+    core.operator = omav_kit::initial_operator_phase(args);
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut line = None;
@@ -137,7 +138,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut safety = 0u8;
     let mut body = |mut io: LineIo<'_>| -> Result<bool, RuntimeError> {
         ready.poke(&mut acks)?;
-        drain(&mut s_mode, |m| dog.on_mode(m.reason))?;
+        drain(&mut s_mode, |m| {
+            dog.on_mode(m.reason);
+            core.operator = m.operator;
+        })?;
         let now = monotonic_ns();
         sink.housekeeping(&mut io, now);
         let mut got = false;

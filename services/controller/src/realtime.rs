@@ -31,6 +31,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     // Arrival times (monotonic) of the newest estimate and setpoint.
     let (mut est_at, mut sp_at) = (None::<u64>, None::<u64>);
     let (mut supervisor_lost, mut safety) = (0u32, 0u8);
+    let mut phase = omav_kit::initial_operator_phase(args);
     let end = run_loop(&wake, WATCH_INTERVAL, || {
         ready.seen = sp.is_some();
         ready.poke(&mut acks)?;
@@ -47,8 +48,9 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         drain(&mut s_js, |j| core.on_joint_state(&j))?;
         let mut mode_changed = false;
         drain(&mut s_mode, |m| {
-            mode_changed |= m.reason != supervisor_lost;
+            mode_changed |= m.reason != supervisor_lost || m.operator != phase;
             supervisor_lost = m.reason;
+            phase = m.operator;
         })?;
         if new_est.is_some() {
             est = new_est;
@@ -59,6 +61,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             estimate_stale: est_at.is_some_and(|a| now.saturating_sub(a) > ESTIMATE_TIMEOUT_NS),
             setpoint_stale: sp_at.is_some_and(|a| now.saturating_sub(a) > SETPOINT_TIMEOUT_NS),
             supervisor_lost,
+            operator: phase,
         };
         let inputs = Inputs {
             now_ns: now,

@@ -70,6 +70,9 @@ pub struct ServiceArgs {
     /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`): every MAVLink
     /// endpoint signs what it sends and takes only frames signed with it.
     pub mavlink_key: Option<PathBuf>,
+    /// The set is flown by the operator's commands (`omav up --operator`, the vehicle): the
+    /// flight chain waits for `system/mode.operator` to arm, take off and start.
+    pub operator: bool,
 }
 
 impl ServiceArgs {
@@ -90,6 +93,18 @@ impl ServiceArgs {
     pub fn natnet_device(&self) -> Option<(std::net::SocketAddr, Option<&crate::device::Multicast>)> {
         use crate::device::DeviceSpec as D;
         self.device.iter().find_map(|d| if let D::NatNet { server, multicast } = d { Some((*server, multicast.as_ref())) } else { None })
+    }
+}
+
+/// The operator's phase a service assumes before the supervisor's first `system/mode`: an
+/// operated set's first start waits on the ground (DISARMED); a restart takes the phase from
+/// the next `system/mode` and, until it comes, acts as without an operator (a restarted
+/// bridge in the air must not stop the rotors for want of a message).
+pub fn initial_operator_phase(args: &ServiceArgs) -> u8 {
+    if args.operator && args.restart == 0 {
+        omav_messages::operator::DISARMED
+    } else {
+        omav_messages::operator::AUTO
     }
 }
 

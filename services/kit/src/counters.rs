@@ -280,6 +280,7 @@ mod tests {
             nice: None,
             wait: omav_runtime::WaitStrategy::Event,
             mavlink_key: None,
+            operator: false,
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,

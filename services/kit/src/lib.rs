@@ -22,7 +22,7 @@ pub mod procs;
 pub mod registry;
 pub mod wire;
 
-pub use args::{tick_time, ServiceArgs, SourceKind};
+pub use args::{initial_operator_phase, tick_time, ServiceArgs, SourceKind};
 pub use error::ServiceError;
 pub use ports::{drain, open, qos_of, Acks, LinkOut, Out, Ready, Source, ACK_QOS, IDLE_INTERVAL, LINK_QOS, READY_TICK, TOPIC_QOS};
 pub use registry::{consumers, Expect, Service, ServiceId};

@@ -35,6 +35,11 @@ pub struct RunSection {
     /// nothing it receives is taken. None: unsigned (a link that never leaves the machine).
     #[serde(default)]
     pub mavlink_key: Option<String>,
+    /// The set is flown by the operator's commands (`omav ctl`): it never arms or starts its
+    /// task by itself (the vehicle). False: the task flies on its own (simulation; `omav up
+    /// --operator` sets it).
+    #[serde(default)]
+    pub operator: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]

@@ -54,7 +54,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             }
             o_truth.send(out.truth)?;
             if k == 0 {
-                o_mode.send(SystemMode { header: Header { seq: 1, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: 0, reason: 0 })?;
+                o_mode.send(SystemMode { header: Header { seq: 1, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: 0, reason: 0, ..Default::default() })?;
             }
             if control {
                 o_js.send(joint_state(&plant, k / period + 1, now))?;

@@ -6,5 +6,7 @@
 
 pub mod collector;
 pub mod latency;
+pub mod operator;
 pub mod poll;
+pub mod preflight;
 pub mod watch;

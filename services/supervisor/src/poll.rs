@@ -42,6 +42,8 @@ struct Tap {
     last_pub_ns: u64,
     /// The current silence was already said at a tick (its gap is not said again).
     silence_said: bool,
+    /// Samples read since the start.
+    samples: u64,
 }
 
 /// Everything the watch polls, and the events of the last tick (allocated once).
@@ -68,7 +70,7 @@ impl Polled {
     /// this name (the manifest is checked against the topics before this).
     pub fn topic(&mut self, p: &Ports, name: &str, deadline_ns: u64) -> Result<bool, ServiceError> {
         let Some(read) = reader(p, name)? else { return Ok(false) };
-        self.taps.push(Tap { read, deadline_ns, last_pub_ns: 0, silence_said: false });
+        self.taps.push(Tap { read, deadline_ns, last_pub_ns: 0, silence_said: false, samples: 0 });
         self.events.reserve(2);
         Ok(true)
     }
@@ -92,8 +94,9 @@ impl Polled {
         for (j, tap) in self.taps.iter_mut().enumerate() {
             let (mut seen, mut gap) = (false, false);
             let (deadline, said) = (tap.deadline_ns, tap.silence_said);
-            let last = &mut tap.last_pub_ns;
+            let (last, samples) = (&mut tap.last_pub_ns, &mut tap.samples);
             (tap.read)(&mut |publish_ns| {
+                *samples += 1;
                 if *last != 0 && publish_ns.saturating_sub(*last) > deadline && !said {
                     gap = true;
                 }
@@ -113,6 +116,13 @@ impl Polled {
             }
         }
         Ok(&self.events)
+    }
+}
+
+impl Polled {
+    /// Samples read of the `j`-th watched topic since the start.
+    pub fn samples(&self, j: usize) -> u64 {
+        self.taps[j].samples
     }
 }
 

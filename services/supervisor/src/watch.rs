@@ -10,11 +10,15 @@
 //! the flight controller's mode (on `sensors/imu`) raise it; NOMINAL returns only when every
 //! service runs again and the bridge flies nominally. [`Health`] is the pure part.
 
+use crate::operator::{OperatorCore, Transition};
 use crate::poll::{Polled, Watch};
+use crate::preflight::{Gate, SENSOR_TOPICS};
 use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
 use omav_kit::{Expect, Out, Service, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, mode, safety, service_state, ActuatorsCommand, Header, LinkStatus, SensorsImu, SystemHealth, SystemMode, MAX_SERVICES};
+use omav_messages::{
+    fc, mode, operator, safety, service_state, ActuatorsCommand, EstimateState, Header, LinkStatus, OperatorReply, OperatorRequest, SensorsImu, SystemHealth, SystemMode, MAX_SERVICES,
+};
 use omav_runtime::{monotonic_ns, poll_loop, LoopEnd, Ports, TypedSubscriber};
 use std::process::Child;
 use std::sync::mpsc;
@@ -39,6 +43,33 @@ pub const GRACE_NS: u64 = 10_000_000_000;
 pub const END_SLACK_NS: u64 = 100_000_000;
 /// A `delay` fault alternates stop and run for this long (ns).
 pub const DELAY_FAULT_SPAN_NS: u64 = 1_000_000_000;
+
+/// The limits of the operator's command service (`omav ctl`): one server (the supervisor),
+/// [`operator::MAX_CLIENTS`] clients, one request each, one response per request.
+pub const OPERATOR_RPC_QOS: omav_runtime::RpcQos = omav_runtime::RpcQos {
+    max_clients: operator::MAX_CLIENTS,
+    max_servers: 1,
+    max_active_requests_per_client: operator::MAX_ACTIVE_REQUESTS,
+    max_response_buffer_size: 1,
+    max_nodes: operator::MAX_CLIENTS + 1,
+};
+
+/// How the set is flown: on its own (AUTO) or by the operator's commands.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OperatorConfig {
+    /// The set waits for the operator's `arm`, `takeoff` and `start`.
+    pub operated: bool,
+    /// No command (`status` included) for this long in the air aborts the flight (0: off).
+    pub lost_after_ns: u64,
+    /// The task's time at the end of its takeoff (its first segment).
+    pub takeoff_end_s: f64,
+}
+
+impl Default for OperatorConfig {
+    fn default() -> Self {
+        Self { operated: false, lost_after_ns: 0, takeoff_end_s: 0.0 }
+    }
+}
 
 /// The [`lost`] bit that names a service (0 for a name that is none).
 pub fn lost_bit(service: &str) -> u32 {
@@ -429,6 +460,9 @@ pub struct Supervised {
     /// Deadline misses per watched topic (episodes: silent past the deadline once counts once).
     pub topic_misses: Vec<(String, u64)>,
     pub faults: Vec<Fault>,
+    /// The operator's phase changes, and the commands answered (command, accepted).
+    pub operator: Vec<Transition>,
+    pub commands: Vec<(u8, bool)>,
 }
 
 struct TopicWatch {
@@ -460,10 +494,17 @@ struct SetWatch<'m> {
     start_failed_at: Option<u64>,
     start_ns: u64,
     tx: mpsc::Sender<Exit>,
-    /// The last (mode, reason) published, when, and the publishing sequence.
-    published: (u8, u32),
+    /// The last (mode, reason, operator phase) published, when, and the publishing sequence.
+    published: (u8, u32, u8),
     last_pub: u64,
     seq: u64,
+    op: OperatorCore,
+    gate: Gate,
+    /// Indices of the sensor topics among the watched ones ([`SENSOR_TOPICS`]), and their
+    /// sample totals at the last tick.
+    sensor_taps: [Option<usize>; 3],
+    sensor_seen: [u64; 3],
+    commands: Vec<(u8, bool)>,
 }
 
 impl SetWatch<'_> {
@@ -604,12 +645,13 @@ impl SetWatch<'_> {
         s_link: &mut TypedSubscriber<LinkStatus>,
         s_imu: &mut TypedSubscriber<SensorsImu>,
     ) -> Result<(), omav_runtime::RuntimeError> {
-        let (tl, h) = (&mut self.timeline, &mut self.health);
+        let (tl, h, op) = (&mut self.timeline, &mut self.health, &mut self.op);
         omav_kit::drain(s_cmd, |c| {
             if tl.safety.last().map(|(_, s)| *s) != Some(c.safety) {
                 tl.safety.push((c.header.publish_ns, c.safety));
             }
             h.bridge_safety = c.safety;
+            op.on_rotors(c.rotor_speed_radps.iter().any(|w| *w > 0.0), c.header.publish_ns);
         })?;
         omav_kit::drain(s_link, |l| {
             if let Some(slot) = h.links.get_mut(l.link as usize) {
@@ -625,22 +667,66 @@ impl SetWatch<'_> {
         })
     }
 
-    /// `system/mode` at each change and with `system/health` every [`PUBLISH_PERIOD_NS`].
+    /// `system/mode` at each change (of the mode, what is lost, the operator's phase) and
+    /// with `system/health` every [`PUBLISH_PERIOD_NS`].
     fn publish(&mut self, now: u64, o_mode: &mut Out<SystemMode>, o_health: &mut Out<SystemHealth>) -> Result<(), omav_runtime::RuntimeError> {
-        let (md, reason) = (self.health.mode(), self.health.reason());
-        if (md, reason) == self.published && now.saturating_sub(self.last_pub) < PUBLISH_PERIOD_NS {
+        self.op.tick(now, self.health.mode());
+        let (md, reason, phase) = (self.health.mode(), self.health.reason(), self.op.phase());
+        if (md, reason, phase) == self.published && now.saturating_sub(self.last_pub) < PUBLISH_PERIOD_NS {
             return Ok(());
         }
-        if (md, reason) != self.published {
+        if (md, reason) != (self.published.0, self.published.1) {
             self.timeline.modes.push((now, md, reason));
             let name = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(md as usize).copied().unwrap_or("?");
             tracing::warn!(mode = name, lost = reason, "system mode {name}");
         }
-        self.published = (md, reason);
+        self.published = (md, reason, phase);
         self.last_pub = now;
         self.seq += 1;
-        o_mode.send(SystemMode { header: Header { seq: self.seq, stamp_ns: now, origin_ns: now, publish_ns: now }, mode: md, reason })?;
+        let header = Header { seq: self.seq, stamp_ns: now, origin_ns: now, publish_ns: now };
+        o_mode.send(SystemMode { header, mode: md, reason, operator: phase, task_s: self.op.task_s(now) })?;
         o_health.send(self.health.message(self.seq, now))
+    }
+
+    /// Feeds the arming gate: the sensor topics' new samples, the estimate, the health.
+    fn feed_gate(&mut self, now: u64, watched: &Polled, s_est: &mut TypedSubscriber<EstimateState>) -> Result<(), omav_runtime::RuntimeError> {
+        for (i, tap) in self.sensor_taps.iter().enumerate() {
+            if let Some(j) = tap {
+                let n = watched.samples(*j);
+                self.gate.window().sensor(i, n - self.sensor_seen[i]);
+                self.sensor_seen[i] = n;
+            }
+        }
+        let gate = &mut self.gate;
+        omav_kit::drain(s_est, |e| gate.window().estimate(&e))?;
+        let h = self.health.message(self.seq, now);
+        self.gate.window().health(&h);
+        self.gate.tick(now);
+        Ok(())
+    }
+
+    /// Answers the operator's commands (`omav ctl`); a command that changes the phase has
+    /// `system/mode` published at once.
+    fn serve_operator(&mut self, now: u64, server: &OperatorServer, o_mode: &mut Out<SystemMode>, o_health: &mut Out<SystemHealth>) -> Result<(), omav_runtime::RuntimeError> {
+        let rx = |e: iceoryx2::port::ReceiveError| omav_runtime::RuntimeError::Transfer { topic: operator::SERVICE, source: e.into() };
+        while let Some(req) = server.receive().map_err(rx)? {
+            let cmd = req.payload().command;
+            let (md, reason) = (self.health.mode(), self.health.reason());
+            let failing = if cmd == operator::CMD_ARM { self.gate.failing(&self.health.message(self.seq, now)) } else { Vec::new() };
+            let a = self.op.command(cmd, now, &failing, md, reason);
+            if cmd != operator::CMD_STATUS {
+                tracing::warn!(command = operator::COMMAND_NAMES.get(cmd as usize).copied().unwrap_or("?"), accepted = a.accepted, "operator: {}", a.text);
+                self.commands.push((cmd, a.accepted));
+            }
+            self.publish(now, o_mode, o_health)?;
+            let mut reply = OperatorReply::new(cmd, a.accepted, self.op.phase(), &a.text);
+            (reply.mode, reply.reason) = (md, reason);
+            // A client that gave up waiting has gone: its answer has nobody to go to.
+            if let Err(e) = req.send_copy(reply) {
+                tracing::warn!(error = %e, "an operator command's answer could not be sent");
+            }
+        }
+        Ok(())
     }
 
     /// Stops the set: SIGTERM, then SIGKILL past the grace time; SIGCONT first only for what a
@@ -692,12 +778,14 @@ impl SetWatch<'_> {
 /// `adopt`: a set already running (its supervisor died), by manifest order, `None` for a
 /// service not running: those are watched through pidfds and the missing ones restarted,
 /// instead of spawning the set.
+#[allow(clippy::too_many_arguments)]
 pub fn supervise(
     m: &Manifest,
     namespace: &str,
     spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>,
     faults: Vec<Fault>,
     adopt: Option<&[Option<u32>]>,
+    operator_cfg: &OperatorConfig,
     status: &mut dyn FnMut(&Health),
 ) -> Result<Supervised, ServiceError> {
     let _ = omav_runtime::clean_dead_nodes();
@@ -726,7 +814,16 @@ pub fn supervise(
     let mut s_link = p.subscriber(&t::SYSTEM_LINK, &omav_kit::LINK_QOS)?;
     let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
+    let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
+    let server: OperatorServer = p.rpc_server(operator::SERVICE, &OPERATOR_RPC_QOS)?;
+    let sensor_taps = SENSOR_TOPICS.map(|name| topics.iter().position(|tw: &TopicWatch| tw.name == name));
     let start_ns = monotonic_ns();
+    let (oc, now) = (operator_cfg, monotonic_ns());
+    let op = match (oc.operated, adopt.is_some()) {
+        (true, true) => OperatorCore::adopted(oc.lost_after_ns, oc.takeoff_end_s, now),
+        (operated, _) => OperatorCore::new(operated, oc.lost_after_ns, oc.takeoff_end_s, now),
+    };
+    let gate = Gate::new(now, m.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect(), m.service.iter().map(|s| s.name.clone()).collect());
     let mut w = SetWatch {
         m,
         health: Health::new(m),
@@ -742,9 +839,14 @@ pub fn supervise(
         start_failed_at: None,
         start_ns,
         tx,
-        published: (u8::MAX, u32::MAX),
+        published: (u8::MAX, u32::MAX, u8::MAX),
         last_pub: 0,
         seq: 0,
+        op,
+        gate,
+        sensor_taps,
+        sensor_seen: [0; 3],
+        commands: Vec::with_capacity(64),
     };
     start_or_adopt(&mut w, spawn, adopt)?;
     let end = poll_loop(SUPERVISOR_INTERVAL, || {
@@ -757,6 +859,8 @@ pub fn supervise(
         }
         w.restarts(now, spawn);
         w.read_inputs(&mut s_cmd, &mut s_link, &mut s_imu)?;
+        w.feed_gate(now, &watched, &mut s_est)?;
+        w.serve_operator(now, &server, &mut o_mode, &mut o_health)?;
         w.publish(now, &mut o_mode, &mut o_health)?;
         status(&w.health);
         Ok(true)
@@ -764,8 +868,11 @@ pub fn supervise(
     w.stop(&rx);
     w.cleaner.finish();
     let topic_misses = w.topics.iter().map(|tw| (tw.name.clone(), tw.misses)).collect();
-    Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, faults: w.faults })
+    Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, faults: w.faults, operator: w.op.transitions, commands: w.commands })
 }
+
+/// The supervisor's end of the operator's command service.
+type OperatorServer = iceoryx2::port::server::Server<iceoryx2::prelude::ipc::Service, OperatorRequest, (), OperatorReply, ()>;
 
 /// Whether a successor must wait for its dead predecessor's ports to be cleaned: it must when
 /// it publishes a topic that takes one publisher. One that only reads (the recorder: its one

@@ -5,10 +5,44 @@
 
 use omav_flight::TrajectoryCore;
 use omav_flight::{control_period, n_ticks, Resolved};
-use omav_kit::{open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{drain, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::ArmCommand;
-use omav_runtime::{run_loop, LoopEnd};
+use omav_messages::{operator, ArmCommand, SystemMode};
+use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
+
+/// The task's clock when the operator flies the set: `system/mode.task_s` at its publish
+/// time, run on (monotonic) in TAKEOFF, up to the takeoff's end, and in RUNNING; still in
+/// every other phase. None: no `system/mode` yet (a restart waits for one).
+#[derive(Debug, Clone, Copy)]
+pub struct TaskClock {
+    phase: u8,
+    task_s: f64,
+    at_ns: u64,
+    takeoff_end_s: f64,
+}
+
+impl TaskClock {
+    /// The first start of an operated set: on the ground at the task's start.
+    pub fn on_the_ground(takeoff_end_s: f64) -> Self {
+        Self { phase: operator::DISARMED, task_s: 0.0, at_ns: 0, takeoff_end_s }
+    }
+
+    pub fn on_mode(&mut self, m: &SystemMode) {
+        (self.phase, self.task_s, self.at_ns) = (m.operator, m.task_s, m.header.publish_ns);
+    }
+
+    /// The task's time at monotonic `now_ns`, and whether it runs.
+    pub fn at(&self, now_ns: u64) -> (f64, bool) {
+        match self.phase {
+            operator::TAKEOFF => {
+                let t = self.task_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9;
+                (t.min(self.takeoff_end_s), t < self.takeoff_end_s)
+            }
+            operator::RUNNING => (self.task_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, true),
+            _ => (self.task_s, false),
+        }
+    }
+}
 
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::Trajectory.name();
@@ -21,12 +55,34 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut ready = Ready::default();
     let moving_arm = !matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
     let (period, n, lockstep) = (control_period(res), n_ticks(res), args.lockstep);
+    let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
+    // Operated: the task's clock follows the operator's phase (a restart's waits for the
+    // supervisor's next system/mode: the controller holds meanwhile on its setpoint timeout).
+    let operated = args.operator;
+    let mut clock = (operated && args.restart == 0).then(|| TaskClock::on_the_ground(omav_flight::takeoff_end_s(res)));
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
+        drain(&mut s_mode, |m| {
+            if operated {
+                clock.get_or_insert(TaskClock::on_the_ground(omav_flight::takeoff_end_s(res))).on_mode(&m);
+            }
+        })?;
         while let Some(c) = s_clock.receive()? {
             ready.seen = true;
             if c.tick % period == 0 {
-                let (mut spm, _) = core.step(tick_time(res, c.tick), c.header.stamp_ns);
+                let (t_task, runs) = match (operated, &clock) {
+                    (false, _) => (tick_time(res, c.tick), true),
+                    (true, Some(k)) => k.at(monotonic_ns()),
+                    (true, None) => continue,
+                };
+                let (mut spm, _) = core.step(t_task, c.header.stamp_ns);
+                if !runs {
+                    // The task's clock stands: so does the reference (the pose it is at,
+                    // still), the force reference kept.
+                    spm.velocity_w_mps = [0.0; 3];
+                    spm.accel_w_mps2 = [0.0; 3];
+                    spm.omega_r_radps = [0.0; 3];
+                }
                 if !lockstep {
                     spm.header.origin_ns = c.header.origin_ns;
                 }

@@ -648,7 +648,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         let truth = out.truth;
         sink.put(&t::SIM_TRUTH, &truth)?;
         if !mode_sent {
-            sink.put(&t::SYSTEM_MODE, &SystemMode { header: hdr(1, now, now), mode: 0, reason: 0 })?;
+            sink.put(&t::SYSTEM_MODE, &SystemMode { header: hdr(1, now, now), mode: 0, reason: 0, ..Default::default() })?;
             mode_sent = true;
         }
         metrics.tick(&truth);

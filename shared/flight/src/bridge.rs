@@ -50,11 +50,23 @@ pub struct BridgeCore {
     /// Since when (simulated s) the flight controller has been asked to hold.
     fc_hold_since_s: Option<f64>,
     last: Option<ControlWrench>,
+    /// The operator's phase (`system/mode.operator`): DISARMED keeps the rotors stopped,
+    /// LANDING has the flight controller land.
+    pub operator: u8,
 }
 
 impl BridgeCore {
     pub fn new(res: &Resolved) -> Self {
-        Self { airframe: Airframe::new(&res.vehicle), prev_tilt: [0.0; 6], schedule: res.scenario.virtual_disturbance.clone(), rejections: 0, flying: false, fc_hold_since_s: None, last: None }
+        Self {
+            airframe: Airframe::new(&res.vehicle),
+            prev_tilt: [0.0; 6],
+            schedule: res.scenario.virtual_disturbance.clone(),
+            rejections: 0,
+            flying: false,
+            fc_hold_since_s: None,
+            last: None,
+            operator: 0,
+        }
     }
 
     pub fn step(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench) -> BridgeOutput {
@@ -77,6 +89,16 @@ impl BridgeCore {
             lost_now |= lost::ESTIMATE;
             c.armed = 1;
         }
+        match self.operator {
+            // Not armed by the operator: nothing spins (reached from the ground only: before
+            // `arm`, or by `abort` / `land` while armed on the ground).
+            operator::DISARMED => {
+                c.armed = 0;
+                self.flying = false;
+            }
+            operator::LANDING => s = s.max(safety::FC_LAND),
+            _ => {}
+        }
         if lost_now != 0 && s == safety::NOMINAL {
             s = safety::DEGRADED;
         }
@@ -93,7 +115,8 @@ impl BridgeCore {
         }
         let mut c = c;
         c.armed = 1;
-        Some(self.emit(time_s, now_ns, &c, safety::FC_HOLD, c.lost | supervisor_lost | lost::CONTROL))
+        let s = if self.operator == operator::LANDING { safety::FC_LAND } else { safety::FC_HOLD };
+        Some(self.emit(time_s, now_ns, &c, s, c.lost | supervisor_lost | lost::CONTROL))
     }
 
     fn emit(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench, mut s: u8, lost_now: u32) -> BridgeOutput {

@@ -22,6 +22,8 @@ pub struct Freshness {
     pub setpoint_stale: bool,
     /// What the supervisor says is lost (`system/mode.reason`, [`lost`] bits).
     pub supervisor_lost: u32,
+    /// The operator's phase (`system/mode.operator`): ABORTED and LANDING hold backed off.
+    pub operator: u8,
 }
 
 /// A hold in progress: where, since when, and why.
@@ -122,7 +124,14 @@ impl ControllerCore {
         let lost_now = sensors | f.supervisor_lost | if est_lost { lost::ESTIMATE } else { 0 } | if sp_lost { lost::SETPOINT } else { 0 };
         // Commands not flown: the flight controller holds, or the bridge is gone.
         let not_flown = estimate.is_some_and(|e| e.fc_mode != fc::OFFBOARD) || f.supervisor_lost & lost::ACTUATORS != 0;
-        let needs_hold = est_lost || sp_lost || not_flown || sensors & (lost::FT | lost::MOCAP) != 0;
+        let aborted = matches!(f.operator, operator::ABORTED | operator::LANDING);
+        if matches!(f.operator, operator::DISARMED | operator::ARMED) {
+            // On the ground before takeoff (the legs hold the vehicle where the errors cannot
+            // close): integrating them would wind up a wrench that the takeoff releases at
+            // once, as a flight controller resets its integrators while landed.
+            self.ctrl.reset_integrators();
+        }
+        let needs_hold = est_lost || sp_lost || not_flown || aborted || sensors & (lost::FT | lost::MOCAP) != 0;
         let mut safety = if needs_hold {
             safety::HOLD
         } else if lost_now != 0 {

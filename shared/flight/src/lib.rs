@@ -33,5 +33,5 @@ pub use controller::{ControllerCore, Freshness};
 pub use ekf::EkfCore;
 pub use failsafe::{FC_HOLD_MAX_S, HOLD_ON_LAST_ESTIMATE_NS, RESUME_NS, RETREAT_M};
 pub use omav_control::hybrid::SLIDE_SPEED_MPS;
-pub use scenario::{control_period, n_ticks, resolve, Resolved, Scenario};
+pub use scenario::{control_period, n_ticks, resolve, takeoff_end_s, Resolved, Scenario};
 pub use trajectory::TrajectoryCore;

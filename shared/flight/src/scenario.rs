@@ -401,6 +401,14 @@ pub fn control_period(res: &Resolved) -> u64 {
     (res.plant.integration.rate_hz / res.scenario.control_rate_hz).round() as u64
 }
 
+/// The task's time at the end of its takeoff: a task's first segment is its takeoff (from
+/// where the vehicle stands to its first waypoint in the air), which `omav ctl takeoff`
+/// flies and holds at the end of before `start`.
+pub fn takeoff_end_s(res: &Resolved) -> f64 {
+    let w = &res.scenario.waypoint;
+    w.get(1).or(w.first()).map_or(0.0, |w| w.time_s)
+}
+
 /// Plant ticks in the scenario.
 pub fn n_ticks(res: &Resolved) -> u64 {
     (res.scenario.duration_s * res.plant.integration.rate_hz).round() as u64

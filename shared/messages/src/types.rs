@@ -479,6 +479,12 @@ ros_struct! {
         pub mode: u8,
         /// What is lost ([`lost`] bits).
         pub reason: u32,
+        /// Where the operator has the flight ([`operator`] phases; AUTO: no operator, the
+        /// task flies on its own from the start).
+        pub operator: u8,
+        /// The task's time at `header.publish_ns` (s; 0 under AUTO): the trajectory follows
+        /// it, running on from it in TAKEOFF and RUNNING.
+        pub task_s: f64,
     }
 }
 impl RangeCheck for SystemMode {
@@ -486,7 +492,120 @@ impl RangeCheck for SystemMode {
         if self.mode > 2 {
             return Err(Invalid::OutOfRange("mode"));
         }
+        if self.operator > operator::LANDING {
+            return Err(Invalid::OutOfRange("operator"));
+        }
         Ok(())
+    }
+}
+
+/// The operator's control of a flight: the phases (`system/mode.operator`), the commands
+/// (`omav ctl`, [`OperatorRequest`]), and the service they travel on. docs/safety.md
+/// "Operator control" has the rules.
+pub mod operator {
+    /// No operator: the task flies on its own from the start (simulation without
+    /// `--operator`).
+    pub const AUTO: u8 = 0;
+    /// On the ground, rotors stopped; `arm` (gated by the preflight checks) arms.
+    pub const DISARMED: u8 = 1;
+    /// Rotors at the task's start, on the ground; `takeoff` flies the task's first segment.
+    pub const ARMED: u8 = 2;
+    /// Flying the task's first segment, then holding at its end; `start` goes on.
+    pub const TAKEOFF: u8 = 3;
+    /// The task's clock runs.
+    pub const RUNNING: u8 = 4;
+    /// The task's clock stopped by `pause`: held where the task was, still; `resume` goes on.
+    pub const PAUSED: u8 = 5;
+    /// The task's clock stopped by a fault (a failsafe while running): held as paused; the
+    /// task goes on only when the operator says `resume` (and the set is NOMINAL again).
+    pub const HELD: u8 = 6;
+    /// Aborted (by `abort`, a first `land` in flight, or the operator lost): the controller
+    /// holds backed off from the surface, the contact released; `land` lands.
+    pub const ABORTED: u8 = 7;
+    /// The flight controller lands.
+    pub const LANDING: u8 = 8;
+
+    /// The phases' names, by code.
+    pub const PHASE_NAMES: [&str; 9] = ["AUTO", "DISARMED", "ARMED", "TAKEOFF", "RUNNING", "PAUSED", "HELD", "ABORTED", "LANDING"];
+
+    /// `omav ctl` commands ([`super::OperatorRequest::command`]), by code: their names.
+    pub const COMMAND_NAMES: [&str; 8] = ["status", "arm", "takeoff", "start", "pause", "resume", "abort", "land"];
+    pub const CMD_STATUS: u8 = 0;
+    pub const CMD_ARM: u8 = 1;
+    pub const CMD_TAKEOFF: u8 = 2;
+    pub const CMD_START: u8 = 3;
+    pub const CMD_PAUSE: u8 = 4;
+    pub const CMD_RESUME: u8 = 5;
+    pub const CMD_ABORT: u8 = 6;
+    pub const CMD_LAND: u8 = 7;
+
+    /// The request-response service the supervisor serves the commands on.
+    pub const SERVICE: &str = "operator/command";
+    /// Clients (`omav ctl` invocations) at once.
+    pub const MAX_CLIENTS: usize = 4;
+    /// Requests a client may have unanswered.
+    pub const MAX_ACTIVE_REQUESTS: usize = 1;
+    /// Bytes of the reply's text (UTF-8, NUL-padded).
+    pub const REPLY_TEXT: usize = 480;
+
+    /// The phase's name.
+    pub fn phase_name(phase: u8) -> &'static str {
+        PHASE_NAMES.get(phase as usize).copied().unwrap_or("?")
+    }
+
+    /// A command's code from its name.
+    pub fn command_of(name: &str) -> Option<u8> {
+        COMMAND_NAMES.iter().position(|n| *n == name).map(|i| i as u8)
+    }
+}
+
+/// One operator command (`omav ctl`), on the [`operator::SERVICE`] request-response service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ZeroCopySend)]
+#[repr(C)]
+pub struct OperatorRequest {
+    /// [`operator`] command code.
+    pub command: u8,
+}
+
+/// The supervisor's answer to an [`OperatorRequest`]: accepted or refused, and why; the
+/// phase and the set's mode after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[repr(C)]
+pub struct OperatorReply {
+    pub command: u8,
+    /// 1: done; 0: refused (the text says why).
+    pub accepted: u8,
+    /// [`operator`] phase after the command.
+    pub phase: u8,
+    /// `system/mode.mode` and `.reason` when answered.
+    pub mode: u8,
+    pub reason: u32,
+    /// What was done, or why not (UTF-8, NUL-padded; cut at a character boundary).
+    pub text: [u8; operator::REPLY_TEXT],
+}
+
+impl Default for OperatorReply {
+    fn default() -> Self {
+        Self { command: 0, accepted: 0, phase: 0, mode: 0, reason: 0, text: [0; operator::REPLY_TEXT] }
+    }
+}
+
+impl OperatorReply {
+    /// A reply with `text` (cut to fit, at a character boundary).
+    pub fn new(command: u8, accepted: bool, phase: u8, text: &str) -> Self {
+        let mut r = Self { command, accepted: accepted as u8, phase, ..Default::default() };
+        let mut n = text.len().min(operator::REPLY_TEXT);
+        while !text.is_char_boundary(n) {
+            n -= 1;
+        }
+        r.text[..n].copy_from_slice(&text.as_bytes()[..n]);
+        r
+    }
+
+    /// The reply's text.
+    pub fn text(&self) -> &str {
+        let n = self.text.iter().position(|b| *b == 0).unwrap_or(self.text.len());
+        core::str::from_utf8(&self.text[..n]).unwrap_or("(not UTF-8)")
     }
 }
 

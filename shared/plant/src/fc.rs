@@ -10,6 +10,9 @@ use omav_messages::fc;
 use omav_models::math::{Quat, V3};
 use omav_models::Wrench;
 
+/// A frame without `armed` disarms the flight controller within this height (m) of where it
+/// first armed.
+pub const DISARM_HEIGHT_M: f64 = 0.05;
 /// No actuator frame for this long (s) while armed in OFFBOARD: the flight controller holds.
 pub const OFFBOARD_TIMEOUT_S: f64 = 0.02;
 /// Descent rate in LAND (m/s).
@@ -60,7 +63,11 @@ impl FlightController {
         if armed && self.ground_z.is_none() {
             self.ground_z = Some(position.z);
         }
-        self.armed |= armed;
+        // A disarm is taken on the ground only (the operator's abort before takeoff): in the
+        // air a frame without `armed` is a companion that lost its state (a restarted bridge),
+        // and the flight controller stays armed.
+        let on_ground = self.ground_z.is_some_and(|z| position.z <= z + DISARM_HEIGHT_M);
+        self.armed = armed || (self.armed && !on_ground);
         match fc_mode {
             fc::HOLD | fc::LAND if self.mode == fc::OFFBOARD => self.engage(fc_mode, position, q),
             fc::LAND if self.mode == fc::HOLD => self.mode = fc::LAND,

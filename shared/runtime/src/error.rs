@@ -3,14 +3,18 @@
 //! iceoryx2 said and an error report can walk the chain.
 
 use iceoryx2::node::{NodeCleanupFailure, NodeCreationFailure, NodeListFailure};
+use iceoryx2::port::client::RequestSendError;
 use iceoryx2::port::listener::{ListenerCreateError, ListenerWaitError};
 use iceoryx2::port::notifier::{NotifierCreateError, NotifierNotifyError};
 use iceoryx2::port::publisher::PublisherCreateError;
 use iceoryx2::port::subscriber::SubscriberCreateError;
-use iceoryx2::port::{ReceiveError, SendError};
+use iceoryx2::port::{LoanError, ReceiveError, SendError};
 use iceoryx2::prelude::SemanticStringError;
 use iceoryx2::service::builder::event::EventOpenOrCreateError;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
+use iceoryx2::service::builder::request_response::RequestResponseOpenOrCreateError;
+use iceoryx2::service::port_factory::client::ClientCreateError;
+use iceoryx2::service::port_factory::server::ServerCreateError;
 use iceoryx2::service::service_name::ServiceNameError;
 use iceoryx2::service::ServiceListError;
 use iceoryx2::waitset::{WaitSetAttachmentError, WaitSetCreateError, WaitSetRunError};
@@ -84,6 +88,8 @@ pub enum ServiceOpenError {
     PublishSubscribe(#[from] PublishSubscribeOpenOrCreateError),
     #[error("{0}")]
     Event(#[from] EventOpenOrCreateError),
+    #[error("{0}")]
+    RequestResponse(#[from] RequestResponseOpenOrCreateError),
 }
 
 /// Why a port could not be created.
@@ -97,6 +103,10 @@ pub enum PortError {
     Notifier(#[from] NotifierCreateError),
     #[error("listener: {0}")]
     Listener(#[from] ListenerCreateError),
+    #[error("server: {0}")]
+    Server(#[from] ServerCreateError),
+    #[error("client: {0}")]
+    Client(#[from] ClientCreateError),
 }
 
 /// Why a message or an event did not get through.
@@ -110,6 +120,10 @@ pub enum TransferError {
     Notify(#[from] NotifierNotifyError),
     #[error("listener wait: {0}")]
     Wait(#[from] ListenerWaitError),
+    #[error("request: {0}")]
+    Request(#[from] RequestSendError),
+    #[error("loan: {0}")]
+    Loan(#[from] LoanError),
 }
 
 /// Why a WaitSet failed; `what` names the attachment (an event, a link, the interval).

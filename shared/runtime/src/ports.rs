@@ -7,7 +7,7 @@
 
 use crate::error::{NodeError, RuntimeError, ServiceOpenError};
 use crate::os::monotonic_ns;
-use crate::qos::{Qos, WakeQos, HEALTH_QOS, HEARTBEAT_PERIOD_NS, SERVICE_PREFIX, WAKE_QOS};
+use crate::qos::{Qos, RpcQos, WakeQos, HEALTH_QOS, HEARTBEAT_PERIOD_NS, SERVICE_PREFIX, WAKE_QOS};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -185,6 +185,43 @@ impl Ports {
     /// A bare subscriber on `topic` (see [`Ports::bare_publisher`]).
     pub fn bare_subscriber<P: core::fmt::Debug + Copy + ZeroCopySend + 'static>(&self, topic: &'static str, q: &Qos) -> Result<Subscriber<ipc::Service, P, ()>, RuntimeError> {
         self.service_named::<P>(topic, q)?.subscriber_builder().buffer_size(q.subscriber_buffer).create().map_err(RuntimeError::port(topic))
+    }
+
+    fn rpc_service<Req: core::fmt::Debug + Copy + ZeroCopySend + 'static, Resp: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        name: &'static str,
+        q: &RpcQos,
+    ) -> Result<iceoryx2::service::port_factory::request_response::PortFactory<ipc::Service, Req, (), Resp, ()>, RuntimeError> {
+        let full = if self.namespace.is_empty() { format!("{SERVICE_PREFIX}/{name}") } else { format!("{SERVICE_PREFIX}/{}/{name}", self.namespace) };
+        let sn: ServiceName = full.as_str().try_into().map_err(|e| RuntimeError::Service { topic: name, source: ServiceOpenError::Name(e) })?;
+        self.node
+            .service_builder(&sn)
+            .request_response::<Req, Resp>()
+            .max_clients(q.max_clients)
+            .max_servers(q.max_servers)
+            .max_active_requests_per_client(q.max_active_requests_per_client)
+            .max_response_buffer_size(q.max_response_buffer_size)
+            .max_nodes(q.max_nodes)
+            .open_or_create()
+            .map_err(|e| RuntimeError::Service { topic: name, source: e.into() })
+    }
+
+    /// The server of the request-response service `name` (one request, one response).
+    pub fn rpc_server<Req: core::fmt::Debug + Copy + ZeroCopySend + 'static, Resp: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        name: &'static str,
+        q: &RpcQos,
+    ) -> Result<iceoryx2::port::server::Server<ipc::Service, Req, (), Resp, ()>, RuntimeError> {
+        self.rpc_service::<Req, Resp>(name, q)?.server_builder().create().map_err(|e| RuntimeError::Port { topic: name, source: e.into() })
+    }
+
+    /// A client of the request-response service `name`.
+    pub fn rpc_client<Req: core::fmt::Debug + Copy + ZeroCopySend + 'static, Resp: core::fmt::Debug + Copy + ZeroCopySend + 'static>(
+        &self,
+        name: &'static str,
+        q: &RpcQos,
+    ) -> Result<iceoryx2::port::client::Client<ipc::Service, Req, (), Resp, ()>, RuntimeError> {
+        self.rpc_service::<Req, Resp>(name, q)?.client_builder().create().map_err(|e| RuntimeError::Port { topic: name, source: e.into() })
     }
 
     pub fn subscriber<M: Message>(&self, topic: &Topic<M>, q: &Qos) -> Result<TypedSubscriber<M>, RuntimeError> {

@@ -46,3 +46,18 @@ pub const HEARTBEAT_PERIOD_NS: u64 = 10_000_000;
 /// Prefix of every service name, so the stack's services never collide with another
 /// application's on the same machine.
 pub const SERVICE_PREFIX: &str = "omav";
+
+/// The limits of a request-response service (`Ports::rpc_server`, `Ports::rpc_client`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RpcQos {
+    /// Clients at once.
+    pub max_clients: usize,
+    /// Servers at once.
+    pub max_servers: usize,
+    /// Requests a client may have unanswered.
+    pub max_active_requests_per_client: usize,
+    /// Responses held per request.
+    pub max_response_buffer_size: usize,
+    /// Nodes that may open the service.
+    pub max_nodes: usize,
+}

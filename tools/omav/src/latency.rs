@@ -28,17 +28,7 @@ fn histogram_line(label: &str, color: &'static str, h: &omav_runtime::Histogram)
 }
 
 pub fn latency(o: &LatencyOptions) -> Result<()> {
-    let ns = match &o.namespace {
-        Some(n) => n.clone(),
-        None => {
-            let sets = omav_supervisor::latency::running_sets()?;
-            match sets.as_slice() {
-                [one] => one.clone(),
-                [] => bail!("no process set is running (start one with `omav up`)"),
-                many => bail!("several process sets are running ({}): choose one with --namespace", many.join(", ")),
-            }
-        }
-    };
+    let ns = crate::the_set(o.namespace.as_deref())?;
     anyhow::ensure!((-20..=19).contains(&o.nice), "--nice must be -20..19");
     let knobs = omav_runtime::apply_rt(&omav_runtime::RtKnobs { nice: Some(o.nice), ..Default::default() });
     let deadlines: Vec<(String, f64)> = omav_kit::manifest::load(&o.manifest)?.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();

@@ -9,6 +9,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 mod bench;
+mod ctl;
 mod force_loop;
 mod latency;
 mod plot;
@@ -120,6 +121,31 @@ enum Cmd {
         /// unit runs, so a restarted supervisor takes over the set that kept flying).
         #[arg(long, requires = "namespace")]
         adopt_if_running: bool,
+        /// Fly by the operator's commands (`omav ctl`): the set waits on the ground until
+        /// armed (gated by the preflight checks), takes off and starts its task when told.
+        /// The vehicle's manifest sets it (`run.operator`).
+        #[arg(long)]
+        operator: bool,
+        /// With an operator: no command (`omav ctl status` included) for this long (ms) while
+        /// in the air aborts the flight (held backed off the surface). 0: off.
+        #[arg(long, default_value_t = 0.0, value_parser = zero_or_more)]
+        operator_lost_ms: f64,
+    },
+    /// Command a running set flown by the operator (`omav up --operator`): `status`, `arm`
+    /// (refused, with the failing preflight checks, until they pass), `takeoff`, `start`,
+    /// `pause`, `resume`, `abort` (hold backed off the surface), `land` (in the air: back off
+    /// first; again: land). Prints the answer; exit code 1 when refused.
+    Ctl {
+        /// status, arm, takeoff, start, pause, resume, abort or land.
+        command: String,
+        /// The set's namespace (default: the only one running).
+        #[arg(long)]
+        namespace: Option<String>,
+        /// How long to wait for the supervisor's answer (s).
+        #[arg(long, default_value_t = 2.0, value_parser = seconds)]
+        timeout: f64,
+        #[arg(long)]
+        json: bool,
     },
     /// Print a set's logs (every service's, merged by time; or one service's), from its run
     /// directory: a running set's or a finished one's.
@@ -247,6 +273,9 @@ enum Cmd {
         /// The run's MAVLink 2 signing key file (the manifest's `run.mavlink_key`).
         #[arg(long)]
         mavlink_key: Option<PathBuf>,
+        /// The set is flown by the operator (`omav up --operator`).
+        #[arg(long)]
+        operator: bool,
         /// Nice value (-20..19); a positive one (yielding) is taken once the ports are up.
         #[arg(long, allow_hyphen_values = true)]
         nice: Option<i8>,
@@ -553,11 +582,36 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running } => {
+        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
-            up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt })
+            up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms })
         }
-        Cmd::Service { name, scenario, seed, namespace, lockstep, run_dir, duration, restart, source, ethercat_interface, cpu, priority, mlockall, nice, wait, mavlink_key, device, rig_fault } => {
+        Cmd::Ctl { command, namespace, timeout, json } => match ctl::ctl(&command, namespace.as_deref(), timeout, json) {
+            Ok(true) => Ok(()),
+            Ok(false) => return std::process::ExitCode::from(1),
+            Err(e) => Err(e),
+        },
+        Cmd::Service {
+            name,
+            scenario,
+            seed,
+            namespace,
+            lockstep,
+            run_dir,
+            duration,
+            restart,
+            source,
+            ethercat_interface,
+            cpu,
+            priority,
+            mlockall,
+            nice,
+            wait,
+            mavlink_key,
+            operator,
+            device,
+            rig_fault,
+        } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
             let (at_start, once_running) = match nice {
@@ -594,6 +648,7 @@ fn main() -> std::process::ExitCode {
                     nice: once_running,
                     wait,
                     mavlink_key,
+                    operator,
                 },
                 &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },
             )
@@ -616,6 +671,32 @@ fn seconds(s: &str) -> Result<f64, String> {
         return Err(format!("`{s}`: must be finite and above zero"));
     }
     Ok(v)
+}
+
+fn zero_or_more(s: &str) -> Result<f64, String> {
+    let v: f64 = s.parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if !v.is_finite() || v < 0.0 {
+        return Err(format!("`{s}`: must be finite and not negative"));
+    }
+    Ok(v)
+}
+
+/// The set a read-only tool attaches to: the one named, which must be running, or the only
+/// one running.
+pub fn the_set(namespace: Option<&str>) -> Result<String> {
+    let ns = match namespace {
+        Some(n) => n.to_string(),
+        None => {
+            let sets = omav_supervisor::latency::running_sets()?;
+            match sets.as_slice() {
+                [one] => one.clone(),
+                [] => anyhow::bail!("no process set is running (start one with `omav up`)"),
+                many => anyhow::bail!("several process sets are running ({}): choose one with --namespace", many.join(", ")),
+            }
+        }
+    };
+    anyhow::ensure!(!omav_supervisor::watch::find_services(Some(&ns)).unwrap_or_default().is_empty(), "no service of set `{ns}` is running");
+    Ok(ns)
 }
 
 fn stiffness(s: &str) -> Result<f64, String> {

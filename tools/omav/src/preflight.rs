@@ -3,25 +3,17 @@
 //! each wire link up, the EKF converged (position and attitude uncertainty below a bound, no
 //! sensor lost), the FT path zeroed (the estimated interaction force near zero while nothing
 //! touches the tool: the tare and the tool's compensation done), and no service stalled,
-//! dead or restarting. Each check prints its value and verdict;
-//! the exit code is 1 when one fails. (`omav ctl arm`, which this is to gate, is not written
-//! yet: issue 13.)
+//! dead or restarting ([`omav_supervisor::preflight`] has the checks; the supervisor's gate
+//! refuses `omav ctl arm` on the same). Each check prints its value and verdict; the exit
+//! code is 1 when one fails.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use omav_kit::{drain, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{link, service_state, EstimateState, SystemHealth};
 use omav_runtime::{monotonic_ns, run_loop, Ports};
+use omav_supervisor::preflight::{checks, Observed, Window};
 use std::path::PathBuf;
 
-/// A sensor topic's rate may be this far from its manifest rate (fraction).
-pub const RATE_TOLERANCE: f64 = 0.10;
-/// The EKF is converged when its position and attitude standard deviations are below these.
-pub const MAX_POSITION_SIGMA_M: f64 = 0.01;
-pub const MAX_ATTITUDE_SIGMA_RAD: f64 = 0.02;
-/// The FT path is zeroed when the estimated interaction force, averaged over the window, is
-/// below this (N) while nothing touches the tool.
-pub const MAX_TARED_FORCE_N: f64 = 0.5;
 /// How often the window's topics are drained.
 const INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
 
@@ -30,96 +22,6 @@ pub struct PreflightOptions {
     pub duration_s: f64,
     pub manifest: PathBuf,
     pub json: bool,
-}
-
-/// What the window saw.
-#[derive(Debug, Clone, Default)]
-pub struct Observed {
-    pub window_s: f64,
-    /// Samples per sensor topic in the window.
-    pub samples: Vec<(&'static str, u64)>,
-    pub health: Option<SystemHealth>,
-    /// Restarts counted by the supervisor at the window's start (per service).
-    pub restarts_at_start: Option<Vec<u32>>,
-    pub estimate: Option<EstimateState>,
-    /// Mean estimated interaction force f̂_i over the window (body frame, N).
-    pub ft_mean_n: Option<[f64; 3]>,
-}
-
-/// One check: its name, what was seen, and the verdict (None: does not apply to this set).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Check {
-    pub name: String,
-    pub value: String,
-    pub pass: Option<bool>,
-}
-
-/// The checks, from what was seen and the manifest's rates (topic, Hz).
-pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String]) -> Vec<Check> {
-    let mut out = Vec::new();
-    for (topic, n) in &o.samples {
-        let want = rates.iter().find(|(name, _)| name == topic).map(|(_, r)| *r).unwrap_or(0.0);
-        let got = *n as f64 / o.window_s.max(1e-9);
-        let ok = want > 0.0 && (got - want).abs() <= RATE_TOLERANCE * want;
-        out.push(Check { name: format!("rate {topic}"), value: format!("{got:.1} Hz (manifest {want:.0} Hz ±{:.0} %)", RATE_TOLERANCE * 100.0), pass: Some(ok) });
-    }
-    let names = ["ethercat-ft", "mavlink-fc", "natnet-mocap"];
-    for (i, name) in names.iter().enumerate() {
-        let (value, pass) = match &o.health {
-            None => ("no system/health".to_string(), Some(false)),
-            // A set on the hw/* topics has no wire links: nothing to check.
-            Some(h) if h.link_frames[i] == 0 && h.link_state[i] == link::DOWN => ("not on the wire".to_string(), None),
-            Some(h) => {
-                let state = ["down", "connecting", "up"][(h.link_state[i] as usize).min(2)];
-                (format!("{state}, {} frames, {} errors, {} lost", h.link_frames[i], h.link_errors[i], h.link_lost[i]), Some(h.link_state[i] == link::UP))
-            }
-        };
-        out.push(Check { name: format!("link {name}"), value, pass });
-    }
-    match &o.estimate {
-        None => out.push(Check { name: "ekf converged".into(), value: "no estimate/state".into(), pass: Some(false) }),
-        Some(e) => {
-            let sigma = |i: usize| e.cov_diag[i].max(0.0).sqrt();
-            let pos = (0..3).map(sigma).fold(0.0, f64::max);
-            let att = (3..6).map(sigma).fold(0.0, f64::max);
-            let ok = pos <= MAX_POSITION_SIGMA_M && att <= MAX_ATTITUDE_SIGMA_RAD && e.sensors_lost == 0;
-            out.push(Check {
-                name: "ekf converged".into(),
-                value: format!("σ position {:.4} m (≤ {MAX_POSITION_SIGMA_M}), σ attitude {:.4} rad (≤ {MAX_ATTITUDE_SIGMA_RAD}), sensors lost {:#x}", pos, att, e.sensors_lost),
-                pass: Some(ok),
-            });
-        }
-    }
-    match o.ft_mean_n {
-        None => out.push(Check { name: "ft tared".into(), value: "no estimate/state".into(), pass: Some(false) }),
-        Some(f) => {
-            let n = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
-            out.push(Check { name: "ft tared".into(), value: format!("|mean f̂_i| {n:.3} N (≤ {MAX_TARED_FORCE_N} N, nothing touching)"), pass: Some(n <= MAX_TARED_FORCE_N) });
-        }
-    }
-    match &o.health {
-        None => out.push(Check { name: "services".into(), value: "no system/health".into(), pass: Some(false) }),
-        Some(h) => {
-            let n = (h.n_services as usize).min(h.state.len());
-            let mut bad = Vec::new();
-            for i in 0..n {
-                let name = service_names.get(i).map(String::as_str).unwrap_or("?");
-                let restarted = o.restarts_at_start.as_ref().is_some_and(|r| r.get(i).is_some_and(|r0| h.restarts[i] > *r0));
-                match h.state[i] {
-                    service_state::RUNNING if !restarted => {}
-                    service_state::RUNNING => bad.push(format!("{name} restarted")),
-                    service_state::STALLED => bad.push(format!("{name} stalled")),
-                    service_state::DEAD => bad.push(format!("{name} dead")),
-                    service_state::RESTARTING => bad.push(format!("{name} restarting")),
-                    _ => bad.push(format!("{name} starting")),
-                }
-            }
-            let value = if bad.is_empty() { format!("{n} running") } else { bad.join(", ") };
-            out.push(Check { name: "services".into(), value, pass: Some(bad.is_empty()) });
-        }
-    }
-    out.push(Check { name: "task feasible".into(), value: "no task file yet (issue 13 §2)".into(), pass: None });
-    out
 }
 
 /// Watches the set for `duration_s`.
@@ -131,49 +33,22 @@ fn observe(namespace: &str, duration_s: f64) -> Result<Observed> {
     let mut s_mocap = p.subscriber(&t::SENSORS_MOCAP, &TOPIC_QOS)?;
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
     let mut s_health = p.subscriber(&t::SYSTEM_HEALTH, &TOPIC_QOS)?;
-    let (mut n_ft, mut n_imu, mut n_mocap, mut n_est) = (0u64, 0u64, 0u64, 0u64);
-    let mut fi_sum = [0.0f64; 3];
-    let mut o = Observed::default();
     let start = monotonic_ns();
+    let mut w = Window::new(start);
     let stop = start + (duration_s * 1e9) as u64;
     run_loop(&wake, INTERVAL, || {
-        drain(&mut s_ft, |_| n_ft += 1)?;
-        drain(&mut s_imu, |_| n_imu += 1)?;
-        drain(&mut s_mocap, |_| n_mocap += 1)?;
-        drain(&mut s_est, |e| {
-            n_est += 1;
-            for (s, v) in fi_sum.iter_mut().zip(e.force_i_b_n) {
-                *s += v;
-            }
-            o.estimate = Some(e);
-        })?;
-        drain(&mut s_health, |h| {
-            if o.restarts_at_start.is_none() {
-                o.restarts_at_start = Some(h.restarts.to_vec());
-            }
-            o.health = Some(h);
-        })?;
+        drain(&mut s_ft, |_| w.sensor(0, 1))?;
+        drain(&mut s_imu, |_| w.sensor(1, 1))?;
+        drain(&mut s_mocap, |_| w.sensor(2, 1))?;
+        drain(&mut s_est, |e| w.estimate(&e))?;
+        drain(&mut s_health, |h| w.health(&h))?;
         Ok(monotonic_ns() < stop)
     })?;
-    o.window_s = (monotonic_ns() - start) as f64 * 1e-9;
-    o.samples = vec![("sensors/ft", n_ft), ("sensors/imu", n_imu), ("sensors/mocap", n_mocap)];
-    o.ft_mean_n = (n_est > 0).then(|| fi_sum.map(|s| s / n_est as f64));
-    Ok(o)
+    Ok(w.observed(monotonic_ns()))
 }
 
 pub fn preflight(o: &PreflightOptions) -> Result<bool> {
-    let ns = match &o.namespace {
-        Some(n) => n.clone(),
-        None => {
-            let sets = omav_supervisor::latency::running_sets()?;
-            match sets.as_slice() {
-                [one] => one.clone(),
-                [] => bail!("no process set is running (start one with `omav up`)"),
-                many => bail!("several process sets are running ({}): choose one with --namespace", many.join(", ")),
-            }
-        }
-    };
-    anyhow::ensure!(!omav_supervisor::watch::find_services(Some(&ns)).unwrap_or_default().is_empty(), "no service of set `{ns}` is running");
+    let ns = crate::the_set(o.namespace.as_deref())?;
     let m = omav_kit::manifest::load(&o.manifest)?;
     let rates: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect();
     let names: Vec<String> = m.manifest.service.iter().map(|s| s.name.clone()).collect();
@@ -200,60 +75,4 @@ pub fn preflight(o: &PreflightOptions) -> Result<bool> {
         println!("{}", if ready { "ready to arm" } else { "NOT ready to arm" });
     }
     Ok(ready)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn seen() -> Observed {
-        let mut h = SystemHealth { n_services: 2, ..Default::default() };
-        h.state[..2].copy_from_slice(&[service_state::RUNNING; 2]);
-        h.link_state[1] = link::UP;
-        h.link_frames[1] = 1000;
-        let mut e = EstimateState { q_wb: [1.0, 0.0, 0.0, 0.0], ..Default::default() };
-        e.cov_diag[..6].copy_from_slice(&[1e-6; 6]);
-        Observed { window_s: 2.0, samples: vec![("sensors/imu", 1000)], health: Some(h), restarts_at_start: Some(vec![0; 16]), estimate: Some(e), ft_mean_n: Some([0.1, 0.0, 0.0]) }
-    }
-
-    fn verdict<'a>(cs: &'a [Check], name: &str) -> &'a Check {
-        cs.iter().find(|c| c.name == name).unwrap_or_else(|| panic!("no check {name}: {cs:?}"))
-    }
-
-    #[test]
-    fn a_healthy_set_passes_and_each_failing_check_is_named() {
-        let rates = vec![("sensors/imu".to_string(), 500.0)];
-        let names = vec!["imu-driver".to_string(), "ekf".to_string()];
-        let cs = checks(&seen(), &rates, &names);
-        assert!(cs.iter().all(|c| c.pass != Some(false)), "{cs:?}");
-        assert_eq!(verdict(&cs, "link ethercat-ft").pass, None, "a link this set does not have is not checked");
-        // Each fault fails its own check and only it.
-        let fails = |o: Observed| checks(&o, &rates, &names).into_iter().filter(|c| c.pass == Some(false)).map(|c| c.name).collect::<Vec<_>>();
-        let mut o = seen();
-        o.samples = vec![("sensors/imu", 880)];
-        assert_eq!(fails(o), ["rate sensors/imu"], "440 Hz is more than 10 % under 500");
-        let mut o = seen();
-        o.health.as_mut().unwrap().link_state[1] = link::CONNECTING;
-        assert_eq!(fails(o), ["link mavlink-fc"]);
-        let mut o = seen();
-        o.estimate.as_mut().unwrap().cov_diag[1] = 1e-3;
-        assert_eq!(fails(o), ["ekf converged"], "σ 3 cm");
-        let mut o = seen();
-        o.estimate.as_mut().unwrap().sensors_lost = 1;
-        assert_eq!(fails(o), ["ekf converged"]);
-        let mut o = seen();
-        o.ft_mean_n = Some([0.0, 0.0, 2.0]);
-        assert_eq!(fails(o), ["ft tared"]);
-        let mut o = seen();
-        o.health.as_mut().unwrap().restarts[1] = 1;
-        let cs = checks(&o, &rates, &names);
-        assert_eq!(verdict(&cs, "services").pass, Some(false));
-        assert!(verdict(&cs, "services").value.contains("ekf restarted"), "{cs:?}");
-        let mut o = seen();
-        o.health.as_mut().unwrap().state[0] = service_state::STALLED;
-        assert!(checks(&o, &rates, &names).iter().any(|c| c.value.contains("imu-driver stalled")));
-        let mut o = seen();
-        o.health = None;
-        assert!(fails(o).contains(&"services".to_string()), "no health at all fails");
-    }
 }

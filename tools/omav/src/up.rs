@@ -28,6 +28,10 @@ pub struct UpOptions {
     pub namespace: Option<String>,
     /// Adopt the running set of this namespace (its supervisor died).
     pub adopt: Option<String>,
+    /// Fly by the operator's commands (`omav ctl`), not on its own.
+    pub operator: bool,
+    /// The lost-operator time (ms; 0: off): no command for this long in the air aborts.
+    pub operator_lost_ms: f64,
 }
 
 /// A set to adopt: its parameters, read from its processes' command lines, and its pids in
@@ -39,6 +43,8 @@ struct Adoption {
     duration_s: Option<f64>,
     /// The MAVLink signing key the set runs with (its `--mavlink-key`).
     mavlink_key: Option<PathBuf>,
+    /// The set is flown by the operator (its `--operator`).
+    operator: bool,
     pids: Vec<Option<u32>>,
 }
 
@@ -52,8 +58,9 @@ fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
     let run_dir = PathBuf::from(arg("--run-dir").context("--adopt: the set's command line has no --run-dir")?);
     let duration_s = arg("--duration").and_then(|s| s.parse().ok());
     let mavlink_key = arg("--mavlink-key").map(PathBuf::from);
+    let operator = first.args.iter().any(|a| a == "--operator");
     let pids = m.service.iter().map(|s| found.iter().find(|f| f.service == s.name).map(|f| f.pid)).collect();
-    Ok(Adoption { scenario, seed, run_dir, duration_s, mavlink_key, pids })
+    Ok(Adoption { scenario, seed, run_dir, duration_s, mavlink_key, operator, pids })
 }
 
 /// systemd's notify protocol (`Type=notify`, `WatchdogSec`): READY=1 once the set is up,
@@ -195,6 +202,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
     for u in &unplugs {
         anyhow::ensure!(u.at_s < run_s, "--fault {}: at {} s, past the run's end ({run_s} s): it would never fire", u.to_arg(), u.at_s);
     }
+    let operated = adoption.as_ref().map_or(o.operator || m.manifest.run.operator, |a| a.operator);
+    anyhow::ensure!(!(operated && o.lockstep), "--operator runs in real time only (a lockstep run has no operator's time)");
+    anyhow::ensure!(o.operator_lost_ms.is_finite() && o.operator_lost_ms >= 0.0, "--operator-lost-ms must be a time ≥ 0 (0: off)");
     if o.check {
         println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
         return Ok(());
@@ -264,6 +274,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         nice: None,
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
+        operator: operated,
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
@@ -285,6 +296,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if let Some(k) = &mavlink_key {
             cmd.arg("--mavlink-key").arg(k);
+        }
+        if operated {
+            cmd.arg("--operator");
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
@@ -453,7 +467,11 @@ fn up_realtime(
             }
         }
     };
-    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, adopt, &mut status);
+    let op_cfg = supervisor::OperatorConfig { operated: args.operator, lost_after_ns: (o.operator_lost_ms * 1e6) as u64, takeoff_end_s: omav_flight::takeoff_end_s(res) };
+    if args.operator {
+        eprintln!("omav up: flown by the operator: `omav ctl --namespace {} status|arm|takeoff|start|pause|resume|abort|land`", args.namespace);
+    }
+    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, adopt, &op_cfg, &mut status);
     abort.store(true, std::sync::atomic::Ordering::Relaxed);
     if tty {
         println!();
@@ -519,6 +537,18 @@ fn up_realtime(
         sup.exits.iter().map(|e| serde_json::json!({"service": e.name, "end": e.describe(), "at_s": e.at_ns.saturating_sub(start_ns) as f64 * 1e-9, "at_stop": e.at_stop})).collect::<Vec<_>>().into();
     v["health"] =
         sup.health.services.iter().map(|w| serde_json::json!({"service": w.name, "restarts": w.restarts, "stalls": w.stalls, "deadline_misses": w.deadline_misses})).collect::<Vec<_>>().into();
+    // The operator's flight: each phase change (and the command behind it), each command.
+    use omav_messages::operator as op;
+    v["operator"] = serde_json::json!({
+        "operated": args.operator,
+        "phases": sup.operator.iter().map(|t| serde_json::json!({
+            "at_s": t.at_ns.saturating_sub(start_ns) as f64 * 1e-9,
+            "from": op::phase_name(t.from),
+            "to": op::phase_name(t.to),
+            "command": t.command.map(|c| op::COMMAND_NAMES[c as usize]),
+        })).collect::<Vec<_>>(),
+        "commands": sup.commands.iter().map(|(c, ok)| serde_json::json!({"command": op::COMMAND_NAMES.get(*c as usize).copied().unwrap_or("?"), "accepted": ok})).collect::<Vec<_>>(),
+    });
     // The wire links as the supervisor last published them on system/health.
     v["links"] = sup
         .health

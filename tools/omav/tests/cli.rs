@@ -454,6 +454,66 @@ fn omav_preflight_passes_a_healthy_set_and_names_what_fails() {
     assert!(omav(&["preflight", "--namespace", &ns]).stderr.contains("no service of set"), "a set that is gone is an error");
 }
 
+/// The operator's command path on the ground (`omav up --operator`, `omav ctl`): commands
+/// out of order are refused and say why; `arm` is refused, naming the failing check, while
+/// the mocap driver is stopped, and accepted once the checks pass again; `abort` on the
+/// ground disarms; each phase change is in the run's JSON. (The takeoff is not tested here:
+/// an operated takeoff after a wait on the ground flips the simulated vehicle, see the
+/// closing note of issue 13.)
+#[test]
+fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_order() {
+    let _g = alone();
+    let up = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--scenario", "deploy/scenarios/hover.toml", "--operator", "--duration", "14", "--json"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let ns = format!("up{}", up.id());
+    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    let ctl = |c: &str| {
+        let o = omav(&["ctl", c, "--namespace", &ns, "--json"]);
+        let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("ctl {c}: {e}: {} {}", o.stdout, o.stderr));
+        (o.code, v)
+    };
+    wait_until("the supervisor answering", Duration::from_secs(30), || omav(&["ctl", "status", "--namespace", &ns]).code == 0);
+    let (code, v) = ctl("status");
+    assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "an operated set waits on the ground: {v}");
+    for (c, why) in [("takeoff", "arm first"), ("start", "take off first"), ("resume", "nothing to resume")] {
+        let (code, v) = ctl(c);
+        assert_eq!(code, 1, "{c}: {v}");
+        assert!(v["text"].as_str().unwrap().contains(why) && v["phase"] == "DISARMED", "{c}: {v}");
+    }
+    assert_eq!(omav(&["fault", "stop", "mocap-driver", "--namespace", &ns]).code, 0);
+    // The gate's window is a second: the one after the stop has no mocap frame in it.
+    let mut refused = None;
+    wait_until("arm refused for the stopped mocap driver", Duration::from_secs(10), || {
+        let (code, v) = ctl("arm");
+        let t = v["text"].as_str().unwrap_or("").to_string();
+        assert_eq!(v["phase"], "DISARMED", "never armed while a check fails: {v}");
+        let hit = code == 1 && t.contains("sensors/mocap");
+        if hit {
+            refused = Some(t);
+        }
+        hit
+    });
+    assert!(refused.unwrap().contains("mocap-driver stalled"), "every failing check is named");
+    assert_eq!(omav(&["fault", "cont", "mocap-driver", "--namespace", &ns]).code, 0);
+    wait_until("arm accepted once the checks pass", Duration::from_secs(30), || ctl("arm").0 == 0);
+    assert_eq!(ctl("status").1["phase"], "ARMED");
+    let (code, v) = ctl("abort");
+    assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "abort on the ground disarms: {v}");
+    let o = omav(&["ctl", "bogus", "--namespace", &ns]);
+    assert!(o.code != 0 && o.stderr.contains("unknown command"), "{}", o.stderr);
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let phases: Vec<(String, String)> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| (p["from"].as_str().unwrap().into(), p["to"].as_str().unwrap().into())).collect();
+    assert_eq!(phases, [("DISARMED".to_string(), "ARMED".to_string()), ("ARMED".into(), "DISARMED".into())], "{v}");
+    assert_eq!(v["collisions"], 0, "{v}");
+}
+
 #[test]
 fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     let _g = alone();
