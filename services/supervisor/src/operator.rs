@@ -10,6 +10,22 @@
 use omav_messages::operator::*;
 use omav_messages::{lost, mode};
 
+/// The set as the supervisor sees it when a command comes or at a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SetState {
+    /// `system/mode.mode` and `.reason`.
+    pub mode: u8,
+    pub reason: u32,
+    /// The failsafe holds the vehicle (FAILSAFE, the bridge at HOLD or beyond, or a loss the
+    /// controller answers with a hold): a task may neither start nor go on. A DEGRADED set
+    /// that flies on (the IMU or the recorder lost, a deadline missed once) is not holding.
+    pub holding: bool,
+}
+
+impl SetState {
+    pub const NOMINAL: Self = Self { mode: mode::NOMINAL, reason: 0, holding: false };
+}
+
 /// What a command did: accepted or refused, and the sentence the operator reads.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Answer {
@@ -27,8 +43,15 @@ pub struct Transition {
     pub command: Option<u8>,
 }
 
+/// How long the landing route from the task's time takes (s): `LandingRoute::plan`'s.
+pub type LandingTime = Box<dyn Fn(f64) -> f64 + Send>;
+
+/// After the landing route's end, the vehicle stands this long on its legs before it is
+/// disarmed (ns): short, because on its legs the controller's errors cannot close and its
+/// disturbance rejection would wind up (in a 2 s wait it tipped the simulated vehicle over).
+pub const LANDED_SETTLE_NS: u64 = 300_000_000;
+
 /// The operator's side of the flight.
-#[derive(Debug, Clone)]
 pub struct OperatorCore {
     phase: u8,
     /// No command for this long while in the air aborts the flight (0: never).
@@ -43,6 +66,11 @@ pub struct OperatorCore {
     /// Taken over from a dead supervisor: the phase is not known until the bridge's first
     /// command says whether the rotors turn (DISARMED if not, else ABORTED).
     unresolved: bool,
+    /// Since when the phase is the one it is (its time, `system/mode.phase_s`).
+    phase_since_ns: u64,
+    landing_time: LandingTime,
+    /// The landing route's duration (s), once landing.
+    landing_s: f64,
     pub transitions: Vec<Transition>,
 }
 
@@ -56,6 +84,11 @@ impl OperatorCore {
     /// `lost_after_ns`: the lost-operator time (0: off).
     /// `takeoff_end_s`: the task's time at the end of its first segment (its takeoff).
     pub fn new(operated: bool, lost_after_ns: u64, takeoff_end_s: f64, now_ns: u64) -> Self {
+        Self::with_landing(operated, lost_after_ns, takeoff_end_s, Box::new(|_| 10.0), now_ns)
+    }
+
+    /// [`Self::new`] with the landing route's duration by the task's time.
+    pub fn with_landing(operated: bool, lost_after_ns: u64, takeoff_end_s: f64, landing_time: LandingTime, now_ns: u64) -> Self {
         Self {
             phase: if operated { DISARMED } else { AUTO },
             lost_after_ns,
@@ -64,15 +97,23 @@ impl OperatorCore {
             running_since_ns: None,
             takeoff_end_s,
             unresolved: false,
+            phase_since_ns: now_ns,
+            landing_time,
+            landing_s: 0.0,
             transitions: Vec::with_capacity(64),
         }
+    }
+
+    /// The time in the current phase at `now_ns` (s): in LANDING, the time along the route.
+    pub fn phase_s(&self, now_ns: u64) -> f64 {
+        now_ns.saturating_sub(self.phase_since_ns) as f64 * 1e-9
     }
 
     /// An operated set taken over from a dead supervisor, which knew where the operator had
     /// the flight: DISARMED until [`Self::on_rotors`] says, from the bridge's next command,
     /// whether the vehicle was armed (then ABORTED: held backed off, `land` lands).
-    pub fn adopted(lost_after_ns: u64, takeoff_end_s: f64, now_ns: u64) -> Self {
-        Self { unresolved: true, ..Self::new(true, lost_after_ns, takeoff_end_s, now_ns) }
+    pub fn adopted(lost_after_ns: u64, takeoff_end_s: f64, landing_time: LandingTime, now_ns: u64) -> Self {
+        Self { unresolved: true, ..Self::with_landing(true, lost_after_ns, takeoff_end_s, landing_time, now_ns) }
     }
 
     /// The bridge's command: whether the rotors turn (resolves an adopted set's phase).
@@ -101,6 +142,10 @@ impl OperatorCore {
         if to != self.phase {
             self.task_acc_s = self.task_s(now_ns);
             self.running_since_ns = matches!(to, TAKEOFF | RUNNING).then_some(now_ns);
+            self.phase_since_ns = now_ns;
+            if to == LANDING {
+                self.landing_s = (self.landing_time)(self.task_acc_s);
+            }
             tracing::warn!(from = phase_name(self.phase), to = phase_name(to), command = command.map(|c| COMMAND_NAMES[c as usize]), "operator phase {}", phase_name(to));
             self.transitions.push(Transition { at_ns: now_ns, from: self.phase, to, command });
             self.phase = to;
@@ -108,8 +153,9 @@ impl OperatorCore {
     }
 
     /// One command. `failing`: the preflight checks that fail now (each "name: value"), read
-    /// only by `arm`; `set_mode`, `reason`: the set's `system/mode`.
-    pub fn command(&mut self, cmd: u8, now_ns: u64, failing: &[String], set_mode: u8, reason: u32) -> Answer {
+    /// only by `arm`; `set`: the set's state now.
+    pub fn command(&mut self, cmd: u8, now_ns: u64, failing: &[String], set: SetState) -> Answer {
+        let (set_mode, reason) = (set.mode, set.reason);
         self.last_heard_ns = now_ns;
         let p = self.phase;
         let ok = |s: &mut Self, to: u8, text: String| {
@@ -134,7 +180,7 @@ impl OperatorCore {
                 _ => no(format!("not on the ground ({here})")),
             },
             CMD_START => match p {
-                TAKEOFF if set_mode == mode::NOMINAL => ok(self, RUNNING, "task started".into()),
+                TAKEOFF if !set.holding => ok(self, RUNNING, "task started".into()),
                 TAKEOFF => no(format!("the set is {}{}: not starting the task", mode_name(set_mode), lost_text(reason))),
                 DISARMED | ARMED => no("take off first".into()),
                 _ => no(format!("the task has started ({here}): resume goes on after a pause")),
@@ -144,7 +190,7 @@ impl OperatorCore {
                 _ => no(format!("the task is not running ({here})")),
             },
             CMD_RESUME => match p {
-                PAUSED | HELD if set_mode == mode::NOMINAL => ok(self, RUNNING, "resumed".into()),
+                PAUSED | HELD if !set.holding => ok(self, RUNNING, "resumed".into()),
                 PAUSED | HELD => no(format!("the set is {}{}: not resuming", mode_name(set_mode), lost_text(reason))),
                 _ => no(format!("nothing to resume ({here})")),
             },
@@ -155,7 +201,10 @@ impl OperatorCore {
                 _ => no(format!("nothing to abort ({here})")),
             },
             CMD_LAND => match p {
-                ABORTED => ok(self, LANDING, "landing: the flight controller lands".into()),
+                ABORTED => {
+                    let a = ok(self, LANDING, String::new());
+                    Answer { text: format!("landing: back to the task's start and down on it, {:.1} s; disarmed once down", self.landing_s), ..a }
+                }
                 _ if airborne(p) => ok(self, ABORTED, "backing off the surface first, the contact released; `land` again lands".into()),
                 ARMED => ok(self, DISARMED, "on the ground: disarmed".into()),
                 LANDING => no("already landing".into()),
@@ -165,10 +214,19 @@ impl OperatorCore {
         }
     }
 
-    /// Once per supervisor tick: a fault while the task runs holds it (HELD, until the
-    /// operator resumes); a lost operator aborts the flight.
-    pub fn tick(&mut self, now_ns: u64, set_mode: u8) {
-        if self.phase == RUNNING && set_mode != mode::NOMINAL {
+    /// Once per supervisor tick: a failsafe hold while the task runs holds the task (HELD,
+    /// until the operator resumes); a lost operator aborts the flight.
+    pub fn tick(&mut self, now_ns: u64, set: SetState) {
+        if self.phase == LANDING && self.phase_s(now_ns) * 1e9 > self.landing_s * 1e9 + LANDED_SETTLE_NS as f64 {
+            tracing::warn!("landed: disarmed");
+            self.go(DISARMED, now_ns, None);
+            // Down on the task's start: the next flight flies the task from its beginning
+            // (and the reference on the ground is the start's, the tool retracted, not the
+            // pose where the task was left: an arm stretched for it would lever the vehicle
+            // over on its legs).
+            self.task_acc_s = 0.0;
+        }
+        if self.phase == RUNNING && set.holding {
             self.go(HELD, now_ns, None);
         }
         if self.lost_after_ns > 0 && airborne(self.phase) && now_ns.saturating_sub(self.last_heard_ns) > self.lost_after_ns {
@@ -209,7 +267,7 @@ mod tests {
     const MS: u64 = 1_000_000;
 
     fn run(c: &mut OperatorCore, cmd: &str, now: u64) -> Answer {
-        c.command(command_of(cmd).unwrap(), now, &[], mode::NOMINAL, 0)
+        c.command(command_of(cmd).unwrap(), now, &[], SetState::NOMINAL)
     }
 
     #[test]
@@ -229,11 +287,11 @@ mod tests {
     fn arming_is_refused_with_every_failing_check_and_accepted_when_they_pass() {
         let mut c = OperatorCore::new(true, 0, 3.5, 0);
         let failing = vec!["rate sensors/mocap: 0.0 Hz".to_string(), "ekf converged: σ position 0.05 m".to_string()];
-        let a = c.command(CMD_ARM, 0, &failing, mode::NOMINAL, 0);
+        let a = c.command(CMD_ARM, 0, &failing, SetState::NOMINAL);
         assert!(!a.accepted);
         assert!(a.text.contains("sensors/mocap") && a.text.contains("ekf converged"), "{a:?}");
         assert_eq!(c.phase(), DISARMED);
-        assert!(c.command(CMD_ARM, 0, &[], mode::NOMINAL, 0).accepted);
+        assert!(c.command(CMD_ARM, 0, &[], SetState::NOMINAL).accepted);
     }
 
     #[test]
@@ -256,12 +314,16 @@ mod tests {
         for cmd in ["arm", "takeoff", "start"] {
             run(&mut c, cmd, 0);
         }
-        c.tick(1, mode::FAILSAFE);
+        let degraded = SetState { mode: mode::DEGRADED, reason: lost::IMU, holding: false };
+        c.tick(1, degraded);
+        assert_eq!(c.phase(), RUNNING, "a DEGRADED set that flies on runs the task on");
+        let held = SetState { mode: mode::DEGRADED, reason: lost::MOCAP, holding: true };
+        c.tick(1, held);
         assert_eq!(c.phase(), HELD);
         assert_eq!(c.transitions.last().unwrap().command, None);
-        let a = c.command(CMD_RESUME, 2, &[], mode::FAILSAFE, lost::MOCAP);
+        let a = c.command(CMD_RESUME, 2, &[], held);
         assert!(!a.accepted && a.text.contains("MOCAP"), "{a:?}");
-        c.tick(3, mode::NOMINAL);
+        c.tick(3, SetState::NOMINAL);
         assert_eq!(c.phase(), HELD, "the set's recovery alone does not resume the task");
         assert!(run(&mut c, "resume", 4).accepted);
         assert_eq!(c.phase(), RUNNING);
@@ -274,20 +336,20 @@ mod tests {
             run(&mut c, cmd, 0);
         }
         run(&mut c, "status", 400 * MS);
-        c.tick(800 * MS, mode::NOMINAL);
+        c.tick(800 * MS, SetState::NOMINAL);
         assert_eq!(c.phase(), RUNNING, "heard 400 ms ago");
-        c.tick(901 * MS, mode::NOMINAL);
+        c.tick(901 * MS, SetState::NOMINAL);
         assert_eq!(c.phase(), ABORTED);
         // On the ground, silence is harmless.
         let mut g = OperatorCore::new(true, 500 * MS, 3.5, 0);
-        g.tick(10_000 * MS, mode::NOMINAL);
+        g.tick(10_000 * MS, SetState::NOMINAL);
         assert_eq!(g.phase(), DISARMED);
         // Off by default.
         let mut off = OperatorCore::new(true, 0, 3.5, 0);
         for cmd in ["arm", "takeoff", "start"] {
             run(&mut off, cmd, 0);
         }
-        off.tick(1_000_000 * MS, mode::NOMINAL);
+        off.tick(1_000_000 * MS, SetState::NOMINAL);
         assert_eq!(off.phase(), RUNNING);
     }
 
@@ -306,18 +368,18 @@ mod tests {
         assert!((c.task_s(20 * s) - 4.5).abs() < 1e-9, "paused: still");
         run(&mut c, "resume", 20 * s);
         assert!((c.task_s(21 * s) - 5.5).abs() < 1e-9);
-        c.tick(21 * s, mode::FAILSAFE);
+        c.tick(21 * s, SetState { mode: mode::FAILSAFE, reason: lost::CONTROL, holding: true });
         assert!((c.task_s(30 * s) - 5.5).abs() < 1e-9, "held by the fault: still");
     }
 
     #[test]
     fn a_set_taken_over_is_aborted_if_its_rotors_turn_and_disarmed_if_not() {
-        let mut c = OperatorCore::adopted(0, 3.5, 0);
+        let mut c = OperatorCore::adopted(0, 3.5, Box::new(|_| 10.0), 0);
         c.on_rotors(true, 1);
         assert_eq!(c.phase(), ABORTED);
         c.on_rotors(false, 2);
         assert_eq!(c.phase(), ABORTED, "resolved once");
-        let mut g = OperatorCore::adopted(0, 3.5, 0);
+        let mut g = OperatorCore::adopted(0, 3.5, Box::new(|_| 10.0), 0);
         g.on_rotors(false, 1);
         assert_eq!(g.phase(), DISARMED);
     }
@@ -332,6 +394,12 @@ mod tests {
         assert_eq!(c.phase(), ABORTED);
         assert!(run(&mut c, "land", 0).accepted);
         assert_eq!(c.phase(), LANDING);
+        // Down after the route (10 s here) and the settling: disarmed.
+        c.tick(10_200 * MS, SetState::NOMINAL);
+        assert_eq!(c.phase(), LANDING);
+        c.tick(10_301 * MS, SetState::NOMINAL);
+        assert_eq!(c.phase(), DISARMED);
+        assert_eq!(c.task_s(10_400 * MS), 0.0, "a new flight begins the task again");
         let mut g = OperatorCore::new(true, 0, 3.5, 0);
         run(&mut g, "arm", 0);
         assert!(run(&mut g, "abort", 0).accepted);

@@ -10,7 +10,7 @@
 //! the flight controller's mode (on `sensors/imu`) raise it; NOMINAL returns only when every
 //! service runs again and the bridge flies nominally. [`Health`] is the pure part.
 
-use crate::operator::{OperatorCore, Transition};
+use crate::operator::{OperatorCore, SetState, Transition};
 use crate::poll::{Polled, Watch};
 use crate::preflight::{Gate, SENSOR_TOPICS};
 use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKOFF_MS};
@@ -55,7 +55,6 @@ pub const OPERATOR_RPC_QOS: omav_runtime::RpcQos = omav_runtime::RpcQos {
 };
 
 /// How the set is flown: on its own (AUTO) or by the operator's commands.
-#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct OperatorConfig {
     /// The set waits for the operator's `arm`, `takeoff` and `start`.
     pub operated: bool,
@@ -63,11 +62,13 @@ pub struct OperatorConfig {
     pub lost_after_ns: u64,
     /// The task's time at the end of its takeoff (its first segment).
     pub takeoff_end_s: f64,
+    /// The landing route's duration from a task's time (s).
+    pub landing_time: crate::operator::LandingTime,
 }
 
 impl Default for OperatorConfig {
     fn default() -> Self {
-        Self { operated: false, lost_after_ns: 0, takeoff_end_s: 0.0 }
+        Self { operated: false, lost_after_ns: 0, takeoff_end_s: 0.0, landing_time: Box::new(|_| 10.0) }
     }
 }
 
@@ -310,6 +311,16 @@ impl Health {
         } else {
             mode::NOMINAL
         }
+    }
+
+    /// The set for the operator's commands: its mode, what is lost, and whether the
+    /// failsafe holds the vehicle (FAILSAFE, the bridge at HOLD or beyond, or a loss the
+    /// controller answers with a hold).
+    pub fn set_state(&self) -> SetState {
+        use omav_messages::lost;
+        const HOLD_LOSSES: u32 = lost::FT | lost::MOCAP | lost::ESTIMATE | lost::SETPOINT | lost::CONTROL | lost::ACTUATORS;
+        let (md, reason) = (self.mode(), self.reason());
+        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_safety >= safety::HOLD || reason & HOLD_LOSSES != 0 }
     }
 
     pub fn heartbeat(&mut self, i: usize, now_ns: u64) {
@@ -670,7 +681,7 @@ impl SetWatch<'_> {
     /// `system/mode` at each change (of the mode, what is lost, the operator's phase) and
     /// with `system/health` every [`PUBLISH_PERIOD_NS`].
     fn publish(&mut self, now: u64, o_mode: &mut Out<SystemMode>, o_health: &mut Out<SystemHealth>) -> Result<(), omav_runtime::RuntimeError> {
-        self.op.tick(now, self.health.mode());
+        self.op.tick(now, self.health.set_state());
         let (md, reason, phase) = (self.health.mode(), self.health.reason(), self.op.phase());
         if (md, reason, phase) == self.published && now.saturating_sub(self.last_pub) < PUBLISH_PERIOD_NS {
             return Ok(());
@@ -684,7 +695,7 @@ impl SetWatch<'_> {
         self.last_pub = now;
         self.seq += 1;
         let header = Header { seq: self.seq, stamp_ns: now, origin_ns: now, publish_ns: now };
-        o_mode.send(SystemMode { header, mode: md, reason, operator: phase, task_s: self.op.task_s(now) })?;
+        o_mode.send(SystemMode { header, mode: md, reason, operator: phase, task_s: self.op.task_s(now), phase_s: self.op.phase_s(now) })?;
         o_health.send(self.health.message(self.seq, now))
     }
 
@@ -711,16 +722,17 @@ impl SetWatch<'_> {
         let rx = |e: iceoryx2::port::ReceiveError| omav_runtime::RuntimeError::Transfer { topic: operator::SERVICE, source: e.into() };
         while let Some(req) = server.receive().map_err(rx)? {
             let cmd = req.payload().command;
-            let (md, reason) = (self.health.mode(), self.health.reason());
+            let set = self.health.set_state();
+            let (md, reason) = (set.mode, set.reason);
             let failing = if cmd == operator::CMD_ARM { self.gate.failing(&self.health.message(self.seq, now)) } else { Vec::new() };
-            let a = self.op.command(cmd, now, &failing, md, reason);
+            let a = self.op.command(cmd, now, &failing, set);
             if cmd != operator::CMD_STATUS {
                 tracing::warn!(command = operator::COMMAND_NAMES.get(cmd as usize).copied().unwrap_or("?"), accepted = a.accepted, "operator: {}", a.text);
                 self.commands.push((cmd, a.accepted));
             }
             self.publish(now, o_mode, o_health)?;
             let mut reply = OperatorReply::new(cmd, a.accepted, self.op.phase(), &a.text);
-            (reply.mode, reply.reason) = (md, reason);
+            (reply.mode, reply.reason, reply.task_s) = (md, reason, self.op.task_s(now));
             // A client that gave up waiting has gone: its answer has nobody to go to.
             if let Err(e) = req.send_copy(reply) {
                 tracing::warn!(error = %e, "an operator command's answer could not be sent");
@@ -785,7 +797,7 @@ pub fn supervise(
     spawn: &mut dyn FnMut(&ServiceEntry, u32) -> std::io::Result<Child>,
     faults: Vec<Fault>,
     adopt: Option<&[Option<u32>]>,
-    operator_cfg: &OperatorConfig,
+    operator_cfg: OperatorConfig,
     status: &mut dyn FnMut(&Health),
 ) -> Result<Supervised, ServiceError> {
     let _ = omav_runtime::clean_dead_nodes();
@@ -820,8 +832,8 @@ pub fn supervise(
     let start_ns = monotonic_ns();
     let (oc, now) = (operator_cfg, monotonic_ns());
     let op = match (oc.operated, adopt.is_some()) {
-        (true, true) => OperatorCore::adopted(oc.lost_after_ns, oc.takeoff_end_s, now),
-        (operated, _) => OperatorCore::new(operated, oc.lost_after_ns, oc.takeoff_end_s, now),
+        (true, true) => OperatorCore::adopted(oc.lost_after_ns, oc.takeoff_end_s, oc.landing_time, now),
+        (operated, _) => OperatorCore::with_landing(operated, oc.lost_after_ns, oc.takeoff_end_s, oc.landing_time, now),
     };
     let gate = Gate::new(now, m.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect(), m.service.iter().map(|s| s.name.clone()).collect());
     let mut w = SetWatch {

@@ -17,6 +17,8 @@ use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
 pub struct TaskClock {
     phase: u8,
     task_s: f64,
+    /// The time in the phase (`system/mode.phase_s`) at `at_ns`.
+    phase_s: f64,
     at_ns: u64,
     takeoff_end_s: f64,
 }
@@ -24,11 +26,17 @@ pub struct TaskClock {
 impl TaskClock {
     /// The first start of an operated set: on the ground at the task's start.
     pub fn on_the_ground(takeoff_end_s: f64) -> Self {
-        Self { phase: operator::DISARMED, task_s: 0.0, at_ns: 0, takeoff_end_s }
+        Self { phase: operator::DISARMED, task_s: 0.0, phase_s: 0.0, at_ns: 0, takeoff_end_s }
     }
 
     pub fn on_mode(&mut self, m: &SystemMode) {
-        (self.phase, self.task_s, self.at_ns) = (m.operator, m.task_s, m.header.publish_ns);
+        (self.phase, self.task_s, self.phase_s, self.at_ns) = (m.operator, m.task_s, m.phase_s, m.header.publish_ns);
+    }
+
+    /// In LANDING: the time along the landing route at `now_ns`, and the task's time it
+    /// leaves from.
+    pub fn landing(&self, now_ns: u64) -> Option<(f64, f64)> {
+        (self.phase == operator::LANDING).then(|| (self.phase_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, self.task_s))
     }
 
     /// The task's time at monotonic `now_ns`, and whether it runs.
@@ -60,6 +68,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     // supervisor's next system/mode: the controller holds meanwhile on its setpoint timeout).
     let operated = args.operator;
     let mut clock = (operated && args.restart == 0).then(|| TaskClock::on_the_ground(omav_flight::takeoff_end_s(res)));
+    // The landing route, planned once when landing begins (from the task's time it left).
+    let mut route: Option<(f64, omav_flight::trajectory::LandingRoute)> = None;
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_mode, |m| {
@@ -70,12 +80,27 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         while let Some(c) = s_clock.receive()? {
             ready.seen = true;
             if c.tick % period == 0 {
+                let now = monotonic_ns();
+                let landing = clock.as_ref().and_then(|k| k.landing(now));
                 let (t_task, runs) = match (operated, &clock) {
                     (false, _) => (tick_time(res, c.tick), true),
-                    (true, Some(k)) => k.at(monotonic_ns()),
+                    (true, Some(k)) => k.at(now),
                     (true, None) => continue,
                 };
-                let (mut spm, _) = core.step(t_task, c.header.stamp_ns);
+                let mut spm = match landing {
+                    Some((route_s, from_s)) => {
+                        if route.as_ref().is_none_or(|(f, _)| *f != from_s) {
+                            route = omav_flight::trajectory::LandingRoute::plan(res, from_s).map(|r| (from_s, r));
+                            tracing::warn!(service = me, from_task_s = from_s, duration_s = route.as_ref().map(|r| r.1.duration_s), "landing route planned");
+                        }
+                        match &route {
+                            Some((_, r)) => core.step_landing(r, route_s, c.header.stamp_ns),
+                            None => core.step(t_task, c.header.stamp_ns).0,
+                        }
+                    }
+                    None => core.step(t_task, c.header.stamp_ns).0,
+                };
+                let runs = runs || landing.is_some();
                 if !runs {
                     // The task's clock stands: so does the reference (the pose it is at,
                     // still), the force reference kept.

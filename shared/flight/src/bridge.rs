@@ -50,8 +50,7 @@ pub struct BridgeCore {
     /// Since when (simulated s) the flight controller has been asked to hold.
     fc_hold_since_s: Option<f64>,
     last: Option<ControlWrench>,
-    /// The operator's phase (`system/mode.operator`): DISARMED keeps the rotors stopped,
-    /// LANDING has the flight controller land.
+    /// The operator's phase (`system/mode.operator`): DISARMED keeps the rotors stopped.
     pub operator: u8,
 }
 
@@ -89,15 +88,11 @@ impl BridgeCore {
             lost_now |= lost::ESTIMATE;
             c.armed = 1;
         }
-        match self.operator {
-            // Not armed by the operator: nothing spins (reached from the ground only: before
-            // `arm`, or by `abort` / `land` while armed on the ground).
-            operator::DISARMED => {
-                c.armed = 0;
-                self.flying = false;
-            }
-            operator::LANDING => s = s.max(safety::FC_LAND),
-            _ => {}
+        if self.operator == operator::DISARMED {
+            // Not armed by the operator: nothing spins (reached on the ground only: before
+            // `arm`, by `abort` or `land` while armed there, and at the landing route's end).
+            c.armed = 0;
+            self.flying = false;
         }
         if lost_now != 0 && s == safety::NOMINAL {
             s = safety::DEGRADED;
@@ -115,8 +110,7 @@ impl BridgeCore {
         }
         let mut c = c;
         c.armed = 1;
-        let s = if self.operator == operator::LANDING { safety::FC_LAND } else { safety::FC_HOLD };
-        Some(self.emit(time_s, now_ns, &c, s, c.lost | supervisor_lost | lost::CONTROL))
+        Some(self.emit(time_s, now_ns, &c, safety::FC_HOLD, c.lost | supervisor_lost | lost::CONTROL))
     }
 
     fn emit(&mut self, time_s: f64, now_ns: u64, cw: &ControlWrench, mut s: u8, lost_now: u32) -> BridgeOutput {

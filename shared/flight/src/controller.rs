@@ -22,7 +22,7 @@ pub struct Freshness {
     pub setpoint_stale: bool,
     /// What the supervisor says is lost (`system/mode.reason`, [`lost`] bits).
     pub supervisor_lost: u32,
-    /// The operator's phase (`system/mode.operator`): ABORTED and LANDING hold backed off.
+    /// The operator's phase (`system/mode.operator`): ABORTED holds backed off.
     pub operator: u8,
 }
 
@@ -77,6 +77,9 @@ pub struct ControllerCore {
     /// The last estimate origin passed on: a step on the same estimate again (holding on the
     /// last one, a setpoint or timer step) answers no new sample, and its wrench carries none.
     answered_origin_ns: u64,
+    /// The operator has the vehicle on the ground (DISARMED, ARMED): no integration, no
+    /// disturbance rejection.
+    on_ground: bool,
 }
 
 impl ControllerCore {
@@ -96,6 +99,7 @@ impl ControllerCore {
             hold: None,
             resume: None,
             answered_origin_ns: 0,
+            on_ground: false,
         }
     }
 
@@ -124,8 +128,9 @@ impl ControllerCore {
         let lost_now = sensors | f.supervisor_lost | if est_lost { lost::ESTIMATE } else { 0 } | if sp_lost { lost::SETPOINT } else { 0 };
         // Commands not flown: the flight controller holds, or the bridge is gone.
         let not_flown = estimate.is_some_and(|e| e.fc_mode != fc::OFFBOARD) || f.supervisor_lost & lost::ACTUATORS != 0;
-        let aborted = matches!(f.operator, operator::ABORTED | operator::LANDING);
-        if matches!(f.operator, operator::DISARMED | operator::ARMED) {
+        let aborted = f.operator == operator::ABORTED;
+        self.on_ground = matches!(f.operator, operator::DISARMED | operator::ARMED);
+        if self.on_ground {
             // On the ground before takeoff (the legs hold the vehicle where the errors cannot
             // close): integrating them would wind up a wrench that the takeoff releases at
             // once, as a flight controller resets its integrators while landed.
@@ -192,7 +197,10 @@ impl ControllerCore {
         };
         let r = MotionReference { position_w: v3(&sp.position_w_m), q_wr: quat_from_wxyz(&sp.q_wb), velocity_w: v3(&sp.velocity_w_mps), omega_r: v3(&sp.omega_r_radps), accel_w: v3(&sp.accel_w_mps2) };
         let fr = ForceReference { q_wp: quat_from_wxyz(&sp.workpiece_q_wp), force_p: v3(&sp.force_ref_p_n) };
-        let west = estimate.map(|e| WrenchEstimate { f_i_b: v3(&e.force_i_b_n), f_d_w: v3(&e.force_d_w_n), tau_d_b: v3(&e.torque_d_b_nm) }).unwrap_or(WrenchEstimate {
+        // On the ground the estimated disturbance is the legs' reaction to a command the
+        // vehicle cannot follow (and, disarmed, one the rotors do not produce): rejecting it
+        // would feed the estimate back into the command, an integrator without bound.
+        let west = estimate.filter(|_| !self.on_ground).map(|e| WrenchEstimate { f_i_b: v3(&e.force_i_b_n), f_d_w: v3(&e.force_d_w_n), tau_d_b: v3(&e.torque_d_b_nm) }).unwrap_or(WrenchEstimate {
             f_i_b: V3::zeros(),
             f_d_w: V3::zeros(),
             tau_d_b: V3::zeros(),

@@ -7,7 +7,60 @@ use omav_control::hybrid::SLIDE_SPEED_MPS;
 use omav_control::Phase;
 use omav_messages::*;
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, Quat};
-use omav_trajectory::task::{Setpoint, TaskReference, Waypoint};
+use omav_trajectory::task::{SegmentTimes, Setpoint, TaskReference, Waypoint};
+
+/// The landing route's speed along each of its legs (m/s).
+pub const LANDING_SPEED_MPS: f64 = 0.25;
+/// The landing route's shortest leg (s).
+pub const LANDING_MIN_LEG_S: f64 = 2.0;
+/// How far above the task's pose the route climbs before it crosses (m), at least to the
+/// takeoff's height.
+pub const LANDING_CLIMB_M: f64 = 0.10;
+
+/// The operator's landing (`omav ctl land` after `abort`): from where the task stood, backed
+/// off the surface, up, across to above the task's start at the takeoff's height, and down
+/// onto the start, the tool as at the start, never onto a workpiece. A minimum-snap route
+/// planned as a task of four waypoints.
+#[derive(Debug, Clone)]
+pub struct LandingRoute {
+    pub reference: TaskReference,
+    pub duration_s: f64,
+}
+
+impl LandingRoute {
+    /// The route from the task's pose at `task_s`.
+    pub fn plan(res: &Resolved, task_s: f64) -> Option<Self> {
+        let wps = &res.scenario.waypoint;
+        let (first, up) = (wps.first()?, wps.get(1).unwrap_or(wps.first()?));
+        let at = res.reference.sample(task_s);
+        let push = at.push_w;
+        let p0 = at.position_w - if push.norm() > 0.1 { push.normalize() * crate::failsafe::RETREAT_M } else { omav_models::math::V3::zeros() };
+        let z_cross = (p0.z + LANDING_CLIMB_M).max(up.position_w_m[2]);
+        let rpy = |q: &Quat| {
+            let (r, p, y) = q.euler_angles();
+            [r.to_degrees(), p.to_degrees(), y.to_degrees()]
+        };
+        let tool0 = res.reference.sample(first.time_s).tool_b;
+        let pts = [
+            ([p0.x, p0.y, p0.z], rpy(&at.q_wr), arr3(&at.tool_b)),
+            ([p0.x, p0.y, z_cross], rpy(&at.q_wr), arr3(&tool0)),
+            ([first.position_w_m[0], first.position_w_m[1], z_cross], first.rpy_deg, arr3(&tool0)),
+            (first.position_w_m, first.rpy_deg, arr3(&tool0)),
+        ];
+        let mut t = 0.0;
+        let mut route = Vec::with_capacity(pts.len());
+        for (k, (p, r, tool)) in pts.iter().enumerate() {
+            if k > 0 {
+                let prev = &pts[k - 1].0;
+                let d = ((p[0] - prev[0]).powi(2) + (p[1] - prev[1]).powi(2) + (p[2] - prev[2]).powi(2)).sqrt();
+                t += (d / LANDING_SPEED_MPS).max(LANDING_MIN_LEG_S);
+            }
+            route.push(Waypoint { time_s: t, position_w_m: *p, rpy_deg: *r, force_n: 0.0, workpiece: None, tool_b_m: Some(*tool), pass_through: false });
+        }
+        let reference = TaskReference::new(&route, at.tool_b, &[], SegmentTimes::File).ok()?;
+        Some(Self { reference, duration_s: t })
+    }
+}
 
 /// `trajectory`: samples the task at the control rate.
 #[derive(Debug, Clone)]
@@ -26,7 +79,6 @@ impl TrajectoryCore {
 
     /// The setpoint message for time `time_s` (stamped `now_ns`) and the sample behind it.
     pub fn step(&mut self, time_s: f64, now_ns: u64) -> (ReferenceSetpoint, Setpoint) {
-        self.seq += 1;
         let sp = self.reference.sample(time_s);
         // The phase the task plans (the controller reports the one it is in).
         let planned = if sp.push_n > 0.0 {
@@ -40,8 +92,19 @@ impl TrajectoryCore {
         } else {
             Phase::Free
         };
+        (self.message(&sp, planned, now_ns), sp)
+    }
+
+    /// The setpoint message `route_s` into the operator's landing route.
+    pub fn step_landing(&mut self, route: &LandingRoute, route_s: f64, now_ns: u64) -> ReferenceSetpoint {
+        let sp = route.reference.sample(route_s);
+        self.message(&sp, Phase::Free, now_ns)
+    }
+
+    fn message(&mut self, sp: &Setpoint, planned: Phase, now_ns: u64) -> ReferenceSetpoint {
+        self.seq += 1;
         let (wp_pos, wp_q, q_wp) = sp.workpiece.map(|i| self.workpiece_pose[i]).unwrap_or(([0.0; 3], Q_IDENTITY, Quat::identity()));
-        let msg = ReferenceSetpoint {
+        ReferenceSetpoint {
             header: hdr(self.seq, now_ns, now_ns),
             position_w_m: arr3(&sp.position_w),
             q_wb: quat_to_wxyz(&sp.q_wr),
@@ -53,7 +116,35 @@ impl TrajectoryCore {
             force_ref_p_n: arr3(&(q_wp.inverse() * sp.push_w)),
             tip_target_b_m: arr3(&sp.tool_b),
             phase: planned as u8,
-        };
-        (msg, sp)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// l_slide aborted pressing on the table: the route backs off, climbs, crosses to above
+    /// the start and lands on it, never below the table top while over it.
+    #[test]
+    fn the_landing_route_goes_around_the_workpiece_to_the_start() {
+        let res = crate::scenario::resolve(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/scenarios/l_slide.toml"))).unwrap_or_else(|e| panic!("{e}"));
+        let r = LandingRoute::plan(&res, 20.0).expect("a route");
+        let start = &res.scenario.waypoint[0];
+        let end = r.reference.sample(r.duration_s);
+        for i in 0..3 {
+            assert!((end.position_w[i] - start.position_w_m[i]).abs() < 1e-6, "ends on the start: {:?}", end.position_w);
+        }
+        let wp = &res.scenario.workpiece[0];
+        let p0 = r.reference.sample(0.0).position_w;
+        assert!(p0.z > 1.19 + 0.04, "backed off the table first: {p0:?}");
+        let mut t = 0.0;
+        while t <= r.duration_s {
+            let p = r.reference.sample(t).position_w;
+            let over = (p.x - wp.position_w_m[0]).abs() < wp.half_size_m[0] && (p.y - wp.position_w_m[1]).abs() < wp.half_size_m[1];
+            assert!(!over || p.z > 1.2, "over the table only above the contact height: {p:?} at {t}");
+            t += 0.05;
+        }
+        assert!(r.duration_s < 20.0, "{}", r.duration_s);
     }
 }

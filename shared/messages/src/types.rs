@@ -485,6 +485,9 @@ ros_struct! {
         /// The task's time at `header.publish_ns` (s; 0 under AUTO): the trajectory follows
         /// it, running on from it in TAKEOFF and RUNNING.
         pub task_s: f64,
+        /// The time in the current phase at `header.publish_ns` (s): in LANDING, the time
+        /// along the landing route.
+        pub phase_s: f64,
     }
 }
 impl RangeCheck for SystemMode {
@@ -522,7 +525,8 @@ pub mod operator {
     /// Aborted (by `abort`, a first `land` in flight, or the operator lost): the controller
     /// holds backed off from the surface, the contact released; `land` lands.
     pub const ABORTED: u8 = 7;
-    /// The flight controller lands.
+    /// Flying the landing route: back off, up, across to above the task's start, down onto
+    /// it; DISARMED once down.
     pub const LANDING: u8 = 8;
 
     /// The phases' names, by code.
@@ -569,7 +573,7 @@ pub struct OperatorRequest {
 
 /// The supervisor's answer to an [`OperatorRequest`]: accepted or refused, and why; the
 /// phase and the set's mode after it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[repr(C)]
 pub struct OperatorReply {
     pub command: u8,
@@ -580,13 +584,15 @@ pub struct OperatorReply {
     /// `system/mode.mode` and `.reason` when answered.
     pub mode: u8,
     pub reason: u32,
+    /// The task's time after the command (s).
+    pub task_s: f64,
     /// What was done, or why not (UTF-8, NUL-padded; cut at a character boundary).
     pub text: [u8; operator::REPLY_TEXT],
 }
 
 impl Default for OperatorReply {
     fn default() -> Self {
-        Self { command: 0, accepted: 0, phase: 0, mode: 0, reason: 0, text: [0; operator::REPLY_TEXT] }
+        Self { command: 0, accepted: 0, phase: 0, mode: 0, reason: 0, task_s: 0.0, text: [0; operator::REPLY_TEXT] }
     }
 }
 

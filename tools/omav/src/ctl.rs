@@ -38,11 +38,12 @@ pub fn ctl(command: &str, namespace: Option<&str>, timeout_s: f64, json: bool) -
             "phase": operator::phase_name(reply.phase),
             "mode": mode,
             "reason": reply.reason,
+            "task_s": reply.task_s,
             "text": reply.text(),
         });
         println!("{v}");
     } else {
-        println!("{} {command}: {} [phase {}, mode {mode}]", if accepted { "ok" } else { "REFUSED" }, reply.text(), operator::phase_name(reply.phase));
+        println!("{} {command}: {} [phase {}, task {:.2} s, mode {mode}]", if accepted { "ok" } else { "REFUSED" }, reply.text(), operator::phase_name(reply.phase), reply.task_s);
     }
     Ok(accepted)
 }

@@ -467,11 +467,17 @@ fn up_realtime(
             }
         }
     };
-    let op_cfg = supervisor::OperatorConfig { operated: args.operator, lost_after_ns: (o.operator_lost_ms * 1e6) as u64, takeoff_end_s: omav_flight::takeoff_end_s(res) };
+    let route_res = res.clone();
+    let op_cfg = supervisor::OperatorConfig {
+        operated: args.operator,
+        lost_after_ns: (o.operator_lost_ms * 1e6) as u64,
+        takeoff_end_s: omav_flight::takeoff_end_s(res),
+        landing_time: Box::new(move |task_s| omav_flight::trajectory::LandingRoute::plan(&route_res, task_s).map_or(0.0, |r| r.duration_s)),
+    };
     if args.operator {
         eprintln!("omav up: flown by the operator: `omav ctl --namespace {} status|arm|takeoff|start|pause|resume|abort|land`", args.namespace);
     }
-    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, adopt, &op_cfg, &mut status);
+    let sup = supervisor::supervise(&m.manifest, &args.namespace, spawn, faults, adopt, op_cfg, &mut status);
     abort.store(true, std::sync::atomic::Ordering::Relaxed);
     if tty {
         println!();

@@ -454,17 +454,11 @@ fn omav_preflight_passes_a_healthy_set_and_names_what_fails() {
     assert!(omav(&["preflight", "--namespace", &ns]).stderr.contains("no service of set"), "a set that is gone is an error");
 }
 
-/// The operator's command path on the ground (`omav up --operator`, `omav ctl`): commands
-/// out of order are refused and say why; `arm` is refused, naming the failing check, while
-/// the mocap driver is stopped, and accepted once the checks pass again; `abort` on the
-/// ground disarms; each phase change is in the run's JSON. (The takeoff is not tested here:
-/// an operated takeoff after a wait on the ground flips the simulated vehicle, see the
-/// closing note of issue 13.)
-#[test]
-fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_order() {
-    let _g = alone();
+/// `omav up --operator` on `scenario` for `duration_s`, its namespace, once its supervisor
+/// answers `omav ctl`.
+fn operated_set(scenario: &str, duration_s: &str) -> (std::process::Child, String) {
     let up = Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--scenario", "deploy/scenarios/hover.toml", "--operator", "--duration", "14", "--json"])
+        .args(["up", "--scenario", scenario, "--operator", "--duration", duration_s, "--json"])
         .current_dir(root())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -472,12 +466,27 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
         .unwrap();
     let ns = format!("up{}", up.id());
     wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
-    let ctl = |c: &str| {
-        let o = omav(&["ctl", c, "--namespace", &ns, "--json"]);
-        let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("ctl {c}: {e}: {} {}", o.stdout, o.stderr));
-        (o.code, v)
-    };
     wait_until("the supervisor answering", Duration::from_secs(30), || omav(&["ctl", "status", "--namespace", &ns]).code == 0);
+    (up, ns)
+}
+
+/// `omav ctl COMMAND --json` to set `ns`: its exit code and answer.
+fn ctl_json(ns: &str, c: &str) -> (i32, serde_json::Value) {
+    let o = omav(&["ctl", c, "--namespace", ns, "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("ctl {c}: {e}: {} {}", o.stdout, o.stderr));
+    (o.code, v)
+}
+
+/// The operator's command path on the ground (`omav up --operator`, `omav ctl`): commands
+/// out of order are refused and say why; `arm` is refused, naming the failing check, while
+/// the mocap driver is stopped, and accepted once the checks pass again; `abort` on the
+/// ground disarms; each phase change is in the run's JSON. (A whole operated flight is the
+/// next test.)
+#[test]
+fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_order() {
+    let _g = alone();
+    let (up, ns) = operated_set("deploy/scenarios/hover.toml", "14");
+    let ctl = |c: &str| ctl_json(&ns, c);
     let (code, v) = ctl("status");
     assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "an operated set waits on the ground: {v}");
     for (c, why) in [("takeoff", "arm first"), ("start", "take off first"), ("resume", "nothing to resume")] {
@@ -512,6 +521,63 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
     let phases: Vec<(String, String)> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| (p["from"].as_str().unwrap().into(), p["to"].as_str().unwrap().into())).collect();
     assert_eq!(phases, [("DISARMED".to_string(), "ARMED".to_string()), ("ARMED".into(), "DISARMED".into())], "{v}");
     assert_eq!(v["collisions"], 0, "{v}");
+}
+
+/// An operated flight of l_slide's task (`omav up --operator`, `omav ctl`): armed once the
+/// checks pass, the takeoff held at its end until `start`, a `pause` that stops the task's
+/// clock, a fault (the mocap driver stopped) that holds the task until the operator resumes
+/// it on a NOMINAL set, then `abort` (held backed off) and `land`: the landing route back to
+/// the start, around the table, and disarmed once down. No collision.
+#[test]
+fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lands() {
+    let _g = alone();
+    let (up, ns) = operated_set("deploy/scenarios/l_slide.toml", "60");
+    let ctl = |c: &str| {
+        let (code, v) = ctl_json(&ns, c);
+        (code == 0, v)
+    };
+    let task = |v: &serde_json::Value| v["task_s"].as_f64().unwrap();
+    wait_until("arm accepted", Duration::from_secs(30), || ctl("arm").0);
+    assert!(ctl("takeoff").0);
+    // l_slide's takeoff: its first segment, to 4.0 s of the task.
+    wait_until("the takeoff's end", Duration::from_secs(20), || task(&ctl("status").1) >= 4.0);
+    std::thread::sleep(Duration::from_millis(300));
+    let (_, v) = ctl("status");
+    assert_eq!((v["phase"].as_str(), task(&v)), (Some("TAKEOFF"), 4.0), "held at the takeoff's end: {v}");
+    let (ok, v) = ctl("start");
+    assert!(ok, "{v}");
+    wait_until("the task at 9 s", Duration::from_secs(20), || task(&ctl("status").1) >= 9.0);
+    let (ok, v) = ctl("pause");
+    assert!(ok, "{v}");
+    let t0 = task(&v);
+    std::thread::sleep(Duration::from_millis(500));
+    let (_, v) = ctl("status");
+    assert_eq!((v["phase"].as_str(), task(&v)), (Some("PAUSED"), t0), "paused: the task's clock stands: {v}");
+    assert!(ctl("resume").0);
+    wait_until("the task at 15 s (pressing on the table)", Duration::from_secs(20), || task(&ctl("status").1) >= 15.0);
+    assert_eq!(omav(&["fault", "stop", "mocap-driver", "--namespace", &ns]).code, 0);
+    wait_until("the task held by the fault", Duration::from_secs(5), || ctl("status").1["phase"] == "HELD");
+    let (ok, v) = ctl("resume");
+    assert!(!ok && v["text"].as_str().unwrap().contains("not resuming"), "not while the set is not NOMINAL: {v}");
+    assert_eq!(omav(&["fault", "cont", "mocap-driver", "--namespace", &ns]).code, 0);
+    wait_until("the set NOMINAL again", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
+    let (_, v) = ctl("status");
+    assert_eq!(v["phase"], "HELD", "the set's recovery alone does not resume the task: {v}");
+    assert!(ctl("resume").0);
+    wait_until("the task at 20 s", Duration::from_secs(20), || task(&ctl("status").1) >= 20.0);
+    let (ok, v) = ctl("abort");
+    assert!(ok && v["phase"] == "ABORTED", "{v}");
+    std::thread::sleep(Duration::from_secs(1));
+    let (ok, v) = ctl("land");
+    assert!(ok && v["phase"] == "LANDING", "{v}");
+    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("operated: collisions {} attitude max {} min altitude {} operator {}", v["collisions"], v["attitude_error_max_deg"], v["min_altitude_m"], v["operator"]);
+    assert_eq!(v["collisions"], 0, "{v}");
+    let to: Vec<&str> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| p["to"].as_str().unwrap()).collect();
+    assert_eq!(to, ["ARMED", "TAKEOFF", "RUNNING", "PAUSED", "RUNNING", "HELD", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
 }
 
 #[test]
