@@ -213,7 +213,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     anyhow::ensure!(!(o.lockstep && source_name != "sim"), "{}: `run.source = \"{source_name}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
     if source_name != "sim" && source_name != "sim-wire" {
         bail!(
-            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line, the Rokubi's EtherCAT and Motive's multicast are written (`--device`), the task file, the set's clock without the plant and operator control are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
+            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line, the Rokubi's EtherCAT, Motive's multicast (`--device`) and operator control (`omav ctl`) are written, the task file and the set's clock without the plant are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
             o.manifest.display(),
             m.manifest.run.source,
             o.manifest.display()

@@ -526,12 +526,13 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
 /// An operated flight of l_slide's task (`omav up --operator`, `omav ctl`): armed once the
 /// checks pass, the takeoff held at its end until `start`, a `pause` that stops the task's
 /// clock, a fault (the mocap driver stopped) that holds the task until the operator resumes
-/// it on a NOMINAL set, then `abort` (held backed off) and `land`: the landing route back to
+/// it on a NOMINAL set, the trajectory killed mid-slide (held; its successor takes up the
+/// task where it stood), then `abort` (held backed off) and `land`: the landing route back to
 /// the start, around the table, and disarmed once down. No collision.
 #[test]
 fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lands() {
     let _g = alone();
-    let (up, ns) = operated_set("deploy/scenarios/l_slide.toml", "60");
+    let (up, ns) = operated_set("deploy/scenarios/l_slide.toml", "70");
     let ctl = |c: &str| {
         let (code, v) = ctl_json(&ns, c);
         (code == 0, v)
@@ -564,6 +565,15 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     let (_, v) = ctl("status");
     assert_eq!(v["phase"], "HELD", "the set's recovery alone does not resume the task: {v}");
     assert!(ctl("resume").0);
+    // The trajectory killed mid-slide: the task held; its successor takes up the task's
+    // clock where it stood (from system/mode), and the slide goes on from there on resume.
+    wait_until("the task at 17 s", Duration::from_secs(20), || task(&ctl("status").1) >= 17.0);
+    assert_eq!(omav(&["fault", "kill", "trajectory", "--namespace", &ns]).code, 0);
+    wait_until("the task held by the trajectory's death", Duration::from_secs(5), || ctl("status").1["phase"] == "HELD");
+    let held_at = task(&ctl("status").1);
+    wait_until("the trajectory back, the set NOMINAL", Duration::from_secs(20), || ctl("status").1["mode"] == "NOMINAL");
+    assert_eq!(task(&ctl("status").1), held_at, "the task's clock stood while the trajectory was gone");
+    assert!(ctl("resume").0);
     wait_until("the task at 20 s", Duration::from_secs(20), || task(&ctl("status").1) >= 20.0);
     let (ok, v) = ctl("abort");
     assert!(ok && v["phase"] == "ABORTED", "{v}");
@@ -572,12 +582,44 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     assert!(ok && v["phase"] == "LANDING", "{v}");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
     let o = up.wait_with_output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stderr)));
+    // The trajectory's death (from outside the supervisor's script) is the run's one failure.
+    let failed: Vec<&str> = v["failures"].as_array().unwrap().iter().map(|f| f["service"].as_str().unwrap()).collect();
+    assert_eq!((o.status.success(), failed), (false, vec!["trajectory"]), "{}", String::from_utf8_lossy(&o.stderr));
     eprintln!("operated: collisions {} attitude max {} min altitude {} operator {}", v["collisions"], v["attitude_error_max_deg"], v["min_altitude_m"], v["operator"]);
     assert_eq!(v["collisions"], 0, "{v}");
     let to: Vec<&str> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| p["to"].as_str().unwrap()).collect();
-    assert_eq!(to, ["ARMED", "TAKEOFF", "RUNNING", "PAUSED", "RUNNING", "HELD", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
+    assert_eq!(to, ["ARMED", "TAKEOFF", "RUNNING", "PAUSED", "RUNNING", "HELD", "RUNNING", "HELD", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
+    let restarts: u64 = v["health"].as_array().unwrap().iter().filter(|h| h["service"] == "trajectory").map(|h| h["restarts"].as_u64().unwrap()).sum();
+    assert_eq!(restarts, 1, "{v}");
+}
+
+/// A lost operator (`--operator-lost-ms 1000`): armed and taking off, then no command: the
+/// flight is aborted (held backed off) a second after the last, by the supervisor alone.
+#[test]
+fn a_lost_operator_aborts_the_flight() {
+    let _g = alone();
+    let up = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["up", "--scenario", "deploy/scenarios/hover.toml", "--operator", "--operator-lost-ms", "1000", "--duration", "14", "--json"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let ns = format!("up{}", up.id());
+    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    wait_until("arm accepted", Duration::from_secs(30), || ctl_json(&ns, "arm").0 == 0);
+    assert_eq!(ctl_json(&ns, "takeoff").0, 0);
+    let o = up.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let phases = v["operator"]["phases"].as_array().unwrap();
+    let at = |to: &str| phases.iter().find(|p| p["to"] == to).and_then(|p| p["at_s"].as_f64()).unwrap_or_else(|| panic!("no {to}: {v}"));
+    let last = phases.last().unwrap();
+    assert_eq!((last["to"].as_str(), last["command"].as_str()), (Some("ABORTED"), None), "aborted by no command: {v}");
+    let silent = at("ABORTED") - at("TAKEOFF");
+    assert!(silent >= 1.0, "not before a second without a command (since the takeoff): {silent} s");
+    assert_eq!(v["collisions"], 0, "{v}");
 }
 
 #[test]
