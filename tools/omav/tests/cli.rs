@@ -454,11 +454,12 @@ fn omav_preflight_passes_a_healthy_set_and_names_what_fails() {
     assert!(omav(&["preflight", "--namespace", &ns]).stderr.contains("no service of set"), "a set that is gone is an error");
 }
 
-/// `omav up --operator` on `scenario` for `duration_s`, its namespace, once its supervisor
-/// answers `omav ctl`.
-fn operated_set(scenario: &str, duration_s: &str) -> (std::process::Child, String) {
+/// `omav up --operator` on `scenario` for `duration_s` (with `more` arguments), its
+/// namespace, once its supervisor answers `omav ctl`.
+fn operated_set(scenario: &str, duration_s: &str, more: &[&str]) -> (std::process::Child, String) {
     let up = Command::new(env!("CARGO_BIN_EXE_omav"))
         .args(["up", "--scenario", scenario, "--operator", "--duration", duration_s, "--json"])
+        .args(more)
         .current_dir(root())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
@@ -485,7 +486,7 @@ fn ctl_json(ns: &str, c: &str) -> (i32, serde_json::Value) {
 #[test]
 fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_order() {
     let _g = alone();
-    let (up, ns) = operated_set("deploy/scenarios/hover.toml", "14");
+    let (up, ns) = operated_set("deploy/scenarios/hover.toml", "14", &[]);
     let ctl = |c: &str| ctl_json(&ns, c);
     let (code, v) = ctl("status");
     assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "an operated set waits on the ground: {v}");
@@ -532,7 +533,7 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
 #[test]
 fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lands() {
     let _g = alone();
-    let (up, ns) = operated_set("deploy/scenarios/l_slide.toml", "70");
+    let (up, ns) = operated_set("deploy/scenarios/l_slide.toml", "70", &[]);
     let ctl = |c: &str| {
         let (code, v) = ctl_json(&ns, c);
         (code == 0, v)
@@ -599,15 +600,7 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
 #[test]
 fn a_lost_operator_aborts_the_flight() {
     let _g = alone();
-    let up = Command::new(env!("CARGO_BIN_EXE_omav"))
-        .args(["up", "--scenario", "deploy/scenarios/hover.toml", "--operator", "--operator-lost-ms", "1000", "--duration", "14", "--json"])
-        .current_dir(root())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let ns = format!("up{}", up.id());
-    wait_until("the set's nine processes", Duration::from_secs(60), || set_running(&ns));
+    let (up, ns) = operated_set("deploy/scenarios/hover.toml", "14", &["--operator-lost-ms", "1000"]);
     wait_until("arm accepted", Duration::from_secs(30), || ctl_json(&ns, "arm").0 == 0);
     assert_eq!(ctl_json(&ns, "takeoff").0, 0);
     let o = up.wait_with_output().unwrap();
