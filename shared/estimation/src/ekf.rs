@@ -533,6 +533,25 @@ impl Ekf {
         self.history.iter_mut().flatten().map(|p| &mut p.x)
     }
 
+    /// Holds f_i at its prior (zero, the initial covariance, uncorrelated), in the state and
+    /// its history: before the FT sensor's first sample nothing observes the interaction
+    /// force apart from the disturbance, and what the accelerometer feels on the legs would
+    /// otherwise be booked as one.
+    pub fn hold_interaction_prior(&mut self) {
+        self.x.f_i = V3::zeros();
+        for p in self.history_mut() {
+            p.f_i = V3::zeros();
+        }
+        let s2 = self.noise.init_force_n.powi(2);
+        for k in 0..3 {
+            for j in 0..N {
+                self.p[(IFI + k, j)] = 0.0;
+                self.p[(j, IFI + k)] = 0.0;
+            }
+            self.p[(IFI + k, IFI + k)] = s2;
+        }
+    }
+
     /// Inflates the covariance (a sensor lost: the estimate is trusted less as it ages).
     pub fn inflate(&mut self, factor: f64) {
         self.p *= factor;

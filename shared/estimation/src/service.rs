@@ -389,6 +389,14 @@ impl Estimator {
             self.apply(&m);
         }
 
+        if self.last_ft_compensated.is_none() {
+            // No FT sample yet (the EtherCAT link comes up after the filter starts): f_i stays
+            // at its prior until one comes (at rest before, the legs' support became ≈ 17 N
+            // of f̂_i in the first 20 ms of a run over the wire).
+            if let Some(e) = &mut self.ekf {
+                e.hold_interaction_prior();
+            }
+        }
         self.calibrate_thrust(dt);
         self.watch_sensors(t_ns);
         let u = self.input();

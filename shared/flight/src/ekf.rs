@@ -94,4 +94,26 @@ mod tests {
         core.push(Meas::Mocap(mocap(20_000_000, 9_000)));
         assert_eq!(core.step(20_000_000).map(|e| e.header.origin_ns), Some(9_000));
     }
+
+    /// On the legs with no FT sample yet (the EtherCAT link still coming up) and no command:
+    /// the accelerometer feels the legs' support, and f̂_i stays at zero until the FT sensor
+    /// speaks; then it follows the sensor.
+    #[test]
+    fn the_interaction_force_waits_for_the_ft_sensor() {
+        let res = crate::scenario::resolve(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/scenarios/hover.toml"))).unwrap_or_else(|e| panic!("{e}"));
+        let mut core = EkfCore::new(&res);
+        let h = |stamp_ns: u64| Header { seq: 1, stamp_ns, origin_ns: stamp_ns, publish_ns: stamp_ns };
+        let mut worst: f64 = 0.0;
+        for k in 1..=100u64 {
+            let t = k * 2_000_000;
+            if k % 5 == 0 {
+                core.push(Meas::Mocap(SensorsMocap { header: h(t), position_w_m: [0.0, 0.0, 0.3], q_wb: [1.0, 0.0, 0.0, 0.0], velocity_w_mps: [0.0; 3] }));
+            }
+            core.push(Meas::Imu(SensorsImu { header: h(t), omega_b_radps: [0.0; 3], accel_b_mps2: [0.0, 0.0, 9.81], fc_mode: 0 }));
+            if let Some(e) = core.step(t) {
+                worst = worst.max(omav_models::math::v3(&e.force_i_b_n).norm());
+            }
+        }
+        assert_eq!(worst, 0.0, "no FT sample: f̂_i at its prior");
+    }
 }
