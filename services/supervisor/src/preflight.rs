@@ -38,8 +38,29 @@ pub struct Check {
     pub pass: Option<bool>,
 }
 
-/// The checks, from what was seen and the manifest's rates (topic, Hz).
-pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String]) -> Vec<Check> {
+/// The vehicle must stand this close to the task's start to arm (m): the takeoff flies from
+/// the start, and a vehicle elsewhere would jump to it.
+pub const MAX_START_OFFSET_M: f64 = 0.30;
+/// ... and be turned this close to the start's heading (rad, 15°).
+pub const MAX_START_YAW_RAD: f64 = 0.26;
+
+/// Where the task starts (its first waypoint): position and heading.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaskStart {
+    pub position_w_m: [f64; 3],
+    pub yaw_rad: f64,
+}
+
+impl TaskStart {
+    /// The first waypoint of `res`'s task.
+    pub fn of(res: &omav_experiment::Resolved) -> Option<Self> {
+        res.scenario.waypoint.first().map(|w| Self { position_w_m: w.position_w_m, yaw_rad: w.rpy_deg[2].to_radians() })
+    }
+}
+
+/// The checks, from what was seen, the manifest's rates (topic, Hz) and the task's start
+/// (None: not known, the check does not apply).
+pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String], start: Option<&TaskStart>) -> Vec<Check> {
     let mut out = Vec::new();
     for (topic, n) in &o.samples {
         let want = rates.iter().find(|(name, _)| name == topic).map(|(_, r)| *r).unwrap_or(0.0);
@@ -102,7 +123,21 @@ pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String]) -
             out.push(Check { name: "services".into(), value, pass: Some(bad.is_empty()) });
         }
     }
-    out.push(Check { name: "task feasible".into(), value: "no task file yet (issue 13 §2)".into(), pass: None });
+    out.push(match (start, &o.estimate) {
+        (None, _) => Check { name: "task feasible".into(), value: "not an operated set (its task flies on its own)".into(), pass: None },
+        (Some(_), None) => Check { name: "task feasible".into(), value: "no estimate/state".into(), pass: Some(false) },
+        (Some(s), Some(e)) => {
+            let d = (0..3).map(|i| (e.position_w_m[i] - s.position_w_m[i]).powi(2)).sum::<f64>().sqrt();
+            let [w, x, y, z] = e.q_wb;
+            let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+            let dyaw = (yaw - s.yaw_rad + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+            Check {
+                name: "task feasible".into(),
+                value: format!("{d:.3} m (≤ {MAX_START_OFFSET_M}) and {:.1}° (≤ {:.0}°) from the task's start", dyaw.abs().to_degrees(), MAX_START_YAW_RAD.to_degrees()),
+                pass: Some(d <= MAX_START_OFFSET_M && dyaw.abs() <= MAX_START_YAW_RAD),
+            }
+        }
+    });
     out
 }
 
@@ -167,15 +202,16 @@ pub struct Gate {
     last: Option<Observed>,
     rates: Vec<(String, f64)>,
     names: Vec<String>,
+    start: Option<TaskStart>,
 }
 
 /// The gate's window (ns).
 pub const GATE_WINDOW_NS: u64 = 1_000_000_000;
 
 impl Gate {
-    /// With the manifest's topic rates (topic, Hz) and service names.
-    pub fn new(now_ns: u64, rates: Vec<(String, f64)>, names: Vec<String>) -> Self {
-        Self { current: Window::new(now_ns), last: None, rates, names }
+    /// With the manifest's topic rates (topic, Hz) and service names, and the task's start.
+    pub fn new(now_ns: u64, rates: Vec<(String, f64)>, names: Vec<String>, start: Option<TaskStart>) -> Self {
+        Self { current: Window::new(now_ns), last: None, rates, names, start }
     }
 
     /// The window being filled.
@@ -199,7 +235,7 @@ impl Gate {
         let mut o = o.clone();
         // The window's restarts, and the services' state now.
         o.health = Some(*health);
-        checks(&o, &self.rates, &self.names).into_iter().filter(|c| c.pass == Some(false)).map(|c| format!("{}: {}", c.name, c.value)).collect()
+        checks(&o, &self.rates, &self.names, self.start.as_ref()).into_iter().filter(|c| c.pass == Some(false)).map(|c| format!("{}: {}", c.name, c.value)).collect()
     }
 }
 
@@ -225,11 +261,14 @@ mod tests {
     fn a_healthy_set_passes_and_each_failing_check_is_named() {
         let rates = vec![("sensors/imu".to_string(), 500.0)];
         let names = vec!["imu-driver".to_string(), "ekf".to_string()];
-        let cs = checks(&seen(), &rates, &names);
+        let start = TaskStart { position_w_m: [0.0, 0.0, 0.0], yaw_rad: 0.0 };
+        let cs = checks(&seen(), &rates, &names, Some(&start));
         assert!(cs.iter().all(|c| c.pass != Some(false)), "{cs:?}");
+        assert_eq!(verdict(&cs, "task feasible").pass, Some(true));
+        assert_eq!(verdict(&checks(&seen(), &rates, &names, None), "task feasible").pass, None, "no task known: not checked");
         assert_eq!(verdict(&cs, "link ethercat-ft").pass, None, "a link this set does not have is not checked");
         // Each fault fails its own check and only it.
-        let fails = |o: Observed| checks(&o, &rates, &names).into_iter().filter(|c| c.pass == Some(false)).map(|c| c.name).collect::<Vec<_>>();
+        let fails = |o: Observed| checks(&o, &rates, &names, Some(&start)).into_iter().filter(|c| c.pass == Some(false)).map(|c| c.name).collect::<Vec<_>>();
         let mut o = seen();
         o.samples = vec![("sensors/imu", 880)];
         assert_eq!(fails(o), ["rate sensors/imu"], "440 Hz is more than 10 % under 500");
@@ -247,12 +286,20 @@ mod tests {
         assert_eq!(fails(o), ["ft tared"]);
         let mut o = seen();
         o.health.as_mut().unwrap().restarts[1] = 1;
-        let cs = checks(&o, &rates, &names);
+        let cs = checks(&o, &rates, &names, Some(&start));
         assert_eq!(verdict(&cs, "services").pass, Some(false));
         assert!(verdict(&cs, "services").value.contains("ekf restarted"), "{cs:?}");
         let mut o = seen();
         o.health.as_mut().unwrap().state[0] = service_state::STALLED;
-        assert!(checks(&o, &rates, &names).iter().any(|c| c.value.contains("imu-driver stalled")));
+        assert!(checks(&o, &rates, &names, Some(&start)).iter().any(|c| c.value.contains("imu-driver stalled")));
+        // Away from the task's start: 40 cm, or turned 30°.
+        let mut o = seen();
+        o.estimate.as_mut().unwrap().position_w_m = [0.4, 0.0, 0.3];
+        assert_eq!(fails(o), ["task feasible"]);
+        let mut o = seen();
+        let h = 15f64.to_radians();
+        o.estimate.as_mut().unwrap().q_wb = [h.cos(), 0.0, 0.0, h.sin()];
+        assert_eq!(fails(o), ["task feasible"], "30° off the start's heading");
         let mut o = seen();
         o.health = None;
         assert!(fails(o).contains(&"services".to_string()), "no health at all fails");

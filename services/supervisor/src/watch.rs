@@ -64,11 +64,13 @@ pub struct OperatorConfig {
     pub takeoff_end_s: f64,
     /// The landing route's duration from a task's time (s).
     pub landing_time: crate::operator::LandingTime,
+    /// Where the task starts (the arming gate's "task feasible").
+    pub task_start: Option<crate::preflight::TaskStart>,
 }
 
 impl Default for OperatorConfig {
     fn default() -> Self {
-        Self { operated: false, lost_after_ns: 0, takeoff_end_s: 0.0, landing_time: Box::new(|_| 10.0) }
+        Self { operated: false, lost_after_ns: 0, takeoff_end_s: 0.0, landing_time: Box::new(|_| 10.0), task_start: None }
     }
 }
 
@@ -835,7 +837,7 @@ pub fn supervise(
         (true, true) => OperatorCore::adopted(oc.lost_after_ns, oc.takeoff_end_s, oc.landing_time, now),
         (operated, _) => OperatorCore::with_landing(operated, oc.lost_after_ns, oc.takeoff_end_s, oc.landing_time, now),
     };
-    let gate = Gate::new(now, m.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect(), m.service.iter().map(|s| s.name.clone()).collect());
+    let gate = Gate::new(now, m.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect(), m.service.iter().map(|s| s.name.clone()).collect(), oc.task_start);
     let mut w = SetWatch {
         m,
         health: Health::new(m),

@@ -52,8 +52,21 @@ pub fn preflight(o: &PreflightOptions) -> Result<bool> {
     let m = omav_kit::manifest::load(&o.manifest)?;
     let rates: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.rate_hz)).collect();
     let names: Vec<String> = m.manifest.service.iter().map(|s| s.name.clone()).collect();
+    // The task the set flies: its scenario, from its processes' command lines (a relative
+    // path is the process's: read from its working directory). Only an operated set arms by
+    // the operator's word; one that flies on its own left its start at once.
+    let procs = omav_supervisor::watch::find_services(Some(&ns)).unwrap_or_default();
+    let operated = procs.iter().any(|f| f.args.iter().any(|a| a == "--operator"));
+    let scenario = procs.iter().filter(|_| operated).find_map(|f| {
+        let p = PathBuf::from(&f.args.windows(2).find(|w| w[0] == "--scenario")?[1]);
+        Some(if p.is_relative() { std::fs::read_link(format!("/proc/{}/cwd", f.pid)).ok()?.join(p) } else { p })
+    });
+    let start = match &scenario {
+        Some(path) => omav_experiment::resolve(path).ok().as_ref().and_then(omav_supervisor::preflight::TaskStart::of),
+        None => None,
+    };
     let seen = observe(&ns, o.duration_s)?;
-    let cs = checks(&seen, &rates, &names);
+    let cs = checks(&seen, &rates, &names, start.as_ref());
     let ready = cs.iter().all(|c| c.pass != Some(false));
     if o.json {
         let v = serde_json::json!({

@@ -473,6 +473,7 @@ fn up_realtime(
         lost_after_ns: (o.operator_lost_ms * 1e6) as u64,
         takeoff_end_s: omav_flight::takeoff_end_s(res),
         landing_time: Box::new(move |task_s| omav_flight::trajectory::LandingRoute::plan(&route_res, task_s).map_or(0.0, |r| r.duration_s)),
+        task_start: omav_supervisor::preflight::TaskStart::of(res),
     };
     if args.operator {
         eprintln!("omav up: flown by the operator: `omav ctl --namespace {} status|arm|takeoff|start|pause|resume|abort|land`", args.namespace);

@@ -511,6 +511,11 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
     assert!(refused.unwrap().contains("mocap-driver stalled"), "every failing check is named");
     assert_eq!(omav(&["fault", "cont", "mocap-driver", "--namespace", &ns]).code, 0);
     wait_until("arm accepted once the checks pass", Duration::from_secs(30), || ctl("arm").0 == 0);
+    // The vehicle stands on the task's start: the task is feasible from where it is.
+    let o = omav(&["preflight", "--namespace", &ns, "--duration", "1", "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", o.stderr));
+    let feasible = v["checks"].as_array().unwrap().iter().find(|c| c["check"] == "task feasible").cloned().unwrap();
+    assert_eq!(feasible["pass"], true, "{feasible}");
     assert_eq!(ctl("status").1["phase"], "ARMED");
     let (code, v) = ctl("abort");
     assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "abort on the ground disarms: {v}");
