@@ -104,6 +104,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let (p, wake) = open(args, me)?;
     let mut core = BridgeCore::new(res);
     core.operator = omav_kit::initial_operator_phase(args);
+    let mut phase_known = !(args.operator && args.restart > 0);
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
     let mut line = None;
@@ -141,7 +142,16 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         drain(&mut s_mode, |m| {
             dog.on_mode(m.reason);
             core.operator = m.operator;
+            phase_known = true;
         })?;
+        if !phase_known {
+            // Restarted in an operated set: on the ground (DISARMED) a frame would spin the
+            // rotors, in the air none makes the flight controller hold (its offboard-loss
+            // timeout, as for the bridge's death): nothing is sent until the next system/mode
+            // says which (≤ 100 ms).
+            while s_cw.receive()?.is_some() {}
+            return Ok(true);
+        }
         let now = monotonic_ns();
         sink.housekeeping(&mut io, now);
         let mut got = false;

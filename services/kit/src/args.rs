@@ -98,8 +98,9 @@ impl ServiceArgs {
 
 /// The operator's phase a service assumes before the supervisor's first `system/mode`: an
 /// operated set's first start waits on the ground (DISARMED); a restart takes the phase from
-/// the next `system/mode` and, until it comes, acts as without an operator (a restarted
-/// bridge in the air must not stop the rotors for want of a message).
+/// the next `system/mode` and, until it comes, acts as without an operator (the controller),
+/// waits (the trajectory) or sends nothing (the bridge: neither spin rotors on the ground nor
+/// stop them in the air for want of a message).
 pub fn initial_operator_phase(args: &ServiceArgs) -> u8 {
     if args.operator && args.restart == 0 {
         omav_messages::operator::DISARMED

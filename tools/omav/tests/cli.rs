@@ -521,12 +521,34 @@ fn omav_ctl_gates_arming_on_the_preflight_checks_and_refuses_commands_out_of_ord
     assert_eq!((code, v["phase"].as_str()), (0, Some("DISARMED")), "abort on the ground disarms: {v}");
     let o = omav(&["ctl", "bogus", "--namespace", &ns]);
     assert!(o.code != 0 && o.stderr.contains("unknown command"), "{}", o.stderr);
+    // The bridge killed on the ground, disarmed: its successor sends nothing until the next
+    // system/mode says DISARMED, then keeps the rotors stopped.
+    let killed_ns = omav_runtime::monotonic_ns();
+    assert_eq!(omav(&["fault", "kill", "actuator-bridge", "--namespace", &ns]).code, 0);
     let o = up.wait_with_output().unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stderr)));
+    let failed: Vec<&str> = v["failures"].as_array().unwrap().iter().map(|f| f["service"].as_str().unwrap()).collect();
+    assert_eq!((o.status.success(), failed), (false, vec!["actuator-bridge"]), "the kill is the run's one failure: {}", String::from_utf8_lossy(&o.stderr));
+    let restarts: u64 = v["health"].as_array().unwrap().iter().filter(|h| h["service"] == "actuator-bridge").map(|h| h["restarts"].as_u64().unwrap()).sum();
+    assert_eq!(restarts, 1, "{v}");
     let phases: Vec<(String, String)> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| (p["from"].as_str().unwrap().into(), p["to"].as_str().unwrap().into())).collect();
     assert_eq!(phases, [("DISARMED".to_string(), "ARMED".to_string()), ("ARMED".into(), "DISARMED".into())], "{v}");
     assert_eq!(v["collisions"], 0, "{v}");
+    use omav_messages::RosType;
+    let bytes = std::fs::read(v["mcap"].as_str().unwrap()).unwrap();
+    let (mut after, mut armed) = (0, 0);
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let Ok(m) = m else { break };
+        if m.channel.topic.trim_start_matches('/') == omav_messages::topics::HW_ACTUATORS.name {
+            let a = omav_messages::HwActuators::decode_cdr(&m.data).unwrap();
+            if a.header.publish_ns > killed_ns {
+                after += 1;
+                armed += (a.armed != 0 || a.rotor_speed_radps.iter().any(|w| *w > 0.0)) as u32;
+            }
+        }
+    }
+    assert!(after > 100, "the successor sends again: {after} frames");
+    assert_eq!(armed, 0, "no frame after the kill arms or spins a rotor");
 }
 
 /// An operated flight of l_slide's task (`omav up --operator`, `omav ctl`): armed once the
