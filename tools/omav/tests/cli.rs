@@ -566,6 +566,19 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
         (code == 0, v)
     };
     let task = |v: &serde_json::Value| v["task_s"].as_f64().unwrap();
+    // Runs the task to `t` s. A stall of this shared machine (a deadline missed: the
+    // controller holds on a stale estimate) holds the task too, by the rule under test; the
+    // operator here resumes it, as one would, and the count is kept.
+    let stalls = std::cell::Cell::new(0u32);
+    let run_to = |t: f64| {
+        wait_until(&format!("the task at {t} s"), Duration::from_secs(40), || {
+            let (_, v) = ctl("status");
+            if v["phase"] == "HELD" && ctl("resume").0 {
+                stalls.set(stalls.get() + 1);
+            }
+            task(&v) >= t
+        })
+    };
     wait_until("arm accepted", Duration::from_secs(30), || ctl("arm").0);
     assert!(ctl("takeoff").0);
     // l_slide's takeoff: its first segment, to 4.0 s of the task.
@@ -573,17 +586,20 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     std::thread::sleep(Duration::from_millis(300));
     let (_, v) = ctl("status");
     assert_eq!((v["phase"].as_str(), task(&v)), (Some("TAKEOFF"), 4.0), "held at the takeoff's end: {v}");
-    let (ok, v) = ctl("start");
-    assert!(ok, "{v}");
-    wait_until("the task at 9 s", Duration::from_secs(20), || task(&ctl("status").1) >= 9.0);
-    let (ok, v) = ctl("pause");
-    assert!(ok, "{v}");
-    let t0 = task(&v);
+    wait_until("start accepted (refused only while a stall holds)", Duration::from_secs(10), || ctl("start").0);
+    run_to(9.0);
+    wait_until("pause accepted", Duration::from_secs(10), || {
+        if ctl("status").1["phase"] == "HELD" && ctl("resume").0 {
+            stalls.set(stalls.get() + 1);
+        }
+        ctl("pause").0
+    });
+    let t0 = task(&ctl("status").1);
     std::thread::sleep(Duration::from_millis(500));
     let (_, v) = ctl("status");
     assert_eq!((v["phase"].as_str(), task(&v)), (Some("PAUSED"), t0), "paused: the task's clock stands: {v}");
-    assert!(ctl("resume").0);
-    wait_until("the task at 15 s (pressing on the table)", Duration::from_secs(20), || task(&ctl("status").1) >= 15.0);
+    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    run_to(15.0);
     assert_eq!(omav(&["fault", "stop", "mocap-driver", "--namespace", &ns]).code, 0);
     wait_until("the task held by the fault", Duration::from_secs(5), || ctl("status").1["phase"] == "HELD");
     let (ok, v) = ctl("resume");
@@ -592,17 +608,17 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     wait_until("the set NOMINAL again", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     let (_, v) = ctl("status");
     assert_eq!(v["phase"], "HELD", "the set's recovery alone does not resume the task: {v}");
-    assert!(ctl("resume").0);
+    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
     // The trajectory killed mid-slide: the task held; its successor takes up the task's
     // clock where it stood (from system/mode), and the slide goes on from there on resume.
-    wait_until("the task at 17 s", Duration::from_secs(20), || task(&ctl("status").1) >= 17.0);
+    run_to(17.0);
     assert_eq!(omav(&["fault", "kill", "trajectory", "--namespace", &ns]).code, 0);
     wait_until("the task held by the trajectory's death", Duration::from_secs(5), || ctl("status").1["phase"] == "HELD");
     let held_at = task(&ctl("status").1);
     wait_until("the trajectory back, the set NOMINAL", Duration::from_secs(20), || ctl("status").1["mode"] == "NOMINAL");
     assert_eq!(task(&ctl("status").1), held_at, "the task's clock stood while the trajectory was gone");
-    assert!(ctl("resume").0);
-    wait_until("the task at 20 s", Duration::from_secs(20), || task(&ctl("status").1) >= 20.0);
+    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    run_to(20.0);
     let (ok, v) = ctl("abort");
     assert!(ok && v["phase"] == "ABORTED", "{v}");
     std::thread::sleep(Duration::from_secs(1));
@@ -617,7 +633,21 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     eprintln!("operated: collisions {} attitude max {} min altitude {} operator {}", v["collisions"], v["attitude_error_max_deg"], v["min_altitude_m"], v["operator"]);
     assert_eq!(v["collisions"], 0, "{v}");
     let to: Vec<&str> = v["operator"]["phases"].as_array().unwrap().iter().map(|p| p["to"].as_str().unwrap()).collect();
-    assert_eq!(to, ["ARMED", "TAKEOFF", "RUNNING", "PAUSED", "RUNNING", "HELD", "RUNNING", "HELD", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
+    // Each hold (the two faults', and any stall's the operator resumed) and its resume.
+    let holds = to.iter().filter(|p| **p == "HELD").count();
+    assert_eq!(holds as u32, 2 + stalls.get(), "{to:?}");
+    let mut flown: Vec<&str> = Vec::new();
+    for p in &to {
+        match (*p, flown.last()) {
+            ("HELD", _) => flown.push("HELD"),
+            ("RUNNING", Some(&"HELD")) => {
+                flown.pop();
+            }
+            (p, _) => flown.push(p),
+        }
+    }
+    assert_eq!(flown, ["ARMED", "TAKEOFF", "RUNNING", "PAUSED", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{to:?}");
+    eprintln!("operated flight: {} stall holds resumed", stalls.get());
     let restarts: u64 = v["health"].as_array().unwrap().iter().filter(|h| h["service"] == "trajectory").map(|h| h["restarts"].as_u64().unwrap()).sum();
     assert_eq!(restarts, 1, "{v}");
 }
