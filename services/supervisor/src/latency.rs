@@ -21,17 +21,14 @@ pub struct LatencyReport {
     pub duration_s: f64,
 }
 
-/// The namespaces of the process sets running now (from iceoryx2's service list).
+/// The namespaces of the process sets running now (from their services' processes).
 pub fn running_sets() -> Result<Vec<String>, ServiceError> {
+    // From the services' processes, whatever the namespace (`omav up` names its sets up<PID>
+    // by default, the vehicle's unit `omav`): their command lines carry it.
     let mut out: Vec<String> = Vec::new();
-    for s in omav_runtime::live_services("")? {
-        // omav/<namespace>/<topic...>
-        let mut parts = s.splitn(3, '/');
-        let (_, ns) = (parts.next(), parts.next());
-        if let Some(ns) = ns.filter(|n| n.starts_with("up")) {
-            if !out.iter().any(|o| o == ns) {
-                out.push(ns.to_string());
-            }
+    for f in omav_kit::procs::find_services(None).map_err(|e| ServiceError::Peer(format!("cannot read /proc: {e}")))? {
+        if !out.contains(&f.namespace) {
+            out.push(f.namespace);
         }
     }
     Ok(out)
