@@ -168,7 +168,7 @@ impl OperatorCore {
             return no("this set flies its task on its own (start it with `omav up --operator` to fly it by command)".into());
         }
         match cmd {
-            CMD_STATUS => Answer { accepted: true, text: format!("{here}, mode {}{}", mode_name(set_mode), lost_text(reason)) },
+            CMD_STATUS => Answer { accepted: true, text: format!("{here}, mode {}{}", mode::name(set_mode), lost_text(reason)) },
             CMD_ARM => match p {
                 DISARMED if failing.is_empty() => ok(self, ARMED, "armed: preflight passed".into()),
                 DISARMED => no(format!("not ready to arm: {}", failing.join("; "))),
@@ -181,7 +181,7 @@ impl OperatorCore {
             },
             CMD_START => match p {
                 TAKEOFF if !set.holding => ok(self, RUNNING, "task started".into()),
-                TAKEOFF => no(format!("the set is {}{}: not starting the task", mode_name(set_mode), lost_text(reason))),
+                TAKEOFF => no(format!("the set is {}{}: not starting the task", mode::name(set_mode), lost_text(reason))),
                 DISARMED | ARMED => no("take off first".into()),
                 _ => no(format!("the task has started ({here}): resume goes on after a pause")),
             },
@@ -191,7 +191,7 @@ impl OperatorCore {
             },
             CMD_RESUME => match p {
                 PAUSED | HELD if !set.holding => ok(self, RUNNING, "resumed".into()),
-                PAUSED | HELD => no(format!("the set is {}{}: not resuming", mode_name(set_mode), lost_text(reason))),
+                PAUSED | HELD => no(format!("the set is {}{}: not resuming", mode::name(set_mode), lost_text(reason))),
                 _ => no(format!("nothing to resume ({here})")),
             },
             CMD_ABORT => match p {
@@ -234,10 +234,6 @@ impl OperatorCore {
             self.go(ABORTED, now_ns, None);
         }
     }
-}
-
-fn mode_name(m: u8) -> &'static str {
-    ["NOMINAL", "DEGRADED", "FAILSAFE"].get(m as usize).copied().unwrap_or("?")
 }
 
 /// " (lost FT, MOCAP)", or nothing.

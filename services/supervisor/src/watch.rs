@@ -690,7 +690,7 @@ impl SetWatch<'_> {
         }
         if (md, reason) != (self.published.0, self.published.1) {
             self.timeline.modes.push((now, md, reason));
-            let name = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(md as usize).copied().unwrap_or("?");
+            let name = mode::name(md);
             tracing::warn!(mode = name, lost = reason, "system mode {name}");
         }
         self.published = (md, reason, phase);
@@ -698,10 +698,14 @@ impl SetWatch<'_> {
         self.seq += 1;
         let header = Header { seq: self.seq, stamp_ns: now, origin_ns: now, publish_ns: now };
         o_mode.send(SystemMode { header, mode: md, reason, operator: phase, task_s: self.op.task_s(now), phase_s: self.op.phase_s(now) })?;
-        o_health.send(self.health.message(self.seq, now))
+        let h = self.health.message(self.seq, now);
+        // The arming gate's window takes the health as published (at each change, ≥ 10 Hz).
+        self.gate.window().health(&h);
+        o_health.send(h)
     }
 
-    /// Feeds the arming gate: the sensor topics' new samples, the estimate, the health.
+    /// Feeds the arming gate: the sensor topics' new samples and the estimate (the health in
+    /// [`Self::publish`]).
     fn feed_gate(&mut self, now: u64, watched: &Polled, s_est: &mut TypedSubscriber<EstimateState>) -> Result<(), omav_runtime::RuntimeError> {
         for (i, tap) in self.sensor_taps.iter().enumerate() {
             if let Some(j) = tap {
@@ -712,8 +716,6 @@ impl SetWatch<'_> {
         }
         let gate = &mut self.gate;
         omav_kit::drain(s_est, |e| gate.window().estimate(&e))?;
-        let h = self.health.message(self.seq, now);
-        self.gate.window().health(&h);
         self.gate.tick(now);
         Ok(())
     }

@@ -456,6 +456,11 @@ pub mod mode {
     pub const DEGRADED: u8 = 1;
     /// A flight-critical part lost: the failsafe of docs/safety.md is in effect.
     pub const FAILSAFE: u8 = 2;
+
+    /// The mode's name ("?" for a code that is none).
+    pub fn name(m: u8) -> &'static str {
+        ["NOMINAL", "DEGRADED", "FAILSAFE"].get(m as usize).copied().unwrap_or("?")
+    }
 }
 
 /// `system/health.state` values, per service.

@@ -29,7 +29,7 @@ pub fn ctl(command: &str, namespace: Option<&str>, timeout_s: f64, json: bool) -
         std::thread::sleep(POLL);
     };
     let accepted = reply.accepted == 1;
-    let mode = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(reply.mode as usize).copied().unwrap_or("?");
+    let mode = omav_messages::mode::name(reply.mode);
     if json {
         let v = serde_json::json!({
             "namespace": ns,

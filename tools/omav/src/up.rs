@@ -461,7 +461,7 @@ fn up_realtime(
             shown = Instant::now();
             if let Ok(l) = live.lock() {
                 let phase = ["free", "approach", "contact", "slide", "retract"].get(l.phase as usize).copied().unwrap_or("?");
-                let mode = ["NOMINAL", "DEGRADED", "FAILSAFE"].get(h.mode() as usize).copied().unwrap_or("?");
+                let mode = omav_messages::mode::name(h.mode());
                 print!("\r  t {:7.2} s  phase {phase:<8}  force error {:+6.2} N  loop p99 {:5} us  mode {mode}   ", l.time_s, l.force_error_n, l.loop_p99_us);
                 let _ = std::io::Write::flush(&mut std::io::stdout());
             }
@@ -575,7 +575,7 @@ fn up_realtime(
         .modes
         .iter()
         .map(|(t, md, r)| {
-            let name = ["NOMINAL", "DEGRADED", "FAILSAFE"][(*md as usize).min(2)];
+            let name = omav_messages::mode::name(*md);
             serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
         })
         .collect::<Vec<_>>()
@@ -598,7 +598,7 @@ fn up_realtime(
                 "from_s": u.from_s,
                 "to_s": u.to_s,
                 "detected_ms": detected.map(|d| d.0),
-                "detected_mode": detected.map(|d| ["NOMINAL", "DEGRADED", "FAILSAFE"][(d.1 as usize).min(2)]),
+                "detected_mode": detected.map(|d| omav_messages::mode::name(d.1)),
                 "detected_reason": detected.map(|d| d.2),
                 "recovered_ms": recovered,
             })
