@@ -19,7 +19,9 @@ use omav_runtime::LoopEnd;
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut core = EkfCore::new(res);
     let end = if args.lockstep { lockstep::run(res, args, &mut core)? } else { realtime::run(res, args, &mut core)? };
-    let rejected = core.est.ekf.as_ref().map(|e| e.stats.rejected()).unwrap_or(0) + core.est.stats.invalid + core.est.stats.overflow;
-    counters::write(args, Service::Ekf, &counters::Ekf { rejected })?;
+    let st = core.est.ekf.as_ref().map(|e| e.stats).unwrap_or_default();
+    let (invalid, overflow) = (core.est.stats.invalid, core.est.stats.overflow);
+    let rejected = st.rejected() + invalid + overflow;
+    counters::write(args, Service::Ekf, &counters::Ekf { rejected, gated: st.gated, too_old: st.too_old, non_finite: st.non_finite, invalid, overflow })?;
     Ok(end)
 }

@@ -52,8 +52,8 @@ pub enum Cycle {
     /// The link came up: OP reached, with the SubDevice's identity, its output rate (0x8011)
     /// and the tare written (N, N m).
     Op { vendor: u32, product: u32, serial: u32, rate_hz: i16, tare: [f32; 6] },
-    /// A cycle's TxPDO with its working counter.
-    Data { reading: Reading, wkc: u16 },
+    /// A cycle's TxPDO with its working counter, and when it came back (monotonic ns).
+    Data { reading: Reading, wkc: u16, at_ns: u64 },
     /// A cycle that found the SubDevice out of OP (its AL state): no valid process data.
     NotOp { al_state: u8 },
     /// The SubDevice stayed out of OP for [`LEFT_OP_CYCLES`]: it is being brought up again
@@ -293,7 +293,7 @@ async fn session(md: &MainDevice<'_>, out: &SyncSender<Cycle>, known_tare: Optio
                         let io = sd.io_raw();
                         let i = io.inputs();
                         if i.len() == TXPDO_BYTES {
-                            Cycle::Data { reading: Reading::decode(i.try_into().expect("77 bytes")), wkc: r.working_counter }
+                            Cycle::Data { reading: Reading::decode(i.try_into().expect("77 bytes")), wkc: r.working_counter, at_ns: omav_runtime::monotonic_ns() }
                         } else {
                             Cycle::Lost(None)
                         }

@@ -30,29 +30,43 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     }
     let cycles = &started.cycles;
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
-    let (mut book, mut now, mut rejections) = (CycleBook::default(), 0u64, driver::Rejections::new(Service::FtDriver));
+    let (mut book, mut rejections) = (CycleBook::default(), driver::Rejections::new(Service::FtDriver));
+    let mut stamper = omav_kit::clock::Stamper::new(args.source.restamps());
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_clock, |c| {
             ready.seen = true;
-            now = now.max(c.header.stamp_ns);
+            stamper.on_clock(&c);
         })?;
-        while let Ok(c) = cycles.try_recv() {
-            book.on_cycle(c);
-        }
-        let e = &book.c;
-        link_out.report(book.state(), e.cycles, e.sensor_errors, e.lost, e.wkc_errors)?;
-        if let Some(r) = book.take_for_tick(now) {
+        let mut feed = |r: &omav_wire::ethercat::Reading, stamp: u64, origin: u64| {
             let d = |v: &[f32; 3]| [v[0] as f64, v[1] as f64, v[2] as f64];
-            let origin = monotonic_ns();
             let hw = HwFt {
-                header: Header { seq: 0, stamp_ns: now, origin_ns: origin, publish_ns: origin },
+                header: Header { seq: 0, stamp_ns: stamp, origin_ns: origin, publish_ns: origin },
                 force_s_n: d(&r.force_n),
                 torque_s_nm: d(&r.torque_nm),
                 status: r.warnings_errors_fatals,
                 saturated: (r.force_torque_saturated != 0) as u8,
             };
-            driver::feed(&mut core, &mut out, &hw, now, Some(origin), &mut rejections)?;
+            driver::feed(&mut core, &mut out, &hw, stamp, Some(origin), &mut rejections)
+        };
+        while let Ok(c) = cycles.try_recv() {
+            book.on_cycle(c);
+            if args.source.restamps() {
+                // The vehicle: every good cycle, at the set's time it came back.
+                if let Some((r, at)) = book.take_cycle() {
+                    if let Some(stamp) = stamper.stamp(0, at) {
+                        feed(&r, stamp, at)?;
+                    }
+                }
+            }
+        }
+        let e = &book.c;
+        link_out.report(book.state(), e.cycles, e.sensor_errors, e.lost, e.wkc_errors)?;
+        // The simulator: one sample per tick, stamped with it (the plant's reading of it).
+        if !args.source.restamps() {
+            if let Some(r) = book.take_for_tick(stamper.now) {
+                feed(&r, stamper.now, monotonic_ns())?;
+            }
         }
         Ok(true)
     })?;
@@ -61,6 +75,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         Service::FtDriver,
         &counters::Driver {
             rejections: rejections.count,
+            unclocked: stamper.unclocked,
             ethercat: Some(counters::Ethercat {
                 foreign: started.foreign.load(std::sync::atomic::Ordering::Relaxed),
                 unmatched: started.unmatched.load(std::sync::atomic::Ordering::Relaxed),

@@ -10,7 +10,8 @@ use omav_wire::ethercat::Reading;
 #[derive(Debug, Clone, Default)]
 pub struct CycleBook {
     pub c: counters::Ethercat,
-    newest: Option<Reading>,
+    /// The newest valid reading and when it came (monotonic ns).
+    newest: Option<(Reading, u64)>,
     /// The stamp of the last tick a sample went out for.
     last_sent: u64,
     /// Lost cycles since the last one that answered: if the run ends with them, the
@@ -37,7 +38,7 @@ impl CycleBook {
                 self.bad_run = 0;
                 (self.c.vendor, self.c.product, self.c.serial, self.c.rate_hz, self.c.tare) = (vendor, product, serial, rate_hz, tare);
             }
-            Cycle::Data { reading, wkc } => {
+            Cycle::Data { reading, wkc, at_ns } => {
                 self.c.cycles += 1;
                 self.trailing_lost = 0;
                 self.bad_run = if wkc == EXPECTED_WKC { 0 } else { self.bad_run.saturating_add(1) };
@@ -46,7 +47,7 @@ impl CycleBook {
                 } else if reading.warnings_errors_fatals & VOID != 0 {
                     self.c.sensor_errors += 1;
                 } else {
-                    self.newest = Some(reading);
+                    self.newest = Some((reading, at_ns));
                 }
             }
             Cycle::NotOp { al_state } => {
@@ -107,12 +108,23 @@ impl CycleBook {
         if now_ns <= self.last_sent {
             return None;
         }
-        let r = self.newest.take()?;
+        let (r, _) = self.newest.take()?;
         self.last_sent = now_ns;
         if r.force_torque_saturated != 0 {
             self.c.saturated += 1;
         }
         Some(r)
+    }
+
+    /// On the vehicle, one sample per good cycle, with the time it came: the sensor's rate,
+    /// not the set's clock's (two 1 kHz clocks that are not locked beat, and a sample per
+    /// tick loses the cycles that fall between two ticks: 15 % on the rig).
+    pub fn take_cycle(&mut self) -> Option<(Reading, u64)> {
+        let (r, at) = self.newest.take()?;
+        if r.force_torque_saturated != 0 {
+            self.c.saturated += 1;
+        }
+        Some((r, at))
     }
 }
 
@@ -121,7 +133,7 @@ mod tests {
     use super::*;
 
     fn data(f: f32, wkc: u16, err: u32) -> Cycle {
-        Cycle::Data { reading: Reading { force_n: [0.0, 0.0, f], warnings_errors_fatals: err, ..Default::default() }, wkc }
+        Cycle::Data { reading: Reading { force_n: [0.0, 0.0, f], warnings_errors_fatals: err, ..Default::default() }, wkc, at_ns: 0 }
     }
 
     #[test]

@@ -26,7 +26,7 @@ struct Shell {
     ready: Ready,
     link_out: LinkOut,
     rejections: driver::Rejections,
-    now: u64,
+    stamper: omav_kit::clock::Stamper,
     fc_mode: u8,
     /// COMMAND_ACKs from the flight controller: accepted, refused.
     fc_acks: (u64, u64),
@@ -36,10 +36,10 @@ impl Shell {
     /// The clock and readiness, at every wake-up.
     fn tick(&mut self) -> Result<(), RuntimeError> {
         self.ready.poke(&mut self.acks)?;
-        let (ready, now) = (&mut self.ready, &mut self.now);
+        let (ready, stamper) = (&mut self.ready, &mut self.stamper);
         drain(&mut self.s_clock, |c| {
             ready.seen = true;
-            *now = (*now).max(c.header.stamp_ns);
+            stamper.on_clock(&c);
         })
     }
 
@@ -58,7 +58,9 @@ impl Shell {
         } else if let Some(mut hw) = mav::imu_from_mavlink(m, self.fc_mode) {
             // The sample entered the stack when this driver received it.
             hw.header.origin_ns = monotonic_ns();
-            driver::feed(&mut self.core, &mut self.out, &hw, self.now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut self.rejections)?;
+            if let Some(stamp) = self.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
+                driver::feed(&mut self.core, &mut self.out, &hw, stamp, Some(hw.header.origin_ns), &mut self.rejections)?;
+            }
         }
         Ok(())
     }
@@ -81,7 +83,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         ready: Ready::default(),
         link_out: LinkOut::new(&p, link::MAVLINK_FC, me)?,
         rejections: driver::Rejections::new(Service::ImuDriver),
-        now: 0,
+        stamper: omav_kit::clock::Stamper::new(args.source.restamps()),
         fc_mode: fc::OFFBOARD,
         fc_acks: (0, 0),
     };
@@ -111,7 +113,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut mavlink = ep.counters();
     mavlink.serial = serial;
     (mavlink.acks_accepted, mavlink.acks_refused) = sh.fc_acks;
-    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, mavlink: Some(mavlink), ..Default::default() })?;
+    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, unclocked: sh.stamper.unclocked, mavlink: Some(mavlink), ..Default::default() })?;
     Ok(end)
 }
 

@@ -11,6 +11,10 @@ pub enum SourceKind {
     /// The plant speaks the wire protocols: MAVLink to the IMU driver and the bridge, NatNet
     /// to the mocap driver, EtherCAT to the FT driver.
     SimWire,
+    /// The vehicle: the drivers talk to the real devices named by `--device`, no plant runs,
+    /// and the set's clock is the clock service's (a device's own time stamps nothing: each
+    /// sample is stamped with the set's time at its receipt).
+    Hardware,
 }
 
 impl SourceKind {
@@ -18,6 +22,7 @@ impl SourceKind {
         match s {
             "sim" => Ok(SourceKind::Sim),
             "sim-wire" => Ok(SourceKind::SimWire),
+            "hardware" => Ok(SourceKind::Hardware),
             other => Err(ServiceError::UnknownSource(other.to_string())),
         }
     }
@@ -26,12 +31,20 @@ impl SourceKind {
         match self {
             SourceKind::Sim => "sim",
             SourceKind::SimWire => "sim-wire",
+            SourceKind::Hardware => "hardware",
         }
     }
 
     /// Is this run on the wire protocols?
     pub const fn wired(self) -> bool {
-        matches!(self, SourceKind::SimWire)
+        matches!(self, SourceKind::SimWire | SourceKind::Hardware)
+    }
+
+    /// Do the devices' own clocks stand apart from the set's? On the vehicle they do: a
+    /// driver stamps each sample with the set's time at its receipt
+    /// ([`crate::clock::SetTime`]); the simulator's devices count on the plant's clock.
+    pub const fn restamps(self) -> bool {
+        matches!(self, SourceKind::Hardware)
     }
 }
 
@@ -73,6 +86,10 @@ pub struct ServiceArgs {
     /// The set is flown by the operator's commands (`omav up --operator`, the vehicle): the
     /// flight chain waits for `system/mode.operator` to arm, take off and start.
     pub operator: bool,
+    /// The plant as the rig of a vehicle's set (`omav hil`): it plays the devices alone, on
+    /// the addresses its `--device`s name, waiting for no set's readiness (the set is another
+    /// run, in another namespace, perhaps another network namespace).
+    pub rig: bool,
 }
 
 impl ServiceArgs {

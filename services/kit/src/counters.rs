@@ -165,6 +165,79 @@ pub struct Plant {
     pub rig_faults: Vec<RigFaultDone>,
     /// Noise bytes the rig wrote onto the flight controller's line.
     pub noise_bytes: u64,
+    /// The truth's summary: what the rig (`omav hil`), which sees no topic of the set's,
+    /// reports of the flight.
+    pub truth: TruthSummary,
+}
+
+/// The flight as the plant's truth saw it, over the run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct TruthSummary {
+    /// The body's highest and last position (world, m).
+    pub max_height_m: f64,
+    pub final_position_w_m: [f64; 3],
+    /// The largest tilt of the body from level (deg).
+    pub max_tilt_deg: f64,
+    /// Time the tool was in contact (s), and how many contacts began.
+    pub contact_s: f64,
+    pub contacts: u32,
+    /// The contact force's magnitude more than [`STEADY_CONTACT_S`] into each contact: its
+    /// mean and spread (N), over `steady_contact_s` of samples.
+    pub steady_contact_s: f64,
+    pub steady_force_mean_n: f64,
+    pub steady_force_std_n: f64,
+}
+
+/// How long into a contact its force counts as steady (s), for [`TruthSummary`].
+pub const STEADY_CONTACT_S: f64 = 0.5;
+
+/// Sums a run's truth into a [`TruthSummary`], sample by sample.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TruthTally {
+    s: TruthSummary,
+    in_contact_for_s: f64,
+    n: f64,
+    sum: f64,
+    sum_sq: f64,
+}
+
+impl TruthTally {
+    /// One truth sample, `dt_s` after the last.
+    pub fn add(&mut self, t: &omav_messages::SimTruth, dt_s: f64) {
+        let s = &mut self.s;
+        s.max_height_m = s.max_height_m.max(t.position_w_m[2]);
+        s.final_position_w_m = t.position_w_m;
+        // The body's z axis against the world's: R[2][2] = 1 - 2(x² + y²), q = [w, x, y, z].
+        let [_, x, y, _] = t.q_wb;
+        let c = (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0);
+        s.max_tilt_deg = s.max_tilt_deg.max(c.acos().to_degrees());
+        if t.in_contact == 0 {
+            self.in_contact_for_s = 0.0;
+            return;
+        }
+        if self.in_contact_for_s == 0.0 {
+            s.contacts += 1;
+        }
+        self.in_contact_for_s += dt_s;
+        s.contact_s += dt_s;
+        if self.in_contact_for_s > STEADY_CONTACT_S {
+            let f = t.contact_force_b_n;
+            let m = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+            self.n += 1.0;
+            self.sum += m;
+            self.sum_sq += m * m;
+            s.steady_contact_s += dt_s;
+        }
+    }
+
+    pub fn summary(&self) -> TruthSummary {
+        let mut s = self.s;
+        if self.n > 0.0 {
+            s.steady_force_mean_n = self.sum / self.n;
+            s.steady_force_std_n = (self.sum_sq / self.n - s.steady_force_mean_n.powi(2)).max(0.0).sqrt();
+        }
+        s
+    }
 }
 
 /// One fault the rig did.
@@ -244,6 +317,9 @@ pub struct Ethercat {
 pub struct Driver {
     /// Frames the driver core refused (invalid, sensor fault, stale).
     pub rejections: u64,
+    /// On the vehicle: samples that came before the set's first clock tick (no time in the
+    /// set to stamp them with: dropped, counted).
+    pub unclocked: u64,
     /// Lockstep: the last tick handled.
     pub last_tick: Option<u64>,
     pub mavlink: Option<Mavlink>,
@@ -251,11 +327,29 @@ pub struct Driver {
     pub ethercat: Option<Ethercat>,
 }
 
+/// `clock` (the vehicle's set).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Clock {
+    /// Ticks published (from the epoch: a restart goes on from there).
+    pub ticks: u64,
+    /// Ticks that left more than a period late.
+    pub late_ticks: u64,
+    /// The set's epoch (monotonic ns of tick 0).
+    pub epoch_ns: u64,
+}
+
 /// `ekf`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct Ekf {
     /// Measurements rejected: gated, too old, non-finite, invalid, overflow.
     pub rejected: u64,
+    /// The same, by why: the innovation gate, a stamp older than the history, a non-finite
+    /// value, a message that failed validation, the pending queue full.
+    pub gated: u64,
+    pub too_old: u64,
+    pub non_finite: u64,
+    pub invalid: u64,
+    pub overflow: u64,
 }
 
 /// `actuator-bridge`.
@@ -269,6 +363,29 @@ pub struct Bridge {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_truths_tally_counts_contacts_and_their_steady_force_only() {
+        let mut tally = TruthTally::default();
+        let level = omav_messages::SimTruth { q_wb: omav_messages::Q_IDENTITY, position_w_m: [0.0, 0.0, 1.0], ..Default::default() };
+        let dt = 0.01;
+        for k in 0..300 {
+            // A contact from 1 s to 2 s: 2 N for its first 0.5 s, then 3 N.
+            let touching = (100..200).contains(&k);
+            let f = if k < 150 { 2.0 } else { 3.0 };
+            tally.add(&omav_messages::SimTruth { in_contact: touching as u8, contact_force_b_n: [0.0, 0.0, if touching { f } else { 0.0 }], ..level }, dt);
+        }
+        // 20° about x: the body's z is 20° from the world's.
+        let (s, c) = (10f64.to_radians().sin(), 10f64.to_radians().cos());
+        tally.add(&omav_messages::SimTruth { q_wb: [c, s, 0.0, 0.0], position_w_m: [0.5, 0.0, 1.5], ..level }, dt);
+        let t = tally.summary();
+        assert_eq!(t.contacts, 1);
+        assert!((t.contact_s - 1.0).abs() < 1e-9);
+        assert!((t.steady_force_mean_n - 3.0).abs() < 1e-9, "only the steady part: {}", t.steady_force_mean_n);
+        assert!(t.steady_force_std_n < 1e-6);
+        assert!((t.max_tilt_deg - 20.0).abs() < 1e-6, "{}", t.max_tilt_deg);
+        assert_eq!((t.max_height_m, t.final_position_w_m), (1.5, [0.5, 0.0, 1.5]));
+    }
+
     fn args(dir: &Path) -> ServiceArgs {
         ServiceArgs {
             scenario: PathBuf::new(),
@@ -281,6 +398,7 @@ mod tests {
             wait: omav_runtime::WaitStrategy::Event,
             mavlink_key: None,
             operator: false,
+            rig: false,
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,

@@ -27,7 +27,7 @@ pub enum ServiceError {
     /// A topic name no message type has (`omav topics` lists them).
     #[error("no topic named `{0}`")]
     UnknownTopic(String),
-    #[error("no source `{0}` (there are: sim, sim-wire)")]
+    #[error("no source `{0}` (there are: sim, sim-wire, hardware)")]
     UnknownSource(String),
     /// A wire protocol's link could not be set up or used: what was tried, and why not.
     #[error("wire: {what}: {source}")]

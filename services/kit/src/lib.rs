@@ -10,6 +10,7 @@
 //! No iceoryx2 type is used outside this crate and `omav_runtime`.
 
 pub mod args;
+pub mod clock;
 pub mod counters;
 pub mod device;
 pub mod driver;

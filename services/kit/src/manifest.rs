@@ -27,8 +27,9 @@ pub struct Manifest {
 pub struct RunSection {
     /// Scenario run when `omav up` is given none (relative to the manifest).
     pub scenario: String,
-    /// The vehicle's hardware sources (documentation of intent until the drivers exist):
-    /// "sim" reads the plant's `hw/*` topics.
+    /// Where the drivers' frames come from: "sim" (the plant's `hw/*` topics), "sim-wire"
+    /// (the plant's emulated devices on the wire protocols) or "hardware" (the devices each
+    /// driver's `--device` names; no plant: the clock service keeps the set's time).
     pub source: String,
     /// MAVLink 2 message signing: a key file (64 hex digits, mode 0600; relative to the
     /// manifest) with which every MAVLink endpoint signs what it sends and without which
@@ -146,6 +147,21 @@ impl Check for Manifest {
                 }
             }
         }
+        // Who keeps the set's time: the plant in simulation, the clock service on the vehicle.
+        let source = crate::SourceKind::parse(&self.run.source).map_err(|e| KeyError { key: "run.source".into(), msg: e.to_string() })?;
+        let has = |n: crate::Service| self.service.iter().any(|s| s.name == n.name());
+        match (source, has(crate::Service::Plant), has(crate::Service::Clock)) {
+            (crate::SourceKind::Hardware, true, _) => {
+                return Err(KeyError { key: "run.source".into(), msg: "`hardware` is the vehicle's set: no plant runs in it (the plant is the rig's, `omav hil`)".into() })
+            }
+            (crate::SourceKind::Hardware, false, false) => {
+                return Err(KeyError { key: "run.source".into(), msg: "`hardware` needs the `clock` service: without the plant nothing else keeps the set's time".into() })
+            }
+            (crate::SourceKind::Sim | crate::SourceKind::SimWire, _, true) => {
+                return Err(KeyError { key: "run.source".into(), msg: format!("`{}`: the plant keeps the set's time; the `clock` service is the vehicle's (`hardware`)", self.run.source) })
+            }
+            _ => {}
+        }
         for (i, t) in self.topic.iter().enumerate() {
             let k = |key: &str| format!("topic[{i}].{key}");
             let Some(info) = omav_messages::topics::find(&t.name) else {
@@ -172,6 +188,61 @@ pub struct LoadedManifest {
     pub scenario: PathBuf,
     /// `run.mavlink_key`, relative to the manifest, read and checked.
     pub mavlink_key: Option<PathBuf>,
+}
+
+/// An overlay of a manifest (`omav up --overlay`): what one place changes of a set that is
+/// otherwise unchanged, the vehicle's manifest on the rig (`deploy/hil.toml`: the rig's tty
+/// and interfaces in place of the vehicle's devices). Per service, by name: its `args`, `cpu`
+/// or `priority`; nothing else (a set's topics, policies and deadlines are the manifest's).
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Overlay {
+    #[serde(default)]
+    pub service: std::collections::BTreeMap<String, ServiceOverlay>,
+}
+
+#[derive(Debug, Clone, Default, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServiceOverlay {
+    pub args: Option<Vec<String>>,
+    pub cpu: Option<usize>,
+    pub priority: Option<u8>,
+}
+
+impl Check for Overlay {
+    fn check(&self) -> Result<(), KeyError> {
+        for name in self.service.keys() {
+            if crate::Service::from_name(name).is_err() {
+                return Err(KeyError { key: format!("service.{name}"), msg: format!("no service `{name}` (there are: {})", crate::Service::names()) });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Reads a manifest and applies an overlay to it; the result is checked as a whole (an
+/// error from the overlay's change names the overlay's file and key).
+pub fn load_with(path: &Path, overlay: Option<&Path>) -> Result<LoadedManifest, ParamError> {
+    let mut m = load(path)?;
+    let Some(op) = overlay else { return Ok(m) };
+    let o: Overlay = load_toml(op)?;
+    let err = |key: String, msg: String| ParamError { file: op.to_path_buf(), key, kind: ParamErrorKind::OutOfRange(msg) };
+    for (name, so) in &o.service {
+        let Some(s) = m.manifest.service.iter_mut().find(|s| &s.name == name) else {
+            return Err(err(format!("service.{name}"), format!("{} has no service `{name}`", path.display())));
+        };
+        if let Some(a) = &so.args {
+            s.args = a.clone();
+        }
+        if so.cpu.is_some() {
+            s.cpu = so.cpu;
+        }
+        if let Some(p) = so.priority {
+            s.priority = p;
+        }
+    }
+    m.manifest.check().map_err(|k| err(k.key, format!("{} with this overlay: {}", path.display(), k.msg)))?;
+    Ok(m)
 }
 
 pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {

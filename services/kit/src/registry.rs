@@ -17,6 +17,8 @@ pub enum Service {
     Controller,
     ActuatorBridge,
     Recorder,
+    /// The vehicle's clock: `sim/clock` on CLOCK_MONOTONIC where no plant ticks.
+    Clock,
 }
 
 /// What docs/safety.md expects in effect once a service is lost: a safety state at the
@@ -46,6 +48,7 @@ pub enum ServiceId {
     Recorder = 9,
     /// The supervisor's figures (a thread of `omav up`, not a service).
     Collector = 10,
+    Clock = 11,
 }
 
 impl ServiceId {
@@ -84,8 +87,18 @@ const OTHER_CONSUMERS: [(&str, &[&str]); 2] =
 
 impl Service {
     /// Every service, in the order the manifests list them.
-    pub const ALL: [Service; 9] =
-        [Service::Plant, Service::FtDriver, Service::ImuDriver, Service::MocapDriver, Service::Ekf, Service::Trajectory, Service::Controller, Service::ActuatorBridge, Service::Recorder];
+    pub const ALL: [Service; 10] = [
+        Service::Plant,
+        Service::FtDriver,
+        Service::ImuDriver,
+        Service::MocapDriver,
+        Service::Ekf,
+        Service::Trajectory,
+        Service::Controller,
+        Service::ActuatorBridge,
+        Service::Recorder,
+        Service::Clock,
+    ];
 
     pub const fn name(self) -> &'static str {
         match self {
@@ -98,6 +111,7 @@ impl Service {
             Service::Controller => "controller",
             Service::ActuatorBridge => "actuator-bridge",
             Service::Recorder => "recorder",
+            Service::Clock => "clock",
         }
     }
 
@@ -123,6 +137,7 @@ impl Service {
             Service::Controller => ServiceId::Controller,
             Service::ActuatorBridge => ServiceId::Bridge,
             Service::Recorder => ServiceId::Recorder,
+            Service::Clock => ServiceId::Clock,
         }
     }
 
@@ -138,6 +153,7 @@ impl Service {
             Service::Controller => lost::CONTROL,
             Service::ActuatorBridge => lost::ACTUATORS,
             Service::Recorder => lost::RECORDER,
+            Service::Clock => lost::CLOCK,
         }
     }
 
@@ -145,7 +161,9 @@ impl Service {
     /// simulated world.
     pub const fn policy(self) -> Option<Expect> {
         match self {
-            Service::Ekf | Service::Trajectory | Service::FtDriver | Service::MocapDriver => Some(Expect::Safety(safety::HOLD)),
+            // Without the clock the estimator and the trajectory stop stepping: the hold of a
+            // lost estimate.
+            Service::Ekf | Service::Trajectory | Service::FtDriver | Service::MocapDriver | Service::Clock => Some(Expect::Safety(safety::HOLD)),
             Service::Controller => Some(Expect::Safety(safety::FC_HOLD)),
             Service::ActuatorBridge => Some(Expect::FcTakesOver),
             Service::ImuDriver | Service::Recorder => Some(Expect::Safety(safety::DEGRADED)),
@@ -165,6 +183,7 @@ impl Service {
             Service::Controller => &["sim/clock", "sim/truth", "arm/joint_state", "estimate/state", "reference/setpoint", "system/mode", "sim/ack"],
             Service::ActuatorBridge => &["control/wrench", "system/mode"],
             Service::Recorder => RECORDED,
+            Service::Clock => &[],
         }
     }
 }

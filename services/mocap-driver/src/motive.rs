@@ -30,7 +30,7 @@ struct Client {
     stats: nn::StreamStats,
     gate: PoseGate,
     rejections: driver::Rejections,
-    now: u64,
+    stamper: omav_kit::clock::Stamper,
     foreign: u64,
     send_errors: u64,
     /// The group the server says it multicasts to (its NAT_SERVERINFO).
@@ -43,10 +43,10 @@ impl Client {
     /// The clock, readiness, the link's report and a request that is due, at every wake-up.
     fn tick(&mut self, cmd: &UdpLink) -> Result<(), RuntimeError> {
         self.ready.poke(&mut self.acks)?;
-        let (ready, now) = (&mut self.ready, &mut self.now);
+        let (ready, stamper) = (&mut self.ready, &mut self.stamper);
         drain(&mut self.s_clock, |c| {
             ready.seen = true;
-            *now = (*now).max(c.header.stamp_ns);
+            stamper.on_clock(&c);
         })?;
         let st = self.stats;
         self.link_out.report(if self.session.body.is_some() { link::UP } else { link::CONNECTING }, st.frames, st.errors + st.stale + st.untracked + st.missing_body, st.frames_lost, 0)?;
@@ -97,7 +97,9 @@ impl Client {
                 let Some(id) = self.session.body else { return Ok(()) };
                 if let Some(mut hw) = self.stats.receive(d, id).filter(|hw| self.gate.admit(hw.frame_number, hw.position_w_m)) {
                     hw.header.origin_ns = monotonic_ns();
-                    driver::feed(&mut self.core, &mut self.out, &hw, self.now.max(hw.header.stamp_ns), Some(hw.header.origin_ns), &mut self.rejections)?;
+                    if let Some(stamp) = self.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
+                        driver::feed(&mut self.core, &mut self.out, &hw, stamp, Some(hw.header.origin_ns), &mut self.rejections)?;
+                    }
                 }
             }
             _ => self.stats.errors += 1,
@@ -128,7 +130,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         stats: nn::StreamStats::default(),
         gate: PoseGate::default(),
         rejections: driver::Rejections::new(Service::MocapDriver),
-        now: 0,
+        stamper: omav_kit::clock::Stamper::new(args.source.restamps()),
         foreign: 0,
         send_errors: 0,
         server_group: None,
@@ -186,6 +188,6 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         acquiring: c.gate.held,
         multicast: data.is_some(),
     };
-    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, natnet: Some(natnet), ..Default::default() })?;
+    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, unclocked: c.stamper.unclocked, natnet: Some(natnet), ..Default::default() })?;
     Ok(end)
 }

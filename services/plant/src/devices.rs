@@ -38,10 +38,19 @@ impl NatNetServer {
     /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
     /// With `multicast`, the frames go to its group out of its interface, at its port (0: the
     /// data socket's own port, unique to the run).
-    pub fn start(run_dir: &Path, multicast: Option<&omav_kit::device::Multicast>) -> Result<Self, ServiceError> {
+    /// `device`: the server's command address and multicast as the `--device natnet:` names
+    /// them. Port 0 (the simulator's): a free port on the loopback, written in the run
+    /// directory for the set's client; a port (the rig's, as Motive serves it): that address,
+    /// which the set's manifest names.
+    pub fn start(run_dir: &Path, device: Option<(SocketAddr, Option<&omav_kit::device::Multicast>)>) -> Result<Self, ServiceError> {
         let wire = |what: String| move |source| ServiceError::Wire { what, source };
+        let (server, multicast) = match device {
+            Some((s, m)) => (Some(s).filter(|s| s.port() != 0), m),
+            None => (None, None),
+        };
+        let host = server.map_or(std::net::IpAddr::from([127, 0, 0, 1]), |s| s.ip());
         let data = match multicast {
-            Some(m) if m.port != 0 => UdpLink::bind(SocketAddr::from(([127, 0, 0, 1], m.port))).map_err(wire(format!("the NatNet data socket on port {}", m.port)))?,
+            Some(m) if m.port != 0 => UdpLink::bind(SocketAddr::new(host, m.port)).map_err(wire(format!("the NatNet data socket on {host}:{}", m.port)))?,
             _ => bind_local()?,
         };
         let group = match multicast {
@@ -52,8 +61,12 @@ impl NatNetServer {
             }
             None => None,
         };
+        let cmd = match server {
+            Some(a) => UdpLink::bind(a).map_err(wire(format!("the NatNet command socket on {a}")))?,
+            None => bind_local()?,
+        };
         let s = Self {
-            cmd: bind_local()?,
+            cmd,
             data,
             group,
             paused: false,

@@ -4,8 +4,8 @@
 //! controller flies (now − the origin of the newest sample behind it).
 
 use crate::devices::{EthercatWire, NatNetServer};
-use crate::shell::TickClock;
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
+use omav_kit::clock::TickClock;
 use omav_kit::device::{DeviceSpec, RigAction, RigDevice, RigFault};
 use omav_kit::wire::{bind_local, publish_addr, try_addr, MavEndpoint, Peer, BRIDGE_MAVLINK, COMP_BRIDGE, COMP_FC, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK, SYSTEM_ID};
 use omav_kit::{counters, drain, open, tick_time, Out, Service, ServiceArgs, ServiceError, ServiceId, ACK_QOS, READY_TICK, TOPIC_QOS};
@@ -92,7 +92,7 @@ impl Wire {
                 (Some(l), None, w)
             }
         };
-        let natnet = NatNetServer::start(&args.run_dir, args.natnet_device().and_then(|(_, m)| m))?;
+        let natnet = NatNetServer::start(&args.run_dir, args.natnet_device())?;
         Ok((
             WireLinks { fc, fc_line, ecat_udp, ecat_raw },
             Self {
@@ -309,6 +309,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut hist = omav_runtime::Histogram::new();
     let mut clock = TickClock::new((1e9 / res.plant.integration.rate_hz).round() as u64);
     let mut arm_rejections = 0u64;
+    let mut tally = counters::TruthTally::default();
     let mut sp_last: Option<ReferenceSetpoint> = None;
     // The rig's unplugs, in order: the next one to begin, and the ones under way.
     let mut unplugs: Vec<(RigFault, bool)> = args.rig_faults.iter().map(|u| (*u, false)).collect();
@@ -336,7 +337,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                     ready |= 1u32.checked_shl(a.service as u32).unwrap_or(0)
                 }
             })?;
-            if ready & all_ready != all_ready {
+            if !args.rig && ready & all_ready != all_ready {
                 // The supervisor (its collector is one of the acks) died before the run began:
                 // nobody will start it, and the set would wait for ever. The plant ends; the
                 // others follow it (omav_kit's orphan rule).
@@ -411,6 +412,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                     }
                 }
                 let mut tr = out.truth;
+                tally.add(&tr, 1.0 / res.plant.integration.rate_hz);
                 tr.header = with_origin(tr.header);
                 o_truth.send(tr)?;
                 if k.is_multiple_of(period) {
@@ -476,6 +478,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
             rig_faults: unplugged,
             noise_bytes: w.map_or(0, |w| w.noise_bytes),
+            truth: tally.summary(),
         },
     )?;
     Ok(end)

@@ -1,5 +1,6 @@
 //! The plant shell's decisions, free of ports and clocks: the lockstep barrier (when tick k
-//! may advance) and the real-time tick clock (which tick is due, which started late).
+//! may advance). The real-time tick clock is `omav_kit::clock::TickClock` (the vehicle's
+//! clock service ticks on it too).
 
 use omav_kit::{ServiceId, READY_TICK};
 
@@ -55,40 +56,6 @@ impl Default for Barrier {
     }
 }
 
-/// Real time: tick k is due at `start + k·dt` on CLOCK_MONOTONIC, from the first moment the
-/// set was ready. A tick that starts more than a period late is counted.
-#[derive(Debug, Clone)]
-pub struct TickClock {
-    dt_ns: u64,
-    start: Option<u64>,
-    pub k: u64,
-    pub late_ticks: u64,
-}
-
-impl TickClock {
-    pub fn new(dt_ns: u64) -> Self {
-        Self { dt_ns, start: None, k: 0, late_ticks: 0 }
-    }
-
-    /// Is tick k due at monotonic `now_ns`? (The first call starts the clock.)
-    pub fn due(&mut self, now_ns: u64) -> bool {
-        let start = *self.start.get_or_insert(now_ns);
-        let due = start + self.k * self.dt_ns;
-        if now_ns < due {
-            return false;
-        }
-        if now_ns > due + self.dt_ns {
-            self.late_ticks += 1;
-        }
-        true
-    }
-
-    /// Tick k was played.
-    pub fn advance(&mut self) {
-        self.k += 1;
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -138,18 +105,5 @@ mod tests {
         assert!(!b.acknowledged(false), "tick 6's acknowledgements do not advance tick 7");
         b.on_ack(7, 200, 7);
         assert!(!b.acknowledged(false), "an id past the bit set is ignored, not a panic");
-    }
-
-    #[test]
-    fn ticks_fall_due_on_the_clock_and_late_ones_are_counted() {
-        let mut c = TickClock::new(1000);
-        assert!(c.due(50_000), "tick 0 at the start");
-        c.advance();
-        assert!(!c.due(50_999));
-        assert!(c.due(51_000));
-        assert_eq!(c.late_ticks, 0);
-        c.advance();
-        assert!(c.due(53_500), "tick 2 due at 52 000, started 1.5 periods late");
-        assert_eq!(c.late_ticks, 1);
     }
 }

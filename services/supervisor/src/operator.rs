@@ -251,6 +251,7 @@ fn lost_text(reason: u32) -> String {
         (lost::ACTUATORS, "ACTUATORS"),
         (lost::RECORDER, "RECORDER"),
         (lost::PLANT, "PLANT"),
+        (lost::CLOCK, "CLOCK"),
     ];
     let v: Vec<&str> = names.iter().filter(|(b, _)| reason & b != 0).map(|(_, n)| *n).collect();
     format!(" (lost {})", v.join(", "))

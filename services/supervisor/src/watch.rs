@@ -319,10 +319,8 @@ impl Health {
     /// failsafe holds the vehicle (FAILSAFE, the bridge at HOLD or beyond, or a loss the
     /// controller answers with a hold).
     pub fn set_state(&self) -> SetState {
-        use omav_messages::lost;
-        const HOLD_LOSSES: u32 = lost::FT | lost::MOCAP | lost::ESTIMATE | lost::SETPOINT | lost::CONTROL | lost::ACTUATORS;
         let (md, reason) = (self.mode(), self.reason());
-        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_safety >= safety::HOLD || reason & HOLD_LOSSES != 0 }
+        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_safety >= safety::HOLD || reason & omav_messages::lost::HOLDS != 0 }
     }
 
     pub fn heartbeat(&mut self, i: usize, now_ns: u64) {
@@ -499,8 +497,10 @@ struct SetWatch<'m> {
     exits: Vec<Exit>,
     timeline: Timeline,
     faults: Vec<Fault>,
-    plant_idx: Option<usize>,
-    plant_done: bool,
+    /// The set's tick source, whose end is the run's: the plant (any end of it), or on the
+    /// vehicle the clock service (its clean end after `--duration`; a death is restarted).
+    clock_idx: Option<usize>,
+    clock_done: bool,
     /// When a service died before it was ever heard from (a bad argument, a missing device):
     /// the set cannot fly, so it is stopped rather than left waiting for that service, once
     /// the others have finished starting ([`START_FAIL_GRACE_NS`]).
@@ -544,7 +544,7 @@ impl SetWatch<'_> {
                 }
                 Watch::Missed(i) => {
                     let tw = &mut self.topics[i - n];
-                    if tw.seen && !tw.missing && !self.plant_done {
+                    if tw.seen && !tw.missing && !self.clock_done {
                         tw.missing = true;
                         tw.missing_since = now;
                         tw.misses += 1;
@@ -579,7 +579,8 @@ impl SetWatch<'_> {
         self.health.services.iter().all(|s| s.ever_running || s.state == service_state::DEAD)
     }
 
-    /// Deaths: the plant's ends the run; any other is a failure, restarted per policy.
+    /// Deaths: the plant's (or the vehicle clock's clean end) ends the run; any other is a
+    /// failure, restarted per policy.
     fn on_exits(&mut self, rx: &mpsc::Receiver<Exit>, now: u64) {
         while let Ok(mut e) = rx.try_recv() {
             let Some(i) = self.m.service.iter().position(|s| s.name == e.name) else { continue };
@@ -589,10 +590,11 @@ impl SetWatch<'_> {
             self.health.died(i);
             let w = &mut self.health.services[i];
             self.timeline.exits.push((i, e.at_ns));
-            if Some(i) == self.plant_idx {
-                // The plant's end is the run's end (an adopted one's status is unknown).
+            if Some(i) == self.clock_idx && (self.m.service[i].name == Service::Plant.name() || e.success()) {
+                // The plant's end is the run's end (an adopted one's status is unknown); so is
+                // the vehicle clock's at the run's duration.
                 e.at_stop = true;
-                self.plant_done = true;
+                self.clock_done = true;
                 // The plant's topics fall silent as it finishes, before it exits: not misses.
                 for tw in self.topics.iter_mut().filter(|tw| tw.missing && tw.missing_since + END_SLACK_NS > e.at_ns) {
                     tw.misses -= 1;
@@ -850,8 +852,8 @@ pub fn supervise(
         exits: Vec::new(),
         timeline: Timeline::default(),
         faults,
-        plant_idx: m.service.iter().position(|s| s.name == Service::Plant.name()),
-        plant_done: false,
+        clock_idx: m.service.iter().position(|s| s.name == Service::Plant.name()).or_else(|| m.service.iter().position(|s| s.name == Service::Clock.name())),
+        clock_done: false,
         start_failed_at: None,
         start_ns,
         tx,
@@ -870,7 +872,7 @@ pub fn supervise(
         w.on_events(watched.poll(now)?, now);
         w.inject_faults(now);
         w.on_exits(&rx, now);
-        if w.plant_done || w.start_failed_at.is_some_and(|t| w.starts_settled() || now.saturating_sub(t) > START_FAIL_GRACE_NS) {
+        if w.clock_done || w.start_failed_at.is_some_and(|t| w.starts_settled() || now.saturating_sub(t) > START_FAIL_GRACE_NS) {
             return Ok(false);
         }
         w.restarts(now, spawn);

@@ -83,6 +83,13 @@ pub mod lost {
     pub const RECORDER: u32 = 1 << 7;
     /// The plant (simulation only).
     pub const PLANT: u32 = 1 << 8;
+    /// The clock service (the vehicle's set: `sim/clock` without the plant).
+    pub const CLOCK: u32 = 1 << 9;
+    /// The losses the vehicle holds its position for (docs/safety.md): a sensor the estimate
+    /// cannot fly without, the estimate, the setpoint, the command, the actuators' path or
+    /// the set's clock (the estimator and the trajectory stop with it). The IMU (the
+    /// estimate predicts on) and the recorder only degrade.
+    pub const HOLDS: u32 = FT | MOCAP | ESTIMATE | SETPOINT | CONTROL | ACTUATORS | CLOCK;
 }
 
 /// The flight controller's mode: asked for in `hw/actuators.fc_mode`, reported in

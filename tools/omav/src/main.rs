@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 mod bench;
 mod ctl;
 mod force_loop;
+mod hil;
 mod latency;
 mod plot;
 mod preflight;
@@ -86,6 +87,11 @@ enum Cmd {
     Up {
         #[arg(long, default_value = "deploy/sim.toml")]
         manifest: PathBuf,
+        /// Changes to the manifest's services (their args, cpu, priority), e.g. the rig's
+        /// devices for the vehicle's manifest: `--manifest deploy/nuc.toml --overlay
+        /// deploy/hil.toml`.
+        #[arg(long)]
+        overlay: Option<PathBuf>,
         /// Scenario (default: the manifest's).
         #[arg(long)]
         scenario: Option<PathBuf>,
@@ -234,6 +240,28 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// The hardware-in-the-loop rig: the plant plays the vehicle's devices on their real
+    /// transports (a pseudo-terminal, NatNet multicast, EtherCAT on a veth) in a network
+    /// namespace of its own, for the vehicle's set in another (`ip netns exec NAME-nuc omav up
+    /// --manifest deploy/nuc.toml --overlay deploy/hil.toml`). Needs root.
+    Hil {
+        /// The world the rig plays and the task the set flies (one scenario file today).
+        #[arg(long, default_value = "deploy/scenarios/hover.toml")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// How long the rig plays (s).
+        #[arg(long, default_value_t = 120.0, value_parser = seconds)]
+        duration: f64,
+        /// The network namespaces' prefix: NAME-rig (the devices) and NAME-nuc (the set's).
+        #[arg(long, default_value = "omav-hil")]
+        name: String,
+        /// Where the flight controller's tty is linked (deploy/hil.toml names this path).
+        #[arg(long, default_value = "/run/omav-hil/fc.tty")]
+        tty: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
     /// Run one service of the process set (what `omav up` starts).
     Service {
         name: String,
@@ -292,6 +320,10 @@ enum Cmd {
         /// (unplug:DEVICE@Ts+Dms, noise:fc@Ts+Dms; repeatable; `omav up --fault` passes it).
         #[arg(long, value_parser = |s: &str| omav_kit::device::RigFault::parse(s).unwrap_or_else(|| Err(format!("`{s}` is not unplug:DEVICE@Ts+Dms or noise:fc@Ts+Dms"))))]
         rig_fault: Vec<omav_kit::device::RigFault>,
+        /// The plant as the rig of a vehicle's set (what `omav hil` runs): alone, on the
+        /// addresses its --device names, waiting for no set.
+        #[arg(long, hide = true)]
+        rig: bool,
     },
 }
 
@@ -570,6 +602,7 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
+        Cmd::Hil { scenario, seed, duration, name, tty, json } => hil::hil(&hil::HilOptions { scenario, seed, duration_s: duration, name, tty, json }),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
@@ -582,9 +615,9 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
+        Cmd::Up { manifest, overlay, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
-            up::up(&up::UpOptions { manifest, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms })
+            up::up(&up::UpOptions { manifest, overlay, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms })
         }
         Cmd::Ctl { command, namespace, timeout, json } => match ctl::ctl(&command, namespace.as_deref(), timeout, json) {
             Ok(true) => Ok(()),
@@ -611,6 +644,7 @@ fn main() -> std::process::ExitCode {
             operator,
             device,
             rig_fault,
+            rig,
         } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
@@ -649,6 +683,7 @@ fn main() -> std::process::ExitCode {
                     wait,
                     mavlink_key,
                     operator,
+                    rig,
                 },
                 &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },
             )

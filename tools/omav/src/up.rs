@@ -15,6 +15,8 @@ const GRACE: Duration = Duration::from_secs(10);
 
 pub struct UpOptions {
     pub manifest: PathBuf,
+    /// Changes to the manifest's services' args, cpu or priority (`deploy/hil.toml`).
+    pub overlay: Option<PathBuf>,
     pub scenario: Option<PathBuf>,
     pub duration_s: Option<f64>,
     pub seed: u64,
@@ -148,16 +150,20 @@ fn wait_all(children: &[Running], names: &[String], rx: &std::sync::mpsc::Receiv
 
 /// Every service's end-of-run counters, read back typed.
 struct RunCounters {
-    plant: counters::Plant,
+    /// The simulator's (none on the vehicle: its clock's instead).
+    plant: Option<counters::Plant>,
+    clock: Option<counters::Clock>,
     drivers: [counters::Driver; 3],
     ekf: counters::Ekf,
     bridge: counters::Bridge,
 }
 
 impl RunCounters {
-    fn read(dir: &Path) -> Result<Self, counters::CounterError> {
+    fn read(dir: &Path, source: SourceKind) -> Result<Self, counters::CounterError> {
+        let vehicle = source == SourceKind::Hardware;
         Ok(Self {
-            plant: counters::read(dir, Service::Plant)?,
+            plant: if vehicle { None } else { Some(counters::read(dir, Service::Plant)?) },
+            clock: if vehicle { Some(counters::read(dir, Service::Clock)?) } else { None },
             drivers: [counters::read(dir, Service::FtDriver)?, counters::read(dir, Service::ImuDriver)?, counters::read(dir, Service::MocapDriver)?],
             ekf: counters::read(dir, Service::Ekf)?,
             bridge: counters::read(dir, Service::ActuatorBridge)?,
@@ -166,21 +172,21 @@ impl RunCounters {
 
     /// (driver, estimator, bridge, arm) rejections, as the report counts them.
     fn rejections(&self) -> (u64, u64, u64, u64) {
-        (self.drivers.iter().map(|d| d.rejections).sum(), self.ekf.rejected, self.bridge.rejections, self.plant.arm_rejections)
+        (self.drivers.iter().map(|d| d.rejections).sum(), self.ekf.rejected, self.bridge.rejections, self.plant.as_ref().map_or(0, |p| p.arm_rejections))
     }
 }
 
 /// The counters, or (a service that did not finish its run) the error, kept for the report:
 /// the figures are printed, then the run fails.
-fn read_counters(dir: &Path) -> (Option<RunCounters>, Option<String>) {
-    match RunCounters::read(dir) {
+fn read_counters(dir: &Path, source: SourceKind) -> (Option<RunCounters>, Option<String>) {
+    match RunCounters::read(dir, source) {
         Ok(c) => (Some(c), None),
         Err(e) => (None, Some(e.to_string())),
     }
 }
 
 pub fn up(o: &UpOptions) -> Result<()> {
-    let m = manifest::load(&o.manifest)?;
+    let m = manifest::load_with(&o.manifest, o.overlay.as_deref())?;
     // The rig's faults (a device unplugged) go to the plant; the others are the supervisor's.
     let unplugs = o.faults.iter().filter_map(|f| omav_kit::device::RigFault::parse(f)).collect::<std::result::Result<Vec<_>, _>>().map_err(|e| anyhow::anyhow!(e))?;
     let faults = o.faults.iter().filter(|f| omav_kit::device::RigFault::parse(f).is_none()).map(|f| supervisor::parse_fault(f).map_err(|e| anyhow::anyhow!(e))).collect::<Result<Vec<_>>>()?;
@@ -211,14 +217,6 @@ pub fn up(o: &UpOptions) -> Result<()> {
     }
     let source_name = m.manifest.run.source.clone();
     anyhow::ensure!(!(o.lockstep && source_name != "sim"), "{}: `run.source = \"{source_name}\"` runs in real time only (the wire links are not stepped by the lockstep clock)", o.manifest.display());
-    if source_name != "sim" && source_name != "sim-wire" {
-        bail!(
-            "{}: key `run.source`: the vehicle's set (`{}`) cannot fly yet: the flight controller's serial line, the Rokubi's EtherCAT, Motive's multicast (`--device`) and operator control (`omav ctl`) are written, the task file and the set's clock without the plant are not (issue 13); `omav up --check --manifest {}` validates it and its devices",
-            o.manifest.display(),
-            m.manifest.run.source,
-            o.manifest.display()
-        );
-    }
     let source = SourceKind::parse(&source_name)?;
     anyhow::ensure!(
         unplugs.is_empty() || (source.wired() && !o.lockstep),
@@ -275,6 +273,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         wait: omav_runtime::WaitStrategy::Event,
         mavlink_key: mavlink_key.clone(),
         operator: operated,
+        rig: false,
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
@@ -321,7 +320,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
         cmd.spawn()
     };
     if !o.lockstep {
-        anyhow::ensure!(m.manifest.service.iter().any(|s| s.name == "plant"), "{}: the manifest has no plant", o.manifest.display());
+        // (The manifest check makes a vehicle's set carry the clock, and a simulation's the plant.)
+        anyhow::ensure!(m.manifest.service.iter().any(|s| s.name == "plant" || s.name == "clock"), "{}: the manifest has neither a plant nor a clock", o.manifest.display());
         return up_realtime(o, &m, &res, &args, &mut spawn, start, faults, adoption.as_ref().map(|a| a.pids.as_slice()));
     }
     let (tx, rx) = std::sync::mpsc::channel::<Exit>();
@@ -372,7 +372,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         eprintln!("omav up: {} ended; the set was stopped", f.describe());
     }
 
-    let (counts, counters_error) = read_counters(&run_dir);
+    let (counts, counters_error) = read_counters(&run_dir, SourceKind::Sim);
     mark_ended(&run_dir);
     let report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let mut v = report.to_json();
@@ -490,11 +490,12 @@ fn up_realtime(
     let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
-    let (counts, counters_error) = read_counters(dir);
+    let (counts, counters_error) = read_counters(dir, args.source);
     mark_ended(dir);
     let mut report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
-    let plant = counts.as_ref().map(|c| c.plant.clone()).unwrap_or_default();
-    report.duration_s = plant.ticks as f64 / res.plant.integration.rate_hz;
+    let plant = counts.as_ref().and_then(|c| c.plant.clone()).unwrap_or_default();
+    let clock = counts.as_ref().and_then(|c| c.clock);
+    report.duration_s = clock.map_or(plant.ticks, |c| c.ticks) as f64 / res.plant.integration.rate_hz;
     report.realtime_factor = report.duration_s / wall.max(1e-9);
     // The plant's own count (the collector may have missed the last truth samples).
     report.collisions = report.collisions.max(plant.collisions);
@@ -503,7 +504,15 @@ fn up_realtime(
     v["namespace"] = args.namespace.clone().into();
     v["adopted"] = adopt.is_some().into();
     v["latency_e2e_us"] = serde_json::to_value(plant.latency_e2e_us).expect("numbers serialise");
-    v["late_ticks"] = plant.late_ticks.into();
+    v["late_ticks"] = clock.map_or(plant.late_ticks, |c| c.late_ticks).into();
+    if let Some(c) = clock {
+        // The vehicle's set: no simulator, so no truth; its end-to-end latency is the rig's
+        // to measure (the actuator frame's arrival at the flight controller), its hops are
+        // below.
+        v["clock"] = serde_json::to_value(c).expect("numbers serialise");
+        v["truth"] = false.into();
+        v["latency_e2e_us"] = serde_json::Value::Null;
+    }
     if let (true, Some(c)) = (args.source.wired(), &counts) {
         // The wire links' counters, as each end saw them.
         v["wire"] = serde_json::json!({
@@ -697,6 +706,7 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
         Service::Controller => omav_svc_controller::run(res, args),
         Service::ActuatorBridge => omav_svc_actuator_bridge::run(res, args),
         Service::Recorder => omav_svc_recorder::run(res, args),
+        Service::Clock => omav_svc_clock::run(res, args),
     }
 }
 
@@ -749,7 +759,7 @@ pub const ENDED_MARK: &str = "ended";
 /// and fails if anything exists there. The one exception: this user's own 0700 directory of
 /// a run that ended ([`ENDED_MARK`]) is moved aside to `omav-NS.ended-UNIXTIME` first (the
 /// vehicle runs one namespace flight after flight), never reused.
-fn create_run_dir(dir: &Path, namespace: &str) -> Result<()> {
+pub fn create_run_dir(dir: &Path, namespace: &str) -> Result<()> {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt};
     if let Some(root) = dir.parent() {
         std::fs::create_dir_all(root).with_context(|| format!("cannot create the run root {}", root.display()))?;
