@@ -378,10 +378,10 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
         let o = omav(&["up", "--check", "--manifest", "deploy/nuc.toml"]);
         assert_eq!(o.code, 2, "{}", o.stdout);
         for (key, what) in [
-            ("service[0].args` (ft-driver)", "enp2s0"),
-            ("service[1].args` (imu-driver)", "/dev/ttyACM0"),
-            ("service[2].args` (mocap-driver)", "enp3s0"),
-            ("service[6].args` (actuator-bridge)", "/dev/ttyACM0"),
+            ("service[1].args` (ft-driver)", "enp2s0"),
+            ("service[2].args` (imu-driver)", "/dev/ttyACM0"),
+            ("service[3].args` (mocap-driver)", "enp3s0"),
+            ("service[7].args` (actuator-bridge)", "/dev/ttyACM0"),
         ] {
             assert!(o.stderr.lines().any(|l| l.contains("nuc.toml") && l.contains(key) && l.contains(what)), "{key}: {}", o.stderr);
         }
@@ -401,9 +401,17 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     let m = write("nuc-here.toml", &here);
     let o = omav(&["up", "--check", "--manifest", &m]);
     assert_eq!(o.code, 0, "{}", o.stderr);
-    let o = omav(&["up", "--manifest", &m]);
-    assert_eq!(o.code, 2);
-    assert!(o.stderr.contains("nuc-here.toml") && o.stderr.contains("run.source"), "{}", o.stderr);
+    // The vehicle's set keeps its time with the clock service: a plant in it, or the clock
+    // in a simulation's set, is refused naming `run.source`.
+    let clock = "[[service]]\n# the set's time without the plant: sim/clock on CLOCK_MONOTONIC from the set's epoch\nname = \"clock\"";
+    assert!(here.contains(clock), "the clock's entry as written in deploy/nuc.toml");
+    for (bad, what) in
+        [(here.replace(clock, "[[service]]\nname = \"plant\""), "no plant runs in it"), (here.replace("source = \"hardware\"", "source = \"sim-wire\""), "the plant keeps the set's time")]
+    {
+        let o = omav(&["up", "--check", "--manifest", &write("nuc-clock.toml", &bad)]);
+        assert_eq!(o.code, 2, "{}", o.stdout);
+        assert!(o.stderr.contains("nuc-clock.toml") && o.stderr.contains(what), "{what}: {}", o.stderr);
+    }
     for (bad, what) in [
         (here.replace("mavlink:serial:/dev/null:921600", "mavlink:serial:/dev/null:fast"), "is not a number"),
         (here.replace("rokubi-ethercat:lo", "mavlink:udp:127.0.0.1:14540"), "ft-driver talks to no such device"),

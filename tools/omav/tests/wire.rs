@@ -581,3 +581,82 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
+
+/// The hardware-in-the-loop rig (`omav hil`) and the vehicle's own set (deploy/nuc.toml, no
+/// plant: its clock service keeps the time) in two network namespaces joined by veth pairs:
+/// the flight controller on a pseudo-terminal, Motive's NatNet multicast on the mocap veth,
+/// the Rokubi's EtherCAT on the other. The operator arms (once preflight passes), takes off,
+/// starts, aborts and lands it; the rig's truth says it flew, came down where it took off, and
+/// touched nothing; every link was up with no error; nothing is left behind. Root only (CI
+/// requires it).
+#[test]
+fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
+    let _g = alone();
+    if !running_as_root() || std::process::Command::new("ip").args(["netns", "list"]).output().map(|o| !o.status.success()).unwrap_or(true) {
+        assert!(!root_tests_required(), "the rig needs root and network namespaces");
+        eprintln!("skipped: needs root and network namespaces");
+        return;
+    }
+    let tag = format!("hilt{}", std::process::id());
+    let tty = format!("/run/omav-{tag}/fc.tty");
+    let dir = TmpDir::new("hil");
+    // deploy/hil.toml with this test's tty (the rig's default path may be in use).
+    let overlay = dir.0.join("hil.toml");
+    let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/fc.tty", &tty);
+    std::fs::write(&overlay, text).unwrap();
+    let rig = spawn_omav(&["hil", "--scenario", "deploy/scenarios/hover.toml", "--duration", "75", "--name", &tag, "--tty", &tty, "--json"]);
+    wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
+    let ns = format!("{tag}set");
+    let set = std::process::Command::new("ip")
+        .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
+        .args(["--scenario", "deploy/scenarios/hover.toml", "--namespace", &ns, "--duration", "60", "--json"])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let ctl = |c: &str| {
+        let o = omav(&["ctl", c, "--namespace", &ns, "--json"]);
+        let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null);
+        (o.code == 0, v)
+    };
+    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
+    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
+    assert!(ctl("takeoff").0);
+    wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
+    wait_until("start accepted", Duration::from_secs(10), || ctl("start").0);
+    let t0 = std::time::Instant::now();
+    // A stall of this shared machine may hold the task (the rule the operated tests check);
+    // it is resumed as an operator would.
+    wait_until("3 s of the task", Duration::from_secs(20), || {
+        if ctl("status").1["phase"] == "HELD" {
+            ctl("resume");
+        }
+        t0.elapsed() >= Duration::from_secs(3)
+    });
+    assert!(ctl("abort").0);
+    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
+    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    let v = json(&finish(set, "the vehicle's set"));
+    let h = json(&finish(rig, "the rig"));
+    assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(false)), "{v}");
+    assert_eq!(v["failures"].as_array().map(|f| f.len()), Some(0), "{v}");
+    let links = v["links"].as_array().unwrap();
+    assert_eq!(links.len(), 3, "{v}");
+    for l in links {
+        assert!(l["state"] == "up" && l["errors"] == 0 && l["lost"] == 0 && l["frames"].as_u64().unwrap() > 1000, "{l}");
+    }
+    let phases: Vec<&str> = v["operator"]["phases"].as_array().unwrap().iter().filter(|p| p["to"] != "HELD" && p["from"] != "HELD").map(|p| p["to"].as_str().unwrap()).collect();
+    assert_eq!(phases, ["ARMED", "TAKEOFF", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
+    let truth = &h["rig"]["truth"];
+    assert_eq!(h["rig"]["collisions"], 0, "{h}");
+    assert!(truth["max_height_m"].as_f64().unwrap() > 0.8, "it flew: {truth}");
+    assert!(truth["final_position_w_m"][2].as_f64().unwrap() < 0.3, "and came down: {truth}");
+    assert!(truth["max_tilt_deg"].as_f64().unwrap() < 10.0, "{truth}");
+    // The rig took every actuator frame it was sent; the EtherCAT SubDevice saw no stranger.
+    assert_eq!((h["rig"]["wire_rejections"].as_u64(), h["rig"]["ethercat_subdevice"]["foreign"].as_u64()), (Some(0), Some(0)), "{h}");
+    let netns = String::from_utf8(std::process::Command::new("ip").args(["netns", "list"]).output().unwrap().stdout).unwrap();
+    assert!(!netns.contains(&tag), "the rig removed its namespaces: {netns}");
+    assert!(!std::path::Path::new(&tty).parent().unwrap().exists(), "and its tty's directory");
+    assert_nothing_left(&ns);
+}
