@@ -106,9 +106,17 @@ pub struct LiveStatus {
 
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
+///
+/// `truth_namespace`: the truth is another run's (the rig's, `omav hil`, whose plant plays the
+/// vehicle's devices for the vehicle's set): its `sim/truth` is read there, the rest here.
+/// An operated set's control steps are scored at the task's time (`system/mode`, the
+/// trajectory's [`TaskClock`](omav_experiment::flight::TaskClock)) while it runs, and not
+/// at all while it stands (on the ground, paused, held, aborted, landing): the reference
+/// stands still then, and the vehicle is where the operator put it.
 pub fn collect_rt(
     res: &Resolved,
     args: &ServiceArgs,
+    truth_namespace: Option<&str>,
     deadlines: &[(String, f64)],
     abort: &std::sync::atomic::AtomicBool,
     live: &std::sync::Mutex<LiveStatus>,
@@ -119,7 +127,12 @@ pub fn collect_rt(
     let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(omav_kit::Service::Plant, e))?;
     let mut metrics = Metrics::new(res, args.seed, &plant);
     let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
-    let mut s_truth = p.subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
+    let truth_ports = match truth_namespace {
+        Some(ns) => Some(Ports::new("omav-collector-truth", ns)?),
+        None => None,
+    };
+    let mut s_truth = truth_ports.as_ref().unwrap_or(&p).subscriber(&t::SIM_TRUTH, &TOPIC_QOS)?;
+    let mut task_clock = args.operator.then(|| omav_experiment::flight::TaskClock::on_the_ground(omav_experiment::scenario::takeoff_end_s(res)));
     let mut s_cmd = p.subscriber(&t::ACTUATORS_COMMAND, &TOPIC_QOS)?;
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
@@ -163,7 +176,12 @@ pub fn collect_rt(
             status.force_error_n = r - f;
             status.time_s = w.header.stamp_ns as f64 * 1e-9;
         })?;
-        drain(&mut s_mode, |m| status.mode = m.mode)?;
+        drain(&mut s_mode, |m| {
+            status.mode = m.mode;
+            if let Some(k) = task_clock.as_mut() {
+                k.on_mode(&m);
+            }
+        })?;
         since_status += 1;
         if since_status >= 100 {
             since_status = 0;
@@ -175,8 +193,11 @@ pub fn collect_rt(
         drain(&mut s_cmd, |c| {
             meter.gap("actuators/command", c.header.publish_ns);
             meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
-            if let Some(tr) = &truth {
-                let time = omav_kit::tick_time(res, c.header.stamp_ns / dt_ns);
+            let time = match &task_clock {
+                Some(k) => k.at(c.header.publish_ns),
+                None => (omav_kit::tick_time(res, c.header.stamp_ns / dt_ns), true),
+            };
+            if let (Some(tr), (time, true)) = (&truth, time) {
                 metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref());
             }
         })?;

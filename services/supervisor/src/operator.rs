@@ -130,12 +130,8 @@ impl OperatorCore {
 
     /// The task's time at `now_ns` (AUTO: 0, the trajectory runs on the set's clock).
     pub fn task_s(&self, now_ns: u64) -> f64 {
-        let t = self.task_acc_s + self.running_since_ns.map_or(0.0, |t0| now_ns.saturating_sub(t0) as f64 * 1e-9);
-        if self.phase == TAKEOFF {
-            t.min(self.takeoff_end_s)
-        } else {
-            t
-        }
+        let elapsed = self.running_since_ns.map_or(0.0, |t0| now_ns.saturating_sub(t0) as f64 * 1e-9);
+        omav_experiment::flight::task_time(self.phase, self.task_acc_s, elapsed, self.takeoff_end_s).0
     }
 
     fn go(&mut self, to: u8, now_ns: u64, command: Option<u8>) {

@@ -3,54 +3,13 @@
 //! arithmetic; both clock modes run the same loop: lockstep also acknowledges each control
 //! tick and ends with the scenario, real time passes the clock's origin on.
 
+use omav_flight::trajectory::TaskClock;
 use omav_flight::TrajectoryCore;
 use omav_flight::{control_period, n_ticks, Resolved};
 use omav_kit::{drain, open, tick_time, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{operator, ArmCommand, SystemMode};
+use omav_messages::ArmCommand;
 use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
-
-/// The task's clock when the operator flies the set: `system/mode.task_s` at its publish
-/// time, run on (monotonic) in TAKEOFF, up to the takeoff's end, and in RUNNING; still in
-/// every other phase. None: no `system/mode` yet (a restart waits for one).
-#[derive(Debug, Clone, Copy)]
-pub struct TaskClock {
-    phase: u8,
-    task_s: f64,
-    /// The time in the phase (`system/mode.phase_s`) at `at_ns`.
-    phase_s: f64,
-    at_ns: u64,
-    takeoff_end_s: f64,
-}
-
-impl TaskClock {
-    /// The first start of an operated set: on the ground at the task's start.
-    pub fn on_the_ground(takeoff_end_s: f64) -> Self {
-        Self { phase: operator::DISARMED, task_s: 0.0, phase_s: 0.0, at_ns: 0, takeoff_end_s }
-    }
-
-    pub fn on_mode(&mut self, m: &SystemMode) {
-        (self.phase, self.task_s, self.phase_s, self.at_ns) = (m.operator, m.task_s, m.phase_s, m.header.publish_ns);
-    }
-
-    /// In LANDING: the time along the landing route at `now_ns`, and the task's time it
-    /// leaves from.
-    pub fn landing(&self, now_ns: u64) -> Option<(f64, f64)> {
-        (self.phase == operator::LANDING).then(|| (self.phase_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, self.task_s))
-    }
-
-    /// The task's time at monotonic `now_ns`, and whether it runs.
-    pub fn at(&self, now_ns: u64) -> (f64, bool) {
-        match self.phase {
-            operator::TAKEOFF => {
-                let t = self.task_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9;
-                (t.min(self.takeoff_end_s), t < self.takeoff_end_s)
-            }
-            operator::RUNNING => (self.task_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, true),
-            _ => (self.task_s, false),
-        }
-    }
-}
 
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::Trajectory.name();

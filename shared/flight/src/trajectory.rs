@@ -120,9 +120,78 @@ impl TrajectoryCore {
     }
 }
 
+/// The rule of the task's time under the operator: in TAKEOFF it runs up to the takeoff's
+/// end, in RUNNING it runs, in every other phase it stands. `base_s` is the task's time when
+/// the phase began and `elapsed_s` the time since; returns the task's time and whether it
+/// runs. The supervisor's phase machine and the set's task clocks (the trajectory's, the
+/// collector's) all keep time by it.
+pub fn task_time(phase: u8, base_s: f64, elapsed_s: f64, takeoff_end_s: f64) -> (f64, bool) {
+    match phase {
+        operator::TAKEOFF => {
+            let t = base_s + elapsed_s;
+            (t.min(takeoff_end_s), t < takeoff_end_s)
+        }
+        operator::RUNNING => (base_s + elapsed_s, true),
+        _ => (base_s, false),
+    }
+}
+
+/// The task's clock when the operator flies the set: `system/mode.task_s` at its publish
+/// time, run on (monotonic) by [`task_time`]. (Before the first `system/mode` a restarted
+/// service has none: it waits for one.)
+#[derive(Debug, Clone, Copy)]
+pub struct TaskClock {
+    phase: u8,
+    task_s: f64,
+    /// The time in the phase (`system/mode.phase_s`) at `at_ns`.
+    phase_s: f64,
+    at_ns: u64,
+    takeoff_end_s: f64,
+}
+
+impl TaskClock {
+    /// The first start of an operated set: on the ground at the task's start.
+    pub fn on_the_ground(takeoff_end_s: f64) -> Self {
+        Self { phase: operator::DISARMED, task_s: 0.0, phase_s: 0.0, at_ns: 0, takeoff_end_s }
+    }
+
+    pub fn on_mode(&mut self, m: &SystemMode) {
+        (self.phase, self.task_s, self.phase_s, self.at_ns) = (m.operator, m.task_s, m.phase_s, m.header.publish_ns);
+    }
+
+    /// In LANDING: the time along the landing route at `now_ns`, and the task's time it
+    /// leaves from.
+    pub fn landing(&self, now_ns: u64) -> Option<(f64, f64)> {
+        (self.phase == operator::LANDING).then(|| (self.phase_s + now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, self.task_s))
+    }
+
+    /// The task's time at monotonic `now_ns`, and whether it runs.
+    pub fn at(&self, now_ns: u64) -> (f64, bool) {
+        task_time(self.phase, self.task_s, now_ns.saturating_sub(self.at_ns) as f64 * 1e-9, self.takeoff_end_s)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_tasks_time_runs_in_takeoff_to_its_end_and_while_running_only() {
+        use omav_messages::operator as op;
+        assert_eq!(task_time(op::TAKEOFF, 1.0, 2.0, 4.0), (3.0, true));
+        assert_eq!(task_time(op::TAKEOFF, 3.0, 2.0, 4.0), (4.0, false), "held at the takeoff's end");
+        assert_eq!(task_time(op::RUNNING, 4.0, 2.5, 4.0), (6.5, true));
+        for still in [op::DISARMED, op::ARMED, op::PAUSED, op::HELD, op::ABORTED, op::LANDING] {
+            assert_eq!(task_time(still, 6.5, 3.0, 4.0), (6.5, false));
+        }
+        let mut c = TaskClock::on_the_ground(4.0);
+        assert_eq!(c.at(10_000_000_000), (0.0, false));
+        let mode = |phase, task_s, at_ns| SystemMode { header: Header { publish_ns: at_ns, ..Default::default() }, operator: phase, task_s, ..Default::default() };
+        c.on_mode(&mode(op::RUNNING, 5.0, 1_000_000_000));
+        assert_eq!(c.at(3_000_000_000), (7.0, true));
+        c.on_mode(&mode(op::LANDING, 7.0, 3_000_000_000));
+        assert_eq!(c.landing(4_000_000_000), Some((1.0, 7.0)));
+    }
 
     /// l_slide aborted pressing on the table: the route backs off, climbs, crosses to above
     /// the start and lands on it, never below the table top while over it.

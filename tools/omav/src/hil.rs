@@ -40,6 +40,11 @@ pub struct HilOptions {
     pub name: String,
     /// Where the flight controller's tty is linked.
     pub tty: PathBuf,
+    /// The rig's iceoryx2 namespace (its truth, for `omav up --truth-from`).
+    pub namespace: Option<String>,
+    /// What the rig does to its devices (`unplug:DEVICE@Ts+Dms`, `noise:fc@Ts+Dms`; times
+    /// from the rig's start).
+    pub faults: Vec<String>,
     pub json: bool,
 }
 
@@ -118,7 +123,14 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     let tty_dir = TtyDir(dir.to_path_buf());
     std::fs::set_permissions(dir, std::os::unix::fs::PermissionsExt::from_mode(0o700)).with_context(|| format!("cannot make {} private", dir.display()))?;
     let net = Netns::create(&o.name)?;
-    let namespace = format!("hil{}", std::process::id());
+    let namespace = o.namespace.clone().unwrap_or_else(|| format!("hil{}", std::process::id()));
+    for f in &o.faults {
+        match omav_kit::device::RigFault::parse(f) {
+            Some(Ok(u)) => ensure!(u.at_s < o.duration_s, "--fault {f}: at {} s, past the rig's end ({} s)", u.at_s, o.duration_s),
+            Some(Err(e)) => bail!("--fault {f}: {e}"),
+            None => bail!("--fault {f}: the rig acts on its devices only: unplug:DEVICE@Ts+Dms (fc, mocap, ft) or noise:fc@Ts+Dms"),
+        }
+    }
     let run_dir = crate::up::run_dir_of(&namespace);
     crate::up::create_run_dir(&run_dir, &namespace)?;
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
@@ -128,12 +140,15 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     cmd.args(["netns", "exec", &net.rig]).arg(&exe).args(["service", "plant", "--rig", "--source", "sim-wire", "--scenario"]).arg(&o.scenario);
     cmd.args(["--seed", &o.seed.to_string(), "--namespace", &namespace, "--run-dir"]).arg(&run_dir);
     cmd.args(["--duration", &o.duration_s.to_string(), "--ethercat-interface", ECAT_IF, "--device", &fc, "--device", &natnet]);
+    for f in &o.faults {
+        cmd.args(["--rig-fault", f]);
+    }
     // Ctrl-C and the unit's stop reach the rig (the plant ends cleanly on them); this process
     // waits for it, then removes the namespaces.
     wait_through_stop_signals();
     let mut child = cmd.spawn().context("cannot start the rig's plant")?;
     eprintln!(
-        "omav hil: the rig runs in {} for {} s ({}, seed {}); fly the vehicle's set against it:\n  ip netns exec {} omav up --manifest deploy/nuc.toml --overlay deploy/hil.toml --scenario {}",
+        "omav hil: the rig runs in {} for {} s ({}, seed {}; its truth in namespace {namespace}); fly the vehicle's set against it:\n  ip netns exec {} omav up --manifest deploy/nuc.toml --overlay deploy/hil.toml --scenario {} --truth-from {namespace}",
         net.rig,
         o.duration_s,
         o.scenario.display(),

@@ -87,6 +87,10 @@ enum Cmd {
     Up {
         #[arg(long, default_value = "deploy/sim.toml")]
         manifest: PathBuf,
+        /// The figures against the truth of the rig in this iceoryx2 namespace (`omav hil
+        /// --namespace`): the vehicle's set on the rig reports them as the simulation's does.
+        #[arg(long, value_name = "NAMESPACE")]
+        truth_from: Option<String>,
         /// Changes to the manifest's services (their args, cpu, priority), e.g. the rig's
         /// devices for the vehicle's manifest: `--manifest deploy/nuc.toml --overlay
         /// deploy/hil.toml`.
@@ -259,6 +263,14 @@ enum Cmd {
         /// Where the flight controller's tty is linked (deploy/hil.toml names this path).
         #[arg(long, default_value = "/run/omav-hil/fc.tty")]
         tty: PathBuf,
+        /// The rig's iceoryx2 namespace (default hil<PID>): `omav up --truth-from` reads its
+        /// truth there.
+        #[arg(long)]
+        namespace: Option<String>,
+        /// What the rig does to a device: unplug:DEVICE@Ts+Dms (fc, mocap, ft) or
+        /// noise:fc@Ts+Dms, times from the rig's start; repeatable.
+        #[arg(long = "fault")]
+        faults: Vec<String>,
         #[arg(long)]
         json: bool,
     },
@@ -602,7 +614,7 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
-        Cmd::Hil { scenario, seed, duration, name, tty, json } => hil::hil(&hil::HilOptions { scenario, seed, duration_s: duration, name, tty, json }),
+        Cmd::Hil { scenario, seed, duration, name, tty, namespace, faults, json } => hil::hil(&hil::HilOptions { scenario, seed, duration_s: duration, name, tty, namespace, faults, json }),
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
@@ -615,9 +627,9 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, overlay, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
+        Cmd::Up { manifest, truth_from, overlay, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
-            up::up(&up::UpOptions { manifest, overlay, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms })
+            up::up(&up::UpOptions { manifest, overlay, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms, truth_from })
         }
         Cmd::Ctl { command, namespace, timeout, json } => match ctl::ctl(&command, namespace.as_deref(), timeout, json) {
             Ok(true) => Ok(()),

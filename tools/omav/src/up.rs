@@ -34,6 +34,9 @@ pub struct UpOptions {
     pub operator: bool,
     /// The lost-operator time (ms; 0: off): no command for this long in the air aborts.
     pub operator_lost_ms: f64,
+    /// The figures against another run's truth: the rig's (`omav hil --namespace`), which
+    /// plays the devices of this vehicle's set.
+    pub truth_from: Option<String>,
 }
 
 /// A set to adopt: its parameters, read from its processes' command lines, and its pids in
@@ -450,7 +453,8 @@ fn up_realtime(
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_supervisor::collector::LiveStatus::default()));
     let collector = {
         let (res, args, abort, live) = (res.clone(), args.clone(), abort.clone(), live.clone());
-        std::thread::spawn(move || omav_supervisor::collector::collect_rt(&res, &args, &deadlines, &abort, &live))
+        let truth = o.truth_from.clone();
+        std::thread::spawn(move || omav_supervisor::collector::collect_rt(&res, &args, truth.as_deref(), &deadlines, &abort, &live))
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();
@@ -506,11 +510,11 @@ fn up_realtime(
     v["latency_e2e_us"] = serde_json::to_value(plant.latency_e2e_us).expect("numbers serialise");
     v["late_ticks"] = clock.map_or(plant.late_ticks, |c| c.late_ticks).into();
     if let Some(c) = clock {
-        // The vehicle's set: no simulator, so no truth; its end-to-end latency is the rig's
-        // to measure (the actuator frame's arrival at the flight controller), its hops are
-        // below.
+        // The vehicle's set: no simulator, so no truth but the rig's (`--truth-from`); its
+        // end-to-end latency is the rig's to measure (the actuator frame's arrival at the
+        // flight controller), its hops are below.
         v["clock"] = serde_json::to_value(c).expect("numbers serialise");
-        v["truth"] = false.into();
+        v["truth"] = o.truth_from.is_some().into();
         v["latency_e2e_us"] = serde_json::Value::Null;
     }
     if let (true, Some(c)) = (args.source.wired(), &counts) {

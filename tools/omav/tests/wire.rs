@@ -586,9 +586,10 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
 /// plant: its clock service keeps the time) in two network namespaces joined by veth pairs:
 /// the flight controller on a pseudo-terminal, Motive's NatNet multicast on the mocap veth,
 /// the Rokubi's EtherCAT on the other. The operator arms (once preflight passes), takes off,
-/// starts, aborts and lands it; the rig's truth says it flew, came down where it took off, and
-/// touched nothing; every link was up with no error; nothing is left behind. Root only (CI
-/// requires it).
+/// starts static_push's task (a 5 N push on a wall), aborts and lands it. Against the rig's
+/// truth (`--truth-from`) the force is held within 0.5 N RMS without a contact loss; the rig
+/// says it flew, came down where it took off, and touched nothing else; every link was up with
+/// no error; nothing is left behind. Root only (CI requires it).
 #[test]
 fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let _g = alone();
@@ -604,12 +605,14 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let overlay = dir.0.join("hil.toml");
     let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/fc.tty", &tty);
     std::fs::write(&overlay, text).unwrap();
-    let rig = spawn_omav(&["hil", "--scenario", "deploy/scenarios/hover.toml", "--duration", "75", "--name", &tag, "--tty", &tty, "--json"]);
+    let rig_ns = format!("{tag}rig");
+    let scenario = "deploy/scenarios/static_push.toml";
+    let rig = spawn_omav(&["hil", "--scenario", scenario, "--duration", "80", "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"]);
     wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
     let ns = format!("{tag}set");
     let set = std::process::Command::new("ip")
         .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
-        .args(["--scenario", "deploy/scenarios/hover.toml", "--namespace", &ns, "--duration", "60", "--json"])
+        .args(["--scenario", scenario, "--namespace", &ns, "--duration", "65", "--truth-from", &rig_ns, "--json"])
         .current_dir(root())
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
@@ -625,21 +628,24 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     assert!(ctl("takeoff").0);
     wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
     wait_until("start accepted", Duration::from_secs(10), || ctl("start").0);
-    let t0 = std::time::Instant::now();
     // A stall of this shared machine may hold the task (the rule the operated tests check);
     // it is resumed as an operator would.
-    wait_until("3 s of the task", Duration::from_secs(20), || {
-        if ctl("status").1["phase"] == "HELD" {
+    wait_until("the task's end (16 s)", Duration::from_secs(30), || {
+        let (_, v) = ctl("status");
+        if v["phase"] == "HELD" {
             ctl("resume");
         }
-        t0.elapsed() >= Duration::from_secs(3)
+        v["task_s"].as_f64().unwrap_or(0.0) >= 15.8
     });
     assert!(ctl("abort").0);
     wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
     let v = json(&finish(set, "the vehicle's set"));
     let h = json(&finish(rig, "the rig"));
-    assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(false)), "{v}");
+    assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(true)), "{v}");
+    // The push, scored against the rig's truth at the task's time, as `omav experiment` scores it.
+    assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5), "force RMSE: {v}");
+    assert_eq!((v["contact_losses"].as_u64(), v["collisions"].as_u64()), (Some(0), Some(0)), "{v}");
     assert_eq!(v["failures"].as_array().map(|f| f.len()), Some(0), "{v}");
     let links = v["links"].as_array().unwrap();
     assert_eq!(links.len(), 3, "{v}");
@@ -650,6 +656,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     assert_eq!(phases, ["ARMED", "TAKEOFF", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
     let truth = &h["rig"]["truth"];
     assert_eq!(h["rig"]["collisions"], 0, "{h}");
+    assert!(truth["steady_contact_s"].as_f64().unwrap() > 5.0 && (truth["steady_force_mean_n"].as_f64().unwrap() - 5.0).abs() < 0.5, "the push, as the rig felt it: {truth}");
     assert!(truth["max_height_m"].as_f64().unwrap() > 0.8, "it flew: {truth}");
     assert!(truth["final_position_w_m"][2].as_f64().unwrap() < 0.3, "and came down: {truth}");
     assert!(truth["max_tilt_deg"].as_f64().unwrap() < 10.0, "{truth}");
