@@ -117,6 +117,9 @@ pub struct Subdevice {
     pub state: u8,
     /// Frames from a socket that is not the MainDevice's (the UDP wire): never processed.
     pub foreign: u64,
+    /// Receives and answers its link refused (the NIC down: ENETDOWN): the device is off the
+    /// wire while it is, as a SubDevice behind a pulled cable; never a crash.
+    pub link_errors: u64,
 }
 
 impl Subdevice {
@@ -133,6 +136,7 @@ impl Subdevice {
             al_errors: s.al_errors,
             state: d.state(),
             foreign,
+            link_errors: 0,
         }
     }
 }

@@ -163,6 +163,8 @@ pub struct EthercatWire {
     pub foreign: u64,
     /// The rig has pulled the cable: frames arrive and go nowhere, nothing answers.
     pub unplugged: bool,
+    /// Receives and sends the raw socket refused (its NIC down).
+    pub link_errors: u64,
 }
 
 impl EthercatWire {
@@ -171,12 +173,12 @@ impl EthercatWire {
     pub fn start(run_dir: &Path, serial: u32) -> Result<(UdpLink, Self), ServiceError> {
         let link = bind_local()?;
         publish_addr(run_dir, ETHERCAT, link.local_addr()?)?;
-        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: false, foreign: 0, unplugged: false }))
+        Ok((link, Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: false, foreign: 0, unplugged: false, link_errors: 0 }))
     }
 
     /// On a raw socket instead (a NIC or a veth): no address file.
     pub fn new(serial: u32) -> Self {
-        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: true, foreign: 0, unplugged: false }
+        Self { device: omav_wire::ethercat::SubDevice::new(serial), buf: [0; 1600], main_device: None, raw: true, foreign: 0, unplugged: false, link_errors: 0 }
     }
 
     /// Whether the MainDevice is known (always, on a raw socket).
@@ -204,17 +206,35 @@ impl EthercatWire {
 
     /// Answers the frames waiting on a raw socket (its own answers, marked in the source MAC,
     /// are not answered again).
+    /// On a raw socket: a NIC that is down (or a receive or send it refuses) takes the
+    /// device off the wire while it lasts, counted in `link_errors`; the MainDevice sees a
+    /// lost link, and the rig plays on.
     pub fn serve_raw(&mut self, link: &omav_runtime::RawLink) -> Result<(), omav_runtime::RuntimeError> {
-        let io = |e: std::io::Error| omav_runtime::RuntimeError::Io { topic: "ethercat", reason: e.to_string() };
-        while let Some(n) = link.try_recv(&mut self.buf).map_err(io)? {
+        loop {
+            let n = match link.try_recv(&mut self.buf) {
+                Ok(Some(n)) => n,
+                Ok(None) => return Ok(()),
+                Err(e) => {
+                    self.note_link_error(&e);
+                    return Ok(());
+                }
+            };
             if self.unplugged {
                 continue;
             }
             if n > 6 && self.buf[6] & 0x02 == 0 && self.device.process(&mut self.buf[..n]).is_ok() {
-                link.send(&self.buf[..n]).map_err(io)?;
+                if let Err(e) = link.send(&self.buf[..n]) {
+                    self.note_link_error(&e);
+                }
             }
         }
-        Ok(())
+    }
+
+    fn note_link_error(&mut self, e: &std::io::Error) {
+        if self.link_errors == 0 || self.link_errors.is_power_of_two() {
+            tracing::warn!(error = %e, count = self.link_errors + 1, "rig: the EtherCAT link refuses (NIC down?)");
+        }
+        self.link_errors += 1;
     }
 
     /// Answers the frames from the MainDevice (pinned by its address file in `run_dir`);

@@ -475,7 +475,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             fc_mode_commands: w.map_or(0, |w| w.mode_commands),
             fc_unsupported_commands: w.map_or(0, |w| w.unsupported_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
-            ethercat_subdevice: w.map(|w| counters::Subdevice::of(&w.ecat.device, w.ecat.foreign)),
+            ethercat_subdevice: w.map(|w| counters::Subdevice { link_errors: w.ecat.link_errors, ..counters::Subdevice::of(&w.ecat.device, w.ecat.foreign) }),
             rig_faults: unplugged,
             noise_bytes: w.map_or(0, |w| w.noise_bytes),
             truth: tally.summary(),

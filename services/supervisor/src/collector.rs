@@ -197,8 +197,10 @@ pub fn collect_rt(
                 Some(k) => k.at(c.header.publish_ns),
                 None => (omav_kit::tick_time(res, c.header.stamp_ns / dt_ns), true),
             };
-            if let (Some(tr), (time, true)) = (&truth, time) {
-                metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref());
+            match (&truth, time) {
+                (Some(tr), (time, true)) => metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref()),
+                (_, (_, false)) => metrics.interrupted(),
+                _ => {}
             }
         })?;
         Ok(true)

@@ -441,6 +441,15 @@ impl Metrics {
         }
     }
 
+    /// The task stood (an operated set paused, held by a failsafe, or aborted): the
+    /// controller let the surface go, by the policy's design. Force tracking is scored again
+    /// from the next touch, as from the first: the re-approach after a hold is the failsafe's
+    /// doing, not a contact the force loop lost.
+    pub fn interrupted(&mut self) {
+        self.touched = false;
+        self.was_in = false;
+    }
+
     /// Every plant tick.
     pub fn tick(&mut self, truth: &SimTruth) {
         self.rep.min_altitude_m = self.rep.min_altitude_m.min(truth.position_w_m[2]);

@@ -589,7 +589,7 @@ fn up_realtime(
         .iter()
         .map(|(t, md, r)| {
             let name = omav_messages::mode::name(*md);
-            serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "mode": name, "reason": r})
+            serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "at_ns": t, "mode": name, "reason": r})
         })
         .collect::<Vec<_>>()
         .into();
