@@ -373,9 +373,11 @@ mod tests {
         let level = omav_messages::SimTruth { q_wb: omav_messages::Q_IDENTITY, position_w_m: [0.0, 0.0, 1.0], ..Default::default() };
         let dt = 0.01;
         for k in 0..300 {
-            // A contact from 1 s to 2 s: 2 N for its first 0.5 s, then 3 N.
+            // A contact from 1 s to 2 s: 2 N for its first 0.48 s, then 3 N (the steady part
+            // begins once 0.5 s of contact have passed: the 50th or 51st sample, as the sum
+            // of the steps rounds).
             let touching = (100..200).contains(&k);
-            let f = if k < 150 { 2.0 } else { 3.0 };
+            let f = if k < 148 { 2.0 } else { 3.0 };
             tally.add(&omav_messages::SimTruth { in_contact: touching as u8, contact_force_b_n: [0.0, 0.0, if touching { f } else { 0.0 }], ..level }, dt);
         }
         // 20° about x: the body's z is 20° from the world's.

@@ -593,6 +593,18 @@ fn up_realtime(
         })
         .collect::<Vec<_>>()
         .into();
+    // The bridge's safety state at each change (what the flight controller was told: the
+    // failsafe in effect), on CLOCK_MONOTONIC like the mode's.
+    v["safety_changes"] = sup
+        .timeline
+        .safety
+        .iter()
+        .map(|(t, sf)| {
+            let name = ["NOMINAL", "DEGRADED", "HOLD", "FC_HOLD", "FC_LAND"].get(*sf as usize).copied().unwrap_or("?");
+            serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "at_ns": t, "safety": name})
+        })
+        .collect::<Vec<_>>()
+        .into();
     // Each device the rig unplugged: unplugged → the set's mode leaves NOMINAL (detected), put
     // back → NOMINAL again (recovered), on the supervisor's clock. Noise is not a loss: the
     // links skip it (`rig_noise_bytes` against the drivers' `skipped_bytes`), so it has

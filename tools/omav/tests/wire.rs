@@ -677,16 +677,22 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let ft = omav_messages::lost::FT as u64;
     let left = modes.iter().find(|m| m["at_ns"].as_u64().unwrap() >= down_ns && m["reason"].as_u64().unwrap() & ft != 0).unwrap_or_else(|| panic!("the FT loss never showed: {modes:?}"));
     let back = modes.iter().find(|m| m["at_ns"].as_u64().unwrap() >= up_ns && m["mode"] == "NOMINAL").unwrap_or_else(|| panic!("never NOMINAL again: {modes:?}"));
+    // The failsafe in effect: the bridge at HOLD or beyond (the contact released).
+    let held = v["safety_changes"].as_array().unwrap().iter().find(|c| c["at_ns"].as_u64().unwrap() >= down_ns && ["HOLD", "FC_HOLD", "FC_LAND"].contains(&c["safety"].as_str().unwrap()));
+    let held = held.unwrap_or_else(|| panic!("no hold at the bridge after the NIC went down: {}", v["safety_changes"]));
     eprintln!(
-        "EtherCAT NIC down: the FT loss in the mode {:.1} ms after, NOMINAL {:.1} ms after it came back",
+        "EtherCAT NIC down: the bridge at {} {:.1} ms after, the FT loss in the mode {:.1} ms after, NOMINAL {:.1} ms after it came back",
+        held["safety"],
+        (held["at_ns"].as_u64().unwrap() - down_ns) as f64 * 1e-6,
         (left["at_ns"].as_u64().unwrap() - down_ns) as f64 * 1e-6,
         (back["at_ns"].as_u64().unwrap() - up_ns) as f64 * 1e-6
     );
     let truth = &h["rig"]["truth"];
     assert_eq!(h["rig"]["collisions"], 0, "{h}");
-    // The push before the NIC went down, as the rig felt it. (After the hold and `resume` the
-    // tool does not come back onto the wall within the task's last 5 s: found on the rig, open
-    // in issue 13's note; the collector scores from the next touch, which did not come.)
+    // The push before the NIC went down, as the rig felt it. (The hold backs off 5 cm; after
+    // `resume` the tool comes back at the guarded approach's 1 cm/s, which the task's last
+    // 5 s do not leave time for: the collector scores from the next touch, which does not
+    // come before the task's end.)
     assert!(truth["steady_contact_s"].as_f64().unwrap() > 2.5 && (truth["steady_force_mean_n"].as_f64().unwrap() - 5.0).abs() < 0.5, "the push, as the rig felt it: {truth}");
     assert!(truth["max_height_m"].as_f64().unwrap() > 0.8, "it flew: {truth}");
     assert!(truth["final_position_w_m"][2].as_f64().unwrap() < 0.3, "and came down: {truth}");
