@@ -582,6 +582,65 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
 
+/// A rig (`omav hil`) and the vehicle's set (deploy/nuc.toml with deploy/hil.toml, this
+/// run's tty) flying against it, with its truth; None (the test skips) where there is no root
+/// or no network namespaces.
+struct Hil {
+    tag: String,
+    tty: String,
+    ns: String,
+    rig: std::process::Child,
+    set: std::process::Child,
+    _dir: TmpDir,
+}
+
+impl Hil {
+    fn start(prefix: &str, scenario: &str, rig_s: u32, set_s: u32, rig_faults: &[String]) -> Option<Hil> {
+        if !running_as_root() || std::process::Command::new("ip").args(["netns", "list"]).output().map(|o| !o.status.success()).unwrap_or(true) {
+            assert!(!root_tests_required(), "the rig needs root and network namespaces");
+            eprintln!("skipped: needs root and network namespaces");
+            return None;
+        }
+        let tag = format!("{prefix}{}", std::process::id());
+        let tty = format!("/run/omav-{tag}/fc.tty");
+        let dir = TmpDir::new(prefix);
+        // deploy/hil.toml with this run's tty (the rig's default path may be in use).
+        let overlay = dir.0.join("hil.toml");
+        let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/fc.tty", &tty);
+        std::fs::write(&overlay, text).unwrap();
+        let (rig_ns, ns) = (format!("{tag}rig"), format!("{tag}set"));
+        let mut args: Vec<String> =
+            ["hil", "--scenario", scenario, "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"].iter().map(|a| a.to_string()).collect();
+        for f in rig_faults {
+            args.extend(["--fault".to_string(), f.clone()]);
+        }
+        let rig = spawn_omav(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
+        let set = std::process::Command::new("ip")
+            .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
+            .args(["--scenario", scenario, "--namespace", &ns, "--duration", &set_s.to_string(), "--truth-from", &rig_ns, "--json"])
+            .current_dir(root())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        Some(Hil { tag, tty, ns, rig, set, _dir: dir })
+    }
+
+    /// `omav ctl COMMAND` on the set: accepted, and the answer.
+    fn ctl(&self, c: &str) -> (bool, serde_json::Value) {
+        let o = omav(&["ctl", c, "--namespace", &self.ns, "--json"]);
+        (o.code == 0, serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null))
+    }
+
+    /// The set's and the rig's JSON, once both have ended.
+    fn finish(self) -> (serde_json::Value, serde_json::Value, String) {
+        let v = json(&finish(self.set, "the vehicle's set"));
+        let h = json(&finish(self.rig, "the rig"));
+        (v, h, self.ns)
+    }
+}
+
 /// The hardware-in-the-loop rig (`omav hil`) and the vehicle's own set (deploy/nuc.toml, no
 /// plant: its clock service keeps the time) in two network namespaces joined by veth pairs:
 /// the flight controller on a pseudo-terminal, Motive's NatNet multicast on the mocap veth,
@@ -594,43 +653,15 @@ fn the_ft_driver_and_the_plant_speak_ethercat_across_a_veth_pair() {
 #[test]
 fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let _g = alone();
-    if !running_as_root() || std::process::Command::new("ip").args(["netns", "list"]).output().map(|o| !o.status.success()).unwrap_or(true) {
-        assert!(!root_tests_required(), "the rig needs root and network namespaces");
-        eprintln!("skipped: needs root and network namespaces");
-        return;
-    }
-    let tag = format!("hilt{}", std::process::id());
-    let tty = format!("/run/omav-{tag}/fc.tty");
-    let dir = TmpDir::new("hil");
-    // deploy/hil.toml with this test's tty (the rig's default path may be in use).
-    let overlay = dir.0.join("hil.toml");
-    let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/fc.tty", &tty);
-    std::fs::write(&overlay, text).unwrap();
-    let rig_ns = format!("{tag}rig");
-    let scenario = "deploy/scenarios/static_push.toml";
-    let rig = spawn_omav(&["hil", "--scenario", scenario, "--duration", "80", "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"]);
-    wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
-    let ns = format!("{tag}set");
-    let set = std::process::Command::new("ip")
-        .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
-        .args(["--scenario", scenario, "--namespace", &ns, "--duration", "65", "--truth-from", &rig_ns, "--json"])
-        .current_dir(root())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let ctl = |c: &str| {
-        let o = omav(&["ctl", c, "--namespace", &ns, "--json"]);
-        let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null);
-        (o.code == 0, v)
-    };
+    let Some(hil) = Hil::start("hilt", "deploy/scenarios/static_push.toml", 80, 65, &[]) else { return };
+    let tag = hil.tag.clone();
+    let tty = hil.tty.clone();
+    let ctl = |c: &str| hil.ctl(c);
     wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
     wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
     assert!(ctl("takeoff").0);
     wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
     wait_until("start accepted", Duration::from_secs(10), || ctl("start").0);
-    // A stall of this shared machine may hold the task (the rule the operated tests check);
-    // it is resumed as an operator would.
     // Mid-push, the EtherCAT NIC goes down at the rig's end for a second: detected (the FT
     // link lost, the set out of NOMINAL), the task held; the link comes back on its own, and
     // the task goes on only when the operator says `resume`.
@@ -645,6 +676,8 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     wait_until("NOMINAL again once the link is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    // A stall of this shared machine may hold the task (the rule the operated tests check);
+    // it is resumed as an operator would.
     wait_until("the task's end (16 s)", Duration::from_secs(30), || {
         let (_, v) = ctl("status");
         if v["phase"] == "HELD" {
@@ -655,8 +688,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     assert!(ctl("abort").0);
     wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
-    let v = json(&finish(set, "the vehicle's set"));
-    let h = json(&finish(rig, "the rig"));
+    let (v, h, ns) = hil.finish();
     assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(true)), "{v}");
     // The push, scored against the rig's truth at the task's time, as `omav experiment` scores it.
     assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5), "force RMSE: {v}");
@@ -702,5 +734,77 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let netns = String::from_utf8(std::process::Command::new("ip").args(["netns", "list"]).output().unwrap().stdout).unwrap();
     assert!(!netns.contains(&tag), "the rig removed its namespaces: {netns}");
     assert!(!std::path::Path::new(&tty).parent().unwrap().exists(), "and its tty's directory");
+    assert_nothing_left(&ns);
+}
+
+/// The rig's own faults on its wires (`omav hil --fault`): Motive's stream stopped for half a
+/// second mid-push (the rig's clock: the operator starts the task so that the push is on when
+/// it comes), then noise on the flight controller's line for 3 s with the vehicle on the
+/// ground. The stop: detected (the set out of NOMINAL, the mocap lost), the bridge at HOLD, the
+/// task held until the operator resumes; the noise: skipped by the set's MAVLink ends, nothing
+/// flies. Root only (CI requires it).
+#[test]
+fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line() {
+    let _g = alone();
+    // Motive stops at the rig's 40 s for 500 ms; the line gets noise at its 72 s for 3 s.
+    let (stop_s, noise_s) = (40.0, 72.0);
+    let t0 = std::time::Instant::now();
+    let faults = [format!("unplug:mocap@{stop_s}s+500ms"), format!("noise:fc@{noise_s}s+3000ms")];
+    let Some(hil) = Hil::start("hilf", "deploy/scenarios/static_push.toml", 85, 78, &faults) else { return };
+    let ctl = |c: &str| hil.ctl(c);
+    let task = || ctl("status").1["task_s"].as_f64().unwrap_or(0.0);
+    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
+    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
+    assert!(ctl("takeoff").0);
+    wait_until("the takeoff's end", Duration::from_secs(20), || task() >= 4.0);
+    // Started 10 s before the stop: the task is at ≈ 14 s then, its push on since ≈ 8 s.
+    let start_at = Duration::from_secs_f64(stop_s - 10.0);
+    assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
+    std::thread::sleep(start_at - t0.elapsed());
+    wait_until("start accepted", Duration::from_secs(5), || ctl("start").0);
+    wait_until("the task held for the lost motion capture", Duration::from_secs(20), || ctl("status").1["phase"] == "HELD");
+    wait_until("NOMINAL again once Motive is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
+    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    wait_until("the task's end (16 s)", Duration::from_secs(30), || {
+        if ctl("status").1["phase"] == "HELD" {
+            ctl("resume");
+        }
+        task() >= 15.8
+    });
+    assert!(ctl("abort").0);
+    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
+    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    assert!(t0.elapsed() < Duration::from_secs_f64(noise_s), "on the ground before the noise ({:?})", t0.elapsed());
+    let (v, h, ns) = hil.finish();
+    assert_eq!(v["exit_code"].as_i64(), Some(0), "{v}");
+    assert_eq!((h["rig"]["collisions"].as_u64(), v["collisions"].as_u64()), (Some(0), Some(0)), "{h} {v}");
+    // The stop, on CLOCK_MONOTONIC (the rig's and the set's): the mocap loss in the mode and
+    // the bridge's hold after it began.
+    let faults = h["rig"]["rig_faults"].as_array().unwrap();
+    let stop = faults.iter().find(|f| f["device"] == "mocap").unwrap_or_else(|| panic!("{h}"));
+    let from = stop["from_ns"].as_u64().unwrap();
+    let mocap = omav_messages::lost::MOCAP as u64;
+    let lost = v["mode_changes"].as_array().unwrap().iter().find(|m| m["at_ns"].as_u64().unwrap() >= from && m["reason"].as_u64().unwrap() & mocap != 0);
+    let lost = lost.unwrap_or_else(|| panic!("the mocap loss never showed: {}", v["mode_changes"]));
+    let held = v["safety_changes"].as_array().unwrap().iter().find(|c| c["at_ns"].as_u64().unwrap() >= from && ["HOLD", "FC_HOLD", "FC_LAND"].contains(&c["safety"].as_str().unwrap()));
+    let held = held.unwrap_or_else(|| panic!("no hold at the bridge: {}", v["safety_changes"]));
+    eprintln!(
+        "Motive stopped: the bridge at {} {:.1} ms after, the mocap loss in the mode {:.1} ms after",
+        held["safety"],
+        (held["at_ns"].as_u64().unwrap() - from) as f64 * 1e-6,
+        (lost["at_ns"].as_u64().unwrap() - from) as f64 * 1e-6
+    );
+    // The noise: every byte of it written by the rig, skipped by the set's ends; nothing
+    // rejected reached the flight controller, which stayed on the ground.
+    let written = h["rig"]["noise_bytes"].as_u64().unwrap();
+    let imu = &v["wire"]["mavlink_imu_driver"];
+    let skipped = imu["serial"]["skipped_bytes"].as_u64().unwrap();
+    // A false start in the noise that looks like a frame may take a real frame with it when
+    // it is skipped (counted as an unknown message and a lost frame; 280 bytes at most each).
+    let swallowed = 280 * (imu["unknown_messages"].as_u64().unwrap() + imu["frames_lost"].as_u64().unwrap());
+    assert!(written > 0 && skipped * 10 >= written * 9 && skipped <= written + swallowed, "noise written {written}, skipped {skipped}: {}", v["wire"]);
+    assert_eq!(h["rig"]["wire_rejections"], 0, "{h}");
+    assert!(h["rig"]["truth"]["final_position_w_m"][2].as_f64().unwrap() < 0.3, "{h}");
+    assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5) && v["contact_losses"] == 0, "{v}");
     assert_nothing_left(&ns);
 }
