@@ -15,10 +15,11 @@ use omav_messages::{Header, SimClock};
 use omav_runtime::{monotonic_ns, LoopEnd};
 use std::path::Path;
 
-/// How often the loop wakes to publish the ticks that fell due: a tick leaves at most this
-/// late, as the plant's do (at 250 µs, 7 % of the ticks left more than a period late on the
-/// rig, and a driver that samples once per tick it sees lost as many samples).
-pub const CLOCK_INTERVAL: core::time::Duration = core::time::Duration::from_micros(100);
+/// The loop's backstop wake (its heartbeat and a stop are seen at least this often): the
+/// ticks themselves wake it by a timer armed at the next one's time (`omav_runtime::TickTimer`;
+/// the WaitSet's own interval is whole milliseconds, and with a 100 µs interval the ticks
+/// left up to a period late, 4.6–5.7 % by more than a period on the rig).
+pub const CLOCK_INTERVAL: core::time::Duration = core::time::Duration::from_millis(50);
 
 /// The file in the run directory that holds the set's epoch (monotonic ns of tick 0).
 pub const EPOCH_FILE: &str = "clock-epoch";
@@ -71,7 +72,9 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut clock = TickClock::resumed(dt_ns, epoch.ns(), now);
     tracing::info!(service = me, epoch_ns = epoch.ns(), tick = clock.k, resumed = matches!(epoch, Epoch::Resumed(_)), "the set's clock runs");
     let end_tick = args.duration_s.map(|d| (d * res.plant.integration.rate_hz).round() as u64);
-    let end = omav_runtime::run_loop(&wake, CLOCK_INTERVAL, || {
+    let timer = omav_runtime::TickTimer::new().map_err(|e| ServiceError::Peer(format!("{me}: timerfd: {e}")))?;
+    let io = omav_runtime::IoSources { timer: Some(&timer), ..Default::default() };
+    let end = omav_runtime::run_loop_on(&wake, io, CLOCK_INTERVAL, || {
         let now = monotonic_ns();
         while clock.due(now) {
             if end_tick.is_some_and(|n| clock.k >= n) {
@@ -80,6 +83,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             o_clock.send(tick_message(&clock, dt_ns, now))?;
             clock.advance();
         }
+        timer.arm_at(clock.due_ns()).map_err(|e| omav_runtime::RuntimeError::Io { topic: "timer", reason: e.to_string() })?;
         Ok(true)
     })?;
     if clock.late_ticks > 0 {

@@ -7,7 +7,7 @@ use omav_flight::EkfCore;
 use omav_flight::{control_period, Resolved};
 use omav_kit::{drain, open, Acks, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
+use omav_runtime::{monotonic_ns, run_loop_on, LoopEnd};
 
 pub fn run(res: &Resolved, args: &ServiceArgs, core: &mut EkfCore) -> Result<LoopEnd, ServiceError> {
     let me = Service::Ekf.name();
@@ -34,7 +34,11 @@ pub fn run(res: &Resolved, args: &ServiceArgs, core: &mut EkfCore) -> Result<Loo
         }
     }
     let mut wait = FtWait::default();
-    let end = run_loop(&wake, IDLE_INTERVAL, || {
+    // Wakes the loop at a pending tick's FT_WAIT_NS when no FT sample comes first (the
+    // WaitSet's interval is whole milliseconds: the step waited for the next tick).
+    let timer = omav_runtime::TickTimer::new().map_err(|e| omav_runtime::RuntimeError::Io { topic: "timer", reason: e.to_string() })?;
+    let io = omav_runtime::IoSources { timer: Some(&timer), ..Default::default() };
+    let end = run_loop_on(&wake, io, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_cw, |w| core.on_wrench(&w))?;
         drain(&mut s_ft, |m| {
@@ -61,6 +65,9 @@ pub fn run(res: &Resolved, args: &ServiceArgs, core: &mut EkfCore) -> Result<Loo
                 o_est.send(e)?;
                 cal.offer(core.est.calibration());
             }
+        }
+        if let Some(by) = wait.deadline() {
+            timer.arm_at(by).map_err(|e| omav_runtime::RuntimeError::Io { topic: "timer", reason: e.to_string() })?;
         }
         Ok(true)
     })?;

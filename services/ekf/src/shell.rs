@@ -116,6 +116,12 @@ impl FtWait {
         old
     }
 
+    /// The monotonic time the pending tick steps by, if one is pending: the loop's timer
+    /// wakes it then (nothing else may come before the next tick).
+    pub fn deadline(&self) -> Option<u64> {
+        self.due.map(|(_, by)| by)
+    }
+
     /// The pending tick's stamp, if its step is due at monotonic `now_ns`.
     pub fn poll(&mut self, now_ns: u64) -> Option<u64> {
         let (stamp, by) = self.due?;

@@ -79,6 +79,8 @@ pub enum Transport {
 pub struct Started {
     /// Each cycle's result.
     pub cycles: Receiver<Cycle>,
+    /// Rung at each result: the driver's loop wakes on it.
+    pub bell: Arc<omav_runtime::Doorbell>,
     /// The UDP wire's own address (the SubDevice's end pins it), if on the UDP wire.
     pub local: Option<SocketAddr>,
     /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
@@ -89,9 +91,34 @@ pub struct Started {
     pub unmatched: Arc<AtomicU64>,
 }
 
-/// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`].
+/// The MainDevice thread's end of the cycles' queue: every result sent rings the driver
+/// loop's doorbell, so a cycle is published when it returns (taken at the next clock tick,
+/// every FT sample reached the estimator a tick late on the vehicle).
+struct CycleOut {
+    tx: SyncSender<Cycle>,
+    bell: Arc<omav_runtime::Doorbell>,
+}
+
+impl CycleOut {
+    fn send(&self, c: Cycle) -> Result<(), std::sync::mpsc::SendError<Cycle>> {
+        let r = self.tx.send(c);
+        self.bell.ring();
+        r
+    }
+
+    fn try_send(&self, c: Cycle) -> Result<(), std::sync::mpsc::TrySendError<Cycle>> {
+        let r = self.tx.try_send(c);
+        self.bell.ring();
+        r
+    }
+}
+
+/// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`], woken
+/// by [`Started::bell`].
 pub fn start(transport: Transport) -> std::io::Result<Started> {
-    let (tx_out, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
+    let (tx, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
+    let bell = Arc::new(omav_runtime::Doorbell::new()?);
+    let tx_out = CycleOut { tx, bell: bell.clone() };
     let foreign = Arc::new(AtomicU64::new(0));
     let unmatched = Arc::new(AtomicU64::new(0));
     let sock = match &transport {
@@ -102,10 +129,10 @@ pub fn start(transport: Transport) -> std::io::Result<Started> {
     let local = sock.as_ref().map(|s| s.local_addr()).transpose()?;
     let (f, u) = (foreign.clone(), unmatched.clone());
     std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f, u))?;
-    Ok(Started { cycles: rx_out, local, foreign, unmatched })
+    Ok(Started { cycles: rx_out, bell, local, foreign, unmatched })
 }
 
-fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, foreign: Arc<AtomicU64>, unmatched: Arc<AtomicU64>) {
+fn run(transport: Transport, sock: Option<UdpSocket>, out: CycleOut, foreign: Arc<AtomicU64>, unmatched: Arc<AtomicU64>) {
     let Ok((mut tx, mut rx, pdu_loop)) = PDU_STORAGE.try_split() else {
         let _ = out.send(Cycle::Failed { stage: "the PDU storage was split twice", error: None });
         return;
@@ -187,7 +214,7 @@ fn run(transport: Transport, sock: Option<UdpSocket>, out: SyncSender<Cycle>, fo
 
 /// Bring-up, tare and the cycle, on whichever transport; and again, with the tare kept,
 /// whenever the SubDevice leaves OP.
-async fn master(md: &MainDevice<'_>, out: &SyncSender<Cycle>) {
+async fn master(md: &MainDevice<'_>, out: &CycleOut) {
     let mut tare: Option<[f32; 6]> = None;
     // The SubDevice left OP (a broadcast write of its AL control, a power glitch, a
     // watchdog): it is brought up again with the tare taken at rest at the start (the tool
@@ -207,7 +234,7 @@ enum Session {
 
 /// Discovery, PRE-OP configuration, OP, the tare (measured at rest the first time, written
 /// again as it was afterwards), then the cycle until the SubDevice leaves OP.
-async fn session(md: &MainDevice<'_>, out: &SyncSender<Cycle>, known_tare: Option<[f32; 6]>) -> Session {
+async fn session(md: &MainDevice<'_>, out: &CycleOut, known_tare: Option<[f32; 6]>) -> Session {
     // The SubDevice may not be up yet (power-up, or the plant starting): discovery is tried
     // again every half second, for INIT_ATTEMPTS.
     let mut attempt = 0;
@@ -330,7 +357,7 @@ fn al_code(s: ethercrab::SubDeviceState) -> u8 {
 /// The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode), write
 /// the offsets (0x8000:01-06, the negated means), back to OP. Returns the group in OP and the
 /// offsets written.
-async fn tare_at_rest<const N: usize, const P: usize>(md: &MainDevice<'_>, group: OpGroup<N, P>, out: &SyncSender<Cycle>) -> Option<(OpGroup<N, P>, [f32; 6])> {
+async fn tare_at_rest<const N: usize, const P: usize>(md: &MainDevice<'_>, group: OpGroup<N, P>, out: &CycleOut) -> Option<(OpGroup<N, P>, [f32; 6])> {
     // The tare, as Bota's driver does it: average at rest, back to PRE-OP (config mode),
     // write the offsets (0x8000:01–06, the negated means), back to OP.
     let mut sum = [0f64; 6];

@@ -9,7 +9,7 @@ use omav_kit::wire::{publish_addr, wait_addr, ETHERCAT, FT_ETHERCAT};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{link, Header, HwFt};
-use omav_runtime::{monotonic_ns, run_loop, LoopEnd};
+use omav_runtime::{monotonic_ns, LoopEnd};
 
 pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::FtDriver.name();
@@ -32,7 +32,8 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
     let (mut book, mut rejections) = (CycleBook::default(), driver::Rejections::new(Service::FtDriver));
     let mut stamper = omav_kit::clock::Stamper::new(args.source.restamps());
-    let end = run_loop(&wake, IDLE_INTERVAL, || {
+    let io = omav_runtime::IoSources { doorbell: Some(&started.bell), ..Default::default() };
+    let end = omav_runtime::run_loop_on(&wake, io, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
         drain(&mut s_clock, |c| {
             ready.seen = true;

@@ -51,6 +51,11 @@ impl TickClock {
         true
     }
 
+    /// The monotonic time tick k falls due (now, for a clock not yet started).
+    pub fn due_ns(&self) -> u64 {
+        self.start.map_or_else(omav_runtime::monotonic_ns, |s| s + self.k * self.dt_ns)
+    }
+
     /// Tick k was played.
     pub fn advance(&mut self) {
         self.k += 1;

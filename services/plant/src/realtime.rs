@@ -16,9 +16,11 @@ use omav_runtime::{monotonic_ns, LineRead, LoopEnd, RawLink, RuntimeError, Seria
 use omav_wire::mavlink as mav;
 use omav_wire::mavlink::stream::StreamDeframer;
 
-/// The plant's wake-up interval: ticks start up to this late (an actuator frame wakes it at
-/// once, so the latency it measures is not held up by its own sleep).
-const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_micros(100);
+/// The plant's backstop wake-up: its ticks wake it by a timer armed at the next one's time
+/// (`omav_runtime::TickTimer`: the WaitSet's own interval is whole milliseconds, and with a
+/// 100 µs interval the ticks started up to a millisecond late); an actuator frame wakes it at
+/// once, so the latency it measures is not held up by its own sleep.
+const PLANT_INTERVAL: core::time::Duration = core::time::Duration::from_millis(50);
 /// The flight controller's heartbeat period (ns); it also goes out at once on a mode change.
 const FC_HEARTBEAT_NS: u64 = 100_000_000;
 
@@ -319,6 +321,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         _ => None,
     };
     let mut wire_links = wire_links;
+    let timer = omav_runtime::TickTimer::new().map_err(|e| RuntimeError::Io { topic: "timer", reason: e.to_string() })?;
     let end = loop {
         // The flight controller's line unplugged or put back: the loop is rebuilt without or
         // with it (its WaitSet holds the line's descriptor).
@@ -328,7 +331,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| l.fc.iter().chain(l.ecat_udp.iter())).collect();
         let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
         let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
-        let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial }, PLANT_INTERVAL, || {
+        let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial, timer: Some(&timer), doorbell: None }, PLANT_INTERVAL, || {
             if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
                 w.serve(l, &args.run_dir, &mut plant, &mut hist)?;
             }
@@ -433,6 +436,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                     return Ok(false);
                 }
             }
+            timer.arm_at(clock.due_ns()).map_err(|e| RuntimeError::Io { topic: "timer", reason: e.to_string() })?;
             Ok(true)
         })?;
         match (replug, fc_tty.as_ref(), wire_links.as_mut()) {

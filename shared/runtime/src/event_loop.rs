@@ -9,6 +9,7 @@ use crate::links::{RawLink, UdpLink};
 use crate::os::monotonic_ns;
 use crate::ports::Wake;
 use crate::serial::SerialLink;
+use crate::timer::{Doorbell, TickTimer};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 use iceoryx2::waitset::WaitSetRunResult;
@@ -59,7 +60,7 @@ pub fn run_loop_io<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links:
 
 /// [`run_loop_io`] that also wakes on a raw Ethernet socket's frames.
 pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, links: &[&UdpLink], raw: Option<&RawLink>, interval: core::time::Duration, step: F) -> Result<LoopEnd, RuntimeError> {
-    run_loop_on(wake, IoSources { udp: links, raw, serial: None }, interval, step)
+    run_loop_on(wake, IoSources { udp: links, raw, ..Default::default() }, interval, step)
 }
 
 /// What a service loop wakes on besides its event and its interval.
@@ -68,6 +69,11 @@ pub struct IoSources<'a> {
     pub udp: &'a [&'a UdpLink],
     pub raw: Option<&'a RawLink>,
     pub serial: Option<&'a SerialLink>,
+    /// A deadline at µs precision (the WaitSet's interval is whole milliseconds): the loop
+    /// takes its expiry before each step, and the step arms the next one.
+    pub timer: Option<&'a TickTimer>,
+    /// Rung by another thread of the process; taken before each step.
+    pub doorbell: Option<&'a Doorbell>,
 }
 
 /// [`run_loop`] that also wakes on every source in `io`.
@@ -84,6 +90,14 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
     };
     let _serial = match io.serial {
         Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("serial line"))?),
+        None => None,
+    };
+    let _timer = match io.timer {
+        Some(t) => Some(ws.attach_notification(t).map_err(WaitSetError::attach("timer"))?),
+        None => None,
+    };
+    let _doorbell = match io.doorbell {
+        Some(d) => Some(ws.attach_notification(d).map_err(WaitSetError::attach("doorbell"))?),
         None => None,
     };
     let _tick = ws.attach_interval(interval).map_err(WaitSetError::attach("interval"))?;
@@ -105,6 +119,14 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
                 }
                 if let Err(e) = wake.beat() {
                     failure = Some(e);
+                    return CallbackProgression::Stop;
+                }
+                if let Some(Err(e)) = io.timer.map(TickTimer::clear) {
+                    failure = Some(RuntimeError::Io { topic: "timer", reason: e.to_string() });
+                    return CallbackProgression::Stop;
+                }
+                if let Some(Err(e)) = io.doorbell.map(Doorbell::clear) {
+                    failure = Some(RuntimeError::Io { topic: "doorbell", reason: e.to_string() });
                     return CallbackProgression::Stop;
                 }
                 match step() {

@@ -17,6 +17,7 @@ pub mod os;
 pub mod ports;
 pub mod qos;
 pub mod serial;
+pub mod timer;
 
 pub use error::{NodeError, PortError, RuntimeError, ServiceOpenError, TransferError, WaitSetError};
 pub use event_loop::{poll_loop, run_loop, run_loop_io, run_loop_io_raw, run_loop_on, EventListener, IoSources, LoopEnd, WaitStrategy, MAX_SPIN_US};
@@ -26,3 +27,4 @@ pub use os::{apply_rt, effective_uid, monotonic_ns, parent_pid, signal, signal_g
 pub use ports::{clean_dead_nodes, live_services, quiet_logs, Ports, TypedPublisher, TypedSubscriber, Wake, Waker, DEAD_NODE_CLEANUP_TIMEOUT};
 pub use qos::{Qos, RpcQos, WakeQos, DEFAULT_QOS, HEALTH_QOS, HEARTBEAT_PERIOD_NS, SERVICE_PREFIX, WAKE_QOS};
 pub use serial::{LineAccess, LineRead, LineWriteError, SerialLink, SerialOpenError};
+pub use timer::{Doorbell, TickTimer};

@@ -633,6 +633,19 @@ impl Hil {
         (o.code == 0, serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null))
     }
 
+    /// Waits for the task's clock to reach `task_s`. A stall of this shared machine may hold
+    /// the task (the controller's 12 ms timeouts; the rule the operated tests check): it is
+    /// resumed as an operator would, and said.
+    fn task_at(&self, what: &str, task_s: f64) {
+        wait_until(what, Duration::from_secs(40), || {
+            let (_, v) = self.ctl("status");
+            if v["phase"] == "HELD" && self.ctl("resume").0 {
+                eprintln!("a hold of the machine's resumed at task {}", v["task_s"]);
+            }
+            v["task_s"].as_f64().unwrap_or(0.0) >= task_s
+        });
+    }
+
     /// The set's and the rig's JSON, once both have ended.
     fn finish(self) -> (serde_json::Value, serde_json::Value, String) {
         let v = json(&finish(self.set, "the vehicle's set"));
@@ -665,7 +678,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     // Mid-push, the EtherCAT NIC goes down at the rig's end for a second: detected (the FT
     // link lost, the set out of NOMINAL), the task held; the link comes back on its own, and
     // the task goes on only when the operator says `resume`.
-    wait_until("the push (task 11 s)", Duration::from_secs(30), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 11.0);
+    hil.task_at("the push (task 11 s)", 11.0);
     let down_ns = omav_runtime::monotonic_ns();
     let rig_ns_if = |state: &str| assert!(std::process::Command::new("ip").args(["-n", &format!("{tag}-rig"), "link", "set", "ecat0", state]).status().unwrap().success());
     rig_ns_if("down");
@@ -676,19 +689,17 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     wait_until("NOMINAL again once the link is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
-    // A stall of this shared machine may hold the task (the rule the operated tests check);
-    // it is resumed as an operator would.
-    wait_until("the task's end (16 s)", Duration::from_secs(30), || {
-        let (_, v) = ctl("status");
-        if v["phase"] == "HELD" {
-            ctl("resume");
-        }
-        v["task_s"].as_f64().unwrap_or(0.0) >= 15.8
-    });
+    // Aborted 2.5 s after the resume: the tool is still on its way back (the hold backed it
+    // off 5 cm, the guarded approach returns at 1 cm/s). Aborting at the task's end (16 s)
+    // raced the re-approach's touch by a few tens of milliseconds, and a touch that the
+    // abort then broke was scored as a lost contact (seen once in CI).
+    hil.task_at("the task at 13.5 s", 13.5);
     assert!(ctl("abort").0);
     wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
     let (v, h, ns) = hil.finish();
+    // What the rig felt, whatever fails below.
+    eprintln!("the rig's truth: {}", h["rig"]["truth"]);
     assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(true)), "{v}");
     // The push, scored against the rig's truth at the task's time, as `omav experiment` scores it.
     assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5), "force RMSE: {v}");
@@ -701,7 +712,10 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
         let lost_ok = if l["link"] == "ethercat-ft" { l["lost"].as_u64().unwrap() > 0 } else { l["lost"] == 0 };
         assert!(l["state"] == "up" && l["errors"] == 0 && lost_ok && l["frames"].as_u64().unwrap() > 1000, "{l}");
     }
-    let phases: Vec<&str> = v["operator"]["phases"].as_array().unwrap().iter().filter(|p| p["to"] != "HELD" && p["from"] != "HELD").map(|p| p["to"].as_str().unwrap()).collect();
+    // The operator's course, without the holds and their resumes (a stall of this shared
+    // machine may hold the task too, even just before the abort: then ABORTED comes from HELD).
+    let phases: Vec<&str> =
+        v["operator"]["phases"].as_array().unwrap().iter().filter(|p| p["to"] != "HELD" && !(p["from"] == "HELD" && p["to"] == "RUNNING")).map(|p| p["to"].as_str().unwrap()).collect();
     assert_eq!(phases, ["ARMED", "TAKEOFF", "RUNNING", "ABORTED", "LANDING", "DISARMED"], "{v}");
     // The NIC's outage on the set's clock (CLOCK_MONOTONIC, shared with this test): the mode
     // left NOMINAL with the FT sensor lost, and came back after the NIC did.
@@ -765,12 +779,7 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     wait_until("the task held for the lost motion capture", Duration::from_secs(20), || ctl("status").1["phase"] == "HELD");
     wait_until("NOMINAL again once Motive is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
-    wait_until("the task's end (16 s)", Duration::from_secs(30), || {
-        if ctl("status").1["phase"] == "HELD" {
-            ctl("resume");
-        }
-        task() >= 15.8
-    });
+    hil.task_at("the task's end (16 s)", 15.8);
     assert!(ctl("abort").0);
     wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
