@@ -42,12 +42,7 @@ impl TickTimer {
     /// Take the expiry, if there was one (the descriptor stays readable until then, and a
     /// WaitSet would wake on it again at once). True when it had expired.
     pub fn clear(&self) -> std::io::Result<bool> {
-        let mut buf = [0u8; 8];
-        match rustix::io::read(&self.fd, &mut buf) {
-            Ok(_) => Ok(true),
-            Err(rustix::io::Errno::AGAIN) => Ok(false),
-            Err(e) => Err(e.into()),
-        }
+        take_count(&self.fd)
     }
 }
 
@@ -82,12 +77,7 @@ impl Doorbell {
 
     /// Takes the rings, if any; true when it had rung.
     pub fn clear(&self) -> std::io::Result<bool> {
-        let mut buf = [0u8; 8];
-        match rustix::io::read(&self.fd, &mut buf) {
-            Ok(_) => Ok(true),
-            Err(rustix::io::Errno::AGAIN) => Ok(false),
-            Err(e) => Err(e.into()),
-        }
+        take_count(&self.fd)
     }
 }
 
@@ -97,6 +87,16 @@ impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for Doorbell {
     }
 }
 impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for Doorbell {}
+
+/// Reads a timerfd's or an eventfd's 8-byte count, if it has one: true when it had.
+fn take_count(fd: &OwnedFd) -> std::io::Result<bool> {
+    let mut buf = [0u8; 8];
+    match rustix::io::read(fd, &mut buf) {
+        Ok(_) => Ok(true),
+        Err(rustix::io::Errno::AGAIN) => Ok(false),
+        Err(e) => Err(e.into()),
+    }
+}
 
 #[cfg(test)]
 mod tests {
