@@ -141,6 +141,9 @@ impl Subdevice {
     }
 }
 
+/// The most offboard-loss times a plant keeps (allocated at start-up).
+pub const MAX_FC_LOSS_TIMES: usize = 64;
+
 /// `plant`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Plant {
@@ -154,6 +157,10 @@ pub struct Plant {
     pub latency_e2e_us: Option<Latency>,
     pub collisions: u32,
     pub fc_offboard_losses: u32,
+    /// Real time: when each offboard loss engaged the flight controller's hold (monotonic ns,
+    /// the clock the set's JSON uses: a rig's fault and the set's answer compare). At most
+    /// [`MAX_FC_LOSS_TIMES`] kept.
+    pub fc_offboard_loss_ns: Vec<u64>,
     /// sim-wire: the flight controller's MAVLink endpoint.
     pub mavlink: Option<Mavlink>,
     /// sim-wire: actuator frames that failed validation.

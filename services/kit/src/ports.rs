@@ -241,7 +241,7 @@ impl LinkOut {
         if self.state != Some(state) {
             // A transition: logged. A flapping link logs at most once per report period,
             // since a state is only taken when it is reported.
-            let name = ["down", "connecting", "up"].get(state as usize).copied().unwrap_or("?");
+            let name = omav_messages::link::state_name(state);
             tracing::info!(service = self.me, link = self.link, state = name, frames, errors, lost, "link {name}");
         }
         self.state = Some(state);

@@ -316,6 +316,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     // The rig's unplugs, in order: the next one to begin, and the ones under way.
     let mut unplugs: Vec<(RigFault, bool)> = args.rig_faults.iter().map(|u| (*u, false)).collect();
     let mut unplugged: Vec<counters::RigFaultDone> = Vec::with_capacity(unplugs.len());
+    let mut fc_loss_ns: Vec<u64> = Vec::with_capacity(counters::MAX_FC_LOSS_TIMES);
     let fc_tty = match args.mavlink_device() {
         Some(DeviceSpec::MavlinkSerial { path, .. }) => Some(DeviceSpec::tty_path(path, &args.run_dir)),
         _ => None,
@@ -430,7 +431,11 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                 let mut c = out.clock;
                 c.header = with_origin(c.header);
                 o_clock.send(c)?;
+                let losses = plant.fc.offboard_losses;
                 plant.advance();
+                if plant.fc.offboard_losses != losses && fc_loss_ns.len() < counters::MAX_FC_LOSS_TIMES {
+                    fc_loss_ns.push(monotonic_ns());
+                }
                 clock.advance();
                 if clock.k >= n {
                     return Ok(false);
@@ -464,6 +469,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             latency_e2e_us: Some(counters::Latency { p50: l(0.5), p90: l(0.9), p99: l(0.99), p999: l(0.999), max: hist.max_us(), samples: hist.n() }),
             collisions: plant.outputs().truth.collisions,
             fc_offboard_losses: plant.fc.offboard_losses,
+            fc_offboard_loss_ns: fc_loss_ns,
             mavlink: w.map(|w| counters::Mavlink {
                 serial: wire_links.as_ref().and_then(|l| l.fc_line.as_ref()).map(|_| counters::SerialLine {
                     opens: 1,

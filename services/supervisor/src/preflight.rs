@@ -75,7 +75,7 @@ pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String], s
             // A set on the hw/* topics has no wire links: nothing to check.
             Some(h) if h.link_frames[i] == 0 && h.link_state[i] == link::DOWN => ("not on the wire".to_string(), None),
             Some(h) => {
-                let state = ["down", "connecting", "up"][(h.link_state[i] as usize).min(2)];
+                let state = omav_messages::link::state_name(h.link_state[i].min(omav_messages::link::UP));
                 (format!("{state}, {} frames, {} errors, {} lost", h.link_frames[i], h.link_errors[i], h.link_lost[i]), Some(h.link_state[i] == link::UP))
             }
         };

@@ -390,12 +390,14 @@ impl Health {
     }
 }
 
-/// The sensor a wire link carries ([`lost`] bits).
+/// What a wire link carries ([`lost`] bits): the flight controller's line carries the IMU in
+/// and the actuator commands out, so its loss is also the commands' (the flight controller
+/// holds on its own offboard-loss timeout; the set holds the task until the operator resumes).
 fn link_loses(link: u8) -> u32 {
     use omav_messages::{link, lost};
     match link {
         link::ETHERCAT_FT => lost::FT,
-        link::MAVLINK_FC => lost::IMU,
+        link::MAVLINK_FC => lost::IMU | lost::ACTUATORS,
         link::NATNET_MOCAP => lost::MOCAP,
         _ => 0,
     }

@@ -36,11 +36,19 @@ pub const CAL_MAX_RATE_RADPS: f64 = 0.2;
 pub const CAL_MIN_CLIMB_M: f64 = 0.2;
 /// A thrust error beyond ±30 % is a fault, not a calibration: it is left alone.
 pub const CAL_MAX_ERROR: f64 = 0.3;
-/// A sensor is lost when its newest sample is older than this at a control tick (ns): 20
-/// periods of the 1 kHz FT and 10 of the 500 Hz IMU, 5 of the 100 Hz mocap.
-pub const FT_TIMEOUT_NS: u64 = 20_000_000;
+/// A sensor is lost when its newest sample is older than this at a control tick (ns), in
+/// the set's time (in simulation a stalled plant stalls the clock too: no false loss). The FT
+/// sensor's loss releases the contact, so its bound is tight: 8 periods of the 1 kHz FT, so
+/// that with the 5 ms control tick and the controller's step the hold is in effect within
+/// 20 ms of the last sample (on the rig the FT stream's longest gap was 3.1 ms).
+pub const FT_TIMEOUT_NS: u64 = 8_000_000;
+/// 10 periods of the 500 Hz IMU (its loss only degrades: the task goes on).
 pub const IMU_TIMEOUT_NS: u64 = 20_000_000;
-pub const MOCAP_TIMEOUT_NS: u64 = 50_000_000;
+/// 2.5 periods of the 100 Hz mocap: one late frame (the rig's longest gap was 10.9 ms, and
+/// before the clock's timer two gaps past 20 ms were seen in one run) must not back the tool
+/// off a surface. A 20 ms failsafe bound on a mocap stop would need 1.5 periods, which the
+/// stream's jitter would trip; at 200 Hz and more this bound gives it.
+pub const MOCAP_TIMEOUT_NS: u64 = 25_000_000;
 /// The covariance is multiplied by this when a sensor is lost: what it kept in check is now
 /// trusted less (the prediction then grows it further).
 pub const LOSS_INFLATION: f64 = 4.0;

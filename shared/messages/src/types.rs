@@ -48,6 +48,11 @@ pub mod link {
     pub const CONNECTING: u8 = 1;
     /// Up (EtherCAT: in OP).
     pub const UP: u8 = 2;
+
+    /// A link state's name, as logs and the run's JSON print it ("?" for none).
+    pub fn state_name(state: u8) -> &'static str {
+        ["down", "connecting", "up"].get(state as usize).copied().unwrap_or("?")
+    }
 }
 
 /// What the flight chain is doing about a fault, on `control/wrench` and `actuators/command`
@@ -63,6 +68,11 @@ pub mod safety {
     pub const FC_HOLD: u8 = 3;
     /// The flight controller lands.
     pub const FC_LAND: u8 = 4;
+
+    /// A safety state's name, as logs and the run's JSON print it ("?" for none).
+    pub fn name(state: u8) -> &'static str {
+        ["NOMINAL", "DEGRADED", "HOLD", "FC_HOLD", "FC_LAND"].get(state as usize).copied().unwrap_or("?")
+    }
 }
 
 /// Bits naming what was lost: `lost` fields, `estimate/state.sensors_lost` and the

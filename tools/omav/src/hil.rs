@@ -19,7 +19,7 @@
 //! counters (what the devices saw, and the truth: collisions, the flight's height).
 
 use anyhow::{bail, ensure, Context, Result};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 /// The rig's side of the mocap network, where Motive's server listens.
@@ -72,8 +72,7 @@ impl Netns {
             }
         }
         ip(&["netns", "add", &n.rig])?;
-        // From here on, Drop removes what was made.
-        let n = n;
+        // From here on, an error drops `n`, whose Drop removes what was made.
         ip(&["netns", "add", &n.nuc])?;
         for (pair, a, b) in [("m", MOCAP_IF, MOCAP_IF), ("e", ECAT_IF, ECAT_IF)] {
             // Created in the rig's namespace (short temporary names), one end moved across.
@@ -161,7 +160,7 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     drop(net);
     drop(tty_dir);
     let plant = counters.with_context(|| format!("the rig's plant ended ({status}) without its counters; its log: {}", run_dir.join("plant.log").display()))?;
-    mark_ended(&run_dir);
+    crate::up::mark_ended(&run_dir);
     let v = serde_json::json!({
         "scenario": o.scenario.display().to_string(),
         "seed": o.seed,
@@ -190,8 +189,4 @@ fn wait_through_stop_signals() {
         libc::signal(libc::SIGINT, nothing as *const () as libc::sighandler_t);
         libc::signal(libc::SIGTERM, nothing as *const () as libc::sighandler_t);
     }
-}
-
-fn mark_ended(dir: &Path) {
-    let _ = std::fs::write(dir.join(crate::up::ENDED_MARK), b"");
 }

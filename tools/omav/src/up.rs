@@ -578,7 +578,7 @@ fn up_realtime(
         .filter_map(|(i, l)| l.map(|l| (i, l)))
         .map(|(i, l)| {
             let name = ["ethercat-ft", "mavlink-fc", "natnet-mocap", "link3"][i.min(3)];
-            let state = ["down", "connecting", "up"][(l.state as usize).min(2)];
+            let state = omav_messages::link::state_name(l.state.min(omav_messages::link::UP));
             serde_json::json!({"link": name, "state": state, "frames": l.frames, "errors": l.errors, "lost": l.lost, "wkc_errors": l.wkc_errors})
         })
         .collect::<Vec<_>>()
@@ -600,7 +600,7 @@ fn up_realtime(
         .safety
         .iter()
         .map(|(t, sf)| {
-            let name = ["NOMINAL", "DEGRADED", "HOLD", "FC_HOLD", "FC_LAND"].get(*sf as usize).copied().unwrap_or("?");
+            let name = omav_messages::safety::name(*sf);
             serde_json::json!({"at_s": t.saturating_sub(start_ns) as f64 * 1e-9, "at_ns": t, "safety": name})
         })
         .collect::<Vec<_>>()
@@ -800,7 +800,7 @@ pub fn create_run_dir(dir: &Path, namespace: &str) -> Result<()> {
 }
 
 /// Marks the run directory as an ended run's (see [`create_run_dir`]).
-fn mark_ended(dir: &Path) {
+pub(crate) fn mark_ended(dir: &Path) {
     if let Err(e) = omav_kit::files::write_private(&dir.join(ENDED_MARK), b"") {
         tracing::warn!(error = %e, "cannot mark the run directory as ended");
     }

@@ -751,6 +751,66 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     assert_nothing_left(&ns);
 }
 
+/// The flight controller's tty closed at the rig's end for half a second mid-push (`omav hil
+/// --fault unplug:fc`, as a USB cable pulled): the set's two ends of the line hang up and
+/// retry; the flight controller, without the bridge's frames, holds on its own offboard-loss
+/// timeout; the set counts the line's loss as the commands' (the task held). The line comes
+/// back, the bridge hands control back, and the task goes on only when the operator resumes.
+/// No collision; down where it took off. Root only (CI requires it).
+#[test]
+fn the_rig_closes_the_flight_controllers_tty_mid_push() {
+    let _g = alone();
+    let unplug_s = 40.0;
+    let t0 = std::time::Instant::now();
+    let faults = [format!("unplug:fc@{unplug_s}s+500ms")];
+    let Some(hil) = Hil::start("hilc", "deploy/scenarios/static_push.toml", 75, 68, &faults) else { return };
+    let ctl = |c: &str| hil.ctl(c);
+    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
+    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
+    assert!(ctl("takeoff").0);
+    wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
+    // Started 10 s before the unplug: the task is at ≈ 14 s then, its push on since ≈ 8 s.
+    let start_at = Duration::from_secs_f64(unplug_s - 10.0);
+    assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
+    std::thread::sleep(start_at - t0.elapsed());
+    wait_until("start accepted", Duration::from_secs(5), || ctl("start").0);
+    wait_until("the task held for the lost line", Duration::from_secs(20), || ctl("status").1["phase"] == "HELD");
+    wait_until("NOMINAL again once the line is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
+    assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
+    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    hil.task_at("the task's end (16 s)", 15.8);
+    assert!(ctl("abort").0);
+    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
+    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    let (v, h, ns) = hil.finish();
+    eprintln!("the rig's truth: {}", h["rig"]["truth"]);
+    assert_eq!(v["exit_code"].as_i64(), Some(0), "{v}");
+    assert_eq!((h["rig"]["collisions"].as_u64(), v["collisions"].as_u64()), (Some(0), Some(0)), "{h} {v}");
+    let unplug = h["rig"]["rig_faults"].as_array().unwrap().iter().find(|f| f["device"] == "fc").unwrap_or_else(|| panic!("{h}"));
+    let from = unplug["from_ns"].as_u64().unwrap();
+    // The flight controller's own hold, and the set's answer, on CLOCK_MONOTONIC.
+    let fc_hold = h["rig"]["fc_offboard_loss_ns"].as_array().unwrap().iter().filter_map(|t| t.as_u64()).find(|&t| t >= from);
+    let fc_hold = fc_hold.unwrap_or_else(|| panic!("the flight controller never held on its own: {h}"));
+    let actuators = omav_messages::lost::ACTUATORS as u64;
+    let lost = v["mode_changes"].as_array().unwrap().iter().find(|m| m["at_ns"].as_u64().unwrap() >= from && m["reason"].as_u64().unwrap() & actuators != 0);
+    let lost = lost.unwrap_or_else(|| panic!("the line's loss never showed as the commands': {}", v["mode_changes"]));
+    eprintln!(
+        "tty closed: the flight controller held {:.1} ms after, the commands' loss in the mode {:.1} ms after",
+        (fc_hold - from) as f64 * 1e-6,
+        (lost["at_ns"].as_u64().unwrap() - from) as f64 * 1e-6
+    );
+    // Both ends of the line saw it hang up and opened it again; it was up at the end.
+    for end in ["mavlink_imu_driver", "mavlink_bridge"] {
+        let serial = &v["wire"][end]["serial"];
+        assert!(serial["hangups"].as_u64().unwrap() >= 1 && serial["opens"].as_u64().unwrap() >= 2, "{end}: {serial}");
+    }
+    let fc = v["links"].as_array().unwrap().iter().find(|l| l["link"] == "mavlink-fc").unwrap_or_else(|| panic!("{v}"));
+    assert_eq!(fc["state"], "up", "{fc}");
+    assert_eq!(h["rig"]["wire_rejections"], 0, "{h}");
+    assert!(h["rig"]["truth"]["final_position_w_m"][2].as_f64().unwrap() < 0.3, "{h}");
+    assert_nothing_left(&ns);
+}
+
 /// The rig's own faults on its wires (`omav hil --fault`): Motive's stream stopped for half a
 /// second mid-push (the rig's clock: the operator starts the task so that the push is on when
 /// it comes), then noise on the flight controller's line for 3 s with the vehicle on the
