@@ -633,6 +633,22 @@ impl Hil {
         (o.code == 0, serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null))
     }
 
+    /// The operator's start: arm once preflight passes, take off, wait for the takeoff's end
+    /// (the task at 4 s).
+    fn arm_and_take_off(&self) {
+        wait_until("the set's operator service", Duration::from_secs(20), || self.ctl("status").0);
+        wait_until("arm accepted once preflight passes", Duration::from_secs(30), || self.ctl("arm").0);
+        assert!(self.ctl("takeoff").0);
+        self.task_at("the takeoff's end", 4.0);
+    }
+
+    /// The operator's end: abort (backed off the surface), land, down and disarmed.
+    fn abort_and_land(&self) {
+        assert!(self.ctl("abort").0);
+        wait_until("land accepted (the back-off first)", Duration::from_secs(10), || self.ctl("land").0 && self.ctl("status").1["phase"] == "LANDING");
+        wait_until("down and disarmed", Duration::from_secs(30), || self.ctl("status").1["phase"] == "DISARMED");
+    }
+
     /// Waits for the task's clock to reach `task_s`. A stall of this shared machine may hold
     /// the task (the controller's 12 ms timeouts; the rule the operated tests check): it is
     /// resumed as an operator would, and said.
@@ -670,10 +686,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let tag = hil.tag.clone();
     let tty = hil.tty.clone();
     let ctl = |c: &str| hil.ctl(c);
-    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
-    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
-    assert!(ctl("takeoff").0);
-    wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
+    hil.arm_and_take_off();
     wait_until("start accepted", Duration::from_secs(10), || ctl("start").0);
     // Mid-push, the EtherCAT NIC goes down at the rig's end for a second: detected (the FT
     // link lost, the set out of NOMINAL), the task held; the link comes back on its own, and
@@ -694,9 +707,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     // raced the re-approach's touch by a few tens of milliseconds, and a touch that the
     // abort then broke was scored as a lost contact (seen once in CI).
     hil.task_at("the task at 13.5 s", 13.5);
-    assert!(ctl("abort").0);
-    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
-    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    hil.abort_and_land();
     let (v, h, ns) = hil.finish();
     // What the rig felt, whatever fails below.
     eprintln!("the rig's truth: {}", h["rig"]["truth"]);
@@ -765,10 +776,7 @@ fn the_rig_closes_the_flight_controllers_tty_mid_push() {
     let faults = [format!("unplug:fc@{unplug_s}s+500ms")];
     let Some(hil) = Hil::start("hilc", "deploy/scenarios/static_push.toml", 75, 68, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
-    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
-    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
-    assert!(ctl("takeoff").0);
-    wait_until("the takeoff's end", Duration::from_secs(20), || ctl("status").1["task_s"].as_f64().unwrap_or(0.0) >= 4.0);
+    hil.arm_and_take_off();
     // Started 10 s before the unplug: the task is at ≈ 14 s then, its push on since ≈ 8 s.
     let start_at = Duration::from_secs_f64(unplug_s - 10.0);
     assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
@@ -779,9 +787,7 @@ fn the_rig_closes_the_flight_controllers_tty_mid_push() {
     assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
     hil.task_at("the task's end (16 s)", 15.8);
-    assert!(ctl("abort").0);
-    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
-    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    hil.abort_and_land();
     let (v, h, ns) = hil.finish();
     eprintln!("the rig's truth: {}", h["rig"]["truth"]);
     assert_eq!(v["exit_code"].as_i64(), Some(0), "{v}");
@@ -826,11 +832,7 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     let faults = [format!("unplug:mocap@{stop_s}s+500ms"), format!("noise:fc@{noise_s}s+3000ms")];
     let Some(hil) = Hil::start("hilf", "deploy/scenarios/static_push.toml", 85, 78, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
-    let task = || ctl("status").1["task_s"].as_f64().unwrap_or(0.0);
-    wait_until("the set's operator service", Duration::from_secs(20), || ctl("status").0);
-    wait_until("arm accepted once preflight passes", Duration::from_secs(30), || ctl("arm").0);
-    assert!(ctl("takeoff").0);
-    wait_until("the takeoff's end", Duration::from_secs(20), || task() >= 4.0);
+    hil.arm_and_take_off();
     // Started 10 s before the stop: the task is at ≈ 14 s then, its push on since ≈ 8 s.
     let start_at = Duration::from_secs_f64(stop_s - 10.0);
     assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
@@ -840,9 +842,7 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     wait_until("NOMINAL again once Motive is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
     hil.task_at("the task's end (16 s)", 15.8);
-    assert!(ctl("abort").0);
-    wait_until("land accepted (the back-off first)", Duration::from_secs(10), || ctl("land").0 && ctl("status").1["phase"] == "LANDING");
-    wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    hil.abort_and_land();
     assert!(t0.elapsed() < Duration::from_secs_f64(noise_s), "on the ground before the noise ({:?})", t0.elapsed());
     let (v, h, ns) = hil.finish();
     assert_eq!(v["exit_code"].as_i64(), Some(0), "{v}");
