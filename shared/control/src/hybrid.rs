@@ -68,6 +68,12 @@ pub struct ForceGains {
     /// into it at centimetres per second: at 3 kN/m and 5 kg, 1.3 N of impact per cm/s, and a
     /// bounce where a 0.5 N push is to be held). 0: off.
     pub approach_speed_mps: f64,
+    /// The way back to a surface the tool was on when a failsafe released it (the hold backs
+    /// off 5 cm; [`HybridController::remember_surface`]): this fast (m/s) while the tip is
+    /// farther than `reapproach_slow_m` from where it touched, then `approach_speed_mps`.
+    /// At 1 cm/s all the way, a resumed push took 5 s to come back. 0: off.
+    pub reapproach_speed_mps: f64,
+    pub reapproach_slow_m: f64,
     /// Feed the disturbance estimate back (eq. 37).
     pub reject_disturbance: bool,
     /// Reference adaptation (eq. 34–36).
@@ -102,6 +108,8 @@ impl Default for ForceGains {
             reacquire_s: 1.0,
             reacquire_m: 0.01,
             approach_speed_mps: 0.01,
+            reapproach_speed_mps: 0.05,
+            reapproach_slow_m: 0.015,
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
@@ -125,6 +133,8 @@ impl Check for ForceGains {
         within("reacquire_s", self.reacquire_s, 0.0, 5.0)?;
         within("reacquire_m", self.reacquire_m, 0.0, 0.1)?;
         within("approach_speed_mps", self.approach_speed_mps, 0.0, 1.0)?;
+        within("reapproach_speed_mps", self.reapproach_speed_mps, 0.0, 0.2)?;
+        within("reapproach_slow_m", self.reapproach_slow_m, 0.005, 0.1)?;
         within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
         within("damping_per_s", self.damping_per_s, 0.0, 100.0)?;
         within("rate_damping_per_s", self.rate_damping_per_s, 0.0, 100.0)?;
@@ -139,6 +149,14 @@ pub struct ForceReference {
     pub q_wp: Quat,
     /// Force on the surface, workpiece frame (zero: pure motion control).
     pub force_p: V3,
+}
+
+/// Where the tool was on a surface when a failsafe released it: the tip's position and the
+/// push's direction (into the surface), world frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KnownSurface {
+    pub tip_w: V3,
+    pub push_w: V3,
 }
 
 /// The estimates the controller uses.
@@ -215,7 +233,15 @@ pub struct HybridController {
     /// body moves toward the surface slower than the approach speed (a blocked tool), so that
     /// the motion loop's push reaches the contact threshold ([`APPROACH_PUSH_FACTOR`]).
     approach_e_m: f64,
+    /// A released contact's surface, for the way back ([`Self::remember_surface`]), and how
+    /// long it has been known (s).
+    known: Option<(KnownSurface, f64)>,
 }
+
+/// How long a released contact's surface guides the way back (s): 5 cm at the re-approach's
+/// speed and the last centimetres at the guarded one take ≈ 2.5 s; past this the surface is
+/// an old one (the task moved on).
+pub const KNOWN_SURFACE_S: f64 = 5.0;
 
 /// A guarded approach blocked by a surface pushes at most this many times
 /// [`ForceGains::contact_on_n`] (through the motion loop's position error): enough for the
@@ -296,7 +322,28 @@ fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, e
 
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None, approach_e_m: 0.0 }
+        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None, approach_e_m: 0.0, known: None }
+    }
+
+    /// The surface the tool was on when a failsafe released it: the next approach comes back
+    /// at `reapproach_speed_mps` until near it. Forgotten at the next contact, after
+    /// [`KNOWN_SURFACE_S`], or by [`Self::forget_surface`].
+    pub fn remember_surface(&mut self, s: KnownSurface) {
+        self.known = Some((s, 0.0));
+    }
+
+    pub fn forget_surface(&mut self) {
+        self.known = None;
+    }
+
+    /// A released contact's surface guides the next approach.
+    pub fn knows_surface(&self) -> bool {
+        self.known.is_some()
+    }
+
+    /// In contact, as the loop sees it (the hysteresis of `contact_on_n`/`contact_off_n`).
+    pub fn in_contact(&self) -> bool {
+        self.contact
     }
 
     /// Forgets what was integrated (both loops) and ramps the force reference up from zero
@@ -380,6 +427,7 @@ impl HybridController {
         let zeta_w = self.zeta_prev.map(|z| x.q_wb * unit(z));
         let holding = !self.contact && self.hold_bounce(dt, &x.position_w, zeta_w, commanded);
         let active = commanded && (self.contact || holding);
+        self.known = self.known.map(|(k, age)| (k, age + dt)).filter(|&(_, age)| !self.contact && age <= KNOWN_SURFACE_S);
 
         let chi = tip_b.normalize();
         let chi_axis = dominant_axis(&chi);
@@ -451,7 +499,11 @@ impl HybridController {
         let guarded;
         let r = if commanded && !active && self.gains.approach_speed_mps > 0.0 {
             let n_w = x.q_wb * self.push_ref.normalize();
-            let (v, k) = (self.gains.approach_speed_mps, &self.motion.gains);
+            // Far from where a released contact was, faster (the surface is known there).
+            let tip_w = x.position_w + x.q_wb * tip_b;
+            let far = self.known.is_some_and(|(s, _)| (s.tip_w - tip_w).dot(&s.push_w.normalize()) > self.gains.reapproach_slow_m);
+            let v = if far { self.gains.reapproach_speed_mps.max(self.gains.approach_speed_mps) } else { self.gains.approach_speed_mps };
+            let k = &self.motion.gains;
             // The error that balances the damping at the approach speed, and the most the
             // approach may push with when blocked; between them, the error grows by what the
             // body falls short of the approach speed (a reference that keeps advancing at
@@ -708,15 +760,18 @@ mod tests {
         assert_eq!(c.integ, V3::zeros());
     }
 
-    #[test]
-    fn the_approach_to_a_surface_is_capped_at_the_approach_speed() {
-        let (mut c, x, mut r, m) = setup();
-        let tip = V3::new(0.555, 0.0, 0.0);
-        let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
-        // The reference lies 5 cm behind the wall and runs at 0.2 m/s toward it.
+    /// Nothing touches the tool, and the reference lies 5 cm behind the wall and runs at
+    /// 0.2 m/s toward it: (controller, state, reference, model, tip, estimate, dt).
+    fn approaching() -> (HybridController, RigidState, MotionReference, NominalModel, V3, WrenchEstimate, f64) {
+        let (c, x, mut r, m) = setup();
         r.position_w.x += 0.05;
         r.velocity_w.x = 0.2;
-        let dt = 0.005;
+        (c, x, r, m, V3::new(0.555, 0.0, 0.0), WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() }, 0.005)
+    }
+
+    #[test]
+    fn the_approach_to_a_surface_is_capped_at_the_approach_speed() {
+        let (mut c, x, r, m, tip, free, dt) = approaching();
         let o = c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
         assert_eq!(o.phase, Phase::Approach);
         // The position loop's pull along the push is what the capped error and speed give:
@@ -748,6 +803,38 @@ mod tests {
         c.gains.approach_speed_mps = 0.0;
         let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
         assert!(o.w_m[0] > 5.0 * expect, "{}", o.w_m[0]);
+    }
+
+    /// The way back to a surface a failsafe released: faster while far from where the tip
+    /// was, the guarded speed within `reapproach_slow_m` of it, and forgotten at the touch.
+    #[test]
+    fn the_way_back_to_a_released_surface_is_quicker_until_near_it() {
+        let (mut c, x, r, m, tip, free, dt) = approaching();
+        let g = c.motion.gains.clone();
+        let pull = |v: f64| m.mass_kg * (g.k_r * (v * g.k_v / g.k_r + v * dt) + g.k_v * v);
+        // The tip touched 5 cm ahead of where it is now.
+        let tip_w = x.position_w + tip;
+        c.remember_surface(KnownSurface { tip_w: tip_w + V3::new(0.05, 0.0, 0.0), push_w: V3::x() });
+        let o = c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
+        assert_eq!(o.phase, Phase::Approach);
+        assert!((o.w_m[0] - pull(c.gains.reapproach_speed_mps)).abs() < 1e-9, "{} vs {}", o.w_m[0], pull(c.gains.reapproach_speed_mps));
+        // 1 cm from it: the guarded approach's speed again.
+        let (mut c2, x2, _, _) = setup();
+        c2.remember_surface(KnownSurface { tip_w: tip_w + V3::new(0.01, 0.0, 0.0), push_w: V3::x() });
+        let o = c2.step(dt, &x2, &r, &wall(), &free, &m, &tip, false);
+        assert!((o.w_m[0] - pull(c2.gains.approach_speed_mps)).abs() < 1e-9, "{}", o.w_m[0]);
+        // The touch forgets it; so does its age.
+        let touching = WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), ..free };
+        for _ in 0..20 {
+            c.step(dt, &x, &r, &wall(), &touching, &m, &tip, false);
+        }
+        assert!(c.in_contact() && c.known.is_none());
+        let (mut c3, x3, _, _) = setup();
+        c3.remember_surface(KnownSurface { tip_w: tip_w + V3::new(0.05, 0.0, 0.0), push_w: V3::x() });
+        for _ in 0..=(KNOWN_SURFACE_S / dt) as usize {
+            c3.step(dt, &x3, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert!(c3.known.is_none(), "{:?}", c3.known);
     }
 
     #[test]

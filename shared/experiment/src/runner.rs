@@ -398,6 +398,14 @@ pub struct Metrics {
     ee_sum2: f64,
     ee_n: u64,
     collisions: u32,
+    /// The task stood since the last touch ([`Metrics::interrupted`]): the next touch is the
+    /// failsafe's re-engagement.
+    after_stand: bool,
+    /// Task time until which a re-engagement's ramp is not scored.
+    settle_until_s: f64,
+    /// The force loop's reference ramp (N/s) and contact time (s): a re-engagement's ramp
+    /// lasts push / rate + contact_on_s.
+    ramp: (f64, f64),
 }
 
 impl Metrics {
@@ -438,6 +446,9 @@ impl Metrics {
             ee_sum2: 0.0,
             ee_n: 0,
             collisions: 0,
+            after_stand: false,
+            settle_until_s: f64::NEG_INFINITY,
+            ramp: (res.controller.force.ref_rate_n_per_s, res.controller.force.contact_on_s),
         }
     }
 
@@ -445,9 +456,12 @@ impl Metrics {
     /// controller let the surface go, by the policy's design. Force tracking is scored again
     /// from the next touch, as from the first: the re-approach after a hold is the failsafe's
     /// doing, not a contact the force loop lost.
+    /// The push comes back at the force loop's reference ramp (from zero, where the plan
+    /// asks the whole push at once): that ramp is the failsafe's too, and is not scored.
     pub fn interrupted(&mut self) {
         self.touched = false;
         self.was_in = false;
+        self.after_stand = true;
     }
 
     /// Every plant tick.
@@ -478,8 +492,15 @@ impl Metrics {
         let ramp_out = self.waypoints.get(sp.segment + 1).is_some_and(|w| w.force_n == 0.0) && time < self.waypoints[self.waypoints.len() - 1].time_s;
         if push_n > 0.0 && !ramp_out {
             let in_c = truth.in_contact == 1;
+            if in_c && !self.touched && self.after_stand {
+                self.after_stand = false;
+                self.settle_until_s = time + sp.push_w.norm() / self.ramp.0.max(1e-9) + self.ramp.1;
+            }
             self.touched |= in_c;
-            if self.touched {
+            if self.touched && time < self.settle_until_s {
+                // The re-engagement's ramp: a loss in it still counts.
+                rep.contact_losses += (self.was_in && !in_c) as u32;
+            } else if self.touched {
                 let lost = self.was_in && !in_c;
                 if lost {
                     rep.contact_losses += 1;

@@ -5,7 +5,7 @@ use crate::arm::{hdr, start_joints, ArmModel};
 use crate::failsafe::{HOLD_ON_LAST_ESTIMATE_NS, RESUME_NS, RETREAT_M};
 use crate::scenario::{Resolved, StateSource};
 use omav_control::motion::NominalModel;
-use omav_control::{ForceReference, HybridController, HybridOutput, MotionController, MotionReference, RigidState, WrenchEstimate};
+use omav_control::{ForceReference, HybridController, HybridOutput, KnownSurface, MotionController, MotionReference, RigidState, WrenchEstimate};
 use omav_messages::*;
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 use omav_models::Wrench;
@@ -35,6 +35,8 @@ struct Hold {
     retreat_w: [f64; 3],
     /// The commands were not flown at some point (the flight controller held).
     not_flown: bool,
+    /// The surface the tool was on when the hold began (in contact), for the way back.
+    surface: Option<KnownSurface>,
 }
 
 /// The setpoint a fraction `x` (0..1) of the way from a hold back to `sp`, on a smooth
@@ -144,12 +146,19 @@ impl ControllerCore {
         } else {
             safety::NOMINAL
         };
+        // A task the failsafe held stays backed off until the operator resumes it, after the
+        // loss is over too (its safety state then NOMINAL, so that `resume` is taken): going
+        // back to the surface is the task's, not the recovery's.
+        let backed_off = needs_hold || f.operator == operator::HELD;
         let mut sp = *sp_in;
         let retreat;
-        if let (true, Some(e)) = (needs_hold, estimate) {
+        if let (true, Some(e)) = (backed_off, estimate) {
+            let (ctrl, tip_b) = (&self.ctrl, self.arm.cfg.tip_b);
             let h = self.hold.get_or_insert_with(|| {
                 let r = retreat_for(sp_in);
-                Hold { since_mono_ns: f.now_mono_ns, position_w: arr3(&(v3(&e.position_w_m) + v3(&r))), q_wb: e.q_wb, retreat_w: r, not_flown: false }
+                let tip_w = v3(&e.position_w_m) + quat_from_wxyz(&e.q_wb) * tip_b;
+                let surface = (ctrl.in_contact() && v3(&r).norm() > 0.0).then(|| KnownSurface { tip_w, push_w: -v3(&r).normalize() });
+                Hold { since_mono_ns: f.now_mono_ns, position_w: arr3(&(v3(&e.position_w_m) + v3(&r))), q_wb: e.q_wb, retreat_w: r, not_flown: false, surface }
             });
             h.not_flown |= not_flown;
             let h = *h;
@@ -168,6 +177,12 @@ impl ControllerCore {
             if let Some(h) = self.hold.take() {
                 if h.not_flown {
                     self.ctrl.reset_integrators();
+                }
+                // Back to the task (not to a landing or the ground): the way back to the
+                // surface it was on may be quicker.
+                match (h.surface, f.operator) {
+                    (Some(s), operator::AUTO | operator::RUNNING) => self.ctrl.remember_surface(s),
+                    _ => self.ctrl.forget_surface(),
                 }
                 self.resume = Some((f.now_mono_ns, h));
             }
@@ -461,6 +476,38 @@ mod tests {
         assert!(c.resume.is_none(), "the blend is over");
         assert_eq!(bare(cw), bare(tw.step(end, Some(&e), None, &sp).0), "back on the plan");
         was_reset
+    }
+
+    /// A task the failsafe held stays backed off after the loss is over, with nothing lost
+    /// (so that the operator's `resume` is taken); resumed, it blends back to the plan and
+    /// the way back to the surface it was on is the re-approach's. Aborted instead, the
+    /// surface is forgotten.
+    #[test]
+    fn a_held_task_stays_backed_off_until_resumed_and_then_knows_its_surface() {
+        let res = l_slide();
+        let (sp, _, e) = pressing(&res);
+        for (back_to, knows) in [(operator::RUNNING, true), (operator::LANDING, false)] {
+            let mut c = ControllerCore::new(&res);
+            let t = fly(&mut c, &e, &sp, 0, 200);
+            assert!(c.ctrl.in_contact(), "pressing");
+            let op = |operator, now| Freshness { operator, ..at(now) };
+            let ft_lost = EstimateState { sensors_lost: lost::FT, ..e };
+            let (cw, _) = c.step_guarded(t, Some(&ft_lost), None, &sp, &op(operator::RUNNING, t));
+            assert_eq!(cw.safety, safety::HOLD);
+            let h = c.hold.expect("holding");
+            assert!(h.surface.is_some(), "it was on the surface");
+            // Backed off: nothing touches the tool any more.
+            let off = EstimateState { force_i_b_n: [0.0; 3], ..e };
+            for k in 1..20 {
+                let (cw, _) = c.step_guarded(t + k * DT_NS, Some(&off), None, &sp, &op(operator::HELD, t + k * DT_NS));
+                assert_eq!((cw.safety, cw.lost), (safety::NOMINAL, 0), "the loss is over");
+                assert_eq!(c.hold.map(|h| h.position_w), Some(h.position_w), "still backed off");
+            }
+            let t2 = t + 20 * DT_NS;
+            c.step_guarded(t2, Some(&off), None, &sp, &op(back_to, t2));
+            assert!(c.hold.is_none() && c.resume.is_some());
+            assert_eq!(c.ctrl.knows_surface(), knows, "back to {back_to}");
+        }
     }
 
     #[test]

@@ -702,11 +702,10 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     wait_until("NOMINAL again once the link is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
-    // Aborted 2.5 s after the resume: the tool is still on its way back (the hold backed it
-    // off 5 cm, the guarded approach returns at 1 cm/s). Aborting at the task's end (16 s)
-    // raced the re-approach's touch by a few tens of milliseconds, and a touch that the
-    // abort then broke was scored as a lost contact (seen once in CI).
-    hil.task_at("the task at 13.5 s", 13.5);
+    // The hold backed the tool off 5 cm; after the resume it comes back to where it touched
+    // at the re-approach's 5 cm/s, the last 1.5 cm at the guarded approach's 1 cm/s, and
+    // pushes again before the task's end.
+    hil.task_at("the task's end (16 s)", 15.8);
     hil.abort_and_land();
     let (v, h, ns) = hil.finish();
     // What the rig felt, whatever fails below.
@@ -746,11 +745,10 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     );
     let truth = &h["rig"]["truth"];
     assert_eq!(h["rig"]["collisions"], 0, "{h}");
-    // The push before the NIC went down, as the rig felt it. (The hold backs off 5 cm; after
-    // `resume` the tool comes back at the guarded approach's 1 cm/s, which the task's last
-    // 5 s do not leave time for: the collector scores from the next touch, which does not
-    // come before the task's end.)
-    assert!(truth["steady_contact_s"].as_f64().unwrap() > 2.5 && (truth["steady_force_mean_n"].as_f64().unwrap() - 5.0).abs() < 0.5, "the push, as the rig felt it: {truth}");
+    // The push, as the rig felt it: before the NIC went down, and again after the resume
+    // (two touches; the collector scored the second from its ramp's end).
+    assert!(truth["steady_contact_s"].as_f64().unwrap() > 3.0 && (truth["steady_force_mean_n"].as_f64().unwrap() - 5.0).abs() < 0.5, "the push, as the rig felt it: {truth}");
+    assert_eq!(truth["contacts"], 2, "the push came back after the resume: {truth}");
     assert!(truth["max_height_m"].as_f64().unwrap() > 0.8, "it flew: {truth}");
     assert!(truth["final_position_w_m"][2].as_f64().unwrap() < 0.3, "and came down: {truth}");
     assert!(truth["max_tilt_deg"].as_f64().unwrap() < 10.0, "{truth}");
