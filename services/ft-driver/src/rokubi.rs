@@ -31,7 +31,9 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let cycles = &started.cycles;
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
     let (mut book, mut rejections) = (CycleBook::default(), driver::Rejections::new(Service::FtDriver));
-    let mut stamper = omav_kit::clock::Stamper::new(args.source.restamps());
+    // The vehicle's (its samples at the set's time of their cycle) or the simulator's (one per tick).
+    let restamps = args.source.restamps();
+    let mut stamper = omav_kit::clock::Stamper::new(restamps);
     let io = omav_runtime::IoSources { doorbell: Some(&started.bell), ..Default::default() };
     let end = omav_runtime::run_loop_on(&wake, io, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
@@ -52,7 +54,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         };
         while let Ok(c) = cycles.try_recv() {
             book.on_cycle(c);
-            if args.source.restamps() {
+            if restamps {
                 // The vehicle: every good cycle, at the set's time it came back.
                 if let Some((r, at)) = book.take_cycle() {
                     if let Some(stamp) = stamper.stamp(0, at) {
@@ -64,7 +66,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         let e = &book.c;
         link_out.report(book.state(), e.cycles, e.sensor_errors, e.lost, e.wkc_errors)?;
         // The simulator: one sample per tick, stamped with it (the plant's reading of it).
-        if !args.source.restamps() {
+        if !restamps {
             if let Some(r) = book.take_for_tick(stamper.now) {
                 feed(&r, stamper.now, monotonic_ns())?;
             }

@@ -206,6 +206,9 @@ pub const STEADY_CONTACT_S: f64 = 0.5;
 #[derive(Debug, Clone, Copy, Default)]
 pub struct TruthTally {
     s: TruthSummary,
+    /// The smallest cosine of the tilt so far (the largest tilt: one acos at the summary,
+    /// not one per tick).
+    min_cos_tilt: Option<f64>,
     in_contact_for_s: f64,
     n: f64,
     sum: f64,
@@ -221,7 +224,7 @@ impl TruthTally {
         // The body's z axis against the world's: R[2][2] = 1 - 2(x² + y²), q = [w, x, y, z].
         let [_, x, y, _] = t.q_wb;
         let c = (1.0 - 2.0 * (x * x + y * y)).clamp(-1.0, 1.0);
-        s.max_tilt_deg = s.max_tilt_deg.max(c.acos().to_degrees());
+        self.min_cos_tilt = Some(self.min_cos_tilt.map_or(c, |m| m.min(c)));
         if t.in_contact == 0 {
             self.in_contact_for_s = 0.0;
             return;
@@ -243,6 +246,7 @@ impl TruthTally {
 
     pub fn summary(&self) -> TruthSummary {
         let mut s = self.s;
+        s.max_tilt_deg = self.min_cos_tilt.map_or(0.0, |c| c.acos().to_degrees());
         if self.n > 0.0 {
             s.steady_force_mean_n = self.sum / self.n;
             s.steady_force_std_n = (self.sum_sq / self.n - s.steady_force_mean_n.powi(2)).max(0.0).sqrt();
