@@ -25,8 +25,7 @@ pub struct TickTimer {
 impl TickTimer {
     pub fn new() -> std::io::Result<Self> {
         let fd = timerfd_create(TimerfdClockId::Monotonic, TimerfdFlags::NONBLOCK | TimerfdFlags::CLOEXEC)?;
-        let view = FileDescriptor::non_owning_new(fd.as_raw_fd()).ok_or_else(|| std::io::Error::other("the timer's descriptor is not valid"))?;
-        Ok(Self { view, fd })
+        Ok(Self { view: view_of(&fd)?, fd })
     }
 
     /// Expire once at monotonic `at_ns` (at once if it has passed). Replaces an earlier arming.
@@ -65,8 +64,7 @@ pub struct Doorbell {
 impl Doorbell {
     pub fn new() -> std::io::Result<Self> {
         let fd = rustix::event::eventfd(0, rustix::event::EventfdFlags::NONBLOCK | rustix::event::EventfdFlags::CLOEXEC)?;
-        let view = FileDescriptor::non_owning_new(fd.as_raw_fd()).ok_or_else(|| std::io::Error::other("the doorbell's descriptor is not valid"))?;
-        Ok(Self { view, fd })
+        Ok(Self { view: view_of(&fd)?, fd })
     }
 
     /// Wakes the loop (from any thread). Rings that come before the loop takes them are one.
@@ -87,6 +85,11 @@ impl iceoryx2_bb_posix::file_descriptor::FileDescriptorBased for Doorbell {
     }
 }
 impl iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing for Doorbell {}
+
+/// A non-owning view of `fd` for a WaitSet.
+fn view_of(fd: &OwnedFd) -> std::io::Result<FileDescriptor> {
+    FileDescriptor::non_owning_new(fd.as_raw_fd()).ok_or_else(|| std::io::Error::other("the descriptor is not valid"))
+}
 
 /// Reads a timerfd's or an eventfd's 8-byte count, if it has one: true when it had.
 fn take_count(fd: &OwnedFd) -> std::io::Result<bool> {

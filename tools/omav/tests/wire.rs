@@ -649,6 +649,23 @@ impl Hil {
         wait_until("down and disarmed", Duration::from_secs(30), || self.ctl("status").1["phase"] == "DISARMED");
     }
 
+    /// The task's start 10 s before a rig fault at `fault_s` of the rig's clock (started at
+    /// `t0`): the task is at ≈ 14 s when it comes, its push on since ≈ 8 s.
+    fn start_before(&self, t0: std::time::Instant, fault_s: f64) {
+        let start_at = Duration::from_secs_f64(fault_s - 10.0);
+        assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
+        std::thread::sleep(start_at - t0.elapsed());
+        wait_until("start accepted", Duration::from_secs(5), || self.ctl("start").0);
+    }
+
+    /// After a fault's hold: NOMINAL again once the device is back, the task still HELD (it
+    /// waits for the operator), then the operator's `resume`.
+    fn resume_once_nominal(&self, what: &str) {
+        wait_until(what, Duration::from_secs(10), || self.ctl("status").1["mode"] == "NOMINAL");
+        assert_eq!(self.ctl("status").1["phase"], "HELD", "the task waits for the operator");
+        wait_until("resume accepted", Duration::from_secs(10), || self.ctl("resume").0);
+    }
+
     /// Waits for the task's clock to reach `task_s`. A stall of this shared machine may hold
     /// the task (the controller's 12 ms timeouts; the rule the operated tests check): it is
     /// resumed as an operator would, and said.
@@ -699,9 +716,7 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     std::thread::sleep(Duration::from_secs(1)); // the NIC stays down for a second
     rig_ns_if("up");
     let up_ns = omav_runtime::monotonic_ns();
-    wait_until("NOMINAL again once the link is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
-    assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
-    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    hil.resume_once_nominal("NOMINAL again once the link is back");
     // The hold backed the tool off 5 cm; after the resume it comes back to where it touched
     // at the re-approach's 5 cm/s, the last 1.5 cm at the guarded approach's 1 cm/s, and
     // pushes again before the task's end.
@@ -775,15 +790,9 @@ fn the_rig_closes_the_flight_controllers_tty_mid_push() {
     let Some(hil) = Hil::start("hilc", "deploy/scenarios/static_push.toml", 75, 68, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
     hil.arm_and_take_off();
-    // Started 10 s before the unplug: the task is at ≈ 14 s then, its push on since ≈ 8 s.
-    let start_at = Duration::from_secs_f64(unplug_s - 10.0);
-    assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
-    std::thread::sleep(start_at - t0.elapsed());
-    wait_until("start accepted", Duration::from_secs(5), || ctl("start").0);
+    hil.start_before(t0, unplug_s);
     wait_until("the task held for the lost line", Duration::from_secs(20), || ctl("status").1["phase"] == "HELD");
-    wait_until("NOMINAL again once the line is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
-    assert_eq!(ctl("status").1["phase"], "HELD", "the task waits for the operator");
-    wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
+    hil.resume_once_nominal("NOMINAL again once the line is back");
     hil.task_at("the task's end (16 s)", 15.8);
     hil.abort_and_land();
     let (v, h, ns) = hil.finish();
@@ -831,11 +840,7 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     let Some(hil) = Hil::start("hilf", "deploy/scenarios/static_push.toml", 85, 78, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
     hil.arm_and_take_off();
-    // Started 10 s before the stop: the task is at ≈ 14 s then, its push on since ≈ 8 s.
-    let start_at = Duration::from_secs_f64(stop_s - 10.0);
-    assert!(t0.elapsed() < start_at, "armed and up in time for the rig's schedule ({:?})", t0.elapsed());
-    std::thread::sleep(start_at - t0.elapsed());
-    wait_until("start accepted", Duration::from_secs(5), || ctl("start").0);
+    hil.start_before(t0, stop_s);
     wait_until("the task held for the lost motion capture", Duration::from_secs(20), || ctl("status").1["phase"] == "HELD");
     wait_until("NOMINAL again once Motive is back", Duration::from_secs(10), || ctl("status").1["mode"] == "NOMINAL");
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
