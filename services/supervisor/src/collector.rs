@@ -56,15 +56,19 @@ pub fn collect(res: &Resolved, args: &ServiceArgs, abort: &std::sync::atomic::At
                 ticked = true;
             }
             if c.tick % period == 0 {
-                drain(&mut s_est, |e| {
-                    if e.header.stamp_ns == now {
-                        est = Some(e)
-                    }
-                })?;
                 let mut cmd = None;
                 drain(&mut s_cmd, |m| {
                     if m.header.stamp_ns == now {
                         cmd = Some(m)
+                    }
+                })?;
+                // The tick's estimate was published before its command (the controller waits
+                // on it), so it is drained after the command: drained before, it could still be
+                // on its way while the command had already arrived, and the tick would be scored
+                // without it.
+                drain(&mut s_est, |e| {
+                    if e.header.stamp_ns == now {
+                        est = Some(e)
                     }
                 })?;
                 let Some(cmd) = cmd else { return Ok(true) };
