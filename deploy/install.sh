@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Installs the OMAV flight stack on the vehicle's onboard computer (as root):
-# the binary, the manifests, parameters and scenarios under /etc/omav, a service user `omav`,
+# the binary, the manifests, parameters, tasks, worlds and scenarios under /etc/omav, a service user `omav`,
 # the systemd unit, and the CPU governor setting. docs/deploy.md walks through it.
 #
 #   deploy/install.sh [--prefix DIR] [--no-systemd] [--dry-run]
@@ -32,7 +32,7 @@ fi
 
 run install -d "$prefix/usr/local/bin" "$prefix/etc/omav" "$prefix/etc/systemd/system" "$prefix/usr/local/share/doc/omav"
 run install -m 0755 "$bin" "$prefix/usr/local/bin/omav"
-run cp -r deploy/params deploy/scenarios "$prefix/etc/omav/"
+run cp -r deploy/params deploy/tasks deploy/worlds deploy/scenarios "$prefix/etc/omav/"
 run install -m 0644 deploy/nuc.toml deploy/sim.toml "$prefix/etc/omav/"
 run install -m 0644 deploy/systemd/omav-supervisor.service "$prefix/etc/systemd/system/"
 run install -m 0644 docs/deploy.md docs/safety.md docs/runtime.md "$prefix/usr/local/share/doc/omav/"

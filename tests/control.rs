@@ -111,11 +111,11 @@ fn a_stiffer_workpiece_is_scored_on_its_own_stiffness() {
     // the tool sinks a third as far for the same push.
     let soft = scenario("static_push.toml");
     let mut hard = soft.clone();
-    for w in &mut hard.scenario.workpiece {
+    for w in &mut hard.scenario.bodies {
         w.stiffness_n_per_m = Some(10_000.0);
     }
     let depth = |res: &omav_experiment::Resolved| {
-        let w = &res.scenario.workpiece[0];
+        let w = &res.scenario.bodies[0];
         let q_wp = omav_models::math::quat_from_wxyz(&w.q_wp);
         let origin = omav_models::math::V3::from(w.position_w_m);
         let mut d = Vec::new();
@@ -133,11 +133,11 @@ fn a_stiffer_workpiece_is_scored_on_its_own_stiffness() {
     assert!((dh / ds - 0.3).abs() < 0.05, "depth {dh} m on 10 kN/m against {ds} m on 3 kN/m");
 }
 
-/// Writes a variant of a shipped scenario to a temp dir (never the source tree), its
+/// Writes a variant of a shipped task to a temp dir (never the source tree), its
 /// `params_dir` pointing at the shipped parameters, and loads it.
 fn variant(base: &str, tag: &str, edit: impl Fn(String) -> String) -> Result<omav_experiment::Resolved, String> {
     let root = omav_tests::root();
-    let text = std::fs::read_to_string(root.join("deploy/scenarios").join(base)).unwrap();
+    let text = std::fs::read_to_string(root.join("deploy/tasks").join(base)).unwrap();
     let params = format!("params_dir = {:?}", root.join("deploy/params").to_str().unwrap());
     let t = text.replace("params_dir = \"../params\"", &params);
     assert_ne!(t, text, "{base}: params_dir is not ../params");

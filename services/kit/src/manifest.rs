@@ -25,8 +25,14 @@ pub struct Manifest {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunSection {
-    /// Scenario run when `omav up` is given none (relative to the manifest).
-    pub scenario: String,
+    /// Scenario run when `omav up` is given none (relative to the manifest): a task in a
+    /// simulated world. One of `scenario` and `task`.
+    #[serde(default)]
+    pub scenario: Option<String>,
+    /// Task flown when `omav up` is given none (relative to the manifest): the vehicle's
+    /// (source = "hardware"), where the world is the real one. One of `scenario` and `task`.
+    #[serde(default)]
+    pub task: Option<String>,
     /// Where the drivers' frames come from: "sim" (the plant's `hw/*` topics), "sim-wire"
     /// (the plant's emulated devices on the wire protocols) or "hardware" (the devices each
     /// driver's `--device` names; no plant: the clock service keeps the set's time).
@@ -185,6 +191,7 @@ impl Check for Manifest {
 pub struct LoadedManifest {
     pub path: PathBuf,
     pub manifest: Manifest,
+    /// What the set flies when `omav up` names nothing: `run.scenario` or `run.task`.
     pub scenario: PathBuf,
     /// `run.mavlink_key`, relative to the manifest, read and checked.
     pub mavlink_key: Option<PathBuf>,
@@ -247,9 +254,20 @@ pub fn load_with(path: &Path, overlay: Option<&Path>) -> Result<LoadedManifest, 
 
 pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
     let manifest: Manifest = load_toml(path)?;
-    let scenario = path.parent().unwrap_or(Path::new(".")).join(&manifest.run.scenario);
+    let (key, file) = match (&manifest.run.scenario, &manifest.run.task) {
+        (Some(s), None) => ("run.scenario", s),
+        (None, Some(t)) => ("run.task", t),
+        _ => {
+            return Err(ParamError {
+                file: path.to_path_buf(),
+                key: "run".into(),
+                kind: ParamErrorKind::OutOfRange("one of `scenario` (a task in a simulated world) and `task` (the vehicle's)".into()),
+            })
+        }
+    };
+    let scenario = path.parent().unwrap_or(Path::new(".")).join(file);
     if !scenario.exists() {
-        return Err(ParamError { file: path.to_path_buf(), key: "run.scenario".into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", scenario.display())) });
+        return Err(ParamError { file: path.to_path_buf(), key: key.into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", scenario.display())) });
     }
     let mavlink_key = manifest.run.mavlink_key.as_ref().map(|k| path.parent().unwrap_or(Path::new(".")).join(k));
     if let Some(k) = &mavlink_key {

@@ -268,8 +268,7 @@ pub fn run_metadata(res: &Resolved, seed: u64, git_revision: &str) -> Vec<(Strin
     run.insert("seed".into(), seed.to_string());
     run.insert("git_revision".into(), git_revision.to_string());
     run.insert("mode".into(), "experiment (in-process, lockstep)".into());
-    let mut scen = BTreeMap::new();
-    scen.insert(res.path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(), res.text.clone());
+    let scen: BTreeMap<String, String> = res.files.iter().cloned().collect();
     let params: BTreeMap<String, String> = res.param_files.iter().cloned().collect();
     vec![("run".into(), run), ("scenario".into(), scen), ("params".into(), params)]
 }
@@ -362,7 +361,7 @@ pub fn plant_config(res: &Resolved, seed: u64) -> PlantConfig {
         arm: res.arm.clone(),
         sensors: res.sensors.clone(),
         plant: res.plant.clone(),
-        workpieces: sc.workpiece.clone(),
+        workpieces: sc.bodies.clone(),
         wind: sc.wind.clone(),
         initial_position_w_m: sc.initial.position_w_m,
         initial_yaw_rad: sc.initial.yaw_deg.to_radians(),

@@ -1,11 +1,23 @@
-//! Scenario files (`deploy/scenarios/*.toml`): which parameters, which arm, the waypoints, the
-//! world and the wind. Loaded once and resolved (parameter files read and checked) before a
-//! run starts; any error names the file and the key.
+//! What a run flies and what it flies in, kept apart as on a vehicle:
+//!
+//! - a **task** file (`deploy/tasks/*.toml`): what the vehicle must do, the waypoints, the
+//!   forces, the tool targets, the workpieces by name with their nominal frames, and which
+//!   vehicle, arm and estimator parameters it flies with. The vehicle's set reads only this
+//!   (`omav up --manifest deploy/nuc.toml --task TASK.toml`);
+//! - a **world** file (`deploy/worlds/*.toml`): what the simulator simulates, the workpieces'
+//!   bodies (where they really are, how hard they are), the wind and whether the plant's
+//!   parameters are perturbed. The plant reads it;
+//! - a **scenario** file (`deploy/scenarios/*.toml`): an experiment, one task in one world, with
+//!   what the experiment measures (the estimator comparisons and evaluation windows).
+//!
+//! [`resolve`] takes a scenario or a task alone (the vehicle's view: an empty world, nothing
+//! simulated) and reads every parameter file, checked once before a run starts; any error names
+//! the file and the key.
 
 use omav_control::MotionGains;
 use omav_models::arm::{Arm, ArmKind};
 use omav_models::math::{quat_from_wxyz, Quat, V3};
-use omav_models::params::{all_within, load_toml, parse_toml, within, Check, KeyError, ParamError};
+use omav_models::params::{all_within, parse_toml, within, Check, KeyError, ParamError, ParamErrorKind};
 use omav_models::{mass_properties, Airframe, ArmParams, SensorParams, VehicleParams, Wrench};
 use omav_plant::contact::Surface;
 use omav_plant::params::{PlantParams, WindParams, WorkpieceSpec};
@@ -15,57 +27,135 @@ use std::path::{Path, PathBuf};
 
 pub use omav_trajectory::task::MAX_WAYPOINTS;
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// A run's task, world and experiment options, merged from the files that say them (see the
+/// module's text): what every core reads.
+#[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
+    /// The scenario's name (the task's when a task is flown alone).
     pub name: String,
-    #[serde(default)]
     pub description: String,
     pub duration_s: f64,
-    /// Directory of the parameter files, relative to the scenario file.
+    /// Directory of the parameter files, relative to the task file.
     pub params_dir: String,
     /// The vehicle's parameter file in `params_dir` (the delta-arm vehicle stands on longer
     /// legs).
-    #[serde(default = "default_vehicle")]
     pub vehicle: String,
     /// The arm's parameter file in `params_dir`.
     pub arm: String,
     /// The estimator's parameter file in `params_dir`.
-    #[serde(default = "default_ekf")]
     pub ekf: String,
     /// Rate of the control loop (the paper's: 200 Hz).
     pub control_rate_hz: f64,
-    /// Whether the plant perturbs its parameters per seed (DESIGN.md §5). Results with false
-    /// are for debugging only.
+    /// Whether the plant perturbs its parameters per seed (DESIGN.md §5; the world's).
     pub mismatch: bool,
     /// What the controller flies on: the EKF's estimate, or the plant's true state (for
-    /// comparison only).
+    /// comparison only; the scenario's).
     pub state_source: StateSource,
     /// Whether the motion controller's integrators run (controller.toml gains). Off in the
     /// contact benches: against a stiff wall an integrator winds the contact force up.
-    #[serde(default = "yes")]
     pub motion_integral: bool,
     /// Whether the controller feeds the EKF's disturbance estimate back (eq. 37; also needs
     /// `reject_disturbance` in controller.toml). Off in the estimator benches, so that the
     /// disturbance steps stay in the data both estimators see.
-    #[serde(default = "yes")]
     pub disturbance_rejection: bool,
     pub initial: Initial,
     pub waypoint: Vec<Waypoint>,
     /// How the pass-through waypoints' times are chosen: "file" (as given) or "optimised"
     /// (least snap, each stretch's stops keeping their times; omav_trajectory::optimise_times).
+    pub segment_times: SegmentTimes,
+    /// The world's wind.
+    pub wind: WindParams,
+    /// The task's workpieces, by the index its waypoints name, at their nominal frames: what
+    /// the controller pushes on (eq. 30).
+    pub workpiece: Vec<WorkpieceSpec>,
+    /// The world's bodies: what the plant's tool really touches (each task workpiece is one of
+    /// them, by name).
+    pub bodies: Vec<WorkpieceSpec>,
+    /// The virtual disturbance of eq. 75–76 (and a virtual torque), as steps on and off: the
+    /// task's (the paper adds it in the vehicle's software).
+    pub virtual_disturbance: Vec<VirtualDisturbance>,
+    pub estimator: EstimatorOptions,
+    /// Estimator evaluation windows; present in the estimator scenarios.
+    pub evaluation: Option<Evaluation>,
+}
+
+/// A task file: what the vehicle flies.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskFile {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub duration_s: f64,
+    /// Directory of the parameter files, relative to the task file.
+    pub params_dir: String,
+    #[serde(default = "default_vehicle")]
+    pub vehicle: String,
+    pub arm: String,
+    #[serde(default = "default_ekf")]
+    pub ekf: String,
+    pub control_rate_hz: f64,
+    #[serde(default = "yes")]
+    pub motion_integral: bool,
+    #[serde(default = "yes")]
+    pub disturbance_rejection: bool,
+    /// Where the vehicle stands when the task begins (its takeoff is planned from there, and
+    /// the preflight checks the vehicle is there).
+    pub initial: Initial,
+    pub waypoint: Vec<Waypoint>,
     #[serde(default)]
     pub segment_times: SegmentTimes,
     #[serde(default)]
-    pub wind: WindParams,
-    #[serde(default)]
-    pub workpiece: Vec<WorkpieceSpec>,
-    /// The virtual disturbance of eq. 75–76 (and a virtual torque), as steps on and off.
+    pub workpiece: Vec<TaskWorkpiece>,
     #[serde(default)]
     pub virtual_disturbance: Vec<VirtualDisturbance>,
+}
+
+/// A workpiece as the task knows it: its name (the motion-capture rigid body's, on the
+/// vehicle; the world's body, in simulation) and its nominal frame.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskWorkpiece {
+    pub name: String,
+    pub position_w_m: [f64; 3],
+    /// Orientation q_WP, w first.
+    pub q_wp: [f64; 4],
+    pub half_size_m: [f64; 2],
+}
+
+/// A world file: what the simulator simulates.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldFile {
+    #[serde(default)]
+    pub description: String,
+    /// Whether the plant perturbs its parameters per seed (DESIGN.md §5). Results with false
+    /// are for debugging only.
+    pub mismatch: bool,
+    #[serde(default)]
+    pub wind: WindParams,
+    /// The bodies the tool can touch, each with its name.
+    #[serde(default)]
+    pub workpiece: Vec<WorkpieceSpec>,
+}
+
+/// A scenario file: one task in one world, and what the experiment measures.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// The task file, relative to the scenario file.
+    pub task: String,
+    /// The world file, relative to the scenario file.
+    pub world: String,
+    /// What the controller flies on: the EKF's estimate, or the plant's true state (for
+    /// comparison only).
+    #[serde(default)]
+    pub state_source: StateSource,
     #[serde(default)]
     pub estimator: EstimatorOptions,
-    /// Estimator evaluation windows; present in the estimator scenarios.
     #[serde(default)]
     pub evaluation: Option<Evaluation>,
 }
@@ -82,9 +172,10 @@ fn yes() -> bool {
     true
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum StateSource {
+    #[default]
     Ekf,
     Truth,
 }
@@ -143,7 +234,27 @@ pub struct Initial {
 
 pub use omav_trajectory::task::Waypoint;
 
-impl Check for Scenario {
+/// Names: not empty, printable, unique within their list (the motion-capture rigid bodies'
+/// names, and what a task's workpiece finds its world body by).
+fn check_names<'a>(what: &str, names: impl Iterator<Item = &'a str>) -> Result<(), KeyError> {
+    let mut seen: Vec<&str> = Vec::new();
+    for (i, n) in names.enumerate() {
+        if n.is_empty() || n.len() > MAX_NAME_LEN || n.chars().any(|c| c.is_control()) {
+            return Err(KeyError { key: format!("{what}[{i}].name"), msg: format!("a name of 1 to {MAX_NAME_LEN} printable characters") });
+        }
+        if seen.contains(&n) {
+            return Err(KeyError { key: format!("{what}[{i}].name"), msg: format!("{n:?} is named twice") });
+        }
+        seen.push(n);
+    }
+    Ok(())
+}
+
+/// The longest workpiece name (bytes): NatNet's rigid-body names are at most 256, and what an
+/// operator reads in a log stays short.
+pub const MAX_NAME_LEN: usize = 64;
+
+impl Check for TaskFile {
     fn check(&self) -> Result<(), KeyError> {
         within("duration_s", self.duration_s, 0.01, 86_400.0)?;
         within("control_rate_hz", self.control_rate_hz, 10.0, 1000.0)?;
@@ -171,9 +282,9 @@ impl Check for Scenario {
                 return Err(KeyError { key: format!("waypoint[{i}].workpiece"), msg: "a force needs the workpiece it pushes on".into() });
             }
         }
-        self.wind.check().map_err(|e| e.within("wind"))?;
+        check_names("workpiece", self.workpiece.iter().map(|w| w.name.as_str()))?;
         for (i, w) in self.workpiece.iter().enumerate() {
-            w.check().map_err(|e| e.within(&format!("workpiece[{i}]")))?;
+            w.nominal().check().map_err(|e| e.within(&format!("workpiece[{i}]")))?;
         }
         if self.virtual_disturbance.len() > MAX_VIRTUAL {
             return Err(KeyError { key: "virtual_disturbance".into(), msg: format!("at most {MAX_VIRTUAL} entries") });
@@ -185,6 +296,30 @@ impl Check for Scenario {
             all_within("force_w_n", &v.force_w_n, -50.0, 50.0).map_err(k)?;
             all_within("torque_b_nm", &v.torque_b_nm, -5.0, 5.0).map_err(k)?;
         }
+        Ok(())
+    }
+}
+
+impl TaskWorkpiece {
+    /// As a body at its nominal frame, with the plant's default contact.
+    pub fn nominal(&self) -> WorkpieceSpec {
+        WorkpieceSpec { name: self.name.clone(), position_w_m: self.position_w_m, q_wp: self.q_wp, half_size_m: self.half_size_m, stiffness_n_per_m: None, damping_ns_per_m: None }
+    }
+}
+
+impl Check for WorldFile {
+    fn check(&self) -> Result<(), KeyError> {
+        self.wind.check().map_err(|e| e.within("wind"))?;
+        check_names("workpiece", self.workpiece.iter().map(|w| w.name.as_str()))?;
+        for (i, w) in self.workpiece.iter().enumerate() {
+            w.check().map_err(|e| e.within(&format!("workpiece[{i}]")))?;
+        }
+        Ok(())
+    }
+}
+
+impl Check for ScenarioFile {
+    fn check(&self) -> Result<(), KeyError> {
         let n_obs = self.estimator.momentum_sweep_per_s.len() + self.estimator.momentum_mocap_per_s.len();
         if n_obs + 1 > omav_estimation::service::MAX_OBSERVERS {
             return Err(KeyError { key: "estimator.momentum_sweep_per_s".into(), msg: format!("at most {} gains with momentum_mocap_per_s", omav_estimation::service::MAX_OBSERVERS - 1) });
@@ -195,19 +330,23 @@ impl Check for Scenario {
         for (i, g) in self.estimator.momentum_mocap_per_s.iter().enumerate() {
             within(&format!("momentum_mocap_per_s[{i}]"), *g, 0.01, 1000.0).map_err(|e| e.within("estimator"))?;
         }
-        if let Some(ev) = &self.evaluation {
-            let k = |e: KeyError| e.within("evaluation");
-            for (i, t) in ev.contact_steps_s.iter().enumerate() {
-                within(&format!("contact_steps_s[{i}]"), *t, 0.0, self.duration_s).map_err(k)?;
-            }
-            all_within("quiet_window_s", &ev.quiet_window_s, 0.0, self.duration_s).map_err(k)?;
-            if ev.quiet_window_s[1] <= ev.quiet_window_s[0] {
-                return Err(KeyError { key: "evaluation.quiet_window_s".into(), msg: "end must follow start".into() });
-            }
-            within("baseline_s", ev.baseline_s, 0.01, 10.0).map_err(k)?;
-            within("response_s", ev.response_s, 0.01, 60.0).map_err(k)?;
-        }
         Ok(())
+    }
+}
+
+impl Evaluation {
+    /// Its windows inside a run of `duration_s`.
+    fn check(&self, duration_s: f64) -> Result<(), KeyError> {
+        let k = |e: KeyError| e.within("evaluation");
+        for (i, t) in self.contact_steps_s.iter().enumerate() {
+            within(&format!("contact_steps_s[{i}]"), *t, 0.0, duration_s).map_err(k)?;
+        }
+        all_within("quiet_window_s", &self.quiet_window_s, 0.0, duration_s).map_err(k)?;
+        if self.quiet_window_s[1] <= self.quiet_window_s[0] {
+            return Err(KeyError { key: "evaluation.quiet_window_s".into(), msg: "end must follow start".into() });
+        }
+        within("baseline_s", self.baseline_s, 0.01, 10.0).map_err(k)?;
+        within("response_s", self.response_s, 0.01, 60.0).map_err(k)
     }
 }
 
@@ -226,11 +365,13 @@ impl Check for ControllerParams {
     }
 }
 
-/// A scenario with every parameter file read and checked.
+/// A scenario (or a task alone) with every file read and checked.
 #[derive(Debug, Clone)]
 pub struct Resolved {
+    /// The file resolved: a scenario, or a task flown alone.
     pub path: PathBuf,
-    pub text: String,
+    /// (file name, text) of the scenario's own files (scenario, task, world), for the log.
+    pub files: Vec<(String, String)>,
     pub scenario: Scenario,
     pub vehicle: VehicleParams,
     pub arm: ArmParams,
@@ -247,38 +388,180 @@ pub struct Resolved {
 }
 
 fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut Vec<(String, String)>) -> Result<T, ParamError> {
-    let v = load_toml(p)?;
-    let text = std::fs::read_to_string(p).unwrap_or_default();
+    let text = read(p)?;
+    let v = parse_toml(&text, p)?;
     files.push((p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(), text));
     Ok(v)
 }
 
-/// Reads a scenario and every parameter file it names.
+fn read(p: &Path) -> Result<String, ParamError> {
+    std::fs::read_to_string(p).map_err(|e| ParamError { file: p.to_path_buf(), key: String::new(), kind: ParamErrorKind::Io(e.to_string()) })
+}
+
+fn error(file: &Path, key: &str, msg: String) -> ParamError {
+    ParamError { file: file.to_path_buf(), key: key.into(), kind: ParamErrorKind::OutOfRange(msg) }
+}
+
+/// What a file is, by the keys it has: a scenario names a `task`; a task has `waypoint`s; a
+/// world has neither.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FileKind {
+    Scenario,
+    Task,
+    World,
+}
+
+/// Which kind of file `text` is (a TOML error is left to the typed parse that follows).
+pub fn file_kind(text: &str) -> FileKind {
+    let t: toml::Table = text.parse().unwrap_or_default();
+    if t.contains_key("task") || t.contains_key("world") {
+        FileKind::Scenario
+    } else if t.contains_key("waypoint") || t.contains_key("initial") {
+        FileKind::Task
+    } else {
+        FileKind::World
+    }
+}
+
+/// Reads a scenario (a task in a world), or a task alone (as the vehicle's set flies it: an
+/// empty world, nothing simulated), and every parameter file they name.
 pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
-    let text = std::fs::read_to_string(path).map_err(|e| ParamError { file: path.to_path_buf(), key: String::new(), kind: omav_models::params::ParamErrorKind::Io(e.to_string()) })?;
-    let scenario: Scenario = parse_toml(&text, path)?;
-    let dir = path.parent().unwrap_or(Path::new(".")).join(&scenario.params_dir);
-    let mut files = Vec::new();
-    let vehicle = load_with_text(&dir.join(&scenario.vehicle), &mut files)?;
-    let arm = load_with_text(&dir.join(&scenario.arm), &mut files)?;
-    let sensors = load_with_text(&dir.join("sensors.toml"), &mut files)?;
-    let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut files)?;
-    let controller = load_with_text(&dir.join("controller.toml"), &mut files)?;
-    let estimation = load_with_text(&dir.join(&scenario.ekf), &mut files)?;
+    let text = read(path)?;
+    match file_kind(&text) {
+        FileKind::Scenario => {
+            let sc: ScenarioFile = parse_toml(&text, path)?;
+            let dir = path.parent().unwrap_or(Path::new("."));
+            let mut files = vec![(file_name(path), text)];
+            let (task_path, world_path) = (dir.join(&sc.task), dir.join(&sc.world));
+            let task_text = read(&task_path)?;
+            if file_kind(&task_text) != FileKind::Task {
+                return Err(error(path, "task", format!("{} is not a task file (no waypoints)", task_path.display())));
+            }
+            let world_text = read(&world_path)?;
+            if file_kind(&world_text) != FileKind::World {
+                return Err(error(path, "world", format!("{} is not a world file", world_path.display())));
+            }
+            let task: TaskFile = parse_toml(&task_text, &task_path)?;
+            let world: WorldFile = parse_toml(&world_text, &world_path)?;
+            files.push((file_name(&task_path), task_text));
+            files.push((file_name(&world_path), world_text));
+            for w in &task.workpiece {
+                if !world.workpiece.iter().any(|b| b.name == w.name) {
+                    let names: Vec<&str> = world.workpiece.iter().map(|b| b.name.as_str()).collect();
+                    return Err(error(&world_path, "workpiece", format!("no body named {:?}, which task {} pushes on (the world has {names:?})", w.name, task_path.display())));
+                }
+            }
+            if let Some(ev) = &sc.evaluation {
+                ev.check(task.duration_s).map_err(|k| error(path, &k.key, k.msg))?;
+            }
+            let merged = merge(&task, Some(&world), Some(&sc));
+            resolve_merged(path, &task_path, files, merged)
+        }
+        FileKind::Task => {
+            let task: TaskFile = parse_toml(&text, path)?;
+            let merged = merge(&task, None, None);
+            resolve_merged(path, path, vec![(file_name(path), text)], merged)
+        }
+        FileKind::World => Err(error(path, "", "a world file: a run flies a task (deploy/tasks) or a scenario that names a task and a world (deploy/scenarios)".into())),
+    }
+}
+
+/// [`resolve`], for a run that simulates the world (`omav experiment`, a set with a plant): a
+/// task alone is refused, as it would fly in an empty world on a perfect model (DESIGN.md §5).
+pub fn resolve_simulated(path: &Path) -> Result<Resolved, ParamError> {
+    let res = resolve(path)?;
+    if res.files.len() == 1 {
+        return Err(error(
+            path,
+            "",
+            "a task alone is the vehicle's (`omav up --task` with a manifest whose source is \"hardware\"); a simulation flies a scenario (deploy/scenarios): a task in a world".into(),
+        ));
+    }
+    Ok(res)
+}
+
+/// The task file a scenario names (a task: itself), resolved against the scenario's
+/// directory; None when `path` cannot be read or is neither.
+pub fn task_path(path: &Path) -> Option<PathBuf> {
+    let text = std::fs::read_to_string(path).ok()?;
+    match file_kind(&text) {
+        FileKind::Task => Some(path.to_path_buf()),
+        FileKind::Scenario => {
+            let t: toml::Table = text.parse().ok()?;
+            Some(path.parent().unwrap_or(Path::new(".")).join(t.get("task")?.as_str()?))
+        }
+        FileKind::World => None,
+    }
+}
+
+/// The text of a scenario file that flies `task` in `world` (what `omav hil --world --task`
+/// runs): both paths absolute, so it reads the same from wherever it is written.
+pub fn scenario_text(task: &Path, world: &Path) -> Result<String, ParamError> {
+    let abs = |p: &Path| std::fs::canonicalize(p).map_err(|e| ParamError { file: p.to_path_buf(), key: String::new(), kind: ParamErrorKind::Io(e.to_string()) });
+    let (t, w) = (abs(task)?, abs(world)?);
+    let stem = |p: &Path| p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let q = |s: &str| toml::Value::String(s.to_string()).to_string();
+    Ok(format!(
+        "# Written by omav hil: task {} in world {}.\nname = {}\ntask = {}\nworld = {}\n",
+        t.display(),
+        w.display(),
+        q(&format!("{} in {}", stem(&t), stem(&w))),
+        q(&t.to_string_lossy()),
+        q(&w.to_string_lossy())
+    ))
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
+}
+
+/// The task, in its world (none: the vehicle's, where nothing is simulated), with the
+/// scenario's experiment options (none: the defaults, flying on the EKF).
+fn merge(task: &TaskFile, world: Option<&WorldFile>, sc: Option<&ScenarioFile>) -> Scenario {
+    Scenario {
+        name: sc.map_or(task.name.clone(), |s| s.name.clone()),
+        description: sc.map_or(task.description.clone(), |s| s.description.clone()),
+        duration_s: task.duration_s,
+        params_dir: task.params_dir.clone(),
+        vehicle: task.vehicle.clone(),
+        arm: task.arm.clone(),
+        ekf: task.ekf.clone(),
+        control_rate_hz: task.control_rate_hz,
+        mismatch: world.is_some_and(|w| w.mismatch),
+        state_source: sc.map_or(StateSource::Ekf, |s| s.state_source),
+        motion_integral: task.motion_integral,
+        disturbance_rejection: task.disturbance_rejection,
+        initial: task.initial.clone(),
+        waypoint: task.waypoint.clone(),
+        segment_times: task.segment_times,
+        wind: world.map_or(WindParams::default(), |w| w.wind.clone()),
+        workpiece: task.workpiece.iter().map(TaskWorkpiece::nominal).collect(),
+        bodies: world.map_or(Vec::new(), |w| w.workpiece.clone()),
+        virtual_disturbance: task.virtual_disturbance.clone(),
+        estimator: sc.map_or(EstimatorOptions::default(), |s| s.estimator.clone()),
+        evaluation: sc.and_then(|s| s.evaluation.clone()),
+    }
+}
+
+fn resolve_merged(path: &Path, task_path: &Path, files: Vec<(String, String)>, scenario: Scenario) -> Result<Resolved, ParamError> {
+    let dir = task_path.parent().unwrap_or(Path::new(".")).join(&scenario.params_dir);
+    let mut params = Vec::new();
+    let vehicle = load_with_text(&dir.join(&scenario.vehicle), &mut params)?;
+    let arm = load_with_text(&dir.join(&scenario.arm), &mut params)?;
+    let sensors = load_with_text(&dir.join("sensors.toml"), &mut params)?;
+    let plant: PlantParams = load_with_text(&dir.join("plant.toml"), &mut params)?;
+    let controller = load_with_text(&dir.join("controller.toml"), &mut params)?;
+    let estimation = load_with_text(&dir.join(&scenario.ekf), &mut params)?;
     let compare_estimation = match &scenario.estimator.compare_ekf {
-        Some(f) => Some(load_with_text(&dir.join(f), &mut files)?),
+        Some(f) => Some(load_with_text(&dir.join(f), &mut params)?),
         None => None,
     };
     let ratio = plant.integration.rate_hz / scenario.control_rate_hz;
     if (ratio - ratio.round()).abs() > 1e-9 {
-        return Err(ParamError {
-            file: path.to_path_buf(),
-            key: "control_rate_hz".into(),
-            kind: omav_models::params::ParamErrorKind::OutOfRange(format!("must divide the plant rate ({} Hz)", plant.integration.rate_hz)),
-        });
+        return Err(error(task_path, "control_rate_hz", format!("must divide the plant rate ({} Hz)", plant.integration.rate_hz)));
     }
-    let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| ParamError { file: path.to_path_buf(), key: e.key, kind: omav_models::params::ParamErrorKind::OutOfRange(e.msg) })?;
-    Ok(Resolved { path: path.to_path_buf(), text, scenario, vehicle, arm, sensors, plant, controller, estimation, compare_estimation, param_files: files, reference })
+    let reference = check_task(&scenario, &vehicle, &arm, &plant).map_err(|e| error(task_path, &e.key, e.msg))?;
+    Ok(Resolved { path: path.to_path_buf(), files, scenario, vehicle, arm, sensors, plant, controller, estimation, compare_estimation, param_files: params, reference })
 }
 
 /// How far below the ground (z = 0) a foot may be at the start or at a waypoint (m): the
@@ -412,4 +695,68 @@ pub fn takeoff_end_s(res: &Resolved) -> f64 {
 /// Plant ticks in the scenario.
 pub fn n_ticks(res: &Resolved) -> u64 {
     (res.scenario.duration_s * res.plant.integration.rate_hz).round() as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn deploy() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy")
+    }
+
+    fn files(dir: &str) -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(deploy().join(dir)).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "toml")).collect();
+        v.sort();
+        v
+    }
+
+    #[test]
+    fn every_shipped_scenario_is_a_task_in_a_world_and_every_task_flies_alone() {
+        let scenarios = files("scenarios");
+        assert!(scenarios.len() >= 10);
+        for p in &scenarios {
+            let r = resolve_simulated(p).unwrap_or_else(|e| panic!("{e}"));
+            // The log carries all three files.
+            assert_eq!(r.files.len(), 3, "{}", p.display());
+            // Each task workpiece is a world body of its name.
+            for w in &r.scenario.workpiece {
+                assert!(r.scenario.bodies.iter().any(|b| b.name == w.name), "{}: {}", p.display(), w.name);
+            }
+            // The task alone (the vehicle's view) plans the same reference, in an empty world.
+            let alone = resolve(&task_path(p).unwrap()).unwrap();
+            assert_eq!(alone.scenario.waypoint, r.scenario.waypoint);
+            assert_eq!(alone.scenario.workpiece, r.scenario.workpiece);
+            assert!(alone.scenario.bodies.is_empty() && !alone.scenario.mismatch && alone.scenario.wind == WindParams::default());
+            assert!(resolve_simulated(&task_path(p).unwrap()).is_err(), "a task alone is not a simulation");
+        }
+        for p in files("tasks") {
+            assert_eq!(file_kind(&std::fs::read_to_string(&p).unwrap()), FileKind::Task, "{}", p.display());
+            resolve(&p).unwrap_or_else(|e| panic!("{e}"));
+        }
+        for p in files("worlds") {
+            assert_eq!(file_kind(&std::fs::read_to_string(&p).unwrap()), FileKind::World, "{}", p.display());
+            let e = resolve(&p).unwrap_err();
+            assert!(e.to_string().contains("a world file"), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_plant_touches_the_worlds_body_where_the_controller_pushes_on_the_tasks_frame() {
+        // A world whose wall stands 2 cm behind the task's nominal wall: the bodies are the
+        // world's, the workpiece the controller's reference names is the task's.
+        let dir = std::env::temp_dir().join(format!("omav-scenario-offset-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let world = std::fs::read_to_string(deploy().join("worlds/wall.toml")).unwrap().replace("position_w_m = [1.56, 0.0, 1.0]", "position_w_m = [1.58, 0.0, 1.0]");
+        let w = dir.join("offset.toml");
+        std::fs::write(&w, world).unwrap();
+        let s = dir.join("scenario.toml");
+        std::fs::write(&s, scenario_text(&deploy().join("tasks/static_push.toml"), &w).unwrap()).unwrap();
+        let r = resolve_simulated(&s).unwrap_or_else(|e| panic!("{e}"));
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(r.scenario.name, "static_push in offset");
+        assert_eq!(r.scenario.workpiece[0].position_w_m, [1.56, 0.0, 1.0]);
+        assert_eq!(r.scenario.bodies[0].position_w_m, [1.58, 0.0, 1.0]);
+        assert!(r.scenario.mismatch);
+    }
 }

@@ -99,6 +99,9 @@ impl Check for PlantParams {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct WorkpieceSpec {
+    /// Its name: the motion-capture rigid body's, and what a task finds it by.
+    #[serde(default)]
+    pub name: String,
     pub position_w_m: [f64; 3],
     /// Orientation q_WP, w first.
     pub q_wp: [f64; 4],

@@ -98,7 +98,7 @@ fn wall_cfg(push_n: f64, side_n: f64) -> PlantConfig {
     c.plant.ground.friction_mu = 0.0; // legs slide freely: the wall takes all the push
                                       // A vertical wall facing −x, 2 mm beyond the tool tip (at x = 0.555).
     let q = Quat::from_axis_angle(&V3::y_axis(), -std::f64::consts::FRAC_PI_2);
-    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
+    c.workpieces = vec![WorkpieceSpec { name: String::new(), position_w_m: [0.557, 0.0, 0.2], q_wp: quat_to_wxyz(&q), half_size_m: [1.0, 5.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
     c.wind.mean_force_w_n = [push_n, side_n, 0.0];
     c
 }
@@ -153,7 +153,7 @@ fn a_rotor_touching_a_surface_is_a_collision() {
     let mut c = cfg();
     c.initial_position_w_m = [0.0, 0.0, 0.2];
     // A table 0.3 m above the rotors, then the vehicle is thrown up into it.
-    c.workpieces = vec![WorkpieceSpec { position_w_m: [0.0, 0.0, 0.6], q_wp: [0.0, 1.0, 0.0, 0.0], half_size_m: [1.0, 1.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
+    c.workpieces = vec![WorkpieceSpec { name: String::new(), position_w_m: [0.0, 0.0, 0.6], q_wp: [0.0, 1.0, 0.0, 0.0], half_size_m: [1.0, 1.0], stiffness_n_per_m: None, damping_ns_per_m: None }];
     let mut p = Plant::new(&c).unwrap();
     let (x, _) = p.cog_state();
     p.set_state(x, V3::new(0.0, 0.0, 4.0), Quat::identity(), V3::zeros());

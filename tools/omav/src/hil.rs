@@ -33,7 +33,11 @@ pub const ECAT_IF: &str = "ecat0";
 pub const FC_BAUD: u32 = 921_600;
 
 pub struct HilOptions {
-    pub scenario: PathBuf,
+    /// What the rig plays: a scenario (a task in a world), or a world and the task flown in
+    /// it (the plant needs the vehicle, the arm and where the vehicle stands).
+    pub scenario: Option<PathBuf>,
+    pub world: Option<PathBuf>,
+    pub task: Option<PathBuf>,
     pub seed: u64,
     pub duration_s: f64,
     /// The namespaces' prefix (NAME-rig, NAME-nuc).
@@ -115,7 +119,6 @@ impl Drop for TtyDir {
 
 pub fn hil(o: &HilOptions) -> Result<()> {
     ensure!(omav_runtime::effective_uid() == 0, "omav hil makes network namespaces and raw EtherCAT sockets: run it as root (CAP_NET_ADMIN, CAP_NET_RAW)");
-    let res = omav_experiment::resolve(&o.scenario)?;
     let dir = o.tty.parent().filter(|p| !p.as_os_str().is_empty()).context("--tty: a path in a directory of its own")?;
     ensure!(!dir.exists(), "{} exists already: the rig makes its tty's directory fresh (another rig, or one that did not end: remove it)", dir.display());
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -132,11 +135,22 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     }
     let run_dir = crate::up::run_dir_of(&namespace);
     crate::up::create_run_dir(&run_dir, &namespace)?;
+    let scenario = match (&o.scenario, &o.world, &o.task) {
+        (Some(s), None, None) => s.clone(),
+        (None, Some(w), Some(t)) => {
+            let p = run_dir.join("scenario.toml");
+            std::fs::write(&p, omav_experiment::scenario::scenario_text(t, w)?).with_context(|| format!("cannot write {}", p.display()))?;
+            p
+        }
+        _ => bail!("omav hil plays a scenario (--scenario) or a world and the task flown in it (--world and --task)"),
+    };
+    let res = omav_experiment::scenario::resolve_simulated(&scenario)?;
+    let task = omav_experiment::scenario::task_path(&scenario).context("the scenario names no task")?;
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     let natnet = format!("natnet:{RIG_MOCAP_ADDR}:1510?multicast=239.255.42.99:1511&interface={MOCAP_IF}");
     let fc = format!("mavlink:serial:{}:{FC_BAUD}", o.tty.display());
     let mut cmd = Command::new("ip");
-    cmd.args(["netns", "exec", &net.rig]).arg(&exe).args(["service", "plant", "--rig", "--source", "sim-wire", "--scenario"]).arg(&o.scenario);
+    cmd.args(["netns", "exec", &net.rig]).arg(&exe).args(["service", "plant", "--rig", "--source", "sim-wire", "--scenario"]).arg(&scenario);
     cmd.args(["--seed", &o.seed.to_string(), "--namespace", &namespace, "--run-dir"]).arg(&run_dir);
     cmd.args(["--duration", &o.duration_s.to_string(), "--ethercat-interface", ECAT_IF, "--device", &fc, "--device", &natnet]);
     for f in &o.faults {
@@ -147,13 +161,13 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     wait_through_stop_signals();
     let mut child = cmd.spawn().context("cannot start the rig's plant")?;
     eprintln!(
-        "omav hil: the rig runs in {} for {} s ({}, seed {}; its truth in namespace {namespace}); fly the vehicle's set against it:\n  ip netns exec {} omav up --manifest deploy/nuc.toml --overlay deploy/hil.toml --scenario {} --truth-from {namespace}",
+        "omav hil: the rig runs in {} for {} s ({}, seed {}; its truth in namespace {namespace}); fly the vehicle's set against it:\n  ip netns exec {} omav up --manifest deploy/nuc.toml --overlay deploy/hil.toml --task {} --truth-from {namespace}",
         net.rig,
         o.duration_s,
-        o.scenario.display(),
+        res.scenario.name,
         o.seed,
         net.nuc,
-        o.scenario.display()
+        task.display()
     );
     let status = child.wait().context("waiting for the rig")?;
     let counters: Result<omav_kit::counters::Plant, _> = omav_kit::counters::read(&run_dir, omav_kit::Service::Plant);
@@ -162,7 +176,7 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     let plant = counters.with_context(|| format!("the rig's plant ended ({status}) without its counters; its log: {}", run_dir.join("plant.log").display()))?;
     crate::up::mark_ended(&run_dir);
     let v = serde_json::json!({
-        "scenario": o.scenario.display().to_string(),
+        "scenario": scenario.display().to_string(),
         "seed": o.seed,
         "duration_s": plant.ticks as f64 / res.plant.integration.rate_hz,
         "rig": plant,

@@ -96,9 +96,13 @@ enum Cmd {
         /// deploy/hil.toml`.
         #[arg(long)]
         overlay: Option<PathBuf>,
-        /// Scenario (default: the manifest's).
-        #[arg(long)]
+        /// Scenario: a task in a simulated world (default: the manifest's).
+        #[arg(long, conflicts_with = "task")]
         scenario: Option<PathBuf>,
+        /// Task the vehicle flies (deploy/tasks), its world the real one: for a manifest
+        /// whose devices are the vehicle's (`run.source = "hardware"`).
+        #[arg(long)]
+        task: Option<PathBuf>,
         /// Real time: stop after this many seconds.
         #[arg(long, value_parser = seconds)]
         duration: Option<f64>,
@@ -249,9 +253,16 @@ enum Cmd {
     /// namespace of its own, for the vehicle's set in another (`ip netns exec NAME-nuc omav up
     /// --manifest deploy/nuc.toml --overlay deploy/hil.toml`). Needs root.
     Hil {
-        /// The world the rig plays and the task the set flies (one scenario file today).
-        #[arg(long, default_value = "deploy/scenarios/hover.toml")]
-        scenario: PathBuf,
+        /// A scenario: the world the rig plays and the task flown in it.
+        #[arg(long, conflicts_with_all = ["world", "task"], required_unless_present = "world")]
+        scenario: Option<PathBuf>,
+        /// The world the rig plays (deploy/worlds), with --task.
+        #[arg(long, requires = "task")]
+        world: Option<PathBuf>,
+        /// The task the vehicle's set flies in it (deploy/tasks): the plant takes the vehicle,
+        /// the arm and where it stands from it.
+        #[arg(long, requires = "world")]
+        task: Option<PathBuf>,
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// How long the rig plays (s).
@@ -461,14 +472,14 @@ fn numeric_leaves(v: &serde_json::Value, prefix: &str, out: &mut Vec<(String, f6
 /// every core (each run is deterministic in its seed, so the figures do not depend on it).
 fn montecarlo(scenario: &Path, seeds: u64, json: bool, stiffness: &[f64]) -> Result<()> {
     anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
-    let res = omav_experiment::resolve(scenario)?;
-    anyhow::ensure!(stiffness.is_empty() || !res.scenario.workpiece.is_empty(), "{}: --contact-stiffness needs a workpiece, and the scenario has none", scenario.display());
+    let res = omav_experiment::scenario::resolve_simulated(scenario)?;
+    anyhow::ensure!(stiffness.is_empty() || !res.scenario.bodies.is_empty(), "{}: --contact-stiffness needs a workpiece body, and the scenario's world has none", scenario.display());
     let variants: Vec<Option<f64>> = if stiffness.is_empty() { vec![None] } else { stiffness.iter().map(|k| Some(*k)).collect() };
     let mut sweep = Vec::new();
     for k in &variants {
         let mut r = res.clone();
         if let Some(k) = k {
-            for w in &mut r.scenario.workpiece {
+            for w in &mut r.scenario.bodies {
                 w.stiffness_n_per_m = Some(*k);
             }
         }
@@ -566,7 +577,7 @@ fn git_revision() -> String {
 }
 
 fn experiment(scenario: &Path, seed: u64, json: bool, log: Option<&Path>) -> Result<()> {
-    let res = omav_experiment::resolve(scenario)?;
+    let res = omav_experiment::scenario::resolve_simulated(scenario)?;
     let report = match log {
         None => omav_experiment::run(&res, seed, &mut omav_experiment::NoSink)?,
         Some(p) => {
@@ -614,7 +625,9 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
-        Cmd::Hil { scenario, seed, duration, name, tty, namespace, faults, json } => hil::hil(&hil::HilOptions { scenario, seed, duration_s: duration, name, tty, namespace, faults, json }),
+        Cmd::Hil { scenario, world, task, seed, duration, name, tty, namespace, faults, json } => {
+            hil::hil(&hil::HilOptions { scenario, world, task, seed, duration_s: duration, name, tty, namespace, faults, json })
+        }
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
@@ -627,9 +640,24 @@ fn main() -> std::process::ExitCode {
             }
             Ok(())
         }
-        Cmd::Up { manifest, truth_from, overlay, scenario, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
+        Cmd::Up { manifest, truth_from, overlay, scenario, task, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
-            up::up(&up::UpOptions { manifest, overlay, scenario, duration_s: duration, seed, lockstep, json, check, faults, namespace, adopt, operator, operator_lost_ms, truth_from })
+            up::up(&up::UpOptions {
+                manifest,
+                overlay,
+                scenario: scenario.or(task),
+                duration_s: duration,
+                seed,
+                lockstep,
+                json,
+                check,
+                faults,
+                namespace,
+                adopt,
+                operator,
+                operator_lost_ms,
+                truth_from,
+            })
         }
         Cmd::Ctl { command, namespace, timeout, json } => match ctl::ctl(&command, namespace.as_deref(), timeout, json) {
             Ok(true) => Ok(()),

@@ -17,6 +17,7 @@ pub struct UpOptions {
     pub manifest: PathBuf,
     /// Changes to the manifest's services' args, cpu or priority (`deploy/hil.toml`).
     pub overlay: Option<PathBuf>,
+    /// What the set flies: a scenario, or a task alone (the vehicle's).
     pub scenario: Option<PathBuf>,
     pub duration_s: Option<f64>,
     pub seed: u64,
@@ -202,7 +203,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         None => None,
     };
     let scenario = adoption.as_ref().map(|a| a.scenario.clone()).or_else(|| o.scenario.clone()).unwrap_or_else(|| m.scenario.clone());
-    let res = omav_experiment::resolve(&scenario)?;
+    // A set with a plant simulates the world: it flies a scenario, never a task alone.
+    let res = if m.manifest.run.source == "hardware" { omav_experiment::resolve(&scenario)? } else { omav_experiment::scenario::resolve_simulated(&scenario)? };
+    let alone = res.files.len() == 1;
     check_on_this_machine(&m)?;
     let run_s = o.duration_s.unwrap_or(res.scenario.duration_s);
     for f in &faults {
@@ -215,7 +218,14 @@ pub fn up(o: &UpOptions) -> Result<()> {
     anyhow::ensure!(!(operated && o.lockstep), "--operator runs in real time only (a lockstep run has no operator's time)");
     anyhow::ensure!(o.operator_lost_ms.is_finite() && o.operator_lost_ms >= 0.0, "--operator-lost-ms must be a time ≥ 0 (0: off)");
     if o.check {
-        println!("{}: valid ({} services, {} topics); scenario {} valid", o.manifest.display(), m.manifest.service.len(), m.manifest.topic.len(), scenario.display());
+        println!(
+            "{}: valid ({} services, {} topics); {} {} valid",
+            o.manifest.display(),
+            m.manifest.service.len(),
+            m.manifest.topic.len(),
+            if alone { "task" } else { "scenario" },
+            scenario.display()
+        );
         return Ok(());
     }
     let source_name = m.manifest.run.source.clone();

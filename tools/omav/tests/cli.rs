@@ -69,53 +69,76 @@ fn force_loop_reports_the_margins_and_the_montecarlo_sweep_runs_each_stiffness()
     assert_eq!(out.status.code(), Some(2), "{out:?}");
 }
 
-/// A variant of a shipped scenario in `dir` (a temp dir: never the source tree), its
-/// `params_dir` pointing at the shipped parameters.
-fn write_tmp(dir: &TmpDir, name: &str, text: &str) -> PathBuf {
+/// A variant of a shipped task in `dir` (a temp dir: never the source tree), its
+/// `params_dir` pointing at the shipped parameters, and a scenario `scenario_NAME` that flies
+/// it in the shipped `world`: returns the scenario's path.
+fn write_tmp(dir: &TmpDir, name: &str, text: &str, world: &str) -> PathBuf {
     let p = dir.0.join(name);
     let params = root().join("deploy/params");
     let t = text.replace("params_dir = \"../params\"", &format!("params_dir = {:?}", params.to_str().unwrap()));
-    assert_ne!(t, text, "the scenario's params_dir is not ../params");
+    assert_ne!(t, text, "the task's params_dir is not ../params");
     std::fs::write(&p, t).unwrap();
-    p
+    let sc = dir.0.join(format!("scenario_{name}"));
+    let w = root().join("deploy/worlds").join(world);
+    std::fs::write(&sc, format!("name = \"variant\"\ntask = {:?}\nworld = {:?}\n", p.to_str().unwrap(), w.to_str().unwrap())).unwrap();
+    sc
 }
 
 #[test]
 fn a_bad_scenario_is_an_error_naming_file_and_key() {
     let _g = shared();
     let tmp = TmpDir::new("scenario");
-    let hover = std::fs::read_to_string(root().join("deploy/scenarios/hover.toml")).unwrap();
-    let p = write_tmp(&tmp, "unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"));
+    let hover = std::fs::read_to_string(root().join("deploy/tasks/hover.toml")).unwrap();
+    let p = write_tmp(&tmp, "unknown_key.toml", &hover.replace("duration_s = 25.0", "duration_s = 25.0\nduraton = 3"), "hover.toml");
     let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("unknown_key.toml") && o.stderr.contains("duraton"), "{}", o.stderr);
     assert!(!o.stderr.contains("panicked"), "{}", o.stderr);
 
-    let p = write_tmp(&tmp, "bad_range.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = -5.0"));
+    let p = write_tmp(&tmp, "bad_range.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = -5.0"), "hover.toml");
     let o = omav(&["experiment", p.to_str().unwrap(), "--json"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("bad_range.toml") && o.stderr.contains("control_rate_hz"), "{}", o.stderr);
 
-    let p = write_tmp(&tmp, "bad_rate.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = 300.0"));
+    let p = write_tmp(&tmp, "bad_rate.toml", &hover.replace("control_rate_hz = 200.0", "control_rate_hz = 300.0"), "hover.toml");
     let o = omav(&["experiment", p.to_str().unwrap()]);
     assert_ne!(o.code, 0);
-    assert!(o.stderr.contains("control_rate_hz") && o.stderr.contains("divide"), "{}", o.stderr);
+    assert!(o.stderr.contains("bad_rate.toml") && o.stderr.contains("control_rate_hz") && o.stderr.contains("divide"), "{}", o.stderr);
 
     let o = omav(&["experiment", "deploy/scenarios/does_not_exist.toml"]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("does_not_exist.toml"), "{}", o.stderr);
 
     // Geometry below the ground: the start, and a waypoint.
-    let p = write_tmp(&tmp, "underground.toml", &hover.replacen("position_w_m = [0.0, 0.0, 0.2]", "position_w_m = [0.0, 0.0, -0.3]", 1));
+    let p = write_tmp(&tmp, "underground.toml", &hover.replacen("position_w_m = [0.0, 0.0, 0.2]", "position_w_m = [0.0, 0.0, -0.3]", 1), "hover.toml");
     let o = omav(&["experiment", p.to_str().unwrap()]);
     assert_ne!(o.code, 0);
-    assert!(o.stderr.contains("initial.position_w_m") && o.stderr.contains("below the ground"), "{}", o.stderr);
+    assert!(o.stderr.contains("underground.toml") && o.stderr.contains("initial.position_w_m") && o.stderr.contains("below the ground"), "{}", o.stderr);
     // A wrong workpiece index is reported at the waypoint that names it (the fourth).
-    let push = std::fs::read_to_string(root().join("deploy/scenarios/static_push.toml")).unwrap();
-    let p = write_tmp(&tmp, "bad_workpiece.toml", &push.replacen("workpiece = 0", "workpiece = 7", 1));
+    let push = std::fs::read_to_string(root().join("deploy/tasks/static_push.toml")).unwrap();
+    let p = write_tmp(&tmp, "bad_workpiece.toml", &push.replacen("workpiece = 0", "workpiece = 7", 1), "wall.toml");
     let o = omav(&["experiment", p.to_str().unwrap()]);
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("waypoint[3].workpiece") && o.stderr.contains("no workpiece 7"), "{}", o.stderr);
+    // A task's workpiece the world has no body for: named, with the world's file.
+    let p = write_tmp(&tmp, "no_body.toml", &push.replacen("name = \"wall\"", "name = \"door\"", 1), "wall.toml");
+    let o = omav(&["experiment", p.to_str().unwrap()]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("wall.toml") && o.stderr.contains("\"door\""), "{}", o.stderr);
+    // Two workpieces of one name.
+    let twice = push.clone() + "\n[[workpiece]]\nname = \"wall\"\nposition_w_m = [3.0, 0.0, 1.0]\nq_wp = [1.0, 0.0, 0.0, 0.0]\nhalf_size_m = [0.5, 0.5]\n";
+    let p = write_tmp(&tmp, "twice.toml", &twice, "wall.toml");
+    let o = omav(&["experiment", p.to_str().unwrap()]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("twice.toml") && o.stderr.contains("workpiece[1].name") && o.stderr.contains("twice"), "{}", o.stderr);
+    // A world where a run wants a task or a scenario; a task alone where a plant would fly it
+    // in an empty world.
+    let o = omav(&["experiment", "deploy/worlds/wall.toml"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("wall.toml") && o.stderr.contains("a world file"), "{}", o.stderr);
+    let o = omav(&["up", "--task", "deploy/tasks/hover.toml", "--check"]);
+    assert_ne!(o.code, 0);
+    assert!(o.stderr.contains("a task alone is the vehicle's"), "{}", o.stderr);
 }
 
 #[test]
@@ -391,7 +414,7 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     // valid; and a device string that does not parse, or that its service does not talk to,
     // is refused by name.
     let tmp = TmpDir::new("nuc-devices");
-    let text = std::fs::read_to_string(root().join("deploy/nuc.toml")).unwrap().replace("scenarios/hover.toml", root().join("deploy/scenarios/hover.toml").to_str().unwrap());
+    let text = std::fs::read_to_string(root().join("deploy/nuc.toml")).unwrap().replace("tasks/hover.toml", root().join("deploy/tasks/hover.toml").to_str().unwrap());
     let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo").replace("interface=enp3s0", "interface=lo");
     let write = |name: &str, t: &str| {
         let p = tmp.0.join(name);
@@ -401,6 +424,14 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     let m = write("nuc-here.toml", &here);
     let o = omav(&["up", "--check", "--manifest", &m]);
     assert_eq!(o.code, 0, "{}", o.stderr);
+    // It flies a task alone (its world is the real one); a manifest naming a scenario and a
+    // task is refused.
+    assert!(o.stdout.contains("task") && o.stdout.contains("tasks/hover.toml"), "{}", o.stdout);
+    let both = here.replacen("\ntask = ", "\nscenario = \"x.toml\"\ntask = ", 1);
+    assert_ne!(both, here);
+    let o = omav(&["up", "--check", "--manifest", &write("nuc-both.toml", &both)]);
+    assert_eq!(o.code, 2, "{}", o.stdout);
+    assert!(o.stderr.contains("nuc-both.toml") && o.stderr.contains("one of `scenario`"), "{}", o.stderr);
     // The vehicle's set keeps its time with the clock service: a plant in it, or the clock
     // in a simulation's set, is refused naming `run.source`.
     let clock = "[[service]]\n# the set's time without the plant: sim/clock on CLOCK_MONOTONIC from the set's epoch\nname = \"clock\"";

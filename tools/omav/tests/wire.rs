@@ -595,7 +595,9 @@ struct Hil {
 }
 
 impl Hil {
-    fn start(prefix: &str, scenario: &str, rig_s: u32, set_s: u32, rig_faults: &[String]) -> Option<Hil> {
+    /// The rig plays `world` with `task`'s vehicle; the vehicle's set flies `task` alone, as
+    /// on the vehicle.
+    fn start(prefix: &str, world: &str, task: &str, rig_s: u32, set_s: u32, rig_faults: &[String]) -> Option<Hil> {
         if !running_as_root() || std::process::Command::new("ip").args(["netns", "list"]).output().map(|o| !o.status.success()).unwrap_or(true) {
             assert!(!root_tests_required(), "the rig needs root and network namespaces");
             eprintln!("skipped: needs root and network namespaces");
@@ -610,7 +612,7 @@ impl Hil {
         std::fs::write(&overlay, text).unwrap();
         let (rig_ns, ns) = (format!("{tag}rig"), format!("{tag}set"));
         let mut args: Vec<String> =
-            ["hil", "--scenario", scenario, "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"].iter().map(|a| a.to_string()).collect();
+            ["hil", "--world", world, "--task", task, "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"].iter().map(|a| a.to_string()).collect();
         for f in rig_faults {
             args.extend(["--fault".to_string(), f.clone()]);
         }
@@ -618,7 +620,7 @@ impl Hil {
         wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
         let set = std::process::Command::new("ip")
             .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
-            .args(["--scenario", scenario, "--namespace", &ns, "--duration", &set_s.to_string(), "--truth-from", &rig_ns, "--json"])
+            .args(["--task", task, "--namespace", &ns, "--duration", &set_s.to_string(), "--truth-from", &rig_ns, "--json"])
             .current_dir(root())
             .stdout(std::process::Stdio::piped())
             .stderr(std::process::Stdio::piped())
@@ -699,7 +701,7 @@ impl Hil {
 #[test]
 fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let _g = alone();
-    let Some(hil) = Hil::start("hilt", "deploy/scenarios/static_push.toml", 80, 65, &[]) else { return };
+    let Some(hil) = Hil::start("hilt", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 80, 65, &[]) else { return };
     let tag = hil.tag.clone();
     let tty = hil.tty.clone();
     let ctl = |c: &str| hil.ctl(c);
@@ -787,7 +789,7 @@ fn the_rig_closes_the_flight_controllers_tty_mid_push() {
     let unplug_s = 40.0;
     let t0 = std::time::Instant::now();
     let faults = [format!("unplug:fc@{unplug_s}s+500ms")];
-    let Some(hil) = Hil::start("hilc", "deploy/scenarios/static_push.toml", 75, 68, &faults) else { return };
+    let Some(hil) = Hil::start("hilc", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 75, 68, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
     hil.arm_and_take_off();
     hil.start_before(t0, unplug_s);
@@ -837,7 +839,7 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     let (stop_s, noise_s) = (40.0, 72.0);
     let t0 = std::time::Instant::now();
     let faults = [format!("unplug:mocap@{stop_s}s+500ms"), format!("noise:fc@{noise_s}s+3000ms")];
-    let Some(hil) = Hil::start("hilf", "deploy/scenarios/static_push.toml", 85, 78, &faults) else { return };
+    let Some(hil) = Hil::start("hilf", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 85, 78, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
     hil.arm_and_take_off();
     hil.start_before(t0, stop_s);
