@@ -289,6 +289,20 @@ pub struct NatNetClient {
     pub acquiring: u64,
     /// The frames came multicast (a group joined), not unicast.
     pub multicast: bool,
+    /// The task's workpieces whose rigid bodies the model named, and the `sensors/workpieces`
+    /// samples published.
+    #[serde(default)]
+    pub workpieces_found: u64,
+    #[serde(default)]
+    pub workpieces_sent: u64,
+}
+
+/// The trajectory service: the workpieces' frames motion capture located, taken and refused
+/// (farther from the task's frame than the tolerance).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Trajectory {
+    pub workpieces_located: u64,
+    pub workpieces_refused: u64,
 }
 
 /// The EtherCAT MainDevice (the FT driver on the wire).

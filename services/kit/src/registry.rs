@@ -69,6 +69,7 @@ const RECORDED: &[&str] = &[
     "sensors/ft",
     "sensors/imu",
     "sensors/mocap",
+    "sensors/workpieces",
     "estimate/state",
     "reference/setpoint",
     "arm/command",

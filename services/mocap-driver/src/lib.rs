@@ -11,7 +11,7 @@ use omav_runtime::LoopEnd;
 
 pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     if args.source.wired() && !args.lockstep {
-        motive::run(args)
+        motive::run(res, args)
     } else {
         driver::run_topic::<omav_drivers::MocapDriver>(res, args)
     }

@@ -13,7 +13,7 @@ use omav_kit::device::Multicast;
 use omav_kit::wire::{bind_towards, publish_addr, wait_addr, MOCAP_BODY_NAME, MOCAP_NATNET, NATNET};
 use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{link, SensorsMocap, SimClock};
+use omav_messages::{link, SensorsMocap, SensorsWorkpieces, SimClock, Validate, WorkpiecePose};
 use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError, TypedSubscriber, UdpLink};
 use omav_wire::natnet as nn;
 use std::net::SocketAddr;
@@ -33,6 +33,10 @@ struct Client {
     stamper: omav_kit::clock::Stamper,
     foreign: u64,
     send_errors: u64,
+    /// `sensors/workpieces`, and the frames and samples that went into it.
+    o_workpieces: Out<SensorsWorkpieces>,
+    workpiece_frames: u64,
+    workpieces_sent: u64,
     /// The group the server says it multicasts to (its NAT_SERVERINFO).
     server_group: Option<std::net::Ipv4Addr>,
     buf: Vec<u8>,
@@ -95,12 +99,15 @@ impl Client {
             },
             (Sender::Data, Ok(nn::NAT_FRAMEOFDATA)) => {
                 let Some(id) = self.session.body else { return Ok(()) };
-                if let Some(mut hw) = self.stats.receive(d, id).filter(|hw| self.gate.admit(hw.frame_number, hw.position_w_m)) {
-                    hw.header.origin_ns = monotonic_ns();
+                let Some((frame, vehicle)) = self.stats.receive_frame(d, id) else { return Ok(()) };
+                let receipt_ns = monotonic_ns();
+                if let Some(mut hw) = vehicle.filter(|hw| self.gate.admit(hw.frame_number, hw.position_w_m)) {
+                    hw.header.origin_ns = receipt_ns;
                     if let Some(stamp) = self.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
                         driver::feed(&mut self.core, &mut self.out, &hw, stamp, Some(hw.header.origin_ns), &mut self.rejections)?;
                     }
                 }
+                self.workpieces(&frame, receipt_ns)?;
             }
             _ => self.stats.errors += 1,
         }
@@ -108,7 +115,43 @@ impl Client {
     }
 }
 
-pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
+impl Client {
+    /// The task's workpieces in this frame, published every [`WORKPIECE_EVERY_FRAMES`] frames
+    /// (they stand still: the controller needs where they are, not how they move).
+    fn workpieces(&mut self, f: &nn::Frame, receipt_ns: u64) -> Result<(), RuntimeError> {
+        if self.session.workpiece_ids.is_empty() {
+            return Ok(());
+        }
+        self.workpiece_frames += 1;
+        if !self.workpiece_frames.is_multiple_of(WORKPIECE_EVERY_FRAMES) {
+            return Ok(());
+        }
+        let mut m = SensorsWorkpieces { count: self.session.workpiece_ids.len() as u32, ..Default::default() };
+        for (i, id) in self.session.workpiece_ids.iter().enumerate() {
+            let Some(b) = id.and_then(|id| f.body(id)).filter(|b| b.tracking_valid) else { continue };
+            let q = b.q_xyzw.map(f64::from);
+            let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
+            // f32 on the wire: renormalised, as any client of Motive's does.
+            m.poses[i] = WorkpiecePose { position_w_m: b.position_m.map(f64::from), q_wp: [q[3] / n, q[0] / n, q[1] / n, q[2] / n] };
+            m.located_mask |= 1 << i;
+        }
+        let mut stamp = (f.timestamp_s * 1e9).round().max(0.0) as u64;
+        let Some(_) = self.stamper.restamp(&mut stamp, receipt_ns) else { return Ok(()) };
+        m.header = omav_messages::Header { seq: 0, stamp_ns: stamp, origin_ns: receipt_ns, publish_ns: 0 };
+        if m.validate().is_err() {
+            // A body's pose that is no pose (a zero quaternion): counted, never passed on.
+            self.rejections.count += 1;
+            return Ok(());
+        }
+        self.workpieces_sent += 1;
+        self.o_workpieces.send(m)
+    }
+}
+
+/// Frames per `sensors/workpieces` sample (10 Hz at Motive's 100 Hz).
+pub const WORKPIECE_EVERY_FRAMES: u64 = 10;
+
+pub fn run(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let me = Service::MocapDriver.name();
     let (p, wake) = open(args, me)?;
     // Port 0: the simulator's server, whose address is in the run directory.
@@ -126,7 +169,10 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         acks: Acks::new(&p, Service::MocapDriver.id(), me)?,
         ready: Ready::default(),
         link_out: LinkOut::new(&p, link::NATNET_MOCAP, me)?,
-        session: Session::new(server),
+        session: Session::new(server, &res.scenario.workpiece.iter().map(|w| w.name.clone()).collect::<Vec<_>>()),
+        o_workpieces: Out::new(&p, &t::SENSORS_WORKPIECES, &TOPIC_QOS, false, me)?,
+        workpiece_frames: 0,
+        workpieces_sent: 0,
         stats: nn::StreamStats::default(),
         gate: PoseGate::default(),
         rejections: driver::Rejections::new(Service::MocapDriver),
@@ -187,6 +233,8 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         jumps: c.gate.jumps,
         acquiring: c.gate.held,
         multicast: data.is_some(),
+        workpieces_found: c.session.workpiece_ids.iter().filter(|i| i.is_some()).count() as u64,
+        workpieces_sent: c.workpieces_sent,
     };
     counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, unclocked: c.stamper.unclocked, natnet: Some(natnet), ..Default::default() })?;
     Ok(end)

@@ -37,12 +37,23 @@ pub struct Session {
     pub data: Option<SocketAddr>,
     /// The vehicle's rigid body's streaming id, once the model description named it.
     pub body: Option<i32>,
+    /// The task's workpieces' rigid bodies' names, by the task's index.
+    pub workpiece_names: Vec<String>,
+    /// Their streaming ids, once the model description named them (None: not there, each
+    /// model description asked again until all are).
+    pub workpiece_ids: Vec<Option<i32>>,
     asked_at: Option<u64>,
 }
 
 impl Session {
-    pub fn new(server: SocketAddr) -> Self {
-        Session { server, connected: false, data: None, body: None, asked_at: None }
+    /// `workpieces`: the task's workpieces' names, looked for among the model's rigid bodies.
+    pub fn new(server: SocketAddr, workpieces: &[String]) -> Self {
+        Session { server, connected: false, data: None, body: None, workpiece_names: workpieces.to_vec(), workpiece_ids: vec![None; workpieces.len()], asked_at: None }
+    }
+
+    /// Whether every rigid body it looks for was named by the model.
+    pub fn complete(&self) -> bool {
+        self.body.is_some() && self.workpiece_ids.iter().all(Option::is_some)
     }
 
     /// Who sent a datagram from `from`.
@@ -58,7 +69,7 @@ impl Session {
 
     /// The request due at monotonic `now_ns`, if any.
     pub fn due(&mut self, now_ns: u64) -> Option<Request> {
-        if self.body.is_some() || self.asked_at.is_some_and(|a| now_ns.saturating_sub(a) < RETRY_NS) {
+        if self.complete() || self.asked_at.is_some_and(|a| now_ns.saturating_sub(a) < RETRY_NS) {
             return None;
         }
         self.asked_at = Some(now_ns);
@@ -72,9 +83,13 @@ impl Session {
         self.asked_at = None;
     }
 
-    /// The model description: find the body by name.
+    /// The model description: find the vehicle's body (`name`) and the workpieces' by name.
     pub fn on_model(&mut self, bodies: &[(i32, String)], name: &str) {
-        self.body = bodies.iter().find(|(_, n)| n == name).map(|(id, _)| *id);
+        let find = |want: &str| bodies.iter().find(|(_, n)| n == want).map(|(id, _)| *id);
+        self.body = find(name);
+        for (id, n) in self.workpiece_ids.iter_mut().zip(&self.workpiece_names) {
+            *id = find(n);
+        }
     }
 }
 
@@ -144,7 +159,7 @@ mod tests {
     #[test]
     fn only_the_server_and_its_data_port_are_heard() {
         let server: SocketAddr = "127.0.0.1:1510".parse().unwrap();
-        let mut s = Session::new(server);
+        let mut s = Session::new(server, &[]);
         assert_eq!(s.sender(server), Sender::Server);
         assert_eq!(s.sender("127.0.0.1:1511".parse().unwrap()), Sender::Foreign, "no data port named yet");
         s.on_server_info(1511);
@@ -184,7 +199,7 @@ mod tests {
 
     #[test]
     fn connects_then_asks_for_the_model_then_streams() {
-        let mut s = Session::new("127.0.0.1:1510".parse().unwrap());
+        let mut s = Session::new("127.0.0.1:1510".parse().unwrap(), &[]);
         assert_eq!(s.due(10), Some(Request::Connect));
         assert_eq!(s.due(10 + RETRY_NS - 1), None, "not again before the retry period");
         assert_eq!(s.due(10 + RETRY_NS), Some(Request::Connect), "the server did not answer: again");
@@ -196,5 +211,21 @@ mod tests {
         s.on_model(&[(3, "table".into()), (1, "omav".into())], "omav");
         assert_eq!(s.body, Some(1));
         assert_eq!(s.due(30 + 3 * RETRY_NS), None, "streaming: nothing to ask");
+    }
+
+    #[test]
+    fn the_tasks_workpieces_are_found_by_name_and_asked_for_until_all_are() {
+        let mut s = Session::new("127.0.0.1:1510".parse().unwrap(), &["wall".to_string(), "table".to_string()]);
+        s.on_server_info(1511);
+        assert_eq!(s.due(1), Some(Request::ModelDef));
+        // The vehicle and the wall are there; the table is not (yet): asked again.
+        s.on_model(&[(1, "omav".into()), (100, "wall".into())], "omav");
+        assert_eq!((s.body, s.workpiece_ids.clone()), (Some(1), vec![Some(100), None]));
+        assert!(!s.complete());
+        assert_eq!(s.due(1 + RETRY_NS), Some(Request::ModelDef));
+        s.on_model(&[(1, "omav".into()), (100, "wall".into()), (101, "table".into())], "omav");
+        assert_eq!(s.workpiece_ids, vec![Some(100), Some(101)]);
+        assert!(s.complete());
+        assert_eq!(s.due(1 + 2 * RETRY_NS), None);
     }
 }

@@ -32,7 +32,16 @@ pub struct NatNetServer {
     /// Requests it could not decode.
     pub errors: u64,
     pub frames_sent: u64,
+    /// Each frame's rigid bodies: the vehicle's (slot 0, its pose set per frame), then the
+    /// world's bodies (static, as a workpiece on its stand is).
+    frame_bodies: Vec<omav_wire::natnet::RigidBody>,
+    /// The NAT_MODELDEF answer, encoded once: the vehicle's body and the world's, by name.
+    modeldef: Vec<u8>,
 }
+
+/// The world's bodies' streaming ids: from here up, in the world's order (the vehicle's is
+/// [`MOCAP_BODY_ID`]).
+pub const FIRST_WORKPIECE_BODY_ID: i32 = 100;
 
 impl NatNetServer {
     /// Binds both sockets and writes the command port's address to `run_dir/natnet.addr`.
@@ -42,7 +51,11 @@ impl NatNetServer {
     /// them. Port 0 (the simulator's): a free port on the loopback, written in the run
     /// directory for the set's client; a port (the rig's, as Motive serves it): that address,
     /// which the set's manifest names.
-    pub fn start(run_dir: &Path, device: Option<(SocketAddr, Option<&omav_kit::device::Multicast>)>) -> Result<Self, ServiceError> {
+    /// `bodies`: the world's bodies (name, position, q_WP w first), streamed beside the vehicle.
+    pub fn start(run_dir: &Path, device: Option<(SocketAddr, Option<&omav_kit::device::Multicast>)>, bodies: &[(&str, [f64; 3], [f64; 4])]) -> Result<Self, ServiceError> {
+        if bodies.len() + 1 > omav_wire::natnet::MAX_BODIES {
+            return Err(ServiceError::Peer(format!("plant: {} world bodies and the vehicle: a NatNet frame carries at most {}", bodies.len(), omav_wire::natnet::MAX_BODIES)));
+        }
         let wire = |what: String| move |source| ServiceError::Wire { what, source };
         let (server, multicast) = match device {
             Some((s, m)) => (Some(s).filter(|s| s.port() != 0), m),
@@ -65,7 +78,7 @@ impl NatNetServer {
             Some(a) => UdpLink::bind(a).map_err(wire(format!("the NatNet command socket on {a}")))?,
             None => bind_local()?,
         };
-        let s = Self {
+        let mut s = Self {
             cmd,
             data,
             group,
@@ -77,7 +90,21 @@ impl NatNetServer {
             frame: 0,
             errors: 0,
             frames_sent: 0,
+            frame_bodies: Vec::with_capacity(bodies.len() + 1),
+            modeldef: Vec::with_capacity(omav_wire::natnet::MAX_PACKET),
         };
+        let ids: Vec<(&str, i32)> = std::iter::once((MOCAP_BODY_NAME, MOCAP_BODY_ID)).chain(bodies.iter().enumerate().map(|(i, b)| (b.0, FIRST_WORKPIECE_BODY_ID + i as i32))).collect();
+        omav_wire::natnet::encode_modeldef(&mut s.modeldef, &ids);
+        s.frame_bodies.push(omav_wire::natnet::RigidBody { id: MOCAP_BODY_ID, position_m: [0.0; 3], q_xyzw: [0.0, 0.0, 0.0, 1.0], mean_error_m: 0.0, tracking_valid: false });
+        for (i, (_, p, q)) in bodies.iter().enumerate() {
+            s.frame_bodies.push(omav_wire::natnet::RigidBody {
+                id: FIRST_WORKPIECE_BODY_ID + i as i32,
+                position_m: [p[0] as f32, p[1] as f32, p[2] as f32],
+                q_xyzw: [q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32],
+                mean_error_m: 0.0,
+                tracking_valid: true,
+            });
+        }
         publish_addr(run_dir, NATNET, s.cmd.local_addr()?)?;
         Ok(s)
     }
@@ -107,8 +134,7 @@ impl NatNetServer {
                     let _ = self.cmd.send_to(&self.buf, from);
                 }
                 Ok((nn::NAT_REQUEST_MODELDEF, _)) => {
-                    nn::encode_modeldef(&mut self.buf, &[(MOCAP_BODY_NAME, MOCAP_BODY_ID)]);
-                    let _ = self.cmd.send_to(&self.buf, from);
+                    let _ = self.cmd.send_to(&self.modeldef, from);
                 }
                 Ok((nn::NAT_KEEPALIVE, _)) => {}
                 _ => self.errors += 1,
@@ -125,14 +151,14 @@ impl NatNetServer {
         }
         self.frame = (m.frame_number as i64).clamp(0, i32::MAX as i64) as i32;
         let q = m.q_wm;
-        let body = omav_wire::natnet::RigidBody {
+        self.frame_bodies[0] = omav_wire::natnet::RigidBody {
             id: MOCAP_BODY_ID,
             position_m: [m.position_w_m[0] as f32, m.position_w_m[1] as f32, m.position_w_m[2] as f32],
             q_xyzw: [q[1] as f32, q[2] as f32, q[3] as f32, q[0] as f32],
             mean_error_m: 0.0,
             tracking_valid: m.tracked == 1,
         };
-        omav_wire::natnet::encode_frame(&mut self.buf, self.frame, &[body], m.header.stamp_ns as f64 * 1e-9, now_ns);
+        omav_wire::natnet::encode_frame(&mut self.buf, self.frame, &self.frame_bodies, m.header.stamp_ns as f64 * 1e-9, now_ns);
         if let Some(g) = self.group {
             if self.data.send_to(&self.buf, g).is_ok() {
                 self.frames_sent += 1;

@@ -69,7 +69,7 @@ struct Wire {
 const NOISE_BYTES_PER_FRAME: usize = 24;
 
 impl Wire {
-    fn start(args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
+    fn start(res: &Resolved, args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
         let (fc, fc_line) = match args.mavlink_device() {
             Some(DeviceSpec::MavlinkSerial { path, .. }) => (None, Some(fc_pty(&DeviceSpec::tty_path(path, &args.run_dir))?)),
             Some(other) => {
@@ -94,7 +94,10 @@ impl Wire {
                 (Some(l), None, w)
             }
         };
-        let natnet = NatNetServer::start(&args.run_dir, args.natnet_device())?;
+        // The world's bodies are rigid bodies of Motive's, by their names: the set's client
+        // finds the task's workpieces among them.
+        let bodies: Vec<(&str, [f64; 3], [f64; 4])> = res.scenario.bodies.iter().map(|b| (b.name.as_str(), b.position_w_m, b.q_wp)).collect();
+        let natnet = NatNetServer::start(&args.run_dir, args.natnet_device(), &bodies)?;
         Ok((
             WireLinks { fc, fc_line, ecat_udp, ecat_raw },
             Self {
@@ -295,7 +298,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut s_hw = p.subscriber(&t::HW_ACTUATORS, &TOPIC_QOS)?;
     let mut s_sp = p.subscriber(&t::REFERENCE_SETPOINT, &TOPIC_QOS)?;
     let (wire_links, mut wire) = match args.source.wired() {
-        true => Wire::start(args).map(|(l, w)| (Some(l), Some(w)))?,
+        true => Wire::start(res, args).map(|(l, w)| (Some(l), Some(w)))?,
         false => (None, None),
     };
     let arm = omav_models::Arm::new(&res.arm);

@@ -101,6 +101,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut s_ft = sub!(t::SENSORS_FT, SensorsFt);
     let mut s_imu = sub!(t::SENSORS_IMU, SensorsImu);
     let mut s_mocap = sub!(t::SENSORS_MOCAP, SensorsMocap);
+    let mut s_workpieces = sub!(t::SENSORS_WORKPIECES, SensorsWorkpieces);
     let mut s_js = sub!(t::ARM_JOINT_STATE, ArmJointState);
     let mut s_arm = sub!(t::ARM_COMMAND, ArmCommand);
     let mut s_sp = sub!(t::REFERENCE_SETPOINT, ReferenceSetpoint);
@@ -133,6 +134,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         rec!(s_ft, t::SENSORS_FT);
         rec!(s_imu, t::SENSORS_IMU);
         rec!(s_mocap, t::SENSORS_MOCAP);
+        rec!(s_workpieces, t::SENSORS_WORKPIECES);
         rec!(s_truth, t::SIM_TRUTH);
         rec!(s_mode, t::SYSTEM_MODE);
         rec!(s_health, t::SYSTEM_HEALTH);

@@ -2,11 +2,15 @@
 //! manifest rate (±10 %), each wire link up, the EKF converged (position and attitude
 //! uncertainty below a bound, no sensor lost), the FT path zeroed (the estimated interaction
 //! force near zero while nothing touches the tool: the tare and the tool's compensation
-//! done), and no service stalled, dead or restarting. `omav preflight` prints them from a
+//! done), no service stalled, dead or restarting, the vehicle at the task's start, and (motion
+//! capture on the wire) the task's workpieces located near their frames. `omav preflight` prints them from a
 //! window it watches; the supervisor's [`Gate`] keeps the last second's and refuses
 //! `omav ctl arm` while one fails ([`crate::operator`]).
 
-use omav_messages::{link, service_state, EstimateState, SystemHealth};
+#[cfg(test)]
+use omav_messages::WorkpiecePose;
+use omav_messages::{link, service_state, EstimateState, SensorsWorkpieces, SystemHealth, MAX_LOCATED_WORKPIECES};
+use omav_models::math::{quat_from_wxyz, V3};
 
 /// A sensor topic's rate may be this far from its manifest rate (fraction).
 pub const RATE_TOLERANCE: f64 = 0.10;
@@ -28,6 +32,8 @@ pub struct Observed {
     pub estimate: Option<EstimateState>,
     /// Mean estimated interaction force f̂_i over the window (body frame, N).
     pub ft_mean_n: Option<[f64; 3]>,
+    /// The newest `sensors/workpieces` of the window.
+    pub workpieces: Option<SensorsWorkpieces>,
 }
 
 /// One check: its name, what was seen, and the verdict (None: does not apply to this set).
@@ -44,18 +50,54 @@ pub const MAX_START_OFFSET_M: f64 = 0.30;
 /// ... and be turned this close to the start's heading (rad, 15°).
 pub const MAX_START_YAW_RAD: f64 = 0.26;
 
-/// Where the task starts (its first waypoint): position and heading.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// Where the task starts (its first waypoint): position and heading; and its workpieces.
+#[derive(Debug, Clone, PartialEq)]
 pub struct TaskStart {
     pub position_w_m: [f64; 3],
     pub yaw_rad: f64,
+    /// The task's workpieces: name and nominal frame (position, q_WP w first).
+    pub workpieces: Vec<(String, [f64; 3], [f64; 4])>,
 }
 
 impl TaskStart {
-    /// The first waypoint of `res`'s task.
+    /// The first waypoint of `res`'s task, and its workpieces.
     pub fn of(res: &omav_experiment::Resolved) -> Option<Self> {
-        res.scenario.waypoint.first().map(|w| Self { position_w_m: w.position_w_m, yaw_rad: w.rpy_deg[2].to_radians() })
+        let workpieces = res.scenario.workpiece.iter().map(|w| (w.name.clone(), w.position_w_m, w.q_wp)).collect();
+        res.scenario.waypoint.first().map(|w| Self { position_w_m: w.position_w_m, yaw_rad: w.rpy_deg[2].to_radians(), workpieces })
     }
+}
+
+/// The "workpieces located" check: on a set whose motion capture is on the wire (the vehicle,
+/// the rig), every workpiece the task names located in the window's newest
+/// `sensors/workpieces`, within the trajectory's tolerance of the task's frame (else the
+/// controller would push on the task's frame, not on the workpiece).
+fn workpieces_check(o: &Observed, start: Option<&TaskStart>) -> Check {
+    let name = "workpieces located".to_string();
+    let Some(s) = start else { return Check { name, value: "not an operated set (its task flies on its own)".into(), pass: None } };
+    if s.workpieces.is_empty() {
+        return Check { name, value: "the task names none".into(), pass: None };
+    }
+    let mocap_on_wire = o.health.as_ref().is_some_and(|h| !(h.link_frames[2] == 0 && h.link_state[2] == link::DOWN));
+    if !mocap_on_wire {
+        return Check { name, value: "motion capture not on the wire (in simulation the world's frames)".into(), pass: None };
+    }
+    let Some(m) = &o.workpieces else { return Check { name, value: "no sensors/workpieces".into(), pass: Some(false) } };
+    let mut seen = Vec::new();
+    let mut ok = true;
+    for (i, (n, p0, q0)) in s.workpieces.iter().enumerate() {
+        if i >= MAX_LOCATED_WORKPIECES || m.located_mask & (1 << i) == 0 {
+            seen.push(format!("{n} not located"));
+            ok = false;
+            continue;
+        }
+        let (p, q) = (V3::from(m.poses[i].position_w_m), quat_from_wxyz(&m.poses[i].q_wp));
+        let (p0, q0) = (V3::from(*p0), quat_from_wxyz(q0));
+        let within = omav_experiment::scenario::within_tolerance(&p0, &q0, &p, &q);
+        ok &= within;
+        seen.push(format!("{n} {:.3} m, {:.1}° from the task's frame", (p - p0).norm(), q0.angle_to(&q).to_degrees()));
+    }
+    let limits = format!(" (≤ {} m, ≤ {}°)", omav_experiment::scenario::MAX_WORKPIECE_OFFSET_M, omav_experiment::scenario::MAX_WORKPIECE_TILT_DEG);
+    Check { name, value: seen.join(", ") + &limits, pass: Some(ok) }
 }
 
 /// The checks, from what was seen, the manifest's rates (topic, Hz) and the task's start
@@ -123,6 +165,7 @@ pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String], s
             out.push(Check { name: "services".into(), value, pass: Some(bad.is_empty()) });
         }
     }
+    out.push(workpieces_check(o, start));
     out.push(match (start, &o.estimate) {
         (None, _) => Check { name: "task feasible".into(), value: "not an operated set (its task flies on its own)".into(), pass: None },
         (Some(_), None) => Check { name: "task feasible".into(), value: "no estimate/state".into(), pass: Some(false) },
@@ -154,11 +197,16 @@ pub struct Window {
     estimate: Option<EstimateState>,
     health: Option<SystemHealth>,
     restarts_at_start: Option<Vec<u32>>,
+    workpieces: Option<SensorsWorkpieces>,
 }
 
 impl Window {
     pub fn new(now_ns: u64) -> Self {
-        Self { started_ns: now_ns, counts: [0; 3], fi_sum: [0.0; 3], n_est: 0, estimate: None, health: None, restarts_at_start: None }
+        Self { started_ns: now_ns, counts: [0; 3], fi_sum: [0.0; 3], n_est: 0, estimate: None, health: None, restarts_at_start: None, workpieces: None }
+    }
+
+    pub fn workpieces(&mut self, m: &SensorsWorkpieces) {
+        self.workpieces = Some(*m);
     }
 
     /// `n` samples of sensor topic `i` ([`SENSOR_TOPICS`]).
@@ -190,6 +238,7 @@ impl Window {
             restarts_at_start: self.restarts_at_start.clone(),
             estimate: self.estimate,
             ft_mean_n: (self.n_est > 0).then(|| self.fi_sum.map(|s| s / self.n_est as f64)),
+            workpieces: self.workpieces,
         }
     }
 }
@@ -250,7 +299,7 @@ mod tests {
         h.link_frames[1] = 1000;
         let mut e = EstimateState { q_wb: [1.0, 0.0, 0.0, 0.0], ..Default::default() };
         e.cov_diag[..6].copy_from_slice(&[1e-6; 6]);
-        Observed { window_s: 2.0, samples: vec![("sensors/imu", 1000)], health: Some(h), restarts_at_start: Some(vec![0; 16]), estimate: Some(e), ft_mean_n: Some([0.1, 0.0, 0.0]) }
+        Observed { window_s: 2.0, samples: vec![("sensors/imu", 1000)], health: Some(h), restarts_at_start: Some(vec![0; 16]), estimate: Some(e), ft_mean_n: Some([0.1, 0.0, 0.0]), workpieces: None }
     }
 
     fn verdict<'a>(cs: &'a [Check], name: &str) -> &'a Check {
@@ -261,7 +310,7 @@ mod tests {
     fn a_healthy_set_passes_and_each_failing_check_is_named() {
         let rates = vec![("sensors/imu".to_string(), 500.0)];
         let names = vec!["imu-driver".to_string(), "ekf".to_string()];
-        let start = TaskStart { position_w_m: [0.0, 0.0, 0.0], yaw_rad: 0.0 };
+        let start = TaskStart { position_w_m: [0.0, 0.0, 0.0], yaw_rad: 0.0, workpieces: vec![] };
         let cs = checks(&seen(), &rates, &names, Some(&start));
         assert!(cs.iter().all(|c| c.pass != Some(false)), "{cs:?}");
         assert_eq!(verdict(&cs, "task feasible").pass, Some(true));
@@ -303,5 +352,38 @@ mod tests {
         let mut o = seen();
         o.health = None;
         assert!(fails(o).contains(&"services".to_string()), "no health at all fails");
+    }
+
+    #[test]
+    fn on_the_wire_every_workpiece_of_the_task_must_be_located_near_its_frame() {
+        let rates = vec![("sensors/imu".to_string(), 500.0)];
+        let names = vec!["imu-driver".to_string(), "ekf".to_string()];
+        let q = [1.0, 0.0, 0.0, 0.0];
+        let start = TaskStart { position_w_m: [0.0; 3], yaw_rad: 0.0, workpieces: vec![("wall".into(), [1.56, 0.0, 1.0], q), ("table".into(), [0.5, 0.5, 0.75], q)] };
+        let check = |o: &Observed| verdict(&checks(o, &rates, &names, Some(&start)), "workpieces located").clone();
+        // In simulation (motion capture on the hw/* topics): the world's frames, not checked.
+        assert_eq!(check(&seen()).pass, None);
+        let mut o = seen();
+        let h = o.health.as_mut().unwrap();
+        h.link_state[2] = link::UP;
+        h.link_frames[2] = 500;
+        assert_eq!(check(&o).pass, Some(false), "nothing located yet");
+        let mut m = SensorsWorkpieces { count: 2, located_mask: 0b01, ..Default::default() };
+        m.poses[0] = WorkpiecePose { position_w_m: [1.57, 0.0, 1.0], q_wp: q };
+        m.poses[1] = WorkpiecePose { position_w_m: [0.5, 0.5, 0.75], q_wp: q };
+        o.workpieces = Some(m);
+        let c = check(&o);
+        assert!(c.pass == Some(false) && c.value.contains("table not located"), "{c:?}");
+        m.located_mask = 0b11;
+        o.workpieces = Some(m);
+        let c = check(&o);
+        assert!(c.pass == Some(true) && c.value.contains("wall 0.010 m"), "{c:?}");
+        // The table found 10 cm from where the task was planned for it: arming refused.
+        m.poses[1].position_w_m[0] = 0.6;
+        o.workpieces = Some(m);
+        assert_eq!(check(&o).pass, Some(false));
+        // A task without workpieces: nothing to locate.
+        let bare = TaskStart { workpieces: vec![], ..start.clone() };
+        assert_eq!(verdict(&checks(&o, &rates, &names, Some(&bare)), "workpieces located").pass, None);
     }
 }

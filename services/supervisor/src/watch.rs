@@ -17,7 +17,8 @@ use omav_kit::manifest::{Criticality, Manifest, Restart, ServiceEntry, MAX_BACKO
 use omav_kit::{Expect, Out, Service, ServiceError, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::{
-    fc, mode, operator, safety, service_state, ActuatorsCommand, EstimateState, Header, LinkStatus, OperatorReply, OperatorRequest, SensorsImu, SystemHealth, SystemMode, MAX_SERVICES,
+    fc, mode, operator, safety, service_state, ActuatorsCommand, EstimateState, Header, LinkStatus, OperatorReply, OperatorRequest, SensorsImu, SensorsWorkpieces, SystemHealth, SystemMode,
+    MAX_SERVICES,
 };
 use omav_runtime::{monotonic_ns, poll_loop, LoopEnd, Ports, TypedSubscriber};
 use std::process::Child;
@@ -710,7 +711,7 @@ impl SetWatch<'_> {
 
     /// Feeds the arming gate: the sensor topics' new samples and the estimate (the health in
     /// [`Self::publish`]).
-    fn feed_gate(&mut self, now: u64, watched: &Polled, s_est: &mut TypedSubscriber<EstimateState>) -> Result<(), omav_runtime::RuntimeError> {
+    fn feed_gate(&mut self, now: u64, watched: &Polled, s_est: &mut TypedSubscriber<EstimateState>, s_wp: &mut TypedSubscriber<SensorsWorkpieces>) -> Result<(), omav_runtime::RuntimeError> {
         for (i, tap) in self.sensor_taps.iter().enumerate() {
             if let Some(j) = tap {
                 let n = watched.samples(*j);
@@ -720,6 +721,7 @@ impl SetWatch<'_> {
         }
         let gate = &mut self.gate;
         omav_kit::drain(s_est, |e| gate.window().estimate(&e))?;
+        omav_kit::drain(s_wp, |m| gate.window().workpieces(&m))?;
         self.gate.tick(now);
         Ok(())
     }
@@ -835,6 +837,7 @@ pub fn supervise(
     let mut o_mode = Out::new(&p, &t::SYSTEM_MODE, &TOPIC_QOS, false, "supervisor")?;
     let mut o_health = Out::new(&p, &t::SYSTEM_HEALTH, &TOPIC_QOS, false, "supervisor")?;
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
+    let mut s_wp = p.subscriber(&t::SENSORS_WORKPIECES, &TOPIC_QOS)?;
     let server: OperatorServer = p.rpc_server(operator::SERVICE, &OPERATOR_RPC_QOS)?;
     let sensor_taps = SENSOR_TOPICS.map(|name| topics.iter().position(|tw: &TopicWatch| tw.name == name));
     let start_ns = monotonic_ns();
@@ -879,7 +882,7 @@ pub fn supervise(
         }
         w.restarts(now, spawn);
         w.read_inputs(&mut s_cmd, &mut s_link, &mut s_imu)?;
-        w.feed_gate(now, &watched, &mut s_est)?;
+        w.feed_gate(now, &watched, &mut s_est, &mut s_wp)?;
         w.serve_operator(now, &server, &mut o_mode, &mut o_health)?;
         w.publish(now, &mut o_mode, &mut o_health)?;
         status(&w.health);

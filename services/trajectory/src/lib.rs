@@ -23,6 +23,9 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let moving_arm = !matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
     let (period, n, lockstep) = (control_period(res), n_ticks(res), args.lockstep);
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
+    // Motion capture's workpieces (the vehicle's set, and the simulation's on the wire): read
+    // at each wake-up, never woken by (they stand still).
+    let mut s_workpieces = p.subscriber(&t::SENSORS_WORKPIECES, &TOPIC_QOS)?;
     // Operated: the task's clock follows the operator's phase (a restart's waits for the
     // supervisor's next system/mode: the controller holds meanwhile on its setpoint timeout).
     let operated = args.operator;
@@ -31,6 +34,16 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
     let mut route: Option<(f64, omav_flight::trajectory::LandingRoute)> = None;
     let end = run_loop(&wake, IDLE_INTERVAL, || {
         ready.poke(&mut acks)?;
+        let refused = core.refused;
+        drain(&mut s_workpieces, |m| {
+            if core.located == 0 && m.located_mask != 0 {
+                tracing::info!(service = me, located_mask = m.located_mask, "workpieces located by motion capture");
+            }
+            core.locate(&m);
+        })?;
+        if core.refused > refused && refused == 0 {
+            tracing::warn!(service = me, "a workpiece located farther from the task's frame than the tolerance: refused, the task's frame kept");
+        }
         drain(&mut s_mode, |m| {
             if operated {
                 clock.get_or_insert(TaskClock::on_the_ground(omav_flight::takeoff_end_s(res))).on_mode(&m);
@@ -84,5 +97,6 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         }
         Ok(true)
     })?;
+    omav_kit::counters::write(args, Service::Trajectory, &omav_kit::counters::Trajectory { workpieces_located: core.located, workpieces_refused: core.refused })?;
     Ok(end)
 }

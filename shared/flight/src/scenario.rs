@@ -234,6 +234,17 @@ pub struct Initial {
 
 pub use omav_trajectory::task::Waypoint;
 
+/// How far a workpiece may be from the task's nominal frame (m) and still be the one the task
+/// was planned for: a world's body, or what motion capture locates on the vehicle.
+pub const MAX_WORKPIECE_OFFSET_M: f64 = 0.05;
+/// How far it may be turned from it (degrees).
+pub const MAX_WORKPIECE_TILT_DEG: f64 = 5.0;
+
+/// Whether a frame (`p`, `q`) is within the tolerances of the nominal one.
+pub fn within_tolerance(p0: &V3, q0: &Quat, p: &V3, q: &Quat) -> bool {
+    (p - p0).norm() <= MAX_WORKPIECE_OFFSET_M && q0.angle_to(q).to_degrees() <= MAX_WORKPIECE_TILT_DEG
+}
+
 /// Names: not empty, printable, unique within their list (the motion-capture rigid bodies'
 /// names, and what a task's workpiece finds its world body by).
 fn check_names<'a>(what: &str, names: impl Iterator<Item = &'a str>) -> Result<(), KeyError> {
@@ -446,9 +457,17 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
             files.push((file_name(&task_path), task_text));
             files.push((file_name(&world_path), world_text));
             for w in &task.workpiece {
-                if !world.workpiece.iter().any(|b| b.name == w.name) {
+                let Some((j, b)) = world.workpiece.iter().enumerate().find(|(_, b)| b.name == w.name) else {
                     let names: Vec<&str> = world.workpiece.iter().map(|b| b.name.as_str()).collect();
                     return Err(error(&world_path, "workpiece", format!("no body named {:?}, which task {} pushes on (the world has {names:?})", w.name, task_path.display())));
+                };
+                let (p0, q0) = (V3::from(w.position_w_m), quat_from_wxyz(&w.q_wp));
+                if !within_tolerance(&p0, &q0, &V3::from(b.position_w_m), &quat_from_wxyz(&b.q_wp)) {
+                    return Err(error(
+                        &world_path,
+                        &format!("workpiece[{j}]"),
+                        format!("{:?} stands more than {MAX_WORKPIECE_OFFSET_M} m or {MAX_WORKPIECE_TILT_DEG}° from where task {} was planned for it", w.name, task_path.display()),
+                    ));
                 }
             }
             if let Some(ev) = &sc.evaluation {
@@ -753,7 +772,13 @@ mod tests {
         let s = dir.join("scenario.toml");
         std::fs::write(&s, scenario_text(&deploy().join("tasks/static_push.toml"), &w).unwrap()).unwrap();
         let r = resolve_simulated(&s).unwrap_or_else(|e| panic!("{e}"));
+        // A wall 10 cm off is not the one the task was planned for: refused, naming it.
+        let far = dir.join("far.toml");
+        std::fs::write(&far, std::fs::read_to_string(&w).unwrap().replace("[1.58, 0.0, 1.0]", "[1.66, 0.0, 1.0]")).unwrap();
+        std::fs::write(&s, scenario_text(&deploy().join("tasks/static_push.toml"), &far).unwrap()).unwrap();
+        let e = resolve_simulated(&s).unwrap_err().to_string();
         std::fs::remove_dir_all(&dir).ok();
+        assert!(e.contains("far.toml") && e.contains("workpiece[0]") && e.contains("\"wall\" stands more than"), "{e}");
         assert_eq!(r.scenario.name, "static_push in offset");
         assert_eq!(r.scenario.workpiece[0].position_w_m, [1.56, 0.0, 1.0]);
         assert_eq!(r.scenario.bodies[0].position_w_m, [1.58, 0.0, 1.0]);

@@ -6,7 +6,7 @@ use crate::scenario::Resolved;
 use omav_control::hybrid::SLIDE_SPEED_MPS;
 use omav_control::Phase;
 use omav_messages::*;
-use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, Quat};
+use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, Quat, V3};
 use omav_trajectory::task::{SegmentTimes, Setpoint, TaskReference, Waypoint};
 
 /// The landing route's speed along each of its legs (m/s).
@@ -67,14 +67,59 @@ impl LandingRoute {
 pub struct TrajectoryCore {
     reference: TaskReference,
     waypoints: Vec<Waypoint>,
+    /// Each task workpiece's frame as the controller gets it (eq. 30): where motion capture
+    /// (or, in simulation, the world) puts it, else the task's nominal frame.
     workpiece_pose: Vec<([f64; 3], [f64; 4], Quat)>,
+    /// The task's nominal frames, what a located frame is checked against.
+    nominal: Vec<(V3, Quat)>,
     seq: u64,
+    /// `sensors/workpieces` frames taken, and refused (too far from the task's frame).
+    pub located: u64,
+    pub refused: u64,
 }
 
 impl TrajectoryCore {
     pub fn new(res: &Resolved) -> Self {
-        let workpiece_pose = res.scenario.workpiece.iter().map(|w| (w.position_w_m, w.q_wp, quat_from_wxyz(&w.q_wp))).collect();
-        Self { reference: res.reference.clone(), waypoints: res.scenario.waypoint.clone(), workpiece_pose, seq: 0 }
+        let nominal = res.scenario.workpiece.iter().map(|w| (V3::from(w.position_w_m), quat_from_wxyz(&w.q_wp))).collect();
+        // In simulation the world's body of the workpiece's name is where it is (what motion
+        // capture would measure of a workpiece on its stand); the vehicle's set has no world
+        // and takes the task's frame until motion capture says otherwise.
+        let workpiece_pose = res
+            .scenario
+            .workpiece
+            .iter()
+            .map(|w| {
+                let f = res.scenario.bodies.iter().find(|b| b.name == w.name).unwrap_or(w);
+                (f.position_w_m, f.q_wp, quat_from_wxyz(&f.q_wp))
+            })
+            .collect();
+        Self { reference: res.reference.clone(), waypoints: res.scenario.waypoint.clone(), workpiece_pose, nominal, seq: 0, located: 0, refused: 0 }
+    }
+
+    /// Takes the workpieces' frames motion capture located: each within
+    /// [`crate::scenario::MAX_WORKPIECE_OFFSET_M`] and [`crate::scenario::MAX_WORKPIECE_TILT_DEG`] of
+    /// the task's frame (what the task was planned and checked for) replaces the frame the
+    /// controller gets; one farther off is refused and counted (another body of that name, a
+    /// workpiece that was moved: the task was not planned for it).
+    pub fn locate(&mut self, m: &SensorsWorkpieces) {
+        for (i, (p0, q0)) in self.nominal.iter().enumerate().take(MAX_LOCATED_WORKPIECES) {
+            if m.located_mask & (1 << i) == 0 {
+                continue;
+            }
+            let w = &m.poses[i];
+            let q = quat_from_wxyz(&w.q_wp);
+            if crate::scenario::within_tolerance(p0, q0, &V3::from(w.position_w_m), &q) {
+                self.workpiece_pose[i] = (w.position_w_m, w.q_wp, q);
+                self.located += 1;
+            } else {
+                self.refused += 1;
+            }
+        }
+    }
+
+    /// The frame the controller gets for workpiece `i` (position, q_WP w first).
+    pub fn workpiece(&self, i: usize) -> Option<([f64; 3], [f64; 4])> {
+        self.workpiece_pose.get(i).map(|(p, q, _)| (*p, *q))
     }
 
     /// The setpoint message for time `time_s` (stamped `now_ns`) and the sample behind it.
@@ -215,5 +260,40 @@ mod tests {
             t += 0.05;
         }
         assert!(r.duration_s < 20.0, "{}", r.duration_s);
+    }
+
+    /// The vehicle's set flies a task alone: the wall's frame is the task's until motion
+    /// capture locates it; a located frame within the tolerance is what the controller then
+    /// gets, one beyond it (another body of that name, a moved workpiece) is refused.
+    #[test]
+    fn motion_capture_locates_the_workpieces_within_the_tolerance_only() {
+        let task = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/tasks/static_push.toml"));
+        let res = crate::scenario::resolve(task).unwrap_or_else(|e| panic!("{e}"));
+        let mut core = TrajectoryCore::new(&res);
+        let (p0, q0) = core.workpiece(0).unwrap();
+        assert_eq!(p0, [1.56, 0.0, 1.0], "the task's frame");
+        let at = |dx: f64, tilt_deg: f64| {
+            let q = quat_from_wxyz(&q0) * Quat::from_euler_angles(tilt_deg.to_radians(), 0.0, 0.0);
+            let mut m = SensorsWorkpieces { located_mask: 1, count: 1, ..Default::default() };
+            m.poses[0] = WorkpiecePose { position_w_m: [p0[0] + dx, p0[1], p0[2]], q_wp: quat_to_wxyz(&q) };
+            m
+        };
+        // 2 cm and 2° off: taken; the setpoint carries it while pushing on it.
+        core.locate(&at(0.02, 2.0));
+        assert_eq!((core.located, core.refused), (1, 0));
+        let (p, _) = core.workpiece(0).unwrap();
+        assert!((p[0] - 1.58).abs() < 1e-12, "{p:?}");
+        let (sp, _) = core.step(12.0, 1);
+        assert!((sp.workpiece_position_w_m[0] - 1.58).abs() < 1e-12, "{:?}", sp.workpiece_position_w_m);
+        // 8 cm off, or 10° turned: refused, the last good frame kept.
+        core.locate(&at(0.08, 0.0));
+        core.locate(&at(0.0, 10.0));
+        assert_eq!((core.located, core.refused), (1, 2));
+        assert!((core.workpiece(0).unwrap().0[0] - 1.58).abs() < 1e-12);
+        // A frame where the workpiece was not tracked changes nothing.
+        let mut m = at(0.0, 0.0);
+        m.located_mask = 0;
+        core.locate(&m);
+        assert_eq!((core.located, core.refused), (1, 2));
     }
 }

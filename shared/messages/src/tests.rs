@@ -85,7 +85,7 @@ fn validation_checks_quaternions_and_ranges() {
 #[test]
 fn topics_are_unique_and_typed() {
     let all = topics::all();
-    assert_eq!(all.len(), 19);
+    assert_eq!(all.len(), 20);
     for (i, a) in all.iter().enumerate() {
         for b in &all[i + 1..] {
             assert_ne!(a.name, b.name);

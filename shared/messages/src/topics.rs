@@ -48,6 +48,7 @@ macro_rules! for_each_topic {
         $m!($crate::topics::HW_ACTUATORS, $crate::HwActuators);
         $m!($crate::topics::SENSORS_FT, $crate::SensorsFt);
         $m!($crate::topics::SENSORS_MOCAP, $crate::SensorsMocap);
+        $m!($crate::topics::SENSORS_WORKPIECES, $crate::SensorsWorkpieces);
         $m!($crate::topics::SENSORS_IMU, $crate::SensorsImu);
         $m!($crate::topics::ARM_JOINT_STATE, $crate::ArmJointState);
         $m!($crate::topics::ARM_COMMAND, $crate::ArmCommand);
@@ -70,6 +71,7 @@ pub const HW_IMU: Topic<HwImu> = Topic::new("hw/imu");
 pub const HW_ACTUATORS: Topic<HwActuators> = Topic::new("hw/actuators");
 pub const SENSORS_FT: Topic<SensorsFt> = Topic::new("sensors/ft");
 pub const SENSORS_MOCAP: Topic<SensorsMocap> = Topic::new("sensors/mocap");
+pub const SENSORS_WORKPIECES: Topic<SensorsWorkpieces> = Topic::new("sensors/workpieces");
 pub const SENSORS_IMU: Topic<SensorsImu> = Topic::new("sensors/imu");
 pub const ARM_JOINT_STATE: Topic<ArmJointState> = Topic::new("arm/joint_state");
 pub const ARM_COMMAND: Topic<ArmCommand> = Topic::new("arm/command");

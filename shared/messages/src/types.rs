@@ -267,6 +267,47 @@ impl RangeCheck for SensorsMocap {
     }
 }
 
+/// Workpieces a task may have located by motion capture (`sensors/workpieces`): the plant's
+/// `MAX_WORKPIECES` too.
+pub const MAX_LOCATED_WORKPIECES: usize = 8;
+
+ros_struct! {
+    /// One workpiece's frame as motion capture sees it.
+    pub struct WorkpiecePose {
+        pub position_w_m: [f64; 3],
+        /// q_WP, w first.
+        pub q_wp: [f64; 4],
+    }
+}
+impl RangeCheck for WorkpiecePose {}
+
+ros_struct! {
+    /// `sensors/workpieces`: the task's workpieces as motion capture sees them (their rigid
+    /// bodies, found by the task's names), by the task's index: bit i of `located_mask` says
+    /// workpiece i was tracked in this frame; the other poses are zero and mean nothing.
+    pub struct SensorsWorkpieces {
+        pub header: Header,
+        pub located_mask: u32,
+        /// How many workpieces the task names (the mask's bits above are never set).
+        pub count: u32,
+        pub poses: [WorkpiecePose; MAX_LOCATED_WORKPIECES],
+    }
+}
+impl RangeCheck for SensorsWorkpieces {
+    fn check_ranges(&self) -> Result<(), Invalid> {
+        if self.count as usize > MAX_LOCATED_WORKPIECES || self.located_mask >> self.count != 0 {
+            return Err(Invalid::OutOfRange("located_mask"));
+        }
+        for (i, p) in self.poses.iter().enumerate() {
+            if self.located_mask & (1 << i) != 0 {
+                check_range(&p.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
+                check_unit_quat(&p.q_wp, "q_wp")?;
+            }
+        }
+        Ok(())
+    }
+}
+
 ros_struct! {
     /// `sensors/imu`: body rate and specific force in the body frame.
     pub struct SensorsImu {
@@ -761,6 +802,7 @@ impl_message!(
     HwActuators,
     SensorsFt,
     SensorsMocap,
+    SensorsWorkpieces,
     SensorsImu,
     ArmJointState,
     ArmCommand,

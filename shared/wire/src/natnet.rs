@@ -389,6 +389,12 @@ impl StreamStats {
     /// Decodes a datagram and returns body `id`'s frame if it is new, present and tracked;
     /// counts everything else.
     pub fn receive(&mut self, datagram: &[u8], id: i32) -> Option<HwMocap> {
+        self.receive_frame(datagram, id).and_then(|(_, m)| m)
+    }
+
+    /// [`StreamStats::receive`], with the whole frame when it is new (its other bodies: the
+    /// workpieces).
+    pub fn receive_frame(&mut self, datagram: &[u8], id: i32) -> Option<(Frame, Option<HwMocap>)> {
         let f = match decode_frame(datagram) {
             Ok(f) => f,
             Err(_) => {
@@ -408,7 +414,7 @@ impl StreamStats {
         }
         self.last = Some(f.frame_number);
         self.frames += 1;
-        match f.body(id) {
+        let m = match f.body(id) {
             None => {
                 self.missing_body += 1;
                 None
@@ -418,7 +424,8 @@ impl StreamStats {
                 None
             }
             Some(b) => Some(to_hw_mocap(&f, b)),
-        }
+        };
+        Some((f, m))
     }
 }
 

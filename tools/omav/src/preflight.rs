@@ -32,6 +32,7 @@ fn observe(namespace: &str, duration_s: f64) -> Result<Observed> {
     let mut s_imu = p.subscriber(&t::SENSORS_IMU, &TOPIC_QOS)?;
     let mut s_mocap = p.subscriber(&t::SENSORS_MOCAP, &TOPIC_QOS)?;
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
+    let mut s_wp = p.subscriber(&t::SENSORS_WORKPIECES, &TOPIC_QOS)?;
     let mut s_health = p.subscriber(&t::SYSTEM_HEALTH, &TOPIC_QOS)?;
     let start = monotonic_ns();
     let mut w = Window::new(start);
@@ -41,6 +42,7 @@ fn observe(namespace: &str, duration_s: f64) -> Result<Observed> {
         drain(&mut s_imu, |_| w.sensor(1, 1))?;
         drain(&mut s_mocap, |_| w.sensor(2, 1))?;
         drain(&mut s_est, |e| w.estimate(&e))?;
+        drain(&mut s_wp, |m| w.workpieces(&m))?;
         drain(&mut s_health, |h| w.health(&h))?;
         Ok(monotonic_ns() < stop)
     })?;

@@ -159,6 +159,7 @@ struct RunCounters {
     clock: Option<counters::Clock>,
     drivers: [counters::Driver; 3],
     ekf: counters::Ekf,
+    trajectory: counters::Trajectory,
     bridge: counters::Bridge,
 }
 
@@ -170,6 +171,7 @@ impl RunCounters {
             clock: if vehicle { Some(counters::read(dir, Service::Clock)?) } else { None },
             drivers: [counters::read(dir, Service::FtDriver)?, counters::read(dir, Service::ImuDriver)?, counters::read(dir, Service::MocapDriver)?],
             ekf: counters::read(dir, Service::Ekf)?,
+            trajectory: counters::read(dir, Service::Trajectory)?,
             bridge: counters::read(dir, Service::ActuatorBridge)?,
         })
     }
@@ -536,6 +538,8 @@ fn up_realtime(
             "mavlink_bridge": c.bridge.mavlink,
             "natnet_server": plant.natnet,
             "natnet_client": c.drivers[2].natnet,
+            // The task's workpieces motion capture located, as the trajectory took them.
+            "workpieces": c.trajectory,
             "ethercat_ft": c.drivers[0].ethercat,
             "ethercat_subdevice": plant.ethercat_subdevice,
             "wire_rejections": plant.wire_rejections,

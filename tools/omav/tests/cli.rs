@@ -476,7 +476,7 @@ fn omav_preflight_passes_a_healthy_set_and_names_what_fails() {
     let v = json(&ok.unwrap());
     assert_eq!(v["ready"], true, "{v}");
     for (c, pass) in verdicts(&v) {
-        let expect = if c.starts_with("link ") || c == "task feasible" { serde_json::Value::Null } else { serde_json::Value::Bool(true) };
+        let expect = if c.starts_with("link ") || c == "task feasible" || c == "workpieces located" { serde_json::Value::Null } else { serde_json::Value::Bool(true) };
         assert_eq!(pass, expect, "{c}: {v}");
     }
     assert_eq!(omav(&["fault", "stop", "mocap-driver", "--namespace", &ns]).code, 0);

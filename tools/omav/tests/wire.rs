@@ -701,7 +701,17 @@ impl Hil {
 #[test]
 fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let _g = alone();
-    let Some(hil) = Hil::start("hilt", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 80, 65, &[]) else { return };
+    // The rig's wall stands 2 cm aside of where the task was planned for it (in its plane: the
+    // task's contact waypoints are the world's, and a wall deeper than planned is not reached
+    // without a force-guarded approach, issue 15): the set flies the task alone and finds the
+    // wall by motion capture, by its rigid body's name.
+    let world_dir = TmpDir::new("hilt-world");
+    let world = world_dir.0.join("wall_aside.toml");
+    let text = std::fs::read_to_string(root().join("deploy/worlds/wall.toml")).unwrap();
+    let aside = text.replace("position_w_m = [1.56, 0.0, 1.0]", "position_w_m = [1.56, 0.02, 1.0]");
+    assert_ne!(aside, text);
+    std::fs::write(&world, aside).unwrap();
+    let Some(hil) = Hil::start("hilt", world.to_str().unwrap(), "deploy/tasks/static_push.toml", 80, 65, &[]) else { return };
     let tag = hil.tag.clone();
     let tty = hil.tty.clone();
     let ctl = |c: &str| hil.ctl(c);
@@ -732,6 +742,10 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5), "force RMSE: {v}");
     assert_eq!((v["contact_losses"].as_u64(), v["collisions"].as_u64()), (Some(0), Some(0)), "{v}");
     assert_eq!(v["failures"].as_array().map(|f| f.len()), Some(0), "{v}");
+    // The wall located by motion capture: its rigid body found by name, its frame taken.
+    let (client, located) = (&v["wire"]["natnet_client"], &v["wire"]["workpieces"]);
+    assert_eq!(client["workpieces_found"], 1, "{client}");
+    assert!(located["workpieces_located"].as_u64().is_some_and(|n| n > 100) && located["workpieces_refused"] == 0, "{located}");
     let links = v["links"].as_array().unwrap();
     assert_eq!(links.len(), 3, "{v}");
     for l in links {
