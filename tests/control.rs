@@ -228,3 +228,49 @@ fn the_reference_adaptation_holds_the_normal_force_on_tilted_walls() {
         }
     }
 }
+
+/// static_push in a world whose wall stands 2 cm deeper than the task was planned for (within
+/// the workpiece tolerance): the planned approach ends 1 cm short of it, the guarded approach
+/// creeps on and finds it, and the push holds 5 N from then on, over three seeds. Without the
+/// creep (`approach_overrun_m = 0`) the tool never touches it.
+#[test]
+fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
+    let root = omav_tests::root();
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
+    let dir = std::env::temp_dir().join(format!("omav-test-deeper-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let text = std::fs::read_to_string(root.join("deploy/worlds/wall.toml")).unwrap();
+    let deeper = text.replace("position_w_m = [1.56, 0.0, 1.0]", "position_w_m = [1.58, 0.0, 1.0]");
+    assert_ne!(deeper, text);
+    let world = dir.join("deeper.toml");
+    std::fs::write(&world, deeper).unwrap();
+    let sc = dir.join("scenario.toml");
+    std::fs::write(&sc, omav_experiment::scenario::scenario_text(&root.join("deploy/tasks/static_push.toml"), &world).unwrap()).unwrap();
+    let res = omav_experiment::scenario::resolve_simulated(&sc).unwrap_or_else(|e| panic!("{e}"));
+    std::fs::remove_dir_all(&dir).ok();
+    for seed in 1..=3 {
+        let (mut sum, mut n, mut first) = (0.0, 0, None);
+        let r = run_observed(&res, seed, &mut NoSink, |v| {
+            if v.truth.in_contact == 1 && first.is_none() {
+                first = Some(v.time_s);
+            }
+            if v.time_s >= 13.0 {
+                let f_w = quat_from_wxyz(&v.truth.q_wb) * v3(&v.truth.contact_force_b_n);
+                sum += -f_w.x;
+                n += 1;
+                assert_eq!(v.truth.in_contact, 1, "seed {seed}: contact lost at {} s", v.time_s);
+            }
+        })
+        .unwrap();
+        let first = first.unwrap_or_else(|| panic!("seed {seed}: the deeper wall was never touched"));
+        let mean = sum / n as f64;
+        assert!(first > 8.0, "seed {seed}: touched at {first:.2} s, before the planned approach's end");
+        assert!((mean - 5.0).abs() < 0.25, "seed {seed}: mean push {mean:.3} N after 13 s (touched at {first:.2} s)");
+        assert_eq!((r.collisions, r.contact_losses), (0, 0), "seed {seed}");
+    }
+    let mut off = res.clone();
+    off.controller.force.approach_overrun_m = 0.0;
+    let mut touched = false;
+    run_observed(&off, 1, &mut NoSink, |v| touched |= v.truth.in_contact == 1).unwrap();
+    assert!(!touched, "without the creep the deeper wall is not reached (the test's premise)");
+}

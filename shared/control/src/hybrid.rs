@@ -74,6 +74,13 @@ pub struct ForceGains {
     /// At 1 cm/s all the way, a resumed push took 5 s to come back. 0: off.
     pub reapproach_speed_mps: f64,
     pub reapproach_slow_m: f64,
+    /// A surface deeper than planned: once the planned approach has ended (the reference
+    /// still along the push) with the tool at its reference and no contact for
+    /// [`CREEP_DWELL_S`], a push along the tool's axis creeps on at `approach_speed_mps`,
+    /// at most this far (m) past the plan
+    /// (the workpiece tolerance a task is planned for: a world's body, or what motion capture
+    /// locates, may stand that far from the task's frame). 0: off.
+    pub approach_overrun_m: f64,
     /// Feed the disturbance estimate back (eq. 37).
     pub reject_disturbance: bool,
     /// Reference adaptation (eq. 34–36).
@@ -110,6 +117,7 @@ impl Default for ForceGains {
             approach_speed_mps: 0.01,
             reapproach_speed_mps: 0.05,
             reapproach_slow_m: 0.015,
+            approach_overrun_m: 0.05,
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
@@ -135,6 +143,7 @@ impl Check for ForceGains {
         within("approach_speed_mps", self.approach_speed_mps, 0.0, 1.0)?;
         within("reapproach_speed_mps", self.reapproach_speed_mps, 0.0, 0.2)?;
         within("reapproach_slow_m", self.reapproach_slow_m, 0.005, 0.1)?;
+        within("approach_overrun_m", self.approach_overrun_m, 0.0, 0.2)?;
         within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
         within("damping_per_s", self.damping_per_s, 0.0, 100.0)?;
         within("rate_damping_per_s", self.rate_damping_per_s, 0.0, 100.0)?;
@@ -236,7 +245,31 @@ pub struct HybridController {
     /// A released contact's surface, for the way back ([`Self::remember_surface`]), and how
     /// long it has been known (s).
     known: Option<(KnownSurface, f64)>,
+    /// How far the reference has crept on past the plan (m), looking for a surface deeper
+    /// than planned ([`ForceGains::approach_overrun_m`]), and the push's direction (world)
+    /// when the force on this surface began; kept while a force is commanded on that surface
+    /// (a bounce must not fall back to the plan), dropped when none is or the push turns
+    /// to another surface.
+    overrun_m: f64,
+    overrun_dir_w: V3,
+    /// In contact or holding through a bounce: the creep waits.
+    touched: bool,
+    /// How long the plan has been at rest with the tool at it and nothing touched (s).
+    still_s: f64,
 }
+
+/// The creep begins once the plan has been at rest this long with the tool at it and nothing
+/// touched (s): not in the instants before a contact that is being made is declared
+/// (`contact_on_s`), nor at the slow start of an approach segment (a rest-to-rest min-snap
+/// segment of 2 cm over 3 s moves under 1 mm/s for its first 0.37 s).
+pub const CREEP_DWELL_S: f64 = 0.5;
+
+/// The push turned this far from the creep's direction (rad, 10°) is on another surface.
+pub const OVERRUN_TURN_RAD: f64 = 0.17;
+
+/// The planned approach has ended when the reference moves along the push slower than this
+/// (m/s): the task's approach segments move at centimetres per second.
+pub const PLAN_STILL_MPS: f64 = 1e-3;
 
 /// How long a released contact's surface guides the way back (s): 5 cm at the re-approach's
 /// speed and the last centimetres at the guarded one take ≈ 2.5 s; past this the surface is
@@ -322,7 +355,24 @@ fn guarded_approach(r: &MotionReference, x: &RigidState, n_w: &V3, speed: f64, e
 
 impl HybridController {
     pub fn new(motion: MotionController, gains: ForceGains) -> Self {
-        Self { motion, gains, integ: V3::zeros(), push_ref: V3::zeros(), contact: false, above_s: 0.0, below_s: 0.0, phase: Phase::Free, zeta_prev: None, bounce: None, approach_e_m: 0.0, known: None }
+        Self {
+            motion,
+            gains,
+            integ: V3::zeros(),
+            push_ref: V3::zeros(),
+            contact: false,
+            above_s: 0.0,
+            below_s: 0.0,
+            phase: Phase::Free,
+            zeta_prev: None,
+            bounce: None,
+            approach_e_m: 0.0,
+            known: None,
+            overrun_m: 0.0,
+            overrun_dir_w: V3::zeros(),
+            touched: false,
+            still_s: 0.0,
+        }
     }
 
     /// The surface the tool was on when a failsafe released it: the next approach comes back
@@ -339,6 +389,12 @@ impl HybridController {
     /// A released contact's surface guides the next approach.
     pub fn knows_surface(&self) -> bool {
         self.known.is_some()
+    }
+
+    /// How far the approach has crept on past the plan, looking for a surface deeper than
+    /// planned (m).
+    pub fn overrun_m(&self) -> f64 {
+        self.overrun_m
     }
 
     /// In contact, as the loop sees it (the hysteresis of `contact_on_n`/`contact_off_n`).
@@ -496,6 +552,31 @@ impl HybridController {
         // The motion integrators must not wind against an axis the force loop owns, nor
         // while a commanded force is being approached (the position reference then lies
         // beyond the surface, and an integrator would ram the tool into it).
+        // A surface found deeper than planned: the plan, shifted by how far the approach crept
+        // on past it, while a force is commanded (also in contact and through a bounce: the
+        // surface is there, not at the plan).
+        // The surface being pushed on: a new one when the force is first commanded or the
+        // push turns (the next workpiece); the creep, its dwell and the touch are per surface.
+        let push_w = if commanded { x.q_wb * self.push_ref.normalize() } else { V3::zeros() };
+        if !commanded || self.overrun_dir_w == V3::zeros() || push_w.angle(&self.overrun_dir_w) > OVERRUN_TURN_RAD {
+            self.overrun_m = 0.0;
+            self.still_s = 0.0;
+            self.touched = false;
+            self.overrun_dir_w = push_w;
+        }
+        // In contact, or holding through a bounce: the surface is where the tool is. Once the
+        // loop has let go, a surface the tool no longer reaches may be deeper again (a graze
+        // of a wall at the edge of the plan's reach).
+        self.touched = self.contact || self.bounce.is_some();
+        let shifted;
+        let r = if self.overrun_m > 0.0 {
+            let mut s = *r;
+            s.position_w += self.overrun_dir_w * self.overrun_m;
+            shifted = s;
+            &shifted
+        } else {
+            r
+        };
         let guarded;
         let r = if commanded && !active && self.gains.approach_speed_mps > 0.0 {
             let n_w = x.q_wb * self.push_ref.normalize();
@@ -512,10 +593,30 @@ impl HybridController {
             let e_cap = (APPROACH_PUSH_FACTOR * self.gains.contact_on_n / (m.mass_kg * k.k_r.max(1e-9))).max(e_min);
             let v_n = x.velocity_w.dot(&n_w).max(0.0);
             self.approach_e_m = (self.approach_e_m.max(e_min) + (v - v_n) * dt).clamp(e_min, e_cap);
-            guarded = guarded_approach(r, x, &n_w, v, self.approach_e_m);
+            // The plan has come to rest along the push, the tool at it and nothing touched: the
+            // surface is deeper than planned; the reference creeps on after it (bounded).
+            let mut crept = *r;
+            let e_plan = (r.position_w - x.position_w).dot(&n_w);
+            // Along the tool's axis only (a push σ_p makes, eq. 32–33): a sideways push is
+            // engaged through the attitude (σ_r), and a translation toward its surface is not
+            // the way there.
+            let along_tool = dominant_axis(&self.push_ref) == chi_axis;
+            // The reference runs ahead of the tool by at most the approach's allowed error,
+            // which grows while the tool is blocked: on a surface found, the guarded push then
+            // builds up to twice the contact threshold and the contact is declared.
+            let still = along_tool && !self.touched && r.velocity_w.dot(&n_w).abs() < PLAN_STILL_MPS && e_plan < self.approach_e_m;
+            self.still_s = if still { self.still_s + dt } else { 0.0 };
+            if still && self.still_s >= CREEP_DWELL_S && self.overrun_m < self.gains.approach_overrun_m {
+                let d = (self.gains.approach_speed_mps * dt).min(self.gains.approach_overrun_m - self.overrun_m);
+                self.overrun_m += d;
+                crept.position_w += n_w * d;
+                crept.velocity_w += n_w * self.gains.approach_speed_mps;
+            }
+            guarded = guarded_approach(&crept, x, &n_w, v, self.approach_e_m);
             &guarded
         } else {
             self.approach_e_m = 0.0;
+            self.still_s = 0.0;
             r
         };
         let mo = self.motion.step(dt, x, r, m, integrate_motion && !commanded);
@@ -845,5 +946,102 @@ mod tests {
         let o = c.step(0.005, &x, &r, &fr, &est, &m, &V3::new(0.555, 0.0, 0.0), false);
         assert!((o.w_act[0] + 2.0).abs() < 1e-9 && (o.w_act[2] - (m.mass_kg * 9.81 + 1.0)).abs() < 1e-9);
         assert!((o.w_act[4] + 0.1).abs() < 1e-9);
+    }
+
+    /// The plan ends at rest with the tool at it and nothing touched (the wall is deeper than
+    /// planned): after the dwell the reference creeps on along the push at the approach's
+    /// speed, at most `approach_overrun_m`; found, the surface keeps the shift; a graze lost
+    /// creeps on once the loop lets go; no force commanded, the plan is the plan again. While
+    /// the plan still moves, nothing creeps.
+    #[test]
+    fn a_surface_deeper_than_planned_is_crept_up_to_and_found() {
+        let (mut c, x, r, m) = setup();
+        let (tip, dt) = (V3::new(0.555, 0.0, 0.0), 0.005);
+        let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        // The plan moving toward the wall: no creep.
+        let mut moving = r;
+        moving.velocity_w.x = 0.01;
+        moving.position_w.x += 0.001;
+        c.step(dt, &x, &moving, &wall(), &free, &m, &tip, false);
+        assert_eq!(c.overrun_m(), 0.0);
+        // The plan at rest, the body following the crept reference: after the dwell, one
+        // second creeps one centimetre, the motion loop pulling toward the wall.
+        let mut body = x;
+        for _ in 0..(CREEP_DWELL_S / dt) as usize - 1 {
+            c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert_eq!(c.overrun_m(), 0.0, "not before the dwell");
+        let mut o = c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
+        for _ in 1..200 {
+            body.position_w.x = x.position_w.x + c.overrun_m();
+            o = c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert!((c.overrun_m() - 0.01).abs() <= 2.0 * c.gains.approach_speed_mps * dt, "{}", c.overrun_m());
+        assert!(o.w_m[0] > 0.0 && o.phase == Phase::Approach, "{o:?}");
+        // A body that does not follow (blocked: a surface found) stops the creep within the
+        // guarded approach's largest error, where its push is twice the contact threshold:
+        // the reference never runs away from the tool.
+        let stuck = c.overrun_m();
+        for _ in 0..400 {
+            c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
+        }
+        let e_cap = APPROACH_PUSH_FACTOR * c.gains.contact_on_n / (m.mass_kg * c.motion.gains.k_r);
+        assert!(c.overrun_m() > stuck && c.overrun_m() <= e_cap.max(stuck) + c.gains.approach_speed_mps * dt + 1e-12, "{} after {stuck} (cap {e_cap})", c.overrun_m());
+        // Never past the bound.
+        for _ in 0..2000 {
+            body.position_w.x = x.position_w.x + c.overrun_m();
+            c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert!((c.overrun_m() - c.gains.approach_overrun_m).abs() < 1e-12, "{}", c.overrun_m());
+        // Found: the contact keeps the shift; the force released, the plan is the plan.
+        let touching = WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), ..free };
+        for _ in 0..20 {
+            c.step(dt, &x, &r, &wall(), &touching, &m, &tip, false);
+        }
+        assert!(c.in_contact() && c.overrun_m() > 0.0);
+        let none = ForceReference { force_p: V3::zeros(), ..wall() };
+        for _ in 0..100 {
+            c.step(dt, &x, &r, &none, &free, &m, &tip, false);
+        }
+        assert_eq!(c.overrun_m(), 0.0);
+        // A graze: touched after a centimetre, then lost. Through the bounce hold it creeps
+        // no more; once the loop has let go (and the dwell passed) it creeps on again.
+        let (mut c, ..) = setup();
+        let mut body = x;
+        let mut creep = |c: &mut HybridController, est: &WrenchEstimate, n: usize| {
+            for _ in 0..n {
+                body.position_w.x = x.position_w.x + c.overrun_m();
+                c.step(dt, &body, &r, &wall(), est, &m, &tip, false);
+            }
+        };
+        creep(&mut c, &free, (CREEP_DWELL_S / dt) as usize + 200);
+        creep(&mut c, &touching, 20);
+        assert!(c.in_contact());
+        let grazed = c.overrun_m();
+        let hold = (c.gains.reacquire_s / dt) as usize;
+        creep(&mut c, &free, hold);
+        assert_eq!(c.overrun_m(), grazed, "held through the bounce");
+        creep(&mut c, &free, ((CREEP_DWELL_S + 1.0) / dt) as usize);
+        assert!(c.overrun_m() > grazed + 0.005, "{} after {grazed}", c.overrun_m());
+        // Off: nothing creeps.
+        let (mut c, ..) = setup();
+        c.gains.approach_overrun_m = 0.0;
+        for _ in 0..200 {
+            c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert_eq!(c.overrun_m(), 0.0);
+        // The push turned to another surface: the creep's shift is dropped.
+        let (mut c, ..) = setup();
+        let mut body = x;
+        for _ in 0..200 {
+            body.position_w.x = x.position_w.x + c.overrun_m();
+            c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
+        }
+        assert!(c.overrun_m() > 0.005);
+        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -5.0) };
+        for _ in 0..50 {
+            c.step(dt, &body, &r, &table, &free, &m, &tip, false);
+        }
+        assert_eq!(c.overrun_m(), 0.0, "a push turned 90°");
     }
 }
