@@ -70,16 +70,16 @@ pub struct IoSources<'a> {
     pub raw: Option<&'a RawLink>,
     pub serial: Option<&'a SerialLink>,
     /// A deadline at µs precision (the WaitSet's interval is whole milliseconds): the loop
-    /// takes its expiry before each step, and the step arms the next one.
+    /// takes its expiry before the step of the wake it fired in, and the step arms the next.
     pub timer: Option<&'a TickTimer>,
-    /// Rung by another thread of the process; taken before each step.
+    /// Rung by another thread of the process; taken before the step of the wake it rang in.
     pub doorbell: Option<&'a Doorbell>,
 }
 
 /// [`run_loop`] that also wakes on every source in `io`.
 pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: IoSources<'_>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(WaitSetError::from)?;
-    let _event = ws.attach_notification(&wake.listener).map_err(WaitSetError::attach("wake event"))?;
+    let event = ws.attach_notification(&wake.listener).map_err(WaitSetError::attach("wake event"))?;
     let mut _links = Vec::with_capacity(io.udp.len());
     for l in io.udp {
         _links.push(ws.attach_notification(*l).map_err(WaitSetError::attach("udp link"))?);
@@ -92,11 +92,11 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
         Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("serial line"))?),
         None => None,
     };
-    let _timer = match io.timer {
+    let timer = match io.timer {
         Some(t) => Some(ws.attach_notification(t).map_err(WaitSetError::attach("timer"))?),
         None => None,
     };
-    let _doorbell = match io.doorbell {
+    let doorbell = match io.doorbell {
         Some(d) => Some(ws.attach_notification(d).map_err(WaitSetError::attach("doorbell"))?),
         None => None,
     };
@@ -110,22 +110,26 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
     let mut done = false;
     loop {
         let r = ws
-            .wait_and_process_once(|_id| {
-                // Empty the event's counter (the step drains every subscriber anyway); a
-                // listener that cannot be read ends the loop rather than spin on it.
-                if let Err(e) = wake.listener.try_wait(|_| {}) {
-                    failure = Some(RuntimeError::Transfer { topic: "wake", source: e.into() });
-                    return CallbackProgression::Stop;
+            .wait_and_process_once(|id| {
+                // Empty what woke it, and only that (each is a read: the EKF wakes ≈ 2.6 kHz on
+                // its samples, and clearing the timer and the doorbell on every wake cost as
+                // many reads again). The event's counter (the step drains every subscriber
+                // anyway); a listener that cannot be read ends the loop rather than spin on it.
+                if id.has_event_from(&event) {
+                    if let Err(e) = wake.listener.try_wait(|_| {}) {
+                        failure = Some(RuntimeError::Transfer { topic: "wake", source: e.into() });
+                        return CallbackProgression::Stop;
+                    }
                 }
                 if let Err(e) = wake.beat() {
                     failure = Some(e);
                     return CallbackProgression::Stop;
                 }
-                if let Some(Err(e)) = io.timer.map(TickTimer::clear) {
+                if let Some(Err(e)) = io.timer.zip(timer.as_ref()).filter(|(_, g)| id.has_event_from(g)).map(|(t, _)| t.clear()) {
                     failure = Some(RuntimeError::Io { topic: "timer", reason: e.to_string() });
                     return CallbackProgression::Stop;
                 }
-                if let Some(Err(e)) = io.doorbell.map(Doorbell::clear) {
+                if let Some(Err(e)) = io.doorbell.zip(doorbell.as_ref()).filter(|(_, g)| id.has_event_from(g)).map(|(d, _)| d.clear()) {
                     failure = Some(RuntimeError::Io { topic: "doorbell", reason: e.to_string() });
                     return CallbackProgression::Stop;
                 }
