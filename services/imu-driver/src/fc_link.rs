@@ -8,10 +8,10 @@
 use omav_kit::device::DeviceSpec;
 use omav_kit::line::{run_on_line, MavLine};
 use omav_kit::wire::{bind_towards, publish_addr, wait_addr, MavEndpoint, Peer, COMP_IMU_DRIVER, FC_MAVLINK, IMU_DRIVER_MAVLINK};
-use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{counters, driver, open, ClockIn, LinkOut, Out, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{fc, link, SensorsImu, SimClock};
-use omav_runtime::{monotonic_ns, LineAccess, LoopEnd, RuntimeError, TypedSubscriber};
+use omav_messages::{fc, link, SensorsImu};
+use omav_runtime::{monotonic_ns, LineAccess, LoopEnd, RuntimeError};
 use omav_wire::mavlink as mav;
 
 /// The companion's heartbeat period (ns).
@@ -20,13 +20,10 @@ pub const COMPANION_HEARTBEAT_NS: u64 = 1_000_000_000;
 /// What both transports share: the ports, the driver core and the flight controller's mode.
 struct Shell {
     core: omav_drivers::ImuDriver,
-    s_clock: TypedSubscriber<SimClock>,
+    clock: ClockIn,
     out: Out<SensorsImu>,
-    acks: Acks,
-    ready: Ready,
     link_out: LinkOut,
     rejections: driver::Rejections,
-    stamper: omav_kit::clock::Stamper,
     fc_mode: u8,
     /// COMMAND_ACKs from the flight controller: accepted, refused.
     fc_acks: (u64, u64),
@@ -35,12 +32,7 @@ struct Shell {
 impl Shell {
     /// The clock and readiness, at every wake-up.
     fn tick(&mut self) -> Result<(), RuntimeError> {
-        self.ready.poke(&mut self.acks)?;
-        let (ready, stamper) = (&mut self.ready, &mut self.stamper);
-        drain(&mut self.s_clock, |c| {
-            ready.seen = true;
-            stamper.on_clock(&c);
-        })
+        self.clock.tick()
     }
 
     /// One frame from the flight controller.
@@ -58,7 +50,7 @@ impl Shell {
         } else if let Some(mut hw) = mav::imu_from_mavlink(m, self.fc_mode) {
             // The sample entered the stack when this driver received it.
             hw.header.origin_ns = monotonic_ns();
-            if let Some(stamp) = self.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
+            if let Some(stamp) = self.clock.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
                 driver::feed(&mut self.core, &mut self.out, &hw, stamp, Some(hw.header.origin_ns), &mut self.rejections)?;
             }
         }
@@ -77,13 +69,10 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let (p, wake) = open(args, me)?;
     let mut sh = Shell {
         core: omav_drivers::ImuDriver::default(),
-        s_clock: p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?,
+        clock: ClockIn::new(&p, Service::ImuDriver, args)?,
         out: Out::new(&p, &t::SENSORS_IMU, &TOPIC_QOS, false, me)?,
-        acks: Acks::new(&p, Service::ImuDriver.id(), me)?,
-        ready: Ready::default(),
         link_out: LinkOut::new(&p, link::MAVLINK_FC, me)?,
         rejections: driver::Rejections::new(Service::ImuDriver),
-        stamper: omav_kit::clock::Stamper::new(args.source.restamps()),
         fc_mode: fc::OFFBOARD,
         fc_acks: (0, 0),
     };
@@ -113,7 +102,7 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
     let mut mavlink = ep.counters();
     mavlink.serial = serial;
     (mavlink.acks_accepted, mavlink.acks_refused) = sh.fc_acks;
-    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, unclocked: sh.stamper.unclocked, mavlink: Some(mavlink), ..Default::default() })?;
+    counters::write(args, Service::ImuDriver, &counters::Driver { rejections: sh.rejections.count, unclocked: sh.clock.stamper.unclocked, mavlink: Some(mavlink), ..Default::default() })?;
     Ok(end)
 }
 

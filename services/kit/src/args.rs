@@ -99,6 +99,12 @@ impl ServiceArgs {
         self.device.iter().find(|d| matches!(d, D::MavlinkSerial { .. } | D::MavlinkUdp { .. }))
     }
 
+    /// The arm's Dynamixel bus (`--device dynamixel:serial:`), if named.
+    pub fn dynamixel_device(&self) -> Option<(&std::path::Path, u32)> {
+        use crate::device::DeviceSpec as D;
+        self.device.iter().find_map(|d| if let D::DynamixelSerial { path, baud } = d { Some((path.as_path(), *baud)) } else { None })
+    }
+
     /// The Rokubi's EtherCAT interface, if named (`--device rokubi-ethercat:`, or the plant's
     /// `--ethercat-interface`).
     pub fn ethercat_device(&self) -> Option<&str> {

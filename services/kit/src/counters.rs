@@ -91,6 +91,39 @@ pub struct SerialLine {
     pub short_writes: u64,
 }
 
+/// The arm driver's Dynamixel bus (`omav_drivers::arm_bus::BusStats` and its line).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Dynamixel {
+    pub requests: u64,
+    pub answers: u64,
+    /// Rounds with every joint's reading (the arm's joint states published).
+    pub rounds: u64,
+    /// Rounds and bring-up instructions whose answers did not all come.
+    pub timeouts: u64,
+    /// Answers with an error byte, and answers nobody asked for.
+    pub servo_errors: u64,
+    pub unexpected: u64,
+    /// Packets that failed their CRC, and lengths no packet has.
+    pub crc_errors: u64,
+    pub bad_lengths: u64,
+    pub goal_writes: u64,
+    /// Targets the arm's inverse kinematics could not reach (no goal written for them).
+    pub unreachable_targets: u64,
+    /// Times the servos were brought up (1 when the bus never dropped).
+    pub bring_ups: u64,
+    pub serial: Option<SerialLine>,
+}
+
+/// The plant's emulated servos (the rig's).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct DynamixelServos {
+    pub instructions: u64,
+    pub refused: u64,
+    pub goals: u64,
+    pub crc_errors: u64,
+    pub skipped_bytes: u64,
+}
+
 /// The plant's NatNet server.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct NatNetServer {
@@ -171,6 +204,9 @@ pub struct Plant {
     pub fc_unsupported_commands: u64,
     pub natnet: Option<NatNetServer>,
     pub ethercat_subdevice: Option<Subdevice>,
+    /// The rig's Dynamixel servos (the delta arm's, on their pseudo-terminal).
+    #[serde(default)]
+    pub dynamixel_servos: Option<DynamixelServos>,
     /// What the rig did to its devices (`--fault unplug:`, `noise:`), by the plant's clock
     /// (s into the run).
     pub rig_faults: Vec<RigFaultDone>,
@@ -354,6 +390,7 @@ pub struct Driver {
     pub mavlink: Option<Mavlink>,
     pub natnet: Option<NatNetClient>,
     pub ethercat: Option<Ethercat>,
+    pub dynamixel: Option<Dynamixel>,
 }
 
 /// `clock` (the vehicle's set).

@@ -7,6 +7,9 @@
 //!   relative PATH is in the run directory: where the hardware-in-the-loop rig and the
 //!   simulator's serial flight controller put their pseudo-terminal.
 //! - `mavlink:udp:HOST:PORT`: the flight controller's MAVLink UDP port.
+//! - `dynamixel:serial:PATH:BAUD`: the delta arm's joint servos (Dynamixel Protocol 2.0) on
+//!   their bus adapter's serial line (a U2D2 at /dev/ttyUSB0; X-series servos take 57600 to
+//!   4.5 M); a relative PATH is the rig's pseudo-terminal in the run directory.
 //! - `rokubi-ethercat:IFACE`: the FT sensor's EtherCAT segment on a network interface.
 //! - `natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE]`: the motion-capture server
 //!   (OptiTrack Motive) at its command port (1510 by default), its frames unicast to the
@@ -28,6 +31,7 @@ pub const MAX_BAUD: u32 = 12_000_000;
 pub enum DeviceSpec {
     MavlinkSerial { path: PathBuf, baud: u32 },
     MavlinkUdp { addr: SocketAddr },
+    DynamixelSerial { path: PathBuf, baud: u32 },
     RokubiEthercat { interface: String },
     NatNet { server: SocketAddr, multicast: Option<Multicast> },
 }
@@ -46,6 +50,7 @@ impl std::fmt::Display for DeviceSpec {
         match self {
             DeviceSpec::MavlinkSerial { path, baud } => write!(f, "mavlink:serial:{}:{baud}", path.display()),
             DeviceSpec::MavlinkUdp { addr } => write!(f, "mavlink:udp:{addr}"),
+            DeviceSpec::DynamixelSerial { path, baud } => write!(f, "dynamixel:serial:{}:{baud}", path.display()),
             DeviceSpec::RokubiEthercat { interface } => write!(f, "rokubi-ethercat:{interface}"),
             DeviceSpec::NatNet { server, multicast: None } => write!(f, "natnet:{server}"),
             DeviceSpec::NatNet { server, multicast: Some(m) } => write!(f, "natnet:{server}?multicast={}:{}&interface={}", m.group, m.port, m.interface),
@@ -56,7 +61,9 @@ impl std::fmt::Display for DeviceSpec {
 /// Why a device string is not one.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum DeviceSpecError {
-    #[error("`{0}`: no such device kind (mavlink:serial:PATH:BAUD, mavlink:udp:HOST:PORT, rokubi-ethercat:IFACE, natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE])")]
+    #[error(
+        "`{0}`: no such device kind (mavlink:serial:PATH:BAUD, mavlink:udp:HOST:PORT, dynamixel:serial:PATH:BAUD, rokubi-ethercat:IFACE, natnet:HOST:PORT[?multicast=GROUP:PORT&interface=IFACE])"
+    )]
     Kind(String),
     #[error("`{spec}`: {why}")]
     Malformed { spec: String, why: String },
@@ -74,8 +81,8 @@ pub enum DeviceCheckError {
 impl DeviceSpec {
     pub fn parse(spec: &str) -> Result<Self, DeviceSpecError> {
         let bad = |why: &str| DeviceSpecError::Malformed { spec: spec.to_string(), why: why.to_string() };
-        if let Some(rest) = spec.strip_prefix("mavlink:serial:") {
-            let (path, baud) = rest.rsplit_once(':').ok_or_else(|| bad("PATH:BAUD expected after mavlink:serial:"))?;
+        let serial = |rest: &str, kind: &str| -> Result<(PathBuf, u32), DeviceSpecError> {
+            let (path, baud) = rest.rsplit_once(':').ok_or_else(|| bad(&format!("PATH:BAUD expected after {kind}:serial:")))?;
             if path.is_empty() {
                 return Err(bad("no tty path"));
             }
@@ -83,7 +90,15 @@ impl DeviceSpec {
             if !(MIN_BAUD..=MAX_BAUD).contains(&baud) {
                 return Err(bad(&format!("baud {baud} outside {MIN_BAUD}..={MAX_BAUD}")));
             }
-            return Ok(DeviceSpec::MavlinkSerial { path: PathBuf::from(path), baud });
+            Ok((PathBuf::from(path), baud))
+        };
+        if let Some(rest) = spec.strip_prefix("mavlink:serial:") {
+            let (path, baud) = serial(rest, "mavlink")?;
+            return Ok(DeviceSpec::MavlinkSerial { path, baud });
+        }
+        if let Some(rest) = spec.strip_prefix("dynamixel:serial:") {
+            let (path, baud) = serial(rest, "dynamixel")?;
+            return Ok(DeviceSpec::DynamixelSerial { path, baud });
         }
         if let Some(rest) = spec.strip_prefix("mavlink:udp:") {
             use std::net::ToSocketAddrs;
@@ -137,6 +152,7 @@ impl DeviceSpec {
         let ok = match self {
             DeviceSpec::MavlinkSerial { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge | S::Plant),
             DeviceSpec::MavlinkUdp { .. } => matches!(service, S::ImuDriver | S::ActuatorBridge),
+            DeviceSpec::DynamixelSerial { .. } => matches!(service, S::ArmDriver | S::Plant),
             DeviceSpec::RokubiEthercat { .. } => matches!(service, S::FtDriver),
             DeviceSpec::NatNet { .. } => matches!(service, S::MocapDriver | S::Plant),
         };
@@ -161,7 +177,7 @@ impl DeviceSpec {
     /// and a UDP address are not checked here.
     pub fn check(&self) -> Result<(), DeviceCheckError> {
         match self {
-            DeviceSpec::MavlinkSerial { path, .. } if path.is_absolute() => {
+            DeviceSpec::MavlinkSerial { path, .. } | DeviceSpec::DynamixelSerial { path, .. } if path.is_absolute() => {
                 use std::os::unix::fs::FileTypeExt;
                 let tty = |why: String| DeviceCheckError::Tty { path: path.clone(), why };
                 let meta = std::fs::metadata(path).map_err(|e| tty(e.to_string()))?;
@@ -297,6 +313,9 @@ mod tests {
         assert_eq!(DeviceSpec::parse("mavlink:serial:/dev/ttyACM0:921600").unwrap(), DeviceSpec::MavlinkSerial { path: "/dev/ttyACM0".into(), baud: 921_600 });
         assert_eq!(DeviceSpec::parse("mavlink:serial:fc.tty:57600").unwrap(), DeviceSpec::MavlinkSerial { path: "fc.tty".into(), baud: 57_600 });
         assert_eq!(DeviceSpec::parse("mavlink:udp:127.0.0.1:14540").unwrap(), DeviceSpec::MavlinkUdp { addr: "127.0.0.1:14540".parse().unwrap() });
+        let d = "dynamixel:serial:/dev/ttyUSB0:1000000";
+        assert_eq!(DeviceSpec::parse(d).unwrap(), DeviceSpec::DynamixelSerial { path: "/dev/ttyUSB0".into(), baud: 1_000_000 });
+        assert_eq!(DeviceSpec::parse(d).unwrap().to_string(), d);
         assert_eq!(DeviceSpec::parse("rokubi-ethercat:enp2s0").unwrap(), DeviceSpec::RokubiEthercat { interface: "enp2s0".into() });
         assert_eq!(DeviceSpec::parse("natnet:192.168.1.2:1510").unwrap(), DeviceSpec::NatNet { server: "192.168.1.2:1510".parse().unwrap(), multicast: None });
         let m = "natnet:192.168.1.2:1510?multicast=239.255.42.99:1511&interface=enp3s0";
@@ -311,6 +330,8 @@ mod tests {
             ("mavlink:serial:/dev/ttyACM0:fast", "is not a number"),
             ("mavlink:serial:/dev/ttyACM0:300", "outside"),
             ("mavlink:serial::921600", "no tty path"),
+            ("dynamixel:serial:/dev/ttyUSB0", "PATH:BAUD expected after dynamixel:serial:"),
+            ("dynamixel:serial:/dev/ttyUSB0:20000000", "outside"),
             ("mavlink:udp:127.0.0.1", "is not HOST:PORT"),
             ("mavlink:udp:127.0.0.1:0", "port 0"),
             ("rokubi-ethercat:", "not a network interface"),

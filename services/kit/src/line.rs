@@ -20,13 +20,41 @@ use std::path::PathBuf;
 /// How often a closed line is tried again (ns).
 pub const LINE_RETRY_NS: u64 = 500_000_000;
 
-/// One end of a MAVLink serial line: its path, rate and direction, the deframer of what it
-/// reads, and what happened to it.
-pub struct MavLine {
+/// What a line's reader finds its protocol's frames with (MAVLink's, Dynamixel's).
+pub trait Deframe: Default {
+    /// Where the next read goes.
+    fn space(&mut self) -> &mut [u8];
+    /// `n` bytes were read into [`Self::space`].
+    fn filled(&mut self, n: usize);
+    /// Gives up what waits unread (a hung-up line's torn frame never completes), counted.
+    fn clear(&mut self);
+}
+
+macro_rules! deframe {
+    ($t:ty) => {
+        impl Deframe for $t {
+            fn space(&mut self) -> &mut [u8] {
+                <$t>::space(self)
+            }
+            fn filled(&mut self, n: usize) {
+                <$t>::filled(self, n)
+            }
+            fn clear(&mut self) {
+                <$t>::clear(self)
+            }
+        }
+    };
+}
+deframe!(StreamDeframer);
+deframe!(omav_wire::dynamixel::Deframer);
+
+/// One end of a serial line: its path, rate and direction, the deframer of what it reads
+/// (`D`: its protocol's), and what happened to it.
+pub struct Line<D: Deframe> {
     pub path: PathBuf,
     pub baud: u32,
     access: LineAccess,
-    deframer: StreamDeframer,
+    pub deframer: D,
     next_try_ns: u64,
     /// The line hung up under the loop: it must be rebuilt without it.
     hung: bool,
@@ -37,9 +65,12 @@ pub struct MavLine {
     last_failure: Option<String>,
 }
 
-impl MavLine {
+/// A MAVLink line (the flight controller's).
+pub type MavLine = Line<StreamDeframer>;
+
+impl<D: Deframe> Line<D> {
     pub fn new(path: PathBuf, baud: u32, access: LineAccess) -> Self {
-        Self { path, baud, access, deframer: StreamDeframer::new(), next_try_ns: 0, hung: false, fresh: None, counters: counters::SerialLine::default(), last_failure: None }
+        Self { path, baud, access, deframer: D::default(), next_try_ns: 0, hung: false, fresh: None, counters: counters::SerialLine::default(), last_failure: None }
     }
 
     /// Tries to open the line now: counted, and a failure logged when it is new.
@@ -71,6 +102,63 @@ impl MavLine {
         }
     }
 
+    /// Reads what the line has into the deframer; false when nothing more is there now (or
+    /// the line hung up: the loop is to be rebuilt).
+    pub fn fill(&mut self, link: &SerialLink) -> Result<bool, RuntimeError> {
+        if self.hung {
+            return Ok(false);
+        }
+        match link.read(self.deframer.space()).map_err(|e| RuntimeError::Io { topic: "serial line", reason: e.to_string() })? {
+            LineRead::Bytes(n) => {
+                self.deframer.filled(n);
+                Ok(true)
+            }
+            LineRead::Empty => Ok(false),
+            LineRead::HungUp => {
+                self.hang_up();
+                Ok(false)
+            }
+        }
+    }
+
+    /// Writes `bytes` on `link`; false when they did not all go (a short write is counted, a
+    /// hang-up rebuilds the loop).
+    pub fn write(&mut self, link: &SerialLink, bytes: &[u8]) -> bool {
+        if self.hung {
+            return false;
+        }
+        match link.write(bytes) {
+            Ok(n) if n == bytes.len() => true,
+            Ok(_) => {
+                self.counters.short_writes += 1;
+                false
+            }
+            Err(LineWriteError::HungUp) => {
+                self.hang_up();
+                false
+            }
+            Err(LineWriteError::Io(e)) => {
+                tracing::warn!(error = %e, "serial line write failed");
+                false
+            }
+        }
+    }
+
+    fn hang_up(&mut self) {
+        if !self.hung {
+            self.hung = true;
+            self.counters.hangups += 1;
+            tracing::warn!(path = %self.path.display(), "serial line hung up: the device is gone, trying again every {} ms", LINE_RETRY_NS / 1_000_000);
+        }
+    }
+
+    /// The loop must be rebuilt (the line hung up, or it reopened).
+    fn must_relink(&self) -> bool {
+        self.hung || self.fresh.is_some()
+    }
+}
+
+impl MavLine {
     /// The next frame from `peer` (its ids: a line has no sender address) on `link`; frames
     /// with other ids are foreign, counted in `ep` and dropped. On a hang-up: None, and the
     /// loop is to be rebuilt.
@@ -85,13 +173,8 @@ impl MavLine {
             }
             self.counters.skipped_bytes = self.deframer.skipped_bytes;
             self.counters.split_frames = self.deframer.split_frames;
-            if self.hung {
+            if !self.fill(link)? {
                 return Ok(None);
-            }
-            match link.read(self.deframer.space()).map_err(|e| RuntimeError::Io { topic: "mavlink serial", reason: e.to_string() })? {
-                LineRead::Bytes(n) => self.deframer.filled(n),
-                LineRead::Empty => return Ok(None),
-                LineRead::HungUp => self.hang_up(),
             }
         }
     }
@@ -99,42 +182,14 @@ impl MavLine {
     /// Sends one frame on `link`; a write the line's queue cut short is counted (the far end's
     /// deframer gives the torn frame up); a hang-up rebuilds the loop.
     pub fn send(&mut self, link: &SerialLink, ep: &mut MavEndpoint, msg: &MavMessage) {
-        if self.hung {
-            ep.send_errors += 1;
-            return;
-        }
-        let (len, wrote) = {
+        // The frame is built in the endpoint's buffer, then written.
+        let ok = {
             let frame = ep.frame(msg);
-            (frame.len(), link.write(frame))
+            self.write(link, frame)
         };
-        match wrote {
-            Ok(n) if n == len => {}
-            Ok(_) => {
-                self.counters.short_writes += 1;
-                ep.send_errors += 1;
-            }
-            Err(LineWriteError::HungUp) => {
-                ep.send_errors += 1;
-                self.hang_up();
-            }
-            Err(LineWriteError::Io(e)) => {
-                ep.send_errors += 1;
-                tracing::warn!(error = %e, "serial line write failed");
-            }
+        if !ok {
+            ep.send_errors += 1;
         }
-    }
-
-    fn hang_up(&mut self) {
-        if !self.hung {
-            self.hung = true;
-            self.counters.hangups += 1;
-            tracing::warn!(path = %self.path.display(), "serial line hung up: the flight controller is gone, trying again every {} ms", LINE_RETRY_NS / 1_000_000);
-        }
-    }
-
-    /// The loop must be rebuilt (the line hung up, or it reopened).
-    fn must_relink(&self) -> bool {
-        self.hung || self.fresh.is_some()
     }
 }
 
@@ -165,15 +220,16 @@ pub fn wait_for_rig_line(spec_path: &std::path::Path, run_dir: &std::path::Path)
 /// A service loop on a serial line: `step` runs on every wake-up with the line if it is open
 /// (None while it is down: the loop then tries to reopen it every [`LINE_RETRY_NS`]). A line
 /// this process reads is in the WaitSet, so a frame wakes the loop at once.
-pub fn run_on_line<F>(wake: &Wake, line: &mut MavLine, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError>
+pub fn run_on_line<D: Deframe, F>(wake: &Wake, line: &mut Line<D>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError>
 where
-    F: FnMut(Option<&SerialLink>, &mut MavLine) -> Result<bool, RuntimeError>,
+    F: FnMut(Option<&SerialLink>, &mut Line<D>) -> Result<bool, RuntimeError>,
 {
     let mut link = line.open_now();
     loop {
         let reads = line.access != LineAccess::Write;
         let mut stopped = false;
-        let end = run_loop_on(wake, IoSources { serial: link.as_ref().filter(|_| reads), ..Default::default() }, interval, || {
+        let lines: Vec<&SerialLink> = link.iter().filter(|_| reads).collect();
+        let end = run_loop_on(wake, IoSources { serial: &lines, ..Default::default() }, interval, || {
             if link.is_none() {
                 line.retry(monotonic_ns());
             }

@@ -173,6 +173,36 @@ impl Ready {
     }
 }
 
+/// A wire driver's clock: the set's ticks into its [`crate::clock::Stamper`], and its
+/// readiness said until the first tick is seen. [`Self::tick`] at every wake-up.
+pub struct ClockIn {
+    sub: TypedSubscriber<omav_messages::SimClock>,
+    acks: Acks,
+    ready: Ready,
+    pub stamper: crate::clock::Stamper,
+}
+
+impl ClockIn {
+    pub fn new(ports: &Ports, service: crate::Service, args: &ServiceArgs) -> Result<Self, RuntimeError> {
+        Ok(Self {
+            sub: ports.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?,
+            acks: Acks::new(ports, service.id(), service.name())?,
+            ready: Ready::default(),
+            stamper: crate::clock::Stamper::new(args.source.restamps()),
+        })
+    }
+
+    /// Readiness (until the clock is seen), and the ticks that came.
+    pub fn tick(&mut self) -> Result<(), RuntimeError> {
+        self.ready.poke(&mut self.acks)?;
+        let (ready, stamper) = (&mut self.ready, &mut self.stamper);
+        drain(&mut self.sub, |c| {
+            ready.seen = true;
+            stamper.on_clock(&c);
+        })
+    }
+}
+
 /// Where a driver's raw frames come from. In simulation: the plant's `hw/*` topic. On the
 /// wire: the device (Rokubi over EtherCAT, NatNet, MAVLink), behind the same trait.
 pub trait Source<M> {

@@ -19,6 +19,9 @@ pub enum Service {
     Recorder,
     /// The vehicle's clock: `sim/clock` on CLOCK_MONOTONIC where no plant ticks.
     Clock,
+    /// The delta arm's joint servos on their Dynamixel bus (the vehicle's and the rig's
+    /// sets; in simulation the plant publishes the joints).
+    ArmDriver,
 }
 
 /// What docs/safety.md expects in effect once a service is lost: a safety state at the
@@ -49,6 +52,7 @@ pub enum ServiceId {
     /// The supervisor's figures (a thread of `omav up`, not a service).
     Collector = 10,
     Clock = 11,
+    ArmDriver = 12,
 }
 
 impl ServiceId {
@@ -88,7 +92,7 @@ const OTHER_CONSUMERS: [(&str, &[&str]); 2] =
 
 impl Service {
     /// Every service, in the order the manifests list them.
-    pub const ALL: [Service; 10] = [
+    pub const ALL: [Service; 11] = [
         Service::Plant,
         Service::FtDriver,
         Service::ImuDriver,
@@ -99,6 +103,7 @@ impl Service {
         Service::ActuatorBridge,
         Service::Recorder,
         Service::Clock,
+        Service::ArmDriver,
     ];
 
     pub const fn name(self) -> &'static str {
@@ -113,6 +118,7 @@ impl Service {
             Service::ActuatorBridge => "actuator-bridge",
             Service::Recorder => "recorder",
             Service::Clock => "clock",
+            Service::ArmDriver => "arm-driver",
         }
     }
 
@@ -139,6 +145,7 @@ impl Service {
             Service::ActuatorBridge => ServiceId::Bridge,
             Service::Recorder => ServiceId::Recorder,
             Service::Clock => ServiceId::Clock,
+            Service::ArmDriver => ServiceId::ArmDriver,
         }
     }
 
@@ -155,6 +162,7 @@ impl Service {
             Service::ActuatorBridge => lost::ACTUATORS,
             Service::Recorder => lost::RECORDER,
             Service::Clock => lost::CLOCK,
+            Service::ArmDriver => lost::ARM,
         }
     }
 
@@ -167,7 +175,9 @@ impl Service {
             Service::Ekf | Service::Trajectory | Service::FtDriver | Service::MocapDriver | Service::Clock => Some(Expect::Safety(safety::HOLD)),
             Service::Controller => Some(Expect::Safety(safety::FC_HOLD)),
             Service::ActuatorBridge => Some(Expect::FcTakesOver),
-            Service::ImuDriver | Service::Recorder => Some(Expect::Safety(safety::DEGRADED)),
+            // The servos hold their last goal with the torque on, and the estimator and the
+            // controller keep the last joints they read: the tool is where they think it is.
+            Service::ImuDriver | Service::Recorder | Service::ArmDriver => Some(Expect::Safety(safety::DEGRADED)),
             Service::Plant => None,
         }
     }
@@ -185,6 +195,7 @@ impl Service {
             Service::ActuatorBridge => &["control/wrench", "system/mode"],
             Service::Recorder => RECORDED,
             Service::Clock => &[],
+            Service::ArmDriver => &["sim/clock", "arm/command"],
         }
     }
 }
@@ -231,6 +242,6 @@ mod tests {
         assert_eq!(consumers("control/wrench"), ["ekf", "actuator-bridge", "recorder", "latency"]);
         assert_eq!(consumers("sim/ack"), ["plant", "ekf", "controller"]);
         assert_eq!(consumers("actuators/command"), ["plant", "recorder", "collector", "latency"]);
-        assert_eq!(consumers("sim/clock").len(), 9);
+        assert_eq!(consumers("sim/clock").len(), 10);
     }
 }

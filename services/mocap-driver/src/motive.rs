@@ -11,26 +11,23 @@
 use crate::shell::{PoseGate, Request, Sender, Session};
 use omav_kit::device::Multicast;
 use omav_kit::wire::{bind_towards, publish_addr, wait_addr, MOCAP_BODY_NAME, MOCAP_NATNET, NATNET};
-use omav_kit::{counters, drain, driver, open, Acks, LinkOut, Out, Ready, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
+use omav_kit::{counters, driver, open, ClockIn, LinkOut, Out, Service, ServiceArgs, ServiceError, IDLE_INTERVAL, TOPIC_QOS};
 use omav_messages::topics as t;
-use omav_messages::{link, SensorsMocap, SensorsWorkpieces, SimClock, Validate, WorkpiecePose};
-use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError, TypedSubscriber, UdpLink};
+use omav_messages::{link, SensorsMocap, SensorsWorkpieces, Validate, WorkpiecePose};
+use omav_runtime::{monotonic_ns, LoopEnd, RuntimeError, UdpLink};
 use omav_wire::natnet as nn;
 use std::net::SocketAddr;
 
 /// The client's state: the ports, the driver core, the handshake and the stream's counters.
 struct Client {
     core: omav_drivers::MocapDriver,
-    s_clock: TypedSubscriber<SimClock>,
+    clock: ClockIn,
     out: Out<SensorsMocap>,
-    acks: Acks,
-    ready: Ready,
     link_out: LinkOut,
     session: Session,
     stats: nn::StreamStats,
     gate: PoseGate,
     rejections: driver::Rejections,
-    stamper: omav_kit::clock::Stamper,
     foreign: u64,
     send_errors: u64,
     /// `sensors/workpieces`, and the frames and samples that went into it.
@@ -46,12 +43,7 @@ struct Client {
 impl Client {
     /// The clock, readiness, the link's report and a request that is due, at every wake-up.
     fn tick(&mut self, cmd: &UdpLink) -> Result<(), RuntimeError> {
-        self.ready.poke(&mut self.acks)?;
-        let (ready, stamper) = (&mut self.ready, &mut self.stamper);
-        drain(&mut self.s_clock, |c| {
-            ready.seen = true;
-            stamper.on_clock(&c);
-        })?;
+        self.clock.tick()?;
         let st = self.stats;
         self.link_out.report(if self.session.body.is_some() { link::UP } else { link::CONNECTING }, st.frames, st.errors + st.stale + st.untracked + st.missing_body, st.frames_lost, 0)?;
         if let Some(req) = self.session.due(monotonic_ns()) {
@@ -103,7 +95,7 @@ impl Client {
                 let receipt_ns = monotonic_ns();
                 if let Some(mut hw) = vehicle.filter(|hw| self.gate.admit(hw.frame_number, hw.position_w_m)) {
                     hw.header.origin_ns = receipt_ns;
-                    if let Some(stamp) = self.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
+                    if let Some(stamp) = self.clock.stamper.restamp(&mut hw.header.stamp_ns, hw.header.origin_ns) {
                         driver::feed(&mut self.core, &mut self.out, &hw, stamp, Some(hw.header.origin_ns), &mut self.rejections)?;
                     }
                 }
@@ -136,7 +128,7 @@ impl Client {
             m.located_mask |= 1 << i;
         }
         let mut stamp = (f.timestamp_s * 1e9).round().max(0.0) as u64;
-        let Some(_) = self.stamper.restamp(&mut stamp, receipt_ns) else { return Ok(()) };
+        let Some(_) = self.clock.stamper.restamp(&mut stamp, receipt_ns) else { return Ok(()) };
         m.header = omav_messages::Header { seq: 0, stamp_ns: stamp, origin_ns: receipt_ns, publish_ns: 0 };
         if m.validate().is_err() {
             // A body's pose that is no pose (a zero quaternion): counted, never passed on.
@@ -164,10 +156,8 @@ pub fn run(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
     publish_addr(&args.run_dir, MOCAP_NATNET, cmd.local_addr()?)?;
     let mut c = Client {
         core: omav_drivers::MocapDriver::default(),
-        s_clock: p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?,
+        clock: ClockIn::new(&p, Service::MocapDriver, args)?,
         out: Out::new(&p, &t::SENSORS_MOCAP, &TOPIC_QOS, false, me)?,
-        acks: Acks::new(&p, Service::MocapDriver.id(), me)?,
-        ready: Ready::default(),
         link_out: LinkOut::new(&p, link::NATNET_MOCAP, me)?,
         session: Session::new(server, &res.scenario.workpiece.iter().map(|w| w.name.clone()).collect::<Vec<_>>()),
         o_workpieces: Out::new(&p, &t::SENSORS_WORKPIECES, &TOPIC_QOS, false, me)?,
@@ -176,7 +166,6 @@ pub fn run(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
         stats: nn::StreamStats::default(),
         gate: PoseGate::default(),
         rejections: driver::Rejections::new(Service::MocapDriver),
-        stamper: omav_kit::clock::Stamper::new(args.source.restamps()),
         foreign: 0,
         send_errors: 0,
         server_group: None,
@@ -236,6 +225,6 @@ pub fn run(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
         workpieces_found: c.session.workpiece_ids.iter().filter(|i| i.is_some()).count() as u64,
         workpieces_sent: c.workpieces_sent,
     };
-    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, unclocked: c.stamper.unclocked, natnet: Some(natnet), ..Default::default() })?;
+    counters::write(args, Service::MocapDriver, &counters::Driver { rejections: c.rejections.count, unclocked: c.clock.stamper.unclocked, natnet: Some(natnet), ..Default::default() })?;
     Ok(end)
 }

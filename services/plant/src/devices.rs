@@ -298,3 +298,56 @@ impl EthercatWire {
         self.device.set_reading(&r);
     }
 }
+
+/// The rig's delta arm: its three joint servos on a Dynamixel bus, the plant's end of a
+/// pseudo-terminal pair whose other end is the tty the set's arm driver opens. The servos
+/// answer the driver's instructions as X-series servos do; their goals (with the torque
+/// on) are the plant's joint targets, and their present positions the plant's encoders.
+pub struct DynamixelServos {
+    pub chain: omav_wire::dynamixel::Chain,
+    deframer: omav_wire::dynamixel::Deframer,
+    out: Vec<u8>,
+    /// Answers the line's queue did not take whole.
+    pub short_writes: u64,
+}
+
+impl DynamixelServos {
+    pub fn new(ids: &[u8]) -> Self {
+        Self { chain: omav_wire::dynamixel::Chain::new(ids), deframer: omav_wire::dynamixel::Deframer::new(), out: Vec::with_capacity(4 * omav_wire::dynamixel::MAX_PACKET), short_writes: 0 }
+    }
+
+    /// The encoders (rad, joint 0 first) and the joints' rates, as the servos report them.
+    pub fn set_present(&mut self, joints_rad: &[f64; 3], rates_radps: &[f64; 3]) {
+        for (k, s) in self.chain.servos.iter_mut().enumerate().take(3) {
+            s.set_present(omav_wire::dynamixel::count_of_rad(joints_rad[k]), rates_radps[k]);
+        }
+    }
+
+    /// Answers what the driver sent on `line`; returns the joints' goals (rad) once every
+    /// servo holds one with its torque on (None: the arm is limp, or not yet commanded).
+    pub fn serve(&mut self, line: &omav_runtime::SerialLink) -> Result<Option<[f64; 3]>, omav_runtime::RuntimeError> {
+        loop {
+            while let Some(p) = self.deframer.next() {
+                self.out.clear();
+                self.chain.handle(&p, &mut self.out);
+                if !self.out.is_empty() && !matches!(line.write(&self.out), Ok(n) if n == self.out.len()) {
+                    self.short_writes += 1;
+                }
+            }
+            match line.read(self.deframer.space()).map_err(|e| omav_runtime::RuntimeError::Io { topic: "dynamixel pty", reason: e.to_string() })? {
+                omav_runtime::LineRead::Bytes(n) => self.deframer.filled(n),
+                omav_runtime::LineRead::Empty | omav_runtime::LineRead::HungUp => break,
+            }
+        }
+        let s = &self.chain.servos;
+        if s.len() < 3 || !s.iter().all(|s| s.torque_on()) {
+            return Ok(None);
+        }
+        Ok(Some([0, 1, 2].map(|k| omav_wire::dynamixel::rad_of_count(s[k].goal_position()))))
+    }
+
+    pub fn counters(&self) -> omav_kit::counters::DynamixelServos {
+        let st = self.chain.stats;
+        omav_kit::counters::DynamixelServos { instructions: st.instructions, refused: st.refused, goals: st.goals, crc_errors: self.deframer.crc_errors, skipped_bytes: self.deframer.skipped_bytes }
+    }
+}

@@ -3,7 +3,7 @@
 //! frame at the next tick and measures the end-to-end latency on every frame the flight
 //! controller flies (now − the origin of the newest sample behind it).
 
-use crate::devices::{EthercatWire, NatNetServer};
+use crate::devices::{DynamixelServos, EthercatWire, NatNetServer};
 use omav_experiment::{control_period, flight, joint_state, plant_config, plant_control_inputs, Resolved};
 use omav_kit::clock::TickClock;
 use omav_kit::device::{DeviceSpec, RigAction, RigDevice, RigFault};
@@ -31,6 +31,8 @@ const FC_HEARTBEAT_NS: u64 = 100_000_000;
 struct WireLinks {
     fc: Option<UdpLink>,
     fc_line: Option<SerialLink>,
+    /// The delta arm's servos' bus (the rig's, `--device dynamixel:serial:`).
+    arm_line: Option<SerialLink>,
     ecat_udp: Option<UdpLink>,
     ecat_raw: Option<RawLink>,
 }
@@ -51,6 +53,7 @@ struct Wire {
     hb_mode: u8,
     ecat: EthercatWire,
     natnet: NatNetServer,
+    arm: Option<DynamixelServos>,
     rejections: u64,
     arm_commands: u64,
     /// DO_SET_MODE commands taken, and commands this flight controller does not support.
@@ -71,7 +74,7 @@ const NOISE_BYTES_PER_FRAME: usize = 24;
 impl Wire {
     fn start(res: &Resolved, args: &ServiceArgs) -> Result<(WireLinks, Self), ServiceError> {
         let (fc, fc_line) = match args.mavlink_device() {
-            Some(DeviceSpec::MavlinkSerial { path, .. }) => (None, Some(fc_pty(&DeviceSpec::tty_path(path, &args.run_dir))?)),
+            Some(DeviceSpec::MavlinkSerial { path, .. }) => (None, Some(device_pty(&DeviceSpec::tty_path(path, &args.run_dir), "the flight controller")?)),
             Some(other) => {
                 return Err(ServiceError::Peer(format!(
                     "plant: --device {other}: the plant's flight controller plays on a pseudo-terminal (mavlink:serial:PATH:BAUD) or on the loopback (no --device)"
@@ -98,8 +101,15 @@ impl Wire {
         // finds the task's workpieces among them.
         let bodies: Vec<(&str, [f64; 3], [f64; 4])> = res.scenario.bodies.iter().map(|b| (b.name.as_str(), b.position_w_m, b.q_wp)).collect();
         let natnet = NatNetServer::start(&args.run_dir, args.natnet_device(), &bodies)?;
+        let (arm_line, arm) = match args.dynamixel_device() {
+            Some(_) if matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_)) => {
+                return Err(ServiceError::Peer("plant: --device dynamixel:serial: names the arm's servos' bus, and the task's tool is the stick (no joints)".into()))
+            }
+            Some((path, _)) => (Some(device_pty(&DeviceSpec::tty_path(path, &args.run_dir), "the arm's servos")?), Some(DynamixelServos::new(&omav_drivers::arm_bus::ARM_SERVO_IDS))),
+            None => (None, None),
+        };
         Ok((
-            WireLinks { fc, fc_line, ecat_udp, ecat_raw },
+            WireLinks { fc, fc_line, arm_line, ecat_udp, ecat_raw },
             Self {
                 mav: MavEndpoint::new(COMP_FC, omav_kit::wire::signing(args, omav_kit::wire::LINK_ID_FC)?),
                 deframer: StreamDeframer::new(),
@@ -110,6 +120,7 @@ impl Wire {
                 hb_mode: u8::MAX,
                 ecat,
                 natnet,
+                arm,
                 rejections: 0,
                 arm_commands: 0,
                 mode_commands: 0,
@@ -145,6 +156,12 @@ impl Wire {
         }
         if let Some(r) = &links.ecat_raw {
             self.ecat.serve_raw(r)?;
+        }
+        if let (Some(arm), Some(line)) = (self.arm.as_mut(), links.arm_line.as_ref()) {
+            // The servos with their torque on move to their goals; limp, the arm stays.
+            if let Some(goals) = arm.serve(line)? {
+                plant.set_arm_joint_targets(&goals);
+            }
         }
         loop {
             let (h, m, from) = match (&links.fc, &links.fc_line) {
@@ -263,14 +280,14 @@ impl Wire {
     }
 }
 
-/// The flight controller's end of a new pseudo-terminal pair, its slave linked at `at` (the
-/// tty the IMU driver and the bridge open). A link that is there already (a planted one, a
-/// dead run's) is refused: the set must open this run's line. (The rig removes its own link
-/// when it unplugs the device.)
-fn fc_pty(at: &std::path::Path) -> Result<SerialLink, ServiceError> {
-    let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: "the flight controller's pseudo-terminal".into(), source: std::io::Error::other(e) })?;
+/// A device's end (`what`: whose) of a new pseudo-terminal pair, its slave linked at `at`
+/// (the tty the set's services open). A link that is there already (a planted one, a dead
+/// run's) is refused: the set must open this run's line. (The rig removes its own link when
+/// it unplugs the device.)
+fn device_pty(at: &std::path::Path, what: &str) -> Result<SerialLink, ServiceError> {
+    let (master, slave) = SerialLink::pty().map_err(|e| ServiceError::Wire { what: format!("{what}'s pseudo-terminal"), source: std::io::Error::other(e) })?;
     std::os::unix::fs::symlink(&slave, at).map_err(|source| ServiceError::File { path: at.to_path_buf(), source })?;
-    tracing::info!(tty = %slave.display(), link = %at.display(), "flight controller on a pseudo-terminal");
+    tracing::info!(tty = %slave.display(), link = %at.display(), "{what} on a pseudo-terminal");
     Ok(master)
 }
 
@@ -334,8 +351,8 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
         // flight controller's link and the EtherCAT wire wake the plant.
         let links: Vec<&UdpLink> = wire_links.iter().flat_map(|l| l.fc.iter().chain(l.ecat_udp.iter())).collect();
         let raw = wire_links.as_ref().and_then(|l| l.ecat_raw.as_ref());
-        let serial = wire_links.as_ref().and_then(|l| l.fc_line.as_ref());
-        let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial, timer: Some(&timer), doorbell: None }, PLANT_INTERVAL, || {
+        let serial: Vec<&SerialLink> = wire_links.iter().flat_map(|l| l.fc_line.iter().chain(l.arm_line.iter())).collect();
+        let end = omav_runtime::run_loop_on(&wake, omav_runtime::IoSources { udp: &links, raw, serial: &serial, timer: Some(&timer), doorbell: None }, PLANT_INTERVAL, || {
             if let (Some(w), Some(l)) = (wire.as_mut(), wire_links.as_ref()) {
                 w.serve(l, &args.run_dir, &mut plant, &mut hist)?;
             }
@@ -387,6 +404,10 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                         (RigAction::Unplug, RigDevice::Ft) => w.ecat.unplugged = begins,
                         (RigAction::Noise, _) => w.noise = begins,
                     }
+                }
+                if let Some(arm) = wire.as_mut().and_then(|w| w.arm.as_mut()) {
+                    // The servos' encoders (the plant models no joint rates: 0).
+                    arm.set_present(&plant.joint_encoders_rad(), &[0.0; 3]);
                 }
                 let out = plant.outputs();
                 let stamp = out.clock.header.stamp_ns;
@@ -454,7 +475,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
                 l.fc_line = None;
                 let _ = std::fs::remove_file(at);
             }
-            (Some(true), Some(at), Some(l)) => l.fc_line = Some(fc_pty(at)?),
+            (Some(true), Some(at), Some(l)) => l.fc_line = Some(device_pty(at, "the flight controller")?),
             (Some(_), _, _) => {} // not on a serial line: nothing to unplug
             (None, _, _) => break end,
         }
@@ -489,6 +510,7 @@ pub fn run(res: &Resolved, args: &ServiceArgs) -> Result<LoopEnd, ServiceError> 
             fc_unsupported_commands: w.map_or(0, |w| w.unsupported_commands),
             natnet: w.map(|w| counters::NatNetServer { frames_sent: w.natnet.frames_sent, request_errors: w.natnet.errors, clients: w.natnet.clients() as u64, refused: w.natnet.refused }),
             ethercat_subdevice: w.map(|w| counters::Subdevice { link_errors: w.ecat.link_errors, ..counters::Subdevice::of(&w.ecat.device, w.ecat.foreign) }),
+            dynamixel_servos: w.and_then(|w| w.arm.as_ref()).map(|a| a.counters()),
             rig_faults: unplugged,
             noise_bytes: w.map_or(0, |w| w.noise_bytes),
             truth: tally.summary(),

@@ -248,6 +248,7 @@ fn lost_text(reason: u32) -> String {
         (lost::RECORDER, "RECORDER"),
         (lost::PLANT, "PLANT"),
         (lost::CLOCK, "CLOCK"),
+        (lost::ARM, "ARM"),
     ];
     let v: Vec<&str> = names.iter().filter(|(b, _)| reason & b != 0).map(|(_, n)| *n).collect();
     format!(" (lost {})", v.join(", "))

@@ -110,8 +110,7 @@ pub fn checks(o: &Observed, rates: &[(String, f64)], service_names: &[String], s
         let ok = want > 0.0 && (got - want).abs() <= RATE_TOLERANCE * want;
         out.push(Check { name: format!("rate {topic}"), value: format!("{got:.1} Hz (manifest {want:.0} Hz ±{:.0} %)", RATE_TOLERANCE * 100.0), pass: Some(ok) });
     }
-    let names = ["ethercat-ft", "mavlink-fc", "natnet-mocap"];
-    for (i, name) in names.iter().enumerate() {
+    for (i, name) in link::NAMES.iter().enumerate() {
         let (value, pass) = match &o.health {
             None => ("no system/health".to_string(), Some(false)),
             // A set on the hw/* topics has no wire links: nothing to check.

@@ -2,6 +2,8 @@
 //! message in SI units and the body frame, stamps its origin, and counts what it rejects. The
 //! driver services and `omav experiment` run these same step functions; nothing here does IO.
 
+pub mod arm_bus;
+
 use omav_messages::{Header, HwFt, HwImu, HwMocap, Invalid, SensorsFt, SensorsImu, SensorsMocap, Validate};
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 

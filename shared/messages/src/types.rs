@@ -42,12 +42,17 @@ pub mod link {
     pub const MAVLINK_FC: u8 = 1;
     /// The motion-capture system over NatNet.
     pub const NATNET_MOCAP: u8 = 2;
+    /// The delta arm's servos over Dynamixel Protocol 2.0 (the arm driver).
+    pub const DYNAMIXEL_ARM: u8 = 3;
     /// Not (yet) talking.
     pub const DOWN: u8 = 0;
     /// Connecting (EtherCAT: before OP; NatNet: before the model description).
     pub const CONNECTING: u8 = 1;
     /// Up (EtherCAT: in OP).
     pub const UP: u8 = 2;
+
+    /// The links' names, by index, as preflight and the run's JSON print them.
+    pub const NAMES: [&str; super::MAX_LINKS] = ["ethercat-ft", "mavlink-fc", "natnet-mocap", "dynamixel-arm"];
 
     /// A link state's name, as logs and the run's JSON print it ("?" for none).
     pub fn state_name(state: u8) -> &'static str {
@@ -95,6 +100,8 @@ pub mod lost {
     pub const PLANT: u32 = 1 << 8;
     /// The clock service (the vehicle's set: `sim/clock` without the plant).
     pub const CLOCK: u32 = 1 << 9;
+    /// The arm driver (`arm/joint_state` on the vehicle): the servos hold their last goal.
+    pub const ARM: u32 = 1 << 10;
     /// The losses the vehicle holds its position for (docs/safety.md): a sensor the estimate
     /// cannot fly without, the estimate, the setpoint, the command, the actuators' path or
     /// the set's clock (the estimator and the trajectory stop with it). The IMU (the

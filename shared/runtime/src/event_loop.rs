@@ -68,7 +68,7 @@ pub fn run_loop_io_raw<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, li
 pub struct IoSources<'a> {
     pub udp: &'a [&'a UdpLink],
     pub raw: Option<&'a RawLink>,
-    pub serial: Option<&'a SerialLink>,
+    pub serial: &'a [&'a SerialLink],
     /// A deadline at µs precision (the WaitSet's interval is whole milliseconds): the loop
     /// takes its expiry before the step of the wake it fired in, and the step arms the next.
     pub timer: Option<&'a TickTimer>,
@@ -88,10 +88,10 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
         Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("raw link"))?),
         None => None,
     };
-    let _serial = match io.serial {
-        Some(r) => Some(ws.attach_notification(r).map_err(WaitSetError::attach("serial line"))?),
-        None => None,
-    };
+    let mut _serial = Vec::with_capacity(io.serial.len());
+    for l in io.serial {
+        _serial.push(ws.attach_notification(*l).map_err(WaitSetError::attach("serial line"))?);
+    }
     let timer = match io.timer {
         Some(t) => Some(ws.attach_notification(t).map_err(WaitSetError::attach("timer"))?),
         None => None,

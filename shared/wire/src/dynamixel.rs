@@ -290,7 +290,9 @@ impl Deframer {
         self.end = 0;
     }
 
-    /// The next whole, checked packet; None until one is.
+    /// The next whole, checked packet; None until one is (not an iterator: None means "not
+    /// yet", and the next read may bring one).
+    #[allow(clippy::should_implement_trait)]
     pub fn next(&mut self) -> Option<Packet> {
         loop {
             let unread = &self.buf[self.start..self.end];
@@ -579,7 +581,7 @@ impl Chain {
                     return;
                 };
                 let n = n as usize;
-                if n == 0 || (prm.len() - 4) % (n + 1) != 0 {
+                if n == 0 || !(prm.len() - 4).is_multiple_of(n + 1) {
                     self.stats.refused += 1;
                     return;
                 }
@@ -598,8 +600,7 @@ impl Chain {
                     self.stats.refused += 1;
                     return;
                 };
-                for k in 4..prm.len() {
-                    let id = prm[k];
+                for &id in &prm[4..] {
                     let Some(i) = self.index(id) else { continue };
                     let mut b = [0u8; MAX_PARAMS];
                     let r = self.servos[i].read(a, n).map(|d| {

@@ -11,6 +11,7 @@
 //!   mocap0 10.77.1.1/24  <--- veth --->  mocap0 10.77.1.2/24   (NatNet: 1510, 239.255.42.99:1511)
 //!   ecat0                <--- veth --->  ecat0                 (EtherCAT, no IP)
 //!   /run/omav-hil/fc.tty: the pseudo-terminal crosses between them (a file, no network)
+//!   /run/omav-hil/arm.tty: the delta arm's servos' bus, likewise (a delta task only)
 //! ```
 //!
 //! The set runs in NAME-nuc from the vehicle's manifest with the overlay (`ip netns exec
@@ -31,6 +32,10 @@ pub const MOCAP_IF: &str = "mocap0";
 pub const ECAT_IF: &str = "ecat0";
 /// The flight controller's line: the baud rate deploy/nuc.toml opens it at.
 pub const FC_BAUD: u32 = 921_600;
+/// The arm's servos' bus, beside the flight controller's tty: the baud rate deploy/nuc.toml
+/// opens it at (the X-series' 1 Mbps).
+pub const ARM_TTY: &str = "arm.tty";
+pub const ARM_BAUD: u32 = 1_000_000;
 
 pub struct HilOptions {
     /// What the rig plays: a scenario (a task in a world), or a world and the task flown in
@@ -153,6 +158,10 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     cmd.args(["netns", "exec", &net.rig]).arg(&exe).args(["service", "plant", "--rig", "--source", "sim-wire", "--scenario"]).arg(&scenario);
     cmd.args(["--seed", &o.seed.to_string(), "--namespace", &namespace, "--run-dir"]).arg(&run_dir);
     cmd.args(["--duration", &o.duration_s.to_string(), "--ethercat-interface", ECAT_IF, "--device", &fc, "--device", &natnet]);
+    if !matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_)) {
+        // The delta's three servos on their bus (a stick has none).
+        cmd.args(["--device", &format!("dynamixel:serial:{}:{ARM_BAUD}", dir.join(ARM_TTY).display())]);
+    }
     for f in &o.faults {
         cmd.args(["--rig-fault", f]);
     }

@@ -158,18 +158,21 @@ struct RunCounters {
     plant: Option<counters::Plant>,
     clock: Option<counters::Clock>,
     drivers: [counters::Driver; 3],
+    /// The arm driver's (a set that has one: the vehicle's).
+    arm: Option<counters::Driver>,
     ekf: counters::Ekf,
     trajectory: counters::Trajectory,
     bridge: counters::Bridge,
 }
 
 impl RunCounters {
-    fn read(dir: &Path, source: SourceKind) -> Result<Self, counters::CounterError> {
+    fn read(dir: &Path, source: SourceKind, arm_driver: bool) -> Result<Self, counters::CounterError> {
         let vehicle = source == SourceKind::Hardware;
         Ok(Self {
             plant: if vehicle { None } else { Some(counters::read(dir, Service::Plant)?) },
             clock: if vehicle { Some(counters::read(dir, Service::Clock)?) } else { None },
             drivers: [counters::read(dir, Service::FtDriver)?, counters::read(dir, Service::ImuDriver)?, counters::read(dir, Service::MocapDriver)?],
+            arm: if arm_driver { Some(counters::read(dir, Service::ArmDriver)?) } else { None },
             ekf: counters::read(dir, Service::Ekf)?,
             trajectory: counters::read(dir, Service::Trajectory)?,
             bridge: counters::read(dir, Service::ActuatorBridge)?,
@@ -178,14 +181,14 @@ impl RunCounters {
 
     /// (driver, estimator, bridge, arm) rejections, as the report counts them.
     fn rejections(&self) -> (u64, u64, u64, u64) {
-        (self.drivers.iter().map(|d| d.rejections).sum(), self.ekf.rejected, self.bridge.rejections, self.plant.as_ref().map_or(0, |p| p.arm_rejections))
+        (self.drivers.iter().chain(self.arm.iter()).map(|d| d.rejections).sum(), self.ekf.rejected, self.bridge.rejections, self.plant.as_ref().map_or(0, |p| p.arm_rejections))
     }
 }
 
 /// The counters, or (a service that did not finish its run) the error, kept for the report:
 /// the figures are printed, then the run fails.
-fn read_counters(dir: &Path, source: SourceKind) -> (Option<RunCounters>, Option<String>) {
-    match RunCounters::read(dir, source) {
+fn read_counters(dir: &Path, source: SourceKind, arm_driver: bool) -> (Option<RunCounters>, Option<String>) {
+    match RunCounters::read(dir, source, arm_driver) {
         Ok(c) => (Some(c), None),
         Err(e) => (None, Some(e.to_string())),
     }
@@ -208,7 +211,8 @@ pub fn up(o: &UpOptions) -> Result<()> {
     // A set with a plant simulates the world: it flies a scenario, never a task alone.
     let res = if m.manifest.run.source == "hardware" { omav_experiment::resolve(&scenario)? } else { omav_experiment::scenario::resolve_simulated(&scenario)? };
     let alone = res.files.len() == 1;
-    check_on_this_machine(&m)?;
+    let jointless = matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
+    check_on_this_machine(&m, jointless)?;
     let run_s = o.duration_s.unwrap_or(res.scenario.duration_s);
     for f in &faults {
         anyhow::ensure!(f.at_s < run_s, "--fault {}: at {} s, past the run's end ({run_s} s): it would never fire", f.spec, f.at_s);
@@ -387,7 +391,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         eprintln!("omav up: {} ended; the set was stopped", f.describe());
     }
 
-    let (counts, counters_error) = read_counters(&run_dir, SourceKind::Sim);
+    let (counts, counters_error) = read_counters(&run_dir, SourceKind::Sim, false);
     mark_ended(&run_dir);
     let report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let mut v = report.to_json();
@@ -506,7 +510,8 @@ fn up_realtime(
     let cleaned = omav_runtime::clean_dead_nodes().unwrap_or(0);
     let leftover = omav_runtime::live_services(&args.namespace).unwrap_or_default();
     let dir = &args.run_dir;
-    let (counts, counters_error) = read_counters(dir, args.source);
+    let arm_driver = m.manifest.service.iter().any(|s| s.name == Service::ArmDriver.name());
+    let (counts, counters_error) = read_counters(dir, args.source, arm_driver);
     mark_ended(dir);
     let mut report = metrics.finish(counts.as_ref().map_or((0, 0, 0, 0), |c| c.rejections()), wall);
     let plant = counts.as_ref().and_then(|c| c.plant.clone()).unwrap_or_default();
@@ -542,6 +547,8 @@ fn up_realtime(
             "workpieces": c.trajectory,
             "ethercat_ft": c.drivers[0].ethercat,
             "ethercat_subdevice": plant.ethercat_subdevice,
+            // The delta arm's bus, as the arm driver saw it (None: a stick, or no driver).
+            "dynamixel_arm": c.arm.as_ref().and_then(|a| a.dynamixel),
             "wire_rejections": plant.wire_rejections,
             // The flight controller's COMMAND_LONGs: arming, modes, unsupported ones.
             "fc_commands": { "arm": plant.fc_arm_commands, "mode": plant.fc_mode_commands, "unsupported": plant.fc_unsupported_commands },
@@ -591,7 +598,7 @@ fn up_realtime(
         .enumerate()
         .filter_map(|(i, l)| l.map(|l| (i, l)))
         .map(|(i, l)| {
-            let name = ["ethercat-ft", "mavlink-fc", "natnet-mocap", "link3"][i.min(3)];
+            let name = omav_messages::link::NAMES.get(i).copied().unwrap_or("?");
             let state = omav_messages::link::state_name(l.state.min(omav_messages::link::UP));
             serde_json::json!({"link": name, "state": state, "frames": l.frames, "errors": l.errors, "lost": l.lost, "wkc_errors": l.wkc_errors})
         })
@@ -737,14 +744,16 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
         Service::ActuatorBridge => omav_svc_actuator_bridge::run(res, args),
         Service::Recorder => omav_svc_recorder::run(res, args),
         Service::Clock => omav_svc_clock::run(res, args),
+        Service::ArmDriver => omav_svc_arm_driver::run(res, args),
     }
 }
 
 /// What `--check` can only know on the machine that runs the set: every `cpu` is one of its
 /// CPUs, every service's `args` are arguments `omav service` takes, and every `--device` is
 /// one that service talks to and is there (a tty that exists, an interface that is up).
-/// Every missing device is named, not only the first.
-fn check_on_this_machine(m: &manifest::LoadedManifest) -> Result<()> {
+/// Every missing device is named, not only the first. `jointless`: the task's tool is the
+/// stick, so the arm driver opens no bus and its device is not looked for.
+fn check_on_this_machine(m: &manifest::LoadedManifest, jointless: bool) -> Result<()> {
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let mut missing = Vec::new();
     for (i, s) in m.manifest.service.iter().enumerate() {
@@ -759,6 +768,9 @@ fn check_on_this_machine(m: &manifest::LoadedManifest) -> Result<()> {
             let service = Service::from_name(&s.name).map_err(|e| anyhow::anyhow!("{}: key `service[{i}].name`: {e}", m.path.display()))?;
             if let Err(why) = d.fits(service) {
                 bail!("{}: key `service[{i}].args` ({}): {why}", m.path.display(), s.name);
+            }
+            if jointless && matches!(d, omav_kit::device::DeviceSpec::DynamixelSerial { .. }) {
+                continue;
             }
             if let Err(e) = d.check() {
                 missing.push(format!("{}: key `service[{i}].args` ({}): {e}", m.path.display(), s.name));

@@ -606,9 +606,10 @@ impl Hil {
         let tag = format!("{prefix}{}", std::process::id());
         let tty = format!("/run/omav-{tag}/fc.tty");
         let dir = TmpDir::new(prefix);
-        // deploy/hil.toml with this run's tty (the rig's default path may be in use).
+        // deploy/hil.toml with this run's ttys (the rig's default path may be in use): the
+        // flight controller's, and the arm's servos' beside it.
         let overlay = dir.0.join("hil.toml");
-        let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/fc.tty", &tty);
+        let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/", &format!("/run/omav-{tag}/"));
         std::fs::write(&overlay, text).unwrap();
         let (rig_ns, ns) = (format!("{tag}rig"), format!("{tag}set"));
         let mut args: Vec<String> =
@@ -788,6 +789,44 @@ fn the_vehicles_set_flies_on_the_hil_rig_across_network_namespaces() {
     let netns = String::from_utf8(std::process::Command::new("ip").args(["netns", "list"]).output().unwrap().stdout).unwrap();
     assert!(!netns.contains(&tag), "the rig removed its namespaces: {netns}");
     assert!(!std::path::Path::new(&tty).parent().unwrap().exists(), "and its tty's directory");
+    assert_nothing_left(&ns);
+}
+
+/// l_slide's task on the rig (issue 13's acceptance): the delta arm's three servos on their
+/// Dynamixel bus (the rig's pseudo-terminal, Protocol 2.0), the arm driver bringing them up
+/// and writing their goals from the trajectory's tool targets, reading their positions into
+/// the joints the estimator and the controller take. The tool reaches the table only if the
+/// arm extended through the bus (retracted, its tip stays 12 cm above it). Against the rig's
+/// truth: force RMSE ≤ 0.5 N, no contact loss, no collision, every link (four) up with no
+/// error. Root only (CI requires it).
+#[test]
+fn the_delta_arms_l_slide_flies_on_the_rig_with_its_servos_on_their_bus() {
+    let _g = alone();
+    let Some(hil) = Hil::start("hill", "deploy/worlds/table.toml", "deploy/tasks/l_slide.toml", 95, 85, &[]) else { return };
+    hil.arm_and_take_off();
+    wait_until("start accepted", Duration::from_secs(10), || hil.ctl("start").0);
+    hil.task_at("the slide's end and the retract (task 29.5 s)", 29.5);
+    hil.abort_and_land();
+    let (v, h, ns) = hil.finish();
+    eprintln!("the rig's truth: {}", h["rig"]["truth"]);
+    eprintln!("l_slide on the rig: force RMSE {} N, contact losses {}, arm bus {}, servos {}", v["force_rmse_n"], v["contact_losses"], v["wire"]["dynamixel_arm"], h["rig"]["dynamixel_servos"]);
+    assert_eq!((v["exit_code"].as_i64(), v["truth"].as_bool()), (Some(0), Some(true)), "{v}");
+    assert!(v["force_rmse_n"].as_f64().is_some_and(|f| f <= 0.5), "force RMSE: {v}");
+    assert_eq!((v["contact_losses"].as_u64(), v["collisions"].as_u64(), h["rig"]["collisions"].as_u64()), (Some(0), Some(0), Some(0)), "{v}");
+    assert_eq!(v["failures"].as_array().map(|f| f.len()), Some(0), "{v}");
+    let links = v["links"].as_array().unwrap();
+    assert_eq!(links.iter().map(|l| l["link"].as_str().unwrap()).collect::<Vec<_>>(), ["ethercat-ft", "mavlink-fc", "natnet-mocap", "dynamixel-arm"], "{v}");
+    for l in links {
+        assert!(l["state"] == "up" && l["errors"] == 0 && l["frames"].as_u64().unwrap() > 1000, "{l}");
+    }
+    // The bus came up once, every answer checked, the goals written round after round.
+    let bus = &v["wire"]["dynamixel_arm"];
+    assert_eq!((bus["bring_ups"].as_u64(), bus["servo_errors"].as_u64(), bus["crc_errors"].as_u64(), bus["unexpected"].as_u64()), (Some(1), Some(0), Some(0), Some(0)), "{bus}");
+    assert!(bus["goal_writes"].as_u64().unwrap() > 1000 && bus["unreachable_targets"] == 0, "{bus}");
+    let servos = &h["rig"]["dynamixel_servos"];
+    assert!(servos["goals"].as_u64().unwrap() > 1000 && servos["refused"] == 0 && servos["crc_errors"] == 0, "{servos}");
+    let truth = &h["rig"]["truth"];
+    assert!(truth["steady_contact_s"].as_f64().unwrap() > 10.0, "the slide, as the rig felt it: {truth}");
     assert_nothing_left(&ns);
 }
 
