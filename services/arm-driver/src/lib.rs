@@ -144,6 +144,7 @@ pub fn run(res: &omav_flight::Resolved, args: &ServiceArgs) -> Result<LoopEnd, S
         timeouts: s.timeouts,
         servo_errors: s.servo_errors,
         unexpected: s.unexpected,
+        late: s.late,
         crc_errors: d.crc_errors,
         bad_lengths: d.bad_lengths,
         goal_writes: s.goal_writes,

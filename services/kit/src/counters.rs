@@ -103,6 +103,8 @@ pub struct Dynamixel {
     /// Answers with an error byte, and answers nobody asked for.
     pub servo_errors: u64,
     pub unexpected: u64,
+    /// Answers that came after their round was given up on (counted in `timeouts`).
+    pub late: u64,
     /// Packets that failed their CRC, and lengths no packet has.
     pub crc_errors: u64,
     pub bad_lengths: u64,

@@ -46,6 +46,9 @@ pub struct BusStats {
     pub servo_errors: u64,
     /// Answers nobody asked for (another id, a second answer, a stray status).
     pub unexpected: u64,
+    /// Answers that came after their instruction was given up on (dropped: a bus answers in
+    /// order, so they come before the next instruction's).
+    pub late: u64,
     /// Sync writes of the goals.
     pub goal_writes: u64,
     /// Times the bus was brought up (1 when it never dropped).
@@ -68,6 +71,8 @@ pub struct ArmBus {
     /// The instruction waiting for answers: when it went, and whose answers are still due.
     waiting: Option<(u64, u8)>,
     due: [bool; 3],
+    /// The answers of an instruction given up on, which may still come.
+    late: [bool; 3],
     /// This round's answers (position count, velocity in the servo's unit).
     got: [(i32, i32); 3],
     /// The servos' model numbers, from the ping.
@@ -79,7 +84,7 @@ pub struct ArmBus {
 impl ArmBus {
     /// A master that reads and writes the servos every `period_ns`.
     pub fn new(period_ns: u64) -> Self {
-        Self { phase: Phase::Ping, period_ns: period_ns.max(1), next_round_ns: 0, waiting: None, due: [false; 3], got: [(0, 0); 3], models: [0; 3], lost_in_row: 0, stats: BusStats::default() }
+        Self { phase: Phase::Ping, period_ns: period_ns.max(1), next_round_ns: 0, waiting: None, due: [false; 3], late: [false; 3], got: [(0, 0); 3], models: [0; 3], lost_in_row: 0, stats: BusStats::default() }
     }
 
     /// Whether the servos are up and holding their goals.
@@ -97,6 +102,7 @@ impl ArmBus {
     /// returns (the servos may have lost power with it).
     pub fn line_down(&mut self) {
         self.waiting = None;
+        self.late = [false; 3];
         if self.phase != Phase::Ping {
             self.phase = Phase::Ping;
         }
@@ -112,6 +118,7 @@ impl ArmBus {
             }
             self.stats.timeouts += 1;
             self.waiting = None;
+            self.late = self.due;
             if self.phase == Phase::Run {
                 self.lost_in_row += 1;
                 if self.lost_in_row >= LOST_AFTER_ROUNDS {
@@ -165,6 +172,11 @@ impl ArmBus {
     /// completes a bring-up instruction moves the bring-up on (the shell calls
     /// [`Self::step`] after it, which sends the next one at once).
     pub fn take(&mut self, p: &Packet) -> Option<JointReading> {
+        if let Some(k) = ARM_SERVO_IDS.iter().position(|&id| id == p.id).filter(|&k| self.late[k] && p.instruction == inst::STATUS) {
+            self.late[k] = false;
+            self.stats.late += 1;
+            return None;
+        }
         let Some((_, instruction)) = self.waiting else {
             self.stats.unexpected += 1;
             return None;
@@ -297,6 +309,46 @@ mod tests {
         d.push(&a);
         assert!(bus.take(&d.next().unwrap()).is_none());
         assert_eq!(bus.stats.unexpected, 1);
+    }
+
+    #[test]
+    fn answers_after_their_round_was_given_up_are_late_and_the_next_round_is_read_whole() {
+        let mut chain = dxl::Chain::new(&ARM_SERVO_IDS);
+        let mut bus = ArmBus::new(5_000_000);
+        let mut t = 0;
+        while !bus.running() {
+            exchange(&mut bus, &mut chain, t, None);
+            t += 100_000;
+        }
+        // A round whose answers come only after the next round went out (a stalled machine).
+        let mut out = Vec::new();
+        bus.step(t, None, &mut out);
+        let mut late_answers = Vec::new();
+        let mut d = dxl::Deframer::new();
+        d.push(&out);
+        while let Some(p) = d.next() {
+            chain.handle(&p, &mut late_answers);
+        }
+        for s in chain.servos.iter_mut() {
+            s.set_present(dxl::count_of_rad(0.25), 0.0);
+        }
+        let mut next = Vec::new();
+        bus.step(t + 5_000_000, None, &mut next);
+        let mut d = dxl::Deframer::new();
+        d.push(&next);
+        let mut answers = late_answers.clone();
+        while let Some(p) = d.next() {
+            chain.handle(&p, &mut answers);
+        }
+        let mut d = dxl::Deframer::new();
+        d.push(&answers);
+        let mut got = None;
+        while let Some(p) = d.next() {
+            got = bus.take(&p).or(got);
+        }
+        let r = got.expect("the second round's reading");
+        assert!(r.joint_rad.iter().all(|j| (j - 0.25).abs() < 1e-3), "{r:?}: the new round's, not the late one's");
+        assert_eq!((bus.stats.timeouts, bus.stats.late, bus.stats.unexpected), (1, 3, 0));
     }
 
     #[test]
