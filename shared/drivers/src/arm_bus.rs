@@ -84,7 +84,18 @@ pub struct ArmBus {
 impl ArmBus {
     /// A master that reads and writes the servos every `period_ns`.
     pub fn new(period_ns: u64) -> Self {
-        Self { phase: Phase::Ping, period_ns: period_ns.max(1), next_round_ns: 0, waiting: None, due: [false; 3], late: [false; 3], got: [(0, 0); 3], models: [0; 3], lost_in_row: 0, stats: BusStats::default() }
+        Self {
+            phase: Phase::Ping,
+            period_ns: period_ns.max(1),
+            next_round_ns: 0,
+            waiting: None,
+            due: [false; 3],
+            late: [false; 3],
+            got: [(0, 0); 3],
+            models: [0; 3],
+            lost_in_row: 0,
+            stats: BusStats::default(),
+        }
     }
 
     /// Whether the servos are up and holding their goals.

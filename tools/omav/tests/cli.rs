@@ -404,11 +404,19 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
             ("service[1].args` (ft-driver)", "enp2s0"),
             ("service[2].args` (imu-driver)", "/dev/ttyACM0"),
             ("service[3].args` (mocap-driver)", "enp3s0"),
-            ("service[7].args` (actuator-bridge)", "/dev/ttyACM0"),
+            ("service[8].args` (actuator-bridge)", "/dev/ttyACM0"),
         ] {
             assert!(o.stderr.lines().any(|l| l.contains("nuc.toml") && l.contains(key) && l.contains(what)), "{key}: {}", o.stderr);
         }
+        // The task (hover) carries the stick: the arm driver opens no bus, so its tty is not
+        // looked for; with a delta task (l_slide) it is.
         assert_eq!(o.stderr.lines().count(), 4, "only the devices: {}", o.stderr);
+        if !std::path::Path::new("/dev/ttyUSB0").exists() {
+            let o = omav(&["up", "--check", "--manifest", "deploy/nuc.toml", "--task", "deploy/tasks/l_slide.toml"]);
+            assert_eq!(o.code, 2, "{}", o.stdout);
+            assert!(o.stderr.lines().any(|l| l.contains("service[4].args` (arm-driver)") && l.contains("/dev/ttyUSB0")), "{}", o.stderr);
+            assert_eq!(o.stderr.lines().count(), 5, "the devices and the arm's bus: {}", o.stderr);
+        }
     }
     // With devices that are here (a character device, the loopback), the same manifest is
     // valid; and a device string that does not parse, or that its service does not talk to,

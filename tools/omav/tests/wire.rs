@@ -811,7 +811,22 @@ fn dynamixel_sdk_drives_the_rigs_servos() {
     let tag = format!("hild{}", std::process::id());
     let tty = format!("/run/omav-{tag}/fc.tty");
     let arm_tty = format!("/run/omav-{tag}/arm.tty");
-    let rig = spawn_omav(&["hil", "--world", "deploy/worlds/table.toml", "--task", "deploy/tasks/l_slide.toml", "--duration", "15", "--name", &tag, "--tty", &tty, "--namespace", &format!("{tag}rig"), "--json"]);
+    let rig = spawn_omav(&[
+        "hil",
+        "--world",
+        "deploy/worlds/table.toml",
+        "--task",
+        "deploy/tasks/l_slide.toml",
+        "--duration",
+        "15",
+        "--name",
+        &tag,
+        "--tty",
+        &tty,
+        "--namespace",
+        &format!("{tag}rig"),
+        "--json",
+    ]);
     wait_until("the rig's arm tty", Duration::from_secs(20), || std::path::Path::new(&arm_tty).exists());
     let probe = root().join("tools/omav/tests/dynamixel_sdk_probe.py");
     let o = std::process::Command::new("timeout").args(["30", "python3", probe.to_str().unwrap(), &arm_tty]).output().unwrap();
