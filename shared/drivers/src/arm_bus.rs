@@ -14,8 +14,9 @@ use omav_wire::dynamixel::{self as dxl, inst, table, Packet};
 
 /// The delta arm's servos' ids on the bus, joint 0 first.
 pub const ARM_SERVO_IDS: [u8; 3] = [1, 2, 3];
-/// Rounds in a row without every answer before the bus is brought up again.
-pub const LOST_AFTER_ROUNDS: u32 = 10;
+/// Rounds in a row without every answer before the bus is brought up again (each lost round
+/// is followed by a period's wait for its late answers: 5 rounds are 50 ms at 200 Hz).
+pub const LOST_AFTER_ROUNDS: u32 = 5;
 /// How long a bring-up instruction waits for its answers (ns).
 pub const BRING_UP_TIMEOUT_NS: u64 = 20_000_000;
 
@@ -46,8 +47,8 @@ pub struct BusStats {
     pub servo_errors: u64,
     /// Answers nobody asked for (another id, a second answer, a stray status).
     pub unexpected: u64,
-    /// Answers that came after their instruction was given up on (dropped: a bus answers in
-    /// order, so they come before the next instruction's).
+    /// Answers that came after their instruction was given up on (dropped; the next
+    /// instruction waits for them, a period at most, so none is taken for its answers).
     pub late: u64,
     /// Sync writes of the goals.
     pub goal_writes: u64,
@@ -71,8 +72,10 @@ pub struct ArmBus {
     /// The instruction waiting for answers: when it went, and whose answers are still due.
     waiting: Option<(u64, u8)>,
     due: [bool; 3],
-    /// The answers of an instruction given up on, which may still come.
+    /// The answers of an instruction given up on, which may still come, and until when the
+    /// bus waits for them.
     late: [bool; 3],
+    drain_until_ns: u64,
     /// This round's answers (position count, velocity in the servo's unit).
     got: [(i32, i32); 3],
     /// The servos' model numbers, from the ping.
@@ -91,6 +94,7 @@ impl ArmBus {
             waiting: None,
             due: [false; 3],
             late: [false; 3],
+            drain_until_ns: 0,
             got: [(0, 0); 3],
             models: [0; 3],
             lost_in_row: 0,
@@ -129,7 +133,10 @@ impl ArmBus {
             }
             self.stats.timeouts += 1;
             self.waiting = None;
+            // Its answers may still come: the bus waits for them (or a period more) before the
+            // next instruction, so that no late answer is ever taken for the next one's.
             self.late = self.due;
+            self.drain_until_ns = now_ns + self.period_ns;
             if self.phase == Phase::Run {
                 self.lost_in_row += 1;
                 if self.lost_in_row >= LOST_AFTER_ROUNDS {
@@ -138,6 +145,13 @@ impl ArmBus {
             } else {
                 self.phase = Phase::Ping;
             }
+        }
+        if self.late.iter().any(|&l| l) {
+            if now_ns < self.drain_until_ns {
+                return;
+            }
+            // Never came: gone for good (counted in the timeout already).
+            self.late = [false; 3];
         }
         let all = [true; 3];
         match self.phase {
@@ -306,7 +320,8 @@ mod tests {
         }
         // Nobody answers any more (the cable is out).
         let mut out = Vec::new();
-        for _ in 0..=LOST_AFTER_ROUNDS {
+        // Each lost round, then a period's wait for its late answers.
+        for _ in 0..2 * LOST_AFTER_ROUNDS {
             out.clear();
             bus.step(t, None, &mut out);
             t += 5_000_000;
@@ -323,7 +338,7 @@ mod tests {
     }
 
     #[test]
-    fn answers_after_their_round_was_given_up_are_late_and_the_next_round_is_read_whole() {
+    fn answers_after_their_round_was_given_up_are_late_and_the_next_round_waits_for_them() {
         let mut chain = dxl::Chain::new(&ARM_SERVO_IDS);
         let mut bus = ArmBus::new(5_000_000);
         let mut t = 0;
@@ -331,35 +346,50 @@ mod tests {
             exchange(&mut bus, &mut chain, t, None);
             t += 100_000;
         }
-        // A round whose answers come only after the next round went out (a stalled machine).
+        let answer = |chain: &mut dxl::Chain, request: &[u8]| {
+            let mut d = dxl::Deframer::new();
+            d.push(request);
+            let mut a = Vec::new();
+            while let Some(p) = d.next() {
+                chain.handle(&p, &mut a);
+            }
+            a
+        };
+        let take = |bus: &mut ArmBus, bytes: &[u8]| {
+            let mut d = dxl::Deframer::new();
+            d.push(bytes);
+            let mut got = None;
+            while let Some(p) = d.next() {
+                got = bus.take(&p).or(got);
+            }
+            got
+        };
+        // A round whose answers are held up past the next round's time (a stalled machine).
         let mut out = Vec::new();
         bus.step(t, None, &mut out);
-        let mut late_answers = Vec::new();
-        let mut d = dxl::Deframer::new();
-        d.push(&out);
-        while let Some(p) = d.next() {
-            chain.handle(&p, &mut late_answers);
-        }
+        let held_up = answer(&mut chain, &out);
+        let mut next = Vec::new();
+        bus.step(t + 5_000_000, None, &mut next);
+        assert!(next.is_empty(), "no instruction while the late answers may still come");
+        // They come: late, dropped; the next round goes out and is read whole, its own values.
+        assert!(take(&mut bus, &held_up).is_none());
         for s in chain.servos.iter_mut() {
             s.set_present(dxl::count_of_rad(0.25), 0.0);
         }
-        let mut next = Vec::new();
-        bus.step(t + 5_000_000, None, &mut next);
-        let mut d = dxl::Deframer::new();
-        d.push(&next);
-        let mut answers = late_answers.clone();
-        while let Some(p) = d.next() {
-            chain.handle(&p, &mut answers);
-        }
-        let mut d = dxl::Deframer::new();
-        d.push(&answers);
-        let mut got = None;
-        while let Some(p) = d.next() {
-            got = bus.take(&p).or(got);
-        }
-        let r = got.expect("the second round's reading");
-        assert!(r.joint_rad.iter().all(|j| (j - 0.25).abs() < 1e-3), "{r:?}: the new round's, not the late one's");
+        bus.step(t + 6_000_000, None, &mut next);
+        assert!(!next.is_empty());
+        let r = take(&mut bus, &answer(&mut chain, &next)).expect("the next round's reading");
+        assert!(r.joint_rad.iter().all(|j| (j - 0.25).abs() < 1e-3), "{r:?}");
         assert_eq!((bus.stats.timeouts, bus.stats.late, bus.stats.unexpected), (1, 3, 0));
+        // Answers that never come: after a period more the rounds go on.
+        let mut out = Vec::new();
+        bus.step(t + 20_000_000, None, &mut out);
+        let mut silent = Vec::new();
+        bus.step(t + 25_000_000, None, &mut silent);
+        assert!(silent.is_empty());
+        bus.step(t + 30_000_000, None, &mut silent);
+        assert!(!silent.is_empty(), "the drain ends after a period");
+        assert_eq!(bus.stats.timeouts, 2);
     }
 
     #[test]

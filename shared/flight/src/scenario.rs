@@ -398,6 +398,14 @@ pub struct Resolved {
     pub reference: TaskReference,
 }
 
+impl Resolved {
+    /// A task resolved alone (the vehicle's: no world file, nothing simulated), not a
+    /// scenario (a task in a world).
+    pub fn flies_alone(&self) -> bool {
+        self.files.len() == 1
+    }
+}
+
 fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut Vec<(String, String)>) -> Result<T, ParamError> {
     let text = read(p)?;
     let v = parse_toml(&text, p)?;
@@ -489,7 +497,7 @@ pub fn resolve(path: &Path) -> Result<Resolved, ParamError> {
 /// task alone is refused, as it would fly in an empty world on a perfect model (DESIGN.md §5).
 pub fn resolve_simulated(path: &Path) -> Result<Resolved, ParamError> {
     let res = resolve(path)?;
-    if res.files.len() == 1 {
+    if res.flies_alone() {
         return Err(error(
             path,
             "",

@@ -450,6 +450,9 @@ impl Servo {
         if address < table::EEPROM_END && self.torque_on() {
             return Err(err::ACCESS);
         }
+        if address <= table::ID && end > table::ID as usize && data[(table::ID - address) as usize] > MAX_ID {
+            return Err(err::DATA_RANGE);
+        }
         if address <= table::TORQUE_ENABLE && end > table::TORQUE_ENABLE as usize && data[(table::TORQUE_ENABLE - address) as usize] > 1 {
             return Err(err::DATA_RANGE);
         }
@@ -720,6 +723,7 @@ mod tests {
         assert_eq!(ask(&|o| encode_write(o, 1, table::PRESENT_POSITION, &[0, 0, 0, 0])), Some(err::ACCESS));
         assert_eq!(ask(&|o| encode_write(o, 1, table::GOAL_POSITION, &5000i32.to_le_bytes())), Some(err::DATA_LIMIT));
         assert_eq!(ask(&|o| encode_write(o, 1, table::TORQUE_ENABLE, &[2])), Some(err::DATA_RANGE));
+        assert_eq!(ask(&|o| encode_write(o, 1, table::ID, &[BROADCAST_ID])), Some(err::DATA_RANGE), "no servo takes the broadcast id");
         assert_eq!(ask(&|o| encode_write(o, 1, table::TORQUE_ENABLE, &[1])), Some(0));
         assert_eq!(ask(&|o| encode_write(o, 1, table::OPERATING_MODE, &[1])), Some(err::ACCESS), "EEPROM with the torque on");
         assert_eq!(ask(&|o| encode(o, 1, 0x7F, None, &[])), Some(err::INSTRUCTION));

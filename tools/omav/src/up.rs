@@ -210,7 +210,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let scenario = adoption.as_ref().map(|a| a.scenario.clone()).or_else(|| o.scenario.clone()).unwrap_or_else(|| m.scenario.clone());
     // A set with a plant simulates the world: it flies a scenario, never a task alone.
     let res = if m.manifest.run.source == "hardware" { omav_experiment::resolve(&scenario)? } else { omav_experiment::scenario::resolve_simulated(&scenario)? };
-    let alone = res.files.len() == 1;
+    let alone = res.flies_alone();
     let jointless = matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
     check_on_this_machine(&m, jointless)?;
     let run_s = o.duration_s.unwrap_or(res.scenario.duration_s);

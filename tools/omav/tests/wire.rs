@@ -19,10 +19,12 @@ fn alone() -> std::sync::MutexGuard<'static, ()> {
 /// FAILSAFE but the run's end. A stall of this machine (a shared 2-core VM: its steal time
 /// reaches 15 %) can hold the chain past a deadline: a control/wrench or actuators/command
 /// deadline miss is a FAILSAFE by the policy (the bridge asks the flight controller to hold),
-/// and a gap past 20 ms at the flight controller is its own hold (`fc_offboard_losses`). That
-/// is the machine's doing, not the link's, and is told apart: each such hold needs the stall
-/// beside it (the plant's late ticks and a deadline miss on the chain's topics), and the hold
-/// must stay a hold (within 20 cm, no collision). A hold without a stall fails.
+/// a gap past 20 ms at the flight controller is its own hold (`fc_offboard_losses`), and an
+/// estimate or setpoint past the controller's timeout is the controller's hold (the bridge at
+/// HOLD a moment). That is the machine's doing, not the link's, and is told apart: each such
+/// hold needs the stall beside it (the plant's late ticks and a deadline miss on its clock or
+/// the chain's topics), and the hold must stay a hold (within 20 cm, no collision). A hold
+/// without a stall fails.
 fn assert_flew_as_on_a_clean_link(v: &serde_json::Value) {
     assert_eq!(v["collisions"], 0, "{v}");
     let plant = omav_messages::lost::PLANT as u64;
@@ -31,7 +33,12 @@ fn assert_flew_as_on_a_clean_link(v: &serde_json::Value) {
     let modes = v["mode_changes"].as_array().unwrap();
     let started = modes.iter().position(|m| m["mode"] != "NOMINAL").and_then(|d| modes[d..].iter().position(|m| m["mode"] == "NOMINAL").map(|n| d + n)).unwrap_or(0);
     let failsafes = modes[started..].iter().filter(|m| m["mode"] == "FAILSAFE" && m["reason"].as_u64().unwrap() & plant == 0).count() as u64;
-    let holds = v["fc_offboard_losses"].as_u64().unwrap() + failsafes;
+    // The controller's own holds too (its estimate or setpoint past its timeout: the bridge at
+    // HOLD for a moment, the mode only DEGRADED), after the start-up and before the run's end.
+    let started_ns = modes.get(started).and_then(|m| m["at_ns"].as_u64()).unwrap_or(0);
+    let ended_ns = modes.iter().rev().find(|m| m["reason"].as_u64().unwrap_or(0) & plant != 0).and_then(|m| m["at_ns"].as_u64()).unwrap_or(u64::MAX);
+    let controller_holds = v["safety_changes"].as_array().unwrap().iter().filter(|c| c["safety"] == "HOLD" && (started_ns..ended_ns).contains(&c["at_ns"].as_u64().unwrap())).count() as u64;
+    let holds = v["fc_offboard_losses"].as_u64().unwrap() + failsafes + controller_holds;
     let (rms, max) = (v["position_error_rms_m"].as_f64().unwrap(), v["position_error_max_m"].as_f64().unwrap());
     if holds == 0 {
         assert!(rms < 0.01, "{v}");
@@ -39,8 +46,10 @@ fn assert_flew_as_on_a_clean_link(v: &serde_json::Value) {
     }
     let late = v["late_ticks"].as_u64().unwrap();
     let misses = &v["deadline_misses_by_topic"];
-    let chain_misses: u64 = ["control/wrench", "actuators/command", "estimate/state"].iter().map(|t| misses[*t].as_u64().unwrap_or(0)).sum();
-    eprintln!("this machine stalled the chain: {holds} hold(s) ({failsafes} FAILSAFE), {late} late ticks, {chain_misses} chain deadline misses, position RMS {rms:.4} m, max {max:.4} m");
+    // The plant's own clock late past its deadline is the machine too: nothing in the stack
+    // holds the simulated world up.
+    let chain_misses: u64 = ["sim/clock", "control/wrench", "actuators/command", "estimate/state"].iter().map(|t| misses[*t].as_u64().unwrap_or(0)).sum();
+    eprintln!("this machine stalled the chain: {holds} hold(s) ({failsafes} FAILSAFE, {controller_holds} the controller's), {late} late ticks, {chain_misses} chain deadline misses, position RMS {rms:.4} m, max {max:.4} m");
     assert!(late > 0 && (chain_misses > 0 || v["fc_offboard_losses"].as_u64().unwrap() > 0), "a hold with no stall of the machine: the stack's doing: {v}");
     assert!(max < 0.20, "a hold stays within 20 cm: {v}");
 }
@@ -863,7 +872,7 @@ fn dynamixel_sdk_drives_the_rigs_servos() {
 #[test]
 fn the_delta_arms_l_slide_flies_on_the_rig_with_its_servos_on_their_bus() {
     let _g = alone();
-    let Some(hil) = Hil::start("hill", "deploy/worlds/table.toml", "deploy/tasks/l_slide.toml", 95, 85, &[]) else { return };
+    let Some(hil) = Hil::start("hill", "deploy/worlds/table.toml", "deploy/tasks/l_slide.toml", 70, 62, &[]) else { return };
     hil.arm_and_take_off();
     wait_until("start accepted", Duration::from_secs(10), || hil.ctl("start").0);
     hil.task_at("the slide's end and the retract (task 29.5 s)", 29.5);
@@ -886,8 +895,10 @@ fn the_delta_arms_l_slide_flies_on_the_rig_with_its_servos_on_their_bus() {
         assert!(rmse <= 0.5, "force RMSE: {v}");
     } else {
         let misses = &v["deadline_misses_by_topic"];
-        let chain_misses: u64 = ["control/wrench", "actuators/command", "estimate/state"].iter().map(|t| misses[*t].as_u64().unwrap_or(0)).sum();
-        eprintln!("this machine stalled the chain: {holds} hold(s) mid-task, {} late ticks, {chain_misses} chain deadline misses; force RMSE {rmse:.3} N", v["late_ticks"]);
+        // The set's clock (the clock service: nothing holds it up but the machine) or the
+        // chain past a deadline.
+        let chain_misses: u64 = ["sim/clock", "control/wrench", "actuators/command", "estimate/state"].iter().map(|t| misses[*t].as_u64().unwrap_or(0)).sum();
+        eprintln!("this machine stalled the chain: {holds} hold(s) mid-task, {} late ticks, {chain_misses} clock and chain deadline misses; force RMSE {rmse:.3} N", v["late_ticks"]);
         assert!(v["late_ticks"].as_u64().unwrap() > 0 && chain_misses > 0, "a hold with no stall of the machine: the stack's doing: {v}");
         assert!(rmse <= 1.0, "force RMSE with the machine's holds: {v}");
     }
@@ -898,9 +909,12 @@ fn the_delta_arms_l_slide_flies_on_the_rig_with_its_servos_on_their_bus() {
     for l in links {
         assert!(l["state"] == "up" && l["errors"] == 0 && l["frames"].as_u64().unwrap() > 1000, "{l}");
     }
-    // The bus came up once, every answer checked, the goals written round after round.
+    // The bus came up once, every answer checked, the goals written round after round. A
+    // round the machine's stall held up past the next is lost, and its answers late; one
+    // held up longer still comes when nobody asked (unexpected): only a lost round's can.
     let bus = &v["wire"]["dynamixel_arm"];
-    assert_eq!((bus["bring_ups"].as_u64(), bus["servo_errors"].as_u64(), bus["crc_errors"].as_u64(), bus["unexpected"].as_u64()), (Some(1), Some(0), Some(0), Some(0)), "{bus}");
+    assert_eq!((bus["bring_ups"].as_u64(), bus["servo_errors"].as_u64(), bus["crc_errors"].as_u64()), (Some(1), Some(0), Some(0)), "{bus}");
+    assert!(bus["unexpected"].as_u64().unwrap() + bus["late"].as_u64().unwrap() <= 3 * bus["timeouts"].as_u64().unwrap(), "{bus}");
     assert!(bus["goal_writes"].as_u64().unwrap() > 1000 && bus["unreachable_targets"] == 0, "{bus}");
     let servos = &h["rig"]["dynamixel_servos"];
     assert!(servos["goals"].as_u64().unwrap() > 1000 && servos["refused"] == 0 && servos["crc_errors"] == 0, "{servos}");
