@@ -34,10 +34,12 @@ fn assert_flew_as_on_a_clean_link(v: &serde_json::Value) {
     let started = modes.iter().position(|m| m["mode"] != "NOMINAL").and_then(|d| modes[d..].iter().position(|m| m["mode"] == "NOMINAL").map(|n| d + n)).unwrap_or(0);
     let failsafes = modes[started..].iter().filter(|m| m["mode"] == "FAILSAFE" && m["reason"].as_u64().unwrap() & plant == 0).count() as u64;
     // The controller's own holds too (its estimate or setpoint past its timeout: the bridge at
-    // HOLD for a moment, the mode only DEGRADED), after the start-up and before the run's end.
+    // HOLD for a moment, the mode only DEGRADED): those after the start-up that the chain came
+    // back from (the run's end, the plant gone, is a hold nothing comes back from).
     let started_ns = modes.get(started).and_then(|m| m["at_ns"].as_u64()).unwrap_or(0);
-    let ended_ns = modes.iter().rev().find(|m| m["reason"].as_u64().unwrap_or(0) & plant != 0).and_then(|m| m["at_ns"].as_u64()).unwrap_or(u64::MAX);
-    let controller_holds = v["safety_changes"].as_array().unwrap().iter().filter(|c| c["safety"] == "HOLD" && (started_ns..ended_ns).contains(&c["at_ns"].as_u64().unwrap())).count() as u64;
+    let safety = v["safety_changes"].as_array().unwrap();
+    let controller_holds =
+        safety.iter().enumerate().filter(|(i, c)| c["safety"] == "HOLD" && c["at_ns"].as_u64().unwrap() > started_ns && safety[i + 1..].iter().any(|n| n["safety"] == "NOMINAL")).count() as u64;
     let holds = v["fc_offboard_losses"].as_u64().unwrap() + failsafes + controller_holds;
     let (rms, max) = (v["position_error_rms_m"].as_f64().unwrap(), v["position_error_max_m"].as_f64().unwrap());
     if holds == 0 {
