@@ -90,6 +90,9 @@ pub struct ServiceArgs {
     /// the addresses its `--device`s name, waiting for no set's readiness (the set is another
     /// run, in another namespace, perhaps another network namespace).
     pub rig: bool,
+    /// The vehicle's own sensors over the task's (`--sensors`: the manifest's `run.sensors`,
+    /// `omav hil --sensors`), applied wherever the task is resolved.
+    pub sensors: Option<PathBuf>,
 }
 
 impl ServiceArgs {

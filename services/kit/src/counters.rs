@@ -469,6 +469,7 @@ mod tests {
             mavlink_key: None,
             operator: false,
             rig: false,
+            sensors: None,
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,

@@ -47,6 +47,11 @@ pub struct RunSection {
     /// --operator` sets it).
     #[serde(default)]
     pub operator: bool,
+    /// The vehicle's own sensors where they differ from the task's `sensors.toml` (relative
+    /// to the manifest; `omav_flight::Resolved::with_sensors`): Motive's camera rate is the
+    /// vehicle's, not the task's. The sensor topics' rates must agree with the result.
+    #[serde(default)]
+    pub sensors: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -195,6 +200,9 @@ pub struct LoadedManifest {
     pub scenario: PathBuf,
     /// `run.mavlink_key`, relative to the manifest, read and checked.
     pub mavlink_key: Option<PathBuf>,
+    /// `run.sensors`, relative to the manifest (it exists; its keys are checked against the
+    /// task's sensors when the set resolves its task).
+    pub sensors: Option<PathBuf>,
 }
 
 /// An overlay of a manifest (`omav up --overlay`): what one place changes of a set that is
@@ -273,5 +281,9 @@ pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
     if let Some(k) = &mavlink_key {
         crate::wire::read_signing_key(k).map_err(|e| ParamError { file: path.to_path_buf(), key: "run.mavlink_key".into(), kind: ParamErrorKind::OutOfRange(e.to_string()) })?;
     }
-    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key })
+    let sensors = manifest.run.sensors.as_ref().map(|f| path.parent().unwrap_or(Path::new(".")).join(f));
+    if let Some(f) = sensors.as_ref().filter(|f| !f.is_file()) {
+        return Err(ParamError { file: path.to_path_buf(), key: "run.sensors".into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", f.display())) });
+    }
+    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key, sensors })
 }

@@ -44,11 +44,21 @@ pub const CAL_MAX_ERROR: f64 = 0.3;
 pub const FT_TIMEOUT_NS: u64 = 8_000_000;
 /// 10 periods of the 500 Hz IMU (its loss only degrades: the task goes on).
 pub const IMU_TIMEOUT_NS: u64 = 20_000_000;
-/// 2.5 periods of the 100 Hz mocap: one late frame (the rig's longest gap was 10.9 ms, and
-/// before the clock's timer two gaps past 20 ms were seen in one run) must not back the tool
-/// off a surface. A 20 ms failsafe bound on a mocap stop would need 1.5 periods, which the
-/// stream's jitter would trip; at 200 Hz and more this bound gives it.
+/// Motion capture's stream is lost when its newest frame's capture is older than its latency
+/// plus this many periods at a control tick: one frame late by up to a period, or one lost,
+/// must not back the tool off a surface (on the rig at 100 Hz the longest gap was 10.9 ms,
+/// and before the clock's timer two past 20 ms were seen in one run). The stop is then seen
+/// within two periods of the last frame: a 20 ms failsafe on a Motive stop needs Motive at
+/// 200 Hz or more (at 100 Hz it would need 1.5 periods, which the stream's jitter trips).
+pub const MOCAP_TIMEOUT_PERIODS: f64 = 2.0;
+/// [`mocap_timeout_ns`] at DESIGN.md's 100 Hz and 5 ms (the estimator's until told the
+/// stream's rate).
 pub const MOCAP_TIMEOUT_NS: u64 = 25_000_000;
+
+/// The mocap stream's timeout (ns) for its rate and its capture-to-receipt latency.
+pub fn mocap_timeout_ns(rate_hz: f64, latency_s: f64) -> u64 {
+    ((latency_s + MOCAP_TIMEOUT_PERIODS / rate_hz) * 1e9).round() as u64
+}
 /// The covariance is multiplied by this when a sensor is lost: what it kept in check is now
 /// trusted less (the prediction then grows it further).
 pub const LOSS_INFLATION: f64 = 4.0;
@@ -137,6 +147,8 @@ pub struct Estimator {
     pub sensors_lost: u32,
     /// The flight controller's mode from the newest IMU sample.
     fc_mode: u8,
+    /// The mocap stream's timeout ([`mocap_timeout_ns`]).
+    mocap_timeout_ns: u64,
 }
 
 impl Estimator {
@@ -175,7 +187,15 @@ impl Estimator {
             newest_ns: [None; 3],
             sensors_lost: 0,
             fc_mode: omav_messages::fc::OFFBOARD,
+            mocap_timeout_ns: MOCAP_TIMEOUT_NS,
         }
+    }
+
+    /// The estimator for a mocap stream of this rate (Hz) and latency (s): its loss is
+    /// declared [`mocap_timeout_ns`] after the newest frame's capture.
+    pub fn with_mocap_stream(mut self, rate_hz: f64, latency_s: f64) -> Self {
+        self.mocap_timeout_ns = mocap_timeout_ns(rate_hz, latency_s);
+        self
     }
 
     /// The calibration, once both the tare and the thrust calibration are done.
@@ -456,7 +476,7 @@ impl Estimator {
     fn watch_sensors(&mut self, t_ns: u64) {
         use omav_messages::lost;
         let mut now = 0;
-        for (i, (bit, timeout)) in [(lost::FT, FT_TIMEOUT_NS), (lost::IMU, IMU_TIMEOUT_NS), (lost::MOCAP, MOCAP_TIMEOUT_NS)].into_iter().enumerate() {
+        for (i, (bit, timeout)) in [(lost::FT, FT_TIMEOUT_NS), (lost::IMU, IMU_TIMEOUT_NS), (lost::MOCAP, self.mocap_timeout_ns)].into_iter().enumerate() {
             if self.newest_ns[i].is_some_and(|n| t_ns > n + timeout) {
                 now |= bit;
             }

@@ -36,7 +36,8 @@ impl EkfCore {
         let mp = arm.mass();
         let model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm.cfg.tip_b, ft_pos_b: arm.arm.ft_pos_b };
         let tare = (p.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
-        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, observer_specs);
+        let m = &res.sensors.mocap;
+        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, observer_specs).with_mocap_stream(m.rate_hz, m.latency_s);
         Self { est, arm, model }
     }
 
@@ -115,5 +116,27 @@ mod tests {
             }
         }
         assert_eq!(worst, 0.0, "no FT sample: f̂_i at its prior");
+    }
+
+    /// The mocap stream is lost at its latency plus two periods after the newest frame's
+    /// capture, at the stream's rate: DESIGN.md's 100 Hz (25 ms), and the vehicle's Motive at
+    /// 200 Hz (`deploy/params/sensors_nuc.toml`, 15 ms), which a 20 ms failsafe needs.
+    #[test]
+    fn the_mocap_stream_is_lost_two_periods_after_its_latency() {
+        let hover = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/scenarios/hover.toml"));
+        let nuc = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/params/sensors_nuc.toml"));
+        let design = crate::scenario::resolve(hover).unwrap_or_else(|e| panic!("{e}"));
+        let vehicle = crate::scenario::resolve(hover).and_then(|r| r.with_sensors(nuc)).unwrap_or_else(|e| panic!("{e}"));
+        for (res, timeout_ms) in [(design, 25u64), (vehicle, 15)] {
+            let mut core = EkfCore::new(&res);
+            let h = |stamp_ns: u64| Header { seq: 1, stamp_ns, origin_ns: stamp_ns, publish_ns: stamp_ns };
+            let frame = |t: u64| Meas::Mocap(SensorsMocap { header: h(t), position_w_m: [0.0, 0.0, 0.3], q_wb: [1.0, 0.0, 0.0, 0.0], velocity_w_mps: [0.0; 3] });
+            core.push(frame(1_000_000));
+            let lost_at = |core: &mut EkfCore, t_ms: u64| core.step(t_ms * 1_000_000).map(|e| e.sensors_lost & omav_messages::lost::MOCAP != 0);
+            assert_eq!(lost_at(&mut core, 1 + timeout_ms), Some(false), "{timeout_ms} ms: not yet");
+            assert_eq!(lost_at(&mut core, 2 + timeout_ms), Some(true), "{timeout_ms} ms: lost");
+            core.push(frame((20 + timeout_ms) * 1_000_000));
+            assert_eq!(lost_at(&mut core, 21 + timeout_ms), Some(false), "{timeout_ms} ms: back with the next frame");
+        }
     }
 }

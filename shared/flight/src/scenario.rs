@@ -404,6 +404,37 @@ impl Resolved {
     pub fn flies_alone(&self) -> bool {
         self.files.len() == 1
     }
+
+    /// The vehicle's own sensors where they differ from the task's `sensors.toml` (a
+    /// manifest's `[run] sensors`, `omav hil --sensors`: Motive's camera rate is set in Motive,
+    /// not in the task). Every key of `path` replaces the same key of the task's file and must
+    /// be one of its keys (a misspelt key is an error naming the file and key, never a silent
+    /// default); the merged sensors are checked as sensors.toml is.
+    pub fn with_sensors(mut self, path: &Path) -> Result<Resolved, ParamError> {
+        let text = read(path)?;
+        let over: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| ParamError { file: path.to_path_buf(), key: String::new(), kind: ParamErrorKind::Parse(e.to_string().trim().to_string()) })?;
+        let base = self.param_files.iter().find(|(n, _)| n == "sensors.toml").map(|(_, t)| t.clone()).unwrap_or_default();
+        let mut merged: toml::Table = base.parse().unwrap_or_default();
+        overlay_table(&mut merged, &over, "").map_err(|key| error(path, &key, "no such key in sensors.toml (deploy/params/sensors.toml lists them)".into()))?;
+        self.sensors = parse_toml(&toml::to_string(&merged).unwrap_or_default(), path)?;
+        self.param_files.push((file_name(path), text));
+        Ok(self)
+    }
+}
+
+/// Puts every key of `over` into `base`, tables key by key; Err(the dotted key) for one that
+/// `base` does not have.
+fn overlay_table(base: &mut toml::Table, over: &toml::Table, prefix: &str) -> Result<(), String> {
+    for (k, v) in over {
+        let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+        match (base.get_mut(k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => overlay_table(b, o, &key)?,
+            (Some(slot), _) if !slot.is_table() && !v.is_table() => *slot = v.clone(),
+            _ => return Err(key),
+        }
+    }
+    Ok(())
 }
 
 fn load_with_text<T: serde::de::DeserializeOwned + Check>(p: &Path, files: &mut Vec<(String, String)>) -> Result<T, ParamError> {
@@ -736,6 +767,30 @@ mod tests {
         let mut v: Vec<PathBuf> = std::fs::read_dir(deploy().join(dir)).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "toml")).collect();
         v.sort();
         v
+    }
+
+    /// The vehicle's sensors lay their keys over the task's sensors.toml and nothing else; a
+    /// key sensors.toml does not have, or a value out of its range, is an error naming the
+    /// file and the key.
+    #[test]
+    fn the_vehicles_sensors_replace_the_tasks_key_by_key() {
+        let task = deploy().join("tasks/static_push.toml");
+        let base = resolve(&task).unwrap();
+        let nuc = resolve(&task).and_then(|r| r.with_sensors(&deploy().join("params/sensors_nuc.toml"))).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!((base.sensors.mocap.rate_hz, nuc.sensors.mocap.rate_hz), (100.0, 200.0));
+        let mut same = nuc.sensors.clone();
+        same.mocap.rate_hz = base.sensors.mocap.rate_hz;
+        assert_eq!(same, base.sensors, "only the rate changed");
+        assert!(nuc.param_files.iter().any(|(n, _)| n == "sensors_nuc.toml"), "the log's metadata has the file");
+        let dir = std::env::temp_dir().join(format!("omav-sensors-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (text, key) in [("[mocap]\nrate_hs = 200.0\n", "mocap.rate_hs"), ("[mocap]\nrate_hz = 0.0\n", "mocap.rate_hz"), ("[sonar]\nrate_hz = 10.0\n", "sonar")] {
+            let f = dir.join("sensors.toml");
+            std::fs::write(&f, text).unwrap();
+            let e = resolve(&task).unwrap().with_sensors(&f).unwrap_err();
+            assert_eq!((e.file.as_path(), e.key.as_str()), (f.as_path(), key), "{e}");
+        }
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

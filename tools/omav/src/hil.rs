@@ -54,6 +54,9 @@ pub struct HilOptions {
     /// What the rig does to its devices (`unplug:DEVICE@Ts+Dms`, `noise:fc@Ts+Dms`; times
     /// from the rig's start).
     pub faults: Vec<String>,
+    /// The vehicle's own sensors over the task's (deploy/nuc.toml's `run.sensors`): the rig
+    /// plays its devices at the vehicle's rates.
+    pub sensors: Option<PathBuf>,
     pub json: bool,
 }
 
@@ -150,6 +153,10 @@ pub fn hil(o: &HilOptions) -> Result<()> {
         _ => bail!("omav hil plays a scenario (--scenario) or a world and the task flown in it (--world and --task)"),
     };
     let res = omav_experiment::scenario::resolve_simulated(&scenario)?;
+    let res = match &o.sensors {
+        Some(s) => res.with_sensors(s)?,
+        None => res,
+    };
     let task = omav_experiment::scenario::task_path(&scenario).context("the scenario names no task")?;
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     let natnet = format!("natnet:{RIG_MOCAP_ADDR}:1510?multicast=239.255.42.99:1511&interface={MOCAP_IF}");
@@ -164,6 +171,9 @@ pub fn hil(o: &HilOptions) -> Result<()> {
     }
     for f in &o.faults {
         cmd.args(["--rig-fault", f]);
+    }
+    if let Some(s) = &o.sensors {
+        cmd.arg("--sensors").arg(std::fs::canonicalize(s).with_context(|| format!("--sensors {}", s.display()))?);
     }
     // Ctrl-C and the unit's stop reach the rig (the plant ends cleanly on them); this process
     // waits for it, then removes the namespaces.

@@ -282,6 +282,11 @@ enum Cmd {
         /// noise:fc@Ts+Dms, times from the rig's start; repeatable.
         #[arg(long = "fault")]
         faults: Vec<String>,
+        /// The vehicle's own sensors over the task's sensors.toml, as the vehicle's manifest
+        /// names them (deploy/nuc.toml's `run.sensors`: deploy/params/sensors_nuc.toml): the
+        /// rig plays its devices at the vehicle's rates.
+        #[arg(long)]
+        sensors: Option<PathBuf>,
         #[arg(long)]
         json: bool,
     },
@@ -347,6 +352,10 @@ enum Cmd {
         /// addresses its --device names, waiting for no set.
         #[arg(long, hide = true)]
         rig: bool,
+        /// The vehicle's own sensors over the task's sensors.toml (the manifest's
+        /// `run.sensors`).
+        #[arg(long)]
+        sensors: Option<PathBuf>,
     },
 }
 
@@ -625,8 +634,8 @@ fn main() -> std::process::ExitCode {
         },
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
-        Cmd::Hil { scenario, world, task, seed, duration, name, tty, namespace, faults, json } => {
-            hil::hil(&hil::HilOptions { scenario, world, task, seed, duration_s: duration, name, tty, namespace, faults, json })
+        Cmd::Hil { scenario, world, task, seed, duration, name, tty, namespace, faults, sensors, json } => {
+            hil::hil(&hil::HilOptions { scenario, world, task, seed, duration_s: duration, name, tty, namespace, faults, sensors, json })
         }
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
@@ -685,6 +694,7 @@ fn main() -> std::process::ExitCode {
             device,
             rig_fault,
             rig,
+            sensors,
         } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
@@ -724,6 +734,7 @@ fn main() -> std::process::ExitCode {
                     mavlink_key,
                     operator,
                     rig,
+                    sensors,
                 },
                 &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },
             )

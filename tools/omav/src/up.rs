@@ -51,6 +51,8 @@ struct Adoption {
     mavlink_key: Option<PathBuf>,
     /// The set is flown by the operator (its `--operator`).
     operator: bool,
+    /// The vehicle's sensors the set resolved its task with (its `--sensors`).
+    sensors: Option<PathBuf>,
     pids: Vec<Option<u32>>,
 }
 
@@ -65,8 +67,33 @@ fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
     let duration_s = arg("--duration").and_then(|s| s.parse().ok());
     let mavlink_key = arg("--mavlink-key").map(PathBuf::from);
     let operator = first.args.iter().any(|a| a == "--operator");
+    let sensors = arg("--sensors").map(PathBuf::from);
     let pids = m.service.iter().map(|s| found.iter().find(|f| f.service == s.name).map(|f| f.pid)).collect();
-    Ok(Adoption { scenario, seed, run_dir, duration_s, mavlink_key, operator, pids })
+    Ok(Adoption { scenario, seed, run_dir, duration_s, mavlink_key, operator, sensors, pids })
+}
+
+/// The manifest's sensor topics at the rates of the sensors the task resolved with (the plant
+/// samples at those, the EKF times the streams' losses by them, preflight checks the topics'):
+/// a vehicle whose Motive runs at another rate than its manifest says is an error naming the
+/// topic, before anything starts.
+fn sensor_rates_agree(m: &manifest::LoadedManifest, res: &omav_experiment::Resolved) -> Result<()> {
+    let s = &res.sensors;
+    for (topics, hz) in [(["hw/mocap", "sensors/mocap"], s.mocap.rate_hz), (["hw/imu", "sensors/imu"], s.imu.rate_hz), (["hw/ft", "sensors/ft"], s.ft.rate_hz)] {
+        for t in m.manifest.topic.iter().filter(|t| topics.contains(&t.name.as_str()) && t.rate_hz > 0.0) {
+            anyhow::ensure!(
+                (t.rate_hz - hz).abs() <= 1e-6 * hz,
+                "{}: topic {} at {} Hz, but the sensors the task resolves with sample it at {hz} Hz{}",
+                m.path.display(),
+                t.name,
+                t.rate_hz,
+                match &m.sensors {
+                    Some(f) => format!(" ({} over the task's sensors.toml)", f.display()),
+                    None => " (the task's sensors.toml; a vehicle's own go in `run.sensors`)".into(),
+                }
+            );
+        }
+    }
+    Ok(())
 }
 
 /// systemd's notify protocol (`Type=notify`, `WatchdogSec`): READY=1 once the set is up,
@@ -210,6 +237,20 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let scenario = adoption.as_ref().map(|a| a.scenario.clone()).or_else(|| o.scenario.clone()).unwrap_or_else(|| m.scenario.clone());
     // A set with a plant simulates the world: it flies a scenario, never a task alone.
     let res = if m.manifest.run.source == "hardware" { omav_experiment::resolve(&scenario)? } else { omav_experiment::scenario::resolve_simulated(&scenario)? };
+    // A restarted service must resolve its task as its running peers did.
+    let sensors = match &adoption {
+        Some(a) => {
+            let same = |x: &Option<PathBuf>| x.as_ref().map(|p| p.canonicalize().unwrap_or_else(|_| p.clone()));
+            anyhow::ensure!(same(&a.sensors) == same(&m.sensors), "--adopt: the set runs with sensors {:?}, {} names {:?} (`run.sensors`)", a.sensors, o.manifest.display(), m.sensors);
+            a.sensors.clone()
+        }
+        None => m.sensors.clone(),
+    };
+    let res = match &sensors {
+        Some(s) => res.with_sensors(s)?,
+        None => res,
+    };
+    sensor_rates_agree(&m, &res)?;
     let alone = res.flies_alone();
     let jointless = matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
     check_on_this_machine(&m, jointless)?;
@@ -293,6 +334,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         mavlink_key: mavlink_key.clone(),
         operator: operated,
         rig: false,
+        sensors: sensors.clone(),
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
@@ -317,6 +359,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if operated {
             cmd.arg("--operator");
+        }
+        if let Some(s) = &sensors {
+            cmd.arg("--sensors").arg(s);
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
@@ -710,6 +755,10 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
         tracing::warn!("{line}");
     }
     let res = omav_experiment::resolve(&args.scenario).with_context(|| format!("service {name}"))?;
+    let res = match &args.sensors {
+        Some(s) => res.with_sensors(s).with_context(|| format!("service {name}"))?,
+        None => res,
+    };
     match run_service(service, &res, args) {
         Ok(end) => {
             tracing::info!(end = ?end, "service ended");

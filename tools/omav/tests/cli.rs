@@ -422,7 +422,10 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     // valid; and a device string that does not parse, or that its service does not talk to,
     // is refused by name.
     let tmp = TmpDir::new("nuc-devices");
-    let text = std::fs::read_to_string(root().join("deploy/nuc.toml")).unwrap().replace("tasks/hover.toml", root().join("deploy/tasks/hover.toml").to_str().unwrap());
+    let text = std::fs::read_to_string(root().join("deploy/nuc.toml"))
+        .unwrap()
+        .replace("tasks/hover.toml", root().join("deploy/tasks/hover.toml").to_str().unwrap())
+        .replace("params/sensors_nuc.toml", root().join("deploy/params/sensors_nuc.toml").to_str().unwrap());
     let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo").replace("interface=enp3s0", "interface=lo");
     let write = |name: &str, t: &str| {
         let p = tmp.0.join(name);
@@ -432,6 +435,11 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     let m = write("nuc-here.toml", &here);
     let o = omav(&["up", "--check", "--manifest", &m]);
     assert_eq!(o.code, 0, "{}", o.stderr);
+    // Its Motive runs at 200 Hz (`run.sensors`); without them the task's sensors.toml says
+    // 100 Hz, and the set refuses to start on topics at rates its sensors do not sample at.
+    let m100 = write("nuc-100.toml", &here.lines().filter(|l| !l.starts_with("sensors = ")).collect::<Vec<_>>().join("\n"));
+    let o100 = omav(&["up", "--check", "--manifest", &m100]);
+    assert!(o100.code == 2 && o100.stderr.contains("nuc-100.toml") && o100.stderr.contains("topic hw/mocap at 200 Hz") && o100.stderr.contains("100 Hz"), "{}", o100.stderr);
     // It flies a task alone (its world is the real one); a manifest naming a scenario and a
     // task is refused.
     assert!(o.stdout.contains("task") && o.stdout.contains("tasks/hover.toml"), "{}", o.stdout);

@@ -624,7 +624,10 @@ impl Hil {
         std::fs::write(&overlay, text).unwrap();
         let (rig_ns, ns) = (format!("{tag}rig"), format!("{tag}set"));
         let mut args: Vec<String> =
-            ["hil", "--world", world, "--task", task, "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"].iter().map(|a| a.to_string()).collect();
+            ["hil", "--world", world, "--task", task, "--sensors", "deploy/params/sensors_nuc.toml", "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"]
+                .iter()
+                .map(|a| a.to_string())
+                .collect();
         for f in rig_faults {
             args.extend(["--fault".to_string(), f.clone()]);
         }
