@@ -149,9 +149,22 @@ pub struct LogGuard {
     _entered: tracing::span::EnteredSpan,
     json: bool,
     iceoryx_routed: bool,
+    /// The stderr writer's thread: dropped last, it writes out what is still queued.
+    _stderr: tracing_appender::non_blocking::WorkerGuard,
+    stderr_dropped: tracing_appender::non_blocking::ErrorCounter,
 }
 
+/// Log lines queued for stderr at most; more are dropped from stderr (never from the file) and
+/// counted ([`LogGuard::stderr_dropped`]). A service logs on transitions only: this holds
+/// seconds of a storm of them.
+pub const STDERR_QUEUE_LINES: usize = 4096;
+
 impl LogGuard {
+    /// Lines dropped from stderr because its queue was full (the file has them).
+    pub fn stderr_dropped(&self) -> usize {
+        self.stderr_dropped.dropped_lines()
+    }
+
     /// The root span (`process{service, namespace, pid, restart}`).
     pub fn span(&self) -> tracing::Span {
         self.root.clone()
@@ -213,7 +226,14 @@ pub fn init(opts: &LogOptions) -> Result<LogGuard, TelemetryError> {
 
     let ident = Arc::new(format::Ident::new(&opts.service, &opts.namespace, opts.pid, opts.restart));
     // ANSI off everywhere: the human line is read in terminals, but also copied into issues.
-    let stderr_layer = tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json, ident: ident.clone() }).with_writer(std::io::stderr);
+    // stderr through a queue and a thread of its own: a service's loop never waits on a pipe
+    // nobody drains or a slow journald (a test's unread pipe once stopped a supervisor's loop
+    // for 14 s, mid-landing). Past STDERR_QUEUE_LINES the lines are dropped from stderr and
+    // counted; the file keeps every one.
+    let (stderr, stderr_guard) =
+        tracing_appender::non_blocking::NonBlockingBuilder::default().lossy(true).buffered_lines_limit(STDERR_QUEUE_LINES).thread_name("omav-stderr").finish(std::io::stderr());
+    let stderr_dropped = stderr.error_counter();
+    let stderr_layer = tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json, ident: ident.clone() }).with_writer(stderr);
     let file_layer =
         file.map(|f| tracing_subscriber::fmt::layer().with_ansi(false).fmt_fields(JsonFields::new()).event_format(format::EventFormat { json: true, ident: ident.clone() }).with_writer(Arc::new(f)));
     // One global filter for both layers: the file holds what stderr shows.
@@ -230,7 +250,7 @@ pub fn init(opts: &LogOptions) -> Result<LogGuard, TelemetryError> {
     if !iceoryx_routed {
         tracing::warn!(target: "omav_telemetry", "iceoryx2 logged before telemetry started: its log stays on its own console logger");
     }
-    Ok(LogGuard { root, _entered: entered, json, iceoryx_routed })
+    Ok(LogGuard { root, _entered: entered, json, iceoryx_routed, _stderr: stderr_guard, stderr_dropped })
 }
 
 /// Logs an event through a [`RateLimit`]: at most what the limit allows, and the first event let

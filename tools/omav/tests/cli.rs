@@ -526,9 +526,12 @@ fn operated_set(scenario: &str, duration_s: &str, more: &[&str]) -> (std::proces
     (up, ns)
 }
 
-/// `omav ctl COMMAND --json` to set `ns`: its exit code and answer.
+/// `omav ctl COMMAND --json` to set `ns`: its exit code and answer. The answer is waited for
+/// up to 10 s, not the operator's 2 s: on a starved machine (CI saw a hypervisor take 40 % of
+/// the time) the ctl process's own start can take that long, and these tests are about what
+/// the answer says, not how soon it comes.
 fn ctl_json(ns: &str, c: &str) -> (i32, serde_json::Value) {
-    let o = omav(&["ctl", c, "--namespace", ns, "--json"]);
+    let o = omav(&["ctl", c, "--namespace", ns, "--timeout", "10", "--json"]);
     let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or_else(|e| panic!("ctl {c}: {e}: {} {}", o.stdout, o.stderr));
     (o.code, v)
 }

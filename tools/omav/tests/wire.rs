@@ -646,7 +646,9 @@ impl Hil {
 
     /// `omav ctl COMMAND` on the set: accepted, and the answer.
     fn ctl(&self, c: &str) -> (bool, serde_json::Value) {
-        let o = omav(&["ctl", c, "--namespace", &self.ns, "--json"]);
+        // 10 s, not the operator's 2 s: what the answer says is tested, not how soon it comes
+        // (on a starved machine the ctl process's own start can take seconds).
+        let o = omav(&["ctl", c, "--namespace", &self.ns, "--timeout", "10", "--json"]);
         (o.code == 0, serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null))
     }
 
