@@ -10,12 +10,14 @@ use omav_messages::*;
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 use omav_models::Wrench;
 
-/// Landing, the vehicle is down on its legs once its estimated height is within this of the
-/// height it stood at before the flight (the task's start, where the landing route ends; m):
-/// the legs carry it, and as on the ground before takeoff its disturbance estimate (the legs'
-/// reaction) is not rejected and its errors are not integrated. Fed back, the legs' reaction
-/// wound the command up within a second on the legs: on a stalled machine the vehicle lifted
-/// off and tipped over before the settle's end disarmed it.
+/// In an operated flight the vehicle is down on its legs while its estimated height is within
+/// this of the height it stood at before the flight (the task's start, where the landing route
+/// ends; m): the legs carry it, and as on the ground before arming its disturbance estimate
+/// (the legs' reaction) is not rejected and its errors are not integrated. Fed back, the legs'
+/// reaction wound the command up: on a stalled machine a landing's 0.8 s on the legs tipped
+/// the vehicle over, and a flight aborted before lift-off (the operator lost) sat 10 s on its
+/// legs and then flew off. (A scenario flown on its own, AUTO, stands 0.5 s on its legs and is
+/// left as it was: its figures are the published ones.)
 pub const LEGS_DOWN_M: f64 = 0.01;
 
 /// What the controller's shell knows about its inputs this step, on its own clock.
@@ -87,8 +89,8 @@ pub struct ControllerCore {
     /// The last estimate origin passed on: a step on the same estimate again (holding on the
     /// last one, a setpoint or timer step) answers no new sample, and its wrench carries none.
     answered_origin_ns: u64,
-    /// The operator has the vehicle on the ground (DISARMED, ARMED), or it is landing and down
-    /// on its legs ([`LEGS_DOWN_M`]): no integration, no disturbance rejection.
+    /// The operator has the vehicle on the ground (DISARMED, ARMED), or it is down on its legs
+    /// in an operated flight ([`LEGS_DOWN_M`]): no integration, no disturbance rejection.
     on_ground: bool,
     /// The height the vehicle stands at on its legs (the task's start; m).
     standing_z_m: f64,
@@ -142,7 +144,7 @@ impl ControllerCore {
         // Commands not flown: the flight controller holds, or the bridge is gone.
         let not_flown = estimate.is_some_and(|e| e.fc_mode != fc::OFFBOARD) || f.supervisor_lost & lost::ACTUATORS != 0;
         let aborted = f.operator == operator::ABORTED;
-        let legs_down = f.operator == operator::LANDING && estimate.is_some_and(|e| e.position_w_m[2] <= self.standing_z_m + LEGS_DOWN_M);
+        let legs_down = f.operator != operator::AUTO && estimate.is_some_and(|e| e.position_w_m[2] <= self.standing_z_m + LEGS_DOWN_M);
         self.on_ground = matches!(f.operator, operator::DISARMED | operator::ARMED) || legs_down;
         if self.on_ground {
             // On the ground before takeoff or down from a landing (the legs hold the vehicle
@@ -545,17 +547,27 @@ mod tests {
         assert!(!hold_then_resume(&res, |now| (ft_lost, at(now))));
     }
 
-    /// Landing, down on the legs: the legs' reaction that the EKF books as a disturbance is
-    /// not fed back (the command is the one without it) and nothing is integrated; a
-    /// centimetre and more above, in the air, the disturbance is rejected as in flight.
+    /// Down on the legs in an operated flight (landing, aborted or taking off): the legs'
+    /// reaction that the EKF books as a disturbance is not fed back (the command is the one
+    /// without it) and nothing is integrated; a centimetre and more above, in the air, the
+    /// disturbance is rejected as in flight; a scenario flown on its own (AUTO) as before.
     #[test]
-    fn landing_on_its_legs_the_legs_reaction_is_not_rejected() {
+    fn on_its_legs_in_an_operated_flight_the_legs_reaction_is_not_rejected() {
         let res = l_slide();
         let (sp, _, e) = pressing(&res);
         let start = res.scenario.initial.position_w_m;
         let sp = still_at(&sp, start, [1.0, 0.0, 0.0, 0.0]);
-        let landing = |now| Freshness { operator: operator::LANDING, ..at(now) };
-        for (above_m, rejected) in [(0.0, false), (LEGS_DOWN_M * 0.9, false), (0.05, true)] {
+        let cases = [
+            (operator::LANDING, 0.0, false),
+            (operator::LANDING, LEGS_DOWN_M * 0.9, false),
+            (operator::LANDING, 0.05, true),
+            (operator::ABORTED, 0.0, false),
+            (operator::TAKEOFF, 0.0, false),
+            (operator::TAKEOFF, 0.05, true),
+            (operator::AUTO, 0.0, true),
+        ];
+        for (phase, above_m, rejected) in cases {
+            let landing = |now| Freshness { operator: phase, ..at(now) };
             let at_z = EstimateState { position_w_m: [start[0], start[1], start[2] + above_m], q_wb: [1.0, 0.0, 0.0, 0.0], force_i_b_n: [0.0; 3], ..e };
             // The legs carry 30 N of the weight: booked as an upward disturbance.
             let legs = EstimateState { force_d_w_n: [0.0, 0.0, 30.0], ..at_z };
@@ -567,7 +579,7 @@ mod tests {
                 cw_none = Some(b.step_guarded(t, Some(&at_z), None, &sp, &landing(t)).0);
             }
             let dz = (cw_legs.unwrap().force_b_n[2] - cw_none.unwrap().force_b_n[2]).abs();
-            assert_eq!(dz > 10.0, rejected, "{above_m} m above the standing height: the commands differ by {dz} N");
+            assert_eq!(dz > 10.0, rejected, "phase {phase}, {above_m} m above the standing height: the commands differ by {dz} N");
         }
     }
 
