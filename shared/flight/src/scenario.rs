@@ -421,6 +421,14 @@ impl Resolved {
         self.param_files.push((file_name(path), text));
         Ok(self)
     }
+
+    /// [`Self::with_sensors`] when a file is named (`run.sensors`, `--sensors`), else the task's.
+    pub fn with_sensors_if(self, path: Option<&Path>) -> Result<Resolved, ParamError> {
+        match path {
+            Some(p) => self.with_sensors(p),
+            None => Ok(self),
+        }
+    }
 }
 
 /// Puts every key of `over` into `base`, tables key by key; Err(the dotted key) for one that

@@ -153,10 +153,7 @@ pub fn hil(o: &HilOptions) -> Result<()> {
         _ => bail!("omav hil plays a scenario (--scenario) or a world and the task flown in it (--world and --task)"),
     };
     let res = omav_experiment::scenario::resolve_simulated(&scenario)?;
-    let res = match &o.sensors {
-        Some(s) => res.with_sensors(s)?,
-        None => res,
-    };
+    let res = res.with_sensors_if(o.sensors.as_deref())?;
     let task = omav_experiment::scenario::task_path(&scenario).context("the scenario names no task")?;
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     let natnet = format!("natnet:{RIG_MOCAP_ADDR}:1510?multicast=239.255.42.99:1511&interface={MOCAP_IF}");

@@ -78,7 +78,9 @@ fn find_adoption(ns: &str, m: &manifest::Manifest) -> Result<Adoption> {
 /// topic, before anything starts.
 fn sensor_rates_agree(m: &manifest::LoadedManifest, res: &omav_experiment::Resolved) -> Result<()> {
     let s = &res.sensors;
-    for (topics, hz) in [(["hw/mocap", "sensors/mocap"], s.mocap.rate_hz), (["hw/imu", "sensors/imu"], s.imu.rate_hz), (["hw/ft", "sensors/ft"], s.ft.rate_hz)] {
+    use omav_messages::topics as t;
+    let streams = [([t::HW_MOCAP.name, t::SENSORS_MOCAP.name], s.mocap.rate_hz), ([t::HW_IMU.name, t::SENSORS_IMU.name], s.imu.rate_hz), ([t::HW_FT.name, t::SENSORS_FT.name], s.ft.rate_hz)];
+    for (topics, hz) in streams {
         for t in m.manifest.topic.iter().filter(|t| topics.contains(&t.name.as_str()) && t.rate_hz > 0.0) {
             anyhow::ensure!(
                 (t.rate_hz - hz).abs() <= 1e-6 * hz,
@@ -246,10 +248,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         None => m.sensors.clone(),
     };
-    let res = match &sensors {
-        Some(s) => res.with_sensors(s)?,
-        None => res,
-    };
+    let res = res.with_sensors_if(sensors.as_deref())?;
     sensor_rates_agree(&m, &res)?;
     let alone = res.flies_alone();
     let jointless = matches!(omav_models::Arm::new(&res.arm).kind, omav_models::ArmKind::Stick(_));
@@ -755,10 +754,7 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
         tracing::warn!("{line}");
     }
     let res = omav_experiment::resolve(&args.scenario).with_context(|| format!("service {name}"))?;
-    let res = match &args.sensors {
-        Some(s) => res.with_sensors(s).with_context(|| format!("service {name}"))?,
-        None => res,
-    };
+    let res = res.with_sensors_if(args.sensors.as_deref()).with_context(|| format!("service {name}"))?;
     match run_service(service, &res, args) {
         Ok(end) => {
             tracing::info!(end = ?end, "service ended");
