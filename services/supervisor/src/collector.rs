@@ -201,7 +201,13 @@ pub fn collect_rt(
                 Some(k) => k.at(c.header.publish_ns),
                 None => (omav_kit::tick_time(res, c.header.stamp_ns / dt_ns), true),
             };
+            // An operated task the failsafe holds stands from the command the controller
+            // released the contact on: the supervisor's HELD follows on its next tick, which a
+            // stall of the machine may delay past the release (the back-off was then scored as
+            // a contact the force loop lost). An AUTO task's plan runs on through a hold.
+            let held = task_clock.is_some() && c.safety >= safety::HOLD;
             match (&truth, time) {
+                _ if held => metrics.interrupted(),
                 (Some(tr), (time, true)) => metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref()),
                 (_, (_, false)) => metrics.interrupted(),
                 _ => {}

@@ -264,6 +264,10 @@ pub struct Health {
     pub services: Vec<Watched>,
     /// The bridge's newest safety state and the flight controller's newest mode.
     pub bridge_safety: u8,
+    /// The bridge's strongest safety state since the operator's last tick ([`Self::bridge_cmd`]
+    /// raises it, [`Self::ticked`] brings it down to the newest): a hold that came and went
+    /// between two ticks still holds the task.
+    pub bridge_peak: u8,
     pub fc_mode: u8,
     /// The newest `system/link` of each wire link.
     pub links: [Option<omav_messages::LinkStatus>; omav_messages::MAX_LINKS],
@@ -289,7 +293,7 @@ impl Health {
                 restarted_ns: None,
             })
             .collect();
-        Self { services, bridge_safety: safety::NOMINAL, fc_mode: fc::OFFBOARD, links: [None; omav_messages::MAX_LINKS] }
+        Self { services, bridge_safety: safety::NOMINAL, bridge_peak: safety::NOMINAL, fc_mode: fc::OFFBOARD, links: [None; omav_messages::MAX_LINKS] }
     }
 
     fn lost(&self, w: &Watched) -> bool {
@@ -321,7 +325,19 @@ impl Health {
     /// controller answers with a hold).
     pub fn set_state(&self) -> SetState {
         let (md, reason) = (self.mode(), self.reason());
-        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_safety >= safety::HOLD || reason & omav_messages::lost::HOLDS != 0 }
+        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_peak.max(self.bridge_safety) >= safety::HOLD || reason & omav_messages::lost::HOLDS != 0 }
+    }
+
+    /// An `actuators/command`'s safety state, in the order they came.
+    pub fn bridge_cmd(&mut self, safety: u8) {
+        self.bridge_safety = safety;
+        self.bridge_peak = self.bridge_peak.max(safety);
+    }
+
+    /// The operator's phase machine has taken [`Self::set_state`]: the peak starts again from
+    /// the newest state.
+    pub fn ticked(&mut self) {
+        self.bridge_peak = self.bridge_safety;
     }
 
     pub fn heartbeat(&mut self, i: usize, now_ns: u64) {
@@ -668,7 +684,7 @@ impl SetWatch<'_> {
             if tl.safety.last().map(|(_, s)| *s) != Some(c.safety) {
                 tl.safety.push((c.header.publish_ns, c.safety));
             }
-            h.bridge_safety = c.safety;
+            h.bridge_cmd(c.safety);
             op.on_rotors(c.rotor_speed_radps.iter().any(|w| *w > 0.0), c.header.publish_ns);
         })?;
         omav_kit::drain(s_link, |l| {
@@ -689,6 +705,7 @@ impl SetWatch<'_> {
     /// with `system/health` every [`PUBLISH_PERIOD_NS`].
     fn publish(&mut self, now: u64, o_mode: &mut Out<SystemMode>, o_health: &mut Out<SystemHealth>) -> Result<(), omav_runtime::RuntimeError> {
         self.op.tick(now, self.health.set_state());
+        self.health.ticked();
         let (md, reason, phase) = (self.health.mode(), self.health.reason(), self.op.phase());
         if (md, reason, phase) == self.published && now.saturating_sub(self.last_pub) < PUBLISH_PERIOD_NS {
             return Ok(());
@@ -1035,6 +1052,25 @@ mod tests {
         assert_eq!(h.mode(), mode::DEGRADED, "the bridge still holds: not NOMINAL yet");
         h.fc_mode = fc::HOLD;
         assert_eq!(h.mode(), mode::FAILSAFE);
+    }
+
+    /// The controller held for a few milliseconds between two of the supervisor's ticks (a
+    /// stale estimate, then a fresh one): the tick after still sees the hold, once.
+    #[test]
+    fn a_hold_between_two_ticks_still_holds_the_task() {
+        let m = manifest();
+        let mut h = Health::new(&m);
+        for i in 0..h.services.len() {
+            h.heartbeat(i, 1);
+        }
+        h.ticked();
+        for s in [safety::NOMINAL, safety::HOLD, safety::HOLD, safety::NOMINAL] {
+            h.bridge_cmd(s);
+        }
+        assert_eq!(h.mode(), mode::NOMINAL, "the newest state is the mode's");
+        assert!(h.set_state().holding, "the hold between the ticks");
+        h.ticked();
+        assert!(!h.set_state().holding, "and only until the tick that took it");
     }
 
     #[test]
