@@ -768,7 +768,8 @@ impl Hil {
 /// the Rokubi's EtherCAT on the other. The operator arms (once preflight passes), takes off,
 /// starts static_push's task (a 5 N push on a wall), sees the task held while the EtherCAT
 /// NIC is down mid-push and resumes it once the link is back, aborts and lands it. Against the rig's
-/// truth (`--truth-from`) the force is held within 0.5 N RMS without a contact loss; the rig
+/// truth (`--truth-from`) the force is held within 0.5 N RMS without a contact loss (unless
+/// this machine held it too: [`machine_holds`]); the rig
 /// says it flew, came down where it took off, and touched nothing else; every link was up with
 /// no error; nothing is left behind. Root only (CI requires it).
 #[test]
@@ -932,8 +933,9 @@ fn dynamixel_sdk_drives_the_rigs_servos() {
 /// and writing their goals from the trajectory's tool targets, reading their positions into
 /// the joints the estimator and the controller take. The tool reaches the table only if the
 /// arm extended through the bus (retracted, its tip stays 12 cm above it). Against the rig's
-/// truth: force RMSE ≤ 0.5 N, no contact loss, no collision, every link (four) up with no
-/// error. Root only (CI requires it).
+/// truth: force RMSE ≤ 0.5 N, no contact loss (a hold of this machine's relaxes both:
+/// [`machine_holds`]), no collision, every link (four) up with no error. Root only (CI
+/// requires it).
 #[test]
 fn the_delta_arms_l_slide_flies_on_the_rig_with_its_servos_on_their_bus() {
     let _g = alone();
