@@ -344,7 +344,10 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     use std::net::{SocketAddr, UdpSocket};
     let ns = format!("intruder{}", std::process::id());
     let dir = run_dir(&ns);
-    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire.toml", "--namespace", &ns, "--duration", "8", "--json"]);
+    // 12 s for the attack's 6: its sockets exist before the set's clock starts, and on a
+    // starved machine the rest of the set may take seconds more to come up (with 8 s, the
+    // attack's last frames came after the drivers had ended: a foreign count short).
+    let up = spawn_omav(&["up", "--manifest", "deploy/sim-wire.toml", "--namespace", &ns, "--duration", "12", "--json"]);
     let addr = |name: &str| -> SocketAddr {
         let p = dir.join(format!("{name}.addr"));
         wait_until(&format!("{}", p.display()), Duration::from_secs(60), || std::fs::read_to_string(&p).is_ok_and(|t| t.trim().parse::<SocketAddr>().is_ok()));
@@ -374,7 +377,7 @@ fn forged_frames_from_a_foreign_socket_are_counted_and_never_taken() {
     let mut al = ec::FrameBuilder::new();
     al.push(ec::Command::Bwr, 0, ec::node(0, ec::reg::AL_CONTROL), &[1, 0]);
     let (mut sent_imu, mut sent_fc, mut sent_ecat) = (0u64, 0u64, 0u64);
-    // Through the run (the set flies 8 s; the attack stops once the run is over).
+    // Through the run (6 s of the set's 12).
     let t0 = std::time::Instant::now();
     while t0.elapsed() < Duration::from_secs(6) {
         let n = fc_ids.frame(&mav::imu_to_mavlink(&imu), &mut frame, None);
