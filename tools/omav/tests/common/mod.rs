@@ -9,6 +9,8 @@ use std::time::{Duration, Instant};
 
 /// Longest any single command may take before the test kills it and fails.
 pub const WATCHDOG: Duration = Duration::from_secs(300);
+/// How long a command that hung has to stop on SIGTERM before it is killed.
+const HUNG_STOP: Duration = Duration::from_secs(15);
 
 /// The repository root (the commands run there, so `deploy/...` paths resolve).
 pub fn root() -> PathBuf {
@@ -57,8 +59,25 @@ pub fn finish(mut child: std::process::Child, what: &str) -> Out {
             break s;
         }
         if start.elapsed() > WATCHDOG {
+            // SIGTERM first: `omav up` then stops its set as on Ctrl-C, and its logs, the
+            // services' counters and what it printed survive to say where it hung (a SIGKILL
+            // lost the supervisor's log of a lockstep run that stood at one tick).
+            Command::new("kill").args(["-TERM", &child.id().to_string()]).status().ok();
+            let term = Instant::now();
+            while child.try_wait().ok().flatten().is_none() && term.elapsed() < HUNG_STOP {
+                std::thread::sleep(Duration::from_millis(50));
+            }
             child.kill().ok();
-            panic!("{what} hung for {WATCHDOG:?}");
+            child.wait().ok();
+            let (out, err) = (to.join().unwrap_or_default(), te.join().unwrap_or_default());
+            let tail = |t: &str| {
+                let mut i = t.len().saturating_sub(8000);
+                while !t.is_char_boundary(i) {
+                    i += 1;
+                }
+                t[i..].to_string()
+            };
+            panic!("{what} hung for {WATCHDOG:?}; its stdout: {}\nits stderr (the end): {}", tail(&out), tail(&err));
         }
         std::thread::sleep(Duration::from_millis(20));
     };
