@@ -325,7 +325,7 @@ impl Health {
     /// controller answers with a hold).
     pub fn set_state(&self) -> SetState {
         let (md, reason) = (self.mode(), self.reason());
-        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_peak.max(self.bridge_safety) >= safety::HOLD || reason & omav_messages::lost::HOLDS != 0 }
+        SetState { mode: md, reason, holding: md == mode::FAILSAFE || self.bridge_peak >= safety::HOLD || reason & omav_messages::lost::HOLDS != 0 }
     }
 
     /// An `actuators/command`'s safety state, in the order they came.
@@ -1048,7 +1048,7 @@ mod tests {
         assert_eq!(h.mode(), mode::FAILSAFE, "restarted but not yet heard from");
         h.heartbeat(ekf, 5);
         assert_eq!(h.mode(), mode::NOMINAL);
-        h.bridge_safety = safety::HOLD;
+        h.bridge_cmd(safety::HOLD);
         assert_eq!(h.mode(), mode::DEGRADED, "the bridge still holds: not NOMINAL yet");
         h.fc_mode = fc::HOLD;
         assert_eq!(h.mode(), mode::FAILSAFE);

@@ -25,6 +25,15 @@ fn chain_deadline_misses(v: &serde_json::Value) -> u64 {
     CHAIN_TOPICS.iter().map(|t| v["deadline_misses_by_topic"][*t].as_u64().unwrap_or(0)).sum()
 }
 
+/// The stall of this machine that a hold of its own needs beside it: the set's clock late
+/// and a deadline missed on [`CHAIN_TOPICS`] (or `other_gap`, a gap another end saw); printed
+/// with `holds` (what was held), else the test fails: a hold without a stall is the stack's.
+fn assert_stall_beside(v: &serde_json::Value, holds: &str, other_gap: bool) {
+    let (late, chain_misses) = (v["late_ticks"].as_u64().unwrap(), chain_deadline_misses(v));
+    eprintln!("this machine stalled the chain: {holds}; {late} late ticks, {chain_misses} chain deadline misses");
+    assert!(late > 0 && (chain_misses > 0 || other_gap), "a hold with no stall of the machine: the stack's doing: {v}");
+}
+
 /// The set flew as a set on a clean link flies: no collision, the position within 1 cm RMS, no
 /// FAILSAFE but the run's end. A stall of this machine (a shared 2-core VM: its steal time
 /// reaches 15 %) can hold the chain past a deadline: a control/wrench or actuators/command
@@ -56,12 +65,10 @@ fn assert_flew_as_on_a_clean_link(v: &serde_json::Value) {
         assert!(rms < 0.01, "{v}");
         return;
     }
-    let late = v["late_ticks"].as_u64().unwrap();
     // The plant's own clock late past its deadline is the machine too: nothing in the stack
-    // holds the simulated world up.
-    let chain_misses = chain_deadline_misses(v);
-    eprintln!("this machine stalled the chain: {holds} hold(s) ({failsafes} FAILSAFE, {controller_holds} the controller's), {late} late ticks, {chain_misses} chain deadline misses, position RMS {rms:.4} m, max {max:.4} m");
-    assert!(late > 0 && (chain_misses > 0 || v["fc_offboard_losses"].as_u64().unwrap() > 0), "a hold with no stall of the machine: the stack's doing: {v}");
+    // holds the simulated world up. The flight controller's own hold is a gap it saw.
+    let said = format!("{holds} hold(s) ({failsafes} FAILSAFE, {controller_holds} the controller's), position RMS {rms:.4} m, max {max:.4} m");
+    assert_stall_beside(v, &said, v["fc_offboard_losses"].as_u64().unwrap() > 0);
     assert!(max < 0.20, "a hold stays within 20 cm: {v}");
 }
 
@@ -625,14 +632,7 @@ fn machine_holds(v: &serde_json::Value, fault_s: Option<(f64, f64)>) -> usize {
         .filter(|t| (run_s..abort_s).contains(t) && !fault_s.is_some_and(|(a, b)| (a..=b).contains(t)))
         .count();
     if holds > 0 {
-        // The set's clock (the clock service: nothing holds it up but the machine) or the
-        // chain past a deadline.
-        let chain_misses = chain_deadline_misses(v);
-        eprintln!(
-            "this machine stalled the chain: {holds} hold(s) mid-task, {} late ticks, {chain_misses} clock and chain deadline misses; force RMSE {} N, contact losses {}",
-            v["late_ticks"], v["force_rmse_n"], v["contact_losses"]
-        );
-        assert!(v["late_ticks"].as_u64().unwrap() > 0 && chain_misses > 0, "a hold with no stall of the machine: the stack's doing: {v}");
+        assert_stall_beside(v, &format!("{holds} hold(s) mid-task, force RMSE {} N, contact losses {}", v["force_rmse_n"], v["contact_losses"]), false);
     }
     holds
 }
