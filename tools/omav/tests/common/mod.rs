@@ -7,8 +7,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-/// Longest any single command may take before the test kills it and fails.
-pub const WATCHDOG: Duration = Duration::from_secs(300);
+/// Longest any single command may take before the test kills it and fails: a guard against
+/// a hang, not a speed limit. A lockstep run waits for every service on every tick and has no
+/// wall-clock bound: on this starved VM a 25 s hover ran at 0.08 of real time (22 354 ticks
+/// in 300 s, still advancing when 300 s killed it, twice).
+pub const WATCHDOG: Duration = Duration::from_secs(600);
 /// How long a command that hung has to stop on SIGTERM before it is killed.
 const HUNG_STOP: Duration = Duration::from_secs(15);
 
