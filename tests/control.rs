@@ -203,7 +203,10 @@ fn consecutive_workpieces_meets_the_acceptance_over_seeds() {
 /// Eq. 34–36 on walls tilted 15°, 30° and 45° from the tool axis, with the plant's Coulomb
 /// friction (μ = 0.3: it holds the tip at 15°, not at 30° and 45°): the true normal push
 /// within 5 % of the 5 N reference over its steady window. Without the adaptation the loop
-/// tracks the reference's part along ζ only and the 45° wall gets more than 5 % off.
+/// tracks the reference's part along ζ only and is further off on every wall (10 seeds:
+/// 1.1 / 4.5 / 3.7 % against 0.17 / 0.15 / 1.7 %, docs/experiments.md). How far the bare loop
+/// lands depends on how the friction took the tip at the touch (from N = |p| / (1 + μ) to
+/// N = |p| / (1 − μ) at 45°), so no bound is put on that beyond the comparison.
 #[test]
 fn the_reference_adaptation_holds_the_normal_force_on_tilted_walls() {
     for deg in [15, 30, 45] {
@@ -223,9 +226,6 @@ fn the_reference_adaptation_holds_the_normal_force_on_tilted_walls() {
         }
         eprintln!("{deg} deg: largest normal-force error {:.2} % with the adaptation, {:.2} % without", with * 100.0, without * 100.0);
         assert!(without > with, "{deg} deg: the adaptation is what holds it ({with} vs {without})");
-        if deg == 45 {
-            assert!(without > 0.05, "45 deg without the adaptation: {without}");
-        }
     }
 }
 

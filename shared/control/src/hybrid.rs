@@ -23,7 +23,9 @@
 //!   gravity compensation, kept whatever the selection (else a vertical force axis would drop
 //!   the vehicle), and ŵ_d = [R_WBᵀ f̂_d; τ̂_d] when disturbance rejection is on.
 //! - Contact: detected from |p̂| with hysteresis (on above `contact_on_n` for `contact_on_s`,
-//!   off below `contact_off_n` for `contact_off_s`; both scaled down for small references). A
+//!   off below `contact_off_n` for `contact_off_s`; both scaled down for small references), or
+//!   at once on an impact (one step above `contact_impact_n`: a stiff surface's touch is over
+//!   before the debounce has run, docs/control.md "Stiff surfaces"). A
 //!   loss under a commanded force is first held as a bounce (`reacquire_s`, `reacquire_m`:
 //!   the loop keeps its axis, its integral frozen); then the force loop is released (its
 //!   integrator reset) and motion control takes every axis again.
@@ -52,6 +54,11 @@ pub struct ForceGains {
     pub ref_rate_n_per_s: f64,
     pub contact_on_n: f64,
     pub contact_on_s: f64,
+    /// An impact: one step with the push above this (N) declares the contact at once. On a
+    /// stiff surface the touch lasts π √(m/k) (22 ms at 100 kN/m for 5 kg), less than
+    /// `contact_on_s` plus the rotors' lag: a contact declared after the debounce pushes only
+    /// once the tool has bounced off. Above the push's noise in free air; 0: off.
+    pub contact_impact_n: f64,
     pub contact_off_n: f64,
     pub contact_off_s: f64,
     /// A contact lost while the force is still commanded is first taken for a bounce: the
@@ -110,6 +117,7 @@ impl Default for ForceGains {
             ref_rate_n_per_s: 20.0,
             contact_on_n: 1.0,
             contact_on_s: 0.02,
+            contact_impact_n: 1.5,
             contact_off_n: 0.3,
             contact_off_s: 0.05,
             reacquire_s: 1.0,
@@ -137,6 +145,9 @@ impl Check for ForceGains {
         positive("contact_on_n", self.contact_on_n)?;
         within("contact_off_n", self.contact_off_n, 0.0, self.contact_on_n)?;
         within("contact_on_s", self.contact_on_s, 0.0, 1.0)?;
+        if self.contact_impact_n != 0.0 {
+            within("contact_impact_n", self.contact_impact_n, self.contact_on_n, 100.0)?;
+        }
         within("contact_off_s", self.contact_off_s, 0.0, 1.0)?;
         within("reacquire_s", self.reacquire_s, 0.0, 5.0)?;
         within("reacquire_m", self.reacquire_m, 0.0, 0.1)?;
@@ -429,7 +440,8 @@ impl HybridController {
         } else {
             self.below_s = 0.0;
         }
-        if !self.contact && self.above_s >= g.contact_on_s {
+        let impact = g.contact_impact_n > 0.0 && push > g.contact_impact_n;
+        if !self.contact && (self.above_s >= g.contact_on_s || impact) {
             self.contact = true;
         }
         if self.contact && self.below_s >= g.contact_off_s {
@@ -592,7 +604,15 @@ impl HybridController {
             let e_min = v * k.k_v / k.k_r.max(1e-9);
             let e_cap = (APPROACH_PUSH_FACTOR * self.gains.contact_on_n / (m.mass_kg * k.k_r.max(1e-9))).max(e_min);
             let v_n = x.velocity_w.dot(&n_w).max(0.0);
-            self.approach_e_m = (self.approach_e_m.max(e_min) + (v - v_n) * dt).clamp(e_min, e_cap);
+            // A touch felt (the push above the loss threshold: above the estimate's noise in
+            // free air) but not yet a contact: a tilted or soft surface met slowly. The
+            // approach's push then builds at the force reference's own rate until the contact
+            // is declared, however slowly the body was closing in (at the body's speed alone,
+            // the tilted walls were declared late, the reference at 5 N meanwhile: 30° 0.81 N
+            // of force RMSE, 45° 2.75 N).
+            let felt = push_hat.norm() > self.gains.contact_off_n;
+            let build = if felt { self.gains.ref_rate_n_per_s / (m.mass_kg * k.k_r.max(1e-9)) } else { 0.0 };
+            self.approach_e_m = (self.approach_e_m.max(e_min) + (v - v_n + build) * dt).clamp(e_min, e_cap);
             // The plan has come to rest along the push, the tool at it and nothing touched: the
             // surface is deeper than planned; the reference creeps on after it (bounded).
             let mut crept = *r;
@@ -612,7 +632,15 @@ impl HybridController {
                 crept.position_w += n_w * d;
                 crept.velocity_w += n_w * self.gains.approach_speed_mps;
             }
-            guarded = guarded_approach(&crept, x, &n_w, v, self.approach_e_m);
+            let mut g = guarded_approach(&crept, x, &n_w, v, self.approach_e_m);
+            if felt {
+                // ... and the reference leads the body by the approach's error, not only at
+                // most: a plan that lies behind the surface by less would hold the push under
+                // the contact threshold.
+                let e_n = (g.position_w - x.position_w).dot(&n_w);
+                g.position_w += n_w * (self.approach_e_m - e_n).max(0.0);
+            }
+            guarded = g;
             &guarded
         } else {
             self.approach_e_m = 0.0;
@@ -793,7 +821,8 @@ mod tests {
     fn contact_hysteresis_and_release() {
         let (mut c, x, r, m) = setup();
         let tip = V3::new(0.555, 0.0, 0.0);
-        let touching = WrenchEstimate { f_i_b: V3::new(-2.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        // Above the contact threshold, under the impact's.
+        let touching = WrenchEstimate { f_i_b: V3::new(-1.2, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
         let apart = WrenchEstimate { f_i_b: V3::zeros(), ..touching };
         let o = c.step(0.005, &x, &r, &wall(), &touching, &m, &tip, true);
         assert!(!o.in_contact, "not after one sample");
@@ -821,6 +850,24 @@ mod tests {
         assert_eq!(o.zeta, None);
         assert!(o.w_f.norm() == 0.0);
         assert_eq!(o.phase, Phase::Approach);
+    }
+
+    /// An impact on a stiff surface is over before the debounce has run: one step above
+    /// `contact_impact_n` declares the contact, so the loop pushes while the tool is still on.
+    #[test]
+    fn an_impact_declares_the_contact_at_once() {
+        let (mut c, x, r, m) = setup();
+        let tip = V3::new(0.555, 0.0, 0.0);
+        let impact = WrenchEstimate { f_i_b: V3::new(-2.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let o = c.step(0.005, &x, &r, &wall(), &impact, &m, &tip, true);
+        assert!(o.in_contact && o.zeta == Some(Axis::X), "{o:?}");
+        // Off, the same sample waits for `contact_on_s`.
+        let (mut c, ..) = setup();
+        c.gains.contact_impact_n = 0.0;
+        assert!(!c.step(0.005, &x, &r, &wall(), &impact, &m, &tip, true).in_contact);
+        // A value under the contact threshold is refused.
+        let g = ForceGains { contact_impact_n: 0.5, ..ForceGains::default() };
+        assert_eq!(g.check().unwrap_err().key, "contact_impact_n");
     }
 
     #[test]
@@ -904,6 +951,37 @@ mod tests {
         c.gains.approach_speed_mps = 0.0;
         let o = c.step(0.005, &x, &r, &wall(), &free, &m, &tip, false);
         assert!(o.w_m[0] > 5.0 * expect, "{}", o.w_m[0]);
+    }
+
+    /// A touch felt but not yet a contact (a tilted or soft surface met slowly), with a plan
+    /// that lies at the body: the approach's push builds at the force reference's rate up to
+    /// twice the contact threshold, where nothing felt leaves it at the plan's (none).
+    #[test]
+    fn a_touch_felt_builds_the_approach_push_until_the_contact_is_declared() {
+        let (mut c, x, r, m) = setup();
+        let (tip, dt) = (V3::new(0.555, 0.0, 0.0), 0.005);
+        let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        for _ in 0..40 {
+            let o = c.step(dt, &x, &r, &wall(), &free, &m, &tip, false);
+            assert!(o.w_m[0].abs() < 1e-9, "nothing felt, the plan at the body: no pull ({})", o.w_m[0]);
+        }
+        let (mut c, ..) = setup();
+        let felt = WrenchEstimate { f_i_b: V3::new(-0.5, 0.0, 0.0), ..free };
+        let most = APPROACH_PUSH_FACTOR * c.gains.contact_on_n;
+        let (mut last, mut steps) = (0.0, 0);
+        while last < most - 1e-9 {
+            let o = c.step(dt, &x, &r, &wall(), &felt, &m, &tip, false);
+            assert!(!o.in_contact && o.w_m[0] >= last - 1e-12, "{o:?}");
+            // The reference's rate, and what the blocked body adds as on any approach (k_r v).
+            let rate = c.gains.ref_rate_n_per_s + m.mass_kg * c.motion.gains.k_r * c.gains.approach_speed_mps;
+            assert!(steps == 0 || o.w_m[0] - last <= rate * dt + 1e-9, "{} N in a step", o.w_m[0] - last);
+            last = o.w_m[0];
+            steps += 1;
+            assert!(steps < 40, "the push never reached {most} N: {last}");
+        }
+        for _ in 0..20 {
+            assert!((c.step(dt, &x, &r, &wall(), &felt, &m, &tip, false).w_m[0] - most).abs() < 1e-9);
+        }
     }
 
     /// The way back to a surface a failsafe released: faster while far from where the tip
