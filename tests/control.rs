@@ -168,8 +168,18 @@ fn impossible_tasks_are_refused_with_the_key_and_the_reason() {
     // A climb the rotors cannot accelerate for (0.96 m in 0.2 s, rest to rest).
     let e = variant("l_slide.toml", "fast", |t| t.replacen("time_s = 4.0\n", "time_s = 0.7\n", 1)).unwrap_err();
     assert!(e.contains("waypoint[1].time_s") && e.contains("more than the rotors give"), "{e}");
+    // A push through the attitude whose reference overshoots the contact's geometry (the
+    // 7° the scenarios carried before issue 15: the tip planned 3.8 cm into the table): the
+    // error names the attitude that touches.
+    let e = variant("table_push.toml", "overshoot", |t| t.replace("rpy_deg = [0.0, 3.099, 0.0]", "rpy_deg = [0.0, 7.0, 0.0]")).unwrap_err();
+    assert!(e.contains("waypoint[4].rpy_deg") && e.contains("into workpiece 0") && e.contains("rpy_deg = [0.00, 3.09"), "{e}");
+    // ... and one from outside the safety region (§3.1.3): the body 0.63 m over the table,
+    // the tip 0.555 m out.
+    let e = variant("table_push.toml", "outside", |t| t.replace("position_w_m = [0.35, 0.0, 1.0]", "position_w_m = [0.35, 0.0, 1.6]")).unwrap_err();
+    assert!(e.contains("rpy_deg") && e.contains("outside the safety region"), "{e}");
     // The shipped files themselves pass.
     assert!(variant("l_slide.toml", "ok", |t| t).is_ok());
+    assert!(variant("consecutive_workpieces.toml", "ok", |t| t).is_ok());
 }
 
 #[test]

@@ -30,7 +30,10 @@
 //!   the loop keeps its axis, its integral frozen); then the force loop is released (its
 //!   integrator reset) and motion control takes every axis again.
 //! - Approach (our extension): while a force is commanded and there is no contact, the motion
-//!   reference along the push is capped to `approach_speed_mps`, a guarded approach.
+//!   reference along the push is capped to `approach_speed_mps`, a guarded approach; a push
+//!   made through the attitude (§3.1.3: inside the safety region, which the task check keeps
+//!   it to) is approached by a guarded turn about χ × p from a reference that is the
+//!   contact's geometry, also at a corner toward the next surface (`HybridController::guarded_turn`).
 //! - The force loop's gains are a design for the rotors' lag and the contact's resonance
 //!   (docs/control.md "The force loop", `crate::design`): the feed-forward and the EKF's
 //!   disturbance estimate make the force; eq. 25's k_p is 0 and k_i small.
@@ -263,6 +266,9 @@ pub struct HybridController {
     /// to another surface.
     overrun_m: f64,
     overrun_dir_w: V3,
+    /// The rotational approach's allowed lead of the reference attitude over the body's about
+    /// a (rad), as `approach_e_m` is the translation's.
+    approach_rot: f64,
     /// In contact or holding through a bounce: the creep waits.
     touched: bool,
     /// How long the plan has been at rest with the tool at it and nothing touched (s).
@@ -381,6 +387,7 @@ impl HybridController {
             known: None,
             overrun_m: 0.0,
             overrun_dir_w: V3::zeros(),
+            approach_rot: 0.0,
             touched: false,
             still_s: 0.0,
         }
@@ -473,6 +480,52 @@ impl HybridController {
         true
     }
 
+    /// The guarded turn of an approach made through the attitude: about a = χ × `push_b`
+    /// (body), the reference `g` leads the body by the approach's allowed lead (growing while
+    /// the tip is blocked, building at the reference's rate once a touch is `felt`), whatever
+    /// the plan, at most `approach_overrun_m` of the tip's travel past it.
+    #[allow(clippy::too_many_arguments)]
+    fn guarded_turn(&mut self, g: &mut MotionReference, x: &RigidState, push_b: &V3, tip_b: &V3, m: &NominalModel, v: f64, felt: bool, dt: f64) {
+        let chi = tip_b.normalize();
+        let Some(a_b) = chi.cross(push_b).try_normalize(1e-9) else { return };
+        let k = &self.motion.gains;
+        let reach = tip_b.norm().max(1e-3);
+        let i_a = (m.inertia * a_b).dot(&a_b).max(1e-6);
+        // The turn's tip meets the surface with the inertia about a, I_a / |r_E|² (0.3 kg
+        // for the stick arm), not the vehicle's mass: at the same impact as the
+        // translation's, √(k m_eff) v_tip = √(k m) v, the tip may come v √(m / m_eff) fast
+        // (3.7 cm/s), which keeps up with a task's turns.
+        let w_a = v * (m.mass_kg / i_a).sqrt();
+        let e_min = w_a * k.k_omega / k.k_att.max(1e-9);
+        let e_cap = (APPROACH_PUSH_FACTOR * self.gains.contact_on_n * reach / (i_a * k.k_att.max(1e-9))).max(e_min);
+        let w_n = x.omega_b.dot(&a_b).max(0.0);
+        let build = if felt { self.gains.ref_rate_n_per_s * reach / (i_a * k.k_att.max(1e-9)) } else { 0.0 };
+        self.approach_rot = (self.approach_rot.max(e_min) + (w_a - w_n + build) * dt).clamp(e_min, e_cap);
+        // The plan's lead over the body about a (body frame, positive toward the surface:
+        // the tip moves along ω × r_E = |r_E| (p̂ − χ (χ · p̂))).
+        let lead = (x.q_wb.inverse() * g.q_wr).scaled_axis();
+        let lead_a = lead.dot(&a_b);
+        let a_r = g.q_wr.inverse() * (x.q_wb * a_b);
+        // The reference leads the body by the approach's allowed lead, whatever the plan:
+        // the plan's attitude is the contact's geometry (the task check refuses one that
+        // overshoots it), so the turn goes on toward the surface at the turn's rate until
+        // the contact is declared, and at most `approach_overrun_m` of the tip's travel
+        // past the plan (a surface farther than its nominal frame; the translation's creep
+        // goes as far).
+        let most = self.gains.approach_overrun_m / reach;
+        let want = self.approach_rot.min(lead_a + most);
+        // Its rate about a is then left out: the lead alone turns the body, and the rate
+        // damping balances it at the turn's rate (e_min = w_a k_ω / k_att; a rate reference
+        // on top would drive it at twice that).
+        let w_ra = g.omega_r.dot(&a_r);
+        if want != lead_a {
+            g.q_wr = x.q_wb * Quat::from_scaled_axis(lead + a_b * (want - lead_a));
+            g.omega_r -= a_r * w_ra;
+        } else if w_ra > w_a {
+            g.omega_r -= a_r * (w_ra - w_a);
+        }
+    }
+
     /// One control step. `tip_b` is the tool tip r_E (body), from the arm's configuration.
     #[allow(clippy::too_many_arguments)]
     pub fn step(&mut self, dt: f64, x: &RigidState, r: &MotionReference, fr: &ForceReference, est: &WrenchEstimate, m: &NominalModel, tip_b: &V3, integrate_motion: bool) -> HybridOutput {
@@ -504,6 +557,7 @@ impl HybridController {
         let mut zeta = None;
         let (mut sp, mut sr) = (false, false);
         let mut p_ref = self.push_ref;
+        let mut corner_to = None;
         if active {
             let mut z = dominant_axis(&p_ref); // eq. 31
                                                // At a corner the reference turns from one surface's normal to the other's. ζ
@@ -512,7 +566,9 @@ impl HybridController {
                                                // loop lets go of one surface before the tool reaches the other. Our extension.
             if let Some(prev) = self.zeta_prev.filter(|p| *p != z) {
                 if push_hat.dot(&unit(z)).abs() < self.gains.contact_on_n.min(0.8 * p_ref.norm()) {
-                    // Keep pressing the old surface with the whole push until then.
+                    // Keep pressing the old surface with the whole push until then, and turn
+                    // toward the new one if the push on it is made through the attitude.
+                    corner_to = Some(unit(z) * p_ref.dot(&unit(z)).signum());
                     let u = unit(prev);
                     p_ref = u * (push_hat.dot(&u).signum() * p_ref.norm());
                     z = prev;
@@ -625,7 +681,9 @@ impl HybridController {
             // which grows while the tool is blocked: on a surface found, the guarded push then
             // builds up to twice the contact threshold and the contact is declared.
             let still = along_tool && !self.touched && r.velocity_w.dot(&n_w).abs() < PLAN_STILL_MPS && e_plan < self.approach_e_m;
-            self.still_s = if still { self.still_s + dt } else { 0.0 };
+            if along_tool {
+                self.still_s = if still { self.still_s + dt } else { 0.0 };
+            }
             if still && self.still_s >= CREEP_DWELL_S && self.overrun_m < self.gains.approach_overrun_m {
                 let d = (self.gains.approach_speed_mps * dt).min(self.gains.approach_overrun_m - self.overrun_m);
                 self.overrun_m += d;
@@ -633,17 +691,37 @@ impl HybridController {
                 crept.velocity_w += n_w * self.gains.approach_speed_mps;
             }
             let mut g = guarded_approach(&crept, x, &n_w, v, self.approach_e_m);
-            if felt {
+            if felt && along_tool {
                 // ... and the reference leads the body by the approach's error, not only at
                 // most: a plan that lies behind the surface by less would hold the push under
                 // the contact threshold.
                 let e_n = (g.position_w - x.position_w).dot(&n_w);
                 g.position_w += n_w * (self.approach_e_m - e_n).max(0.0);
             }
+            if !along_tool {
+                // A push made through the attitude (σ_r, eq. 32–33; inside the safety region
+                // of §3.1.3, which the task's check keeps it to): the approach is a turn about
+                // a = χ × p, the axis the force loop will own, guarded as the translation is.
+                self.guarded_turn(&mut g, x, &self.push_ref.clone(), tip_b, m, v, felt, dt);
+            }
+            guarded = g;
+            &guarded
+        } else if let Some(p_new) = corner_to.filter(|p| dominant_axis(p) != chi_axis && self.gains.approach_speed_mps > 0.0) {
+            // At a corner, pressing the old surface until the tool is felt on the new one: a
+            // push on the new one made through the attitude turns toward it about the axis the
+            // old push leaves to the motion loop (pitch onto a table, then yaw onto a wall),
+            // guarded as an approach, so the tool reaches it from a reference that is its
+            // geometry.
+            self.approach_e_m = 0.0;
+            self.still_s = 0.0;
+            let felt = push_hat.dot(&p_new).abs() > self.gains.contact_off_n;
+            let mut g = *r;
+            self.guarded_turn(&mut g, x, &(p_new * self.push_ref.norm()), tip_b, m, self.gains.approach_speed_mps, felt, dt);
             guarded = g;
             &guarded
         } else {
             self.approach_e_m = 0.0;
+            self.approach_rot = 0.0;
             self.still_s = 0.0;
             r
         };
@@ -981,6 +1059,70 @@ mod tests {
         }
         for _ in 0..20 {
             assert!((c.step(dt, &x, &r, &wall(), &felt, &m, &tip, false).w_m[0] - most).abs() < 1e-9);
+        }
+    }
+
+    /// A push through the attitude (a table under a horizontal tool: σ_r) is approached by a
+    /// guarded turn about a = χ × p: a plan that overshoots the contact's geometry pushes at
+    /// most twice the contact threshold at the tip; a touch felt builds the push there at the
+    /// reference's rate; nothing felt, the turn goes on past the plan at the turn's rate
+    /// (the plan is the contact's geometry), as far as the translation's creep goes.
+    #[test]
+    fn a_push_through_the_attitude_is_approached_by_a_guarded_turn() {
+        let (_, x, mut r, m) = setup();
+        let (tip, dt) = (V3::new(0.555, 0.0, 0.0), 0.005);
+        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0) };
+        let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let at_tip = |o: &HybridOutput| o.w_m[4] / tip.norm(); // pitch torque → push at the tip
+        let most = APPROACH_PUSH_FACTOR * ForceGains::default().contact_on_n;
+        // The plan pitched 7° nose down, the body level and blocked (it does not turn).
+        r.q_wr = Quat::from_axis_angle(&V3::y_axis(), 7f64.to_radians());
+        let mut c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
+        let mut peak = 0.0f64;
+        for _ in 0..400 {
+            let o = c.step(dt, &x, &r, &table, &free, &m, &tip, false);
+            assert_eq!(o.phase, Phase::Approach);
+            peak = peak.max(at_tip(&o));
+        }
+        // The turn's rate: the tip at v √(m / m_eff), m_eff = I_a / |r_E|².
+        let w_a = c.gains.approach_speed_mps * (m.mass_kg / m.inertia[(1, 1)]).sqrt();
+        let damp = m.inertia[(1, 1)] * c.motion.gains.k_omega * w_a / tip.norm();
+        assert!(peak > 0.5 * most && peak <= most + damp + 1e-9, "{peak} N at the tip (at most {most} + {damp})");
+        let mut bare = HybridController::new(MotionController::new(MotionGains::default()), ForceGains { approach_speed_mps: 0.0, ..ForceGains::default() });
+        let o = bare.step(dt, &x, &r, &table, &free, &m, &tip, false);
+        assert!(at_tip(&o) > 1.5 * most, "unguarded, the 7° lead pushes {} N", at_tip(&o));
+        // The plan level (the tip on the surface), a touch felt: the push builds to the cap.
+        r.q_wr = Quat::identity();
+        let mut c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
+        let felt = WrenchEstimate { f_i_b: V3::new(0.0, 0.0, 0.5), ..free };
+        let mut steps = 0;
+        while at_tip(&c.step(dt, &x, &r, &table, &felt, &m, &tip, false)) < 0.99 * most {
+            steps += 1;
+            assert!(steps < 60, "the push at the tip never reached {most} N");
+        }
+        // Nothing felt, the plan level (its attitude is the contact's geometry): the turn goes
+        // on toward the surface, the reference leading by the lead that balances the rate
+        // damping at the turn's rate, and blocked, growing up to the cap.
+        let mut c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
+        let g = MotionGains::default();
+        let first = at_tip(&c.step(dt, &x, &r, &table, &free, &m, &tip, false));
+        let lead_min = w_a * g.k_omega / g.k_att;
+        let expect = m.inertia[(1, 1)] * g.k_att * (lead_min + w_a * dt) / tip.norm();
+        assert!((first - expect).abs() < 0.02 * expect, "{first} N at the tip, {expect} expected");
+        let mut last = first;
+        for _ in 0..400 {
+            let now = at_tip(&c.step(dt, &x, &r, &table, &free, &m, &tip, false));
+            assert!(now >= last - 1e-9 && now <= most + 1e-9, "{now} after {last}");
+            last = now;
+        }
+        assert!(last > 0.99 * most, "{last}");
+        // A body already turned past the plan by the whole bound (no surface there): no lead
+        // beyond it.
+        let mut c = HybridController::new(MotionController::new(MotionGains::default()), ForceGains::default());
+        let past = RigidState { q_wb: Quat::from_axis_angle(&V3::y_axis(), c.gains.approach_overrun_m / tip.norm() + 0.01), ..x };
+        for _ in 0..50 {
+            let o = c.step(dt, &past, &r, &table, &free, &m, &tip, false);
+            assert!(at_tip(&o) < 1e-9, "{} N toward the surface past the bound", at_tip(&o));
         }
     }
 
