@@ -120,7 +120,7 @@ impl Default for ForceGains {
             ref_rate_n_per_s: 20.0,
             contact_on_n: 1.0,
             contact_on_s: 0.02,
-            contact_impact_n: 1.5,
+            contact_impact_n: 2.5,
             contact_off_n: 0.3,
             contact_off_s: 0.05,
             reacquire_s: 1.0,
@@ -431,7 +431,7 @@ impl HybridController {
 
     /// Contact detection with hysteresis on the measured push |p̂|. The thresholds scale
     /// down with a small reference (at most 80 % and 30 % of it), so a 0.5 N push can be held.
-    fn detect(&mut self, push: f64, reference: f64, dt: f64) {
+    fn detect(&mut self, push: f64, along: f64, reference: f64, dt: f64) {
         let g = &self.gains;
         // The on-threshold never drops below contact_off_n: while the reference ramps up from
         // zero, a scaled threshold would fall under the FT noise and declare a contact in free
@@ -447,7 +447,10 @@ impl HybridController {
         } else {
             self.below_s = 0.0;
         }
-        let impact = g.contact_impact_n > 0.0 && push > g.contact_impact_n;
+        // An impact is the surface pushing back along the push (`along`: p̂ on the reference's
+        // direction), not any spike of the estimate: after a stall of the machine the
+        // estimate's |f̂_i| in free air reached 1.6 N on the rig.
+        let impact = g.contact_impact_n > 0.0 && along > g.contact_impact_n;
         if !self.contact && (self.above_s >= g.contact_on_s || impact) {
             self.contact = true;
         }
@@ -499,6 +502,8 @@ impl HybridController {
         let e_min = w_a * k.k_omega / k.k_att.max(1e-9);
         let e_cap = (APPROACH_PUSH_FACTOR * self.gains.contact_on_n * reach / (i_a * k.k_att.max(1e-9))).max(e_min);
         let w_n = x.omega_b.dot(&a_b).max(0.0);
+        // Felt only while the turn is not already closing in at its rate (as the translation's).
+        let felt = felt && w_n < w_a;
         let build = if felt { self.gains.ref_rate_n_per_s * reach / (i_a * k.k_att.max(1e-9)) } else { 0.0 };
         self.approach_rot = (self.approach_rot.max(e_min) + (w_a - w_n + build) * dt).clamp(e_min, e_cap);
         // The plan's lead over the body about a (body frame, positive toward the surface:
@@ -535,7 +540,8 @@ impl HybridController {
         let target = rt * (fr.q_wp * fr.force_p);
         let step = (target - self.push_ref).cap_magnitude(self.gains.ref_rate_n_per_s * dt);
         self.push_ref += step;
-        self.detect(push_hat.norm(), target.norm(), dt);
+        let along = target.try_normalize(1e-9).map_or(0.0, |d| push_hat.dot(&d));
+        self.detect(push_hat.norm(), along, target.norm(), dt);
         let commanded = self.push_ref.norm() > 1e-6;
         if self.contact && x.q_wb.angle_to(&r.q_wr) > self.gains.max_attitude_error_deg.to_radians() {
             // The vehicle is tipping away from its reference: give every axis back to motion
@@ -665,8 +671,11 @@ impl HybridController {
             // approach's push then builds at the force reference's own rate until the contact
             // is declared, however slowly the body was closing in (at the body's speed alone,
             // the tilted walls were declared late, the reference at 5 N meanwhile: 30° 0.81 N
-            // of force RMSE, 45° 2.75 N).
-            let felt = push_hat.norm() > self.gains.contact_off_n;
+            // of force RMSE, 45° 2.75 N). Felt along the push, and only while the body is not
+            // already closing in at the approach speed: a transient of the estimate while
+            // approaching must not speed the approach up (the floor below would pull the body
+            // on at up to 2 N).
+            let felt = push_hat.dot(&(rt * n_w)) > self.gains.contact_off_n && v_n < v;
             let build = if felt { self.gains.ref_rate_n_per_s / (m.mass_kg * k.k_r.max(1e-9)) } else { 0.0 };
             self.approach_e_m = (self.approach_e_m.max(e_min) + (v - v_n + build) * dt).clamp(e_min, e_cap);
             // The plan has come to rest along the push, the tool at it and nothing touched: the
@@ -714,7 +723,7 @@ impl HybridController {
             // geometry.
             self.approach_e_m = 0.0;
             self.still_s = 0.0;
-            let felt = push_hat.dot(&p_new).abs() > self.gains.contact_off_n;
+            let felt = push_hat.dot(&p_new) > self.gains.contact_off_n;
             let mut g = *r;
             self.guarded_turn(&mut g, x, &(p_new * self.push_ref.norm()), tip_b, m, self.gains.approach_speed_mps, felt, dt);
             guarded = g;

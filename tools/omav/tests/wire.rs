@@ -158,8 +158,11 @@ fn the_set_flies_over_mavlink_and_natnet_with_no_link_error() {
         assert_eq!(h.link_errors[l as usize], 0, "link {l}: {h:?}");
     }
     assert!(v["links"].as_array().unwrap().iter().any(|l| l["link"] == "ethercat-ft" && l["state"] == "up" && l["wkc_errors"] == 0), "{}", v["links"]);
-    // The end-to-end latency is still measured: the origin travels in the MAVLink frame.
-    assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > 1000, "{v}");
+    // The end-to-end latency is still measured: the origin travels in the MAVLink frame, for
+    // most of the control steps the set made (CI's starved fresh clone made 1324 of the 8 s
+    // run's 1600 and measured 869: a fixed 1000 judged the machine's pace, not the origin).
+    let steps = v["control_steps"].as_u64().unwrap();
+    assert!(v["latency_e2e_us"]["samples"].as_u64().unwrap() > steps / 2, "{v}");
     assert_nothing_left(v["namespace"].as_str().unwrap());
     std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
 }
