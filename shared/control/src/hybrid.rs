@@ -945,9 +945,14 @@ mod tests {
     fn an_impact_declares_the_contact_at_once() {
         let (mut c, x, r, m) = setup();
         let tip = V3::new(0.555, 0.0, 0.0);
-        let impact = WrenchEstimate { f_i_b: V3::new(-2.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
+        let impact = WrenchEstimate { f_i_b: V3::new(-3.0, 0.0, 0.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
         let o = c.step(0.005, &x, &r, &wall(), &impact, &m, &tip, true);
         assert!(o.in_contact && o.zeta == Some(Axis::X), "{o:?}");
+        // The same spike across the push (an estimate's transient, not the surface pushing
+        // back) waits for the debounce.
+        let (mut c, ..) = setup();
+        let across = WrenchEstimate { f_i_b: V3::new(0.0, 3.0, 0.0), ..impact };
+        assert!(!c.step(0.005, &x, &r, &wall(), &across, &m, &tip, true).in_contact);
         // Off, the same sample waits for `contact_on_s`.
         let (mut c, ..) = setup();
         c.gains.contact_impact_n = 0.0;
