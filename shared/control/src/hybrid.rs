@@ -299,8 +299,9 @@ pub const KNOWN_SURFACE_S: f64 = 5.0;
 /// soft one), and no more while it is not.
 pub const APPROACH_PUSH_FACTOR: f64 = 2.0;
 
-/// The body axis of a unit vector's largest component.
-fn dominant_axis(v: &V3) -> Axis {
+/// The body axis of a vector's largest component: eq. 31's choice of ζ (and the task check's
+/// test of whether a push is along the tool, omav-flight).
+pub fn dominant_axis(v: &V3) -> Axis {
     let a = v.map(f64::abs);
     if a.x >= a.y && a.x >= a.z {
         Axis::X
@@ -711,7 +712,8 @@ impl HybridController {
                 // A push made through the attitude (σ_r, eq. 32–33; inside the safety region
                 // of §3.1.3, which the task's check keeps it to): the approach is a turn about
                 // a = χ × p, the axis the force loop will own, guarded as the translation is.
-                self.guarded_turn(&mut g, x, &self.push_ref.clone(), tip_b, m, v, felt, dt);
+                let push_ref = self.push_ref;
+                self.guarded_turn(&mut g, x, &push_ref, tip_b, m, v, felt, dt);
             }
             guarded = g;
             &guarded

@@ -9,5 +9,5 @@ pub mod design;
 pub mod hybrid;
 pub mod motion;
 
-pub use hybrid::{Axis, ForceGains, ForceReference, HybridController, HybridOutput, KnownSurface, Phase, WrenchEstimate};
+pub use hybrid::{dominant_axis, Axis, ForceGains, ForceReference, HybridController, HybridOutput, KnownSurface, Phase, WrenchEstimate};
 pub use motion::{MotionController, MotionGains, MotionOutput, MotionReference, RigidState};

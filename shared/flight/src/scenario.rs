@@ -702,8 +702,6 @@ fn check_task(sc: &Scenario, vehicle: &VehicleParams, arm_p: &ArmParams, plant: 
         if let (Some(j), true) = (w.workpiece, w.force_n > 0.0) {
             let tip_b = if is_stick { home.tip_b } else { reference.sample(w.time_s).tool_b };
             check_torque_push(i, j, &sc.workpiece[j], &p, &q, &tip_b, &mp.cog_b, w.force_n)?;
-        }
-        if let (Some(j), true) = (w.workpiece, w.force_n > 0.0) {
             // Static balance at the waypoint's attitude: the rotors hold the weight and the
             // surface's push back (+z_P f at the tool tip), force and torque about the COG.
             let n_w = quat_from_wxyz(&sc.workpiece[j].q_wp) * V3::z();
@@ -755,18 +753,6 @@ const LIMIT_CHECK_STEP_S: f64 = 0.02;
 /// made by the attitude loop's error, not by the force loop.
 pub const TORQUE_PUSH_OVERSHOOT_M: f64 = 0.003;
 
-/// The body axis of a vector's largest component (0, 1, 2), as eq. 31 chooses ζ.
-fn dominant_axis(v: &V3) -> usize {
-    let a = v.abs();
-    if a.x >= a.y && a.x >= a.z {
-        0
-    } else if a.y >= a.z {
-        1
-    } else {
-        2
-    }
-}
-
 /// A push that is not along the tool's axis χ (ζ ≠ χ, eq. 31–33) is made through the
 /// attitude alone, which §3.1.3 allows only inside the safety region: the circle about the
 /// COG whose radius is the tool tip's distance (Fig. 3). There the tool meets the surface
@@ -778,7 +764,7 @@ fn dominant_axis(v: &V3) -> usize {
 fn check_torque_push(i: usize, j: usize, wp: &WorkpieceSpec, p: &V3, q: &Quat, tip_b: &V3, cog_b: &V3, force_n: f64) -> Result<(), KeyError> {
     let n_w = quat_from_wxyz(&wp.q_wp) * V3::z();
     let push_b = q.inverse() * (-n_w * force_n);
-    if dominant_axis(&push_b) == dominant_axis(tip_b) {
+    if omav_control::dominant_axis(&push_b) == omav_control::dominant_axis(tip_b) {
         return Ok(());
     }
     let surface = V3::from(wp.position_w_m);
@@ -795,9 +781,9 @@ fn check_torque_push(i: usize, j: usize, wp: &WorkpieceSpec, p: &V3, q: &Quat, t
     let depth = -n_w.dot(&(p + q * tip_b - surface));
     if depth > TORQUE_PUSH_OVERSHOOT_M {
         // The turn about a = χ × p that puts the tip on the surface, for the message.
-        let a = q * tip_b.normalize().cross(&push_b.normalize());
-        let touch =
-            (0..=9000).map(|k| k as f64 * 1e-3_f64.to_radians() * 10.0).map(|t| (t, Quat::from_scaled_axis(a.normalize() * -t) * q)).find(|(_, qt)| -n_w.dot(&(p + qt * tip_b - surface)) <= 0.0);
+        let a = (q * tip_b.cross(&push_b)).normalize();
+        // Back along the turn in 0.01° steps (an error path, not a loop of the flight).
+        let touch = (0..=9000).map(|k| (k as f64 * 0.01).to_radians()).map(|t| (t, Quat::from_scaled_axis(a * -t) * q)).find(|(_, qt)| -n_w.dot(&(p + qt * tip_b - surface)) <= 0.0);
         let hint = touch.map_or(String::new(), |(t, qt)| {
             let (r, pi, y) = qt.euler_angles();
             format!(" ({:.2}° less: rpy_deg = [{:.2}, {:.2}, {:.2}] puts it on the surface)", t.to_degrees(), r.to_degrees(), pi.to_degrees(), y.to_degrees())
