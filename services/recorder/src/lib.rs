@@ -71,7 +71,7 @@ fn open_log(res: &Resolved, args: &ServiceArgs, segment: u32) -> Result<omav_log
     let path = args.run_dir.join(log_file_name(args.restart, segment));
     let f = std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).custom_flags(libc::O_NOFOLLOW).open(&path).map_err(|source| ServiceError::File { path: path.clone(), source })?;
     let log_err = |e: omav_log::LogError| ServiceError::core(Service::Recorder, e);
-    let mut mcap = omav_log::McapLog::new(std::io::BufWriter::new(f)).map_err(log_err)?;
+    let mut mcap = omav_log::McapLog::with_scene(std::io::BufWriter::new(f), omav_experiment::scene_setup(res)).map_err(log_err)?;
     for (name, pairs) in omav_experiment::run_metadata(res, args.seed, "process set") {
         mcap.metadata(&name, pairs).map_err(log_err)?;
     }

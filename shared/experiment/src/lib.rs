@@ -16,5 +16,7 @@ pub mod flight {
 pub use omav_flight::scenario;
 
 pub use omav_plant::params::MAX_CONTACT_STIFFNESS_N_PER_M;
-pub use runner::{control_period, joint_state, n_ticks, plant_config, plant_control_inputs, run, run_metadata, run_observed, Metrics, NoSink, Report, RunError, Sink, StepView, NEES_WARMUP_S};
+pub use runner::{
+    control_period, joint_state, n_ticks, plant_config, plant_control_inputs, run, run_metadata, run_observed, scene_setup, Metrics, NoSink, Report, RunError, Sink, StepView, NEES_WARMUP_S,
+};
 pub use scenario::{resolve, Resolved, Scenario};

@@ -261,6 +261,31 @@ impl<W: Write + Seek> Sink for McapLog<W> {
     }
 }
 
+/// What a log's scene ([`omav_log::scene`]) draws of this run: the workpieces (in simulation
+/// the world's bodies, where the plant has them; else the task's frames, as the trajectory
+/// gives them to the controller) and the airframe's geometry.
+pub fn scene_setup(res: &Resolved) -> omav_log::scene::SceneSetup {
+    let g = &res.vehicle.geometry;
+    let workpieces = res
+        .scenario
+        .workpiece
+        .iter()
+        .map(|w| {
+            let f = res.scenario.body_of(w);
+            omav_log::scene::SceneWorkpiece { name: w.name.clone(), position_w_m: f.position_w_m, q_wp: f.q_wp, half_size_m: w.half_size_m }
+        })
+        .collect();
+    omav_log::scene::SceneSetup {
+        workpieces,
+        arm_length_m: g.arm_length_m,
+        first_arm_angle_deg: g.first_arm_angle_deg,
+        rotor_offset_m: g.rotor_offset_m,
+        rotor_radius_m: g.rotor_radius_m,
+        body_radius_m: g.body_radius_m,
+        ft_position_b_m: res.arm.mount.ft_position_b_m,
+    }
+}
+
 /// Metadata a log of this run carries: the scenario, every parameter file, the seed.
 pub fn run_metadata(res: &Resolved, seed: u64, git_revision: &str) -> Vec<(String, BTreeMap<String, String>)> {
     let mut run = BTreeMap::new();

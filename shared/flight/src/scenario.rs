@@ -79,6 +79,14 @@ pub struct Scenario {
     pub evaluation: Option<Evaluation>,
 }
 
+impl Scenario {
+    /// Where a task workpiece is: the world's body of its name, in simulation (what motion
+    /// capture would measure of it on its stand); the task's own frame where there is no world.
+    pub fn body_of<'a>(&'a self, w: &'a WorkpieceSpec) -> &'a WorkpieceSpec {
+        self.bodies.iter().find(|b| b.name == w.name).unwrap_or(w)
+    }
+}
+
 /// A task file: what the vehicle flies.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

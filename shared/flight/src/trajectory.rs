@@ -89,7 +89,7 @@ impl TrajectoryCore {
             .workpiece
             .iter()
             .map(|w| {
-                let f = res.scenario.bodies.iter().find(|b| b.name == w.name).unwrap_or(w);
+                let f = res.scenario.body_of(w);
                 (f.position_w_m, f.q_wp, quat_from_wxyz(&f.q_wp))
             })
             .collect();

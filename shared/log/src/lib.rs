@@ -7,6 +7,7 @@
 //! the two produce the same payloads.
 
 pub mod recover;
+pub mod scene;
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};
@@ -62,20 +63,43 @@ pub struct McapLog<W: Write + Seek> {
     n_channels: usize,
     buf: Vec<u8>,
     finished: bool,
+    /// The standard ROS 2 channels derived from ours ([`scene`]): the deriver, and each
+    /// scene channel's id and sequence.
+    scene: Option<(scene::Scene, [(u16, u32); scene::N_CHANNELS])>,
 }
+
+/// rosbag2's QoS profile for `/tf_static` (reliable, transient local: a late subscriber of a
+/// replay still gets the static transforms).
+const TF_STATIC_QOS: &str = "- history: 1\n  depth: 1\n  reliability: 1\n  durability: 1\n  deadline:\n    sec: 0\n    nsec: 0\n  lifespan:\n    sec: 0\n    nsec: 0\n  liveliness: 1\n  liveliness_lease_duration:\n    sec: 0\n    nsec: 0\n  avoid_ros_namespace_conventions: false\n";
 
 impl<W: Write + Seek> McapLog<W> {
     /// Opens the log and registers every topic's schema and channel.
     pub fn new(w: W) -> Result<Self, LogError> {
         let opts = WriteOptions::new().profile("ros2").compression(Some(Compression::Zstd)).compression_threads(COMPRESSION_THREADS).chunk_size(Some(CHUNK_SIZE_BYTES));
         let writer = Writer::with_options(w, opts)?;
-        let mut log = Self { writer, channels: [("", 0, 0); MAX_CHANNELS], n_channels: 0, buf: Vec::with_capacity(4096), finished: false };
+        let mut log = Self { writer, channels: [("", 0, 0); MAX_CHANNELS], n_channels: 0, buf: Vec::with_capacity(4096), finished: false, scene: None };
         macro_rules! reg {
             ($c:expr, $t:ty) => {
                 log.register::<$t>($c.name)?;
             };
         }
         for_each_topic!(reg);
+        Ok(log)
+    }
+
+    /// Opens the log with the scene's standard ROS 2 channels beside ours ([`scene`]): what
+    /// `omav experiment --log` and the recorder write.
+    pub fn with_scene(w: W, setup: scene::SceneSetup) -> Result<Self, LogError> {
+        let mut log = Self::new(w)?;
+        let mut ids = [(0u16, 0u32); scene::N_CHANNELS];
+        for (k, (topic, schema)) in scene::CHANNELS.iter().enumerate() {
+            let s = log.writer.add_schema(schema, "ros2msg", scene::schema_definition(schema).as_bytes())?;
+            let mut meta = BTreeMap::new();
+            let qos = if *topic == "/tf_static" { TF_STATIC_QOS } else { "" };
+            meta.insert("offered_qos_profiles".to_string(), qos.to_string());
+            ids[k] = (log.writer.add_channel(s, topic, "cdr", &meta)?, 0);
+        }
+        log.scene = Some((scene::Scene::new(setup), ids));
         Ok(log)
     }
 
@@ -105,6 +129,15 @@ impl<W: Write + Seek> McapLog<W> {
         *seq = seq.wrapping_add(1);
         let header = MessageHeader { channel_id: *id, sequence: *seq, log_time: h.publish_ns, publish_time: h.publish_ns };
         self.writer.write_to_known_channel(&header, &self.buf)?;
+        if let Some((scene, ids)) = &mut self.scene {
+            for k in 0..scene.derive(msg, h.publish_ns) {
+                let (d, bytes) = scene.derived(k);
+                let (id, seq) = &mut ids[d.channel as usize];
+                *seq = seq.wrapping_add(1);
+                let header = MessageHeader { channel_id: *id, sequence: *seq, log_time: d.log_ns, publish_time: d.log_ns };
+                self.writer.write_to_known_channel(&header, bytes)?;
+            }
+        }
         Ok(())
     }
 

@@ -51,6 +51,25 @@ impl<'a> CdrWriter<'a> {
     pub fn u8(&mut self, v: u8) {
         self.buf.push(v);
     }
+    pub fn i32(&mut self, v: i32) {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    pub fn f32(&mut self, v: f32) {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+    }
+    /// A CDR string: its length with the terminating NUL (u32), its bytes, the NUL. (The
+    /// standard ROS 2 types of the log's scene channels have them; ours do not.)
+    pub fn string(&mut self, s: &str) {
+        self.u32(s.len() as u32 + 1);
+        self.buf.extend_from_slice(s.as_bytes());
+        self.buf.push(0);
+    }
+    /// A sequence's element count; its elements follow.
+    pub fn sequence_len(&mut self, n: usize) {
+        self.u32(n as u32);
+    }
 }
 
 /// Why a CDR buffer could not be decoded.

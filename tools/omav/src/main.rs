@@ -591,7 +591,7 @@ fn experiment(scenario: &Path, seed: u64, json: bool, log: Option<&Path>) -> Res
         None => omav_experiment::run(&res, seed, &mut omav_experiment::NoSink)?,
         Some(p) => {
             let f = std::fs::File::create(p).with_context(|| format!("cannot create {}", p.display()))?;
-            let mut mcap = omav_log::McapLog::new(BufWriter::new(f))?;
+            let mut mcap = omav_log::McapLog::with_scene(BufWriter::new(f), omav_experiment::scene_setup(&res))?;
             for (name, pairs) in omav_experiment::run_metadata(&res, seed, &git_revision()) {
                 mcap.metadata(&name, pairs)?;
             }

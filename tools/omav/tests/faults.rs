@@ -202,6 +202,11 @@ fn a_recorder_killed_mid_run_loses_only_its_open_chunk_and_its_down_time_and_eve
         let s = mcap::Summary::read(&bytes).unwrap().unwrap_or_else(|| panic!("{} has no summary", f.display()));
         let n = s.stats.as_ref().unwrap().message_count;
         assert!(n > 1000, "{}: {n} messages", f.display());
+        // The recorder writes the scene's standard channels too, a new file its static
+        // transforms again (issue 17 §1; decoded by rosbags in tests/plot.rs).
+        let count = |topic: &str| s.channels.values().find(|c| c.topic == topic).and_then(|c| s.stats.as_ref().unwrap().channel_message_counts.get(&c.id).copied()).unwrap_or(0);
+        assert_eq!(count("/tf_static"), 1, "{}: /tf_static", f.display());
+        assert!(count("/tf") > 100 && count("/scene/markers") > 10, "{}: /tf {}, markers {}", f.display(), count("/tf"), count("/scene/markers"));
         if let Some(py) = python_indexed_count(f) {
             assert_eq!(py, n, "{}: the Python reader's indexed count", f.display());
         } else {

@@ -155,3 +155,73 @@ fn a_corrupt_log_is_plotted_as_far_as_it_reads_or_refused_in_one_line() {
         std::fs::remove_file(&f).ok();
     }
 }
+
+/// Issue 17 §1: a log opens as a scene. `omav experiment --log` of a static push, read by
+/// the independent `rosbags` parser (tests/scene_check.py, with Foxglove's Python `mcap`
+/// reader): every standard channel (TF, poses, wrenches, IMU, markers) decodes with ROS 2
+/// Humble's own definitions, the log's embedded definitions name the same fields, each value
+/// equals the one in the channel of ours it was derived from, every frame a message or marker
+/// names is joined to `world` by the transforms, the wall's static frame is where the world
+/// file puts it, and every message path of the shipped Foxglove layout exists in the log.
+/// Skips where rosbags is not installed, unless `OMAV_REQUIRE_ROSBAGS` is set (CI sets it).
+#[test]
+fn a_log_opens_as_a_scene_for_an_independent_ros2_parser() {
+    let has = std::process::Command::new("python3").args(["-c", "import rosbags, mcap"]).status().map(|s| s.success()).unwrap_or(false);
+    if !has {
+        assert!(std::env::var_os("OMAV_REQUIRE_ROSBAGS").is_none(), "OMAV_REQUIRE_ROSBAGS is set but python3 cannot import rosbags and mcap");
+        eprintln!("python rosbags or mcap not installed: the scene check skipped");
+        return;
+    }
+    let tmp = TmpDir::new("scene");
+    let log = tmp.0.join("run.mcap");
+    let o = omav(&["experiment", "deploy/scenarios/static_push.toml", "--log", log.to_str().unwrap()]);
+    assert_eq!(o.code, 0, "experiment: {}", o.stderr);
+    let script = root().join("tools/omav/tests/scene_check.py");
+    let layout = root().join("deploy/foxglove/omav-layout.json");
+    let o = std::process::Command::new("python3").arg(&script).arg(&log).arg(&layout).output().unwrap();
+    assert!(o.status.success(), "scene_check.py: {}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("{v}");
+    let counts = &v["counts"];
+    // 16 s at the scene's 100 Hz (the control rate is 200 Hz), the moving markers at 10 Hz.
+    for ch in [
+        "/scene/estimate/pose",
+        "/scene/reference/pose",
+        "/scene/truth/pose",
+        "/scene/ft/wrench",
+        "/scene/estimate/interaction_wrench",
+        "/scene/estimate/disturbance_wrench",
+        "/scene/truth/contact_wrench",
+        "/scene/truth/disturbance_wrench",
+        "/scene/imu",
+    ] {
+        let n = counts[ch].as_u64().unwrap_or(0);
+        assert!((1500..=1700).contains(&n), "{ch}: {n} messages, not about 100 Hz over 16 s");
+    }
+    // /tf carries five sources at that rate: the estimate, the truth, the reference, the
+    // tool tip and the tilt units.
+    let tf = counts["/tf"].as_u64().unwrap_or(0);
+    assert!((7500..=8500).contains(&tf), "/tf: {tf} messages");
+    assert_eq!(counts["/tf_static"], 1);
+    assert!((150..=170).contains(&counts["/scene/markers"].as_u64().unwrap()), "{}", counts["/scene/markers"]);
+    assert_eq!(v["decode_errors"], 0);
+    assert_eq!(v["definition_mismatch"].as_array().unwrap().len(), 0, "{}", v["definition_mismatch"]);
+    let diffs = v["diff"].as_object().unwrap();
+    for key in ["tf_base_link", "estimate_pose", "reference_pose", "truth_pose", "interaction_wrench", "truth_contact_wrench", "ft_wrench", "imu"] {
+        let d = diffs.get(key).and_then(|d| d.as_f64()).unwrap_or_else(|| panic!("{key} was never compared"));
+        assert!(d < 1e-9, "{key}: the scene differs from our channel by {d}");
+    }
+    assert_eq!(v["unresolved_frames"].as_array().unwrap().len(), 0, "{}", v["unresolved_frames"]);
+    let frames: Vec<&str> = v["frames"].as_array().unwrap().iter().map(|f| f.as_str().unwrap()).collect();
+    for f in ["world", "base_link", "truth/base_link", "ft_sensor", "tool_tip", "arm_0", "arm_5", "workpiece/wall"] {
+        assert!(frames.contains(&f), "no frame {f} in {frames:?}");
+    }
+    // The wall of deploy/worlds/wall.toml, and the FT sensor of the stick arm's mount.
+    let wall = &v["static"]["workpiece/wall"];
+    assert_eq!(wall["parent"], "world");
+    let t: Vec<f64> = wall["translation"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert!((t[0] - 1.56).abs() < 1e-12 && t[1].abs() < 1e-12 && (t[2] - 1.0).abs() < 1e-12, "{t:?}");
+    assert_eq!(v["static"]["ft_sensor"]["parent"], "base_link");
+    assert!(v["layout_paths"].as_u64().unwrap() >= 10, "{}", v["layout_paths"]);
+    assert_eq!(v["layout_bad_paths"].as_array().unwrap().len(), 0, "{}", v["layout_bad_paths"]);
+}
