@@ -122,6 +122,10 @@ pub struct TopicEntry {
     pub rate_hz: f64,
     /// A gap longer than this between two samples is a deadline miss (ms).
     pub deadline_ms: f64,
+    /// The most samples a second `omav view` sends a viewer of this topic (Hz; its
+    /// `DEFAULT_VIEW_HZ` where absent): a viewer of the 1 kHz chain needs a fraction of it.
+    #[serde(default)]
+    pub view_hz: Option<f64>,
 }
 
 impl Check for Manifest {
@@ -186,6 +190,9 @@ impl Check for Manifest {
             }
             within(&k("rate_hz"), t.rate_hz, 0.0, 10_000.0)?;
             within(&k("deadline_ms"), t.deadline_ms, 0.1, 60_000.0)?;
+            if let Some(v) = t.view_hz {
+                within(&k("view_hz"), v, 0.1, 1_000.0)?;
+            }
         }
         Ok(())
     }

@@ -278,6 +278,8 @@ pub struct Derived {
 /// Derives the scene's messages from ours as they are logged.
 pub struct Scene {
     setup: SceneSetup,
+    /// The most messages a second on a channel.
+    rate_hz: f64,
     /// When each rate slot last carried a message (log time), for its rate limit.
     last_ns: [Option<u64>; N_SLOTS],
     statics_done: bool,
@@ -296,8 +298,15 @@ pub struct Scene {
 }
 
 impl Scene {
-    /// A scene of `setup` (at most [`MAX_SCENE_WORKPIECES`] workpieces are drawn).
-    pub fn new(mut setup: SceneSetup) -> Self {
+    /// A scene of `setup` (at most [`MAX_SCENE_WORKPIECES`] workpieces are drawn), each
+    /// channel at most at [`SCENE_RATE_HZ`]: the log's.
+    pub fn new(setup: SceneSetup) -> Self {
+        Self::with_rate(setup, SCENE_RATE_HZ)
+    }
+
+    /// The same at most at `rate_hz` a channel (a live viewer's; the moving markers stay at
+    /// [`MARKER_RATE_HZ`] or below it).
+    pub fn with_rate(mut setup: SceneSetup, rate_hz: f64) -> Self {
         setup.workpieces.truncate(MAX_SCENE_WORKPIECES);
         let mut arm_pos_b = [V3::zeros(); N_ARMS];
         let mut arm_yaw = [Quat::identity(); N_ARMS];
@@ -309,6 +318,7 @@ impl Scene {
         let names = setup.workpieces.iter().map(|w| format!("workpiece/{}", w.name)).chain(setup.workpieces.iter().map(|w| format!("located/{}", w.name))).collect();
         Self {
             setup,
+            rate_hz: rate_hz.max(1e-3),
             last_ns: [None; N_SLOTS],
             statics_done: false,
             tip_b: V3::zeros(),
@@ -321,6 +331,12 @@ impl Scene {
             out: Vec::with_capacity(4 * N_CHANNELS),
             circle: Vec::with_capacity(CIRCLE_POINTS),
         }
+    }
+
+    /// Gives the static transforms and markers again with the next message: for a live
+    /// viewer, whose clients come and go (a log has them once, at its start).
+    pub fn repeat_statics(&mut self) {
+        self.statics_done = false;
     }
 
     /// The `k`-th message the last [`Scene::derive`] gave, with its bytes.
@@ -366,7 +382,7 @@ impl Scene {
         if let Some(e) = any.downcast_ref::<EstimateState>() {
             let (p, q) = (v3(&e.position_w_m), quat_from_wxyz(&e.q_wb));
             self.estimate = Some((p, q));
-            if self.due(Channel::EstimatePose, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::EstimatePose, log_ns, self.rate_hz) {
                 self.tf(stamp, log_ns, &[(WORLD, BASE, p, q)]);
                 pose_stamped(&mut self.scratch, stamp, WORLD, &p, &q);
                 self.push(Channel::EstimatePose, log_ns);
@@ -376,7 +392,7 @@ impl Scene {
                 self.push(Channel::DisturbanceWrench, log_ns);
             }
         } else if let Some(t) = any.downcast_ref::<SimTruth>() {
-            if self.due(Channel::TruthPose, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::TruthPose, log_ns, self.rate_hz) {
                 let (p, q) = (v3(&t.position_w_m), quat_from_wxyz(&t.q_wb));
                 self.tf(stamp, log_ns, &[(WORLD, TRUTH_BASE, p, q)]);
                 pose_stamped(&mut self.scratch, stamp, WORLD, &p, &q);
@@ -391,26 +407,26 @@ impl Scene {
                 self.tip_b = v3(&r.tip_target_b_m);
             }
             let (p, q) = (v3(&r.position_w_m), quat_from_wxyz(&r.q_wb));
-            if self.due(Channel::ReferencePose, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::ReferencePose, log_ns, self.rate_hz) {
                 self.tf(stamp, log_ns, &[(WORLD, REFERENCE_BASE, p, q)]);
                 pose_stamped(&mut self.scratch, stamp, WORLD, &p, &q);
                 self.push(Channel::ReferencePose, log_ns);
             }
-            if self.due(Channel::Markers, log_ns, MARKER_RATE_HZ) {
+            if self.due(Channel::Markers, log_ns, MARKER_RATE_HZ.min(self.rate_hz)) {
                 self.moving_markers(stamp, log_ns, r);
             }
         } else if let Some(j) = any.downcast_ref::<ArmJointState>() {
             self.tip_b = v3(&j.tip_b_m);
-            if self.due(Channel::Tf, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::Tf, log_ns, self.rate_hz) {
                 self.tf(stamp, log_ns, &[(BASE, TOOL_TIP, self.tip_b, Quat::identity())]);
             }
         } else if let Some(f) = any.downcast_ref::<SensorsFt>() {
-            if self.due(Channel::FtWrench, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::FtWrench, log_ns, self.rate_hz) {
                 wrench_stamped(&mut self.scratch, stamp, FT_SENSOR, &v3(&f.force_b_n), &v3(&f.torque_b_nm));
                 self.push(Channel::FtWrench, log_ns);
             }
         } else if let Some(i) = any.downcast_ref::<SensorsImu>() {
-            if self.due(Channel::Imu, log_ns, SCENE_RATE_HZ) {
+            if self.due(Channel::Imu, log_ns, self.rate_hz) {
                 let mut w = CdrWriter::new(&mut self.scratch);
                 header(&mut w, stamp, BASE);
                 quat(&mut w, &Quat::identity());
@@ -430,7 +446,7 @@ impl Scene {
                 self.push(Channel::Imu, log_ns);
             }
         } else if let Some(a) = any.downcast_ref::<ActuatorsCommand>() {
-            if self.due_slot(ARMS_SLOT, log_ns, SCENE_RATE_HZ) {
+            if self.due_slot(ARMS_SLOT, log_ns, self.rate_hz) {
                 let mut frames = [(BASE, "", V3::zeros(), Quat::identity()); N_ARMS];
                 for (k, f) in frames.iter_mut().enumerate() {
                     *f = (BASE, ARM_FRAMES[k], self.arm_pos_b[k], self.arm_yaw[k] * Quat::from_axis_angle(&V3::x_axis(), a.tilt_rad[k]));
@@ -438,7 +454,7 @@ impl Scene {
                 self.tf(stamp, log_ns, &frames);
             }
         } else if let Some(s) = any.downcast_ref::<SensorsWorkpieces>() {
-            if self.due_slot(LOCATED_SLOT, log_ns, SCENE_RATE_HZ) {
+            if self.due_slot(LOCATED_SLOT, log_ns, self.rate_hz) {
                 let n = self.setup.workpieces.len().min(s.count as usize);
                 let names = std::mem::take(&mut self.names);
                 let mut frames = [(WORLD, "", V3::zeros(), Quat::identity()); MAX_SCENE_WORKPIECES];

@@ -17,6 +17,7 @@ mod plot;
 mod preflight;
 mod svg;
 mod up;
+mod view;
 
 #[derive(Parser)]
 #[command(name = "omav", version, about = "OMAV interaction flight stack")]
@@ -231,6 +232,26 @@ enum Cmd {
         /// timed on arrival as the plant times them (reported if not permitted).
         #[arg(long, default_value_t = -10, allow_negative_numbers = true)]
         nice: i8,
+    },
+    /// Attach to a running process set and serve its topics live to Foxglove (the Foxglove
+    /// WebSocket protocol): our channels and the scene's standard ROS 2 ones, each at the
+    /// rate its manifest entry gives it (`view_hz`, else 50 Hz). docs/operations.md.
+    View {
+        /// The set's namespace (default: the only one running).
+        #[arg(long)]
+        namespace: Option<String>,
+        /// The address to serve on: the loopback unless the vehicle's network is trusted.
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// The port (0: any free one, printed).
+        #[arg(long, default_value_t = 8765)]
+        port: u16,
+        /// The manifest whose per-topic rates apply.
+        #[arg(long, default_value = "deploy/sim.toml")]
+        manifest: PathBuf,
+        /// Stop after this long (default: when the set ends, or Ctrl-C).
+        #[arg(long, value_parser = seconds)]
+        duration: Option<f64>,
     },
     /// Check a running set before arming: sensor rates, wire links, the EKF converged, the
     /// FT sensor tared, every service running. Prints each check's value and verdict; exit
@@ -632,6 +653,7 @@ fn main() -> std::process::ExitCode {
             Ok(false) => return std::process::ExitCode::from(1),
             Err(e) => Err(e),
         },
+        Cmd::View { namespace, host, port, manifest, duration } => view::view(&view::ViewOptions { namespace, host, port, manifest, duration_s: duration }),
         Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Hil { scenario, world, task, seed, duration, name, tty, namespace, faults, sensors, json } => {

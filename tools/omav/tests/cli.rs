@@ -826,3 +826,99 @@ fn bench_chain_reports_the_bare_chain_the_set_and_their_ratio() {
     assert_ne!(o.code, 0);
     assert!(o.stderr.contains("spin time"), "{}", o.stderr);
 }
+
+/// Issue 17 §2: `omav view` attached to a running set serves it to a plain WebSocket client
+/// (tests/view_check.py: Python `websockets`, the Foxglove protocol's `foxglove.sdk.v1`, every
+/// payload decoded by `rosbags`). The client connects after the set flies and still gets the
+/// static transforms and markers; TF, the estimate's pose, the interaction wrench and our
+/// own estimate channel arrive, decode, agree with each other, and come decimated (the
+/// estimate is published at 1 kHz, the viewer's default is 50 Hz). Skips where rosbags or
+/// websockets is not installed, unless `OMAV_REQUIRE_ROSBAGS` is set (CI sets it).
+#[test]
+fn a_viewer_attached_to_a_running_set_serves_its_scene_to_a_plain_websocket_client() {
+    let has = Command::new("python3").args(["-c", "import rosbags, websockets.sync.client"]).status().map(|s| s.success()).unwrap_or(false);
+    if !has {
+        assert!(std::env::var_os("OMAV_REQUIRE_ROSBAGS").is_none(), "OMAV_REQUIRE_ROSBAGS is set but python3 cannot import rosbags and websockets");
+        eprintln!("python rosbags or websockets not installed: the view check skipped");
+        return;
+    }
+    let _g = alone();
+    use std::io::BufRead;
+    use std::os::unix::process::CommandExt;
+    let mut set = Command::new(env!("CARGO_BIN_EXE_omav")).args(["up", "--duration", "40"]).current_dir(root()).stdout(Stdio::null()).stderr(Stdio::piped()).process_group(0).spawn().unwrap();
+    let ns = format!("up{}", set.id());
+    let stop_set = |set: &mut std::process::Child| {
+        omav_runtime::signal_group(set.id(), omav_runtime::SIGINT);
+        let start = Instant::now();
+        while set.try_wait().unwrap().is_none() {
+            assert!(start.elapsed() < Duration::from_secs(60), "omav up did not stop after Ctrl-C");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    wait_until("every service running as its own process", Duration::from_secs(60), || set_running(&ns));
+    wait_for_log(&ns, "2 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 2.0);
+    let mut view = Command::new(env!("CARGO_BIN_EXE_omav"))
+        .args(["view", "--namespace", &ns, "--port", "0", "--duration", "30"])
+        .current_dir(root())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Its first line says where it serves (or it ended: an empty read).
+    let mut line = String::new();
+    let mut view_out = std::io::BufReader::new(view.stdout.take().unwrap());
+    view_out.read_line(&mut line).unwrap();
+    let port = line.split("ws://127.0.0.1:").nth(1).and_then(|r| r.split_whitespace().next()).and_then(|p| p.parse::<u16>().ok());
+    let Some(port) = port else {
+        let _ = view.kill();
+        stop_set(&mut set);
+        panic!("omav view did not say where it serves: {line:?}");
+    };
+    let topics = ["/tf", "/tf_static", "/scene/estimate/pose", "/scene/estimate/interaction_wrench", "/scene/markers", "/estimate/state"];
+    let o = Command::new("timeout").args(["40", "python3"]).arg(root().join("tools/omav/tests/view_check.py")).arg(port.to_string()).arg("6").args(topics).output().unwrap();
+    omav_runtime::signal(view.id(), omav_runtime::SIGINT);
+    let mut rest = String::new();
+    view_out.read_to_string(&mut rest).unwrap();
+    let view_status = view.wait().unwrap();
+    let mut view_err = String::new();
+    view.stderr.take().unwrap().read_to_string(&mut view_err).unwrap();
+    stop_set(&mut set);
+    assert!(o.status.success(), "view_check.py: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(view_status.success() && rest.contains("stopped"), "omav view ended with {view_status:?}: {rest} {view_err}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    eprintln!("{v}");
+    assert_eq!(v["subprotocol"], "foxglove.sdk.v1");
+    let ch = &v["channels"];
+    for t in topics {
+        assert_eq!(ch[t]["errors"], 0, "{t}: messages rosbags could not decode");
+        assert!(ch[t]["messages"].as_u64().unwrap_or(0) >= 1, "{t}: nothing arrived in 6 s: {}", ch[t]);
+    }
+    for t in ["/tf", "/scene/estimate/pose", "/scene/estimate/interaction_wrench", "/estimate/state"] {
+        let n = ch[t]["messages"].as_u64().unwrap();
+        assert!(n >= 30, "{t}: {n} messages in 6 s: not a live stream");
+    }
+    // Decimated: our 1 kHz estimate at the viewer's 50 Hz at most (with a margin for the
+    // window's ends), the scene's pose likewise.
+    for t in ["/estimate/state", "/scene/estimate/pose"] {
+        let c = &ch[t];
+        let span_s = (c["last_ns"].as_u64().unwrap() - c["first_ns"].as_u64().unwrap()) as f64 * 1e-9;
+        let n = c["messages"].as_u64().unwrap() as f64;
+        assert!(n <= 50.0 * span_s + 5.0, "{t}: {n} messages in {span_s:.2} s, more than 50 Hz");
+    }
+    let tf: Vec<&str> = ch["/tf"]["sample"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    for edge in ["world>base_link", "world>truth/base_link", "base_link>tool_tip", "base_link>arm_0"] {
+        assert!(tf.contains(&edge), "no {edge} in {tf:?}");
+    }
+    // The statics reach a client that came late: the FT sensor's mount, the airframe.
+    let st: Vec<&str> = ch["/tf_static"]["sample"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    assert!(st.contains(&"base_link>ft_sensor"), "{st:?}");
+    let markers: Vec<&str> = ch["/scene/markers"]["sample"].as_array().unwrap().iter().map(|s| s.as_str().unwrap()).collect();
+    for ns in ["vehicle", "rotors", "safety_region"] {
+        assert!(markers.contains(&ns), "no {ns} markers in {markers:?}");
+    }
+    // Hovering, the scene's pose and our estimate agree (a few cm, sampled apart).
+    let pose: Vec<f64> = ch["/scene/estimate/pose"]["sample"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let est: Vec<f64> = ch["/estimate/state"]["sample"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    assert!(pose.iter().zip(&est).all(|(a, b)| (a - b).abs() < 0.05), "pose {pose:?} vs estimate {est:?}");
+    assert_nothing_left(&ns);
+}
