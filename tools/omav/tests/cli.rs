@@ -269,6 +269,7 @@ fn a_bad_manifest_is_an_error_naming_file_and_key() {
         ("a flag omav service does not take", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\nargs = [\"--bogus\"]", 1), "service[0].args"),
         ("a CPU this machine does not have", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\ncpu = 999", 1), "service[0].cpu"),
         ("an unknown wait", text.replacen("stall_ms = 50.0", "stall_ms = 50.0\nwait = \"poll\"", 1), "service[0].wait"),
+        ("a viewer rate out of range", text.replacen("deadline_ms = ", "view_hz = 0.0\ndeadline_ms = ", 1), "topic[0].view_hz"),
     ];
     // In a temp dir (never the source tree), its scenario pointing at the shipped one.
     let tmp = TmpDir::new("manifest");

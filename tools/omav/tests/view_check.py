@@ -7,10 +7,12 @@ definitions, ours with rosbags' parse of the schema the server advertised. Print
 object: per channel the messages decoded, the span of their log times, decode errors, and a
 sample (the frames a TF message names, a pose's position, a wrench's force).
 
-usage: python3 view_check.py PORT SECONDS TOPIC...
+usage: python3 view_check.py PORT SECONDS TOPIC...   (VIEW_CHECK_COUNT_ONLY=1: count, do not
+decode: a client as light as the server's cost alone, for the latency comparison)
 """
 
 import json
+import os
 import struct
 import sys
 import time
@@ -73,6 +75,9 @@ def main(port, seconds, topics):
             if topic is None:
                 continue
             ch = out["channels"][topic]
+            if os.environ.get("VIEW_CHECK_COUNT_ONLY"):
+                ch["messages"] += 1
+                continue
             store = ours if ch["schema"].startswith("omav_msgs/") else humble
             try:
                 m = store.deserialize_cdr(bytes(frame[13:]), ch["schema"])
