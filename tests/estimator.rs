@@ -171,3 +171,20 @@ fn on_the_consecutive_workpieces_path_the_ekf_beats_both_observer_tunings() {
     assert!(e.ekf.rise_s < 0.05 * slow.rise_s, "{} vs {}", e.ekf.rise_s, slow.rise_s);
     assert!(e.ekf.noise_std < 1.6 * slow.noise_std, "{} vs {}", e.ekf.noise_std, slow.noise_std);
 }
+
+/// Issue 18 §1: where the tool touches, from the FT wrench's line of action. In the paper's
+/// contact experiments (the plant touches with the tip only) the estimate is the tip to
+/// within a centimetre RMS, and no contact is flagged off the tip: the stick arm on a wall and
+/// across two workpieces, the delta arm sliding its L with the virtual disturbance.
+#[test]
+fn the_contact_point_is_the_tip_and_never_flagged_off_it_in_the_papers_experiments() {
+    for name in ["static_push.toml", "consecutive_workpieces.toml", "l_slide_disturbed.toml"] {
+        let res = omav_tests::scenario(name);
+        for seed in 1..=2 {
+            let r = omav_experiment::run(&res, seed, &mut omav_experiment::NoSink).unwrap();
+            assert!(r.contact_point_error_rms_m.is_finite(), "{name} seed {seed}: nothing located");
+            assert!(r.contact_point_error_rms_m <= 0.01, "{name} seed {seed}: contact point error {} m", r.contact_point_error_rms_m);
+            assert_eq!(r.off_tip_contacts, 0, "{name} seed {seed}: a tip contact flagged off the tip");
+        }
+    }
+}

@@ -5,6 +5,7 @@
 // A NaN must fail a gate: `!(x <= gate)` is true for NaN where `x > gate` is not.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod contact_point;
 pub mod ekf;
 pub mod ft_comp;
 pub mod momentum;

@@ -3,11 +3,12 @@
 //! data, and returns `estimate/state`. Pure: the EKF service and `omav experiment` both call
 //! it; nothing here does IO or allocates after construction.
 
+use crate::contact_point::ContactLocator;
 use crate::ekf::{Ekf, EkfModel, EkfNoise, UpdateRejection, N};
 use crate::ft_comp::FtCompensator;
 use crate::momentum::MomentumObserver;
 use crate::VelocitySource;
-use omav_messages::{EstimateState, Header, SensorsFt, SensorsImu, SensorsMocap, Validate};
+use omav_messages::{contact_point, EstimateState, Header, SensorsFt, SensorsImu, SensorsMocap, Validate};
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 use omav_models::Wrench;
 
@@ -141,6 +142,9 @@ pub struct Estimator {
     pub stats: CoreStats,
     /// The last FT wrench after compensation (what the EKF and the observers used).
     pub last_ft_compensated: Option<Wrench>,
+    /// Where the tool touches, from the compensated wrench (issue 18 §1).
+    pub locator: ContactLocator,
+    last_ft_ns: Option<u64>,
     /// Newest stamp seen per sensor (FT, IMU, mocap), for loss detection.
     newest_ns: [Option<u64>; 3],
     /// [`lost`](omav_messages::lost) bits of the sensors lost now.
@@ -184,6 +188,8 @@ impl Estimator {
             seq: 0,
             stats: CoreStats::default(),
             last_ft_compensated: None,
+            locator: ContactLocator::default(),
+            last_ft_ns: None,
             newest_ns: [None; 3],
             sensors_lost: 0,
             fc_mode: omav_messages::fc::OFFBOARD,
@@ -351,6 +357,11 @@ impl Estimator {
                 let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b);
                 self.stats.tare_samples += taring as u64;
                 self.last_ft_compensated = Some(z);
+                let dt = self.last_ft_ns.map_or(0.0, |t| x.header.stamp_ns.saturating_sub(t) as f64 * 1e-9).min(0.1);
+                self.last_ft_ns = Some(x.header.stamp_ns);
+                if !taring && x.saturated == 0 {
+                    self.locator.feed(&z, dt, &self.model.ft_pos_b, &self.model.tip_b, self.noise.ft_force_n, self.noise.ft_torque_nm);
+                }
                 if x.saturated == 0 {
                     if let Some(e) = &mut self.ekf {
                         let _: Result<f64, UpdateRejection> = e.update_ft(x.header.stamp_ns, &z, &u);
@@ -468,6 +479,14 @@ impl Estimator {
             thrust_scale: self.thrust_scale,
             sensors_lost: self.sensors_lost,
             fc_mode: self.fc_mode,
+            contact_point_state: match self.locator.point {
+                None => contact_point::NONE,
+                Some(_) if self.locator.off_tip => contact_point::OFF_TIP,
+                Some(_) => contact_point::ON_TOOL,
+            },
+            off_tip_contacts: self.locator.off_tip_count as u32,
+            contact_point_b_m: self.locator.point.map_or([0.0; 3], |p| arr3(&p.point_b.map(|v| v.clamp(-2.0, 2.0)))),
+            contact_point_sigma_m: self.locator.point.map_or(0.0, |p| p.sigma_m.min(2.0)),
         })
     }
 

@@ -89,6 +89,13 @@ pub struct Report {
     /// Largest |f̂_i| (N) the estimator reported before the tool first touched anything: what
     /// it books as interaction force while there is none. NaN when no estimate came first.
     pub fi_at_rest_max_n: f64,
+    /// RMS distance (m) between the estimated contact point (omav_estimation::contact_point,
+    /// from the FT's line of action) and the true tool tip, over the control steps in contact
+    /// with at least 1 N of true contact force (the plant touches with the tip only). NaN when
+    /// nothing touched.
+    pub contact_point_error_rms_m: f64,
+    /// Contacts the estimator flagged off the tool's tip (debounced, counted at each start).
+    pub off_tip_contacts: u32,
     /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
     /// second half, the mean true push, its mean relative error and the contact losses.
     pub force_levels: Vec<ForceLevel>,
@@ -178,6 +185,10 @@ impl Report {
         if self.fi_at_rest_max_n.is_finite() {
             v["fi_at_rest_max_n"] = self.fi_at_rest_max_n.into();
         }
+        if self.contact_point_error_rms_m.is_finite() {
+            v["contact_point_error_rms_m"] = self.contact_point_error_rms_m.into();
+        }
+        v["off_tip_contacts"] = self.off_tip_contacts.into();
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
         }
@@ -419,6 +430,8 @@ pub struct Metrics {
     ever_touched: bool,
     /// Steady-slide samples of the push error: count, sum, sum of squares.
     ripple: (u64, f64, f64),
+    /// The contact point's squared error against the true tip, and its samples.
+    cp: (f64, u64),
     ee_sum2: f64,
     ee_n: u64,
     collisions: u32,
@@ -442,6 +455,8 @@ impl Metrics {
             duration_s: n_ticks(res) as f64 / res.plant.integration.rate_hz,
             min_altitude_m: f64::INFINITY,
             fi_at_rest_max_n: f64::NAN,
+            contact_point_error_rms_m: f64::NAN,
+            off_tip_contacts: 0,
             ..Default::default()
         };
         rep.true_mass_kg = plant.mass_properties().mass_kg;
@@ -467,6 +482,7 @@ impl Metrics {
             was_in: false,
             ever_touched: false,
             ripple: (0, 0.0, 0.0),
+            cp: (0.0, 0),
             ee_sum2: 0.0,
             ee_n: 0,
             collisions: 0,
@@ -507,6 +523,15 @@ impl Metrics {
         }
         let (push_n, wp) = (sp.push_n, sp.workpiece);
         self.ever_touched |= truth.in_contact == 1;
+        if let Some(e) = estimate {
+            rep.off_tip_contacts = e.off_tip_contacts;
+            if truth.in_contact == 1 && v3(&truth.contact_force_b_n).norm() >= omav_estimation::contact_point::MIN_FORCE_N && e.contact_point_state != omav_messages::contact_point::NONE {
+                let q = quat_from_wxyz(&truth.q_wb);
+                let tip_b = q.inverse() * (v3(&truth.tip_w_m) - v3(&truth.position_w_m));
+                self.cp.0 += (v3(&e.contact_point_b_m) - tip_b).norm_squared();
+                self.cp.1 += 1;
+            }
+        }
         if let (false, Some(e)) = (self.ever_touched, estimate) {
             let fi = v3(&e.force_i_b_n).norm();
             rep.fi_at_rest_max_n = if rep.fi_at_rest_max_n.is_nan() { fi } else { rep.fi_at_rest_max_n.max(fi) };
@@ -589,6 +614,7 @@ impl Metrics {
         rep.force_rmse_n = if self.f_n > 0 { (self.f_sum2 / self.f_n as f64).sqrt() } else { f64::NAN };
         let (n, sum, sum2) = self.ripple;
         rep.force_ripple_std_n = if n > 1 { ((sum2 - sum * sum / n as f64) / (n - 1) as f64).max(0.0).sqrt() } else { f64::NAN };
+        rep.contact_point_error_rms_m = if self.cp.1 > 0 { (self.cp.0 / self.cp.1 as f64).sqrt() } else { f64::NAN };
         rep.ee_position_rmse_m = if self.ee_n > 0 { (self.ee_sum2 / self.ee_n as f64).sqrt() } else { f64::NAN };
         for l in &mut rep.force_levels {
             l.mean_push_n /= l.samples.max(1) as f64;

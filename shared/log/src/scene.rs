@@ -86,7 +86,9 @@ pub const N_CHANNELS: usize = 12;
 /// limited on its own so that none starves another.
 const ARMS_SLOT: usize = N_CHANNELS;
 const LOCATED_SLOT: usize = N_CHANNELS + 1;
-const N_SLOTS: usize = N_CHANNELS + 2;
+/// The contact point's marker (the estimate's, at the moving markers' rate).
+const CONTACT_SLOT: usize = N_CHANNELS + 2;
+const N_SLOTS: usize = N_CHANNELS + 3;
 
 /// (topic, schema name) of each scene channel, in [`Channel`]'s order. The wrenches are the
 /// forces and torques ON the vehicle (docs/conventions.md), as our own channels carry them.
@@ -382,6 +384,9 @@ impl Scene {
         if let Some(e) = any.downcast_ref::<EstimateState>() {
             let (p, q) = (v3(&e.position_w_m), quat_from_wxyz(&e.q_wb));
             self.estimate = Some((p, q));
+            if self.due_slot(CONTACT_SLOT, log_ns, MARKER_RATE_HZ.min(self.rate_hz)) {
+                self.contact_point_marker(stamp, log_ns, e);
+            }
             if self.due(Channel::EstimatePose, log_ns, self.rate_hz) {
                 self.tf(stamp, log_ns, &[(WORLD, BASE, p, q)]);
                 pose_stamped(&mut self.scratch, stamp, WORLD, &p, &q);
@@ -571,6 +576,31 @@ impl Scene {
         self.names = names;
     }
 
+    /// The estimated contact point (issue 18 §1) as a sphere in the body frame, sized by its
+    /// standard deviation (at least 1 cm): green on the tool's tip, red off it; deleted while
+    /// nothing is located.
+    fn contact_point_marker(&mut self, stamp: u64, log_ns: u64, e: &EstimateState) {
+        use omav_messages::contact_point as cp;
+        let rgba = if e.contact_point_state == cp::OFF_TIP { [0.95, 0.1, 0.1, 0.9] } else { [0.1, 0.85, 0.2, 0.9] };
+        let m = Marker {
+            ns: "contact_point",
+            id: 0,
+            kind: marker::SPHERE,
+            action: if e.contact_point_state == cp::NONE { marker::DELETE } else { marker::ADD },
+            frame: BASE,
+            position: v3(&e.contact_point_b_m),
+            orientation: Quat::identity(),
+            scale: V3::repeat((2.0 * e.contact_point_sigma_m).max(0.01)),
+            rgba,
+            frame_locked: true,
+            points: &[],
+        };
+        let mut w = CdrWriter::new(&mut self.scratch);
+        w.sequence_len(1);
+        marker(&mut w, stamp, &m);
+        self.push(Channel::Markers, log_ns);
+    }
+
     /// The push reference as an arrow from the tool tip (world), and the safety region
     /// (§3.1.3: the circle about the body with the tip's radius, in the plane of the tool axis
     /// and the push).
@@ -689,7 +719,7 @@ mod tests {
             }
         }
         assert_eq!(per[Channel::TfStatic as usize], 1);
-        assert_eq!(per[Channel::Markers as usize], 1, "the static markers");
+        assert_eq!(per[Channel::Markers as usize], 1 + MARKER_RATE_HZ as usize, "the static markers, then the contact point's");
         for c in [Channel::EstimatePose, Channel::InteractionWrench, Channel::DisturbanceWrench, Channel::Tf] {
             assert_eq!(per[c as usize], SCENE_RATE_HZ as usize, "{c:?}");
         }

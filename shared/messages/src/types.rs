@@ -423,7 +423,25 @@ ros_struct! {
         /// The flight controller's mode ([`fc`]) from the newest IMU sample: not OFFBOARD
         /// means the controller's commands are not being flown.
         pub fc_mode: u8,
+        /// Where the tool touches ([`contact_point`]): none, on the tool, or off its tip.
+        pub contact_point_state: u8,
+        /// Contacts flagged off the tip so far.
+        pub off_tip_contacts: u32,
+        /// The contact point, body frame, from the FT wrench's line of action (issue 18 §1;
+        /// omav_estimation::contact_point), while `contact_point_state` is not NONE.
+        pub contact_point_b_m: [f64; 3],
+        /// Its standard deviation (m).
+        pub contact_point_sigma_m: f64,
     }
+}
+/// `estimate/state.contact_point_state` values.
+pub mod contact_point {
+    /// Under 1 N at the FT: nothing to locate.
+    pub const NONE: u8 = 0;
+    /// Located on the tool: at its tip (the line of action passes within 4 cm of it).
+    pub const ON_TOOL: u8 = 1;
+    /// Located off the tip for longer than its debounce: a side of the tool, or not the tool.
+    pub const OFF_TIP: u8 = 2;
 }
 impl RangeCheck for EstimateState {
     fn check_ranges(&self) -> Result<(), Invalid> {
@@ -431,7 +449,12 @@ impl RangeCheck for EstimateState {
         check_range(&self.position_w_m, -MAX_POSITION_M, MAX_POSITION_M, "position_w_m")?;
         check_range(&self.force_i_b_n, -MAX_FORCE_N, MAX_FORCE_N, "force_i_b_n")?;
         check_range(&self.force_d_w_n, -MAX_FORCE_N, MAX_FORCE_N, "force_d_w_n")?;
-        check_range(&self.cov_diag, 0.0, f64::MAX, "cov_diag")
+        check_range(&self.cov_diag, 0.0, f64::MAX, "cov_diag")?;
+        if self.contact_point_state > contact_point::OFF_TIP {
+            return Err(Invalid::OutOfRange("contact_point_state"));
+        }
+        check_range(&self.contact_point_b_m, -2.0, 2.0, "contact_point_b_m")?;
+        check_range(&[self.contact_point_sigma_m], 0.0, 2.0, "contact_point_sigma_m")
     }
 }
 

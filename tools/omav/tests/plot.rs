@@ -203,7 +203,8 @@ fn a_log_opens_as_a_scene_for_an_independent_ros2_parser() {
     let tf = counts["/tf"].as_u64().unwrap_or(0);
     assert!((7500..=8500).contains(&tf), "/tf: {tf} messages");
     assert_eq!(counts["/tf_static"], 1);
-    assert!((150..=170).contains(&counts["/scene/markers"].as_u64().unwrap()), "{}", counts["/scene/markers"]);
+    // The moving markers: the push reference and safety region, and the contact point.
+    assert!((310..=330).contains(&counts["/scene/markers"].as_u64().unwrap()), "{}", counts["/scene/markers"]);
     assert_eq!(v["decode_errors"], 0);
     assert_eq!(v["definition_mismatch"].as_array().unwrap().len(), 0, "{}", v["definition_mismatch"]);
     let diffs = v["diff"].as_object().unwrap();
