@@ -208,12 +208,23 @@ fn check_log(log: &Path) -> u64 {
     for t in ["/sim/truth", "/sensors/ft", "/hw/mocap", "/control/wrench", "/actuators/command"] {
         assert!(names.iter().any(|n| n == t), "no channel {t}");
     }
-    // Every message decodes; per channel, the MCAP sequence and the header seq have no gaps.
+    // Every message of ours decodes; per channel, the MCAP sequence and the header seq have no
+    // gaps. The scene's standard ROS 2 channels (/tf, /scene/...) have their own types: their
+    // MCAP sequence is checked here, their decoding by rosbags (tests/plot.rs).
     let mut last: std::collections::HashMap<u16, (u32, u64)> = Default::default();
     let mut n = 0u64;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
         let schema = m.channel.schema.as_ref().unwrap();
+        n += 1;
+        if !schema.name.starts_with("omav_msgs/") {
+            assert!(omav_log::scene::CHANNELS.iter().any(|(t, s)| *t == m.channel.topic && *s == schema.name), "{} ({}) is neither ours nor the scene's", m.channel.topic, schema.name);
+            if let Some((s, _)) = last.get(&m.channel.id) {
+                assert_eq!(m.sequence, s + 1, "{}", m.channel.topic);
+            }
+            last.insert(m.channel.id, (m.sequence, 0));
+            continue;
+        }
         omav_log::decode_by_schema(&schema.name, &m.data).unwrap_or_else(|e| panic!("{}: {e}", m.channel.topic));
         // The header is the first field: seq is the first uint64 after the 4-byte encapsulation.
         let seq = u64::from_le_bytes(m.data[4..12].try_into().unwrap());
@@ -222,7 +233,6 @@ fn check_log(log: &Path) -> u64 {
             assert_eq!(seq, h + 1, "header seq gap on {}", m.channel.topic);
         }
         last.insert(m.channel.id, (m.sequence, seq));
-        n += 1;
     }
     assert_eq!(n, stats.message_count);
     let meta: Vec<&str> = summary.metadata_indexes.iter().map(|m| m.name.as_str()).collect();
@@ -322,12 +332,18 @@ fn the_run_directory_is_fresh_and_private_and_nothing_planted_is_trusted() {
 }
 
 /// Payloads per channel, in order.
+/// Every channel's payloads, in order. The scene's standard channels (derived from ours as
+/// they are logged, omav_log::scene) are kept as their count only: their markers and the arrow
+/// take the newest estimate and tool tip, which the recorder's drain order and the in-process
+/// log's interleaving give at different moments; their rate limits, by each source's own log
+/// time, are the same.
 fn payloads(log: &Path) -> std::collections::BTreeMap<String, Vec<Vec<u8>>> {
     let bytes = std::fs::read(log).unwrap();
     let mut out: std::collections::BTreeMap<String, Vec<Vec<u8>>> = Default::default();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
         let m = m.unwrap();
-        out.entry(m.channel.topic.clone()).or_default().push(m.data.to_vec());
+        let ours = m.channel.schema.as_ref().is_some_and(|s| s.name.starts_with("omav_msgs/"));
+        out.entry(m.channel.topic.clone()).or_default().push(if ours { m.data.to_vec() } else { Vec::new() });
     }
     out
 }
