@@ -489,9 +489,8 @@ impl Scene {
 
     /// `/tf_static` and the markers that never move: the workpieces, the airframe.
     fn statics(&mut self, stamp: u64, log_ns: u64) {
-        let ws = self.setup.workpieces.clone();
         let names = std::mem::take(&mut self.names);
-        let mut frames: Vec<(&str, &str, V3, Quat)> = ws.iter().enumerate().map(|(i, w)| (WORLD, names[i].as_str(), v3(&w.position_w_m), quat_from_wxyz(&w.q_wp))).collect();
+        let mut frames: Vec<(&str, &str, V3, Quat)> = self.setup.workpieces.iter().enumerate().map(|(i, w)| (WORLD, names[i].as_str(), v3(&w.position_w_m), quat_from_wxyz(&w.q_wp))).collect();
         frames.push((BASE, FT_SENSOR, v3(&self.setup.ft_position_b_m), Quat::identity()));
         {
             let mut w = CdrWriter::new(&mut self.scratch);
@@ -502,7 +501,7 @@ impl Scene {
         }
         self.push(Channel::TfStatic, log_ns);
 
-        let g = self.setup.clone();
+        let (g, ws) = (&self.setup, &self.setup.workpieces);
         let n_markers = ws.len() + 2 + 2 * N_ARMS;
         let arms: Vec<V3> = self.arm_pos_b.iter().flat_map(|p| [V3::zeros(), *p]).collect();
         {
