@@ -764,8 +764,11 @@ fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     for k in ["p50", "p90", "p99", "p999", "max"] {
         assert!(l["latency_e2e_us"][k].as_u64().is_some(), "{k}: {l}");
     }
-    // 6 s of a 200 Hz loop.
-    assert!(l["latency_e2e_us"]["samples"].as_u64().unwrap() > 600, "{l}");
+    // 6 s of a 200 Hz loop: every hop's message is matched by stamp. An actuator frame is
+    // timed end to end only when a new sensor sample is behind it (as the plant counts), which
+    // a starved machine thins: CI's 2-core VM once timed 449 of the 1200 (the EKF's hop at
+    // 5 ms p50 that run), so a quarter is what the tool must see, not a rate to meet.
+    assert!(l["latency_e2e_us"]["samples"].as_u64().unwrap() >= 300, "{l}");
     for h in ["ekf", "controller", "actuator-bridge"] {
         assert!(l["latency_hops_us"][h]["samples"].as_u64().unwrap() > 600, "{h}: {l}");
     }
