@@ -126,12 +126,13 @@ fn estimator_bench_meets_the_settle_and_noise_figures_over_seeds() {
     }
 }
 
-/// Asserts the mean NEES over seeds 1..=n inside the two-sided 95 % interval of χ²(21 n)/n
+/// Asserts the mean NEES over seeds 1..=n inside the two-sided 95 % interval of χ²(N n)/n
+/// (N = 27, the error state's dimension)
 /// (the Wilson–Hilferty approximation).
 fn assert_mean_nees_consistent(res: &omav_experiment::Resolved, n: u64) {
     let per_seed: Vec<f64> = (1..=n).map(|s| run_observed(res, s, &mut NoSink, |_| {}).unwrap().ekf_nees_mean).collect();
     let m = per_seed.iter().sum::<f64>() / n as f64;
-    let k = 21.0 * n as f64;
+    let k = omav_estimation::ekf::N as f64 * n as f64;
     let q = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3) / n as f64;
     let (lo, hi) = (q(-1.96), q(1.96));
     assert!(m > lo && m < hi, "mean NEES {m:.2} outside [{lo:.2}, {hi:.2}]: {per_seed:.1?}");

@@ -28,6 +28,11 @@ pub const OFF_TIP_M: f64 = 0.04;
 /// ... once it has stayed off this long (s): the flag comes within 50 ms of the contact,
 /// the window's 20 ms included.
 pub const OFF_TIP_S: f64 = 0.02;
+/// The sensor's bias uncertainty (its drift since the last tare) widens the tip's tolerance
+/// by this many of its standard deviations: a force bias δf tilts the line of action by
+/// δf / |f|, which the tool's length levers into a miss at the tip (0.1 N at 1 N: 4 cm over
+/// the stick's 40 cm), and that is the sensor, not a contact off the tip.
+pub const BIAS_SIGMAS: f64 = 3.0;
 
 /// One estimate of the contact point.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -39,11 +44,15 @@ pub struct ContactPoint {
     /// How far the line of action passes from the point (m): near zero for a contact on the
     /// tool.
     pub off_line_m: f64,
+    /// How far from the tip a line may pass and still be the tip's (m): [`OFF_TIP_M`] and
+    /// the sensor's bias uncertainty ([`BIAS_SIGMAS`]).
+    pub tip_tolerance_m: f64,
 }
 
 /// The contact point of one averaged wrench. `ft_pos_b`, `tip_b`: the sensor and the tool tip
-/// (body); `force_sigma_n`, `torque_sigma_nm`: one sample's noise.
-pub fn locate(w: &Wrench, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_sigma_nm: f64, samples: usize) -> Option<ContactPoint> {
+/// (body); `force_sigma_n`, `torque_sigma_nm`: one sample's noise; `bias_sigma`: the standard
+/// deviation of the compensated wrench's bias now (N, N m; its drift since the last tare).
+pub fn locate(w: &Wrench, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_sigma_nm: f64, samples: usize, bias_sigma: (f64, f64)) -> Option<ContactPoint> {
     let f = V3::new(w[0], w[1], w[2]);
     let tau = V3::new(w[3], w[4], w[5]);
     let fn_ = f.norm();
@@ -66,7 +75,8 @@ pub fn locate(w: &Wrench, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_
         (q - u * q.dot(&u)).norm()
     };
     let at_tip = to_line(&d);
-    let (p, off_line) = if at_tip <= OFF_TIP_M {
+    let tol = OFF_TIP_M + BIAS_SIGMAS * (bias_sigma.0 * len + bias_sigma.1) / fn_;
+    let (p, off_line) = if at_tip <= tol {
         // The line passes by the tip: the contact is there. Along the tool (a push on its
         // end) this is the only point where the force can act; across it, the tip is the
         // likeliest point the measurement allows (the compensation's error, the arm's mass
@@ -87,7 +97,7 @@ pub fn locate(w: &Wrench, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_
     // window; at most the tool's length.
     let across = (torque_sigma_nm.powi(2) + (force_sigma_n * len).powi(2)).sqrt() / fn_ / (samples.max(1) as f64).sqrt();
     let sigma = if (p - d).norm() < 1e-12 { across } else { (across / sin_t.max(1e-3)).min(len) };
-    Some(ContactPoint { point_b: ft_pos_b + p, sigma_m: sigma, off_line_m: off_line })
+    Some(ContactPoint { point_b: ft_pos_b + p, sigma_m: sigma, off_line_m: off_line, tip_tolerance_m: tol })
 }
 
 /// The running estimate: the wrench's window, the newest point and the off-tip flag.
@@ -113,9 +123,9 @@ impl Default for ContactLocator {
 }
 
 impl ContactLocator {
-    /// Feeds one compensated sample (`dt` since the last).
+    /// Feeds one compensated sample (`dt` since the last); `bias_sigma` as for [`locate`].
     #[allow(clippy::too_many_arguments)]
-    pub fn feed(&mut self, w: &Wrench, dt: f64, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_sigma_nm: f64) {
+    pub fn feed(&mut self, w: &Wrench, dt: f64, ft_pos_b: &V3, tip_b: &V3, force_sigma_n: f64, torque_sigma_nm: f64, bias_sigma: (f64, f64)) {
         if !w.iter().all(|x| x.is_finite()) {
             return;
         }
@@ -128,9 +138,9 @@ impl ContactLocator {
         }
         self.n = (self.n + 1).min(WINDOW);
         let mean = self.sum / self.n as f64;
-        self.point = locate(&mean, ft_pos_b, tip_b, force_sigma_n, torque_sigma_nm, self.n);
-        // Off the tip: the line of action passes farther than OFF_TIP_M from it.
-        let off = self.point.is_some_and(|p| (p.point_b - tip_b).norm() > 1e-9 || p.off_line_m > OFF_TIP_M);
+        self.point = locate(&mean, ft_pos_b, tip_b, force_sigma_n, torque_sigma_nm, self.n, bias_sigma);
+        // Off the tip: the line of action passes farther than the tip's tolerance from it.
+        let off = self.point.is_some_and(|p| (p.point_b - tip_b).norm() > 1e-9 || p.off_line_m > p.tip_tolerance_m);
         self.off_s = if off { self.off_s + dt } else { 0.0 };
         let flag = self.off_s >= OFF_TIP_S;
         self.off_tip_count += (flag && !self.off_tip) as u64;
@@ -157,20 +167,20 @@ mod tests {
         let (ft, tip) = stick();
         // Along the tool (a wall pushed with the stick): the tip, whatever the force.
         for f in [V3::new(-5.0, 0.0, 0.0), V3::new(-3.0, 0.1, -0.05)] {
-            let c = locate(&wrench_at(&tip, &ft, &f), &ft, &tip, 0.1, 0.005, 1).unwrap();
+            let c = locate(&wrench_at(&tip, &ft, &f), &ft, &tip, 0.1, 0.005, 1, (0.0, 0.0)).unwrap();
             assert!((c.point_b - tip).norm() < 1e-9, "{f:?}: {:?}", c.point_b);
         }
         // At the tip with friction (a slide: 17° off the axis) and on the tool's side.
         for (at, f) in [(tip, V3::new(-3.0, 0.9, 0.0)), (V3::new(0.4, 0.0, 0.0), V3::new(0.0, 0.0, 4.0)), (V3::new(0.3, 0.0, 0.0), V3::new(-1.0, 2.0, 1.0))] {
-            let c = locate(&wrench_at(&at, &ft, &f), &ft, &tip, 0.1, 0.005, 1).unwrap();
+            let c = locate(&wrench_at(&at, &ft, &f), &ft, &tip, 0.1, 0.005, 1, (0.0, 0.0)).unwrap();
             assert!((c.point_b - at).norm() < 1e-9 && c.off_line_m < 1e-9, "at {at:?} with {f:?}: {c:?}");
         }
         // Nothing that touches the tool: the line passes 30 cm from it.
-        let c = locate(&wrench_at(&V3::new(0.3, 0.3, 0.0), &ft, &V3::new(0.0, 0.0, 3.0)), &ft, &tip, 0.1, 0.005, 1).unwrap();
+        let c = locate(&wrench_at(&V3::new(0.3, 0.3, 0.0), &ft, &V3::new(0.0, 0.0, 3.0)), &ft, &tip, 0.1, 0.005, 1, (0.0, 0.0)).unwrap();
         assert!((c.off_line_m - 0.3).abs() < 1e-9, "{c:?}");
         // Too small a force to tell: none.
-        assert!(locate(&wrench_at(&tip, &ft, &V3::new(-0.5, 0.0, 0.0)), &ft, &tip, 0.1, 0.005, 1).is_none());
-        assert!(locate(&Wrench::new(f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0), &ft, &tip, 0.1, 0.005, 1).is_none());
+        assert!(locate(&wrench_at(&tip, &ft, &V3::new(-0.5, 0.0, 0.0)), &ft, &tip, 0.1, 0.005, 1, (0.0, 0.0)).is_none());
+        assert!(locate(&Wrench::new(f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0), &ft, &tip, 0.1, 0.005, 1, (0.0, 0.0)).is_none());
     }
 
     #[test]
@@ -181,7 +191,7 @@ mod tests {
         let side = wrench_at(&V3::new(0.35, 0.0, 0.0), &ft, &V3::new(0.0, 0.0, 3.0));
         let mut flagged_at = None;
         for k in 0..100 {
-            l.feed(&side, dt, &ft, &tip, 0.1, 0.005);
+            l.feed(&side, dt, &ft, &tip, 0.1, 0.005, (0.0, 0.0));
             if l.off_tip && flagged_at.is_none() {
                 flagged_at = Some(k);
             }
@@ -192,9 +202,27 @@ mod tests {
         // Back at the tip: the flag clears once the window has the tip's wrench.
         let at_tip = wrench_at(&tip, &ft, &V3::new(-3.0, 0.0, 0.0));
         for _ in 0..2 * WINDOW {
-            l.feed(&at_tip, dt, &ft, &tip, 0.1, 0.005);
+            l.feed(&at_tip, dt, &ft, &tip, 0.1, 0.005, (0.0, 0.0));
         }
         assert!(!l.off_tip && (l.point.unwrap().point_b - tip).norm() < 1e-9);
         assert_eq!(l.off_tip_count, 1);
+    }
+
+    /// A push along the tool at its tip, read through a sensor whose force bias has drifted
+    /// 0.1 N sideways: at 1 N the line of action misses the tip by 4 cm. Knowing nothing of
+    /// the drift the locator calls it a contact off the tip; told the bias's uncertainty
+    /// (0.06 N, 20 s of 0.013 N/√s), it keeps the tip. A real side contact is still flagged.
+    #[test]
+    fn a_drifted_sensor_is_not_taken_for_a_contact_off_the_tip() {
+        let (ft, tip) = stick();
+        let biased = wrench_at(&tip, &ft, &V3::new(-1.0, 0.0, 0.0)) + Wrench::new(0.0, 0.105, 0.0, 0.0, 0.0, 0.0);
+        let c = locate(&biased, &ft, &tip, 0.1, 0.005, WINDOW, (0.0, 0.0)).unwrap();
+        assert!((c.point_b - tip).norm() > 0.01, "without the bias's uncertainty: off the tip");
+        let drift = (0.013 * 20f64.sqrt(), 6.5e-4 * 20f64.sqrt());
+        let c = locate(&biased, &ft, &tip, 0.1, 0.005, WINDOW, drift).unwrap();
+        assert!((c.point_b - tip).norm() < 1e-9 && c.tip_tolerance_m > 0.04, "{c:?}");
+        let side = wrench_at(&V3::new(0.35, 0.0, 0.0), &ft, &V3::new(0.0, 0.0, 3.0));
+        let c = locate(&side, &ft, &tip, 0.1, 0.005, WINDOW, drift).unwrap();
+        assert!((c.point_b - V3::new(0.35, 0.0, 0.0)).norm() < 0.01, "{c:?}");
     }
 }

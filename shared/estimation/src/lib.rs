@@ -13,7 +13,7 @@ pub mod service;
 
 pub use ekf::{Ekf, EkfModel, EkfNoise, State};
 pub use momentum::MomentumObserver;
-pub use service::{Estimator, Meas, ObserverSpec};
+pub use service::{Estimator, FtSetup, Meas, ObserverSpec};
 
 use omav_models::params::{positive, within, Check, KeyError};
 use serde::Deserialize;
@@ -42,6 +42,14 @@ pub struct InputParams {
 pub struct FtCompParams {
     /// Tare duration at start-up (s), at the FT rate.
     pub tare_s: f64,
+    /// Re-tare window out of contact (s): while the controller is in free flight, each window
+    /// of this length re-tares the bias to its mean (the sensor's thermal drift); 0 = off.
+    pub retare_s: f64,
+    /// The sensor's bias drift as its data sheet (or a bench test) gives it, per axis (N and
+    /// N m per √s): how uncertain the bias is a time after the last tare, which the contact
+    /// point's tolerance at the tip allows for (contact_point::BIAS_SIGMAS).
+    pub bias_rw_n_sqrt_s: f64,
+    pub bias_rw_nm_sqrt_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -99,6 +107,10 @@ impl Check for EstimationParams {
             ("init_rate_radps", e.init_rate_radps),
             ("init_force_n", e.init_force_n),
             ("init_torque_nm", e.init_torque_nm),
+            ("gyro_bias_rw", e.gyro_bias_rw),
+            ("accel_bias_rw", e.accel_bias_rw),
+            ("init_gyro_bias_radps", e.init_gyro_bias_radps),
+            ("init_accel_bias_mps2", e.init_accel_bias_mps2),
             ("gate_motion", e.gate_motion),
             ("gate_ft", e.gate_ft),
         ] {
@@ -107,6 +119,11 @@ impl Check for EstimationParams {
         within("lag_s", self.input.lag_s, 0.0, 1.0).map_err(|x| x.within("input"))?;
         within("thrust_calibration_s", self.input.thrust_calibration_s, 0.0, 60.0).map_err(|x| x.within("input"))?;
         within("tare_s", self.ft.tare_s, 0.001, 60.0).map_err(|x| x.within("ft"))?;
+        within("bias_rw_n_sqrt_s", self.ft.bias_rw_n_sqrt_s, 0.0, 1.0).map_err(|x| x.within("ft"))?;
+        within("bias_rw_nm_sqrt_s", self.ft.bias_rw_nm_sqrt_s, 0.0, 0.1).map_err(|x| x.within("ft"))?;
+        if self.ft.retare_s != 0.0 {
+            within("retare_s (0 = off)", self.ft.retare_s, 0.05, 60.0).map_err(|x| x.within("ft"))?;
+        }
         within("gain_per_s", self.momentum.gain_per_s, 0.01, 1000.0).map_err(|x| x.within("momentum"))?;
         Ok(())
     }

@@ -4,7 +4,7 @@
 //! it; nothing here does IO or allocates after construction.
 
 use crate::contact_point::ContactLocator;
-use crate::ekf::{Ekf, EkfModel, EkfNoise, UpdateRejection, N};
+use crate::ekf::{Ekf, EkfModel, EkfNoise, UpdateRejection};
 use crate::ft_comp::FtCompensator;
 use crate::momentum::MomentumObserver;
 use crate::VelocitySource;
@@ -153,13 +153,29 @@ pub struct Estimator {
     fc_mode: u8,
     /// The mocap stream's timeout ([`mocap_timeout_ns`]).
     mocap_timeout_ns: u64,
+    /// The controller flies free of contact (its phase with the newest command): the FT
+    /// re-tare's condition.
+    free_of_contact: bool,
+    /// The FT bias's drift (N, N m per √s) and the time since the last (re-)tare (s): the
+    /// bias's uncertainty, which the contact locator allows for.
+    ft_bias_rw: (f64, f64),
+    since_tare_s: f64,
+}
+
+/// The FT compensation's set-up: the start-up tare and the re-tare windows (samples; 0 for
+/// no re-tare), and the sensor's bias drift (N, N m per √s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FtSetup {
+    pub tare_samples: u32,
+    pub retare_samples: u32,
+    pub bias_rw: (f64, f64),
 }
 
 impl Estimator {
     /// `observers` are the momentum observers run beside the EKF (at most
     /// [`MAX_OBSERVERS`]): the first is the one published.
     #[allow(clippy::too_many_arguments)]
-    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, thrust_calibration_s: f64, arm_mass_kg: f64, arm_cog_b: V3, tare_samples: u32, observers_spec: &[ObserverSpec]) -> Self {
+    pub fn new(model: EkfModel, noise: EkfNoise, input_lag_s: f64, thrust_calibration_s: f64, arm_mass_kg: f64, arm_cog_b: V3, ft: FtSetup, observers_spec: &[ObserverSpec]) -> Self {
         let mut observers: [Option<MomentumObserver>; MAX_OBSERVERS] = Default::default();
         let mut observer_velocity = [VelocitySource::Ekf; MAX_OBSERVERS];
         for ((o, v), spec) in observers.iter_mut().zip(observer_velocity.iter_mut()).zip(observers_spec.iter()) {
@@ -168,7 +184,9 @@ impl Estimator {
         }
         Self {
             ekf: None,
-            comp: FtCompensator::new(arm_mass_kg, arm_cog_b, model.ft_pos_b, tare_samples),
+            comp: FtCompensator::new(arm_mass_kg, arm_cog_b, model.ft_pos_b, ft.tare_samples, ft.retare_samples),
+            ft_bias_rw: ft.bias_rw,
+            since_tare_s: 0.0,
             model,
             noise,
             observers,
@@ -194,6 +212,7 @@ impl Estimator {
             sensors_lost: 0,
             fc_mode: omav_messages::fc::OFFBOARD,
             mocap_timeout_ns: MOCAP_TIMEOUT_NS,
+            free_of_contact: false,
         }
     }
 
@@ -267,6 +286,12 @@ impl Estimator {
     /// controller's output without any virtual disturbance.
     pub fn set_input(&mut self, u: &Wrench) {
         self.u_cmd = *u;
+    }
+
+    /// Whether the controller flies free of contact now (no force commanded, none felt: its
+    /// phase `Free`); only then does the FT bias re-tare (shared/estimation/src/ft_comp.rs).
+    pub fn set_free_of_contact(&mut self, free: bool) {
+        self.free_of_contact = free;
     }
 
     /// The input wrench the models used over the last period: the lagged command, scaled by
@@ -354,13 +379,21 @@ impl Estimator {
                     return; // compensation needs the specific force: wait for the IMU
                 }
                 let raw = Wrench::new(x.force_b_n[0], x.force_b_n[1], x.force_b_n[2], x.torque_b_nm[0], x.torque_b_nm[1], x.torque_b_nm[2]);
-                let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b);
+                // The arm is compensated with the IMU's raw readings, not less the filter's bias
+                // estimates: the accelerometer's bias is constant in the body frame, so the
+                // tare took up the arm's share of it (m_a b_a) for good, and subtracting the
+                // estimate as it converges (in contact too) would put that share back.
+                let tares = self.comp.retare.done;
+                let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b, self.free_of_contact);
                 self.stats.tare_samples += taring as u64;
                 self.last_ft_compensated = Some(z);
                 let dt = self.last_ft_ns.map_or(0.0, |t| x.header.stamp_ns.saturating_sub(t) as f64 * 1e-9).min(0.1);
                 self.last_ft_ns = Some(x.header.stamp_ns);
+                self.since_tare_s = if taring || self.comp.retare.done != tares { 0.0 } else { self.since_tare_s + dt };
                 if !taring && x.saturated == 0 {
-                    self.locator.feed(&z, dt, &self.model.ft_pos_b, &self.model.tip_b, self.noise.ft_force_n, self.noise.ft_torque_nm);
+                    let t = self.since_tare_s.sqrt();
+                    let bias_sigma = (self.ft_bias_rw.0 * t, self.ft_bias_rw.1 * t);
+                    self.locator.feed(&z, dt, &self.model.ft_pos_b, &self.model.tip_b, self.noise.ft_force_n, self.noise.ft_torque_nm, bias_sigma);
                 }
                 if x.saturated == 0 {
                     if let Some(e) = &mut self.ekf {
@@ -458,7 +491,9 @@ impl Estimator {
         let e = self.ekf.as_ref()?;
         self.seq += 1;
         let x = &e.x;
-        let mut cov = [0.0; N];
+        // The message carries the paper's 21 states' variances (its layout is fixed); the IMU
+        // biases stay inside the estimator.
+        let mut cov = [0.0; omav_messages::N_COV];
         for (i, c) in cov.iter_mut().enumerate() {
             *c = e.p[(i, i)];
         }

@@ -96,11 +96,21 @@ pub struct Report {
     pub contact_point_error_rms_m: f64,
     /// Contacts the estimator flagged off the tool's tip (debounced, counted at each start).
     pub off_tip_contacts: u32,
+    /// The IMU biases the EKF estimates against the plant's (issue 15 point 4): RMS error over
+    /// the run after [`NEES_WARMUP_S`] (rad/s, m/s²); NaN without an estimate.
+    pub gyro_bias_error_rms_radps: f64,
+    pub accel_bias_error_rms_mps2: f64,
+    /// The FT re-tare out of contact: windows taken, windows refused.
+    pub ft_retares: u64,
+    pub ft_retares_refused: u64,
+    /// The FT force bias left at the end: the compensator's against the plant's drifted one,
+    /// |b̂ − b| (N, the sensor and body axes are parallel on both arms).
+    pub ft_bias_error_end_n: f64,
     /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
     /// second half, the mean true push, its mean relative error and the contact losses.
     pub force_levels: Vec<ForceLevel>,
-    /// Mean NEES of the EKF's 21-D error state against the model-equivalent truth, after
-    /// [`NEES_WARMUP_S`] (consistent: ≈ 21).
+    /// Mean NEES of the EKF's 27-D error state against the model-equivalent truth, after
+    /// [`NEES_WARMUP_S`] (consistent: ≈ 27).
     pub ekf_nees_mean: f64,
     /// Estimator figures, for scenarios with an `[evaluation]` table.
     pub estimation: Option<EstimationReport>,
@@ -133,7 +143,7 @@ pub struct EstimationReport {
     /// figure's definition against zero): how much real variation an estimate must follow
     /// there, which the error's noise does not count.
     pub truth_equivalent_noise_std_n: f64,
-    /// Mean NEES of the 21-dimensional error state (consistent: ≈ 21), after the warm-up.
+    /// Mean NEES of the 27-dimensional error state (consistent: ≈ 27), after the warm-up.
     pub nees_mean: f64,
     /// Mean normalised innovation squared per degree of freedom (consistent: ≈ 1).
     pub nis_mean: f64,
@@ -189,6 +199,14 @@ impl Report {
             v["contact_point_error_rms_m"] = self.contact_point_error_rms_m.into();
         }
         v["off_tip_contacts"] = self.off_tip_contacts.into();
+        for (k, x) in [("gyro_bias_error_rms_radps", self.gyro_bias_error_rms_radps), ("accel_bias_error_rms_mps2", self.accel_bias_error_rms_mps2), ("ft_bias_error_end_n", self.ft_bias_error_end_n)]
+        {
+            if x.is_finite() {
+                v[k] = x.into();
+            }
+        }
+        v["ft_retares"] = self.ft_retares.into();
+        v["ft_retares_refused"] = self.ft_retares_refused.into();
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
         }
@@ -351,7 +369,7 @@ struct Series {
 /// The model-equivalent truth of the EKF's state: f_d and τ_d are, by the filter's model,
 /// whatever force and torque make its dynamics match the true motion under the commanded
 /// wrench (wind and virtual disturbance, and also the thrust mismatch and the rotor lags).
-fn equivalent_truth(truth: &SimTruth, alpha_b: &V3, u: &Wrench, m: &EkfModel) -> EkfState {
+fn equivalent_truth(truth: &SimTruth, alpha_b: &V3, u: &Wrench, m: &EkfModel, (b_g, b_a): (V3, V3)) -> EkfState {
     let q = quat_from_wxyz(&truth.q_wb);
     let f_i = v3(&truth.contact_force_b_n);
     let uf = V3::new(u[0], u[1], u[2]);
@@ -360,7 +378,7 @@ fn equivalent_truth(truth: &SimTruth, alpha_b: &V3, u: &Wrench, m: &EkfModel) ->
     let f_d = v3(&truth.accel_w_mps2) * m.mass_kg - q * (uf + f_i) - g_w() * m.mass_kg;
     let iw = m.inertia * w;
     let tau_d = m.inertia * alpha_b + w.cross(&iw) - (ut - m.cog_b.cross(&uf) + (m.tip_b - m.cog_b).cross(&f_i));
-    EkfState { r: v3(&truth.position_w_m), q, v: v3(&truth.velocity_w_mps), w, f_i, f_d, tau_d }
+    EkfState { r: v3(&truth.position_w_m), q, v: v3(&truth.velocity_w_mps), w, f_i, f_d, tau_d, b_g, b_a }
 }
 
 /// NEES is averaged after this warm-up (s): the filter starts with broad priors.
@@ -377,7 +395,7 @@ pub struct StepView<'a> {
 }
 
 /// Runs a resolved scenario with a seed, sending every message to `sink`.
-/// The EKF's consistency (NEES against the model-equivalent truth, a 21×21 Cholesky per
+/// The EKF's consistency (NEES against the model-equivalent truth, a 27×27 Cholesky per
 /// control step) is computed for scenarios with an `[evaluation]` table only: elsewhere it
 /// would cost a tenth of the run.
 pub fn run<S: Sink>(res: &Resolved, seed: u64, sink: &mut S) -> Result<Report, RunError> {
@@ -457,6 +475,9 @@ impl Metrics {
             fi_at_rest_max_n: f64::NAN,
             contact_point_error_rms_m: f64::NAN,
             off_tip_contacts: 0,
+            gyro_bias_error_rms_radps: f64::NAN,
+            accel_bias_error_rms_mps2: f64::NAN,
+            ft_bias_error_end_n: f64::NAN,
             ..Default::default()
         };
         rep.true_mass_kg = plant.mass_properties().mass_kg;
@@ -696,6 +717,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         cmp_t: Vec::with_capacity(if cmp_ekf.is_some() { cap } else { 0 }),
     };
     let (mut nees_sum, mut nees_n) = (0.0, 0u64);
+    // Squared IMU-bias errors (gyro, accelerometer) and their count, after the warm-up.
+    let (mut bias_sq, mut bias_n) = ((0.0, 0.0), 0u64);
     let mut mode_sent = false;
 
     let start = std::time::Instant::now();
@@ -761,7 +784,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
             // Also always in an evaluated run: the estimator figures are taken against it.
             let mut eq_now = None;
             if let (Some(e), true) = (&ekf.est.ekf, evaluate || (consistency && time >= NEES_WARMUP_S)) {
-                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &ekf.est.input(), &ekf.model);
+                let tr = equivalent_truth(&truth, &plant.angular_accel_b(), &ekf.est.input(), &ekf.model, plant.imu_biases());
                 eq_now = Some(tr);
                 if consistency && time >= NEES_WARMUP_S {
                     let err = tr.minus(&e.x);
@@ -773,6 +796,12 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
                         }
                     }
                 }
+            }
+            if let (Some(e), true) = (&ekf.est.ekf, time >= NEES_WARMUP_S) {
+                let (bg, ba) = plant.imu_biases();
+                bias_sq.0 += (e.x.b_g - bg).norm_squared();
+                bias_sq.1 += (e.x.b_a - ba).norm_squared();
+                bias_n += 1;
             }
             observe(&StepView { time_s: time, truth: &truth, ekf: ekf.est.ekf.as_ref(), equivalent_truth: eq_now });
             ekf.on_wrench(&cw);
@@ -818,6 +847,19 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     let mut rep = metrics.finish((driver_rejections, ekf_rejected, bridge.rejections, arm_rejections), wall);
     rep.collisions = plant.outputs().truth.collisions;
     rep.ekf_nees_mean = if nees_n > 0 { nees_sum / nees_n as f64 } else { f64::NAN };
+    if bias_n > 0 {
+        rep.gyro_bias_error_rms_radps = (bias_sq.0 / bias_n as f64).sqrt();
+        rep.accel_bias_error_rms_mps2 = (bias_sq.1 / bias_n as f64).sqrt();
+    }
+    rep.ft_retares = ekf.est.comp.retare.done;
+    rep.ft_retares_refused = ekf.est.comp.retare.refused;
+    if let Some(b) = ekf.est.comp.bias {
+        // What a compensated reading shows with nothing touching: the sensor's bias, and the
+        // arm's share of the accelerometer's (the compensation takes m_a times the reading).
+        let t = plant.ft_bias();
+        let share = plant.imu_biases().1 * ekf.est.comp.arm_mass_kg();
+        rep.ft_bias_error_end_n = (V3::new(b[0] - t[0], b[1] - t[1], b[2] - t[2]) - share).norm();
+    }
 
     if let Some(ev) = &sc.evaluation {
         let (fsteps, tsteps) = virtual_steps(res);

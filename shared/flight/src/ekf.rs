@@ -2,7 +2,7 @@
 
 use crate::arm::{start_joints, ArmModel};
 use crate::scenario::Resolved;
-use omav_estimation::{EkfModel, EstimationParams, Estimator, Meas, ObserverSpec, VelocitySource};
+use omav_estimation::{EkfModel, EstimationParams, Estimator, FtSetup, Meas, ObserverSpec, VelocitySource};
 use omav_messages::*;
 use omav_models::Wrench;
 
@@ -36,8 +36,10 @@ impl EkfCore {
         let mp = arm.mass();
         let model = EkfModel { mass_kg: mp.mass_kg, inertia: mp.inertia_cog, cog_b: mp.cog_b, tip_b: arm.cfg.tip_b, ft_pos_b: arm.arm.ft_pos_b };
         let tare = (p.ft.tare_s * res.sensors.ft.rate_hz).round() as u32;
+        let retare = (p.ft.retare_s * res.sensors.ft.rate_hz).round() as u32;
+        let ft = FtSetup { tare_samples: tare, retare_samples: retare, bias_rw: (p.ft.bias_rw_n_sqrt_s, p.ft.bias_rw_nm_sqrt_s) };
         let m = &res.sensors.mocap;
-        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, tare, observer_specs).with_mocap_stream(m.rate_hz, m.latency_s);
+        let est = Estimator::new(model, p.ekf.clone(), p.input.lag_s, p.input.thrust_calibration_s, arm.arm.mass_kg(), arm.cfg.cog_b, ft, observer_specs).with_mocap_stream(m.rate_hz, m.latency_s);
         Self { est, arm, model }
     }
 
@@ -67,6 +69,7 @@ impl EkfCore {
         let w = Wrench::new(cw.force_b_n[0], cw.force_b_n[1], cw.force_b_n[2], cw.torque_b_nm[0], cw.torque_b_nm[1], cw.torque_b_nm[2]);
         let s = self.est.thrust_scale();
         self.est.set_input(&(w / s));
+        self.est.set_free_of_contact(cw.phase == omav_control::Phase::Free as u8);
     }
 }
 

@@ -421,8 +421,14 @@ pub struct ImuParams {
     pub rate_hz: f64,
     pub gyro_sigma_radps: f64,
     pub accel_sigma_mps2: f64,
-    /// Constant gyro bias per run, drawn per axis from N(0, σ²) (rad/s).
+    /// Gyro bias at power-on, drawn per axis from N(0, σ²) (rad/s).
     pub gyro_bias_sigma_radps: f64,
+    /// The gyro bias's random walk (rad/s per √s): its drift over a flight (temperature).
+    pub gyro_bias_rw_radps_sqrt_s: f64,
+    /// Accelerometer bias at power-on, drawn per axis from N(0, σ²) (m/s²).
+    pub accel_bias_sigma_mps2: f64,
+    /// The accelerometer bias's random walk (m/s² per √s).
+    pub accel_bias_rw_mps2_sqrt_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -431,9 +437,13 @@ pub struct FtParams {
     pub rate_hz: f64,
     pub force_sigma_n: f64,
     pub torque_sigma_nm: f64,
-    /// Constant bias per run, drawn per axis uniformly within ±this (N, N m).
+    /// Bias at power-on, drawn per axis uniformly within ±this (N, N m).
     pub force_bias_max_n: f64,
     pub torque_bias_max_nm: f64,
+    /// The bias's random walk per axis (N and N m per √s): the strain gauges' thermal drift
+    /// over minutes, which a tare before take-off does not remove.
+    pub force_bias_rw_n_sqrt_s: f64,
+    pub torque_bias_rw_nm_sqrt_s: f64,
     /// Measurement range ±this per axis: beyond it the channel saturates (N, N m).
     pub force_range_n: f64,
     pub torque_range_nm: f64,
@@ -443,8 +453,26 @@ impl Default for SensorParams {
     fn default() -> Self {
         Self {
             mocap: MocapParams { rate_hz: 100.0, position_sigma_m: 0.0005, attitude_sigma_deg: 0.1, latency_s: 0.005 },
-            imu: ImuParams { rate_hz: 500.0, gyro_sigma_radps: 0.005, accel_sigma_mps2: 0.05, gyro_bias_sigma_radps: 0.0 },
-            ft: FtParams { rate_hz: 1000.0, force_sigma_n: 0.1, torque_sigma_nm: 0.005, force_bias_max_n: 2.0, torque_bias_max_nm: 0.1, force_range_n: 200.0, torque_range_nm: 8.0 },
+            imu: ImuParams {
+                rate_hz: 500.0,
+                gyro_sigma_radps: 0.005,
+                accel_sigma_mps2: 0.05,
+                gyro_bias_sigma_radps: 0.0035,
+                gyro_bias_rw_radps_sqrt_s: 5.0e-5,
+                accel_bias_sigma_mps2: 0.01,
+                accel_bias_rw_mps2_sqrt_s: 4.0e-4,
+            },
+            ft: FtParams {
+                rate_hz: 1000.0,
+                force_sigma_n: 0.1,
+                torque_sigma_nm: 0.005,
+                force_bias_max_n: 2.0,
+                torque_bias_max_nm: 0.1,
+                force_bias_rw_n_sqrt_s: 0.013,
+                torque_bias_rw_nm_sqrt_s: 6.5e-4,
+                force_range_n: 200.0,
+                torque_range_nm: 8.0,
+            },
             arm: ArmEncoderParams { encoder_counts_per_rev: 4096 },
         }
     }
@@ -462,12 +490,17 @@ impl Check for SensorParams {
         within("gyro_sigma_radps", self.imu.gyro_sigma_radps, 0.0, 1.0).map_err(i)?;
         within("accel_sigma_mps2", self.imu.accel_sigma_mps2, 0.0, 10.0).map_err(i)?;
         within("gyro_bias_sigma_radps", self.imu.gyro_bias_sigma_radps, 0.0, 1.0).map_err(i)?;
+        within("gyro_bias_rw_radps_sqrt_s", self.imu.gyro_bias_rw_radps_sqrt_s, 0.0, 0.1).map_err(i)?;
+        within("accel_bias_sigma_mps2", self.imu.accel_bias_sigma_mps2, 0.0, 5.0).map_err(i)?;
+        within("accel_bias_rw_mps2_sqrt_s", self.imu.accel_bias_rw_mps2_sqrt_s, 0.0, 1.0).map_err(i)?;
         let f = |e: KeyError| e.within("ft");
         within("rate_hz", self.ft.rate_hz, 1.0, 1000.0).map_err(f)?;
         within("force_sigma_n", self.ft.force_sigma_n, 0.0, 10.0).map_err(f)?;
         within("torque_sigma_nm", self.ft.torque_sigma_nm, 0.0, 1.0).map_err(f)?;
         within("force_bias_max_n", self.ft.force_bias_max_n, 0.0, 100.0).map_err(f)?;
         within("torque_bias_max_nm", self.ft.torque_bias_max_nm, 0.0, 10.0).map_err(f)?;
+        within("force_bias_rw_n_sqrt_s", self.ft.force_bias_rw_n_sqrt_s, 0.0, 1.0).map_err(f)?;
+        within("torque_bias_rw_nm_sqrt_s", self.ft.torque_bias_rw_nm_sqrt_s, 0.0, 0.1).map_err(f)?;
         positive("force_range_n", self.ft.force_range_n).map_err(f)?;
         positive("torque_range_nm", self.ft.torque_range_nm).map_err(f)?;
         if !(16..=1 << 24).contains(&self.arm.encoder_counts_per_rev) {

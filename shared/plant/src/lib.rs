@@ -168,14 +168,19 @@ pub struct Plant {
     sensors: SensorParams,
     ft_period: u64,
     imu_period: u64,
+    /// The same periods in seconds (the bias walks' steps).
+    ft_period_s: f64,
+    imu_period_s: f64,
     mocap_period: u64,
     mocap_latency_ticks: u64,
     mocap_queue: [Option<(u64, HwMocap)>; MOCAP_QUEUE],
     n_mocap: Noise,
     n_imu: Noise,
     n_ft: Noise,
+    n_drift: Noise,
     ft_bias: Wrench,
     gyro_bias: V3,
+    accel_bias: V3,
     seq_ft: u64,
     seq_imu: u64,
     seq_mocap: u64,
@@ -240,6 +245,9 @@ impl Plant {
         let ft_bias = Wrench::new(nb.symmetric(fb), nb.symmetric(fb), nb.symmetric(fb), nb.symmetric(tb), nb.symmetric(tb), nb.symmetric(tb));
         let gb = s.imu.gyro_bias_sigma_radps;
         let gyro_bias = V3::new(gb * nb.gauss(), gb * nb.gauss(), gb * nb.gauss());
+        // Drawn after the gyro's, so a seed's earlier draws are as they were.
+        let ab = s.imu.accel_bias_sigma_mps2;
+        let accel_bias = V3::new(ab * nb.gauss(), ab * nb.gauss(), ab * nb.gauss());
 
         let q0 = Quat::from_axis_angle(&V3::z_axis(), cfg.initial_yaw_rad);
         let mut plant = Self {
@@ -271,14 +279,18 @@ impl Plant {
             sensors: s.clone(),
             ft_period: period("ft.rate_hz", hz, s.ft.rate_hz)?,
             imu_period: period("imu.rate_hz", hz, s.imu.rate_hz)?,
+            ft_period_s: 1.0 / s.ft.rate_hz,
+            imu_period_s: 1.0 / s.imu.rate_hz,
             mocap_period,
             mocap_latency_ticks,
             mocap_queue: [None; MOCAP_QUEUE],
             n_mocap: Noise::new(cfg.seed, Stream::Mocap),
             n_imu: Noise::new(cfg.seed, Stream::Imu),
             n_ft: Noise::new(cfg.seed, Stream::Ft),
+            n_drift: Noise::new(cfg.seed, Stream::Drift),
             ft_bias,
             gyro_bias,
+            accel_bias,
             seq_ft: 0,
             seq_imu: 0,
             seq_mocap: 0,
@@ -337,9 +349,15 @@ impl Plant {
         &self.truth_model
     }
 
-    /// The FT bias drawn for this run (sensor frame), for tests and evaluation.
+    /// The FT bias now (sensor frame: drawn at power-on, drifting), for tests and evaluation.
     pub fn ft_bias(&self) -> Wrench {
         self.ft_bias
+    }
+
+    /// The IMU's biases now (gyro rad/s, accelerometer m/s², IMU frame = body), for tests
+    /// and evaluation.
+    pub fn imu_biases(&self) -> (V3, V3) {
+        (self.gyro_bias, self.accel_bias)
     }
 
     pub fn time_s(&self) -> f64 {
@@ -633,6 +651,12 @@ impl Plant {
             let ideal = omav_models::ft::ft_ideal(&self.arm, &self.arm_cfg, &g_b, &(rot.inverse() * a_arm_w), &f_tip_b);
             let n = &mut self.n_ft;
             let (fs, ts) = (p.force_sigma_n, p.torque_sigma_nm);
+            // The bias drifts (a random walk over the sample's period), then is read.
+            let (df, dt) = (p.force_bias_rw_n_sqrt_s * self.ft_period_s.sqrt(), p.torque_bias_rw_nm_sqrt_s * self.ft_period_s.sqrt());
+            if df > 0.0 || dt > 0.0 {
+                let d = &mut self.n_drift;
+                self.ft_bias += Wrench::new(df * d.gauss(), df * d.gauss(), df * d.gauss(), dt * d.gauss(), dt * d.gauss(), dt * d.gauss());
+            }
             let noise = Wrench::new(fs * n.gauss(), fs * n.gauss(), fs * n.gauss(), ts * n.gauss(), ts * n.gauss(), ts * n.gauss());
             let (m, sat) = omav_models::ft::ft_measure(&ideal, &self.ft_bias, &noise, p);
             self.seq_ft += 1;
@@ -643,9 +667,15 @@ impl Plant {
             let p = &self.sensors.imu;
             let a_o = self.acc_cog_w + rot * (self.alpha_b.cross(&(-c)) + w.cross(&w.cross(&(-c))));
             let spec = rot.inverse() * (a_o - g_w());
+            let (dg, da) = (p.gyro_bias_rw_radps_sqrt_s * self.imu_period_s.sqrt(), p.accel_bias_rw_mps2_sqrt_s * self.imu_period_s.sqrt());
+            if dg > 0.0 || da > 0.0 {
+                let d = &mut self.n_drift;
+                self.gyro_bias += V3::new(d.gauss(), d.gauss(), d.gauss()) * dg;
+                self.accel_bias += V3::new(d.gauss(), d.gauss(), d.gauss()) * da;
+            }
             let n = &mut self.n_imu;
             let gyro = w + self.gyro_bias + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.gyro_sigma_radps;
-            let acc = spec + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.accel_sigma_mps2;
+            let acc = spec + self.accel_bias + V3::new(n.gauss(), n.gauss(), n.gauss()) * p.accel_sigma_mps2;
             self.seq_imu += 1;
             out.imu = Some(HwImu { header: self.header(self.seq_imu, now_ns), gyro_i_radps: arr3(&gyro), accel_i_mps2: arr3(&acc), fc_mode: self.fc.mode });
         }

@@ -17,6 +17,8 @@ pub enum Stream {
     /// The rotors' thrust-constant spread (its own stream, so that adding it left every other
     /// draw of a seed as it was).
     RotorSpread = 7,
+    /// The sensors' bias random walks (IMU and FT drift), stepped at each sample.
+    Drift = 8,
 }
 
 /// A seeded source of uniform and Gaussian samples.

@@ -272,3 +272,43 @@ fn standing_on_its_legs_from_the_start_it_stays_put_and_the_sensors_read_only_it
     assert!(worst_ft < 5.0 * 0.1 * 3f64.sqrt(), "FT off its at-rest reading by {worst_ft} N");
     assert!(worst_acc < 5.0 * 0.05 * 3f64.sqrt(), "accelerometer off g by {worst_acc} m/s²");
 }
+
+/// Issue 15 point 4: the IMU's and the FT sensor's biases random-walk at their datasheet-like
+/// rates (sensors.toml): over 20 s, across 8 seeds and 3 axes, the spread of each bias's
+/// change is σ_w √20 (within what 24 samples allow), and with the walks off they stay put.
+#[test]
+fn the_sensor_biases_walk_at_their_rates() {
+    let t = 20.0;
+    let change = |seed: u64, walk: bool| {
+        let mut c = cfg();
+        c.seed = seed;
+        if !walk {
+            c.sensors.imu.gyro_bias_rw_radps_sqrt_s = 0.0;
+            c.sensors.imu.accel_bias_rw_mps2_sqrt_s = 0.0;
+            c.sensors.ft.force_bias_rw_n_sqrt_s = 0.0;
+            c.sensors.ft.torque_bias_rw_nm_sqrt_s = 0.0;
+        }
+        let mut p = Plant::new(&c).unwrap();
+        let (g0, a0, f0) = (p.imu_biases().0, p.imu_biases().1, p.ft_bias());
+        for _ in 0..(t / p.dt_s()).round() as u64 {
+            let _ = p.outputs();
+            p.advance();
+        }
+        (p.imu_biases().0 - g0, p.imu_biases().1 - a0, p.ft_bias() - f0)
+    };
+    let s = SensorParams::default();
+    let (mut g, mut a, mut f) = (Vec::new(), Vec::new(), Vec::new());
+    for seed in 1..=8 {
+        let (dg, da, df) = change(seed, true);
+        g.extend(dg.iter().copied());
+        a.extend(da.iter().copied());
+        f.extend(df.fixed_rows::<3>(0).iter().copied());
+    }
+    let rms = |v: &[f64]| (v.iter().map(|x| x * x).sum::<f64>() / v.len() as f64).sqrt();
+    for (name, v, rw) in [("gyro", &g, s.imu.gyro_bias_rw_radps_sqrt_s), ("accelerometer", &a, s.imu.accel_bias_rw_mps2_sqrt_s), ("FT force", &f, s.ft.force_bias_rw_n_sqrt_s)] {
+        let ratio = rms(v) / (rw * t.sqrt());
+        assert!(ratio > 0.6 && ratio < 1.5, "{name}: spread {} against {}", rms(v), rw * t.sqrt());
+    }
+    let (dg, da, df) = change(1, false);
+    assert!(dg.norm() == 0.0 && da.norm() == 0.0 && df.norm() == 0.0, "no walk: {dg:?} {da:?} {df:?}");
+}
