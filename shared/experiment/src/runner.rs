@@ -100,9 +100,11 @@ pub struct Report {
     /// the run after [`NEES_WARMUP_S`] (rad/s, m/s²); NaN without an estimate.
     pub gyro_bias_error_rms_radps: f64,
     pub accel_bias_error_rms_mps2: f64,
-    /// The FT re-tare out of contact: windows taken, windows refused.
-    pub ft_retares: u64,
-    pub ft_retares_refused: u64,
+    /// The FT re-tare out of contact: windows taken, windows refused. These and the bias
+    /// errors need the estimator's state and the plant's true biases, which only the
+    /// in-process run holds together: None (absent from the JSON) from `omav up`.
+    pub ft_retares: Option<u64>,
+    pub ft_retares_refused: Option<u64>,
     /// The FT force bias left at the end: the compensator's against the plant's drifted one,
     /// |b̂ − b| (N, the sensor and body axes are parallel on both arms).
     pub ft_bias_error_end_n: f64,
@@ -205,8 +207,10 @@ impl Report {
                 v[k] = x.into();
             }
         }
-        v["ft_retares"] = self.ft_retares.into();
-        v["ft_retares_refused"] = self.ft_retares_refused.into();
+        if let (Some(a), Some(b)) = (self.ft_retares, self.ft_retares_refused) {
+            v["ft_retares"] = a.into();
+            v["ft_retares_refused"] = b.into();
+        }
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
         }
@@ -851,8 +855,8 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         rep.gyro_bias_error_rms_radps = (bias_sq.0 / bias_n as f64).sqrt();
         rep.accel_bias_error_rms_mps2 = (bias_sq.1 / bias_n as f64).sqrt();
     }
-    rep.ft_retares = ekf.est.comp.retare.done;
-    rep.ft_retares_refused = ekf.est.comp.retare.refused;
+    rep.ft_retares = Some(ekf.est.comp.retare.done);
+    rep.ft_retares_refused = Some(ekf.est.comp.retare.refused);
     if let Some(b) = ekf.est.comp.bias {
         // What a compensated reading shows with nothing touching: the sensor's bias, and the
         // arm's share of the accelerometer's (the compensation takes m_a times the reading).
