@@ -69,6 +69,12 @@ fn play(master: &SerialLink, fc: &mut mav::Sender, n: u64, rng: &mut Noise) -> u
                 done += master.write(&out[at + done..at + piece]).expect("the master writes");
             }
             at += piece;
+            // Every tenth frame pauses after its first piece, so the reader sees that piece
+            // alone however late it is scheduled (a starved reader otherwise took whole
+            // frames: CI saw 0 split frames once).
+            if k % 10 == 5 && at < out.len() && at == piece {
+                std::thread::sleep(Duration::from_millis(5));
+            }
         }
         std::thread::sleep(Duration::from_micros(200));
     }
