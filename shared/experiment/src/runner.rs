@@ -105,8 +105,10 @@ pub struct Report {
     /// in-process run holds together: None (absent from the JSON) from `omav up`.
     pub ft_retares: Option<u64>,
     pub ft_retares_refused: Option<u64>,
-    /// The FT force bias left at the end: the compensator's against the plant's drifted one,
-    /// |b̂ − b| (N, the sensor and body axes are parallel on both arms).
+    /// The FT force bias left at the end: the compensator's against what a compensated
+    /// reading shows with nothing touching (the plant's drifted bias plus the arm's share of
+    /// the accelerometer's, m_a b_a), |b̂ − b| (N; the sensor and body axes are parallel on
+    /// both arms).
     pub ft_bias_error_end_n: f64,
     /// Per hold (consecutive waypoints with the same force): the level and, over the hold's
     /// second half, the mean true push, its mean relative error and the contact losses.
