@@ -243,21 +243,28 @@ fn the_reference_adaptation_holds_the_normal_force_on_tilted_walls() {
 /// the workpiece tolerance): the planned approach ends 1 cm short of it, the guarded approach
 /// creeps on and finds it, and the push holds 5 N from then on, over three seeds. Without the
 /// creep (`approach_overrun_m = 0`) the tool never touches it.
-#[test]
-fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
+/// static_push's task in deploy/worlds/wall.toml with the wall's face at `x_m` instead of
+/// 1.56 (the task's frame): the world a surface off its plan stands in.
+fn static_push_with_the_wall_at(x_m: f64) -> omav_experiment::Resolved {
     let root = omav_tests::root();
     let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos();
-    let dir = std::env::temp_dir().join(format!("omav-test-deeper-{}-{nanos}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("omav-test-wall-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let text = std::fs::read_to_string(root.join("deploy/worlds/wall.toml")).unwrap();
-    let deeper = text.replace("position_w_m = [1.56, 0.0, 1.0]", "position_w_m = [1.58, 0.0, 1.0]");
-    assert_ne!(deeper, text);
-    let world = dir.join("deeper.toml");
-    std::fs::write(&world, deeper).unwrap();
+    let moved = text.replace("position_w_m = [1.56, 0.0, 1.0]", &format!("position_w_m = [{x_m}, 0.0, 1.0]"));
+    assert_ne!(moved, text);
+    let world = dir.join("moved.toml");
+    std::fs::write(&world, moved).unwrap();
     let sc = dir.join("scenario.toml");
     std::fs::write(&sc, omav_experiment::scenario::scenario_text(&root.join("deploy/tasks/static_push.toml"), &world).unwrap()).unwrap();
     let res = omav_experiment::scenario::resolve_simulated(&sc).unwrap_or_else(|e| panic!("{e}"));
     std::fs::remove_dir_all(&dir).ok();
+    res
+}
+
+#[test]
+fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
+    let res = static_push_with_the_wall_at(1.58);
     for seed in 1..=3 {
         let (mut sum, mut n, mut first) = (0.0, 0, None);
         let r = run_observed(&res, seed, &mut NoSink, |v| {
@@ -283,4 +290,49 @@ fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
     let mut touched = false;
     run_observed(&off, 1, &mut NoSink, |v| touched |= v.truth.in_contact == 1).unwrap();
     assert!(!touched, "without the creep the deeper wall is not reached (the test's premise)");
+}
+
+/// static_push in worlds whose wall stands 2 and 4 cm nearer than planned (within the
+/// workpiece tolerance): the tool meets it in free flight, before the planned approach's end
+/// (6.5 s), at the plan's speed. The force guard stops the reference short of the touch, so
+/// the position loop does not press the wall while no force is asked (at most the bounce of
+/// the first touch), and the push that follows flies the plan shifted back: 5 N held from 10 s,
+/// no contact lost, over three seeds. Without the guard (`early_standoff_m = 0`) the 4 cm wall
+/// is pressed by the position loop's error and the push loses its contact (the premise).
+#[test]
+fn a_wall_nearer_than_planned_is_met_by_the_force_guard() {
+    for x_m in [1.54, 1.52] {
+        let res = static_push_with_the_wall_at(x_m);
+        for seed in 1..=3 {
+            let (mut sum, mut n, mut first, mut pressed) = (0.0, 0, None::<f64>, 0.0f64);
+            let r = run_observed(&res, seed, &mut NoSink, |v| {
+                let push = -(quat_from_wxyz(&v.truth.q_wb) * v3(&v.truth.contact_force_b_n)).x;
+                if v.truth.in_contact == 1 && first.is_none() {
+                    first = Some(v.time_s);
+                }
+                // Half a second after the touch, until the push is asked: what the position
+                // loop presses with.
+                if first.is_some_and(|t| v.time_s > t + 0.5) && v.time_s < 6.5 {
+                    pressed = pressed.max(push);
+                }
+                if v.time_s >= 10.0 {
+                    sum += push;
+                    n += 1;
+                }
+            })
+            .unwrap();
+            let first = first.unwrap_or_else(|| panic!("wall at {x_m}, seed {seed}: never touched"));
+            assert!(first < 6.3, "wall at {x_m}, seed {seed}: touched at {first:.2} s, not before the plan's approach");
+            assert!(r.early_touches >= Some(1), "wall at {x_m}, seed {seed}: {:?}", r.early_touches);
+            assert!(pressed < 0.5, "wall at {x_m}, seed {seed}: pressed with {pressed:.2} N before the push was asked");
+            let mean = sum / n as f64;
+            assert!((mean - 5.0).abs() < 0.25, "wall at {x_m}, seed {seed}: mean push {mean:.3} N");
+            assert_eq!((r.collisions, r.contact_losses), (0, 0), "wall at {x_m}, seed {seed}");
+        }
+    }
+    let mut off = static_push_with_the_wall_at(1.52);
+    off.controller.force.early_standoff_m = 0.0;
+    let r = run_observed(&off, 1, &mut NoSink, |_| {}).unwrap();
+    assert_eq!(r.early_touches, Some(0));
+    assert!(r.contact_losses > 0, "without the guard the nearer wall costs the push its contact (the test's premise)");
 }

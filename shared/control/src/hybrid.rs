@@ -34,6 +34,10 @@
 //!   made through the attitude (§3.1.3: inside the safety region, which the task check keeps
 //!   it to) is approached by a guarded turn about χ × p from a reference that is the
 //!   contact's geometry, also at a corner toward the next surface (`HybridController::guarded_turn`).
+//! - The force guard (our extension): a touch on the way to a planned push (before the plan
+//!   reached the surface) stops the reference short of it, and the push then flies the plan
+//!   shifted back by as much (`early_standoff_m`, `HybridController::force_guard`); a surface
+//!   deeper than planned is crept up to (`approach_overrun_m`).
 //! - The force loop's gains are a design for the rotors' lag and the contact's resonance
 //!   (docs/control.md "The force loop", `crate::design`): the feed-forward and the EKF's
 //!   disturbance estimate make the force; eq. 25's k_p is 0 and k_i small.
@@ -91,6 +95,14 @@ pub struct ForceGains {
     /// (the workpiece tolerance a task is planned for: a world's body, or what motion capture
     /// locates, may stand that far from the task's frame). 0: off.
     pub approach_overrun_m: f64,
+    /// A surface met before the plan reached it (the force guard): a contact while no force
+    /// is commanded and the task is in free flight (not leaving a surface) stops the reference
+    /// this far (m) short of where the body was when the tool touched, along the push felt;
+    /// when the force on that surface is then commanded, the rest of the plan on it is
+    /// shifted back by as much ([`HybridController::early_shift_m`]). Without it, a wall 4 cm
+    /// nearer than planned is hit at the plan's speed and then pressed by the position loop's
+    /// error. 0: off.
+    pub early_standoff_m: f64,
     /// Feed the disturbance estimate back (eq. 37).
     pub reject_disturbance: bool,
     /// Reference adaptation (eq. 34–36).
@@ -129,6 +141,7 @@ impl Default for ForceGains {
             reapproach_speed_mps: 0.05,
             reapproach_slow_m: 0.015,
             approach_overrun_m: 0.05,
+            early_standoff_m: 0.005,
             reject_disturbance: true,
             adapt_reference: true,
             max_attitude_error_deg: 15.0,
@@ -158,6 +171,7 @@ impl Check for ForceGains {
         within("reapproach_speed_mps", self.reapproach_speed_mps, 0.0, 0.2)?;
         within("reapproach_slow_m", self.reapproach_slow_m, 0.005, 0.1)?;
         within("approach_overrun_m", self.approach_overrun_m, 0.0, 0.2)?;
+        within("early_standoff_m", self.early_standoff_m, 0.0, 0.05)?;
         within("max_attitude_error_deg", self.max_attitude_error_deg, 1.0, 90.0)?;
         within("damping_per_s", self.damping_per_s, 0.0, 100.0)?;
         within("rate_damping_per_s", self.rate_damping_per_s, 0.0, 100.0)?;
@@ -172,6 +186,11 @@ pub struct ForceReference {
     pub q_wp: Quat,
     /// Force on the surface, workpiece frame (zero: pure motion control).
     pub force_p: V3,
+    /// The task is on its way to a push (`reference/setpoint.phase` = Approach: no force yet,
+    /// a push planned later): a touch now came before the plan, and the force guard takes
+    /// it ([`ForceGains::early_standoff_m`]). Otherwise a touch in free flight is the task's
+    /// own (a test bench pressing a wall under motion control).
+    pub approach: bool,
 }
 
 /// Where the tool was on a surface when a failsafe released it: the tip's position and the
@@ -207,6 +226,8 @@ pub enum Phase {
     #[default]
     Free = 0,
     /// A force is commanded, contact not yet detected: the motion loop brings the tool in.
+    /// As the task's plan (`reference/setpoint.phase`): no force yet, a push planned later
+    /// (a touch now is early: the force guard).
     Approach = 1,
     /// In contact and the reference at rest: the force loop holds the push.
     Contact = 2,
@@ -273,7 +294,34 @@ pub struct HybridController {
     touched: bool,
     /// How long the plan has been at rest with the tool at it and nothing touched (s).
     still_s: f64,
+    /// A surface met before the plan reached it ([`ForceGains::early_standoff_m`]).
+    early: Option<EarlyTouch>,
+    /// How many times the force guard has stopped the reference on a touch in free flight.
+    early_touches: u32,
 }
+
+/// A surface the tool met in free flight, before the plan's approach reached it: the force
+/// guard's stop and the plan's shift back.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct EarlyTouch {
+    /// The push felt on the surface when it was met (world, unit).
+    dir_w: V3,
+    /// With no force commanded the reference goes no farther along `dir_w` than this (m):
+    /// the body's position along it at the touch, less the standoff.
+    limit_m: f64,
+    /// How far the plan is shifted back along `dir_w` (m): the stop's depth in free flight,
+    /// kept as it was once the force on that surface is commanded.
+    shift_m: f64,
+    /// The force on that surface is commanded (the shift is kept).
+    pushing: bool,
+    /// For how long nothing has been felt at the stop (s).
+    quiet_s: f64,
+}
+
+/// With nothing felt at a stop for this long (s), the stop itself creeps on toward the plan
+/// at the approach speed: a touch that was not a surface (an estimate's transient) costs a
+/// delay, never the task, and a real surface is met again at the guarded speed.
+pub const EARLY_QUIET_S: f64 = 1.0;
 
 /// The creep begins once the plan has been at rest this long with the tool at it and nothing
 /// touched (s): not in the instants before a contact that is being made is declared
@@ -391,7 +439,89 @@ impl HybridController {
             approach_rot: 0.0,
             touched: false,
             still_s: 0.0,
+            early: None,
+            early_touches: 0,
         }
+    }
+
+    /// How many times the force guard has stopped the reference on a touch in free flight
+    /// (a surface nearer than planned, [`ForceGains::early_standoff_m`]).
+    pub fn early_touches(&self) -> u32 {
+        self.early_touches
+    }
+
+    /// How far the plan is held back along the push from a surface met before the plan
+    /// reached it (m; 0 when none was).
+    pub fn early_shift_m(&self) -> f64 {
+        self.early.map_or(0.0, |e| e.shift_m)
+    }
+
+    /// The force guard ([`ForceGains::early_standoff_m`]): a contact in free flight on the way
+    /// to a planned push (no force commanded yet, not leaving a surface) is a surface nearer
+    /// than the plan. The
+    /// reference then goes no farther along the push felt than the standoff short of where the
+    /// body was at the touch; a force then commanded on that surface (the push within
+    /// [`OVERRUN_TURN_RAD`] of it) flies the rest of the plan shifted back by the stop's
+    /// depth, so its approach starts where it was planned to, short of the surface found, and
+    /// the guarded approach brings the tool in. The plan moving back off the stop (leaving the
+    /// surface) or a push on another surface ends it. `push_w`: the commanded push's direction
+    /// (world, zero when none). Returns the reference to fly when the guard acts.
+    fn force_guard(&mut self, dt: f64, x: &RigidState, r: &MotionReference, push_hat_b: &V3, (commanded, wanted, approach): (bool, bool, bool), push_w: &V3) -> Option<MotionReference> {
+        let standoff = self.gains.early_standoff_m;
+        if standoff <= 0.0 {
+            self.early = None;
+            return None;
+        }
+        let free = approach && !commanded && !wanted && self.phase == Phase::Free;
+        if free && self.contact && self.early.is_none() {
+            let d = (x.q_wb * push_hat_b).try_normalize(1e-9)?;
+            self.early = Some(EarlyTouch { dir_w: d, limit_m: x.position_w.dot(&d) - standoff, shift_m: 0.0, pushing: false, quiet_s: 0.0 });
+            self.early_touches += 1;
+        }
+        let e = self.early.as_mut()?;
+        let d = e.dir_w;
+        let plan_n = r.position_w.dot(&d);
+        let mut g = *r;
+        if commanded {
+            if push_w.angle(&d) > OVERRUN_TURN_RAD {
+                self.early = None;
+                return None;
+            }
+            e.pushing = true;
+            g.position_w -= d * e.shift_m;
+            return Some(g);
+        }
+        if e.pushing {
+            // The push on it has ended: the stop stands where the shifted plan was, no step.
+            e.pushing = false;
+            e.limit_m = plan_n - e.shift_m;
+        }
+        let mut creep = 0.0;
+        if self.contact {
+            e.quiet_s = 0.0;
+            e.limit_m = e.limit_m.min(x.position_w.dot(&d) - standoff);
+        } else {
+            e.quiet_s += dt;
+            if e.quiet_s >= EARLY_QUIET_S {
+                creep = self.gains.approach_speed_mps;
+                e.limit_m += creep * dt;
+            }
+        }
+        let depth = plan_n - e.limit_m;
+        if depth <= 0.0 && !self.contact {
+            // The plan has come back off the stop: the surface is behind it.
+            self.early = None;
+            return None;
+        }
+        e.shift_m = depth.max(0.0);
+        if depth > 0.0 {
+            // The reference stands at the stop (or creeps on with it): nothing along the push
+            // of the plan's motion into the surface.
+            g.position_w -= d * depth;
+            g.velocity_w += d * (creep - g.velocity_w.dot(&d));
+            g.accel_w -= d * g.accel_w.dot(&d);
+        }
+        Some(g)
     }
 
     /// The surface the tool was on when a failsafe released it: the next approach comes back
@@ -643,6 +773,14 @@ impl HybridController {
         // loop has let go, a surface the tool no longer reaches may be deeper again (a graze
         // of a wall at the edge of the plan's reach).
         self.touched = self.contact || self.bounce.is_some();
+        let stopped;
+        let r = match self.force_guard(dt, x, r, &push_hat, (commanded, target.norm() > 1e-6, fr.approach), &push_w) {
+            Some(g) => {
+                stopped = g;
+                &stopped
+            }
+            None => r,
+        };
         let shifted;
         let r = if self.overrun_m > 0.0 {
             let mut s = *r;
@@ -849,7 +987,7 @@ mod tests {
 
     fn wall() -> ForceReference {
         // A wall facing −x (z_P = −x_W); push 5 N into it: f_P = (0, 0, −5).
-        ForceReference { q_wp: Quat::from_axis_angle(&V3::y_axis(), -core::f64::consts::FRAC_PI_2), force_p: V3::new(0.0, 0.0, -5.0) }
+        ForceReference { q_wp: Quat::from_axis_angle(&V3::y_axis(), -core::f64::consts::FRAC_PI_2), force_p: V3::new(0.0, 0.0, -5.0), approach: false }
     }
 
     #[test]
@@ -886,7 +1024,7 @@ mod tests {
         let (mut c, x, r, m) = setup();
         let tip = V3::new(0.555, 0.0, 0.0);
         // A table under the vehicle: push down (−z_W) 3 N, but the tool points along x_B.
-        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0) };
+        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0), approach: false };
         let est = WrenchEstimate { f_i_b: V3::new(0.0, 0.0, 2.0), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
         let mut o = c.step(0.005, &x, &r, &fr, &est, &m, &tip, true);
         for _ in 0..400 {
@@ -1087,7 +1225,7 @@ mod tests {
     fn a_push_through_the_attitude_is_approached_by_a_guarded_turn() {
         let (_, x, mut r, m) = setup();
         let (tip, dt) = (V3::new(0.555, 0.0, 0.0), 0.005);
-        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0) };
+        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -3.0), approach: false };
         let free = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::zeros(), tau_d_b: V3::zeros() };
         let at_tip = |o: &HybridOutput| o.w_m[4] / tip.norm(); // pitch torque → push at the tip
         let most = APPROACH_PUSH_FACTOR * ForceGains::default().contact_on_n;
@@ -1178,7 +1316,7 @@ mod tests {
     fn disturbance_is_rejected() {
         let (mut c, x, r, m) = setup();
         let est = WrenchEstimate { f_i_b: V3::zeros(), f_d_w: V3::new(2.0, 0.0, -1.0), tau_d_b: V3::new(0.0, 0.1, 0.0) };
-        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::zeros() };
+        let fr = ForceReference { q_wp: Quat::identity(), force_p: V3::zeros(), approach: false };
         let o = c.step(0.005, &x, &r, &fr, &est, &m, &V3::new(0.555, 0.0, 0.0), false);
         assert!((o.w_act[0] + 2.0).abs() < 1e-9 && (o.w_act[2] - (m.mass_kg * 9.81 + 1.0)).abs() < 1e-9);
         assert!((o.w_act[4] + 0.1).abs() < 1e-9);
@@ -1274,10 +1412,100 @@ mod tests {
             c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
         }
         assert!(c.overrun_m() > 0.005);
-        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -5.0) };
+        let table = ForceReference { q_wp: Quat::identity(), force_p: V3::new(0.0, 0.0, -5.0), approach: false };
         for _ in 0..50 {
             c.step(dt, &body, &r, &table, &free, &m, &tip, false);
         }
         assert_eq!(c.overrun_m(), 0.0, "a push turned 90°");
+    }
+
+    /// A wall met in free flight, before the plan's approach reached it (the plan runs on at
+    /// 0.2 m/s, 5 cm beyond the body): the guard stops the reference the standoff short of
+    /// where the body touched, the motion loop pulls back instead of pressing on, and however
+    /// deep the plan goes the stop holds; the push then commanded on that wall flies the plan
+    /// shifted back by the stop's depth; the plan coming back off the stop ends it. A touch
+    /// while leaving a surface is not early, and with the guard off the position loop presses.
+    #[test]
+    fn a_surface_nearer_than_planned_stops_the_reference_and_shifts_the_plan() {
+        let (mut c, x, r, m, tip, free, dt) = approaching();
+        let none = ForceReference { force_p: V3::zeros(), approach: true, ..wall() };
+        let touching = WrenchEstimate { f_i_b: V3::new(-3.0, 0.0, 0.0), ..free };
+        let standoff = c.gains.early_standoff_m;
+        let mut o = c.step(dt, &x, &r, &none, &free, &m, &tip, false);
+        assert!(o.w_m[0] > 5.0 && c.early_touches() == 0, "free flight toward the wall: {o:?}");
+        for _ in 0..((c.gains.contact_on_s / dt) as usize + 2) {
+            o = c.step(dt, &x, &r, &none, &touching, &m, &tip, false);
+        }
+        assert_eq!((c.early_touches(), o.phase), (1, Phase::Free));
+        assert!((c.early_shift_m() - (0.05 + standoff)).abs() < 1e-12, "{}", c.early_shift_m());
+        // At the stop the position loop pulls the body back by the standoff, at no speed:
+        // k_r · standoff, times the mass (the motion loop's integrator is off here).
+        let g = c.motion.gains.clone();
+        assert!((o.w_m[0] + m.mass_kg * g.k_r * standoff).abs() < 1e-9, "{} vs {}", o.w_m[0], -m.mass_kg * g.k_r * standoff);
+        // The plan goes 3 cm deeper: the stop holds.
+        let mut deeper = r;
+        deeper.position_w.x += 0.03;
+        let o = c.step(dt, &x, &deeper, &none, &free, &m, &tip, false);
+        assert!((o.w_m[0] + m.mass_kg * g.k_r * standoff).abs() < 1e-9, "{}", o.w_m[0]);
+        assert!((c.early_shift_m() - (0.08 + standoff)).abs() < 1e-12);
+        // The tool bounces off (nothing felt for 0.1 s): the stop holds.
+        for _ in 0..20 {
+            c.step(dt, &x, &deeper, &none, &free, &m, &tip, false);
+        }
+        assert!(!c.in_contact() && (c.early_shift_m() - (0.08 + standoff)).abs() < 1e-12, "{}", c.early_shift_m());
+        // The push on that wall commanded: the plan flies shifted back by the stop's depth
+        // (its approach starts where it stands), the guarded approach bringing the tool in.
+        let shift = c.early_shift_m();
+        let mut plan = deeper;
+        plan.velocity_w.x = 0.0;
+        let o = c.step(dt, &x, &plan, &wall(), &free, &m, &tip, false);
+        assert_eq!(o.phase, Phase::Approach);
+        assert_eq!(c.early_shift_m(), shift, "kept while pushing on it");
+        let mut unshifted = c.clone();
+        unshifted.early = None;
+        let mut at_stop = plan;
+        at_stop.position_w.x -= shift;
+        let (a, b) = (c.clone().step(dt, &x, &plan, &wall(), &free, &m, &tip, false), unshifted.step(dt, &x, &at_stop, &wall(), &free, &m, &tip, false));
+        assert!((a.w_m[0] - b.w_m[0]).abs() < 1e-9, "the shifted plan is flown: {} vs {}", a.w_m[0], b.w_m[0]);
+        // The push over and the plan back behind the stop: the guard is done.
+        for _ in 0..50 {
+            c.step(dt, &x, &plan, &none, &free, &m, &tip, false);
+        }
+        assert!(c.early_shift_m() > 0.0, "no step when the push ends");
+        let mut back = plan;
+        back.position_w.x -= shift + 0.01;
+        c.step(dt, &x, &back, &none, &free, &m, &tip, false);
+        assert_eq!(c.early_shift_m(), 0.0);
+        // Leaving a surface (Retract) a touch is expected: not early.
+        let (mut c, ..) = approaching();
+        for _ in 0..40 {
+            c.step(dt, &x, &x_ref(&x), &wall(), &WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), ..free }, &m, &tip, false);
+        }
+        assert!(c.in_contact());
+        for _ in 0..10 {
+            c.step(dt, &x, &x_ref(&x), &none, &touching, &m, &tip, false);
+        }
+        assert_eq!(c.early_touches(), 0);
+        // In free flight with no push planned (a test bench pressing a wall under motion
+        // control): the task's own touch.
+        let (mut c, ..) = approaching();
+        let own = ForceReference { approach: false, ..none };
+        for _ in 0..10 {
+            c.step(dt, &x, &r, &own, &touching, &m, &tip, false);
+        }
+        assert_eq!(c.early_touches(), 0);
+        // Off: the position loop presses on.
+        let (mut c, ..) = approaching();
+        c.gains.early_standoff_m = 0.0;
+        let mut o = c.step(dt, &x, &r, &none, &touching, &m, &tip, false);
+        for _ in 0..10 {
+            o = c.step(dt, &x, &r, &none, &touching, &m, &tip, false);
+        }
+        assert!(o.w_m[0] > 5.0 && c.early_touches() == 0, "{o:?}");
+    }
+
+    /// A reference at rest at the body.
+    fn x_ref(x: &RigidState) -> MotionReference {
+        MotionReference { position_w: x.position_w, q_wr: x.q_wb, velocity_w: V3::zeros(), omega_r: V3::zeros(), accel_w: V3::zeros() }
     }
 }

@@ -105,6 +105,10 @@ pub struct Report {
     /// in-process run holds together: None (absent from the JSON) from `omav up`.
     pub ft_retares: Option<u64>,
     pub ft_retares_refused: Option<u64>,
+    /// Touches in free flight that the controller's force guard stopped at (a surface nearer
+    /// than planned, omav_control's `early_standoff_m`): the controller's own count, so also
+    /// None from `omav up`.
+    pub early_touches: Option<u32>,
     /// The FT force bias left at the end: the compensator's against what a compensated
     /// reading shows with nothing touching (the plant's drifted bias plus the arm's share of
     /// the accelerometer's, m_a b_a), |b̂ − b| (N; the sensor and body axes are parallel on
@@ -212,6 +216,9 @@ impl Report {
         if let (Some(a), Some(b)) = (self.ft_retares, self.ft_retares_refused) {
             v["ft_retares"] = a.into();
             v["ft_retares_refused"] = b.into();
+        }
+        if let Some(n) = self.early_touches {
+            v["early_touches"] = n.into();
         }
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
@@ -859,6 +866,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     }
     rep.ft_retares = Some(ekf.est.comp.retare.done);
     rep.ft_retares_refused = Some(ekf.est.comp.retare.refused);
+    rep.early_touches = Some(ctrl.ctrl.early_touches());
     if let Some(b) = ekf.est.comp.bias {
         // What a compensated reading shows with nothing touching: the sensor's bias, and the
         // arm's share of the accelerometer's (the compensation takes m_a times the reading).

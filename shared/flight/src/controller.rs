@@ -5,7 +5,7 @@ use crate::arm::{hdr, start_joints, ArmModel};
 use crate::failsafe::{HOLD_ON_LAST_ESTIMATE_NS, RESUME_NS, RETREAT_M};
 use crate::scenario::{Resolved, StateSource};
 use omav_control::motion::NominalModel;
-use omav_control::{ForceReference, HybridController, HybridOutput, KnownSurface, MotionController, MotionReference, RigidState, WrenchEstimate};
+use omav_control::{ForceReference, HybridController, HybridOutput, KnownSurface, MotionController, MotionReference, Phase, RigidState, WrenchEstimate};
 use omav_messages::*;
 use omav_models::math::{arr3, quat_from_wxyz, quat_to_wxyz, v3, V3};
 use omav_models::Wrench;
@@ -187,6 +187,8 @@ impl ControllerCore {
             sp.accel_w_mps2 = [0.0; 3];
             sp.omega_r_radps = [0.0; 3];
             sp.force_ref_p_n = [0.0; 3];
+            // The hold's pose is not the task's way to a push.
+            sp.phase = Phase::Free as u8;
             retreat = h.retreat_w;
         } else {
             if let Some(h) = self.hold.take() {
@@ -226,7 +228,7 @@ impl ControllerCore {
             _ => None,
         };
         let r = MotionReference { position_w: v3(&sp.position_w_m), q_wr: quat_from_wxyz(&sp.q_wb), velocity_w: v3(&sp.velocity_w_mps), omega_r: v3(&sp.omega_r_radps), accel_w: v3(&sp.accel_w_mps2) };
-        let fr = ForceReference { q_wp: quat_from_wxyz(&sp.workpiece_q_wp), force_p: v3(&sp.force_ref_p_n) };
+        let fr = ForceReference { q_wp: quat_from_wxyz(&sp.workpiece_q_wp), force_p: v3(&sp.force_ref_p_n), approach: sp.phase == Phase::Approach as u8 };
         // On the ground the estimated disturbance is the legs' reaction to a command the
         // vehicle cannot follow (and, disarmed, one the rotors do not produce): rejecting it
         // would feed the estimate back into the command, an integrator without bound.

@@ -72,6 +72,8 @@ pub struct TrajectoryCore {
     workpiece_pose: Vec<([f64; 3], [f64; 4], Quat)>,
     /// The task's nominal frames, what a located frame is checked against.
     nominal: Vec<(V3, Quat)>,
+    /// Per segment (the waypoint it leaves): a later waypoint pushes.
+    push_ahead: Vec<bool>,
     seq: u64,
     /// `sensors/workpieces` frames taken, and refused (too far from the task's frame).
     pub located: u64,
@@ -93,7 +95,9 @@ impl TrajectoryCore {
                 (f.position_w_m, f.q_wp, quat_from_wxyz(&f.q_wp))
             })
             .collect();
-        Self { reference: res.reference.clone(), waypoints: res.scenario.waypoint.clone(), workpiece_pose, nominal, seq: 0, located: 0, refused: 0 }
+        let wps = &res.scenario.waypoint;
+        let push_ahead = (0..wps.len()).map(|k| wps[k + 1..].iter().any(|w| w.force_n > 0.0)).collect();
+        Self { reference: res.reference.clone(), waypoints: wps.clone(), workpiece_pose, nominal, push_ahead, seq: 0, located: 0, refused: 0 }
     }
 
     /// Takes the workpieces' frames motion capture located: each within
@@ -134,6 +138,10 @@ impl TrajectoryCore {
             }
         } else if self.waypoints[sp.segment].force_n > 0.0 {
             Phase::Retract
+        } else if self.push_ahead[sp.segment] {
+            // On the way to a push: a touch now is before the plan (the controller's force
+            // guard, omav_control's `early_standoff_m`).
+            Phase::Approach
         } else {
             Phase::Free
         };
@@ -295,5 +303,21 @@ mod tests {
         m.located_mask = 0;
         core.locate(&m);
         assert_eq!((core.located, core.refused), (1, 2));
+    }
+
+    /// The plan's phase: on the way to a push Approach (a touch then is early: the
+    /// controller's force guard), pushing Contact; a task that never pushes (the estimator
+    /// bench, which presses a wall under motion control) is Free throughout.
+    #[test]
+    fn the_plan_says_when_it_is_on_its_way_to_a_push() {
+        let task = |n: &str| std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/tasks")).join(n);
+        let mut core = TrajectoryCore::new(&crate::scenario::resolve(&task("static_push.toml")).unwrap_or_else(|e| panic!("{e}")));
+        for (t, want) in [(2.0, Phase::Approach), (6.0, Phase::Approach), (12.0, Phase::Contact)] {
+            assert_eq!(core.step(t, 1).0.phase, want as u8, "static_push at {t} s");
+        }
+        let mut bench = TrajectoryCore::new(&crate::scenario::resolve(&task("estimator_steps.toml")).unwrap_or_else(|e| panic!("{e}")));
+        for t in [2.0, 6.0, 9.0, 20.0] {
+            assert_eq!(bench.step(t, 1).0.phase, Phase::Free as u8, "estimator_steps at {t} s");
+        }
     }
 }
