@@ -78,10 +78,16 @@ pub struct State {
 impl State {
     /// x ⊞ δx.
     pub fn plus(&self, d: &ErrVec) -> State {
+        self.plus_turned(d, &exp_q(&V3::new(d[ITH], d[ITH + 1], d[ITH + 2])))
+    }
+
+    /// [`Self::plus`] with the attitude part's exp(δθ) given: an update applies one δx to the
+    /// state and to each of its history's, one exp for all.
+    fn plus_turned(&self, d: &ErrVec, dq: &Quat) -> State {
         let b = |i: usize| V3::new(d[i], d[i + 1], d[i + 2]);
         State {
             r: self.r + b(IR),
-            q: self.q * exp_q(&b(ITH)),
+            q: self.q * dq,
             v: self.v + b(IV),
             w: self.w + b(IW),
             f_i: self.f_i + b(IFI),
@@ -339,25 +345,28 @@ impl Ekf {
         f
     }
 
-    /// Discrete process noise for a step of `dt` (densities × dt).
-    fn process_noise(&self, x: &State, dt: f64) -> Cov {
+    /// Discrete process noise for a step of `dt` (densities × dt), added to P where it is
+    /// nonzero (two 3×3 blocks and five diagonals of the 27×27).
+    fn add_process_noise(&mut self, dt: f64) {
         let m = &self.model;
         let n = &self.noise;
-        let mut q = Cov::zeros();
-        let rot = *x.q.to_rotation_matrix().matrix();
+        // At the state before the step, as the transition's Jacobian is.
+        let rot = *self.x.q.to_rotation_matrix().matrix();
         let inv = m.inertia.try_inverse().unwrap_or_else(M3::identity);
         // Thrust noise in the body frame enters δv through R/m; torque noise δω through I⁻¹.
         let gv = rot / m.mass_kg;
-        q.fixed_view_mut::<3, 3>(IV, IV).copy_from(&(gv * gv.transpose() * (n.thrust_n.powi(2) * dt)));
-        q.fixed_view_mut::<3, 3>(IW, IW).copy_from(&(inv * inv.transpose() * (n.torque_nm.powi(2) * dt)));
+        let p = &mut self.p;
+        let mut v = p.fixed_view_mut::<3, 3>(IV, IV);
+        v += gv * gv.transpose() * (n.thrust_n.powi(2) * dt);
+        let mut w = p.fixed_view_mut::<3, 3>(IW, IW);
+        w += inv * inv.transpose() * (n.torque_nm.powi(2) * dt);
         for k in 0..3 {
-            q[(IFI + k, IFI + k)] = n.f_i_rw.powi(2) * dt;
-            q[(IFD + k, IFD + k)] = n.f_d_rw.powi(2) * dt;
-            q[(ITD + k, ITD + k)] = n.tau_d_rw.powi(2) * dt;
-            q[(IBG + k, IBG + k)] = n.gyro_bias_rw.powi(2) * dt;
-            q[(IBA + k, IBA + k)] = n.accel_bias_rw.powi(2) * dt;
+            p[(IFI + k, IFI + k)] += n.f_i_rw.powi(2) * dt;
+            p[(IFD + k, IFD + k)] += n.f_d_rw.powi(2) * dt;
+            p[(ITD + k, ITD + k)] += n.tau_d_rw.powi(2) * dt;
+            p[(IBG + k, IBG + k)] += n.gyro_bias_rw.powi(2) * dt;
+            p[(IBA + k, IBA + k)] += n.accel_bias_rw.powi(2) * dt;
         }
-        q
     }
 
     /// Predicts to `t_ns` with the input wrench `u` held (eq. 64–65).
@@ -367,22 +376,21 @@ impl Ekf {
         }
         let dt = (t_ns - self.t_ns) as f64 * 1e-9;
         let g = self.transition_blocks(&self.x, u, dt);
-        let q = self.process_noise(&self.x, dt);
-        self.x = self.propagate(&self.x, u, dt);
-        // F P Fᵀ with F = I + G: P + GP + (GP)ᵀ + G(GP)ᵀ, G applied block by block.
-        let mut gp = Cov::zeros();
+        // F P Fᵀ with F = I + G, G's 3×3 blocks b at (r, c), on whole columns of the
+        // column-major P (contiguous, so each block's product vectorises): B = P Fᵀ adds
+        // P[:, c] bᵀ to B[:, r]; Bᵀ = F P (P symmetric); F P Fᵀ = (F P) Fᵀ the same way.
+        let mut pf = self.p;
         for (r, c, b) in &g {
-            let mut rows = gp.fixed_rows_mut::<3>(*r);
-            rows.gemm(1.0, b, &self.p.fixed_rows::<3>(*c), 1.0);
+            pf.fixed_columns_mut::<3>(*r).gemm(1.0, &self.p.fixed_columns::<3>(*c), &b.transpose(), 1.0);
         }
-        let gpt = gp.transpose();
-        let mut gpg = Cov::zeros();
+        let fp = pf.transpose();
+        self.p = fp;
         for (r, c, b) in &g {
-            let mut rows = gpg.fixed_rows_mut::<3>(*r);
-            rows.gemm(1.0, b, &gpt.fixed_rows::<3>(*c), 1.0);
+            self.p.fixed_columns_mut::<3>(*r).gemm(1.0, &fp.fixed_columns::<3>(*c), &b.transpose(), 1.0);
         }
-        self.p += gp + gpt + gpg + q;
+        self.add_process_noise(dt);
         symmetrise(&mut self.p);
+        self.x = self.propagate(&self.x, u, dt);
         self.t_ns = t_ns;
         self.remember();
     }
@@ -430,15 +438,18 @@ impl Ekf {
         }
         let k = hp.transpose() * s_inv; // P Hᵀ S⁻¹ (P symmetric)
         let dx = k * y;
-        self.x = self.x.plus(&dx);
+        let dq = exp_q(&V3::new(dx[ITH], dx[ITH + 1], dx[ITH + 2]));
+        self.x = self.x.plus_turned(&dx, &dq);
         for p in self.history.iter_mut().flatten() {
-            p.x = p.x.plus(&dx);
+            p.x = p.x.plus_turned(&dx, &dq);
         }
         // With this optimal gain the Joseph form (I − KH)P(I − KH)ᵀ + KRKᵀ equals P − K HP
         // exactly (K S Kᵀ = K HP). Positive definiteness is checked by the tests over long
         // runs.
         // K HP = HPᵀ S⁻¹ HP is symmetric: form its upper triangle only and mirror it, which
-        // halves the work and keeps P exactly symmetric.
+        // halves the work and keeps P exactly symmetric. (Column-wise sweeps of the
+        // column-major P, summed in registers or axpy'd per measurement row, measured slower
+        // in `cargo bench -p omav-estimation --bench ekf_step`: 9.2 and 7.7 µs against 7.1.)
         for i in 0..N {
             for j in i..N {
                 let mut acc = 0.0;
