@@ -284,7 +284,16 @@ fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
         assert!(first > 8.0, "seed {seed}: touched at {first:.2} s, before the planned approach's end");
         assert!((mean - 5.0).abs() < 0.25, "seed {seed}: mean push {mean:.3} N after 13 s (touched at {first:.2} s)");
         assert_eq!((r.collisions, r.contact_losses), (0, 0), "seed {seed}");
+        assert_eq!(r.surfaces_not_found, Some(0), "seed {seed}: found, so not said missing");
     }
+    // The creep bounded to 1 mm, so the wall lies past its bound (a world farther off than
+    // the 5 cm tolerance is refused at planning): not found, said once, nothing hit.
+    let mut beyond = res.clone();
+    beyond.controller.force.approach_overrun_m = 0.001;
+    let mut touched = false;
+    let r = run_observed(&beyond, 1, &mut NoSink, |v| touched |= v.truth.in_contact == 1).unwrap();
+    assert!(!touched && r.collisions == 0, "the wall beyond the bound is not reached");
+    assert_eq!(r.surfaces_not_found, Some(1), "and the push says it found no surface");
     let mut off = res.clone();
     off.controller.force.approach_overrun_m = 0.0;
     let mut touched = false;

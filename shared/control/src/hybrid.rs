@@ -298,6 +298,9 @@ pub struct HybridController {
     early: Option<EarlyTouch>,
     /// How many times the force guard has stopped the reference on a touch in free flight.
     early_touches: u32,
+    /// Surfaces the creep did not find within its bound, and whether this one was counted.
+    surfaces_not_found: u32,
+    not_found: bool,
 }
 
 /// A surface the tool met in free flight, before the plan's approach reached it: the force
@@ -441,6 +444,8 @@ impl HybridController {
             still_s: 0.0,
             early: None,
             early_touches: 0,
+            surfaces_not_found: 0,
+            not_found: false,
         }
     }
 
@@ -448,6 +453,12 @@ impl HybridController {
     /// (a surface nearer than planned, [`ForceGains::early_standoff_m`]).
     pub fn early_touches(&self) -> u32 {
         self.early_touches
+    }
+
+    /// Pushes whose surface the creep did not find within `approach_overrun_m` (a surface
+    /// later than the bound, or none: the task then pushes air at the bound).
+    pub fn surfaces_not_found(&self) -> u32 {
+        self.surfaces_not_found
     }
 
     /// How far the plan is held back along the push from a surface met before the plan
@@ -767,6 +778,7 @@ impl HybridController {
             self.overrun_m = 0.0;
             self.still_s = 0.0;
             self.touched = false;
+            self.not_found = false;
             self.overrun_dir_w = push_w;
         }
         // In contact, or holding through a bounce: the surface is where the tool is. Once the
@@ -831,6 +843,14 @@ impl HybridController {
             let still = along_tool && !self.touched && r.velocity_w.dot(&n_w).abs() < PLAN_STILL_MPS && e_plan < self.approach_e_m;
             if along_tool {
                 self.still_s = if still { self.still_s + dt } else { 0.0 };
+            }
+            // The creep at its bound with nothing found for another dwell: the surface is
+            // later than the bound allows. Counted once per surface; the reference stays at
+            // the bound (the task pushes air, which is safe, and says so).
+            let at_bound = self.gains.approach_overrun_m > 0.0 && self.overrun_m >= self.gains.approach_overrun_m;
+            if still && at_bound && self.still_s >= 2.0 * CREEP_DWELL_S + self.gains.approach_overrun_m / self.gains.approach_speed_mps && !self.not_found {
+                self.not_found = true;
+                self.surfaces_not_found += 1;
             }
             if still && self.still_s >= CREEP_DWELL_S && self.overrun_m < self.gains.approach_overrun_m {
                 let d = (self.gains.approach_speed_mps * dt).min(self.gains.approach_overrun_m - self.overrun_m);
@@ -1367,6 +1387,7 @@ mod tests {
             c.step(dt, &body, &r, &wall(), &free, &m, &tip, false);
         }
         assert!((c.overrun_m() - c.gains.approach_overrun_m).abs() < 1e-12, "{}", c.overrun_m());
+        assert_eq!(c.surfaces_not_found(), 1, "nothing within the bound: said once");
         // Found: the contact keeps the shift; the force released, the plan is the plan.
         let touching = WrenchEstimate { f_i_b: V3::new(-5.0, 0.0, 0.0), ..free };
         for _ in 0..20 {

@@ -109,6 +109,9 @@ pub struct Report {
     /// than planned, omav_control's `early_standoff_m`): the controller's own count, so also
     /// None from `omav up`.
     pub early_touches: Option<u32>,
+    /// Pushes whose surface the guarded approach's creep did not find within its bound (the
+    /// controller's count, also None from `omav up`).
+    pub surfaces_not_found: Option<u32>,
     /// The FT force bias left at the end: the compensator's against what a compensated
     /// reading shows with nothing touching (the plant's drifted bias plus the arm's share of
     /// the accelerometer's, m_a b_a), |b̂ − b| (N; the sensor and body axes are parallel on
@@ -219,6 +222,9 @@ impl Report {
         }
         if let Some(n) = self.early_touches {
             v["early_touches"] = n.into();
+        }
+        if let Some(n) = self.surfaces_not_found {
+            v["surfaces_not_found"] = n.into();
         }
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
@@ -867,6 +873,7 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
     rep.ft_retares = Some(ekf.est.comp.retare.done);
     rep.ft_retares_refused = Some(ekf.est.comp.retare.refused);
     rep.early_touches = Some(ctrl.ctrl.early_touches());
+    rep.surfaces_not_found = Some(ctrl.ctrl.surfaces_not_found());
     if let Some(b) = ekf.est.comp.bias {
         // What a compensated reading shows with nothing touching: the sensor's bias, and the
         // arm's share of the accelerometer's (the compensation takes m_a times the reading).

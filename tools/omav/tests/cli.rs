@@ -264,9 +264,9 @@ fn the_process_set_in_lockstep_equals_the_in_process_run_and_leaves_nothing_behi
         }
         // The in-process run's own figures: the estimator's bias errors and re-tares need its
         // state beside the plant's true biases, which the set keeps in two processes, and the
-        // force guard's touches are the controller's own count.
+        // force guard's touches and the surfaces not found are the controller's own counts.
         let mut a = a;
-        for k in ["gyro_bias_error_rms_radps", "accel_bias_error_rms_mps2", "ft_bias_error_end_n", "ft_retares", "ft_retares_refused", "early_touches"] {
+        for k in ["gyro_bias_error_rms_radps", "accel_bias_error_rms_mps2", "ft_bias_error_end_n", "ft_retares", "ft_retares_refused", "early_touches", "surfaces_not_found"] {
             assert!(a.as_object_mut().unwrap().remove(k).is_some(), "the in-process run reports {k}");
         }
         assert_eq!(without_timing(a), without_timing(b), "seed {seed}");
