@@ -294,3 +294,37 @@ pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
     }
     Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key, sensors })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn deploy(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy").join(name)
+    }
+
+    /// deploy/sim-rt.toml schedules the simulated set as the vehicle's computer does: the
+    /// flight chain on CPU 1 under SCHED_FIFO, the plant alone at the top of CPU 0 with the
+    /// trajectory below it, the recorder at its normal priority; nothing else of sim.toml
+    /// changes (services, topics, deadlines, policies).
+    #[test]
+    fn the_real_time_overlay_changes_only_where_and_how_the_services_run() {
+        let base = load(&deploy("sim.toml")).unwrap_or_else(|e| panic!("{e}")).manifest;
+        let rt = load_with(&deploy("sim.toml"), Some(&deploy("sim-rt.toml"))).unwrap_or_else(|e| panic!("{e}")).manifest;
+        let chain = ["ft-driver", "imu-driver", "mocap-driver", "ekf", "controller", "actuator-bridge"];
+        let top = rt.service.iter().map(|s| s.priority).max().unwrap();
+        for (a, b) in base.service.iter().zip(&rt.service) {
+            assert_eq!((a.cpu, a.priority), (None, 0), "sim.toml: {} on the normal scheduler", a.name);
+            match b.name.as_str() {
+                n if chain.contains(&n) => assert!(b.cpu == Some(1) && b.priority > 0, "{n}: {:?} {}", b.cpu, b.priority),
+                "plant" => assert!(b.cpu == Some(0) && b.priority == top, "the plant: {:?} {}", b.cpu, b.priority),
+                "recorder" => assert_eq!((b.cpu, b.priority), (None, 0)),
+                _ => assert!(b.priority < rt.service.iter().filter(|s| chain.contains(&s.name.as_str())).map(|s| s.priority).min().unwrap(), "{}", b.name),
+            }
+            let (mut a2, mut b2) = (a.clone(), b.clone());
+            (a2.cpu, a2.priority, b2.cpu, b2.priority) = (None, 0, None, 0);
+            assert_eq!(a2, b2, "only cpu and priority differ");
+        }
+        assert_eq!((base.run, base.topic), (rt.run, rt.topic));
+    }
+}
