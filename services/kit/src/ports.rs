@@ -99,6 +99,9 @@ fn orphan_rule(namespace: String, me: &str) -> impl FnMut() -> bool + 'static {
     }
 }
 
+/// Consumers that read in real time by polling, not woken by the samples they read.
+pub const POLLED_IN_REAL_TIME: [&str; 1] = ["collector"];
+
 /// A publisher and the wakers of its topic's consumers.
 pub struct Out<M: omav_messages::Message> {
     publ: TypedPublisher<M>,
@@ -111,7 +114,10 @@ impl<M: omav_messages::Message> Out<M> {
     pub fn new(ports: &Ports, topic: &t::Topic<M>, q: &Qos, as_is: bool, me: &str) -> Result<Self, RuntimeError> {
         let publ = ports.publisher(topic, q)?;
         let mut wakers = Vec::new();
-        for c in consumers(topic.name).into_iter().filter(|c| *c != me) {
+        // In real time the supervisor's collector polls (`COLLECTOR_INTERVAL` in
+        // omav-supervisor): it is not woken by each sample. In lockstep it acknowledges every
+        // tick, so it is.
+        for c in consumers(topic.name).into_iter().filter(|c| *c != me && (as_is || !POLLED_IN_REAL_TIME.contains(c))) {
             wakers.push(ports.waker(c)?);
         }
         Ok(Self { publ, wakers, as_is })

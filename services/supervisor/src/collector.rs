@@ -6,7 +6,7 @@ use omav_experiment::{control_period, n_ticks, plant_config, Metrics, Resolved};
 use omav_kit::{drain, Acks, ServiceArgs, ServiceError, ServiceId, IDLE_INTERVAL, READY_TICK, TOPIC_QOS};
 use omav_messages::topics as t;
 use omav_messages::*;
-use omav_runtime::{run_loop, LoopEnd, Ports};
+use omav_runtime::{poll_loop, run_loop, LoopEnd, Ports};
 
 /// Runs until the scenario's last tick (lockstep), a signal or `abort`; returns the accumulated
 /// figures, to be finished with the services' counters.
@@ -108,8 +108,26 @@ pub struct LiveStatus {
     pub mode: u8,
 }
 
+/// How often the real-time collector reads its topics: it is polled, not woken by each
+/// sample (1100 wake-ups a second of the supervisor's process, and a notification more per
+/// sample in the plant, the EKF and the bridge, until issue 16), 50 times a second. A poll
+/// finds at most ≈ 20 samples of a 1 kHz topic, far inside its subscriber buffer
+/// (`TOPIC_QOS.subscriber_buffer`, 256) and [`PENDING`].
+pub const COLLECTOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(20);
+
+/// Truths and estimates held until the command of their tick is read (a 1 kHz topic's 256 ms,
+/// as its subscriber buffer): past it the oldest truth is scored without one (a controller
+/// that stopped), the oldest estimate dropped.
+pub const PENDING: usize = 256;
+
+/// The live status is refreshed every this many polls (200 ms).
+const STATUS_EVERY: u32 = 10;
+
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
+/// Each poll reads every topic, then scores the commands in order, each against the truth
+/// and the estimate of its own tick (held in [`PENDING`]-long queues across polls), the
+/// truths ticked in time order before it; what is left is scored at the end.
 ///
 /// `truth_namespace`: the truth is another run's (the rig's, `omav hil`, whose plant plays the
 /// vehicle's devices for the vehicle's set): its `sim/truth` is read there, the rest here.
@@ -125,9 +143,7 @@ pub fn collect_rt(
     abort: &std::sync::atomic::AtomicBool,
     live: &std::sync::Mutex<LiveStatus>,
 ) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
-    let me = "collector";
     let p = Ports::new("omav-collector", &args.namespace)?;
-    let wake = p.wake_listener(me)?;
     let plant = omav_plant::Plant::new(&plant_config(res, args.seed)).map_err(|e| ServiceError::core(omav_kit::Service::Plant, e))?;
     let mut metrics = Metrics::new(res, args.seed, &plant);
     let mut s_clock = p.subscriber(&t::SIM_CLOCK, &TOPIC_QOS)?;
@@ -141,21 +157,18 @@ pub fn collect_rt(
     let mut s_est = p.subscriber(&t::ESTIMATE_STATE, &TOPIC_QOS)?;
     let mut s_cw = p.subscriber(&t::CONTROL_WRENCH, &TOPIC_QOS)?;
     let mut s_mode = p.subscriber(&t::SYSTEM_MODE, &TOPIC_QOS)?;
-    let mut acks = Acks::new(&p, ServiceId::Collector, me)?;
+    let mut acks = Acks::new(&p, ServiceId::Collector, "collector")?;
     let mut status = LiveStatus::default();
-    let mut since_status = 0u32;
+    let mut polls = 0u32;
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
     let mut meter = crate::latency::LoopMeter::new(&["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"], deadlines, dt_ns);
-    let mut truth: Option<SimTruth> = None;
-    let mut est: Option<EstimateState> = None;
+    let mut q = Queues::new();
     let mut seen = false;
-    let end = run_loop(&wake, IDLE_INTERVAL, || {
-        if abort.load(std::sync::atomic::Ordering::Relaxed) {
-            return Ok(false);
-        }
+    let end = poll_loop(COLLECTOR_INTERVAL, || {
         if !seen {
             acks.ack(READY_TICK)?;
         }
+
         drain(&mut s_clock, |c| {
             seen = true;
             meter.gap("sim/clock", c.header.publish_ns);
@@ -163,40 +176,65 @@ pub fn collect_rt(
         })?;
         drain(&mut s_truth, |x| {
             meter.gap("sim/truth", x.header.publish_ns);
-            metrics.tick(&x);
-            truth = Some(x);
+            if q.truths.len() == PENDING {
+                // No command came for it in a quarter of a second: scored as it stands.
+                let old = q.truths.pop_front().expect("full");
+                metrics.tick(&old);
+                q.truth = Some(old);
+            }
+            q.truths.push_back(x);
         })?;
         drain(&mut s_est, |e| {
             meter.gap("estimate/state", e.header.publish_ns);
             meter.stage(1, e.header.stamp_ns, e.header.publish_ns);
-            est = Some(e);
+            if q.ests.len() == PENDING {
+                q.ests.pop_front();
+            }
+            q.ests.push_back(e);
+            q.last_est = Some(e);
         })?;
         drain(&mut s_cw, |w| {
             meter.gap("control/wrench", w.header.publish_ns);
             meter.stage(2, w.header.stamp_ns, w.header.publish_ns);
             status.phase = w.phase;
             let r = (w.force_ref_b_n[0].powi(2) + w.force_ref_b_n[1].powi(2) + w.force_ref_b_n[2].powi(2)).sqrt();
-            let f = est.map(|e| (e.force_i_b_n[0].powi(2) + e.force_i_b_n[1].powi(2) + e.force_i_b_n[2].powi(2)).sqrt()).unwrap_or(0.0);
+            let f = q.last_est.map(|e| (e.force_i_b_n[0].powi(2) + e.force_i_b_n[1].powi(2) + e.force_i_b_n[2].powi(2)).sqrt()).unwrap_or(0.0);
             status.force_error_n = r - f;
             status.time_s = w.header.stamp_ns as f64 * 1e-9;
         })?;
         drain(&mut s_mode, |m| {
-            status.mode = m.mode;
-            if let Some(k) = task_clock.as_mut() {
-                k.on_mode(&m);
+            if q.modes.len() == q.modes.capacity() {
+                q.modes.remove(0);
             }
+            q.modes.push(m);
         })?;
-        since_status += 1;
-        if since_status >= 100 {
-            since_status = 0;
-            status.loop_p99_us = meter.loop_p99_us();
-            if let Ok(mut l) = live.lock() {
-                *l = status.clone();
-            }
-        }
         drain(&mut s_cmd, |c| {
             meter.gap("actuators/command", c.header.publish_ns);
             meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
+            if q.cmds.len() == q.cmds.capacity() {
+                q.cmds.remove(0);
+            }
+            q.cmds.push(c);
+        })?;
+        let mut modes = q.modes.iter().peekable();
+        for c in &q.cmds {
+            // The operator's phase as it was when the command was sent.
+            while let Some(m) = modes.next_if(|m| m.header.publish_ns <= c.header.publish_ns) {
+                status.mode = m.mode;
+                if let Some(k) = task_clock.as_mut() {
+                    k.on_mode(m);
+                }
+            }
+            // The truths up to the command's tick, in time order.
+            while q.truths.front().is_some_and(|x| x.header.stamp_ns <= c.header.stamp_ns) {
+                let x = q.truths.pop_front().expect("front");
+                metrics.tick(&x);
+                q.truth = Some(x);
+            }
+            while q.ests.front().is_some_and(|e| e.header.stamp_ns < c.header.stamp_ns) {
+                q.ests.pop_front();
+            }
+            let est = q.ests.front().filter(|e| e.header.stamp_ns == c.header.stamp_ns);
             let time = match &task_clock {
                 Some(k) => k.at(c.header.publish_ns),
                 None => (omav_kit::tick_time(res, c.header.stamp_ns / dt_ns), true),
@@ -206,16 +244,63 @@ pub fn collect_rt(
             // stall of the machine may delay past the release (the back-off was then scored as
             // a contact the force loop lost). An AUTO task's plan runs on through a hold.
             let held = task_clock.is_some() && c.safety >= safety::HOLD;
-            match (&truth, time) {
+            match (&q.truth, time) {
                 _ if held => metrics.interrupted(),
-                (Some(tr), (time, true)) => metrics.control(time, tr, &c, est.filter(|e| e.header.stamp_ns == c.header.stamp_ns).as_ref()),
+                (Some(tr), (time, true)) => metrics.control(time, tr, c, est),
                 (_, (_, false)) => metrics.interrupted(),
                 _ => {}
             }
-        })?;
+        }
+        for m in modes {
+            status.mode = m.mode;
+            if let Some(k) = task_clock.as_mut() {
+                k.on_mode(m);
+            }
+        }
+        q.cmds.clear();
+        q.modes.clear();
+        if abort.load(std::sync::atomic::Ordering::Relaxed) {
+            return Ok(false);
+        }
+        polls += 1;
+        if polls >= STATUS_EVERY {
+            polls = 0;
+            status.loop_p99_us = meter.loop_p99_us();
+            if let Ok(mut l) = live.lock() {
+                *l = status.clone();
+            }
+        }
         Ok(true)
     })?;
+    // The truths no command came for (the run's last milliseconds) count as they arrived.
+    for x in q.truths.drain(..) {
+        metrics.tick(&x);
+    }
     let deadline_misses = meter.deadline_misses();
     let rt = RtFigures { hops: meter.hops, deadline_misses };
     Ok((metrics, rt, end))
+}
+
+/// What the real-time collector holds between polls (allocated once).
+struct Queues {
+    truths: std::collections::VecDeque<SimTruth>,
+    ests: std::collections::VecDeque<EstimateState>,
+    cmds: Vec<ActuatorsCommand>,
+    modes: Vec<SystemMode>,
+    /// The newest truth scored, and the newest estimate read.
+    truth: Option<SimTruth>,
+    last_est: Option<EstimateState>,
+}
+
+impl Queues {
+    fn new() -> Self {
+        Self {
+            truths: std::collections::VecDeque::with_capacity(PENDING),
+            ests: std::collections::VecDeque::with_capacity(PENDING),
+            cmds: Vec::with_capacity(PENDING),
+            modes: Vec::with_capacity(64),
+            truth: None,
+            last_est: None,
+        }
+    }
 }
