@@ -125,9 +125,10 @@ const STATUS_EVERY: u32 = 10;
 
 /// Real time: the figures from what arrives (no acknowledgements), the per-hop latencies and
 /// the deadline misses of the topics it watches, until `abort` (the plant has finished).
-/// Each poll reads every topic, then scores the commands in order, each against the truth
-/// and the estimate of its own tick (held in [`PENDING`]-long queues across polls), the
-/// truths ticked in time order before it; what is left is scored at the end.
+/// Each poll reads the commands, then every other topic, then scores the commands in order,
+/// each against the newest truth published before it and the estimate of its own tick (held
+/// in [`PENDING`]-long queues across polls), the truths ticked in time order before it; what
+/// is left is scored at the end.
 ///
 /// `truth_namespace`: the truth is another run's (the rig's, `omav hil`, whose plant plays the
 /// vehicle's devices for the vehicle's set): its `sim/truth` is read there, the rest here.
@@ -169,6 +170,14 @@ pub fn collect_rt(
             acks.ack(READY_TICK)?;
         }
 
+        // The commands first: whatever a command is scored against (its tick's truth and
+        // estimate, the operator's phase) was published before it, so it is read below.
+        drain(&mut s_cmd, |c| {
+            if q.cmds.len() == q.cmds.capacity() {
+                q.cmds.remove(0);
+            }
+            q.cmds.push(c);
+        })?;
         drain(&mut s_clock, |c| {
             seen = true;
             meter.gap("sim/clock", c.header.publish_ns);
@@ -208,16 +217,11 @@ pub fn collect_rt(
             }
             q.modes.push(m);
         })?;
-        drain(&mut s_cmd, |c| {
-            meter.gap("actuators/command", c.header.publish_ns);
-            meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
-            if q.cmds.len() == q.cmds.capacity() {
-                q.cmds.remove(0);
-            }
-            q.cmds.push(c);
-        })?;
         let mut modes = q.modes.iter().peekable();
         for c in &q.cmds {
+            // Its hop after the wrench's (read above).
+            meter.gap("actuators/command", c.header.publish_ns);
+            meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
             // The operator's phase as it was when the command was sent.
             while let Some(m) = modes.next_if(|m| m.header.publish_ns <= c.header.publish_ns) {
                 status.mode = m.mode;
@@ -225,8 +229,9 @@ pub fn collect_rt(
                     k.on_mode(m);
                 }
             }
-            // The truths up to the command's tick, in time order.
-            while q.truths.front().is_some_and(|x| x.header.stamp_ns <= c.header.stamp_ns) {
+            // The truths published before the command, in time order (by publish time: with
+            // the rig's truth, `--truth-from`, its stamps are another clock's).
+            while q.truths.front().is_some_and(|x| x.header.publish_ns <= c.header.publish_ns) {
                 let x = q.truths.pop_front().expect("front");
                 metrics.tick(&x);
                 q.truth = Some(x);

@@ -186,9 +186,9 @@ pub struct ForceReference {
     pub q_wp: Quat,
     /// Force on the surface, workpiece frame (zero: pure motion control).
     pub force_p: V3,
-    /// The task is on its way to a push (`reference/setpoint.phase` = Approach: no force yet,
-    /// a push planned later): a touch now came before the plan, and the force guard takes
-    /// it ([`ForceGains::early_standoff_m`]). Otherwise a touch in free flight is the task's
+    /// The task is on its way to a push (`reference/setpoint.phase` = Approach: the segment
+    /// that ends where a push begins, no force yet): a touch now came before the plan, and
+    /// the force guard takes it ([`ForceGains::early_standoff_m`]). Otherwise a touch in free flight is the task's
     /// own (a test bench pressing a wall under motion control).
     pub approach: bool,
 }
@@ -226,8 +226,8 @@ pub enum Phase {
     #[default]
     Free = 0,
     /// A force is commanded, contact not yet detected: the motion loop brings the tool in.
-    /// As the task's plan (`reference/setpoint.phase`): no force yet, a push planned later
-    /// (a touch now is early: the force guard).
+    /// As the task's plan (`reference/setpoint.phase`): the segment that ends where a push
+    /// begins, no force yet (a touch now is early: the force guard).
     Approach = 1,
     /// In contact and the reference at rest: the force loop holds the push.
     Contact = 2,
@@ -315,8 +315,10 @@ struct EarlyTouch {
     /// How far the plan is shifted back along `dir_w` (m): the stop's depth in free flight,
     /// kept as it was once the force on that surface is commanded.
     shift_m: f64,
-    /// The force on that surface is commanded (the shift is kept).
-    pushing: bool,
+    /// The force on that surface has been commanded (the shift is kept from then on).
+    pushed: bool,
+    /// The contact was declared at the last step (a touch is its rising edge).
+    touching: bool,
     /// For how long nothing has been felt at the stop (s).
     quiet_s: f64,
 }
@@ -325,6 +327,10 @@ struct EarlyTouch {
 /// at the approach speed: a touch that was not a surface (an estimate's transient) costs a
 /// delay, never the task, and a real surface is met again at the guarded speed.
 pub const EARLY_QUIET_S: f64 = 1.0;
+
+/// After a push on a surface met early, the plan's shift fades out over twice the shift and
+/// this much (m) of the shifted reference's way back behind the stop.
+pub const EARLY_FADE_M: f64 = 0.01;
 
 /// The creep begins once the plan has been at rest this long with the tool at it and nothing
 /// touched (s): not in the instants before a contact that is being made is declared
@@ -471,11 +477,13 @@ impl HybridController {
     /// to a planned push (no force commanded yet, not leaving a surface) is a surface nearer
     /// than the plan. The
     /// reference then goes no farther along the push felt than the standoff short of where the
-    /// body was at the touch; a force then commanded on that surface (the push within
-    /// [`OVERRUN_TURN_RAD`] of it) flies the rest of the plan shifted back by the stop's
-    /// depth, so its approach starts where it was planned to, short of the surface found, and
-    /// the guarded approach brings the tool in. The plan moving back off the stop (leaving the
-    /// surface) or a push on another surface ends it. `push_w`: the commanded push's direction
+    /// body was at the touch (set again on a new touch only); a force then commanded on that
+    /// surface (the push within [`OVERRUN_TURN_RAD`] of it) flies the rest of the plan shifted
+    /// back by the stop's depth, so its approach starts where it was planned to, short of the
+    /// surface found, and the guarded approach brings the tool in; after that push the plan
+    /// stays shifted, the shift fading out as the plan goes back behind the stop. A
+    /// push on another surface keeps the stop as it is (no step). The plan behind the stop,
+    /// nothing touching, ends it. `push_w`: the commanded push's direction
     /// (world, zero when none). Returns the reference to fly when the guard acts.
     fn force_guard(&mut self, dt: f64, x: &RigidState, r: &MotionReference, push_hat_b: &V3, (commanded, wanted, approach): (bool, bool, bool), push_w: &V3) -> Option<MotionReference> {
         let standoff = self.gains.early_standoff_m;
@@ -486,40 +494,61 @@ impl HybridController {
         let free = approach && !commanded && !wanted && self.phase == Phase::Free;
         if free && self.contact && self.early.is_none() {
             let d = (x.q_wb * push_hat_b).try_normalize(1e-9)?;
-            self.early = Some(EarlyTouch { dir_w: d, limit_m: x.position_w.dot(&d) - standoff, shift_m: 0.0, pushing: false, quiet_s: 0.0 });
+            self.early = Some(EarlyTouch { dir_w: d, limit_m: x.position_w.dot(&d) - standoff, shift_m: 0.0, pushed: false, quiet_s: 0.0, touching: true });
             self.early_touches += 1;
         }
+        let contact = self.contact;
         let e = self.early.as_mut()?;
         let d = e.dir_w;
         let plan_n = r.position_w.dot(&d);
         let mut g = *r;
-        if commanded {
-            if push_w.angle(&d) > OVERRUN_TURN_RAD {
-                self.early = None;
-                return None;
-            }
-            e.pushing = true;
+        // A new touch of the surface (not the one the stop was set on, which the body leaves
+        // as it backs off to the stop) sets the stop again.
+        let touched = contact && !e.touching;
+        e.touching = contact;
+        if commanded && push_w.angle(&d) <= OVERRUN_TURN_RAD {
+            // The push on that surface: the plan shifted back by the stop's depth.
+            e.pushed = true;
             g.position_w -= d * e.shift_m;
             return Some(g);
         }
-        if e.pushing {
-            // The push on it has ended: the stop stands where the shifted plan was, no step.
-            e.pushing = false;
-            e.limit_m = plan_n - e.shift_m;
+        if e.pushed {
+            // After the push on it: the rest of the plan shifted back as the push was, the
+            // shift fading out linearly as the shifted reference goes back behind the stop,
+            // over twice the shift and a centimetre (so the reference still moves the plan's
+            // way, at half its speed at least), and the guard ended where it has faded.
+            let fade = 2.0 * e.shift_m + EARLY_FADE_M;
+            let behind = e.limit_m - (plan_n - e.shift_m);
+            let s = e.shift_m * (1.0 - (behind / fade).clamp(0.0, 1.0));
+            if s <= 0.0 && !contact {
+                self.early = None;
+                return None;
+            }
+            g.position_w -= d * s;
+            if behind > 0.0 && behind < fade {
+                let k = e.shift_m / fade;
+                g.velocity_w -= d * (g.velocity_w.dot(&d) * k);
+                g.accel_w -= d * (g.accel_w.dot(&d) * k);
+            }
+            return Some(g);
         }
+        // Before the push (or a push on another surface): the stop. It creeps on after a
+        // quiet second only while the task is still on its way to the push.
         let mut creep = 0.0;
-        if self.contact {
+        if contact {
             e.quiet_s = 0.0;
-            e.limit_m = e.limit_m.min(x.position_w.dot(&d) - standoff);
+            if touched {
+                e.limit_m = e.limit_m.min(x.position_w.dot(&d) - standoff);
+            }
         } else {
             e.quiet_s += dt;
-            if e.quiet_s >= EARLY_QUIET_S {
+            if approach && e.quiet_s >= EARLY_QUIET_S {
                 creep = self.gains.approach_speed_mps;
                 e.limit_m += creep * dt;
             }
         }
         let depth = plan_n - e.limit_m;
-        if depth <= 0.0 && !self.contact {
+        if depth <= 0.0 && !contact {
             // The plan has come back off the stop: the surface is behind it.
             self.early = None;
             return None;
@@ -1488,13 +1517,25 @@ mod tests {
         at_stop.position_w.x -= shift;
         let (a, b) = (c.clone().step(dt, &x, &plan, &wall(), &free, &m, &tip, false), unshifted.step(dt, &x, &at_stop, &wall(), &free, &m, &tip, false));
         assert!((a.w_m[0] - b.w_m[0]).abs() < 1e-9, "the shifted plan is flown: {} vs {}", a.w_m[0], b.w_m[0]);
-        // The push over and the plan back behind the stop: the guard is done.
+        // The push over: the rest of the plan (a retract shorter than the shift, 1 cm) is
+        // flown shifted back as the push was, the shift fading as it goes back.
         for _ in 0..50 {
             c.step(dt, &x, &plan, &none, &free, &m, &tip, false);
         }
-        assert!(c.early_shift_m() > 0.0, "no step when the push ends");
+        assert_eq!(c.early_shift_m(), shift, "no step when the push ends");
+        let mut retract = plan;
+        retract.position_w.x -= 0.01;
+        let mut unshifted = c.clone();
+        unshifted.early = None;
+        // The push's shifted plan stood at the stop here, so the retract is 1 cm behind it: the
+        // shift has faded by 1 cm of its 2 shift + 1 cm.
+        let mut flown = retract;
+        flown.position_w.x -= shift * (1.0 - 0.01 / (2.0 * shift + EARLY_FADE_M));
+        let (a, b) = (c.clone().step(dt, &x, &retract, &none, &free, &m, &tip, false), unshifted.step(dt, &x, &flown, &none, &free, &m, &tip, false));
+        assert!((a.w_m[0] - b.w_m[0]).abs() < 1e-9, "the retract is flown shifted: {} vs {}", a.w_m[0], b.w_m[0]);
+        // The plan far behind the stop: the shift has faded, the guard is done.
         let mut back = plan;
-        back.position_w.x -= shift + 0.01;
+        back.position_w.x -= 3.0 * shift + 0.02;
         c.step(dt, &x, &back, &none, &free, &m, &tip, false);
         assert_eq!(c.early_shift_m(), 0.0);
         // Leaving a surface (Retract) a touch is expected: not early.

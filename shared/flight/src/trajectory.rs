@@ -72,7 +72,7 @@ pub struct TrajectoryCore {
     workpiece_pose: Vec<([f64; 3], [f64; 4], Quat)>,
     /// The task's nominal frames, what a located frame is checked against.
     nominal: Vec<(V3, Quat)>,
-    /// Per segment (the waypoint it leaves): a later waypoint pushes.
+    /// Per segment (the waypoint it leaves): the next segment pushes.
     push_ahead: Vec<bool>,
     seq: u64,
     /// `sensors/workpieces` frames taken, and refused (too far from the task's frame).
@@ -96,7 +96,9 @@ impl TrajectoryCore {
             })
             .collect();
         let wps = &res.scenario.waypoint;
-        let push_ahead = (0..wps.len()).map(|k| wps[k + 1..].iter().any(|w| w.force_n > 0.0)).collect();
+        // The segment that ends where the push begins: the approach to the surface (not the
+        // takeoff or a transit before it, where a touch is no surface of the task's).
+        let push_ahead = (0..wps.len()).map(|k| wps.get(k + 1).is_some_and(|w| w.force_n == 0.0) && wps.get(k + 2).is_some_and(|w| w.force_n > 0.0)).collect();
         Self { reference: res.reference.clone(), waypoints: wps.clone(), workpiece_pose, nominal, push_ahead, seq: 0, located: 0, refused: 0 }
     }
 
@@ -305,14 +307,15 @@ mod tests {
         assert_eq!((core.located, core.refused), (1, 2));
     }
 
-    /// The plan's phase: on the way to a push Approach (a touch then is early: the
-    /// controller's force guard), pushing Contact; a task that never pushes (the estimator
-    /// bench, which presses a wall under motion control) is Free throughout.
+    /// The plan's phase: on the segment that ends where a push begins Approach (a touch then
+    /// is early: the controller's force guard), pushing Contact, the takeoff before it Free;
+    /// a task that never pushes (the estimator bench, which presses a wall under motion
+    /// control) is Free throughout.
     #[test]
     fn the_plan_says_when_it_is_on_its_way_to_a_push() {
         let task = |n: &str| std::path::PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../deploy/tasks")).join(n);
         let mut core = TrajectoryCore::new(&crate::scenario::resolve(&task("static_push.toml")).unwrap_or_else(|e| panic!("{e}")));
-        for (t, want) in [(2.0, Phase::Approach), (6.0, Phase::Approach), (12.0, Phase::Contact)] {
+        for (t, want) in [(2.0, Phase::Free), (6.0, Phase::Approach), (12.0, Phase::Contact)] {
             assert_eq!(core.step(t, 1).0.phase, want as u8, "static_push at {t} s");
         }
         let mut bench = TrajectoryCore::new(&crate::scenario::resolve(&task("estimator_steps.toml")).unwrap_or_else(|e| panic!("{e}")));
