@@ -284,7 +284,7 @@ fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
         assert!(first > 8.0, "seed {seed}: touched at {first:.2} s, before the planned approach's end");
         assert!((mean - 5.0).abs() < 0.25, "seed {seed}: mean push {mean:.3} N after 13 s (touched at {first:.2} s)");
         assert_eq!((r.collisions, r.contact_losses), (0, 0), "seed {seed}");
-        assert_eq!(r.surfaces_not_found, Some(0), "seed {seed}: found, so not said missing");
+        assert_eq!(r.in_process.map(|c| c.surfaces_not_found), Some(0), "seed {seed}: found, so not said missing");
     }
     // The creep bounded to 1 mm, so the wall lies past its bound (a world farther off than
     // the 5 cm tolerance is refused at planning): not found, said once, nothing hit.
@@ -293,7 +293,7 @@ fn a_wall_deeper_than_planned_is_found_by_the_guarded_approach() {
     let mut touched = false;
     let r = run_observed(&beyond, 1, &mut NoSink, |v| touched |= v.truth.in_contact == 1).unwrap();
     assert!(!touched && r.collisions == 0, "the wall beyond the bound is not reached");
-    assert_eq!(r.surfaces_not_found, Some(1), "and the push says it found no surface");
+    assert_eq!(r.in_process.map(|c| c.surfaces_not_found), Some(1), "and the push says it found no surface");
     let mut off = res.clone();
     off.controller.force.approach_overrun_m = 0.0;
     let mut touched = false;
@@ -332,7 +332,8 @@ fn a_wall_nearer_than_planned_is_met_by_the_force_guard() {
             .unwrap();
             let first = first.unwrap_or_else(|| panic!("wall at {x_m}, seed {seed}: never touched"));
             assert!(first < 6.3, "wall at {x_m}, seed {seed}: touched at {first:.2} s, not before the plan's approach");
-            assert!(r.early_touches >= Some(1), "wall at {x_m}, seed {seed}: {:?}", r.early_touches);
+            let early = r.in_process.map(|c| c.early_touches);
+            assert!(early >= Some(1), "wall at {x_m}, seed {seed}: {early:?}");
             assert!(pressed < 0.5, "wall at {x_m}, seed {seed}: pressed with {pressed:.2} N before the push was asked");
             let mean = sum / n as f64;
             assert!((mean - 5.0).abs() < 0.25, "wall at {x_m}, seed {seed}: mean push {mean:.3} N");
@@ -342,6 +343,6 @@ fn a_wall_nearer_than_planned_is_met_by_the_force_guard() {
     let mut off = static_push_with_the_wall_at(1.52);
     off.controller.force.early_standoff_m = 0.0;
     let r = run_observed(&off, 1, &mut NoSink, |_| {}).unwrap();
-    assert_eq!(r.early_touches, Some(0));
+    assert_eq!(r.in_process.map(|c| c.early_touches), Some(0));
     assert!(r.contact_losses > 0, "without the guard the nearer wall costs the push its contact (the test's premise)");
 }

@@ -224,10 +224,7 @@ pub fn collect_rt(
             meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
             // The operator's phase as it was when the command was sent.
             while let Some(m) = modes.next_if(|m| m.header.publish_ns <= c.header.publish_ns) {
-                status.mode = m.mode;
-                if let Some(k) = task_clock.as_mut() {
-                    k.on_mode(m);
-                }
+                on_mode(m, &mut status, &mut task_clock);
             }
             // The truths published before the command, in time order (by publish time: with
             // the rig's truth, `--truth-from`, its stamps are another clock's).
@@ -257,10 +254,7 @@ pub fn collect_rt(
             }
         }
         for m in modes {
-            status.mode = m.mode;
-            if let Some(k) = task_clock.as_mut() {
-                k.on_mode(m);
-            }
+            on_mode(m, &mut status, &mut task_clock);
         }
         q.cmds.clear();
         q.modes.clear();
@@ -284,6 +278,15 @@ pub fn collect_rt(
     let deadline_misses = meter.deadline_misses();
     let rt = RtFigures { hops: meter.hops, deadline_misses };
     Ok((metrics, rt, end))
+}
+
+/// `system/mode` as the real-time collector takes it: the live status's mode and the task's
+/// clock.
+fn on_mode(m: &SystemMode, status: &mut LiveStatus, task_clock: &mut Option<omav_experiment::flight::TaskClock>) {
+    status.mode = m.mode;
+    if let Some(k) = task_clock.as_mut() {
+        k.on_mode(m);
+    }
 }
 
 /// What the real-time collector holds between polls (allocated once).

@@ -100,18 +100,9 @@ pub struct Report {
     /// the run after [`NEES_WARMUP_S`] (rad/s, m/s²); NaN without an estimate.
     pub gyro_bias_error_rms_radps: f64,
     pub accel_bias_error_rms_mps2: f64,
-    /// The FT re-tare out of contact: windows taken, windows refused. These and the bias
-    /// errors need the estimator's state and the plant's true biases, which only the
-    /// in-process run holds together: None (absent from the JSON) from `omav up`.
-    pub ft_retares: Option<u64>,
-    pub ft_retares_refused: Option<u64>,
-    /// Touches in free flight that the controller's force guard stopped at (a surface nearer
-    /// than planned, omav_control's `early_standoff_m`): the controller's own count, so also
-    /// None from `omav up`.
-    pub early_touches: Option<u32>,
-    /// Pushes whose surface the guarded approach's creep did not find within its bound (the
-    /// controller's count, also None from `omav up`).
-    pub surfaces_not_found: Option<u32>,
+    /// The counts only the in-process run holds (the estimator's re-tares beside the plant's
+    /// true biases, the controller's own counts): None (absent from the JSON) from `omav up`.
+    pub in_process: Option<InProcessCounts>,
     /// The FT force bias left at the end: the compensator's against what a compensated
     /// reading shows with nothing touching (the plant's drifted bias plus the arm's share of
     /// the accelerometer's, m_a b_a), |b̂ − b| (N; the sensor and body axes are parallel on
@@ -125,6 +116,19 @@ pub struct Report {
     pub ekf_nees_mean: f64,
     /// Estimator figures, for scenarios with an `[evaluation]` table.
     pub estimation: Option<EstimationReport>,
+}
+
+/// What only the in-process run counts ([`Report::in_process`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct InProcessCounts {
+    /// The FT re-tare out of contact: windows taken, windows refused.
+    pub ft_retares: u64,
+    pub ft_retares_refused: u64,
+    /// Touches in free flight that the controller's force guard stopped at (a surface nearer
+    /// than planned, omav_control's `early_standoff_m`).
+    pub early_touches: u32,
+    /// Pushes whose surface the guarded approach's creep did not find within its bound.
+    pub surfaces_not_found: u32,
 }
 
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -216,15 +220,11 @@ impl Report {
                 v[k] = x.into();
             }
         }
-        if let (Some(a), Some(b)) = (self.ft_retares, self.ft_retares_refused) {
-            v["ft_retares"] = a.into();
-            v["ft_retares_refused"] = b.into();
-        }
-        if let Some(n) = self.early_touches {
-            v["early_touches"] = n.into();
-        }
-        if let Some(n) = self.surfaces_not_found {
-            v["surfaces_not_found"] = n.into();
+        if let Some(c) = self.in_process {
+            v["ft_retares"] = c.ft_retares.into();
+            v["ft_retares_refused"] = c.ft_retares_refused.into();
+            v["early_touches"] = c.early_touches.into();
+            v["surfaces_not_found"] = c.surfaces_not_found.into();
         }
         if self.ee_position_rmse_m.is_finite() {
             v["ee_position_rmse_m"] = self.ee_position_rmse_m.into();
@@ -870,10 +870,12 @@ fn run_inner<S: Sink, F: FnMut(&StepView)>(res: &Resolved, seed: u64, sink: &mut
         rep.gyro_bias_error_rms_radps = (bias_sq.0 / bias_n as f64).sqrt();
         rep.accel_bias_error_rms_mps2 = (bias_sq.1 / bias_n as f64).sqrt();
     }
-    rep.ft_retares = Some(ekf.est.comp.retare.done);
-    rep.ft_retares_refused = Some(ekf.est.comp.retare.refused);
-    rep.early_touches = Some(ctrl.ctrl.early_touches());
-    rep.surfaces_not_found = Some(ctrl.ctrl.surfaces_not_found());
+    rep.in_process = Some(InProcessCounts {
+        ft_retares: ekf.est.comp.retare.done,
+        ft_retares_refused: ekf.est.comp.retare.refused,
+        early_touches: ctrl.ctrl.early_touches(),
+        surfaces_not_found: ctrl.ctrl.surfaces_not_found(),
+    });
     if let Some(b) = ekf.est.comp.bias {
         // What a compensated reading shows with nothing touching: the sensor's bias, and the
         // arm's share of the accelerometer's (the compensation takes m_a times the reading).
