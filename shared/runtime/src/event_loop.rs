@@ -79,7 +79,7 @@ pub struct IoSources<'a> {
 /// [`run_loop`] that also wakes on every source in `io`.
 pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: IoSources<'_>, interval: core::time::Duration, mut step: F) -> Result<LoopEnd, RuntimeError> {
     let ws = WaitSetBuilder::new().create::<ipc::Service>().map_err(WaitSetError::from)?;
-    let event = ws.attach_notification(&wake.listener).map_err(WaitSetError::attach("wake event"))?;
+    let _event = ws.attach_notification(&wake.listener).map_err(WaitSetError::attach("wake event"))?;
     let mut _links = Vec::with_capacity(io.udp.len());
     for l in io.udp {
         _links.push(ws.attach_notification(*l).map_err(WaitSetError::attach("udp link"))?);
@@ -111,15 +111,18 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
     loop {
         let r = ws
             .wait_and_process_once(|id| {
-                // Empty what woke it, and only that (each is a read: the EKF wakes ≈ 2.6 kHz on
-                // its samples, and clearing the timer and the doorbell on every wake cost as
-                // many reads again). The event's counter (the step drains every subscriber
-                // anyway); a listener that cannot be read ends the loop rather than spin on it.
-                if id.has_event_from(&event) {
-                    if let Err(e) = wake.listener.try_wait(|_| {}) {
-                        failure = Some(RuntimeError::Transfer { topic: "wake", source: e.into() });
-                        return CallbackProgression::Stop;
-                    }
+                // Empty what woke it (each is a read: the EKF wakes ≈ 2.6 kHz on its samples,
+                // and clearing the timer and the doorbell on every wake cost as many reads
+                // again), and the event's listener on every wake whatever woke it: iceoryx2
+                // 0.10's event sends a notifier's datagram only when the listener is idle,
+                // and a listener that empties its socket while a second notifier is between
+                // sending and marking it notified is left marked with nothing to read, deaf
+                // to every later notification until it is read (see `drain_wake`). The step
+                // drains every subscriber anyway; a listener that cannot be read ends the loop
+                // rather than spin on it.
+                if let Err(e) = drain_wake(wake) {
+                    failure = Some(e);
+                    return CallbackProgression::Stop;
                 }
                 if let Err(e) = wake.beat() {
                     failure = Some(e);
@@ -164,6 +167,19 @@ pub fn run_loop_on<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, io: Io
     }
 }
 
+/// Reads the wake event's listener. Done on every wake-up, not only the event's own: in
+/// iceoryx2 0.10 (iceoryx2-cal `event::common`) a notifier sends its datagram only when the
+/// listener's state is idle, marking it notified after the send, and the listener resets the
+/// state before emptying its socket; a second notifier's datagram sent in between is emptied
+/// with the first's while its mark stays, so every later notifier sees "notified" and sends
+/// nothing, and the listener's descriptor never becomes readable again. Only a read resets
+/// the mark. Seen as a lockstep run that stepped only on its 10 ms interval (a 7 s run took
+/// 100 s to 200 s, a third of the runs here, from the start: strace showed the plant's every
+/// wait time out); reading at the interval's wake-up bounds such a loss to one interval.
+fn drain_wake(wake: &Wake) -> Result<(), RuntimeError> {
+    wake.listener.try_wait(|_| {}).map(|_| ()).map_err(|e| RuntimeError::Transfer { topic: "wake", source: e.into() })
+}
+
 /// The spin phase of a [`WaitStrategy`] after a wake-up: `step` again and again, busy, for
 /// the strategy's time (for ever with [`WaitStrategy::Spin`]), so a sample that arrives in it
 /// is taken without the wake-up's scheduler latency. The wake event is drained at every turn
@@ -187,7 +203,7 @@ fn spin<F: FnMut() -> Result<bool, RuntimeError>>(wake: &Wake, step: &mut F) -> 
         let now = monotonic_ns();
         if now.saturating_sub(drained_ns) >= SPIN_DRAIN_NS {
             drained_ns = now;
-            wake.listener.try_wait(|_| {}).map_err(|e| RuntimeError::Transfer { topic: "wake", source: e.into() })?;
+            drain_wake(wake)?;
         }
         wake.beat()?;
         if !step()? {
@@ -366,5 +382,52 @@ mod tests {
         .unwrap();
         assert_eq!(got, vec![b"frame".to_vec()]);
         assert!(t0.elapsed() < std::time::Duration::from_secs(5));
+    }
+
+    /// Empties a listener's socket behind iceoryx2's back, as its own drain does when a second
+    /// notifier's datagram lands between the first's send and its "notified" mark: the mark
+    /// stays with nothing to read.
+    fn deafen(wake: &Wake) {
+        use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
+        let fd = unsafe { wake.listener.file_descriptor().native_handle() };
+        let mut buf = [0u8; 64];
+        while unsafe { libc::recv(fd, buf.as_mut_ptr().cast(), buf.len(), libc::MSG_DONTWAIT) } > 0 {}
+    }
+
+    fn readable(wake: &Wake) -> bool {
+        use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
+        let mut p = libc::pollfd { fd: unsafe { wake.listener.file_descriptor().native_handle() }, events: libc::POLLIN, revents: 0 };
+        unsafe { libc::poll(&mut p, 1, 0) == 1 }
+    }
+
+    #[test]
+    fn a_listener_left_marked_with_nothing_to_read_hears_again_after_any_wake_up() {
+        let ns = unique();
+        let ports = Ports::new("omav-runtime-test-deaf", &ns).unwrap();
+        let wake = ports.wake_listener("deaf-test").unwrap();
+        let waker = ports.waker("deaf-test").unwrap();
+        waker.wake().unwrap();
+        deafen(&wake);
+        // The state worked around: marked notified, a notification sends nothing.
+        waker.wake().unwrap();
+        assert!(!readable(&wake), "iceoryx2's event sent a datagram to a listener marked notified: the workaround in drain_wake may go");
+        // A datagram wakes the loop (its 10 s interval cannot within the test); the step then
+        // notifies the event, which must wake it again: the wake-up read the listener.
+        let link = UdpLink::bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        std::net::UdpSocket::bind("127.0.0.1:0").unwrap().send_to(b"frame", link.local_addr().unwrap()).unwrap();
+        let mut steps = 0;
+        let mut buf = [0u8; 64];
+        let t0 = std::time::Instant::now();
+        run_loop_io(&wake, &[&link], core::time::Duration::from_secs(10), || {
+            while link.try_recv(&mut buf).map_err(|e| RuntimeError::Io { topic: "udp", reason: e.to_string() })?.is_some() {}
+            steps += 1;
+            if steps == 1 {
+                waker.wake()?;
+            }
+            Ok(steps < 2)
+        })
+        .unwrap();
+        assert_eq!(steps, 2);
+        assert!(t0.elapsed() < std::time::Duration::from_secs(5), "woken by the interval, not the event: {:?}", t0.elapsed());
     }
 }
