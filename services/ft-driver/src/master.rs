@@ -81,8 +81,6 @@ pub struct Started {
     pub cycles: Receiver<Cycle>,
     /// Rung at each result: the driver's loop wakes on it.
     pub bell: Arc<omav_runtime::Doorbell>,
-    /// The UDP wire's own address (the SubDevice's end pins it), if on the UDP wire.
-    pub local: Option<SocketAddr>,
     /// Datagrams on the UDP wire from a socket that is not the SubDevice's: dropped.
     pub foreign: Arc<AtomicU64>,
     /// Frames the MainDevice could not match to one in flight: from the SubDevice's socket on
@@ -113,23 +111,42 @@ impl CycleOut {
     }
 }
 
-/// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`], woken
-/// by [`Started::bell`].
-pub fn start(transport: Transport) -> std::io::Result<Started> {
-    let (tx, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
-    let bell = Arc::new(omav_runtime::Doorbell::new()?);
-    let tx_out = CycleOut { tx, bell: bell.clone() };
-    let foreign = Arc::new(AtomicU64::new(0));
-    let unmatched = Arc::new(AtomicU64::new(0));
+/// The MainDevice's socket, bound but silent: its address can be published (the SubDevice
+/// answers that socket only) before [`Bound::start`] sends the first frame.
+pub struct Bound {
+    transport: Transport,
+    sock: Option<UdpSocket>,
+    /// The UDP wire's own address (the SubDevice's end pins it); none on an interface.
+    pub local: Option<SocketAddr>,
+}
+
+/// Binds the MainDevice's socket (the UDP wire) without sending anything.
+pub fn bind(transport: Transport) -> std::io::Result<Bound> {
     let sock = match &transport {
         // Not connect()ed: the kernel would drop a stranger's datagrams uncounted.
         Transport::Udp(_) => Some(UdpSocket::bind("127.0.0.1:0")?),
         Transport::Interface(_) => None,
     };
     let local = sock.as_ref().map(|s| s.local_addr()).transpose()?;
-    let (f, u) = (foreign.clone(), unmatched.clone());
-    std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f, u))?;
-    Ok(Started { cycles: rx_out, bell, local, foreign, unmatched })
+    Ok(Bound { transport, sock, local })
+}
+
+impl Bound {
+    /// Starts the MainDevice thread; the driver reads its cycles from [`Started::cycles`],
+    /// woken by [`Started::bell`]. Its first frame goes out from here on: a frame sent before
+    /// the SubDevice could know this socket was counted foreign (a forged-frame test saw 121
+    /// for its 120).
+    pub fn start(self) -> std::io::Result<Started> {
+        let (tx, rx_out) = std::sync::mpsc::sync_channel::<Cycle>(QUEUE);
+        let bell = Arc::new(omav_runtime::Doorbell::new()?);
+        let tx_out = CycleOut { tx, bell: bell.clone() };
+        let foreign = Arc::new(AtomicU64::new(0));
+        let unmatched = Arc::new(AtomicU64::new(0));
+        let (f, u) = (foreign.clone(), unmatched.clone());
+        let Bound { transport, sock, .. } = self;
+        std::thread::Builder::new().name("ethercat".into()).spawn(move || run(transport, sock, tx_out, f, u))?;
+        Ok(Started { cycles: rx_out, bell, foreign, unmatched })
+    }
 }
 
 fn run(transport: Transport, sock: Option<UdpSocket>, out: CycleOut, foreign: Arc<AtomicU64>, unmatched: Arc<AtomicU64>) {

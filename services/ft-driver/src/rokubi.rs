@@ -23,11 +23,13 @@ pub fn run(args: &ServiceArgs) -> Result<LoopEnd, ServiceError> {
         Some(interface) => Transport::Interface(interface.to_string()),
         None => Transport::Udp(wait_addr(&args.run_dir, ETHERCAT)?),
     };
-    let started = master::start(transport).map_err(|source| ServiceError::Wire { what: "cannot start the EtherCAT MainDevice".into(), source })?;
-    if let Some(a) = started.local {
-        // The SubDevice's end answers this socket only.
+    let wire = |what: &'static str| move |source| ServiceError::Wire { what: what.into(), source };
+    let bound = master::bind(transport).map_err(wire("cannot bind the EtherCAT MainDevice's socket"))?;
+    if let Some(a) = bound.local {
+        // The SubDevice's end answers this socket only: published before its first frame.
         publish_addr(&args.run_dir, FT_ETHERCAT, a)?;
     }
+    let started = bound.start().map_err(wire("cannot start the EtherCAT MainDevice"))?;
     let cycles = &started.cycles;
     let mut link_out = LinkOut::new(&p, link::ETHERCAT_FT, me)?;
     let (mut book, mut rejections) = (CycleBook::default(), driver::Rejections::new(Service::FtDriver));

@@ -25,9 +25,12 @@ use std::process::Child;
 use std::sync::mpsc;
 
 /// The supervisor's tick: heartbeats and topics read, fault schedule, exits, restarts,
-/// publishing. Its only wake-up: 500 a second (a death is seen by its waitpid thread at once
-/// and acted on at the next tick).
-pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(2);
+/// publishing. Its only wake-up: 250 a second (a death is seen by its waitpid thread at once
+/// and acted on at the next tick). A deadline miss is not made or lost by the tick's length:
+/// a gap is measured between the samples' own publish stamps, and a silence is said at the
+/// first tick past its deadline (a 5 ms deadline's silence at most 4 ms late, still before
+/// the bridge's own 15 ms timeout on the controller, `CONTROL_TIMEOUT_NS`).
+pub const SUPERVISOR_INTERVAL: core::time::Duration = core::time::Duration::from_millis(4);
 /// `system/mode` and `system/health` go out at least this often (ns), and `system/mode` at
 /// every change.
 pub const PUBLISH_PERIOD_NS: u64 = 100_000_000;
