@@ -50,10 +50,19 @@ pub struct FtCompensator {
     pub bias: Option<Wrench>,
     /// Re-tare window (readings; 0 = off), and the current window's sums.
     retare_samples: u32,
-    rn: u32,
-    rsum: Wrench,
-    rsum_sq: V3,
+    window: RetareWindow,
     pub retare: RetareStats,
+    /// Time since the bias was last set (the tare's end or a re-tare), s: how far it may
+    /// have drifted since.
+    since_tare_s: f64,
+}
+
+/// The sums of a re-tare window's readings.
+#[derive(Debug, Clone, Default)]
+struct RetareWindow {
+    n: u32,
+    sum: Wrench,
+    sum_sq: V3,
 }
 
 impl FtCompensator {
@@ -68,10 +77,9 @@ impl FtCompensator {
             sum: Wrench::zeros(),
             bias: None,
             retare_samples,
-            rn: 0,
-            rsum: Wrench::zeros(),
-            rsum_sq: V3::zeros(),
+            window: RetareWindow::default(),
             retare: RetareStats::default(),
+            since_tare_s: 0.0,
         }
     }
 
@@ -80,21 +88,20 @@ impl FtCompensator {
     fn feed_retare(&mut self, z: &Wrench, free: bool) {
         let Some(b) = self.bias else { return };
         if !free || self.retare_samples == 0 {
-            self.rn = 0;
-            self.rsum = Wrench::zeros();
-            self.rsum_sq = V3::zeros();
+            self.window = RetareWindow::default();
             return;
         }
-        self.rn += 1;
-        self.rsum += z;
-        self.rsum_sq += V3::new(z[0] * z[0], z[1] * z[1], z[2] * z[2]);
-        if self.rn < self.retare_samples {
+        let w = &mut self.window;
+        w.n += 1;
+        w.sum += z;
+        w.sum_sq += V3::new(z[0] * z[0], z[1] * z[1], z[2] * z[2]);
+        if w.n < self.retare_samples {
             return;
         }
-        let n = self.rn as f64;
-        let mean = self.rsum / n;
+        let n = w.n as f64;
+        let mean = w.sum / n;
         let mf = V3::new(mean[0], mean[1], mean[2]);
-        let var = self.rsum_sq / n - mf.component_mul(&mf);
+        let var = w.sum_sq / n - mf.component_mul(&mf);
         let spread = var.map(|v| v.max(0.0).sqrt()).max();
         let d = mean - b;
         let step_f = V3::new(d[0], d[1], d[2]).norm();
@@ -102,12 +109,16 @@ impl FtCompensator {
         if step_f <= RETARE_MAX_STEP_N && step_t <= RETARE_MAX_STEP_NM && spread <= RETARE_MAX_SPREAD_N {
             self.bias = Some(mean);
             self.retare.done += 1;
+            self.since_tare_s = 0.0;
         } else {
             self.retare.refused += 1;
         }
-        self.rn = 0;
-        self.rsum = Wrench::zeros();
-        self.rsum_sq = V3::zeros();
+        self.window = RetareWindow::default();
+    }
+
+    /// Time since the bias was last set, by the tare or a re-tare (s; 0 while taring).
+    pub fn since_tare_s(&self) -> f64 {
+        self.since_tare_s
     }
 
     /// The arm's mass beyond the sensor (kg), which the compensation multiplies the
@@ -129,16 +140,18 @@ impl FtCompensator {
         ft - Wrench::new(fa.x, fa.y, fa.z, ta.x, ta.y, ta.z)
     }
 
-    /// Feeds one reading; returns it fully compensated, and whether it went into the tare.
-    /// During the tare the bias is the mean of the readings so far, this one included.
-    /// `free`: the controller flies free of contact now (the re-tare's condition).
-    pub fn compensate(&mut self, ft: &Wrench, spec_b: &V3, w_b: &V3, free: bool) -> (Wrench, bool) {
+    /// Feeds one reading, `dt_s` after the previous one; returns it fully compensated, and
+    /// whether it went into the tare. During the tare the bias is the mean of the readings so
+    /// far, this one included. `free`: the controller flies free of contact now (the
+    /// re-tare's condition).
+    pub fn compensate(&mut self, ft: &Wrench, spec_b: &V3, w_b: &V3, free: bool, dt_s: f64) -> (Wrench, bool) {
         let z = self.without_arm(ft, spec_b, w_b);
         match self.bias {
             Some(b) => {
                 // Compensated with the bias before this reading's window closes: a window's
                 // mean applies from the next reading on.
                 let out = z - b;
+                self.since_tare_s += dt_s;
                 self.feed_retare(&z, free);
                 (out, false)
             }
@@ -164,6 +177,9 @@ mod tests {
     use omav_models::params::ArmParams;
 
     /// The delta arm at home, a sensor bias, and a compensator that tares over `tare` samples.
+    /// The Rokubi's sample period (s).
+    const DT: f64 = 1.0 / 400.0;
+
     fn fixture(tare: u32) -> (Arm, omav_models::arm::ArmConfig, Wrench, FtCompensator) {
         let arm = Arm::new(&ArmParams::default_delta());
         let c = arm.home();
@@ -180,7 +196,7 @@ mod tests {
             // A reading that differs from the others shows as its difference from the mean
             // so far; the first is zero whatever it is.
             let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &V3::zeros()) + bias + Wrench::repeat(0.01 * k as f64);
-            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros(), false);
+            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros(), false, DT);
             assert!(taring);
             let expect = 0.01 * k as f64 - 0.01 * (k as f64) / 2.0;
             assert!((z - Wrench::repeat(expect)).norm() < 1e-12, "{k}: {z:?}");
@@ -193,7 +209,7 @@ mod tests {
             let g_b = q.inverse() * g_w();
             let f = V3::new(0.0, 0.0, 3.0);
             let m = ft_ideal(&arm, &c, &g_b, &V3::zeros(), &f) + bias;
-            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros(), false);
+            let (z, taring) = comp.compensate(&m, &(-g_b), &V3::zeros(), false, DT);
             assert!(!taring);
             let expect = ft_ideal(&arm, &c, &V3::zeros(), &V3::zeros(), &f);
             assert!((z - expect).norm() < 1e-12, "{z:?}");
@@ -206,7 +222,7 @@ mod tests {
         // the body origin plus ω × (ω × c_a) (and α × c_a, which the compensation leaves out).
         let (arm, c, bias, mut comp) = fixture(1);
         let g0 = g_w();
-        comp.compensate(&(ft_ideal(&arm, &c, &g0, &V3::zeros(), &V3::zeros()) + bias), &(-g0), &V3::zeros(), false);
+        comp.compensate(&(ft_ideal(&arm, &c, &g0, &V3::zeros(), &V3::zeros()) + bias), &(-g0), &V3::zeros(), false, DT);
         let q = Quat::from_euler_angles(0.2, -0.3, 1.1);
         let g_b = q.inverse() * g_w();
         let a_o = V3::new(2.0, -1.0, 0.5); // the body origin's acceleration (body frame)
@@ -215,7 +231,7 @@ mod tests {
         for f in [V3::zeros(), V3::new(0.0, 1.0, -4.0)] {
             let accel_cog = a_o + w.cross(&w.cross(&c.cog_b));
             let m = ft_ideal(&arm, &c, &g_b, &accel_cog, &f) + bias;
-            let (z, _) = comp.compensate(&m, &spec_b, &w, false);
+            let (z, _) = comp.compensate(&m, &spec_b, &w, false, DT);
             let expect = ft_ideal(&arm, &c, &V3::zeros(), &V3::zeros(), &f);
             assert!((z - expect).norm() < 1e-9, "{z:?} vs {expect:?}");
             // Without the compensation the arm's reaction to the motion would be in it.
@@ -225,7 +241,7 @@ mod tests {
         // An angular acceleration is what it leaves out: the residual force is m_a α × c_a.
         let alpha = V3::new(0.0, 0.0, 3.0);
         let accel_cog = a_o + alpha.cross(&c.cog_b) + w.cross(&w.cross(&c.cog_b));
-        let (z, _) = comp.compensate(&(ft_ideal(&arm, &c, &g_b, &accel_cog, &V3::zeros()) + bias), &spec_b, &w, false);
+        let (z, _) = comp.compensate(&(ft_ideal(&arm, &c, &g_b, &accel_cog, &V3::zeros()) + bias), &spec_b, &w, false, DT);
         let left = -alpha.cross(&c.cog_b) * arm.mass_kg();
         assert!((z.fixed_rows::<3>(0) - left).norm() < 1e-9, "{z:?} vs {left:?}");
     }
@@ -240,28 +256,28 @@ mod tests {
         let g_b = g_w();
         let rest = |bias: &Wrench, f: &V3| ft_ideal(&arm, &c, &g_b, &V3::zeros(), f) + bias;
         let b0 = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
-        comp.compensate(&rest(&b0, &V3::zeros()), &(-g_b), &V3::zeros(), false);
+        comp.compensate(&rest(&b0, &V3::zeros()), &(-g_b), &V3::zeros(), false, DT);
         // The bias drifts by 0.2 N on x: in free flight, one window takes it up.
         let b1 = b0 + Wrench::new(0.2, 0.0, 0.0, 0.0, 0.0, 0.0);
         for _ in 0..100 {
-            comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true);
+            comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true, DT);
         }
         assert_eq!(comp.retare, RetareStats { done: 1, refused: 0 });
-        let (z, _) = comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true);
+        let (z, _) = comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true, DT);
         assert!(z.norm() < 1e-9, "re-tared: {z:?}");
         // In contact (not free) a push is never taken for bias, however long.
         for _ in 0..500 {
-            comp.compensate(&rest(&b1, &V3::new(0.0, 0.0, 3.0)), &(-g_b), &V3::zeros(), false);
+            comp.compensate(&rest(&b1, &V3::new(0.0, 0.0, 3.0)), &(-g_b), &V3::zeros(), false, DT);
         }
         assert_eq!(comp.retare.done, 1);
         // Free, but something pushes the tool by 3 N: refused. A scatter like a bouncing
         // tool (±1 N alternating): refused. The bias is still the drifted one.
         for _ in 0..100 {
-            comp.compensate(&rest(&b1, &V3::new(0.0, 0.0, 3.0)), &(-g_b), &V3::zeros(), true);
+            comp.compensate(&rest(&b1, &V3::new(0.0, 0.0, 3.0)), &(-g_b), &V3::zeros(), true, DT);
         }
         for k in 0..100 {
             let f = V3::new(0.0, 0.0, if k % 2 == 0 { 1.0 } else { -1.0 });
-            comp.compensate(&rest(&b1, &f), &(-g_b), &V3::zeros(), true);
+            comp.compensate(&rest(&b1, &f), &(-g_b), &V3::zeros(), true, DT);
         }
         assert_eq!(comp.retare, RetareStats { done: 1, refused: 2 });
         assert!((comp.bias.unwrap() - b1).norm() < 1e-9);

@@ -156,10 +156,10 @@ pub struct Estimator {
     /// The controller flies free of contact (its phase with the newest command): the FT
     /// re-tare's condition.
     free_of_contact: bool,
-    /// The FT bias's drift (N, N m per √s) and the time since the last (re-)tare (s): the
-    /// bias's uncertainty, which the contact locator allows for.
+    /// The FT bias's drift (N, N m per √s): with the time since the last (re-)tare
+    /// ([`FtCompensator::since_tare_s`]), the bias's uncertainty, which the contact locator
+    /// allows for.
     ft_bias_rw: (f64, f64),
-    since_tare_s: f64,
 }
 
 /// The FT compensation's set-up: the start-up tare and the re-tare windows (samples; 0 for
@@ -186,7 +186,6 @@ impl Estimator {
             ekf: None,
             comp: FtCompensator::new(arm_mass_kg, arm_cog_b, model.ft_pos_b, ft.tare_samples, ft.retare_samples),
             ft_bias_rw: ft.bias_rw,
-            since_tare_s: 0.0,
             model,
             noise,
             observers,
@@ -383,15 +382,13 @@ impl Estimator {
                 // estimates: the accelerometer's bias is constant in the body frame, so the
                 // tare took up the arm's share of it (m_a b_a) for good, and subtracting the
                 // estimate as it converges (in contact too) would put that share back.
-                let tares = self.comp.retare.done;
-                let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b, self.free_of_contact);
-                self.stats.tare_samples += taring as u64;
-                self.last_ft_compensated = Some(z);
                 let dt = self.last_ft_ns.map_or(0.0, |t| x.header.stamp_ns.saturating_sub(t) as f64 * 1e-9).min(0.1);
                 self.last_ft_ns = Some(x.header.stamp_ns);
-                self.since_tare_s = if taring || self.comp.retare.done != tares { 0.0 } else { self.since_tare_s + dt };
+                let (z, taring) = self.comp.compensate(&raw, &self.spec_b, &self.gyro_b, self.free_of_contact, dt);
+                self.stats.tare_samples += taring as u64;
+                self.last_ft_compensated = Some(z);
                 if !taring && x.saturated == 0 {
-                    let t = self.since_tare_s.sqrt();
+                    let t = self.comp.since_tare_s().sqrt();
                     let bias_sigma = (self.ft_bias_rw.0 * t, self.ft_bias_rw.1 * t);
                     self.locator.feed(&z, dt, &self.model.ft_pos_b, &self.model.tip_b, self.noise.ft_force_n, self.noise.ft_torque_nm, bias_sigma);
                 }
