@@ -257,12 +257,16 @@ mod tests {
         let rest = |bias: &Wrench, f: &V3| ft_ideal(&arm, &c, &g_b, &V3::zeros(), f) + bias;
         let b0 = Wrench::new(0.4, -0.2, 1.0, 0.01, 0.02, -0.03);
         comp.compensate(&rest(&b0, &V3::zeros()), &(-g_b), &V3::zeros(), false, DT);
+        assert_eq!(comp.since_tare_s(), 0.0, "the tare's last reading sets the bias");
         // The bias drifts by 0.2 N on x: in free flight, one window takes it up.
         let b1 = b0 + Wrench::new(0.2, 0.0, 0.0, 0.0, 0.0, 0.0);
-        for _ in 0..100 {
+        for _ in 0..99 {
             comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true, DT);
         }
+        assert!((comp.since_tare_s() - 99.0 * DT).abs() < 1e-12, "the bias's age grows by each reading's dt: {}", comp.since_tare_s());
+        comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true, DT);
         assert_eq!(comp.retare, RetareStats { done: 1, refused: 0 });
+        assert_eq!(comp.since_tare_s(), 0.0, "a re-tare sets the bias anew");
         let (z, _) = comp.compensate(&rest(&b1, &V3::zeros()), &(-g_b), &V3::zeros(), true, DT);
         assert!(z.norm() < 1e-9, "re-tared: {z:?}");
         // In contact (not free) a push is never taken for bias, however long.
@@ -281,5 +285,6 @@ mod tests {
         }
         assert_eq!(comp.retare, RetareStats { done: 1, refused: 2 });
         assert!((comp.bias.unwrap() - b1).norm() < 1e-9);
+        assert!((comp.since_tare_s() - 701.0 * DT).abs() < 1e-9, "a refused window leaves the bias as old as it was: {}", comp.since_tare_s());
     }
 }
