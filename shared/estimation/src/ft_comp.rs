@@ -176,10 +176,10 @@ mod tests {
     use omav_models::math::{g_w, Quat};
     use omav_models::params::ArmParams;
 
-    /// The delta arm at home, a sensor bias, and a compensator that tares over `tare` samples.
     /// The Rokubi's sample period (s).
     const DT: f64 = 1.0 / 400.0;
 
+    /// The delta arm at home, a sensor bias, and a compensator that tares over `tare` samples.
     fn fixture(tare: u32) -> (Arm, omav_models::arm::ArmConfig, Wrench, FtCompensator) {
         let arm = Arm::new(&ArmParams::default_delta());
         let c = arm.home();
