@@ -707,6 +707,9 @@ fn an_operated_flight_takes_off_pauses_is_held_by_a_fault_resumes_aborts_and_lan
     let (ok, v) = ctl("land");
     assert!(ok && v["phase"] == "LANDING", "{v}");
     wait_until("down and disarmed", Duration::from_secs(30), || ctl("status").1["phase"] == "DISARMED");
+    // The flight is over: the set stopped as the operator's Ctrl-C stops it (its 70 s bound
+    // a run that goes wrong).
+    assert!(omav_runtime::signal(up.id(), omav_runtime::SIGINT), "the set is gone");
     let o = up.wait_with_output().unwrap();
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(&o.stderr)));
     // The trajectory's death (from outside the supervisor's script) is the run's one failure.

@@ -6,6 +6,7 @@
 
 mod common;
 use common::*;
+use std::os::unix::process::CommandExt;
 use std::time::Duration;
 
 /// Each test flies a real-time set: one at a time on the two cores.
@@ -686,6 +687,8 @@ struct Hil {
     ns: String,
     rig: std::process::Child,
     set: std::process::Child,
+    /// When the rig was started (its clock's zero, near enough).
+    started: std::time::Instant,
     _dir: TmpDir,
 }
 
@@ -715,7 +718,17 @@ impl Hil {
         for f in rig_faults {
             args.extend(["--fault".to_string(), f.clone()]);
         }
-        let rig = spawn_omav(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        let started = std::time::Instant::now();
+        // The rig in a process group of its own: the test's end stops its plant as a terminal's
+        // Ctrl-C would (the rig itself outlives the signal, to clean up).
+        let rig = std::process::Command::new(env!("CARGO_BIN_EXE_omav"))
+            .args(&args)
+            .current_dir(root())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .process_group(0)
+            .spawn()
+            .unwrap();
         wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
         let set = std::process::Command::new("ip")
             .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
@@ -725,7 +738,7 @@ impl Hil {
             .stderr(std::process::Stdio::piped())
             .spawn()
             .unwrap();
-        Some(Hil { tag, tty, ns, rig, set, _dir: dir })
+        Some(Hil { tag, tty, ns, rig, set, started, _dir: dir })
     }
 
     /// `omav ctl COMMAND` on the set: accepted, and the answer.
@@ -782,10 +795,17 @@ impl Hil {
         });
     }
 
-    /// The set's and the rig's JSON, once both have ended.
+    /// The set's and the rig's JSON: once the flight is over (the vehicle down and disarmed,
+    /// and whatever the rig still had to play), the set is stopped as an operator's Ctrl-C
+    /// stops it, then the rig, rather than waiting out their `--duration`s (these bound a run
+    /// that goes wrong).
     fn finish(self) -> (serde_json::Value, serde_json::Value, String) {
+        let flown = self.started.elapsed();
+        omav_runtime::signal(self.set.id(), omav_runtime::SIGINT);
         let v = json(&finish(self.set, "the vehicle's set"));
+        omav_runtime::signal_group(self.rig.id(), omav_runtime::SIGINT);
         let h = json(&finish(self.rig, "the rig"));
+        eprintln!("the rig's flight over {flown:?} after its start, both ended {:?} after it", self.started.elapsed());
         (v, h, self.ns)
     }
 }
@@ -1057,11 +1077,12 @@ fn the_rig_closes_the_flight_controllers_tty_mid_push() {
 #[test]
 fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line() {
     let _g = alone();
-    // Motive stops at the rig's 40 s for 500 ms; the line gets noise at its 72 s for 3 s.
-    let (stop_s, noise_s) = (40.0, 72.0);
+    // Motive stops at the rig's 40 s for 500 ms; the line gets noise at its 62 s for 3 s (the
+    // vehicle was down and disarmed by 50.5 s here).
+    let (stop_s, noise_s) = (40.0, 62.0);
     let t0 = std::time::Instant::now();
     let faults = [format!("unplug:mocap@{stop_s}s+500ms"), format!("noise:fc@{noise_s}s+3000ms")];
-    let Some(hil) = Hil::start("hilf", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 85, 78, &faults) else { return };
+    let Some(hil) = Hil::start("hilf", "deploy/worlds/wall.toml", "deploy/tasks/static_push.toml", 80, 72, &faults) else { return };
     let ctl = |c: &str| hil.ctl(c);
     hil.arm_and_take_off();
     hil.start_before(t0, stop_s);
@@ -1070,7 +1091,10 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     wait_until("resume accepted", Duration::from_secs(10), || ctl("resume").0);
     hil.task_at("the task's end (16 s)", 15.8);
     hil.abort_and_land();
+    eprintln!("down and disarmed {:?} after the rig's start, the noise due at {noise_s} s", t0.elapsed());
     assert!(t0.elapsed() < Duration::from_secs_f64(noise_s), "on the ground before the noise ({:?})", t0.elapsed());
+    // The rig plays the noise on its own clock's schedule: the run ends once it has.
+    std::thread::sleep(Duration::from_secs_f64(noise_s + 3.5).saturating_sub(t0.elapsed()));
     let (v, h, ns) = hil.finish();
     assert_eq!(v["exit_code"].as_i64(), Some(0), "{v}");
     assert_eq!((h["rig"]["collisions"].as_u64(), v["collisions"].as_u64()), (Some(0), Some(0)), "{h} {v}");
