@@ -10,3 +10,4 @@ pub mod operator;
 pub mod poll;
 pub mod preflight;
 pub mod watch;
+pub mod witness;

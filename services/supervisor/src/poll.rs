@@ -8,6 +8,7 @@
 //! notifies nothing extra, and the gaps come from the publishers' own clock (exact, however
 //! late the supervisor's tick is).
 
+use crate::witness::MachineWitness;
 use omav_kit::ServiceError;
 use omav_messages::{for_each_topic, Message};
 use omav_runtime::{EventListener, Ports, RuntimeError, TypedSubscriber};
@@ -31,8 +32,8 @@ struct Beat {
     last_ns: u64,
 }
 
-/// Reads a topic's samples, calling back with each one's publish time.
-type Reader = Box<dyn FnMut(&mut dyn FnMut(u64)) -> Result<(), RuntimeError>>;
+/// Reads a topic's samples, calling back with each one's publish time and stamp.
+type Reader = Box<dyn FnMut(&mut dyn FnMut(u64, u64)) -> Result<(), RuntimeError>>;
 
 /// A watched topic.
 struct Tap {
@@ -51,11 +52,18 @@ pub struct Polled {
     beats: Vec<Beat>,
     taps: Vec<Tap>,
     events: Vec<Watch>,
+    /// Whose each miss is: the set's tick source (`sim/clock`, when watched) as the witness
+    /// of the machine's stalls.
+    witness: MachineWitness,
+    witness_tap: Option<usize>,
 }
+
+/// The topic whose ticks witness the machine's stalls ([`MachineWitness`]).
+pub const WITNESS_TOPIC: &str = "sim/clock";
 
 impl Polled {
     pub fn new() -> Self {
-        Self { beats: Vec::new(), taps: Vec::new(), events: Vec::new() }
+        Self { beats: Vec::new(), taps: Vec::new(), events: Vec::new(), witness: MachineWitness::new(0), witness_tap: None }
     }
 
     /// Watches a service's heartbeat, silent past `stall_ns`, from `now_ns`.
@@ -70,7 +78,11 @@ impl Polled {
     /// this name (the manifest is checked against the topics before this).
     pub fn topic(&mut self, p: &Ports, name: &str, deadline_ns: u64) -> Result<bool, ServiceError> {
         let Some(read) = reader(p, name)? else { return Ok(false) };
+        if name == WITNESS_TOPIC {
+            self.witness_tap = Some(self.taps.len());
+        }
         self.taps.push(Tap { read, deadline_ns, last_pub_ns: 0, silence_said: false, samples: 0 });
+        self.witness.add_topic();
         self.events.reserve(2);
         Ok(true)
     }
@@ -91,14 +103,25 @@ impl Polled {
             }
         }
         let n = self.beats.len();
+        let witness = &mut self.witness;
         for (j, tap) in self.taps.iter_mut().enumerate() {
             let (mut seen, mut gap) = (false, false);
             let (deadline, said) = (tap.deadline_ns, tap.silence_said);
+            let is_witness = self.witness_tap == Some(j);
             let (last, samples) = (&mut tap.last_pub_ns, &mut tap.samples);
-            (tap.read)(&mut |publish_ns| {
+            (tap.read)(&mut |publish_ns, stamp_ns| {
                 *samples += 1;
-                if *last != 0 && publish_ns.saturating_sub(*last) > deadline && !said {
-                    gap = true;
+                if is_witness {
+                    witness.tick(stamp_ns, publish_ns);
+                }
+                if *last != 0 && publish_ns.saturating_sub(*last) > deadline {
+                    if said {
+                        // The silence said at a tick ends with this sample.
+                        witness.resumed(j, publish_ns);
+                    } else if !gap {
+                        gap = true;
+                        witness.missed(j, deadline, *last, Some(publish_ns));
+                    }
                 }
                 *last = (*last).max(publish_ns);
                 seen = true;
@@ -112,9 +135,11 @@ impl Polled {
             }
             if tap.last_pub_ns != 0 && !tap.silence_said && now_ns.saturating_sub(tap.last_pub_ns) > tap.deadline_ns {
                 tap.silence_said = true;
+                witness.missed(j, deadline, tap.last_pub_ns, None);
                 self.events.push(Watch::Missed(n + j));
             }
         }
+        witness.settle();
         Ok(&self.events)
     }
 }
@@ -123,6 +148,18 @@ impl Polled {
     /// Samples read of the `j`-th watched topic since the start.
     pub fn samples(&self, j: usize) -> u64 {
         self.taps[j].samples
+    }
+
+    /// The run's end at `now_ns`: the misses still waiting for a verdict are judged; then the
+    /// witness's verdicts and stalls.
+    pub fn finish_witness(&mut self, now_ns: u64) -> &MachineWitness {
+        self.witness.finish(now_ns);
+        &self.witness
+    }
+
+    /// Whether the machine's witness ([`WITNESS_TOPIC`]) is watched.
+    pub fn has_witness(&self) -> bool {
+        self.witness_tap.is_some()
     }
 }
 
@@ -135,9 +172,9 @@ impl Default for Polled {
 /// A subscriber of the topic `name` (its own payload type), read for publish times only.
 fn reader(p: &Ports, name: &str) -> Result<Option<Reader>, ServiceError> {
     fn boxed<M: Message>(mut s: TypedSubscriber<M>) -> Reader {
-        Box::new(move |f: &mut dyn FnMut(u64)| {
+        Box::new(move |f: &mut dyn FnMut(u64, u64)| {
             while let Some(m) = s.receive()? {
-                f(m.header().publish_ns);
+                f(m.header().publish_ns, m.header().stamp_ns);
             }
             Ok(())
         })

@@ -610,6 +610,16 @@ fn up_realtime(
     let misses: u64 = sup.topic_misses.iter().map(|(_, n)| n).sum();
     v["deadline_misses"] = misses.into();
     v["deadline_misses_by_topic"] = sup.topic_misses.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
+    // Whose each miss is (services/supervisor/src/witness.rs): the machine's when the set's
+    // tick source stalled through it, else the stack's.
+    let machine: u64 = sup.machine_misses.iter().map(|(_, n)| n).sum();
+    v["deadline_misses_machine"] = machine.into();
+    v["deadline_misses_stack"] = (misses - machine).into();
+    v["deadline_misses_machine_by_topic"] = sup.machine_misses.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>().into();
+    v["machine_stalls"] = match sup.machine_stalls {
+        Some(s) => serde_json::json!({"witness": omav_supervisor::poll::WITNESS_TOPIC, "count": s.count, "longest_ms": s.longest_ms, "total_ms": s.total_ms}),
+        None => serde_json::Value::Null,
+    };
     v["processes"] = m.manifest.service.iter().map(|s| s.name.clone()).collect::<Vec<_>>().into();
     v["mcap"] = dir.join("run.mcap").display().to_string().into();
     v["mcap_files"] = mcap_files(dir).into();

@@ -394,3 +394,51 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
         Err(e) => eprintln!("systemd-analyze not available ({e}): the unit's syntax is not checked here"),
     }
 }
+
+/// Whose deadline miss (services/supervisor/src/witness.rs): every service of the set stopped
+/// at once for 30 ms from outside the supervisor, as a hypervisor that takes the machine stops
+/// them (the tick source too), makes misses on the chain's topics that are the machine's; the
+/// controller alone stopped for 30 ms makes its own topic's miss, which is the stack's (the
+/// tick source ran on time through it).
+#[test]
+fn a_stall_of_the_whole_set_is_the_machines_miss_and_a_stopped_controller_the_stacks() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let ns = format!("whose{}", std::process::id());
+    let up = spawn_omav(&["up", "--namespace", &ns, "--duration", "8", "--json"]);
+    wait_until("every service running as its own process", Duration::from_secs(60), || set_running(&ns));
+    let at = wait_for_log(&ns, "2 s of simulated flight in the log", Duration::from_secs(60), |p| p.sim_time_s >= 2.0).sim_time_s;
+    let stop_for_30_ms = |pids: &[u32]| {
+        for &p in pids {
+            assert!(omav_runtime::signal(p, omav_runtime::SIGSTOP));
+        }
+        std::thread::sleep(Duration::from_millis(30)); // the stall's length
+        for &p in pids {
+            assert!(omav_runtime::signal(p, omav_runtime::SIGCONT));
+        }
+    };
+    let all = service_pids(&ns);
+    assert!(all.len() >= 9, "{all:?}");
+    stop_for_30_ms(&all.iter().map(|(p, _)| *p).collect::<Vec<_>>());
+    wait_for_log(&ns, "a second more of flight", Duration::from_secs(30), |p| p.sim_time_s >= at + 1.0);
+    let controller: Vec<u32> = all.iter().filter(|(_, c)| c.contains(" service controller ")).map(|(p, _)| *p).collect();
+    assert_eq!(controller.len(), 1, "{all:?}");
+    stop_for_30_ms(&controller);
+    let v = json(&finish(up, "the set"));
+    eprintln!(
+        "deadline misses {} ({}; the machine's {}: {}; the stack's {}), the machine's stalls {}",
+        v["deadline_misses"], v["deadline_misses_by_topic"], v["deadline_misses_machine"], v["deadline_misses_machine_by_topic"], v["deadline_misses_stack"], v["machine_stalls"]
+    );
+    let stalls = &v["machine_stalls"];
+    assert_eq!(stalls["witness"], "sim/clock", "{v}");
+    assert!(stalls["count"].as_u64().unwrap() >= 1 && stalls["longest_ms"].as_f64().unwrap() >= 25.0, "the whole set's stop seen: {v}");
+    let (all_by, machine_by) = (&v["deadline_misses_by_topic"], &v["deadline_misses_machine_by_topic"]);
+    let n = |m: &serde_json::Value, t: &str| m[t].as_u64().unwrap_or(0);
+    // The whole set's stop: the tick source's own gap and the chain's after it, the machine's.
+    for t in ["sim/clock", "sensors/ft", "estimate/state", "control/wrench"] {
+        assert!(n(machine_by, t) >= 1, "{t}: the machine's stall: {v}");
+    }
+    // The controller's stop: one more miss on its topic, the stack's.
+    assert!(n(all_by, "control/wrench") > n(machine_by, "control/wrench"), "the stopped controller's miss is the stack's: {v}");
+    assert_eq!(v["deadline_misses_stack"].as_u64().unwrap() + v["deadline_misses_machine"].as_u64().unwrap(), v["deadline_misses"].as_u64().unwrap(), "{v}");
+    assert_nothing_left(&ns);
+}

@@ -109,6 +109,21 @@ pub fn service_processes(namespace: &str) -> Vec<String> {
     out
 }
 
+/// The pids and command lines of a namespace's `omav service` processes (from /proc).
+pub fn service_pids(namespace: &str) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()) else { continue };
+        if let Ok(c) = std::fs::read(e.path().join("cmdline")) {
+            let c = String::from_utf8_lossy(&c).replace('\0', " ");
+            if c.contains(" service ") && c.contains(&format!("--namespace {namespace} ")) {
+                out.push((pid, c));
+            }
+        }
+    }
+    out
+}
+
 /// Nothing of a finished run may remain: no process, no iceoryx2 service, no dead node.
 pub fn assert_nothing_left(namespace: &str) {
     assert!(service_processes(namespace).is_empty(), "left running: {:?}", service_processes(namespace));
