@@ -102,6 +102,12 @@ pub struct ServiceEntry {
     /// the flight chain with a positive one.
     #[serde(default)]
     pub nice: i8,
+    /// The normal scheduler's slice for its threads (µs, 100–100000; absent: the kernel's,
+    /// ≈ 3 ms here): a short one lets its wake-ups preempt a longer-sliced task at once
+    /// (docs/runtime.md "Slices"). Ignored under SCHED_FIFO (`priority` > 0: an overlay
+    /// that schedules the set as the vehicle's), which has no slice.
+    #[serde(default)]
+    pub slice_us: Option<u32>,
     /// How its loop waits between inputs: "event" (the default: it sleeps until woken),
     /// "spin" (never sleeps: for a loop alone on an isolated core) or "spin-then-event:US"
     /// (spins that long after each wake-up). docs/runtime.md "Wait strategies".
@@ -147,6 +153,12 @@ impl Check for Manifest {
             omav_runtime::WaitStrategy::parse(&s.wait).map_err(|msg| KeyError { key: k("wait"), msg })?;
             if !(-20..=19).contains(&s.nice) {
                 return Err(KeyError { key: k("nice"), msg: format!("nice values are -20..19 (got {})", s.nice) });
+            }
+            if let Some(us) = s.slice_us {
+                let ns = us as u64 * 1000;
+                if !(omav_runtime::SLICE_NS_MIN..=omav_runtime::SLICE_NS_MAX).contains(&ns) {
+                    return Err(KeyError { key: k("slice_us"), msg: format!("a slice is 100-100000 us, the kernel's bounds (got {us})") });
+                }
             }
             if s.priority > 99 {
                 return Err(KeyError { key: k("priority"), msg: format!("SCHED_FIFO priorities are 1-99, 0 = normal (got {})", s.priority) });
@@ -326,5 +338,24 @@ mod tests {
             assert_eq!(a2, b2, "only cpu and priority differ");
         }
         assert_eq!((base.run, base.topic), (rt.run, rt.topic));
+    }
+
+    /// A slice outside the kernel's 100 µs–100 ms is refused with its key; sim.toml gives the
+    /// plant and the flight chain the shortest, the recorder the kernel's.
+    #[test]
+    fn a_slice_outside_the_kernels_bounds_is_refused_by_its_key() {
+        let base = load(&deploy("sim.toml")).unwrap_or_else(|e| panic!("{e}")).manifest;
+        for s in &base.service {
+            assert_eq!(s.slice_us, (s.name != "recorder").then_some(100), "{}", s.name);
+        }
+        let text = std::fs::read_to_string(deploy("sim.toml")).unwrap();
+        let bad = text.replacen("slice_us = 100", "slice_us = 50", 1);
+        let dir = std::env::temp_dir().join(format!("omav-slice-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // The scenario path is the manifest's own relative one: beside the copy, the same file.
+        std::fs::write(dir.join("sim.toml"), bad.replace("scenarios/hover.toml", deploy("scenarios/hover.toml").to_str().unwrap())).unwrap();
+        let e = load(&dir.join("sim.toml")).err().map(|e| e.to_string()).unwrap_or_default();
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(e.contains("service[0].slice_us") && e.contains("100-100000"), "{e}");
     }
 }

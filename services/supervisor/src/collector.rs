@@ -120,6 +120,10 @@ pub const COLLECTOR_INTERVAL: core::time::Duration = core::time::Duration::from_
 /// that stopped), the oldest estimate dropped.
 pub const PENDING: usize = 256;
 
+/// `system/mode` messages held between two polls (it comes at every change and every 100 ms:
+/// a poll finds one or two); past it the oldest is dropped.
+const MODES_PENDING: usize = 64;
+
 /// The live status is refreshed every this many polls (200 ms).
 const STATUS_EVERY: u32 = 10;
 
@@ -212,10 +216,10 @@ pub fn collect_rt(
             status.time_s = w.header.stamp_ns as f64 * 1e-9;
         })?;
         drain(&mut s_mode, |m| {
-            if q.modes.len() == q.modes.capacity() {
-                q.modes.remove(0);
+            if q.modes.len() == MODES_PENDING {
+                q.modes.pop_front();
             }
-            q.modes.push(m);
+            q.modes.push_back(m);
         })?;
         let mut modes = q.modes.iter().peekable();
         for c in &q.cmds {
@@ -294,7 +298,7 @@ struct Queues {
     truths: std::collections::VecDeque<SimTruth>,
     ests: std::collections::VecDeque<EstimateState>,
     cmds: Vec<ActuatorsCommand>,
-    modes: Vec<SystemMode>,
+    modes: std::collections::VecDeque<SystemMode>,
     /// The newest truth scored, and the newest estimate read.
     truth: Option<SimTruth>,
     last_est: Option<EstimateState>,
@@ -306,7 +310,7 @@ impl Queues {
             truths: std::collections::VecDeque::with_capacity(PENDING),
             ests: std::collections::VecDeque::with_capacity(PENDING),
             cmds: Vec::with_capacity(PENDING),
-            modes: Vec::with_capacity(64),
+            modes: std::collections::VecDeque::with_capacity(MODES_PENDING),
             truth: None,
             last_est: None,
         }

@@ -8,6 +8,7 @@
 
 pub mod recover;
 pub mod scene;
+pub mod timing;
 
 use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, WriteOptions, Writer};

@@ -44,7 +44,16 @@ pub struct RtKnobs {
     pub mlockall: bool,
     /// Nice value (−20..19) for a process that must yield to the flight chain (the recorder).
     pub nice: Option<i8>,
+    /// The normal scheduler's slice for every thread of this process (ns; EEVDF's custom
+    /// slice, Linux 6.12 on): a task with a shorter slice than the one running preempts it
+    /// on wake-up instead of waiting out the other's slice (docs/runtime.md "Slices").
+    /// Ignored under SCHED_FIFO, which has no slice.
+    pub slice_ns: Option<u64>,
 }
+
+/// The kernel's bounds on a custom slice (ns): sched_setattr clamps to these.
+pub const SLICE_NS_MIN: u64 = 100_000;
+pub const SLICE_NS_MAX: u64 = 100_000_000;
 
 /// Applies what is permitted and says, for each knob, what happened (an unprivileged
 /// process on a shared machine gets EPERM for SCHED_FIFO and mlockall: reported, not fatal).
@@ -67,6 +76,12 @@ pub fn apply_rt(k: &RtKnobs) -> Vec<String> {
         report.push(match rustix::process::setpriority_process(None, n as i32) {
             Ok(()) => format!("nice {n}: applied"),
             Err(e) => format!("nice {n}: not permitted ({e})"),
+        });
+    }
+    if let (Some(ns), None) = (k.slice_ns, k.fifo_priority) {
+        report.push(match set_slice(ns) {
+            Ok(n) => format!("slice {} us: applied to {n} thread(s)", ns / 1000),
+            Err(e) => format!("slice {} us: not applied ({e})", ns / 1000),
         });
     }
     if k.mlockall {
@@ -103,6 +118,34 @@ fn set_fifo(p: u8) -> std::io::Result<()> {
     } else {
         Err(std::io::Error::last_os_error())
     }
+}
+
+/// The normal scheduler's custom slice `ns` for every thread of this process (threads made
+/// later inherit it from theirs), each keeping its nice value. Returns the threads set.
+fn set_slice(ns: u64) -> std::io::Result<usize> {
+    let mut n = 0;
+    for t in std::fs::read_dir("/proc/self/task")? {
+        let Some(tid) = t?.file_name().to_str().and_then(|s| s.parse::<i32>().ok()) else { continue };
+        let nice = rustix::process::getpriority_process(Pid::from_raw(tid)).unwrap_or(0);
+        let attr = libc::sched_attr {
+            size: std::mem::size_of::<libc::sched_attr>() as u32,
+            sched_policy: libc::SCHED_OTHER as u32,
+            sched_flags: 0,
+            sched_nice: nice,
+            sched_priority: 0,
+            sched_runtime: ns,
+            sched_deadline: 0,
+            sched_period: 0,
+        };
+        // SAFETY: sched_setattr(tid, &attr, 0) reads a valid, fully initialised sched_attr
+        // whose size field is its own, for the duration of the call; it keeps no pointer.
+        let r = unsafe { libc::syscall(libc::SYS_sched_setattr, tid, &attr as *const libc::sched_attr, 0u32) };
+        if r != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        n += 1;
+    }
+    Ok(n)
 }
 
 /// A pid as the kernel takes it: positive and within i32.

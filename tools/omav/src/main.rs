@@ -356,6 +356,9 @@ enum Cmd {
         /// Nice value (-20..19); a positive one (yielding) is taken once the ports are up.
         #[arg(long, allow_hyphen_values = true)]
         nice: Option<i8>,
+        /// The normal scheduler's slice for the service's threads (µs, 100-100000).
+        #[arg(long)]
+        slice_us: Option<u32>,
         /// How the loop waits: event, spin or spin-then-event:US (the manifest's `wait`).
         #[arg(long, default_value = "event", value_parser = omav_runtime::WaitStrategy::parse)]
         wait: omav_runtime::WaitStrategy,
@@ -441,6 +444,41 @@ enum LogCmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// How regularly each topic was published (from its messages' publish times): its period,
+    /// the gaps later than the period by more than `--late-ms`, the 99th percentile and the
+    /// longest gap.
+    Timing {
+        log: PathBuf,
+        /// A gap longer than the topic's period by more than this is late (ms).
+        #[arg(long, default_value_t = 1.5)]
+        late_ms: f64,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+/// `omav log timing LOG [--late-ms MS] [--json]`.
+fn log_timing(log: &Path, late_ms: f64, json: bool) -> anyhow::Result<()> {
+    anyhow::ensure!(late_ms.is_finite() && late_ms >= 0.0, "--late-ms {late_ms}: a number of milliseconds, 0 or more");
+    let bytes = std::fs::read(log).with_context(|| format!("cannot read {}", log.display()))?;
+    let t = omav_log::timing::topic_timing(&bytes, (late_ms * 1e6) as u64).with_context(|| format!("{}", log.display()))?;
+    let ms = |ns: u64| ns as f64 * 1e-6;
+    if json {
+        let topics: serde_json::Map<String, serde_json::Value> = t
+            .iter()
+            .map(|x| {
+                let v = serde_json::json!({"samples": x.samples, "period_ms": ms(x.period_ns), "late": x.late, "p99_gap_ms": ms(x.p99_gap_ns), "max_gap_ms": ms(x.max_gap_ns)});
+                (x.topic.trim_start_matches('/').to_string(), v)
+            })
+            .collect();
+        println!("{}", serde_json::json!({"log": log.display().to_string(), "late_ms": late_ms, "topics": topics}));
+    } else {
+        println!("{:<22} {:>8} {:>10} {:>8} {:>12} {:>12}", "topic", "samples", "period ms", "late", "p99 gap ms", "max gap ms");
+        for x in &t {
+            println!("{:<22} {:>8} {:>10.3} {:>8} {:>12.3} {:>12.3}", x.topic.trim_start_matches('/'), x.samples, ms(x.period_ns), x.late, ms(x.p99_gap_ns), ms(x.max_gap_ns));
+        }
+    }
+    Ok(())
 }
 
 /// `omav log recover LOG [--out OUT]`.
@@ -662,6 +700,7 @@ fn main() -> std::process::ExitCode {
         Cmd::Fault { action, service, namespace, ms, for_s } => up::fault(&action, &service, namespace.as_deref(), ms, for_s),
         Cmd::Logs { namespace, service } => up::logs(&namespace, service.as_deref()),
         Cmd::Log { cmd: LogCmd::Recover { log, out } } => log_recover(&log, out.as_deref()),
+        Cmd::Log { cmd: LogCmd::Timing { log, late_ms, json } } => log_timing(&log, late_ms, json),
         Cmd::Bench { cmd: BenchCmd::Chain { hops, duration, manifest, json, wait, pin } } => bench::chain(&bench::ChainOptions { hops, duration_s: duration, manifest: &manifest, json, wait, pin }),
         Cmd::Bench { cmd: BenchCmd::Hop { namespace, index, hops, manifest, limit_s, wait, cpu } } => bench::hop(&namespace, index, hops, &manifest, limit_s, wait, cpu),
         Cmd::MavlinkKey { file } => omav_kit::wire::write_signing_key(&file).map_err(anyhow::Error::from).map(|()| println!("{}: a new MAVLink signing key (mode 0600)", file.display())),
@@ -710,6 +749,7 @@ fn main() -> std::process::ExitCode {
             priority,
             mlockall,
             nice,
+            slice_us,
             wait,
             mavlink_key,
             operator,
@@ -758,7 +798,7 @@ fn main() -> std::process::ExitCode {
                     rig,
                     sensors,
                 },
-                &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start },
+                &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start, slice_ns: slice_us.map(|us| us as u64 * 1000) },
             )
         }
     };

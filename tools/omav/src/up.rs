@@ -371,6 +371,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         if s.nice != 0 {
             cmd.arg("--nice").arg(s.nice.to_string());
         }
+        if let Some(us) = s.slice_us {
+            cmd.arg("--slice-us").arg(us.to_string());
+        }
         if s.wait != "event" {
             cmd.arg("--wait").arg(&s.wait);
         }
@@ -761,7 +764,12 @@ pub fn service(name: &str, args: &ServiceArgs, knobs: &omav_runtime::RtKnobs) ->
     let _log = omav_telemetry::init(&log)?;
     tracing::info!(lockstep = args.lockstep, source = args.source.name(), "service starting");
     for line in omav_runtime::apply_rt(knobs) {
-        tracing::warn!("{line}");
+        // What was refused is worth a look; what was applied is the manifest's plan.
+        if line.contains(": applied") {
+            tracing::info!("{line}");
+        } else {
+            tracing::warn!("{line}");
+        }
     }
     let res = omav_experiment::resolve(&args.scenario).with_context(|| format!("service {name}"))?;
     let res = res.with_sensors_if(args.sensors.as_deref()).with_context(|| format!("service {name}"))?;

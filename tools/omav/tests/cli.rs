@@ -411,6 +411,16 @@ fn real_time_runs_every_service_as_a_process_and_ctrl_c_leaves_nothing_behind() 
     assert!(omav_runtime::live_services(&ns).unwrap().is_empty());
     let log = PathBuf::from(v["mcap"].as_str().unwrap());
     assert!(check_log(&log) > 1000);
+    // The log's own timing (`omav log timing`): every topic's period from its publish times,
+    // the 1 kHz clock's 1 ms, the 200 Hz controller's 5 ms.
+    let t = json(&omav(&["log", "timing", log.to_str().unwrap(), "--json"]));
+    eprintln!("omav log timing: {t}");
+    for (topic, period_ms) in [("sim/clock", 1.0), ("control/wrench", 5.0)] {
+        let x = &t["topics"][topic];
+        assert!(x["samples"].as_u64().unwrap() > 100 && (x["period_ms"].as_f64().unwrap() - period_ms).abs() < 0.1, "{topic}: {x}");
+        assert!(x["max_gap_ms"].as_f64().unwrap() >= x["p99_gap_ms"].as_f64().unwrap(), "{topic}: {x}");
+    }
+    assert_eq!(omav(&["log", "timing", "/nonexistent.mcap"]).code, 2, "a missing file is an error");
     std::fs::remove_dir_all(log.parent().unwrap()).ok();
 }
 
