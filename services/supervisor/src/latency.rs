@@ -18,6 +18,9 @@ pub struct LatencyReport {
     pub e2e: Histogram,
     pub hops: [(&'static str, Histogram); 3],
     pub deadline_misses: Vec<(String, u64)>,
+    /// Of those, the machine's ([`crate::witness`]), and the stalls its witness saw.
+    pub machine_misses: Vec<(String, u64)>,
+    pub machine_stalls: crate::watch::MachineStalls,
     pub duration_s: f64,
 }
 
@@ -45,6 +48,8 @@ pub struct LoopMeter {
     dt_ns: u64,
     stages: [[(u64, u64); SLOTS]; 4],
     pub hops: [(&'static str, Histogram); 3],
+    /// Whose each miss is: the tick source's samples ([`LoopMeter::clock`]) as the witness.
+    witness: crate::witness::MachineWitness,
 }
 
 impl LoopMeter {
@@ -59,7 +64,14 @@ impl LoopMeter {
             dt_ns: dt_ns.max(1),
             stages: [[(u64::MAX, 0); SLOTS]; 4],
             hops: [("ekf", Histogram::new()), ("controller", Histogram::new()), ("actuator-bridge", Histogram::new())],
+            witness: crate::witness::MachineWitness::new(watched.len()),
         }
+    }
+
+    /// A `sim/clock` sample (its stamp and publish time): the witness of the machine's stalls.
+    pub fn clock(&mut self, stamp_ns: u64, publish_ns: u64) {
+        self.witness.tick(stamp_ns, publish_ns);
+        self.witness.settle();
     }
 
     /// A sample of `topic` was published at `publish_ns`: a gap over its deadline is a miss.
@@ -67,6 +79,7 @@ impl LoopMeter {
         if let Some(i) = self.watched.iter().position(|w| *w == topic) {
             if self.last[i] != 0 && publish_ns.saturating_sub(self.last[i]) > self.limits[i] {
                 self.misses[i] += 1;
+                self.witness.missed(i, self.limits[i], self.last[i], Some(publish_ns));
             }
             self.last[i] = publish_ns;
         }
@@ -92,6 +105,15 @@ impl LoopMeter {
 
     pub fn deadline_misses(&self) -> Vec<(String, u64)> {
         self.watched.iter().zip(&self.misses).map(|(n, m)| (n.to_string(), *m)).collect()
+    }
+
+    /// The end of the measure at `now_ns`: each topic's misses that were the machine's, and the
+    /// witness's stalls.
+    pub fn machine_misses(&mut self, now_ns: u64) -> (Vec<(String, u64)>, crate::watch::MachineStalls) {
+        self.witness.finish(now_ns);
+        let w = &self.witness;
+        let stalls = crate::watch::MachineStalls { count: w.stall_count, longest_ms: w.longest_stall_ns as f64 * 1e-6, total_ms: w.total_stall_ns as f64 * 1e-6 };
+        (self.watched.iter().enumerate().map(|(i, n)| (n.to_string(), w.machine_misses(i))).collect(), stalls)
     }
 }
 
@@ -120,6 +142,7 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
         })?;
         drain(&mut s_clock, |c| {
             meter.gap("sim/clock", c.header.publish_ns);
+            meter.clock(c.header.stamp_ns, c.header.publish_ns);
             meter.stage(0, c.header.stamp_ns, c.header.publish_ns);
         })?;
         drain(&mut s_est, |e| {
@@ -137,5 +160,6 @@ pub fn measure(namespace: &str, duration_s: f64, deadlines: &[(String, f64)]) ->
         Ok(monotonic_ns() < stop)
     })?;
     let deadline_misses = meter.deadline_misses();
-    Ok(LatencyReport { e2e, hops: meter.hops, deadline_misses, duration_s: (monotonic_ns() - start) as f64 * 1e-9 })
+    let (machine_misses, machine_stalls) = meter.machine_misses(monotonic_ns());
+    Ok(LatencyReport { e2e, hops: meter.hops, deadline_misses, machine_misses, machine_stalls, duration_s: (monotonic_ns() - start) as f64 * 1e-9 })
 }

@@ -46,6 +46,10 @@ pub fn latency(o: &LatencyOptions) -> Result<()> {
         "latency_hops_us": hops,
         "deadline_misses": misses,
         "deadline_misses_by_topic": r.deadline_misses.iter().map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>(),
+        // Whose each miss is, as `omav up` says it (docs/runtime.md "Whose miss").
+        "deadline_misses_machine": r.machine_misses.iter().map(|(_, n)| n).sum::<u64>(),
+        "deadline_misses_machine_by_topic": r.machine_misses.iter().filter(|(_, n)| *n > 0).map(|(t, n)| (t.clone(), serde_json::Value::from(*n))).collect::<serde_json::Map<_, _>>(),
+        "machine_stalls": {"witness": omav_supervisor::poll::WITNESS_TOPIC, "count": r.machine_stalls.count, "longest_ms": r.machine_stalls.longest_ms, "total_ms": r.machine_stalls.total_ms},
     });
     if r.e2e.n() == 0 {
         bail!("no armed actuator frame arrived in {:.1} s: is the set `{ns}` running in real time?", r.duration_s);

@@ -792,6 +792,10 @@ fn omav_latency_attaches_to_a_running_set_and_reports_what_it_measures() {
     for h in ["ekf", "controller", "actuator-bridge"] {
         assert!(l["latency_hops_us"][h]["samples"].as_u64().unwrap() > 600, "{h}: {l}");
     }
+    // Whose each miss is, as the set says it: the tick source as the witness, the machine's
+    // misses a part of all.
+    assert_eq!(l["machine_stalls"]["witness"], "sim/clock", "{l}");
+    assert!(l["deadline_misses_machine"].as_u64().unwrap() <= l["deadline_misses"].as_u64().unwrap(), "{l}");
     // The same quantity as the set's own: same order of magnitude (the figures themselves are
     // reported by the tools, not asserted by a timed test).
     let (a, b) = (l["latency_e2e_us"]["p50"].as_f64().unwrap(), u["latency_e2e_us"]["p50"].as_f64().unwrap());
