@@ -77,10 +77,14 @@ pub struct ForceGains {
     /// surface that has ended (an edge) is left to the motion loop at once.
     pub reacquire_m: f64,
     /// A guarded approach: while a force is commanded and the tool is not (or no longer) on
-    /// the surface, the body moves toward it at most this fast (m/s), whatever the position
-    /// reference says (it lies behind the surface, and the position loop would drive the tool
-    /// into it at centimetres per second: at 3 kN/m and 5 kg, 1.3 N of impact per cm/s, and a
-    /// bounce where a 0.5 N push is to be held). 0: off.
+    /// the surface, the reference moves toward it at most this fast (m/s), whatever the plan
+    /// says (it lies behind the surface, and the position loop would drive the tool into it at
+    /// centimetres per second: at 3 kN/m and 5 kg, 1.3 N of impact per cm/s, and a bounce where
+    /// a 0.5 N push is to be held), and leads the body by at most the error that balances the
+    /// loop's damping at this speed: the two together drive the body at up to twice it (the
+    /// L-slide's tool meets the table at 14–17 mm/s with 10 mm/s here; docs/control.md, "The
+    /// approach speed again", has the sweep, and the same sweep with the body capped at this
+    /// speed, the reference's velocity given up to the error). 0: off.
     pub approach_speed_mps: f64,
     /// The way back to a surface the tool was on when a failsafe released it (the hold backs
     /// off 5 cm; [`HybridController::remember_surface`]): this fast (m/s) while the tip is
