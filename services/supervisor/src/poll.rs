@@ -1,6 +1,7 @@
 //! What the watch reads at each tick: every service's heartbeat (an iceoryx2 event, read with
 //! `try_wait`) and every watched topic's samples (a subscriber, of which only the header's
-//! `publish_ns` is used). A deadline miss is a gap between two consecutive samples' publish
+//! `publish_ns` is used, and `sim/clock`'s stamps: the machine's witness, [`crate::witness`]).
+//! A deadline miss is a gap between two consecutive samples' publish
 //! times over the topic's `deadline_ms`, or a silence that long at a tick; a stall is no
 //! heartbeat within `stall_ms`. Until issue 16 each of these was a WaitSet deadline on an
 //! event every publisher notified: one syscall per sample in every service and ≈ 6000
@@ -169,7 +170,8 @@ impl Default for Polled {
     }
 }
 
-/// A subscriber of the topic `name` (its own payload type), read for publish times only.
+/// A subscriber of the topic `name` (its own payload type), read for its headers' publish
+/// times and stamps only.
 fn reader(p: &Ports, name: &str) -> Result<Option<Reader>, ServiceError> {
     fn boxed<M: Message>(mut s: TypedSubscriber<M>) -> Reader {
         Box::new(move |f: &mut dyn FnMut(u64, u64)| {
