@@ -134,6 +134,13 @@ pub struct TopicEntry {
     pub view_hz: Option<f64>,
 }
 
+impl ServiceEntry {
+    /// Its `slice_us` in ns, as the scheduler takes it.
+    pub fn slice_ns(&self) -> Option<u64> {
+        self.slice_us.map(|us| us as u64 * 1000)
+    }
+}
+
 impl Check for Manifest {
     fn check(&self) -> Result<(), KeyError> {
         if self.service.is_empty() || self.service.len() > MAX_MANIFEST_SERVICES {
@@ -154,8 +161,7 @@ impl Check for Manifest {
             if !(-20..=19).contains(&s.nice) {
                 return Err(KeyError { key: k("nice"), msg: format!("nice values are -20..19 (got {})", s.nice) });
             }
-            if let Some(us) = s.slice_us {
-                let ns = us as u64 * 1000;
+            if let (Some(us), Some(ns)) = (s.slice_us, s.slice_ns()) {
                 if !(omav_runtime::SLICE_NS_MIN..=omav_runtime::SLICE_NS_MAX).contains(&ns) {
                     return Err(KeyError { key: k("slice_us"), msg: format!("a slice is 100-100000 us, the kernel's bounds (got {us})") });
                 }

@@ -90,8 +90,6 @@ pub struct RtFigures {
     /// Per hop (µs): ekf = its estimate after the tick's clock; controller = its wrench after
     /// the estimate; bridge = its command after the wrench.
     pub hops: [(&'static str, omav_runtime::Histogram); 3],
-    /// Per topic: gaps between two samples longer than the manifest's deadline.
-    pub deadline_misses: Vec<(String, u64)>,
 }
 
 /// What a terminal shows while a real-time run goes on.
@@ -144,7 +142,6 @@ pub fn collect_rt(
     res: &Resolved,
     args: &ServiceArgs,
     truth_namespace: Option<&str>,
-    deadlines: &[(String, f64)],
     abort: &std::sync::atomic::AtomicBool,
     live: &std::sync::Mutex<LiveStatus>,
 ) -> Result<(Metrics, RtFigures, LoopEnd), ServiceError> {
@@ -166,7 +163,8 @@ pub fn collect_rt(
     let mut status = LiveStatus::default();
     let mut polls = 0u32;
     let dt_ns = (1e9 / res.plant.integration.rate_hz).round() as u64;
-    let mut meter = crate::latency::LoopMeter::new(&["sim/clock", "sim/truth", "estimate/state", "control/wrench", "actuators/command"], deadlines, dt_ns);
+    // The hops only: the run's deadline misses are the watch's (crate::watch), not counted here.
+    let mut meter = crate::latency::LoopMeter::new(&[], &[], dt_ns);
     let mut q = Queues::new();
     let mut seen = false;
     let end = poll_loop(COLLECTOR_INTERVAL, || {
@@ -184,11 +182,9 @@ pub fn collect_rt(
         })?;
         drain(&mut s_clock, |c| {
             seen = true;
-            meter.gap("sim/clock", c.header.publish_ns);
             meter.stage(0, c.header.stamp_ns, c.header.publish_ns);
         })?;
         drain(&mut s_truth, |x| {
-            meter.gap("sim/truth", x.header.publish_ns);
             if q.truths.len() == PENDING {
                 // No command came for it in a quarter of a second: scored as it stands.
                 let old = q.truths.pop_front().expect("full");
@@ -198,7 +194,6 @@ pub fn collect_rt(
             q.truths.push_back(x);
         })?;
         drain(&mut s_est, |e| {
-            meter.gap("estimate/state", e.header.publish_ns);
             meter.stage(1, e.header.stamp_ns, e.header.publish_ns);
             if q.ests.len() == PENDING {
                 q.ests.pop_front();
@@ -207,7 +202,6 @@ pub fn collect_rt(
             q.last_est = Some(e);
         })?;
         drain(&mut s_cw, |w| {
-            meter.gap("control/wrench", w.header.publish_ns);
             meter.stage(2, w.header.stamp_ns, w.header.publish_ns);
             status.phase = w.phase;
             let r = (w.force_ref_b_n[0].powi(2) + w.force_ref_b_n[1].powi(2) + w.force_ref_b_n[2].powi(2)).sqrt();
@@ -224,7 +218,6 @@ pub fn collect_rt(
         let mut modes = q.modes.iter().peekable();
         for c in &q.cmds {
             // Its hop after the wrench's (read above).
-            meter.gap("actuators/command", c.header.publish_ns);
             meter.stage(3, c.header.stamp_ns, c.header.publish_ns);
             // The operator's phase as it was when the command was sent.
             while let Some(m) = modes.next_if(|m| m.header.publish_ns <= c.header.publish_ns) {
@@ -279,8 +272,7 @@ pub fn collect_rt(
     for x in q.truths.drain(..) {
         metrics.tick(&x);
     }
-    let deadline_misses = meter.deadline_misses();
-    let rt = RtFigures { hops: meter.hops, deadline_misses };
+    let rt = RtFigures { hops: meter.hops };
     Ok((metrics, rt, end))
 }
 

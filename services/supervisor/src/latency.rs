@@ -20,7 +20,7 @@ pub struct LatencyReport {
     pub deadline_misses: Vec<(String, u64)>,
     /// Of those, the machine's ([`crate::witness`]), and the stalls its witness saw.
     pub machine_misses: Vec<(String, u64)>,
-    pub machine_stalls: crate::watch::MachineStalls,
+    pub machine_stalls: crate::witness::MachineStalls,
     pub duration_s: f64,
 }
 
@@ -109,11 +109,10 @@ impl LoopMeter {
 
     /// The end of the measure at `now_ns`: each topic's misses that were the machine's, and the
     /// witness's stalls.
-    pub fn machine_misses(&mut self, now_ns: u64) -> (Vec<(String, u64)>, crate::watch::MachineStalls) {
+    pub fn machine_misses(&mut self, now_ns: u64) -> (Vec<(String, u64)>, crate::witness::MachineStalls) {
         self.witness.finish(now_ns);
         let w = &self.witness;
-        let stalls = crate::watch::MachineStalls { count: w.stall_count, longest_ms: w.longest_stall_ns as f64 * 1e-6, total_ms: w.total_stall_ns as f64 * 1e-6 };
-        (self.watched.iter().enumerate().map(|(i, n)| (n.to_string(), w.machine_misses(i))).collect(), stalls)
+        (self.watched.iter().enumerate().map(|(i, n)| (n.to_string(), w.machine_misses(i))).collect(), w.stalls())
     }
 }
 

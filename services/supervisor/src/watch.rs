@@ -495,19 +495,11 @@ pub struct Supervised {
     /// Of those, the ones the machine's stalls explain ([`crate::witness`]), per topic.
     pub machine_misses: Vec<(String, u64)>,
     /// The machine's stalls as the witness saw them; None where `sim/clock` is not watched.
-    pub machine_stalls: Option<MachineStalls>,
+    pub machine_stalls: Option<crate::witness::MachineStalls>,
     pub faults: Vec<Fault>,
     /// The operator's phase changes, and the commands answered (command, accepted).
     pub operator: Vec<Transition>,
     pub commands: Vec<(u8, bool)>,
-}
-
-/// The stalls of the machine that the set's tick source saw ([`crate::witness`]).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MachineStalls {
-    pub count: u64,
-    pub longest_ms: f64,
-    pub total_ms: f64,
 }
 
 struct TopicWatch {
@@ -927,7 +919,7 @@ pub fn supervise(
     let wit = watched.finish_witness(monotonic_ns());
     // (The witness judges the same episodes the watch counts; the bound only guards that.)
     let machine_misses = w.topics.iter().enumerate().map(|(j, tw)| (tw.name.clone(), wit.machine_misses(j).min(tw.misses))).collect();
-    let machine_stalls = has_witness.then_some(MachineStalls { count: wit.stall_count, longest_ms: wit.longest_stall_ns as f64 * 1e-6, total_ms: wit.total_stall_ns as f64 * 1e-6 });
+    let machine_stalls = has_witness.then_some(wit.stalls());
     Ok(Supervised { end, exits: w.exits, timeline: w.timeline, health: w.health, topic_misses, machine_misses, machine_stalls, faults: w.faults, operator: w.op.transitions, commands: w.commands })
 }
 

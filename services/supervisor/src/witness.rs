@@ -27,6 +27,14 @@ pub const MAX_STALLS: usize = 256;
 /// what is known.
 pub const MAX_PENDING: usize = 64;
 
+/// The stalls of the machine the witness saw, as the runs report them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MachineStalls {
+    pub count: u64,
+    pub longest_ms: f64,
+    pub total_ms: f64,
+}
+
 /// One miss waiting for its verdict.
 #[derive(Debug, Clone, Copy)]
 struct Pending {
@@ -124,7 +132,7 @@ impl MachineWitness {
     pub fn missed(&mut self, topic: usize, deadline_ns: u64, from_ns: u64, to_ns: Option<u64>) {
         if self.pending.len() == MAX_PENDING {
             let p = self.pending.pop_front().expect("full");
-            self.judge(p, self.due_ns);
+            self.judge(p, p.to_ns.unwrap_or(self.due_ns));
         }
         self.pending.push_back(Pending { topic, deadline_ns, from_ns, to_ns });
     }
@@ -139,13 +147,14 @@ impl MachineWitness {
     /// Judges the misses whose gap has ended and whose end the witness has ticked past: every
     /// stall that could overlap them is known.
     pub fn settle(&mut self) {
-        while let Some(p) = self.pending.front().copied() {
-            match p.to_ns {
+        let mut i = 0;
+        while i < self.pending.len() {
+            match self.pending[i].to_ns {
                 Some(to) if self.due_ns >= to => {
-                    self.pending.pop_front();
+                    let p = self.pending.remove(i).expect("in range");
                     self.judge(p, to);
                 }
-                _ => break,
+                _ => i += 1,
             }
         }
     }
@@ -165,6 +174,11 @@ impl MachineWitness {
         if (b - a).saturating_sub(overlap) <= p.deadline_ns {
             self.machine[p.topic] += 1;
         }
+    }
+
+    /// The stalls seen so far.
+    pub fn stalls(&self) -> MachineStalls {
+        MachineStalls { count: self.stall_count, longest_ms: self.longest_stall_ns as f64 * 1e-6, total_ms: self.total_stall_ns as f64 * 1e-6 }
     }
 
     /// Misses of topic `topic` judged the machine's.

@@ -29,15 +29,15 @@ pub struct TopicTiming {
 /// file's readable prefix only (a killed writer's log is timed up to its torn end).
 pub fn topic_timing(bytes: &[u8], late_ns: u64) -> Result<Vec<TopicTiming>, McapError> {
     let (n, _) = readable_prefix(bytes);
-    let mut times: BTreeMap<String, Vec<u64>> = BTreeMap::new();
+    let mut times: BTreeMap<u16, (String, Vec<u64>)> = BTreeMap::new();
     for m in mcap::MessageStream::new_with_options(&bytes[..n], mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs)? {
         let m = m?;
         if m.channel.schema.as_ref().is_some_and(|s| s.name.starts_with("omav_msgs/")) {
-            times.entry(m.channel.topic.clone()).or_default().push(m.log_time);
+            times.entry(m.channel.id).or_insert_with(|| (m.channel.topic.clone(), Vec::new())).1.push(m.log_time);
         }
     }
     let mut out = Vec::with_capacity(times.len());
-    for (topic, mut t) in times {
+    for (topic, mut t) in times.into_values() {
         if t.len() < 2 {
             continue;
         }
@@ -49,6 +49,7 @@ pub fn topic_timing(bytes: &[u8], late_ns: u64) -> Result<Vec<TopicTiming>, Mcap
         let p99_gap_ns = gaps[((gaps.len() - 1) as f64 * 0.99).round() as usize];
         out.push(TopicTiming { topic, samples: t.len() as u64, period_ns, late, p99_gap_ns, max_gap_ns: *gaps.last().expect("two samples") });
     }
+    out.sort_by(|a, b| a.topic.cmp(&b.topic));
     Ok(out)
 }
 

@@ -75,10 +75,7 @@ fn knobs(manifest: &Path, k: usize, wait: Option<WaitStrategy>, cpu: Option<usiz
         Some(w) => w,
         None => WaitStrategy::parse(&s.wait).map_err(anyhow::Error::msg)?,
     };
-    Ok((
-        RtKnobs { cpu: cpu.or(s.cpu), fifo_priority: (s.priority > 0).then_some(s.priority), mlockall: false, nice: (s.nice != 0).then_some(s.nice), slice_ns: s.slice_us.map(|us| us as u64 * 1000) },
-        w,
-    ))
+    Ok((RtKnobs { cpu: cpu.or(s.cpu), fifo_priority: (s.priority > 0).then_some(s.priority), mlockall: false, nice: (s.nice != 0).then_some(s.nice), slice_ns: s.slice_ns() }, w))
 }
 
 /// `omav bench chain`.

@@ -511,13 +511,12 @@ fn up_realtime(
     faults: Vec<supervisor::Fault>,
     adopt: Option<&[Option<u32>]>,
 ) -> Result<()> {
-    let deadlines: Vec<(String, f64)> = m.manifest.topic.iter().map(|t| (t.name.clone(), t.deadline_ms)).collect();
     let abort = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let live = std::sync::Arc::new(std::sync::Mutex::new(omav_supervisor::collector::LiveStatus::default()));
     let collector = {
         let (res, args, abort, live) = (res.clone(), args.clone(), abort.clone(), live.clone());
         let truth = o.truth_from.clone();
-        std::thread::spawn(move || omav_supervisor::collector::collect_rt(&res, &args, truth.as_deref(), &deadlines, &abort, &live))
+        std::thread::spawn(move || omav_supervisor::collector::collect_rt(&res, &args, truth.as_deref(), &abort, &live))
     };
     let tty = !o.json && std::io::IsTerminal::is_terminal(&std::io::stdout());
     let mut shown = Instant::now();

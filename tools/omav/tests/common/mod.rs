@@ -97,16 +97,7 @@ pub fn json(o: &Out) -> serde_json::Value {
 
 /// The `omav service` processes of a namespace still alive (from /proc).
 pub fn service_processes(namespace: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        if let Ok(c) = std::fs::read(e.path().join("cmdline")) {
-            let c = String::from_utf8_lossy(&c).replace('\0', " ");
-            if c.contains(" service ") && c.contains(&format!("--namespace {namespace} ")) {
-                out.push(c);
-            }
-        }
-    }
-    out
+    service_pids(namespace).into_iter().map(|(_, c)| c).collect()
 }
 
 /// The pids and command lines of a namespace's `omav service` processes (from /proc).
