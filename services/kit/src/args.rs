@@ -93,6 +93,9 @@ pub struct ServiceArgs {
     /// The vehicle's own sensors over the task's (`--sensors`: the manifest's `run.sensors`,
     /// `omav hil --sensors`), applied wherever the task is resolved.
     pub sensors: Option<PathBuf>,
+    /// The ground link's configuration (the manifest's `run.ground_link`, `omav up
+    /// --ground-link`): read by the ground-link service only.
+    pub link_config: Option<PathBuf>,
 }
 
 impl ServiceArgs {

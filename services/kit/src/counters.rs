@@ -470,6 +470,7 @@ mod tests {
             operator: false,
             rig: false,
             sensors: None,
+            link_config: None,
             restart: 0,
             source: crate::SourceKind::Sim,
             ethercat_interface: None,

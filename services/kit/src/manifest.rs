@@ -52,6 +52,10 @@ pub struct RunSection {
     /// vehicle's, not the task's. The sensor topics' rates must agree with the result.
     #[serde(default)]
     pub sensors: Option<String>,
+    /// The ground link's configuration (relative to the manifest; services/ground-link's
+    /// `config`), for a set with a `ground-link` service.
+    #[serde(default)]
+    pub ground_link: Option<String>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
@@ -228,6 +232,9 @@ pub struct LoadedManifest {
     /// `run.sensors`, relative to the manifest (it exists; its keys are checked against the
     /// task's sensors when the set resolves its task).
     pub sensors: Option<PathBuf>,
+    /// `run.ground_link`, relative to the manifest (checked by `omav up`, which knows the
+    /// link's format).
+    pub ground_link: Option<PathBuf>,
 }
 
 /// An overlay of a manifest (`omav up --overlay`): what one place changes of a set that is
@@ -310,7 +317,8 @@ pub fn load(path: &Path) -> Result<LoadedManifest, ParamError> {
     if let Some(f) = sensors.as_ref().filter(|f| !f.is_file()) {
         return Err(ParamError { file: path.to_path_buf(), key: "run.sensors".into(), kind: ParamErrorKind::OutOfRange(format!("{} does not exist", f.display())) });
     }
-    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key, sensors })
+    let ground_link = manifest.run.ground_link.as_ref().map(|f| path.parent().unwrap_or(Path::new(".")).join(f));
+    Ok(LoadedManifest { path: path.to_path_buf(), manifest, scenario, mavlink_key, sensors, ground_link })
 }
 
 #[cfg(test)]

@@ -22,6 +22,9 @@ pub enum Service {
     /// The delta arm's joint servos on their Dynamixel bus (the vehicle's and the rig's
     /// sets; in simulation the plant publishes the joints).
     ArmDriver,
+    /// The set's topics to a ground station over Zenoh, and the operator's commands back
+    /// (services/ground-link; not in every set).
+    GroundLink,
 }
 
 /// What docs/safety.md expects in effect once a service is lost: a safety state at the
@@ -53,6 +56,8 @@ pub enum ServiceId {
     Collector = 10,
     Clock = 11,
     ArmDriver = 12,
+    /// Never acknowledges a tick (it polls, as `omav view` does); its id names it.
+    GroundLink = 13,
 }
 
 impl ServiceId {
@@ -92,7 +97,7 @@ const OTHER_CONSUMERS: [(&str, &[&str]); 2] =
 
 impl Service {
     /// Every service, in the order the manifests list them.
-    pub const ALL: [Service; 11] = [
+    pub const ALL: [Service; 12] = [
         Service::Plant,
         Service::FtDriver,
         Service::ImuDriver,
@@ -104,6 +109,7 @@ impl Service {
         Service::Recorder,
         Service::Clock,
         Service::ArmDriver,
+        Service::GroundLink,
     ];
 
     pub const fn name(self) -> &'static str {
@@ -119,6 +125,7 @@ impl Service {
             Service::Recorder => "recorder",
             Service::Clock => "clock",
             Service::ArmDriver => "arm-driver",
+            Service::GroundLink => "ground-link",
         }
     }
 
@@ -146,6 +153,7 @@ impl Service {
             Service::Recorder => ServiceId::Recorder,
             Service::Clock => ServiceId::Clock,
             Service::ArmDriver => ServiceId::ArmDriver,
+            Service::GroundLink => ServiceId::GroundLink,
         }
     }
 
@@ -163,6 +171,7 @@ impl Service {
             Service::Recorder => lost::RECORDER,
             Service::Clock => lost::CLOCK,
             Service::ArmDriver => lost::ARM,
+            Service::GroundLink => lost::GROUND_LINK,
         }
     }
 
@@ -177,7 +186,9 @@ impl Service {
             Service::ActuatorBridge => Some(Expect::FcTakesOver),
             // The servos hold their last goal with the torque on, and the estimator and the
             // controller keep the last joints they read: the tool is where they think it is.
-            Service::ImuDriver | Service::Recorder | Service::ArmDriver => Some(Expect::Safety(safety::DEGRADED)),
+            // The ground link: the chain never waited for it, and the operator on the vehicle's
+            // own `omav ctl` still commands.
+            Service::ImuDriver | Service::Recorder | Service::ArmDriver | Service::GroundLink => Some(Expect::Safety(safety::DEGRADED)),
             Service::Plant => None,
         }
     }
@@ -196,6 +207,8 @@ impl Service {
             Service::Recorder => RECORDED,
             Service::Clock => &[],
             Service::ArmDriver => &["sim/clock", "arm/command"],
+            // It polls: no publisher wakes it.
+            Service::GroundLink => &[],
         }
     }
 }

@@ -102,6 +102,8 @@ pub mod lost {
     pub const CLOCK: u32 = 1 << 9;
     /// The arm driver (`arm/joint_state` on the vehicle): the servos hold their last goal.
     pub const ARM: u32 = 1 << 10;
+    /// The ground link (services/ground-link): nothing reaches the ground station.
+    pub const GROUND_LINK: u32 = 1 << 11;
     /// The losses the vehicle holds its position for (docs/safety.md): a sensor the estimate
     /// cannot fly without, the estimate, the setpoint, the command, the actuators' path or
     /// the set's clock (the estimator and the trajectory stop with it). The IMU (the

@@ -15,6 +15,7 @@ mod hil;
 mod latency;
 mod plot;
 mod preflight;
+mod remote;
 mod svg;
 mod up;
 mod view;
@@ -145,6 +146,10 @@ enum Cmd {
         /// in the air aborts the flight (held backed off the surface). 0: off.
         #[arg(long, default_value_t = 0.0, value_parser = zero_or_more)]
         operator_lost_ms: f64,
+        /// The ground link's configuration (for a manifest with a ground-link service), over
+        /// its `run.ground_link`.
+        #[arg(long)]
+        ground_link: Option<PathBuf>,
     },
     /// Command a running set flown by the operator (`omav up --operator`): `status`, `arm`
     /// (refused, with the failing preflight checks, until they pass), `takeoff`, `start`,
@@ -161,6 +166,15 @@ enum Cmd {
         timeout: f64,
         #[arg(long)]
         json: bool,
+        #[command(flatten)]
+        remote: remote::RemoteArgs,
+        /// With --remote: send this sequence number instead of the link's next one (a replay
+        /// on purpose: the vehicle refuses it).
+        #[arg(long, requires = "remote", hide = true)]
+        seq: Option<u64>,
+        /// With --remote: number the command in this link session instead of the link's.
+        #[arg(long, requires = "remote", hide = true)]
+        session: Option<u64>,
     },
     /// Print a set's logs (every service's, merged by time; or one service's), from its run
     /// directory: a running set's or a finished one's.
@@ -175,6 +189,18 @@ enum Cmd {
     /// Write a new random MAVLink 2 signing key (64 hex digits, mode 0600) for a manifest's
     /// `run.mavlink_key`; an existing file is never overwritten.
     MavlinkKey { file: PathBuf },
+    /// Add a user with a new random password to a ground link's dictionary (mode 0600,
+    /// made if missing; a user already in it is refused), and write the ground's credentials
+    /// file for it (mode 0600, never overwritten). docs/operations.md "From the ground".
+    LinkUser {
+        /// The dictionary (the link configuration's `users`).
+        dictionary: PathBuf,
+        /// The user's name (1-32 of a-z 0-9 - _).
+        user: String,
+        /// The ground's credentials file to write (`--credentials` of `omav ctl --remote`).
+        #[arg(long)]
+        credentials: PathBuf,
+    },
     /// Work on a recorded log.
     Log {
         #[command(subcommand)]
@@ -232,6 +258,10 @@ enum Cmd {
         /// timed on arrival as the plant times them (reported if not permitted).
         #[arg(long, default_value_t = -10, allow_negative_numbers = true)]
         nice: i8,
+        /// From the ground: the link's own latency (its probes' round trip, each topic's
+        /// rate and delay, its outages), not the set's chain.
+        #[command(flatten)]
+        remote: remote::RemoteArgs,
     },
     /// Attach to a running process set and serve its topics live to Foxglove (the Foxglove
     /// WebSocket protocol): our channels and the scene's standard ROS 2 ones, each at the
@@ -252,6 +282,9 @@ enum Cmd {
         /// Stop after this long (default: when the set ends, or Ctrl-C).
         #[arg(long, value_parser = seconds)]
         duration: Option<f64>,
+        /// From the ground: the vehicle's topics and scene through its ground link.
+        #[command(flatten)]
+        remote: remote::RemoteArgs,
     },
     /// Check a running set before arming: sensor rates, wire links, the EKF converged, the
     /// FT sensor tared, every service running. Prints each check's value and verdict; exit
@@ -380,6 +413,10 @@ enum Cmd {
         /// `run.sensors`).
         #[arg(long)]
         sensors: Option<PathBuf>,
+        /// The ground link's configuration (the ground-link service; the manifest's
+        /// `run.ground_link`).
+        #[arg(long)]
+        link_config: Option<PathBuf>,
     },
 }
 
@@ -691,8 +728,10 @@ fn main() -> std::process::ExitCode {
             Ok(false) => return std::process::ExitCode::from(1),
             Err(e) => Err(e),
         },
-        Cmd::View { namespace, host, port, manifest, duration } => view::view(&view::ViewOptions { namespace, host, port, manifest, duration_s: duration }),
-        Cmd::Latency { namespace, duration, manifest, json, out, nice } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
+        Cmd::View { remote, host, port, duration, .. } if remote.remote.is_some() => remote::view(&remote, &host, port, duration),
+        Cmd::View { namespace, host, port, manifest, duration, .. } => view::view(&view::ViewOptions { namespace, host, port, manifest, duration_s: duration }),
+        Cmd::Latency { remote, duration, json, .. } if remote.remote.is_some() => remote::latency(&remote, duration, json),
+        Cmd::Latency { namespace, duration, manifest, json, out, nice, .. } => latency::latency(&latency::LatencyOptions { namespace, duration_s: duration, manifest, json, out, nice }),
         Cmd::EthercatSim { interface, serial, duration } => ethercat_sim(&interface, serial, duration),
         Cmd::Hil { scenario, world, task, seed, duration, name, tty, namespace, faults, sensors, json } => {
             hil::hil(&hil::HilOptions { scenario, world, task, seed, duration_s: duration, name, tty, namespace, faults, sensors, json })
@@ -704,13 +743,14 @@ fn main() -> std::process::ExitCode {
         Cmd::Bench { cmd: BenchCmd::Chain { hops, duration, manifest, json, wait, pin } } => bench::chain(&bench::ChainOptions { hops, duration_s: duration, manifest: &manifest, json, wait, pin }),
         Cmd::Bench { cmd: BenchCmd::Hop { namespace, index, hops, manifest, limit_s, wait, cpu } } => bench::hop(&namespace, index, hops, &manifest, limit_s, wait, cpu),
         Cmd::MavlinkKey { file } => omav_kit::wire::write_signing_key(&file).map_err(anyhow::Error::from).map(|()| println!("{}: a new MAVLink signing key (mode 0600)", file.display())),
+        Cmd::LinkUser { dictionary, user, credentials } => remote::link_user(&dictionary, &user, &credentials),
         Cmd::Topics => {
             for t in omav_messages::topics::all() {
                 println!("{:<20} {:<18} {:>5} bytes", t.name, t.type_name, t.size_bytes);
             }
             Ok(())
         }
-        Cmd::Up { manifest, truth_from, overlay, scenario, task, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms } => {
+        Cmd::Up { manifest, truth_from, overlay, scenario, task, duration, seed, lockstep, json, check, faults, namespace, adopt, adopt_if_running, operator, operator_lost_ms, ground_link } => {
             let adopt = adopt.or_else(|| namespace.clone().filter(|ns| adopt_if_running && !omav_supervisor::watch::find_services(Some(ns)).unwrap_or_default().is_empty()));
             up::up(&up::UpOptions {
                 manifest,
@@ -727,9 +767,13 @@ fn main() -> std::process::ExitCode {
                 operator,
                 operator_lost_ms,
                 truth_from,
+                ground_link,
             })
         }
-        Cmd::Ctl { command, namespace, timeout, json } => match ctl::ctl(&command, namespace.as_deref(), timeout, json) {
+        Cmd::Ctl { command, namespace, timeout, json, remote, seq, session } => match match remote.remote.is_some() {
+            true => remote::ctl(&command, &remote, timeout, json, seq, session),
+            false => ctl::ctl(&command, namespace.as_deref(), timeout, json),
+        } {
             Ok(true) => Ok(()),
             Ok(false) => return std::process::ExitCode::from(1),
             Err(e) => Err(e),
@@ -757,6 +801,7 @@ fn main() -> std::process::ExitCode {
             rig_fault,
             rig,
             sensors,
+            link_config,
         } => {
             // A nice value that yields (> 0) is taken by the service's loop once its ports are
             // up; one that raises the priority (needs the privilege: reported if refused) at once.
@@ -797,6 +842,7 @@ fn main() -> std::process::ExitCode {
                     operator,
                     rig,
                     sensors,
+                    link_config,
                 },
                 &omav_runtime::RtKnobs { cpu, fifo_priority: priority, mlockall, nice: at_start, slice_ns: slice_us.map(|us| us as u64 * 1000) },
             )

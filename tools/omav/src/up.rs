@@ -38,6 +38,8 @@ pub struct UpOptions {
     /// The figures against another run's truth: the rig's (`omav hil --namespace`), which
     /// plays the devices of this vehicle's set.
     pub truth_from: Option<String>,
+    /// The ground link's configuration over the manifest's `run.ground_link`.
+    pub ground_link: Option<PathBuf>,
 }
 
 /// A set to adopt: its parameters, read from its processes' command lines, and its pids in
@@ -263,6 +265,21 @@ pub fn up(o: &UpOptions) -> Result<()> {
     let operated = adoption.as_ref().map_or(o.operator || m.manifest.run.operator, |a| a.operator);
     anyhow::ensure!(!(operated && o.lockstep), "--operator runs in real time only (a lockstep run has no operator's time)");
     anyhow::ensure!(o.operator_lost_ms.is_finite() && o.operator_lost_ms >= 0.0, "--operator-lost-ms must be a time ≥ 0 (0: off)");
+    // The ground link's configuration, checked before anything starts (its file and key named).
+    let has_link = m.manifest.service.iter().any(|s| s.name == Service::GroundLink.name());
+    let link_config = o.ground_link.clone().or_else(|| m.ground_link.clone());
+    match (&link_config, has_link) {
+        (Some(l), true) => {
+            anyhow::ensure!(!o.lockstep, "{}: the ground link runs in real time only", o.manifest.display());
+            let names: Vec<&str> = omav_messages::topics::all().iter().map(|t| t.name).collect();
+            let l = std::path::absolute(l).with_context(|| format!("{}", l.display()))?;
+            omav_svc_ground_link::config::load(&l, &names)?;
+        }
+        (None, true) => bail!("{}: the ground-link service needs its configuration: `run.ground_link` or `omav up --ground-link FILE`", o.manifest.display()),
+        (Some(l), false) => bail!("--ground-link {}: {} has no ground-link service", l.display(), o.manifest.display()),
+        (None, false) => {}
+    }
+    let link_config = link_config.map(|l| std::path::absolute(&l).unwrap_or(l));
     if o.check {
         println!(
             "{}: valid ({} services, {} topics); {} {} valid",
@@ -334,6 +351,7 @@ pub fn up(o: &UpOptions) -> Result<()> {
         operator: operated,
         rig: false,
         sensors: sensors.clone(),
+        link_config: link_config.clone(),
     };
     let exe = std::env::current_exe().context("cannot find the omav executable")?;
     eprintln!("omav up: namespace {namespace} (for `omav latency --namespace {namespace}`), run directory {}", run_dir.display());
@@ -361,6 +379,9 @@ pub fn up(o: &UpOptions) -> Result<()> {
         }
         if let Some(s) = &sensors {
             cmd.arg("--sensors").arg(s);
+        }
+        if let (Some(l), true) = (&link_config, s.name == Service::GroundLink.name()) {
+            cmd.arg("--link-config").arg(l);
         }
         if let Some(c) = s.cpu {
             cmd.arg("--cpu").arg(c.to_string());
@@ -807,6 +828,7 @@ fn run_service(s: Service, res: &omav_experiment::Resolved, args: &ServiceArgs) 
         Service::Recorder => omav_svc_recorder::run(res, args),
         Service::Clock => omav_svc_clock::run(res, args),
         Service::ArmDriver => omav_svc_arm_driver::run(res, args),
+        Service::GroundLink => omav_svc_ground_link::run(res, args),
     }
 }
 
