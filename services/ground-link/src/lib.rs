@@ -39,6 +39,12 @@ pub const QUERY_QUEUE: usize = 16;
 /// later gets them within this).
 pub const STATICS_EVERY_NS: u64 = 1_000_000_000;
 
+/// A link silent this long is closed by either end (Zenoh's lease; its keep-alives go four
+/// times a lease), and the ground's client then opens a new session as soon as the vehicle
+/// answers again: a cable pulled for longer than this is a reconnection, a shorter one only
+/// a gap.
+pub const LINK_LEASE_MS: u64 = 2000;
+
 /// The topics the scene derives from (omav_log::scene::Scene::derive): subscribed to when the
 /// link sends the scene, whether or not they are sent themselves.
 pub const SCENE_INPUTS: [&str; 8] = ["estimate/state", "sim/truth", "reference/setpoint", "arm/joint_state", "sensors/ft", "sensors/imu", "actuators/command", "sensors/workpieces"];
@@ -110,7 +116,7 @@ pub fn vehicle_zenoh_config(c: &config::LinkConfig) -> Result<zenoh::Config, Lin
         "listen": { "endpoints": c.listen },
         "connect": { "endpoints": [] },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-        "transport": { "auth": { "usrpwd": { "dictionary_file": c.users_file } } },
+        "transport": { "auth": { "usrpwd": { "dictionary_file": c.users_file } }, "link": { "tx": { "lease": LINK_LEASE_MS, "keep_alive": 4 } } },
         "access_control": {
             "enabled": true,
             "default_permission": "deny",
@@ -146,7 +152,7 @@ pub fn ground_zenoh_config(endpoint: &str, user: &str, password: &str, connect_t
             "retry": { "period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2 },
         },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-        "transport": { "auth": { "usrpwd": { "user": user, "password": password } } },
+        "transport": { "auth": { "usrpwd": { "user": user, "password": password } }, "link": { "tx": { "lease": LINK_LEASE_MS, "keep_alive": 4 } } },
     });
     zenoh::Config::from_json5(&j.to_string()).map_err(zerr(format!("a client of {endpoint}")))
 }

@@ -1128,3 +1128,237 @@ fn the_rig_stops_motive_mid_push_and_puts_noise_on_the_flight_controllers_line()
     assert_push_held(&v, machine_holds(&v, Some(fault_window_s(&v, from))));
     assert_nothing_left(&ns);
 }
+
+/// Two network namespaces, the vehicle's and the ground's, joined by a veth pair
+/// (`glv0` 10.231.0.1 on the vehicle, `glg0` 10.231.0.2 on the ground), or None (the test
+/// skips) where there is no root or no namespaces, unless the root tests are required.
+fn vehicle_and_ground(tag: &str) -> Option<(Netns, Netns)> {
+    let is_root = running_as_root();
+    let (v, g) = (Netns(format!("{tag}v{}", std::process::id())), Netns(format!("{tag}g{}", std::process::id())));
+    let made = is_root && ["add", "add"].iter().zip([&v.0, &g.0]).all(|(a, n)| std::process::Command::new("ip").args(["netns", a, n]).status().map(|s| s.success()).unwrap_or(false));
+    if !made {
+        assert!(!root_tests_required(), "root {is_root}: the network namespaces could not be made");
+        eprintln!("skipped: needs root and network namespaces");
+        return None;
+    }
+    for args in [
+        vec!["-n", &v.0, "link", "set", "lo", "up"],
+        vec!["-n", &g.0, "link", "set", "lo", "up"],
+        vec!["-n", &v.0, "link", "add", "glv0", "type", "veth", "peer", "name", "glg0", "netns", &g.0],
+        vec!["-n", &v.0, "addr", "add", "10.231.0.1/30", "dev", "glv0"],
+        vec!["-n", &g.0, "addr", "add", "10.231.0.2/30", "dev", "glg0"],
+        vec!["-n", &v.0, "link", "set", "glv0", "up"],
+        vec!["-n", &g.0, "link", "set", "glg0", "up"],
+    ] {
+        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+    }
+    Some((v, g))
+}
+
+/// Sends SIGINT to a process group when dropped (a set the test started, also when it fails).
+struct StopGroup(u32);
+
+impl Drop for StopGroup {
+    fn drop(&mut self) {
+        omav_runtime::signal_group(self.0, omav_runtime::SIGINT);
+    }
+}
+
+/// `omav ARGS` in network namespace `ns`, to its end (under the watchdog).
+fn omav_in(ns: &str, args: &[&str]) -> Out {
+    let child = std::process::Command::new("ip")
+        .args(["netns", "exec", ns, env!("CARGO_BIN_EXE_omav")])
+        .args(args)
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    finish(child, &format!("omav {args:?} in {ns}"))
+}
+
+/// Issue 17 §3: the ground link (services/ground-link, Zenoh) between the vehicle's network
+/// namespace, where an operated set flies hover with deploy/sim-ground.toml, and the ground's,
+/// across a veth pair. A peer without credentials, or with a wrong password, cannot even open
+/// a session; a user who only watches gets the telemetry and cannot command. From the ground
+/// the operator arms, takes off, aborts and lands (`omav ctl --remote`), each answered by the
+/// supervisor; a replayed sequence number and a command of another link session are refused
+/// by the link. `omav latency --remote` sees every configured topic at its rate, and the veth
+/// cut for 4 s in flight (longer than the link's lease) as an outage after which the link
+/// came back on its own; the flight chain neither failed nor restarted anything. `omav view
+/// --remote` serves the vehicle's scene to a plain WebSocket client on the ground (where
+/// rosbags is installed). Root only (CI requires it).
+#[test]
+fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back() {
+    let _g = alone();
+    let Some((veh, gnd)) = vehicle_and_ground("gl") else { return };
+    let dir = TmpDir::new("ground");
+    let d = |f: &str| dir.0.join(f).to_str().unwrap().to_string();
+    for (user, cred) in [("operator", "op.cred"), ("watcher", "watch.cred")] {
+        let o = omav(&["link-user", &d("users"), user, "--credentials", &d(cred)]);
+        assert_eq!(o.code, 0, "{}", o.stderr);
+    }
+    std::fs::write(d("wrong.cred"), "operator:not-the-password\n").unwrap();
+    std::fs::set_permissions(d("wrong.cred"), std::os::unix::fs::PermissionsExt::from_mode(0o600)).unwrap();
+    let link = std::fs::read_to_string(root().join("deploy/link/sim.toml"))
+        .unwrap()
+        .replace("vehicle = \"sim1\"", "vehicle = \"v1\"")
+        .replace("tcp/127.0.0.1:7447", "tcp/10.231.0.1:7447")
+        .replace("users = \"users\"", &format!("users = \"{}\"", d("users")));
+    std::fs::write(d("link.toml"), link).unwrap();
+    let ns = format!("gl{}", std::process::id());
+    let set = std::process::Command::new("ip")
+        .args([
+            "netns",
+            "exec",
+            &veh.0,
+            env!("CARGO_BIN_EXE_omav"),
+            "up",
+            "--manifest",
+            "deploy/sim-ground.toml",
+            "--ground-link",
+            &d("link.toml"),
+            "--operator",
+            "--namespace",
+            &ns,
+            "--duration",
+            "120",
+            "--json",
+        ])
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    // A failed assertion must not leave the set flying in a namespace that is gone.
+    let _stop = StopGroup(set.id());
+    let remote = ["--remote", "tcp/10.231.0.1:7447", "--vehicle", "v1"];
+    let ctl = |cred: &str, c: &str, more: &[&str]| {
+        let mut a = vec!["ctl", c, "--json", "--credentials", cred];
+        a.extend(remote);
+        a.extend(more);
+        if !more.contains(&"--timeout") {
+            a.extend(["--timeout", "5"]);
+        }
+        let o = omav_in(&gnd.0, &a);
+        let v: serde_json::Value = serde_json::from_str(&o.stdout).unwrap_or(serde_json::Value::Null);
+        (o, v)
+    };
+    let op = d("op.cred");
+    wait_until("the link answering the ground", Duration::from_secs(60), || ctl(&op, "status", &[]).0.code == 0);
+    // Who gets in.
+    let mut bare = vec!["ctl", "status", "--timeout", "5"];
+    bare.extend(remote);
+    let o = omav_in(&gnd.0, &bare);
+    assert!(o.code == 2 && o.stderr.contains("cannot open a session"), "no credentials: refused at the handshake: {} {}", o.stdout, o.stderr);
+    let (o, _) = ctl(&d("wrong.cred"), "status", &[]);
+    assert!(o.code == 2 && o.stderr.contains("cannot open a session"), "a wrong password: refused: {} {}", o.stdout, o.stderr);
+    let (o, _) = ctl(&d("watch.cred"), "arm", &["--timeout", "3"]);
+    assert!(o.code == 2 && o.stderr.contains("may not command"), "a watcher cannot command: {} {}", o.stdout, o.stderr);
+    // The scene on the ground, through `omav view --remote` (a plain WebSocket client).
+    let has_rosbags = std::process::Command::new("python3").args(["-c", "import rosbags, websockets.sync.client"]).status().map(|s| s.success()).unwrap_or(false);
+    assert!(has_rosbags || std::env::var_os("OMAV_REQUIRE_ROSBAGS").is_none(), "OMAV_REQUIRE_ROSBAGS is set but python3 cannot import rosbags and websockets");
+    if has_rosbags {
+        use std::io::BufRead;
+        let mut view = std::process::Command::new("ip")
+            .args(["netns", "exec", &gnd.0, env!("CARGO_BIN_EXE_omav"), "view", "--port", "0", "--duration", "20", "--credentials", &d("watch.cred")])
+            .args(remote)
+            .current_dir(root())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut out = std::io::BufReader::new(view.stdout.take().unwrap());
+        let mut line = String::new();
+        out.read_line(&mut line).unwrap();
+        let port: u16 =
+            line.split("ws://127.0.0.1:").nth(1).and_then(|r| r.split(' ').next()).and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("omav view --remote did not say where it serves: {line:?}"));
+        let topics = ["/tf", "/tf_static", "/scene/estimate/pose", "/scene/estimate/interaction_wrench", "/estimate/state", "/sensors/ft"];
+        let o = std::process::Command::new("ip")
+            .args(["netns", "exec", &gnd.0, "timeout", "40", "python3"])
+            .arg(root().join("tools/omav/tests/view_check.py"))
+            .arg(port.to_string())
+            .arg("5")
+            .args(topics)
+            .output()
+            .unwrap();
+        omav_runtime::signal(view.id(), omav_runtime::SIGINT);
+        let _ = view.wait();
+        assert!(o.status.success(), "view_check.py: {}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        for t in topics {
+            assert_eq!(v["channels"][t]["errors"], 0, "{t}: messages rosbags could not decode: {v}");
+            assert!(v["channels"][t]["messages"].as_u64().unwrap_or(0) >= 1, "{t}: nothing through the link in 5 s: {v}");
+        }
+        let n = v["channels"]["/estimate/state"]["messages"].as_u64().unwrap();
+        assert!((100..=300).contains(&n), "/estimate/state at the link's 50 Hz over 5 s: {n}");
+    } else {
+        eprintln!("python rosbags or websockets not installed: the remote view check skipped");
+    }
+    // The flight, from the ground.
+    wait_until("arm accepted from the ground (once the checks pass)", Duration::from_secs(30), || ctl(&op, "arm", &[]).0.code == 0);
+    let (o, v) = ctl(&op, "takeoff", &[]);
+    assert!(o.code == 0 && v["by"] == "supervisor", "{v} {}", o.stderr);
+    // The link's own latency over 14 s, the veth cut for 4 s in the middle.
+    let mut lat = std::process::Command::new("ip")
+        .args(["netns", "exec", &gnd.0, env!("CARGO_BIN_EXE_omav"), "latency", "--duration", "14", "--json", "--credentials", &d("watch.cred")])
+        .args(remote)
+        .current_dir(root())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let lat_err = gather_stderr(&mut lat);
+    std::thread::sleep(Duration::from_secs(4));
+    assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "down"]).status().unwrap().success());
+    // The cut's length (a fault's duration, not a wait for a condition).
+    std::thread::sleep(Duration::from_secs(4));
+    let (o, _) = ctl(&op, "status", &["--timeout", "1"]);
+    assert_ne!(o.code, 0, "no command through a cut link: {}", o.stdout);
+    assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "up"]).status().unwrap().success());
+    let l = json(&finish(lat, "omav latency --remote"));
+    eprintln!("the link's latency: {l}\n{}", lat_err.lock().unwrap());
+    let outages = l["outages"].as_array().unwrap();
+    assert!(!outages.is_empty() && outages.iter().any(|o| o["length_s"].as_f64().unwrap() >= 3.0), "the cut is an outage: {l}");
+    assert_eq!(l["reconnected"], true, "the link came back on its own: {l}");
+    assert!(l["pings"]["answered"].as_u64().unwrap() > 20, "{l}");
+    for t in l["topics"].as_array().unwrap() {
+        let (name, hz, got) = (t["name"].as_str().unwrap(), t["configured_hz"].as_f64().unwrap(), t["rate_while_up_hz"].as_f64().unwrap());
+        if name.starts_with('/') {
+            continue;
+        }
+        // system/mode is published on change and at the supervisor's 10 Hz, sensors at theirs.
+        assert!(got >= 0.7 * hz && got <= 1.1 * hz, "{name}: {got:.1} Hz while the link was up, configured {hz} Hz: {l}");
+    }
+    // Commands again: a fresh session through the restored link.
+    wait_until("commands through the restored link", Duration::from_secs(20), || ctl(&op, "status", &[]).0.code == 0);
+    let (o, v) = ctl(&op, "abort", &[]);
+    assert!(o.code == 0 && v["accepted"] == true && v["by"] == "supervisor", "abort from the ground: {v} {}", o.stderr);
+    eprintln!("abort answered in {} ms, phase {}", v["answer_ms"], v["phase"]);
+    let seq = v["seq"].as_u64().unwrap().to_string();
+    let (_, s) = ctl(&op, "status", &[]);
+    assert_eq!(s["phase"], v["phase"], "the abort in effect: {s}");
+    let (o, r) = ctl(&op, "land", &["--seq", &seq]);
+    assert!(o.code == 1 && r["by"] == "link" && r["text"].as_str().unwrap().contains("duplicate or stale"), "a replayed number is refused: {r}");
+    let (o, r) = ctl(&op, "land", &["--session", "12345", "--seq", "999"]);
+    assert!(o.code == 1 && r["by"] == "link" && r["text"].as_str().unwrap().contains("session"), "another session's command is refused: {r}");
+    wait_until("land accepted", Duration::from_secs(20), || ctl(&op, "land", &[]).0.code == 0);
+    wait_until("down and disarmed", Duration::from_secs(60), || ctl(&op, "status", &[]).1["phase"] == "DISARMED");
+    omav_runtime::signal_group(set.id(), omav_runtime::SIGINT);
+    let v = json(&finish(set, "the set in the vehicle's namespace"));
+    assert_eq!(v["failures"].as_array().unwrap().len(), 0, "{v}");
+    for h in v["health"].as_array().unwrap() {
+        assert_eq!(h["restarts"], 0, "nothing restarted, the ground link included: {h}");
+    }
+    assert_eq!(v["collisions"], 0, "{v}");
+    let modes: Vec<(&str, u64)> = v["mode_changes"].as_array().unwrap().iter().map(|m| (m["mode"].as_str().unwrap(), m["reason"].as_u64().unwrap())).collect();
+    eprintln!("modes {modes:?}, deadline misses {} (the machine's {})", v["deadline_misses"], v["deadline_misses_machine"]);
+    assert!(modes.iter().all(|(_, r)| r & omav_messages::lost::GROUND_LINK as u64 == 0), "the link was never lost, the cut notwithstanding: {modes:?}");
+    let counters: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap().join("ground-link.json")).unwrap()).unwrap();
+    eprintln!("the link's counters: {counters}");
+    assert!(counters["commands"]["stale"].as_u64().unwrap() >= 1 && counters["commands"]["other_session"].as_u64().unwrap() >= 1, "{counters}");
+    assert_eq!(counters["send_errors"], 0, "{counters}");
+    assert_nothing_left(&ns);
+    std::fs::remove_dir_all(std::path::Path::new(v["mcap"].as_str().unwrap()).parent().unwrap()).ok();
+}
