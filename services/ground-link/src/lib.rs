@@ -243,7 +243,7 @@ fn info(cfg: &config::LinkConfig, gate: &proto::Gate) -> proto::LinkInfo {
     proto::LinkInfo { vehicle: cfg.vehicle.clone(), session: gate.session(), next_seq: gate.next_seq(), clock_ns: monotonic_ns(), topics, scene }
 }
 
-type OperatorClient = iceoryx2::port::client::Client<iceoryx2::service::ipc::Service, OperatorRequest, (), OperatorReply, ()>;
+type OperatorClient = omav_runtime::RpcClient<OperatorRequest, OperatorReply>;
 
 /// A command through the gate and the supervisor: the answer to send back.
 fn command(bytes: &[u8], gate: &mut proto::Gate, client: &OperatorClient, c: &mut LinkCounters) -> proto::CommandAnswer {

@@ -26,7 +26,7 @@ pub use links::{RawLink, UdpLink};
 pub use os::{
     apply_rt, effective_uid, monotonic_ns, parent_pid, signal, signal_group, try_signal, try_signal_group, wait_exit, RtKnobs, SIGCONT, SIGINT, SIGKILL, SIGSTOP, SIGTERM, SLICE_NS_MAX, SLICE_NS_MIN,
 };
-pub use ports::{clean_dead_nodes, live_services, quiet_logs, Ports, TypedPublisher, TypedSubscriber, Wake, Waker, DEAD_NODE_CLEANUP_TIMEOUT};
+pub use ports::{clean_dead_nodes, live_services, quiet_logs, Ports, RpcClient, TypedPublisher, TypedSubscriber, Wake, Waker, DEAD_NODE_CLEANUP_TIMEOUT};
 pub use qos::{Qos, RpcQos, WakeQos, DEFAULT_QOS, HEALTH_QOS, HEARTBEAT_PERIOD_NS, SERVICE_PREFIX, WAKE_QOS};
 pub use serial::{LineAccess, LineRead, LineWriteError, SerialLink, SerialOpenError};
 pub use timer::{Doorbell, TickTimer};

@@ -87,6 +87,9 @@ fn node_config() -> &'static iceoryx2::config::Config {
     })
 }
 
+/// A request-response client of ours (a service's `rpc_client`), for code that keeps one.
+pub type RpcClient<Req, Resp> = iceoryx2::port::client::Client<ipc::Service, Req, (), Resp, ()>;
+
 pub struct Ports {
     node: Node<ipc::Service>,
     /// Prepended to service names (after [`SERVICE_PREFIX`]): tests use a unique one so that
@@ -220,7 +223,7 @@ impl Ports {
         &self,
         name: &'static str,
         q: &RpcQos,
-    ) -> Result<iceoryx2::port::client::Client<ipc::Service, Req, (), Resp, ()>, RuntimeError> {
+    ) -> Result<RpcClient<Req, Resp>, RuntimeError> {
         self.rpc_service::<Req, Resp>(name, q)?.client_builder().create().map_err(|e| RuntimeError::Port { topic: name, source: e.into() })
     }
 
