@@ -34,6 +34,8 @@ run install -d "$prefix/usr/local/bin" "$prefix/etc/omav" "$prefix/etc/systemd/s
 run install -m 0755 "$bin" "$prefix/usr/local/bin/omav"
 run cp -r deploy/params deploy/tasks deploy/worlds deploy/scenarios "$prefix/etc/omav/"
 run install -m 0644 deploy/nuc.toml deploy/sim.toml "$prefix/etc/omav/"
+run install -d "$prefix/etc/omav/link"
+run install -m 0644 deploy/link/vehicle.toml "$prefix/etc/omav/link/"
 run install -m 0644 deploy/systemd/omav-supervisor.service "$prefix/etc/systemd/system/"
 run install -m 0644 docs/deploy.md docs/safety.md docs/runtime.md "$prefix/usr/local/share/doc/omav/"
 
@@ -46,6 +48,15 @@ key="$prefix/etc/omav/mavlink.key"
 if [ ! -e "$key" ]; then
   run "$prefix/usr/local/bin/omav" mavlink-key "$key"
   [ -z "$prefix" ] && run chown omav:omav "$key"
+fi
+
+# The ground link's user dictionary (deploy/link/vehicle.toml's `users`): made here once with
+# the user `operator`, whose credentials file (operator.cred, mode 0600) goes to the ground
+# station; never replaced. Readable by the service user alone.
+users="$prefix/etc/omav/link/users"
+if [ ! -e "$users" ]; then
+  run "$prefix/usr/local/bin/omav" link-user "$users" operator --credentials "$prefix/etc/omav/link/operator.cred"
+  [ -z "$prefix" ] && run chown omav:omav "$users" "$prefix/etc/omav/link/operator.cred"
 fi
 
 if [ -z "$prefix" ]; then

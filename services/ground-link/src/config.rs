@@ -18,8 +18,8 @@ pub const MAX_TOPIC_HZ: f64 = 200.0;
 #[derive(Debug, thiserror::Error)]
 pub enum LinkConfigError {
     /// The file could not be read.
-    #[error("{file}: {source}")]
-    Read { file: PathBuf, source: std::io::Error },
+    #[error("{file}: {io}")]
+    Read { file: PathBuf, io: std::io::Error },
     /// The file is not the format (TOML with these keys), at a key.
     #[error("{file}: key `{key}`: {why}")]
     Key { file: PathBuf, key: String, why: String },
@@ -93,12 +93,12 @@ fn check_private(file: &Path, key: &str, meta: &std::fs::Metadata) -> Result<(),
 /// or password, no `:` in a user, no duplicate user).
 fn read_pairs(file: &Path, key: &str, max: usize) -> Result<Vec<(String, String)>, LinkConfigError> {
     let bad = |why: String| LinkConfigError::Key { file: file.to_path_buf(), key: key.into(), why };
-    let meta = std::fs::symlink_metadata(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), source })?;
+    let meta = std::fs::symlink_metadata(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), io: source })?;
     if !meta.is_file() {
         return Err(bad("not a regular file (a link to one is not taken)".into()));
     }
     check_private(file, key, &meta)?;
-    let text = std::fs::read_to_string(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), source })?;
+    let text = std::fs::read_to_string(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), io: source })?;
     let mut out: Vec<(String, String)> = Vec::new();
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let Some((u, p)) = line.split_once(':') else {
@@ -127,7 +127,7 @@ pub fn read_credentials(file: &Path) -> Result<(String, String), LinkConfigError
 /// Reads and checks a link configuration. `topic_names` are the set's topics (a link topic
 /// must be one of them).
 pub fn load(file: &Path, topic_names: &[&str]) -> Result<LinkConfig, LinkConfigError> {
-    let text = std::fs::read_to_string(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), source })?;
+    let text = std::fs::read_to_string(file).map_err(|source| LinkConfigError::Read { file: file.to_path_buf(), io: source })?;
     let de = toml::Deserializer::parse(&text).map_err(|e| LinkConfigError::Key { file: file.to_path_buf(), key: "(file)".into(), why: e.to_string() })?;
     let f: LinkFile = serde_path_to_error::deserialize(de).map_err(|e| LinkConfigError::Key { file: file.to_path_buf(), key: e.path().to_string(), why: e.inner().message().to_string() })?;
     let key = |k: &str, why: String| LinkConfigError::Key { file: file.to_path_buf(), key: k.into(), why };
@@ -144,8 +144,14 @@ pub fn load(file: &Path, topic_names: &[&str]) -> Result<LinkConfig, LinkConfigE
         }
     }
     let users_file = file.parent().unwrap_or(Path::new(".")).join(&f.users);
-    let users_file = std::path::absolute(&users_file).map_err(|source| LinkConfigError::Read { file: users_file.clone(), source })?;
-    let users: Vec<String> = read_pairs(&users_file, "users", MAX_USERS)?.into_iter().map(|(u, _)| u).collect();
+    let users_file = std::path::absolute(&users_file).map_err(|source| LinkConfigError::Read { file: users_file.clone(), io: source })?;
+    let users: Vec<String> = match read_pairs(&users_file, "users", MAX_USERS) {
+        Ok(p) => p.into_iter().map(|(u, _)| u).collect(),
+        Err(LinkConfigError::Read { io, .. }) if io.kind() == std::io::ErrorKind::NotFound => {
+            return Err(key("users", format!("{} does not exist: `omav link-user {} operator --credentials operator.cred` makes it", users_file.display(), users_file.display())));
+        }
+        Err(e) => return Err(e),
+    };
     for (i, o) in f.operators.iter().enumerate() {
         if !users.contains(o) {
             return Err(key(&format!("operators[{i}]"), format!("`{o}` is not a user of {}", users_file.display())));
@@ -211,6 +217,12 @@ mod tests {
             let e = load(&f, &["estimate/state"]).unwrap_err().to_string();
             assert!(e.contains(&format!("key `{key}`")) && e.contains("link.toml"), "{key}: {e}");
         }
+        // A missing dictionary says how to make one.
+        write(&f, GOOD, 0o644);
+        std::fs::rename(d.join("users"), d.join("users.away")).unwrap();
+        let e = load(&f, &["estimate/state"]).unwrap_err().to_string();
+        assert!(e.contains("key `users`") && e.contains("omav link-user"), "{e}");
+        std::fs::rename(d.join("users.away"), d.join("users")).unwrap();
         // A dictionary others can read is refused, naming it.
         write(&f, GOOD, 0o644);
         write(&d.join("users"), "op:secret\n", 0o644);

@@ -103,9 +103,9 @@ pub fn schema_of(topic: &str) -> Option<(String, String)> {
 pub fn vehicle_zenoh_config(c: &config::LinkConfig) -> Result<zenoh::Config, LinkError> {
     let v = &c.vehicle;
     let observers: Vec<&String> = c.users.iter().collect();
-    let mut policies = vec![serde_json::json!({ "rules": ["watch", "ask"], "subjects": ["users"] })];
+    let mut policies = vec![serde_json::json!({ "rules": ["watch_in", "watch_out", "ask_in", "ask_out"], "subjects": ["users"] })];
     if !c.operators.is_empty() {
-        policies.push(serde_json::json!({ "rules": ["command"], "subjects": ["operators"] }));
+        policies.push(serde_json::json!({ "rules": ["command_in", "command_out"], "subjects": ["operators"] }));
     }
     let mut subjects = vec![serde_json::json!({ "id": "users", "usernames": observers })];
     if !c.operators.is_empty() {
@@ -120,16 +120,28 @@ pub fn vehicle_zenoh_config(c: &config::LinkConfig) -> Result<zenoh::Config, Lin
         "access_control": {
             "enabled": true,
             "default_permission": "deny",
+            // Each rule in one direction only: a ground peer may subscribe and ask, never
+            // declare a queryable or put on the vehicle's keys (a watcher's queryable on the
+            // command key would answer an operator's command in the vehicle's place).
             "rules": [
-                { "id": "watch", "permission": "allow", "flows": ["ingress", "egress"],
-                  "messages": ["declare_subscriber", "put", "declare_queryable"],
+                { "id": "watch_in", "permission": "allow", "flows": ["ingress"],
+                  "messages": ["declare_subscriber"],
                   "key_exprs": [format!("{}/{v}/**", proto::ROOT)] },
-                { "id": "ask", "permission": "allow", "flows": ["ingress", "egress"],
-                  "messages": ["query", "reply"],
+                { "id": "watch_out", "permission": "allow", "flows": ["egress"],
+                  "messages": ["put", "declare_queryable"],
+                  "key_exprs": [format!("{}/{v}/**", proto::ROOT)] },
+                { "id": "ask_in", "permission": "allow", "flows": ["ingress"],
+                  "messages": ["query"],
                   // (The wildcard: a ground that asks whoever is there, naming no vehicle.)
                   "key_exprs": [proto::info_key(v), proto::ping_key(v), format!("{}/*/_link/info", proto::ROOT)] },
-                { "id": "command", "permission": "allow", "flows": ["ingress", "egress"],
-                  "messages": ["query", "reply"],
+                { "id": "ask_out", "permission": "allow", "flows": ["egress"],
+                  "messages": ["reply"],
+                  "key_exprs": [proto::info_key(v), proto::ping_key(v)] },
+                { "id": "command_in", "permission": "allow", "flows": ["ingress"],
+                  "messages": ["query"],
+                  "key_exprs": [proto::ctl_key(v)] },
+                { "id": "command_out", "permission": "allow", "flows": ["egress"],
+                  "messages": ["reply"],
                   "key_exprs": [proto::ctl_key(v)] },
             ],
             "subjects": subjects,
@@ -423,6 +435,17 @@ mod tests {
         let z = vehicle_zenoh_config(&c).unwrap();
         let acl = z.get_json("access_control").unwrap();
         assert!(acl.contains("\"default_permission\":\"deny\"") && acl.contains("omav/v1/_link/ctl"), "{acl}");
+        // No ground peer may declare a queryable or put on the vehicle's keys: only the vehicle
+        // answers and sends.
+        let acl: serde_json::Value = serde_json::from_str(&acl).unwrap();
+        for r in acl["rules"].as_array().unwrap() {
+            let ingress = r["flows"].as_array().unwrap().iter().any(|f| f == "ingress");
+            let msgs = r["messages"].as_array().unwrap();
+            assert!(!(ingress && msgs.iter().any(|m| m == "declare_queryable" || m == "put" || m == "reply")), "{r}");
+        }
+        // Only the operators' policy holds the command rules.
+        let pol = acl["policies"].as_array().unwrap();
+        assert!(pol.iter().all(|p| p["rules"].as_array().unwrap().iter().any(|r| r.as_str().unwrap().starts_with("command")) == (p["subjects"][0] == "operators")), "{pol:?}");
         assert!(ground_zenoh_config("tcp/127.0.0.1:7447", "op", "pw", 1000).is_ok());
     }
 }

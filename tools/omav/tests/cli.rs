@@ -456,8 +456,14 @@ fn both_shipped_manifests_validate_and_the_vehicle_one_says_what_is_missing() {
     // valid; and a device string that does not parse, or that its service does not talk to,
     // is refused by name.
     let tmp = TmpDir::new("nuc-devices");
+    // The ground link with a dictionary of its own (the vehicle's is made at install).
+    let users = tmp.0.join("users");
+    assert_eq!(omav(&["link-user", users.to_str().unwrap(), "operator", "--credentials", tmp.0.join("op.cred").to_str().unwrap()]).code, 0);
+    let link = tmp.0.join("link.toml");
+    std::fs::write(&link, std::fs::read_to_string(root().join("deploy/link/vehicle.toml")).unwrap().replace("users = \"users\"", &format!("users = \"{}\"", users.display()))).unwrap();
     let text = std::fs::read_to_string(root().join("deploy/nuc.toml"))
         .unwrap()
+        .replace("link/vehicle.toml", link.to_str().unwrap())
         .replace("tasks/hover.toml", root().join("deploy/tasks/hover.toml").to_str().unwrap())
         .replace("params/sensors_nuc.toml", root().join("deploy/params/sensors_nuc.toml").to_str().unwrap());
     let here = text.replace("/dev/ttyACM0", "/dev/null").replace("rokubi-ethercat:enp2s0", "rokubi-ethercat:lo").replace("interface=enp3s0", "interface=lo");

@@ -368,8 +368,16 @@ fn the_install_script_stages_the_set_and_the_unit_verifies() {
     let key = tmp.0.join("etc/omav/mavlink.key");
     assert_eq!(std::fs::metadata(&key).unwrap().permissions().mode() & 0o777, 0o600);
     let before = std::fs::read(&key).unwrap();
+    // The ground link's dictionary and the operator's credentials, owner-only, kept too.
+    let (users, cred) = (tmp.0.join("etc/omav/link/users"), tmp.0.join("etc/omav/link/operator.cred"));
+    for f in [&users, &cred] {
+        assert_eq!(std::fs::metadata(f).unwrap().permissions().mode() & 0o777, 0o600, "{}", f.display());
+    }
+    let users_before = std::fs::read(&users).unwrap();
+    assert!(String::from_utf8_lossy(&users_before).starts_with("operator:"), "the operator is the dictionary's user");
     install();
     assert_eq!(std::fs::read(&key).unwrap(), before, "a second install keeps the key");
+    assert_eq!(std::fs::read(&users).unwrap(), users_before, "and the link's dictionary");
     // The staged manifest validates where the unit runs it from: on this machine, which has
     // not the vehicle's devices, everything but them.
     let o = std::process::Command::new(tmp.0.join("usr/local/bin/omav")).args(["up", "--check", "--manifest", "nuc.toml"]).current_dir(tmp.0.join("etc/omav")).output().unwrap();

@@ -709,6 +709,17 @@ impl Hil {
         let overlay = dir.0.join("hil.toml");
         let text = std::fs::read_to_string(root().join("deploy/hil.toml")).unwrap().replace("/run/omav-hil/", &format!("/run/omav-{tag}/"));
         std::fs::write(&overlay, text).unwrap();
+        // The vehicle's ground link with a dictionary of this run's (the installed one's is
+        // the vehicle's), on the set's own loopback.
+        let users = dir.0.join("users");
+        let o = omav(&["link-user", users.to_str().unwrap(), "operator", "--credentials", dir.0.join("operator.cred").to_str().unwrap()]);
+        assert_eq!(o.code, 0, "{}", o.stderr);
+        let link = dir.0.join("link.toml");
+        let text = std::fs::read_to_string(root().join("deploy/link/vehicle.toml"))
+            .unwrap()
+            .replace("users = \"users\"", &format!("users = \"{}\"", users.display()))
+            .replace("tcp/0.0.0.0:7447", "tcp/127.0.0.1:7447");
+        std::fs::write(&link, text).unwrap();
         let (rig_ns, ns) = (format!("{tag}rig"), format!("{tag}set"));
         let mut args: Vec<String> =
             ["hil", "--world", world, "--task", task, "--sensors", "deploy/params/sensors_nuc.toml", "--duration", &rig_s.to_string(), "--name", &tag, "--tty", &tty, "--namespace", &rig_ns, "--json"]
@@ -731,7 +742,19 @@ impl Hil {
             .unwrap();
         wait_until("the rig's tty", Duration::from_secs(20), || std::path::Path::new(&tty).exists());
         let set = std::process::Command::new("ip")
-            .args(["netns", "exec", &format!("{tag}-nuc"), env!("CARGO_BIN_EXE_omav"), "up", "--manifest", "deploy/nuc.toml", "--overlay", overlay.to_str().unwrap()])
+            .args([
+                "netns",
+                "exec",
+                &format!("{tag}-nuc"),
+                env!("CARGO_BIN_EXE_omav"),
+                "up",
+                "--manifest",
+                "deploy/nuc.toml",
+                "--overlay",
+                overlay.to_str().unwrap(),
+                "--ground-link",
+                link.to_str().unwrap(),
+            ])
             .args(["--task", task, "--namespace", &ns, "--duration", &set_s.to_string(), "--truth-from", &rig_ns, "--json"])
             .current_dir(root())
             .stdout(std::process::Stdio::piped())
@@ -1247,15 +1270,6 @@ fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back
     };
     let op = d("op.cred");
     wait_until("the link answering the ground", Duration::from_secs(60), || ctl(&op, "status", &[]).0.code == 0);
-    // Who gets in.
-    let mut bare = vec!["ctl", "status", "--timeout", "5"];
-    bare.extend(remote);
-    let o = omav_in(&gnd.0, &bare);
-    assert!(o.code == 2 && o.stderr.contains("cannot open a session"), "no credentials: refused at the handshake: {} {}", o.stdout, o.stderr);
-    let (o, _) = ctl(&d("wrong.cred"), "status", &[]);
-    assert!(o.code == 2 && o.stderr.contains("cannot open a session"), "a wrong password: refused: {} {}", o.stdout, o.stderr);
-    let (o, _) = ctl(&d("watch.cred"), "arm", &["--timeout", "3"]);
-    assert!(o.code == 2 && o.stderr.contains("may not command"), "a watcher cannot command: {} {}", o.stdout, o.stderr);
     // The scene on the ground, through `omav view --remote` (a plain WebSocket client).
     let has_rosbags = std::process::Command::new("python3").args(["-c", "import rosbags, websockets.sync.client"]).status().map(|s| s.success()).unwrap_or(false);
     assert!(has_rosbags || std::env::var_os("OMAV_REQUIRE_ROSBAGS").is_none(), "OMAV_REQUIRE_ROSBAGS is set but python3 cannot import rosbags and websockets");
@@ -1300,9 +1314,9 @@ fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back
     wait_until("arm accepted from the ground (once the checks pass)", Duration::from_secs(30), || ctl(&op, "arm", &[]).0.code == 0);
     let (o, v) = ctl(&op, "takeoff", &[]);
     assert!(o.code == 0 && v["by"] == "supervisor", "{v} {}", o.stderr);
-    // The link's own latency over 14 s, the veth cut for 4 s in the middle.
+    // The link's own latency over 18 s, the veth cut for 4 s or more in the middle.
     let mut lat = std::process::Command::new("ip")
-        .args(["netns", "exec", &gnd.0, env!("CARGO_BIN_EXE_omav"), "latency", "--duration", "14", "--json", "--credentials", &d("watch.cred")])
+        .args(["netns", "exec", &gnd.0, env!("CARGO_BIN_EXE_omav"), "latency", "--duration", "18", "--json", "--credentials", &d("watch.cred")])
         .args(remote)
         .current_dir(root())
         .stdout(std::process::Stdio::piped())
@@ -1310,7 +1324,23 @@ fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back
         .spawn()
         .unwrap();
     let lat_err = gather_stderr(&mut lat);
-    std::thread::sleep(Duration::from_secs(4));
+    // Who gets in, meanwhile: no credentials, a wrong password, and a watcher's command.
+    let refusals: Vec<_> = [(None, "status"), (Some(d("wrong.cred")), "status"), (Some(d("watch.cred")), "arm")]
+        .into_iter()
+        .map(|(cred, c)| {
+            let g = gnd.0.clone();
+            std::thread::spawn(move || {
+                let mut a = vec!["ctl", c, "--timeout", "3", "--remote", "tcp/10.231.0.1:7447", "--vehicle", "v1"];
+                if let Some(f) = &cred {
+                    a.extend(["--credentials", f.as_str()]);
+                }
+                omav_in(&g, &a)
+            })
+        })
+        .collect();
+    // (Each refusal waits out a connection's timeout, 5 s: all three before the cut.)
+    let refused: Vec<Out> = refusals.into_iter().map(|t| t.join().unwrap()).collect();
+    std::thread::sleep(Duration::from_secs(1));
     assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "down"]).status().unwrap().success());
     // The cut's length (a fault's duration, not a wait for a condition).
     std::thread::sleep(Duration::from_secs(4));
@@ -1318,6 +1348,10 @@ fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back
     assert_ne!(o.code, 0, "no command through a cut link: {}", o.stdout);
     assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "up"]).status().unwrap().success());
     let l = json(&finish(lat, "omav latency --remote"));
+    let [bare, wrong, watcher] = &refused[..] else { unreachable!() };
+    assert!(bare.code == 2 && bare.stderr.contains("cannot open a session"), "no credentials: refused at the handshake: {} {}", bare.stdout, bare.stderr);
+    assert!(wrong.code == 2 && wrong.stderr.contains("cannot open a session"), "a wrong password: refused: {} {}", wrong.stdout, wrong.stderr);
+    assert!(watcher.code == 2 && watcher.stderr.contains("may not command"), "a watcher cannot command: {} {}", watcher.stdout, watcher.stderr);
     eprintln!("the link's latency: {l}\n{}", lat_err.lock().unwrap());
     let outages = l["outages"].as_array().unwrap();
     assert!(!outages.is_empty() && outages.iter().any(|o| o["length_s"].as_f64().unwrap() >= 3.0), "the cut is an outage: {l}");
