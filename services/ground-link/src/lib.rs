@@ -17,7 +17,7 @@ pub mod config;
 pub mod proto;
 
 use omav_experiment::Resolved;
-use omav_kit::{drain, open, qos_of, Service, ServiceArgs, ServiceError};
+use omav_kit::{drain, due_next, open, qos_of, Service, ServiceArgs, ServiceError};
 use omav_log::scene::{self, Scene};
 use omav_messages::topics::Topic;
 use omav_messages::{for_each_topic, operator, Message, OperatorReply, OperatorRequest};
@@ -228,19 +228,6 @@ impl<M: Message> Forward for Feed<M> {
     }
 }
 
-/// The next sample's time after one sent at `now_ns` that was due at `due_ns`: a period
-/// after it was due, so that the poll's lateness does not lower the rate (a 100 Hz topic
-/// polled every 5 ms would go at 67-100 Hz from its send time), but never a burst to catch
-/// up a period missed (then a period from now).
-pub fn due_next(due_ns: u64, now_ns: u64, period_ns: u64) -> u64 {
-    let next = due_ns.saturating_add(period_ns);
-    if next > now_ns {
-        next
-    } else {
-        now_ns.saturating_add(period_ns)
-    }
-}
-
 /// The link's description for the ground.
 fn info(cfg: &config::LinkConfig, gate: &proto::Gate) -> proto::LinkInfo {
     let topics = cfg
@@ -397,22 +384,6 @@ fn feed<M: Message>(feeds: &mut Vec<Box<dyn Forward>>, p: &omav_runtime::Ports, 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn a_rate_is_kept_on_average_whatever_the_poll_and_never_caught_up_in_a_burst() {
-        // 100 Hz polled every 5 ms with up to 3 ms of lateness: 100 sends a second.
-        let (period, mut due, mut sent) = (10_000_000u64, 0u64, 0u32);
-        for k in 0..200u64 {
-            let now = k * 5_000_000 + (k * 7 % 4) * 1_000_000;
-            if now >= due {
-                due = due_next(due, now, period);
-                sent += 1;
-            }
-        }
-        assert!((99..=101).contains(&sent), "{sent} in 1 s");
-        // After a second without a poll: one sample, then the period again.
-        assert_eq!(due_next(10_000_000, 1_000_000_000, period), 1_010_000_000);
-    }
 
     #[test]
     fn every_topic_has_its_schema_and_the_vehicle_config_is_zenohs() {

@@ -25,5 +25,5 @@ pub mod wire;
 
 pub use args::{initial_operator_phase, tick_time, ServiceArgs, SourceKind};
 pub use error::ServiceError;
-pub use ports::{drain, open, qos_of, Acks, ClockIn, LinkOut, Out, Ready, Source, ACK_QOS, IDLE_INTERVAL, LINK_QOS, READY_TICK, TOPIC_QOS};
+pub use ports::{drain, due_next, open, qos_of, Acks, ClockIn, LinkOut, Out, Ready, Source, ACK_QOS, IDLE_INTERVAL, LINK_QOS, READY_TICK, TOPIC_QOS};
 pub use registry::{consumers, Expect, Service, ServiceId};

@@ -42,7 +42,8 @@ struct Feed<M: Message> {
     sub: TypedSubscriber<M>,
     channel: Arc<foxglove::RawChannel>,
     period_ns: u64,
-    last_ns: Option<u64>,
+    /// When the next sample may go (`omav_kit::due_next`: the topic's rate on average).
+    due_ns: u64,
     buf: Vec<u8>,
 }
 
@@ -61,10 +62,10 @@ struct SceneOut {
 impl<M: Message> Forward for Feed<M> {
     fn forward(&mut self, now_ns: u64, out: &mut SceneOut) -> Result<u64, RuntimeError> {
         let mut sent = 0;
-        let (channel, period, last, buf) = (&self.channel, self.period_ns, &mut self.last_ns, &mut self.buf);
+        let (channel, period, due, buf) = (&self.channel, self.period_ns, &mut self.due_ns, &mut self.buf);
         drain(&mut self.sub, |m| {
-            if last.is_none_or(|l| now_ns >= l.saturating_add(period)) {
-                *last = Some(now_ns);
+            if now_ns >= *due {
+                *due = omav_kit::due_next(*due, now_ns, period);
                 m.encode_cdr(buf);
                 channel.log(buf);
                 sent += 1;
@@ -162,6 +163,6 @@ fn feed<M: Message>(feeds: &mut Vec<Box<dyn Forward>>, p: &Ports, t: &Topic<M>, 
     let hz = manifest.topic.iter().find(|e| e.name == t.name).and_then(|e| e.view_hz).unwrap_or(DEFAULT_VIEW_HZ);
     let sub = p.subscriber(t, qos_of(t.name)).with_context(|| format!("cannot subscribe to {}", t.name))?;
     let channel = channel(&format!("/{}", t.name), &M::ros_full_name(), M::ros2msg_schema())?;
-    feeds.push(Box::new(Feed { sub, channel, period_ns: (1e9 / hz) as u64, last_ns: None, buf: Vec::with_capacity(4096) }));
+    feeds.push(Box::new(Feed { sub, channel, period_ns: (1e9 / hz) as u64, due_ns: 0, buf: Vec::with_capacity(4096) }));
     Ok(())
 }
