@@ -152,9 +152,14 @@ pub fn vehicle_zenoh_config(c: &config::LinkConfig) -> Result<zenoh::Config, Lin
 }
 
 /// A ground tool's Zenoh configuration: a client of the vehicle at `endpoint`, with the
-/// user and password it authenticates with; it scouts for nobody, and while the link is
-/// down it keeps trying (a client re-opens its session on its own).
-pub fn ground_zenoh_config(endpoint: &str, user: &str, password: &str, connect_timeout_ms: u64) -> Result<zenoh::Config, LinkError> {
+/// user and password it authenticates with (none: a plain client, which a vehicle with a
+/// dictionary refuses); it scouts for nobody, and while the link is down it keeps trying (a
+/// client re-opens its session on its own).
+pub fn ground_zenoh_config(endpoint: &str, credentials: Option<(&str, &str)>, connect_timeout_ms: u64) -> Result<zenoh::Config, LinkError> {
+    let auth = match credentials {
+        Some((user, password)) => serde_json::json!({ "usrpwd": { "user": user, "password": password } }),
+        None => serde_json::json!({}),
+    };
     let j = serde_json::json!({
         "mode": "client",
         "connect": {
@@ -164,7 +169,7 @@ pub fn ground_zenoh_config(endpoint: &str, user: &str, password: &str, connect_t
             "retry": { "period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 2 },
         },
         "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
-        "transport": { "auth": { "usrpwd": { "user": user, "password": password } }, "link": { "tx": { "lease": LINK_LEASE_MS, "keep_alive": 4 } } },
+        "transport": { "auth": auth, "link": { "tx": { "lease": LINK_LEASE_MS, "keep_alive": 4 } } },
     });
     zenoh::Config::from_json5(&j.to_string()).map_err(zerr(format!("a client of {endpoint}")))
 }
@@ -417,6 +422,6 @@ mod tests {
         // Only the operators' policy holds the command rules.
         let pol = acl["policies"].as_array().unwrap();
         assert!(pol.iter().all(|p| p["rules"].as_array().unwrap().iter().any(|r| r.as_str().unwrap().starts_with("command")) == (p["subjects"][0] == "operators")), "{pol:?}");
-        assert!(ground_zenoh_config("tcp/127.0.0.1:7447", "op", "pw", 1000).is_ok());
+        assert!(ground_zenoh_config("tcp/127.0.0.1:7447", Some(("op", "pw")), 1000).is_ok() && ground_zenoh_config("tcp/127.0.0.1:7447", None, 1000).is_ok());
     }
 }

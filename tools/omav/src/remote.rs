@@ -52,18 +52,8 @@ pub struct Link {
 /// Opens a client session to the vehicle and asks for its link's description.
 pub fn connect(r: &RemoteArgs) -> Result<Link> {
     let endpoint = r.remote.clone().context("no --remote endpoint")?;
-    let (user, password) = match &r.credentials {
-        Some(f) => config::read_credentials(f)?,
-        None => (String::new(), String::new()),
-    };
-    let cfg = match r.credentials.is_some() {
-        true => ground_zenoh_config(&endpoint, &user, &password, CONNECT_TIMEOUT_MS)?,
-        // Without credentials: a plain client, which a vehicle with a dictionary refuses.
-        false => {
-            let j = serde_json::json!({ "mode": "client", "connect": { "endpoints": [endpoint], "timeout_ms": CONNECT_TIMEOUT_MS, "exit_on_failure": true }, "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } } });
-            zenoh::Config::from_json5(&j.to_string()).map_err(|e| anyhow::anyhow!("{e}"))?
-        }
-    };
+    let credentials = r.credentials.as_deref().map(config::read_credentials).transpose()?;
+    let cfg = ground_zenoh_config(&endpoint, credentials.as_ref().map(|(u, p)| (u.as_str(), p.as_str())), CONNECT_TIMEOUT_MS)?;
     let session =
         zenoh::open(cfg).wait().map_err(|e| anyhow::anyhow!("cannot open a session with {endpoint}: {e} (the vehicle refuses a peer without a user of its dictionary, or nothing listens there)"))?;
     let key = match &r.vehicle {

@@ -518,9 +518,14 @@ fn veth_namespace(tag: &str) -> Option<Netns> {
         vec!["-n", &ns.0, "link", "set", "veth0", "up"],
         vec!["-n", &ns.0, "link", "set", "veth1", "up"],
     ] {
-        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+        ip_ok(&args);
     }
     Some(ns)
+}
+
+/// `ip ARGS`, which must succeed.
+fn ip_ok(args: &[&str]) {
+    assert!(std::process::Command::new("ip").args(args).status().unwrap().success(), "ip {args:?}");
 }
 
 /// Deletes the test's network namespace, also when the test fails.
@@ -1173,7 +1178,7 @@ fn vehicle_and_ground(tag: &str) -> Option<(Netns, Netns)> {
         vec!["-n", &v.0, "link", "set", "glv0", "up"],
         vec!["-n", &g.0, "link", "set", "glg0", "up"],
     ] {
-        assert!(std::process::Command::new("ip").args(&args).status().unwrap().success(), "ip {args:?}");
+        ip_ok(&args);
     }
     Some((v, g))
 }
@@ -1341,12 +1346,12 @@ fn the_ground_link_carries_the_set_to_the_ground_and_the_operators_commands_back
     // (Each refusal waits out a connection's timeout, 5 s: all three before the cut.)
     let refused: Vec<Out> = refusals.into_iter().map(|t| t.join().unwrap()).collect();
     std::thread::sleep(Duration::from_secs(1));
-    assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "down"]).status().unwrap().success());
+    ip_ok(&["-n", &gnd.0, "link", "set", "glg0", "down"]);
     // The cut's length (a fault's duration, not a wait for a condition).
     std::thread::sleep(Duration::from_secs(4));
     let (o, _) = ctl(&op, "status", &["--timeout", "1"]);
     assert_ne!(o.code, 0, "no command through a cut link: {}", o.stdout);
-    assert!(std::process::Command::new("ip").args(["-n", &gnd.0, "link", "set", "glg0", "up"]).status().unwrap().success());
+    ip_ok(&["-n", &gnd.0, "link", "set", "glg0", "up"]);
     let l = json(&finish(lat, "omav latency --remote"));
     let [bare, wrong, watcher] = &refused[..] else { unreachable!() };
     assert!(bare.code == 2 && bare.stderr.contains("cannot open a session"), "no credentials: refused at the handshake: {} {}", bare.stdout, bare.stderr);
